@@ -1,0 +1,243 @@
+//! Robust scale fit: RANSAC linear regression `y = s x` without intercept.
+//!
+//! It follows scikit-learn's `RANSACRegressor(LinearRegression(fit_intercept=False))` with
+//! its defaults, which the reference code uses to align relative depth to metric depth:
+//! 100 trials, `min_samples = ceil(0.2 n)`, residual threshold = median absolute deviation
+//! of `y`, absolute-error loss, the hypothesis with most inliers winning (ties broken by R²
+//! on the inliers), a dynamic trial limit for `stop_probability = 0.99`, and a final least
+//! squares fit on the winner's inliers.
+
+use rand::seq::index::sample;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use thiserror::Error;
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum ScaleFitError {
+    #[error("x and y have different lengths ({x} and {y})")]
+    LengthMismatch { x: usize, y: usize },
+    #[error("need at least {needed} finite (x, y) pairs, got {got}")]
+    TooFewPoints { needed: usize, got: usize },
+    #[error("no trial found a valid model (all sampled x were zero)")]
+    NoValidModel,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScaleRansacConfig {
+    pub max_trials: usize,
+    /// `min_samples` as a fraction of the points (rounded up).
+    pub min_samples_fraction: f64,
+    /// `None`: median absolute deviation of `y`, as scikit-learn.
+    pub residual_threshold: Option<f64>,
+    pub stop_probability: f64,
+    pub seed: u64,
+}
+
+impl Default for ScaleRansacConfig {
+    fn default() -> Self {
+        Self {
+            max_trials: 100,
+            min_samples_fraction: 0.2,
+            residual_threshold: None,
+            stop_probability: 0.99,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScaleFit {
+    pub scale: f64,
+    pub inlier_mask: Vec<bool>,
+    pub inlier_count: usize,
+    pub residual_threshold: f64,
+    pub trials: usize,
+}
+
+/// Least-squares `s` of `y = s x` over the given indices; `None` when all x are zero.
+fn fit_through_origin(x: &[f64], y: &[f64], idx: impl Iterator<Item = usize>) -> Option<f64> {
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for i in idx {
+        sxy += x[i] * y[i];
+        sxx += x[i] * x[i];
+    }
+    (sxx > 0.0).then(|| sxy / sxx)
+}
+
+/// Median of a slice (mean of the two middle values for an even count), as numpy's.
+pub fn median(values: &mut [f64]) -> Option<f64> {
+    let n = values.len();
+    if n == 0 {
+        return None;
+    }
+    let mid = n / 2;
+    let (_, upper, _) = values.select_nth_unstable_by(mid, f64::total_cmp);
+    let upper = *upper;
+    if n % 2 == 1 {
+        return Some(upper);
+    }
+    let lower = values[..mid]
+        .iter()
+        .copied()
+        .fold(f64::NEG_INFINITY, f64::max);
+    Some((lower + upper) / 2.0)
+}
+
+/// scikit-learn's `_dynamic_max_trials`.
+fn dynamic_max_trials(n_inliers: usize, n_samples: usize, min_samples: usize, probability: f64) -> f64 {
+    let inlier_ratio = n_inliers as f64 / n_samples as f64;
+    let nom = (1.0 - probability).max(f64::EPSILON);
+    let denom = (1.0 - inlier_ratio.powi(min_samples as i32)).max(f64::EPSILON);
+    if nom == 1.0 {
+        return 0.0;
+    }
+    if denom == 1.0 {
+        return f64::INFINITY;
+    }
+    (nom.ln() / denom.ln()).ceil().abs()
+}
+
+/// R² of `y ≈ s x` over the inliers (scikit-learn's `score`).
+fn r2(x: &[f64], y: &[f64], mask: &[bool], s: f64) -> f64 {
+    let (mut n, mut sum) = (0usize, 0.0);
+    for i in 0..x.len() {
+        if mask[i] {
+            n += 1;
+            sum += y[i];
+        }
+    }
+    if n == 0 {
+        return f64::NEG_INFINITY;
+    }
+    let mean = sum / n as f64;
+    let (mut ss_res, mut ss_tot) = (0.0, 0.0);
+    for i in 0..x.len() {
+        if mask[i] {
+            ss_res += (y[i] - s * x[i]).powi(2);
+            ss_tot += (y[i] - mean).powi(2);
+        }
+    }
+    if ss_tot > 0.0 {
+        1.0 - ss_res / ss_tot
+    } else if ss_res == 0.0 {
+        1.0
+    } else {
+        0.0
+    }
+}
+
+/// Fits `y = s x` robustly. Non-finite pairs must be removed by the caller; they are
+/// refused here rather than silently skipped.
+pub fn fit_scale_ransac(
+    x: &[f64],
+    y: &[f64],
+    config: &ScaleRansacConfig,
+) -> Result<ScaleFit, ScaleFitError> {
+    if x.len() != y.len() {
+        return Err(ScaleFitError::LengthMismatch {
+            x: x.len(),
+            y: y.len(),
+        });
+    }
+    let n = x.len();
+    let finite = x
+        .iter()
+        .zip(y)
+        .filter(|(a, b)| a.is_finite() && b.is_finite())
+        .count();
+    let min_samples = ((config.min_samples_fraction * n as f64).ceil() as usize).max(1);
+    if finite != n || n < min_samples.max(2) {
+        return Err(ScaleFitError::TooFewPoints {
+            needed: min_samples.max(2),
+            got: finite,
+        });
+    }
+    let threshold = match config.residual_threshold {
+        Some(t) => t,
+        None => {
+            let mut ys = y.to_vec();
+            let med = median(&mut ys).ok_or(ScaleFitError::TooFewPoints { needed: 2, got: 0 })?;
+            let mut dev: Vec<f64> = y.iter().map(|v| (v - med).abs()).collect();
+            median(&mut dev).ok_or(ScaleFitError::TooFewPoints { needed: 2, got: 0 })?
+        }
+    };
+
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let mut best: Option<(usize, f64, Vec<bool>)> = None;
+    let mut mask = vec![false; n];
+    let mut max_trials = config.max_trials as f64;
+    let mut trials = 0;
+    while (trials as f64) < max_trials {
+        trials += 1;
+        let subset = sample(&mut rng, n, min_samples);
+        let Some(s) = fit_through_origin(x, y, subset.iter()) else {
+            continue;
+        };
+        let mut count = 0;
+        for i in 0..n {
+            mask[i] = (y[i] - s * x[i]).abs() <= threshold;
+            count += usize::from(mask[i]);
+        }
+        let best_count = best.as_ref().map_or(0, |b| b.0);
+        if count == 0 || count < best_count {
+            continue;
+        }
+        let score = r2(x, y, &mask, s);
+        if let Some((bc, bs, _)) = &best {
+            if count == *bc && score < *bs {
+                continue;
+            }
+        }
+        best = Some((count, score, mask.clone()));
+        max_trials = max_trials.min(dynamic_max_trials(count, n, min_samples, config.stop_probability));
+    }
+    let (inlier_count, _, inlier_mask) = best.ok_or(ScaleFitError::NoValidModel)?;
+    let scale = fit_through_origin(x, y, (0..n).filter(|&i| inlier_mask[i]))
+        .ok_or(ScaleFitError::NoValidModel)?;
+    Ok(ScaleFit {
+        scale,
+        inlier_mask,
+        inlier_count,
+        residual_threshold: threshold,
+        trials,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn median_matches_numpy() {
+        assert_eq!(median(&mut [3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(&mut [4.0, 1.0, 3.0, 2.0]), Some(2.5));
+        assert_eq!(median(&mut []), None);
+    }
+
+    #[test]
+    fn exact_data_gives_exact_scale() {
+        let x: Vec<f64> = (1..=50).map(f64::from).collect();
+        let y: Vec<f64> = x.iter().map(|v| 2.5 * v).collect();
+        let fit = fit_scale_ransac(&x, &y, &ScaleRansacConfig::default()).unwrap();
+        assert!((fit.scale - 2.5).abs() < 1e-12);
+        assert_eq!(fit.inlier_count, 50);
+        // All points are inliers after one trial, so the dynamic limit stops at once.
+        assert_eq!(fit.trials, 1);
+    }
+
+    #[test]
+    fn bad_input_is_refused() {
+        assert!(matches!(
+            fit_scale_ransac(&[1.0], &[1.0, 2.0], &ScaleRansacConfig::default()),
+            Err(ScaleFitError::LengthMismatch { .. })
+        ));
+        assert!(matches!(
+            fit_scale_ransac(&[1.0, f64::NAN], &[1.0, 2.0], &ScaleRansacConfig::default()),
+            Err(ScaleFitError::TooFewPoints { .. })
+        ));
+        assert!(matches!(
+            fit_scale_ransac(&[0.0; 10], &[1.0; 10], &ScaleRansacConfig::default()),
+            Err(ScaleFitError::NoValidModel)
+        ));
+    }
+}
