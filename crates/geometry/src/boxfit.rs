@@ -140,8 +140,19 @@ pub fn convex_hull(points: &[Point2<f64>]) -> Vec<Point2<f64>> {
         (a.x - o.x) * (b.y - o.y) - (a.y - o.y) * (b.x - o.x)
     };
     let mut hull: Vec<Point2<f64>> = Vec::with_capacity(2 * pts.len());
-    for p in pts.iter().chain(pts.iter().rev().skip(1)) {
+    // Lower hull left to right, then upper hull right to left; the upper pass must not pop
+    // into the lower hull.
+    for p in &pts {
         while hull.len() >= 2 && cross(&hull[hull.len() - 2], &hull[hull.len() - 1], p) <= 0.0 {
+            hull.pop();
+        }
+        hull.push(*p);
+    }
+    let lower_len = hull.len() + 1;
+    for p in pts.iter().rev().skip(1) {
+        while hull.len() >= lower_len
+            && cross(&hull[hull.len() - 2], &hull[hull.len() - 1], p) <= 0.0
+        {
             hull.pop();
         }
         hull.push(*p);
@@ -182,4 +193,35 @@ fn min_area_yaw(points: &[Point2<f64>]) -> Option<f64> {
         }
     }
     best.map(|(_, angle)| angle)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn convex_hull_of_a_square_with_interior_points() {
+        let pts: Vec<Point2<f64>> = [
+            (0.0, 0.0),
+            (2.0, 0.0),
+            (1.0, 1.0),
+            (2.0, 2.0),
+            (0.0, 2.0),
+            (1.0, 0.0),
+            (0.5, 1.5),
+        ]
+        .iter()
+        .map(|&(x, y)| Point2::new(x, y))
+        .collect();
+        let hull = convex_hull(&pts);
+        assert_eq!(
+            hull,
+            vec![
+                Point2::new(0.0, 0.0),
+                Point2::new(2.0, 0.0),
+                Point2::new(2.0, 2.0),
+                Point2::new(0.0, 2.0)
+            ]
+        );
+    }
 }

@@ -23,6 +23,7 @@ pub mod pnp;
 pub mod raster;
 pub mod ransac;
 pub mod sampling;
+pub mod scenarios;
 
 pub use nalgebra::{Matrix3, Point2, Point3, Rotation3, Vector2, Vector3};
 

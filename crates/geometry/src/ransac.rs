@@ -6,9 +6,16 @@
 //! of `y`, absolute-error loss, the hypothesis with most inliers winning (ties broken by R²
 //! on the inliers), a dynamic trial limit for `stop_probability = 0.99`, and a final least
 //! squares fit on the winner's inliers.
+//!
+//! That procedure fits each hypothesis to 20 % of the points, so with many gross outliers
+//! every hypothesis is contaminated and the result is biased (a factor of 2 with 40 %
+//! outliers far from the line; about 1 % with 40 % mild multiplicative ones).
+//! [`ScaleFitMethod::OnePoint`] is the robust alternative: one-point hypotheses
+//! (`s = y / x`), scored by relative residual (depth noise grows with depth), then inliers
+//! re-selected at three robust standard deviations until stable.
 
 use rand::seq::index::sample;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use thiserror::Error;
 
@@ -22,8 +29,19 @@ pub enum ScaleFitError {
     NoValidModel,
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum ScaleFitMethod {
+    /// scikit-learn's procedure with the reference's settings.
+    #[default]
+    Reference,
+    /// One-point hypotheses, MSAC on relative residuals with this threshold (e.g. 0.05 for
+    /// 5 %), then iterative re-selection of inliers.
+    OnePoint { relative_threshold: f64 },
+}
+
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ScaleRansacConfig {
+    pub method: ScaleFitMethod,
     pub max_trials: usize,
     /// `min_samples` as a fraction of the points (rounded up).
     pub min_samples_fraction: f64,
@@ -36,6 +54,7 @@ pub struct ScaleRansacConfig {
 impl Default for ScaleRansacConfig {
     fn default() -> Self {
         Self {
+            method: ScaleFitMethod::Reference,
             max_trials: 100,
             min_samples_fraction: 0.2,
             residual_threshold: None,
@@ -145,13 +164,35 @@ pub fn fit_scale_ransac(
         .zip(y)
         .filter(|(a, b)| a.is_finite() && b.is_finite())
         .count();
-    let min_samples = ((config.min_samples_fraction * n as f64).ceil() as usize).max(1);
+    let min_samples = match config.method {
+        ScaleFitMethod::Reference => {
+            ((config.min_samples_fraction * n as f64).ceil() as usize).max(1)
+        }
+        ScaleFitMethod::OnePoint { .. } => 1,
+    };
     if finite != n || n < min_samples.max(2) {
         return Err(ScaleFitError::TooFewPoints {
             needed: min_samples.max(2),
             got: finite,
         });
     }
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    match config.method {
+        ScaleFitMethod::Reference => sklearn_ransac(x, y, config, min_samples, &mut rng),
+        ScaleFitMethod::OnePoint { relative_threshold } => {
+            one_point_ransac(x, y, config.max_trials, relative_threshold, &mut rng)
+        }
+    }
+}
+
+fn sklearn_ransac(
+    x: &[f64],
+    y: &[f64],
+    config: &ScaleRansacConfig,
+    min_samples: usize,
+    rng: &mut ChaCha8Rng,
+) -> Result<ScaleFit, ScaleFitError> {
+    let n = x.len();
     let threshold = match config.residual_threshold {
         Some(t) => t,
         None => {
@@ -161,15 +202,13 @@ pub fn fit_scale_ransac(
             median(&mut dev).ok_or(ScaleFitError::TooFewPoints { needed: 2, got: 0 })?
         }
     };
-
-    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut best: Option<(usize, f64, Vec<bool>)> = None;
     let mut mask = vec![false; n];
     let mut max_trials = config.max_trials as f64;
     let mut trials = 0;
     while (trials as f64) < max_trials {
         trials += 1;
-        let subset = sample(&mut rng, n, min_samples);
+        let subset = sample(rng, n, min_samples);
         let Some(s) = fit_through_origin(x, y, subset.iter()) else {
             continue;
         };
@@ -199,6 +238,63 @@ pub fn fit_scale_ransac(
         inlier_mask,
         inlier_count,
         residual_threshold: threshold,
+        trials,
+    })
+}
+
+fn one_point_ransac(
+    x: &[f64],
+    y: &[f64],
+    max_trials: usize,
+    relative_threshold: f64,
+    rng: &mut ChaCha8Rng,
+) -> Result<ScaleFit, ScaleFitError> {
+    let n = x.len();
+    let relative = |s: f64, i: usize| ((y[i] - s * x[i]) / x[i]).abs();
+    let t2 = relative_threshold * relative_threshold;
+    let mut best: Option<(f64, f64)> = None;
+    let mut trials = 0;
+    for _ in 0..max_trials {
+        trials += 1;
+        let i = rng.gen_range(0..n);
+        if x[i] == 0.0 {
+            continue;
+        }
+        let s = y[i] / x[i];
+        // MSAC on relative residuals of points with x != 0.
+        let cost: f64 = (0..n)
+            .filter(|&k| x[k] != 0.0)
+            .map(|k| (relative(s, k) / s.abs().max(f64::MIN_POSITIVE)).powi(2).min(t2))
+            .sum();
+        if best.is_none_or(|(c, _)| cost < c) {
+            best = Some((cost, s));
+        }
+    }
+    let (_, mut scale) = best.ok_or(ScaleFitError::NoValidModel)?;
+    let mut cut = relative_threshold * scale.abs();
+    let mut inlier_mask: Vec<bool> = Vec::new();
+    for _ in 0..20 {
+        let mask: Vec<bool> = (0..n).map(|i| x[i] != 0.0 && relative(scale, i) <= cut).collect();
+        let Some(s) = fit_through_origin(x, y, (0..n).filter(|&i| mask[i])) else {
+            return Err(ScaleFitError::NoValidModel);
+        };
+        let stable = mask == inlier_mask;
+        scale = s;
+        inlier_mask = mask;
+        if stable {
+            break;
+        }
+        let mut r: Vec<f64> = (0..n).filter(|&i| inlier_mask[i]).map(|i| relative(scale, i)).collect();
+        let Some(mad) = median(&mut r) else { break };
+        // 1.4826 MAD estimates the standard deviation; keep three of them.
+        cut = (3.0 * 1.4826 * mad).max(1e-12 * scale.abs());
+    }
+    let inlier_count = inlier_mask.iter().filter(|m| **m).count();
+    Ok(ScaleFit {
+        scale,
+        inlier_mask,
+        inlier_count,
+        residual_threshold: cut,
         trials,
     })
 }
