@@ -352,14 +352,33 @@ impl Poly {
 }
 
 fn clipped_cone_volume6(face: &Quad, planes: &[Plane; 6], eps: f64) -> f64 {
-    let mut cur = Poly {
+    let mut a = Poly {
         pts: [Vector3::zeros(); MAX_POLY],
         len: 4,
     };
-    cur.pts[..4].copy_from_slice(&face.pts);
-    let mut next = cur;
+    a.pts[..4].copy_from_slice(&face.pts);
+    let mut b = Poly {
+        pts: [Vector3::zeros(); MAX_POLY],
+        len: 0,
+    };
+    let (mut cur, mut next) = (&mut a, &mut b);
+    let mut dist = [0.0; MAX_POLY];
     for plane in planes {
-        clip(&cur, plane, eps, &mut next);
+        // Most planes leave most faces untouched: test before copying anything.
+        let (mut any_out, mut all_out) = (false, true);
+        for (d, p) in dist.iter_mut().zip(&cur.pts[..cur.len]) {
+            *d = plane.distance(p);
+            let out = *d > eps;
+            any_out |= out;
+            all_out &= out;
+        }
+        if all_out {
+            return 0.0;
+        }
+        if !any_out {
+            continue;
+        }
+        clip(cur, &dist, eps, next);
         std::mem::swap(&mut cur, &mut next);
         if cur.len < 3 {
             return 0.0;
@@ -368,18 +387,15 @@ fn clipped_cone_volume6(face: &Quad, planes: &[Plane; 6], eps: f64) -> f64 {
     fan_volume6(&cur.pts[..cur.len])
 }
 
-/// Sutherland–Hodgman against one half-space; points within `eps` of the plane are inside.
+/// Sutherland–Hodgman against one half-space, given each vertex's signed distance; points
+/// within `eps` of the plane are inside.
 #[inline]
-fn clip(input: &Poly, plane: &Plane, eps: f64, out: &mut Poly) {
+fn clip(input: &Poly, dist: &[f64; MAX_POLY], eps: f64, out: &mut Poly) {
     out.len = 0;
     let n = input.len;
-    if n == 0 {
-        return;
-    }
     let mut prev = input.pts[n - 1];
-    let mut d_prev = plane.distance(&prev);
-    for &cur in &input.pts[..n] {
-        let d_cur = plane.distance(&cur);
+    let mut d_prev = dist[n - 1];
+    for (&cur, &d_cur) in input.pts[..n].iter().zip(&dist[..n]) {
         let cur_in = d_cur <= eps;
         let prev_in = d_prev <= eps;
         if cur_in != prev_in {

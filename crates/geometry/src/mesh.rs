@@ -299,6 +299,9 @@ pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, 
                 return Err(fail(format!("{} indices is not a multiple of 3", indices.len())));
             }
             let mut triangles: Vec<[u32; 3]> = indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            if triangles.is_empty() {
+                continue;
+            }
             // A mirroring node transform flips the winding; restore it.
             if world.fixed_view::<3, 3>(0, 0).determinant() < 0.0 {
                 for t in &mut triangles {
@@ -384,6 +387,9 @@ pub fn mesh_from_obj(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, M
         let uvs = (m.texcoords.len() == 2 * count && count > 0)
             .then(|| m.texcoords.chunks_exact(2).map(|t| [t[0], 1.0 - t[1]]).collect());
         let triangles: Vec<[u32; 3]> = m.indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        if triangles.is_empty() {
+            continue;
+        }
         let material = m
             .material_id
             .map(|id| id as u32)

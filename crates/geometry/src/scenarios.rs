@@ -244,3 +244,71 @@ pub fn uv_sphere(radius: f64, stacks: usize, slices: usize) -> TriangleMesh {
         materials: vec![Material::default()],
     }
 }
+
+/// Outliers of [`scale_fit_data`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ScaleOutliers {
+    /// Far from the line (background or sky seen through the object): y = s U(60, 120),
+    /// beyond the reference's MAD-of-y threshold.
+    Gross,
+    /// Multiplicative, either way: y = s x f or s x / f with f in [1.5, 4]; the ones at
+    /// small x fall inside the reference's MAD band.
+    Multiplicative,
+}
+
+/// Depth-alignment-like data: x in [0.5, 20], y = s x (1 + 2 % Gaussian noise), and 40 %
+/// of the points replaced by outliers of the given kind.
+pub fn scale_fit_data<R: Rng>(rng: &mut R, n: usize, s: f64, outliers: ScaleOutliers) -> (Vec<f64>, Vec<f64>) {
+    let mut x = Vec::with_capacity(n);
+    let mut y = Vec::with_capacity(n);
+    for i in 0..n {
+        let xi = rng.gen_range(0.5..20.0);
+        let yi = if i % 5 < 2 {
+            match outliers {
+                ScaleOutliers::Gross => s * rng.gen_range(60.0..120.0),
+                ScaleOutliers::Multiplicative => {
+                    let factor = rng.gen_range(1.5..4.0);
+                    if rng.gen_bool(0.5) {
+                        s * xi * factor
+                    } else {
+                        s * xi / factor
+                    }
+                }
+            }
+        } else {
+            let noise: f64 = StandardNormal.sample(rng);
+            s * xi * (1.0 + 0.02 * noise)
+        };
+        x.push(xi);
+        y.push(yi);
+    }
+    (x, y)
+}
+
+/// `n` pairs of overlapping random boxes as corner arrays (the IoU benchmark's load).
+pub fn overlapping_corner_pairs<R: Rng>(rng: &mut R, n: usize) -> Vec<([Point3<f64>; 8], [Point3<f64>; 8])> {
+    (0..n)
+        .map(|_| {
+            let a = random_box(rng);
+            let b = random_overlapping_box(rng, &a);
+            (a.corners(), b.corners())
+        })
+        .collect()
+}
+
+/// The rasteriser benchmark's load: a 20,000-triangle vertex-coloured sphere of radius
+/// 0.5 m filling most of a 512x512 view from 1.5 m.
+pub fn raster_workload() -> (TriangleMesh, PinholeCamera, crate::frames::Similarity3) {
+    let mesh = uv_sphere(0.5, 100, 100);
+    // Invariant: constant, valid intrinsics.
+    let camera = PinholeCamera {
+        fx: 560.44,
+        fy: 560.44,
+        cx: 255.5,
+        cy: 255.5,
+        width: 512,
+        height: 512,
+    };
+    let pose = crate::frames::similarity(1.0, Rotation3::from_euler_angles(0.3, 0.7, 0.0), Vector3::new(0.0, 0.0, 1.5));
+    (mesh, camera, pose)
+}

@@ -6,52 +6,14 @@ use la3d_geometry::ransac::{fit_scale_ransac, ScaleFitMethod, ScaleRansacConfig}
 use la3d_geometry::{Box3D, Point3, Rotation3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
+use la3d_geometry::scenarios::{scale_fit_data, ScaleOutliers};
 
-#[derive(Clone, Copy, Debug)]
-enum Outliers {
-    /// Far from the line (background or sky seen through the object): y = s U(60, 120),
-    /// beyond the reference's MAD-of-y threshold.
-    Gross,
-    /// Multiplicative, either way: y = s x f or s x / f with f in [1.5, 4]; the ones at
-    /// small x fall inside the MAD band.
-    Multiplicative,
-}
-
-/// Depth-like data: x in [0.5, 20], y = s x (1 + 2 % Gaussian noise), 40 % outliers.
-fn scale_data(rng: &mut ChaCha8Rng, n: usize, s: f64, outliers: Outliers) -> (Vec<f64>, Vec<f64>) {
-    let noise = Normal::new(0.0, 0.02).unwrap();
-    let mut x = Vec::with_capacity(n);
-    let mut y = Vec::with_capacity(n);
-    for i in 0..n {
-        let xi = rng.gen_range(0.5..20.0);
-        let yi = if i % 5 < 2 {
-            match outliers {
-                Outliers::Gross => s * rng.gen_range(60.0..120.0),
-                Outliers::Multiplicative => {
-                    let factor = rng.gen_range(1.5..4.0);
-                    if rng.gen_bool(0.5) {
-                        s * xi * factor
-                    } else {
-                        s * xi / factor
-                    }
-                }
-            }
-        } else {
-            s * xi * (1.0 + noise.sample(rng))
-        };
-        x.push(xi);
-        y.push(yi);
-    }
-    (x, y)
-}
-
-fn worst_relative_error(outliers: Outliers, method: ScaleFitMethod, seed: u64) -> f64 {
+fn worst_relative_error(outliers: ScaleOutliers, method: ScaleFitMethod, seed: u64) -> f64 {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut worst: f64 = 0.0;
     for trial in 0..50 {
         let s = (rng.gen_range(0.1f64.ln()..10.0f64.ln())).exp();
-        let (x, y) = scale_data(&mut rng, 5000, s, outliers);
+        let (x, y) = scale_fit_data(&mut rng, 5000, s, outliers);
         let config = ScaleRansacConfig {
             seed: seed + trial,
             method,
@@ -70,15 +32,15 @@ const ONE_POINT: ScaleFitMethod = ScaleFitMethod::OnePoint {
 
 #[test]
 fn one_point_ransac_within_half_a_percent_with_40_percent_outliers() {
-    assert!(worst_relative_error(Outliers::Gross, ONE_POINT, 11) < 0.005);
-    assert!(worst_relative_error(Outliers::Multiplicative, ONE_POINT, 12) < 0.005);
+    assert!(worst_relative_error(ScaleOutliers::Gross, ONE_POINT, 11) < 0.005);
+    assert!(worst_relative_error(ScaleOutliers::Multiplicative, ONE_POINT, 12) < 0.005);
 }
 
 #[test]
 fn reference_procedure_is_biased_by_outliers() {
     // Kept to reproduce the reference; these numbers are why it is not the robust choice.
-    let gross = worst_relative_error(Outliers::Gross, ScaleFitMethod::Reference, 11);
-    let mild = worst_relative_error(Outliers::Multiplicative, ScaleFitMethod::Reference, 12);
+    let gross = worst_relative_error(ScaleOutliers::Gross, ScaleFitMethod::Reference, 11);
+    let mild = worst_relative_error(ScaleOutliers::Multiplicative, ScaleFitMethod::Reference, 12);
     assert!(gross > 0.5, "{gross}");
     assert!(mild > 0.005 && mild < 0.03, "{mild}");
 }
@@ -86,7 +48,7 @@ fn reference_procedure_is_biased_by_outliers() {
 #[test]
 fn reference_procedure_runs_all_trials_and_matches_exact_data() {
     let mut rng = ChaCha8Rng::seed_from_u64(14);
-    let (x, y) = scale_data(&mut rng, 2000, 3.0, Outliers::Multiplicative);
+    let (x, y) = scale_fit_data(&mut rng, 2000, 3.0, ScaleOutliers::Multiplicative);
     let fit = fit_scale_ransac(&x, &y, &ScaleRansacConfig::default()).unwrap();
     // With min_samples = 20 % of 2,000 the inlier ratio to that power is 0, so the dynamic
     // limit never stops early: all 100 trials run, as in scikit-learn.
@@ -96,7 +58,7 @@ fn reference_procedure_runs_all_trials_and_matches_exact_data() {
 #[test]
 fn scale_fit_is_deterministic_per_seed() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
-    let (x, y) = scale_data(&mut rng, 1000, 2.0, Outliers::Multiplicative);
+    let (x, y) = scale_fit_data(&mut rng, 1000, 2.0, ScaleOutliers::Multiplicative);
     let c = ScaleRansacConfig {
         seed: 5,
         ..Default::default()
