@@ -1,1 +1,33 @@
-fn main() {}
+//! `la3d`: one binary, one subcommand per job.
+
+mod bench;
+mod pnp_trials;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "la3d",
+    version,
+    about = "3D bounding boxes for objects in ordinary photos"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Measure the geometry core (IoU, PnP, rasteriser, scale fit) and compare with targets.
+    Bench(bench::Args),
+    /// Write seeded PnP trials and la3d's answers as JSON, for comparison with other solvers.
+    PnpTrials(pnp_trials::Args),
+}
+
+fn main() -> Result<()> {
+    match Cli::parse().command {
+        Command::Bench(args) => bench::run(&args),
+        Command::PnpTrials(args) => pnp_trials::run(&args),
+    }
+}

@@ -6,8 +6,8 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use la3d_geometry::iou::{box3d_overlap, overlap_unchecked};
 use la3d_geometry::pnp::{solve_pnp_ransac, PnpRansacConfig};
-use la3d_geometry::raster::{render_into, Render, RenderOptions};
 use la3d_geometry::ransac::{fit_scale_ransac, ScaleFitMethod, ScaleRansacConfig};
+use la3d_geometry::raster::{render_into, Render, RenderOptions};
 use la3d_geometry::scenarios::{
     overlapping_corner_pairs, pnp_trial, raster_workload, scale_fit_data, PnpRegime, ScaleOutliers,
 };
@@ -35,7 +35,12 @@ fn iou(c: &mut Criterion) {
     });
     let far: Vec<_> = pairs
         .iter()
-        .map(|(x, y)| (*x, y.map(|p| p + la3d_geometry::Vector3::new(100.0, 0.0, 0.0))))
+        .map(|(x, y)| {
+            (
+                *x,
+                y.map(|p| p + la3d_geometry::Vector3::new(100.0, 0.0, 0.0)),
+            )
+        })
         .collect();
     g.bench_function("disjoint_pairs_early_exit", |b| {
         b.iter(|| {
@@ -56,7 +61,15 @@ fn pnp(c: &mut Criterion) {
         g.bench_function(regime.name(), |b| {
             b.iter(|| {
                 for t in &trials {
-                    black_box(solve_pnp_ransac(&t.points_in_obj, &t.pixels, &t.camera, &PnpRansacConfig::default()).ok());
+                    black_box(
+                        solve_pnp_ransac(
+                            &t.points_in_obj,
+                            &t.pixels,
+                            &t.camera,
+                            &PnpRansacConfig::default(),
+                        )
+                        .ok(),
+                    );
                 }
             })
         });
@@ -76,7 +89,15 @@ fn raster(c: &mut Criterion) {
         b.iter(|| render_into(black_box(&mut out), &mesh, &camera, &pose, &o))
     });
     g.bench_function("sphere_20k_tris_512_shaded", |b| {
-        b.iter(|| render_into(black_box(&mut out), &mesh, &camera, &pose, &RenderOptions::default()))
+        b.iter(|| {
+            render_into(
+                black_box(&mut out),
+                &mesh,
+                &camera,
+                &pose,
+                &RenderOptions::default(),
+            )
+        })
     });
     g.finish();
 }
@@ -89,13 +110,20 @@ fn scale_fit(c: &mut Criterion) {
     g.throughput(Throughput::Elements(x.len() as u64));
     for (name, method) in [
         ("reference_100k", ScaleFitMethod::Reference),
-        ("one_point_100k", ScaleFitMethod::OnePoint { relative_threshold: 0.1 }),
+        (
+            "one_point_100k",
+            ScaleFitMethod::OnePoint {
+                relative_threshold: 0.1,
+            },
+        ),
     ] {
         let config = ScaleRansacConfig {
             method,
             ..Default::default()
         };
-        g.bench_function(name, |b| b.iter(|| black_box(fit_scale_ransac(&x, &y, &config).ok())));
+        g.bench_function(name, |b| {
+            b.iter(|| black_box(fit_scale_ransac(&x, &y, &config).ok()))
+        });
     }
     g.finish();
 }

@@ -112,10 +112,13 @@ impl Box3D {
                 .sum::<Vector3<f64>>()
                 / 4.0
         };
-        let (ex, ey, ez) = (mean_edge(&EDGES_X), mean_edge(&EDGES_Y), mean_edge(&EDGES_Z));
+        let (ex, ey, ez) = (
+            mean_edge(&EDGES_X),
+            mean_edge(&EDGES_Y),
+            mean_edge(&EDGES_Z),
+        );
         let (l, h, w) = (ex.norm(), ey.norm(), ez.norm());
-        if !(l > 0.0 && h > 0.0 && w > 0.0) || !(l.is_finite() && h.is_finite() && w.is_finite())
-        {
+        if ![l, h, w].iter().all(|d| d.is_finite() && *d > 0.0) {
             return Err(BoxError::Degenerate);
         }
         let directions = Matrix3::from_columns(&[ex / l, ey / h, ez / w]);
@@ -123,9 +126,7 @@ impl Box3D {
             return Err(BoxError::Mirrored);
         }
         let rotation = nearest_rotation(&directions).ok_or(BoxError::Degenerate)?;
-        let center = Point3::from(
-            corners.iter().map(|c| c.coords).sum::<Vector3<f64>>() / 8.0,
-        );
+        let center = Point3::from(corners.iter().map(|c| c.coords).sum::<Vector3<f64>>() / 8.0);
         let fitted = Self::new(center, [w, h, l], rotation)?;
         let max_deviation_m = fitted
             .corners()
@@ -133,7 +134,8 @@ impl Box3D {
             .zip(corners)
             .map(|(a, b)| (a - b).norm())
             .fold(0.0_f64, f64::max);
-        if !(max_deviation_m <= tolerance_m) {
+        // NaN deviations (non-finite corners) fail too.
+        if max_deviation_m.is_nan() || max_deviation_m > tolerance_m {
             return Err(BoxError::NotABox {
                 max_deviation_m,
                 tolerance_m,
@@ -225,7 +227,10 @@ mod tests {
         for p in &mut mirrored {
             p.z = -p.z;
         }
-        assert_eq!(Box3D::from_corners(&mirrored, 1e-3), Err(BoxError::Mirrored));
+        assert_eq!(
+            Box3D::from_corners(&mirrored, 1e-3),
+            Err(BoxError::Mirrored)
+        );
         assert!(matches!(
             Box3D::from_corners(&[Point3::origin(); 8], 1e-3),
             Err(BoxError::Degenerate)
@@ -235,9 +240,12 @@ mod tests {
     #[test]
     fn rejects_bad_dimensions() {
         assert!(Box3D::new(Point3::origin(), [0.0, 1.0, 1.0], Rotation3::identity()).is_err());
-        assert!(
-            Box3D::new(Point3::origin(), [f64::NAN, 1.0, 1.0], Rotation3::identity()).is_err()
-        );
+        assert!(Box3D::new(
+            Point3::origin(),
+            [f64::NAN, 1.0, 1.0],
+            Rotation3::identity()
+        )
+        .is_err());
     }
 
     #[test]

@@ -75,7 +75,9 @@ pub fn fit_upright_box(
     let footprint: Vec<Point2<f64>> = level.iter().map(|p| Point2::new(p.x, p.z)).collect();
     let yaw = match options.yaw {
         YawRule::Pca => pca_yaw(&footprint),
-        YawRule::MinAreaFootprint => min_area_yaw(&footprint).unwrap_or_else(|| pca_yaw(&footprint)),
+        YawRule::MinAreaFootprint => {
+            min_area_yaw(&footprint).unwrap_or_else(|| pca_yaw(&footprint))
+        }
     };
     let (c, s) = (yaw.cos(), yaw.sin());
     // Columns: local x = yaw axis, local y = down (+y in the levelled frame), z = x × y.
@@ -96,7 +98,11 @@ pub fn fit_upright_box(
     let extent = hi - lo;
     let cam_from_obj = level_from_cam.inverse() * level_from_obj;
     let center = Point3::from(cam_from_obj * center_local);
-    Ok(Box3D::new(center, [extent.z, extent.y, extent.x], cam_from_obj)?)
+    Ok(Box3D::new(
+        center,
+        [extent.z, extent.y, extent.x],
+        cam_from_obj,
+    )?)
 }
 
 /// Percentile range with linear interpolation (numpy's default).
@@ -118,7 +124,11 @@ fn trimmed_range(values: &mut [f64], percentile: f64) -> (f64, f64) {
 /// Angle of the major principal axis of 2D points (x, z), radians.
 fn pca_yaw(points: &[Point2<f64>]) -> f64 {
     let n = points.len() as f64;
-    let mean = points.iter().map(|p| p.coords).sum::<nalgebra::Vector2<f64>>() / n;
+    let mean = points
+        .iter()
+        .map(|p| p.coords)
+        .sum::<nalgebra::Vector2<f64>>()
+        / n;
     let mut cov = Matrix2::zeros();
     for p in points {
         let d = p.coords - mean;
@@ -187,7 +197,11 @@ fn min_area_yaw(points: &[Point2<f64>]) -> Option<f64> {
         let (da, db) = (a1 - a0, b1 - b0);
         let area = da * db;
         // Prefer the longer side as local x, as PCA does.
-        let angle = if da >= db { uy.atan2(ux) } else { ux.atan2(-uy) };
+        let angle = if da >= db {
+            uy.atan2(ux)
+        } else {
+            ux.atan2(-uy)
+        };
         if best.is_none_or(|(a, _)| area < a) {
             best = Some((area, angle));
         }

@@ -97,9 +97,7 @@ impl PinholeCamera {
     }
 
     pub fn k(&self) -> Matrix3<f64> {
-        Matrix3::new(
-            self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0,
-        )
+        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
     }
 
     pub fn k_rows(&self) -> [[f64; 3]; 3] {

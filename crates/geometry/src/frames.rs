@@ -28,9 +28,7 @@ pub fn similarity(scale: f64, rotation: Rotation3<f64>, translation: Vector3<f64
 /// viewer). It is a half-turn about x and its own inverse, so the same matrix serves as
 /// `opencv_from_yup` and `yup_from_opencv`.
 pub fn opencv_from_yup() -> Rotation3<f64> {
-    Rotation3::from_matrix_unchecked(Matrix3::new(
-        1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0,
-    ))
+    Rotation3::from_matrix_unchecked(Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0))
 }
 
 /// See [`opencv_from_yup`]; the inverse is the same half-turn.
@@ -89,7 +87,12 @@ pub fn rotation_angle_between(a: &Rotation3<f64>, b: &Rotation3<f64>) -> f64 {
     // half the digits.
     let m = (a * b.inverse()).into_inner();
     let sin = 0.5
-        * Vector3::new(m[(2, 1)] - m[(1, 2)], m[(0, 2)] - m[(2, 0)], m[(1, 0)] - m[(0, 1)]).norm();
+        * Vector3::new(
+            m[(2, 1)] - m[(1, 2)],
+            m[(0, 2)] - m[(2, 0)],
+            m[(1, 0)] - m[(0, 1)],
+        )
+        .norm();
     let cos = 0.5 * (m.trace() - 1.0);
     sin.atan2(cos)
 }
@@ -143,7 +146,10 @@ mod tests {
         ];
         for (a, b) in cases {
             let r = rotation_between(&a, &b);
-            assert!((r * a.normalize() - b.normalize()).norm() < 1e-12, "{a} -> {b}");
+            assert!(
+                (r * a.normalize() - b.normalize()).norm() < 1e-12,
+                "{a} -> {b}"
+            );
         }
     }
 

@@ -80,7 +80,9 @@ pub enum IouError {
         residual: f64,
         limit: f64,
     },
-    #[error("{which} box: planes have zero areas (triangle {triangle}: area {area}, limit {limit})")]
+    #[error(
+        "{which} box: planes have zero areas (triangle {triangle}: area {area}, limit {limit})"
+    )]
     ZeroArea {
         which: Which,
         triangle: usize,
@@ -128,7 +130,11 @@ impl Overlap {
 
 /// Checks a hexahedron the way PyTorch3D does (per face, rather than PyTorch3D's sum over
 /// faces of signed residuals, which lets errors cancel).
-pub fn validate(corners: &[Point3<f64>; 8], limits: Validity, which: Which) -> Result<(), IouError> {
+pub fn validate(
+    corners: &[Point3<f64>; 8],
+    limits: Validity,
+    which: Which,
+) -> Result<(), IouError> {
     if !corners.iter().all(|c| c.iter().all(|v| v.is_finite())) {
         return Err(IouError::NonFinite { which });
     }
@@ -138,7 +144,7 @@ pub fn validate(corners: &[Point3<f64>; 8], limits: Validity, which: Which) -> R
         let [v0, v1, v2, v3] = idx.map(|i| corners[i]);
         let n = normalize(normalize(v1 - v0).cross(&normalize(v2 - v0)));
         let residual = (v3 - v0).dot(&n).abs();
-        if !(residual < limits.coplanar_eps) {
+        if residual.is_nan() || residual >= limits.coplanar_eps {
             return Err(IouError::NotCoplanar {
                 which,
                 face,
@@ -150,7 +156,7 @@ pub fn validate(corners: &[Point3<f64>; 8], limits: Validity, which: Which) -> R
     for (triangle, idx) in PT3D_TRIANGLES.iter().enumerate() {
         let [v0, v1, v2] = idx.map(|i| corners[i]);
         let area = (v1 - v0).cross(&(v2 - v0)).norm() / 2.0;
-        if !(area >= limits.min_triangle_area) {
+        if area.is_nan() || area < limits.min_triangle_area {
             return Err(IouError::ZeroArea {
                 which,
                 triangle,
@@ -193,20 +199,23 @@ pub fn box_overlap(first: &Box3D, second: &Box3D) -> Overlap {
 /// faces; for anything else the result is meaningless but finite.
 pub fn overlap_unchecked(first: &[Point3<f64>; 8], second: &[Point3<f64>; 8]) -> Overlap {
     let origin = centroid(first);
-    let a = Hexahedron::new(first, &origin);
-    let b = Hexahedron::new(second, &origin);
-    let volume_first = a.volume();
-    let volume_second = b.volume();
-    let disjoint = Overlap {
-        intersection: 0.0,
-        volume_first,
-        volume_second,
-        iou: Overlap::DISJOINT_IOU,
-    };
+    let va: [Vector3<f64>; 8] = first.map(|c| c - origin);
+    let vb: [Vector3<f64>; 8] = second.map(|c| c - origin);
+    let volume_first = hexahedron_volume(&va);
+    let volume_second = hexahedron_volume(&vb);
     // Cheap early exit: bounding spheres that do not meet.
-    if (a.center - b.center).norm() > a.radius + b.radius {
-        return disjoint;
+    let (ca, ra) = bounding_sphere(&va);
+    let (cb, rb) = bounding_sphere(&vb);
+    if (ca - cb).norm() > ra + rb {
+        return Overlap {
+            intersection: 0.0,
+            volume_first,
+            volume_second,
+            iou: Overlap::DISJOINT_IOU,
+        };
     }
+    let a = Hexahedron::new(&va, ca, ra);
+    let b = Hexahedron::new(&vb, cb, rb);
     let eps = 1e-10 * a.radius.max(b.radius).max(f64::MIN_POSITIVE);
 
     let mut six_volume = 0.0;
@@ -253,7 +262,8 @@ impl Plane {
 
     /// Whether `quad` lies in this plane (within `eps`) and faces the same way.
     fn holds_same_side(&self, quad: &Quad, eps: f64) -> bool {
-        self.normal.dot(&quad.normal) > 0.0 && quad.pts.iter().all(|p| self.distance(p).abs() <= eps)
+        self.normal.dot(&quad.normal) > 0.0
+            && quad.pts.iter().all(|p| self.distance(p).abs() <= eps)
     }
 }
 
@@ -266,15 +276,29 @@ struct Quad {
 struct Hexahedron {
     faces: [Quad; 6],
     planes: [Plane; 6],
-    center: Vector3<f64>,
     radius: f64,
 }
 
+/// Centroid of the corners and the largest distance from it.
+fn bounding_sphere(v: &[Vector3<f64>; 8]) -> (Vector3<f64>, f64) {
+    let center = v.iter().sum::<Vector3<f64>>() / 8.0;
+    let radius = v.iter().map(|p| (p - center).norm()).fold(0.0, f64::max);
+    (center, radius)
+}
+
+/// Volume by the divergence theorem over the faces as wound in [`FACES`]; a mirrored corner
+/// order flips every face's sign together, hence the absolute value.
+fn hexahedron_volume(v: &[Vector3<f64>; 8]) -> f64 {
+    FACES
+        .iter()
+        .map(|f| fan_volume6(&f.map(|i| v[i])))
+        .sum::<f64>()
+        .abs()
+        / 6.0
+}
+
 impl Hexahedron {
-    fn new(corners: &[Point3<f64>; 8], origin: &Point3<f64>) -> Self {
-        let v: [Vector3<f64>; 8] = corners.map(|c| c - origin);
-        let center = v.iter().sum::<Vector3<f64>>() / 8.0;
-        let radius = v.iter().map(|p| (p - center).norm()).fold(0.0, f64::max);
+    fn new(v: &[Vector3<f64>; 8], center: Vector3<f64>, radius: f64) -> Self {
         let faces = FACES.map(|idx| {
             let mut pts = idx.map(|i| v[i]);
             let mut normal = newell_normal(&pts);
@@ -292,18 +316,8 @@ impl Hexahedron {
         Self {
             faces,
             planes,
-            center,
             radius,
         }
-    }
-
-    /// Volume from the same cone sum the intersection uses, so both share rounding.
-    fn volume(&self) -> f64 {
-        self.faces
-            .iter()
-            .map(|q| fan_volume6(&q.pts))
-            .sum::<f64>()
-            / 6.0
     }
 }
 

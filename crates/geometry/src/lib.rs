@@ -20,8 +20,8 @@ pub mod frames;
 pub mod iou;
 pub mod mesh;
 pub mod pnp;
-pub mod raster;
 pub mod ransac;
+pub mod raster;
 pub mod sampling;
 pub mod scenarios;
 

@@ -108,9 +108,11 @@ impl TriangleMesh {
     /// Axis-aligned bounds `(min, max)`, or `None` for an empty mesh.
     pub fn bounds(&self) -> Option<(Point3<f64>, Point3<f64>)> {
         let first = *self.positions.first()?;
-        Some(self.positions.iter().fold((first, first), |(lo, hi), p| {
-            (lo.inf(p), hi.sup(p))
-        }))
+        Some(
+            self.positions
+                .iter()
+                .fold((first, first), |(lo, hi), p| (lo.inf(p), hi.sup(p))),
+        )
     }
 
     pub fn triangle_area(&self, t: usize) -> f64 {
@@ -119,7 +121,9 @@ impl TriangleMesh {
     }
 
     pub fn surface_area(&self) -> f64 {
-        (0..self.triangles.len()).map(|t| self.triangle_area(t)).sum()
+        (0..self.triangles.len())
+            .map(|t| self.triangle_area(t))
+            .sum()
     }
 
     /// The same mesh with every vertex mapped through `f` (e.g. a similarity transform).
@@ -136,7 +140,13 @@ impl TriangleMesh {
         let material_base = self.materials.len() as u32;
         let own_count = self.positions.len();
         let other_count = other.positions.len();
-        self.colors = merge_attribute(self.colors.take(), other.colors, own_count, other_count, [1.0; 3]);
+        self.colors = merge_attribute(
+            self.colors.take(),
+            other.colors,
+            own_count,
+            other_count,
+            [1.0; 3],
+        );
         self.uvs = merge_attribute(self.uvs.take(), other.uvs, own_count, other_count, [0.0; 2]);
         self.positions.extend(other.positions);
         self.triangles
@@ -174,10 +184,12 @@ pub fn no_external_resources(uri: &str) -> Result<Vec<u8>, String> {
 
 fn resolve_uri(uri: &str, resolver: Resolver) -> Result<Vec<u8>, MeshError> {
     if let Some(rest) = uri.strip_prefix("data:") {
-        let (_, payload) = rest.split_once(";base64,").ok_or_else(|| MeshError::Resource {
-            uri: uri.chars().take(40).collect(),
-            message: "only base64 data URIs are supported".into(),
-        })?;
+        let (_, payload) = rest
+            .split_once(";base64,")
+            .ok_or_else(|| MeshError::Resource {
+                uri: uri.chars().take(40).collect(),
+                message: "only base64 data URIs are supported".into(),
+            })?;
         return base64::engine::general_purpose::STANDARD
             .decode(payload)
             .map_err(|e| MeshError::Resource {
@@ -260,10 +272,8 @@ pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, 
         .or_else(|| gltf.document.scenes().next())
         .ok_or_else(|| MeshError::Gltf("the file has no scene".into()))?;
     let mut out = TriangleMesh::default();
-    let mut stack: Vec<(gltf::Node, Matrix4<f64>)> = scene
-        .nodes()
-        .map(|n| (n, Matrix4::identity()))
-        .collect();
+    let mut stack: Vec<(gltf::Node, Matrix4<f64>)> =
+        scene.nodes().map(|n| (n, Matrix4::identity())).collect();
     while let Some((node, parent)) = stack.pop() {
         let local = Matrix4::from(node.transform().matrix()).cast::<f64>();
         let world = parent * local;
@@ -279,14 +289,23 @@ pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, 
                 message,
             };
             if primitive.mode() != gltf::mesh::Mode::Triangles {
-                return Err(fail(format!("mode {:?} is not supported, only triangles", primitive.mode())));
+                return Err(fail(format!(
+                    "mode {:?} is not supported, only triangles",
+                    primitive.mode()
+                )));
             }
             let reader = primitive.reader(|b| buffers.get(b.index()).map(|v| v.as_slice()));
             let positions: Vec<Point3<f64>> = reader
                 .read_positions()
                 .ok_or_else(|| fail("has no POSITION attribute".into()))?
                 .map(|p| {
-                    let v = world * nalgebra::Vector4::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]), 1.0);
+                    let v = world
+                        * nalgebra::Vector4::new(
+                            f64::from(p[0]),
+                            f64::from(p[1]),
+                            f64::from(p[2]),
+                            1.0,
+                        );
                     Point3::new(v.x / v.w, v.y / v.w, v.z / v.w)
                 })
                 .collect();
@@ -295,10 +314,16 @@ pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, 
                 Some(i) => i.into_u32().collect(),
                 None => (0..count as u32).collect(),
             };
-            if indices.len() % 3 != 0 {
-                return Err(fail(format!("{} indices is not a multiple of 3", indices.len())));
+            if !indices.len().is_multiple_of(3) {
+                return Err(fail(format!(
+                    "{} indices is not a multiple of 3",
+                    indices.len()
+                )));
             }
-            let mut triangles: Vec<[u32; 3]> = indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+            let mut triangles: Vec<[u32; 3]> = indices
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect();
             if triangles.is_empty() {
                 continue;
             }
@@ -317,7 +342,9 @@ pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, 
             if colors.as_ref().is_some_and(|c| c.len() != count)
                 || uvs.as_ref().is_some_and(|u| u.len() != count)
             {
-                return Err(fail("attribute counts differ from the position count".into()));
+                return Err(fail(
+                    "attribute counts differ from the position count".into(),
+                ));
             }
             let pbr = primitive.material().pbr_metallic_roughness();
             let base_color_texture = match pbr.base_color_texture() {
@@ -351,11 +378,15 @@ pub fn mesh_from_obj(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, M
         single_index: true,
         ..Default::default()
     };
-    let (models, materials) = tobj::load_obj_buf(&mut BufReader::new(Cursor::new(bytes)), &options, |path: &Path| {
-        let name = path.to_string_lossy();
-        let data = resolver(&name).map_err(|_| tobj::LoadError::OpenFileFailed)?;
-        tobj::load_mtl_buf(&mut BufReader::new(Cursor::new(data)))
-    })
+    let (models, materials) = tobj::load_obj_buf(
+        &mut BufReader::new(Cursor::new(bytes)),
+        &options,
+        |path: &Path| {
+            let name = path.to_string_lossy();
+            let data = resolver(&name).map_err(|_| tobj::LoadError::OpenFileFailed)?;
+            tobj::load_mtl_buf(&mut BufReader::new(Cursor::new(data)))
+        },
+    )
     .map_err(|e| MeshError::Obj(e.to_string()))?;
     // A missing MTL library leaves faces with the default material rather than failing,
     // as viewers do.
@@ -382,11 +413,23 @@ pub fn mesh_from_obj(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, M
             .chunks_exact(3)
             .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
             .collect();
-        let colors = (m.vertex_color.len() == 3 * count && count > 0)
-            .then(|| m.vertex_color.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect());
-        let uvs = (m.texcoords.len() == 2 * count && count > 0)
-            .then(|| m.texcoords.chunks_exact(2).map(|t| [t[0], 1.0 - t[1]]).collect());
-        let triangles: Vec<[u32; 3]> = m.indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let colors = (m.vertex_color.len() == 3 * count && count > 0).then(|| {
+            m.vertex_color
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect()
+        });
+        let uvs = (m.texcoords.len() == 2 * count && count > 0).then(|| {
+            m.texcoords
+                .chunks_exact(2)
+                .map(|t| [t[0], 1.0 - t[1]])
+                .collect()
+        });
+        let triangles: Vec<[u32; 3]> = m
+            .indices
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect();
         if triangles.is_empty() {
             continue;
         }
@@ -403,7 +446,8 @@ pub fn mesh_from_obj(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, M
             uvs,
             materials: Vec::new(),
         };
-        part.validate().map_err(|e| MeshError::Obj(format!("object '{}': {e}", model.name)))?;
+        part.validate()
+            .map_err(|e| MeshError::Obj(format!("object '{}': {e}", model.name)))?;
         out.append(part);
     }
     out.materials = all_materials;

@@ -88,7 +88,11 @@ impl PnpSolution {
     }
 }
 
-fn check_input(points: &[Point3<f64>], pixels: &[Point2<f64>], needed: usize) -> Result<(), PnpError> {
+fn check_input(
+    points: &[Point3<f64>],
+    pixels: &[Point2<f64>],
+    needed: usize,
+) -> Result<(), PnpError> {
     if points.len() != pixels.len() {
         return Err(PnpError::LengthMismatch {
             points: points.len(),
@@ -336,7 +340,8 @@ fn pose_from_betas(
     idx: &[usize],
 ) -> Option<Rigid3> {
     let x: SVector<f64, 12> = v[0] * betas[0] + v[1] * betas[1] + v[2] * betas[2] + v[3] * betas[3];
-    let cc: [Vector3<f64>; 4] = [0, 1, 2, 3].map(|j| Vector3::new(x[3 * j], x[3 * j + 1], x[3 * j + 2]));
+    let cc: [Vector3<f64>; 4] =
+        [0, 1, 2, 3].map(|j| Vector3::new(x[3 * j], x[3 * j + 1], x[3 * j + 2]));
     let mut pc: Vec<Vector3<f64>> = alphas
         .iter()
         .map(|a| cc[0] * a[0] + cc[1] * a[1] + cc[2] * a[2] + cc[3] * a[3])
@@ -453,7 +458,9 @@ pub fn refine_pose(
             jtr += j.transpose() * r * w;
         }
         let mut improved = false;
-        for _ in 0..10 {
+        // A few damping increases, then give up: at the optimum every step fails and each
+        // try costs a pass over the points.
+        for _ in 0..4 {
             let mut damped = jtj;
             for k in 0..6 {
                 damped[(k, k)] += lambda * (1.0 + jtj[(k, k)]);
@@ -470,7 +477,10 @@ pub fn refine_pose(
             );
             let new_cost = robust_cost(camera, &candidate, points, pixels, idx, options.huber_px);
             if new_cost < cost {
-                let converged = (cost - new_cost) <= 1e-12 * cost.max(1e-30) || delta.norm() < 1e-12;
+                let step_small = omega.norm() < 1e-10
+                    && Vector3::new(delta[3], delta[4], delta[5]).norm()
+                        < 1e-10 * (1.0 + pose.translation.vector.norm());
+                let converged = (cost - new_cost) <= 1e-10 * cost || step_small;
                 pose = candidate;
                 cost = new_cost;
                 lambda = (lambda * 0.1).max(1e-12);
@@ -498,7 +508,13 @@ fn inliers_at(
         .collect()
 }
 
-fn rmse(camera: &PinholeCamera, pose: &Rigid3, points: &[Point3<f64>], pixels: &[Point2<f64>], idx: &[usize]) -> f64 {
+fn rmse(
+    camera: &PinholeCamera,
+    pose: &Rigid3,
+    points: &[Point3<f64>],
+    pixels: &[Point2<f64>],
+    idx: &[usize],
+) -> f64 {
     if idx.is_empty() {
         return f64::INFINITY;
     }
@@ -575,7 +591,14 @@ pub fn solve_pnp_ransac(
     }
 
     let mut inliers = inliers_at(camera, &pose, points_in_obj, pixels, thr);
-    pose = refine_pose(camera, &pose, points_in_obj, pixels, &inliers, &RefineOptions::default());
+    pose = refine_pose(
+        camera,
+        &pose,
+        points_in_obj,
+        pixels,
+        &inliers,
+        &RefineOptions::default(),
+    );
     inliers = inliers_at(camera, &pose, points_in_obj, pixels, thr);
 
     if config.robust_refinement {
@@ -594,7 +617,9 @@ pub fn solve_pnp_ransac(
             let sigma = (med / 1.177).max(1e-3);
             let tight = (3.0 * sigma).min(thr);
             let core = inliers_at(camera, &pose, points_in_obj, pixels, tight.max(1e-6));
-            if core.len() < config.min_inliers {
+            // Nothing inside the loose threshold lies beyond the tight one: the least
+            // squares pose already is the robust one.
+            if core.len() < config.min_inliers || core.len() == inliers.len() {
                 break;
             }
             pose = refine_pose(
@@ -644,7 +669,11 @@ mod tests {
         let pts = (0..40)
             .map(|i| {
                 let f = f64::from(i);
-                Point3::new((f * 0.37).sin(), (f * 0.73).cos(), ((f * 1.31).sin() + 1.0) * 0.5)
+                Point3::new(
+                    (f * 0.37).sin(),
+                    (f * 0.73).cos(),
+                    ((f * 1.31).sin() + 1.0) * 0.5,
+                )
             })
             .collect();
         let pose = rigid(
@@ -658,7 +687,10 @@ mod tests {
     fn epnp_is_exact_on_noise_free_data() {
         let (pts, pose) = scene();
         let cam = camera();
-        let px: Vec<_> = pts.iter().map(|p| cam.project(&(pose * p)).unwrap()).collect();
+        let px: Vec<_> = pts
+            .iter()
+            .map(|p| cam.project(&(pose * p)).unwrap())
+            .collect();
         let est = solve_epnp(&pts, &px, &cam).unwrap();
         assert!(crate::frames::rotation_angle_between(&est.rotation, &pose.rotation) < 1e-6);
         assert!((est.translation.vector - pose.translation.vector).norm() < 1e-6);
@@ -673,7 +705,10 @@ mod tests {
     fn refinement_recovers_a_perturbed_pose() {
         let (pts, pose) = scene();
         let cam = camera();
-        let px: Vec<_> = pts.iter().map(|p| cam.project(&(pose * p)).unwrap()).collect();
+        let px: Vec<_> = pts
+            .iter()
+            .map(|p| cam.project(&(pose * p)).unwrap())
+            .collect();
         let start = rigid(
             Rotation3::new(Vector3::new(0.05, -0.03, 0.02)) * pose.rotation,
             pose.translation.vector + Vector3::new(0.2, -0.1, 0.5),
@@ -688,7 +723,10 @@ mod tests {
     fn ransac_rejects_gross_outliers() {
         let (pts, pose) = scene();
         let cam = camera();
-        let mut px: Vec<_> = pts.iter().map(|p| cam.project(&(pose * p)).unwrap()).collect();
+        let mut px: Vec<_> = pts
+            .iter()
+            .map(|p| cam.project(&(pose * p)).unwrap())
+            .collect();
         for (k, p) in px.iter_mut().enumerate().take(12) {
             *p = Point2::new(30.0 + 13.0 * k as f64, 400.0 - 29.0 * k as f64);
         }

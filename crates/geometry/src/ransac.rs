@@ -103,7 +103,12 @@ pub fn median(values: &mut [f64]) -> Option<f64> {
 }
 
 /// scikit-learn's `_dynamic_max_trials`.
-fn dynamic_max_trials(n_inliers: usize, n_samples: usize, min_samples: usize, probability: f64) -> f64 {
+fn dynamic_max_trials(
+    n_inliers: usize,
+    n_samples: usize,
+    min_samples: usize,
+    probability: f64,
+) -> f64 {
     let inlier_ratio = n_inliers as f64 / n_samples as f64;
     let nom = (1.0 - probability).max(f64::EPSILON);
     let denom = (1.0 - inlier_ratio.powi(min_samples as i32)).max(f64::EPSILON);
@@ -228,7 +233,12 @@ fn sklearn_ransac(
             }
         }
         best = Some((count, score, mask.clone()));
-        max_trials = max_trials.min(dynamic_max_trials(count, n, min_samples, config.stop_probability));
+        max_trials = max_trials.min(dynamic_max_trials(
+            count,
+            n,
+            min_samples,
+            config.stop_probability,
+        ));
     }
     let (inlier_count, _, inlier_mask) = best.ok_or(ScaleFitError::NoValidModel)?;
     let scale = fit_through_origin(x, y, (0..n).filter(|&i| inlier_mask[i]))
@@ -264,7 +274,11 @@ fn one_point_ransac(
         // MSAC on relative residuals of points with x != 0.
         let cost: f64 = (0..n)
             .filter(|&k| x[k] != 0.0)
-            .map(|k| (relative(s, k) / s.abs().max(f64::MIN_POSITIVE)).powi(2).min(t2))
+            .map(|k| {
+                (relative(s, k) / s.abs().max(f64::MIN_POSITIVE))
+                    .powi(2)
+                    .min(t2)
+            })
             .sum();
         if best.is_none_or(|(c, _)| cost < c) {
             best = Some((cost, s));
@@ -274,7 +288,9 @@ fn one_point_ransac(
     let mut cut = relative_threshold * scale.abs();
     let mut inlier_mask: Vec<bool> = Vec::new();
     for _ in 0..20 {
-        let mask: Vec<bool> = (0..n).map(|i| x[i] != 0.0 && relative(scale, i) <= cut).collect();
+        let mask: Vec<bool> = (0..n)
+            .map(|i| x[i] != 0.0 && relative(scale, i) <= cut)
+            .collect();
         let Some(s) = fit_through_origin(x, y, (0..n).filter(|&i| mask[i])) else {
             return Err(ScaleFitError::NoValidModel);
         };
@@ -284,7 +300,10 @@ fn one_point_ransac(
         if stable {
             break;
         }
-        let mut r: Vec<f64> = (0..n).filter(|&i| inlier_mask[i]).map(|i| relative(scale, i)).collect();
+        let mut r: Vec<f64> = (0..n)
+            .filter(|&i| inlier_mask[i])
+            .map(|i| relative(scale, i))
+            .collect();
         let Some(mad) = median(&mut r) else { break };
         // 1.4826 MAD estimates the standard deviation; keep three of them.
         cut = (3.0 * 1.4826 * mad).max(1e-12 * scale.abs());

@@ -143,23 +143,41 @@ pub fn render_into(
             _ => {
                 let poly = clip_near(&verts, near);
                 for k in 1..poly.len().saturating_sub(1) {
-                    raster_triangle(&mut target, camera, &[poly[0], poly[k], poly[k + 1]], t as u32);
+                    raster_triangle(
+                        &mut target,
+                        camera,
+                        &[poly[0], poly[k], poly[k + 1]],
+                        t as u32,
+                    );
                 }
             }
         }
     }
 
     out.mask.clear();
-    out.mask.extend(out.triangle_ids.iter().map(|&t| t != Render::NO_TRIANGLE));
+    out.mask
+        .extend(out.triangle_ids.iter().map(|&t| t != Render::NO_TRIANGLE));
     if options.shade {
         let mut rgb = out.rgb.take().unwrap_or_default();
-        shade(mesh, camera, &out.scratch.in_cam, &out.triangle_ids, width, &mut out.scratch.ray_setups, &mut rgb);
+        shade(
+            mesh,
+            camera,
+            &out.scratch.in_cam,
+            &out.triangle_ids,
+            width,
+            &mut out.scratch.ray_setups,
+            &mut rgb,
+        );
         out.rgb = Some(rgb);
     } else {
         out.rgb = None;
     }
     for v in &mut out.depth.values_m {
-        *v = if *v > 0.0 { 1.0 / *v } else { DepthMap::INVALID };
+        *v = if *v > 0.0 {
+            1.0 / *v
+        } else {
+            DepthMap::INVALID
+        };
     }
 }
 
@@ -201,12 +219,17 @@ fn ceil_clamped(x: f64) -> f64 {
     -floor_clamped(-x)
 }
 
-fn raster_triangle(target: &mut Target, camera: &PinholeCamera, v: &[Vector3<f64>; 3], triangle: u32) {
+fn raster_triangle(
+    target: &mut Target,
+    camera: &PinholeCamera,
+    v: &[Vector3<f64>; 3],
+    triangle: u32,
+) {
     let inv_z = [1.0 / v[0].z, 1.0 / v[1].z, 1.0 / v[2].z];
     let sx = [0, 1, 2].map(|k| camera.fx * v[k].x * inv_z[k] + camera.cx);
     let sy = [0, 1, 2].map(|k| camera.fy * v[k].y * inv_z[k] + camera.cy);
     let area = (sx[1] - sx[0]) * (sy[2] - sy[0]) - (sx[2] - sx[0]) * (sy[1] - sy[0]);
-    if !(area.abs() > 1e-12) || !area.is_finite() {
+    if !area.is_finite() || area.abs() <= 1e-12 {
         return;
     }
     let min_x = ceil_clamped(sx[0].min(sx[1]).min(sx[2])).max(0.0);
@@ -364,10 +387,19 @@ fn sample_texture(t: &Texture, lut: &[f32; 256], u: f32, v: f32) -> [f32; 3] {
         let xi = xi.rem_euclid(w) as usize;
         let yi = yi.rem_euclid(h) as usize;
         let o = (yi * t.width as usize + xi) * 4;
-        [lut[t.rgba[o] as usize], lut[t.rgba[o + 1] as usize], lut[t.rgba[o + 2] as usize]]
+        [
+            lut[t.rgba[o] as usize],
+            lut[t.rgba[o + 1] as usize],
+            lut[t.rgba[o + 2] as usize],
+        ]
     };
     let (x0, y0) = (x0 as i64, y0 as i64);
-    let (a, b, c, d) = (texel(x0, y0), texel(x0 + 1, y0), texel(x0, y0 + 1), texel(x0 + 1, y0 + 1));
+    let (a, b, c, d) = (
+        texel(x0, y0),
+        texel(x0 + 1, y0),
+        texel(x0, y0 + 1),
+        texel(x0 + 1, y0 + 1),
+    );
     [0, 1, 2].map(|k| {
         (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
     })
@@ -405,7 +437,8 @@ fn shade(
                 continue;
             }
             let tri = mesh.triangles[t as usize];
-            let setup = setups[t as usize].get_or_insert_with(|| RayBary::new(&tri.map(|i| in_cam[i as usize])));
+            let setup = setups[t as usize]
+                .get_or_insert_with(|| RayBary::new(&tri.map(|i| in_cam[i as usize])));
             let dir = Vector3::new((col as f64 - camera.cx) * inv_fx, dir_y, 1.0);
             let [b1, b2] = setup.at(&dir);
             let bary = [(1.0 - b1 - b2) as f32, b1 as f32, b2 as f32];
@@ -414,7 +447,11 @@ fn shade(
                 .get(t as usize)
                 .and_then(|m| mesh.materials.get(*m as usize))
                 .unwrap_or(&default_material);
-            let mut c = [material.base_color[0], material.base_color[1], material.base_color[2]];
+            let mut c = [
+                material.base_color[0],
+                material.base_color[1],
+                material.base_color[2],
+            ];
             if let Some(colors) = &mesh.colors {
                 let [c0, c1, c2] = tri.map(|i| colors[i as usize]);
                 for k in 0..3 {
@@ -436,7 +473,15 @@ fn shade(
 }
 
 /// The camera-frame point seen at a covered pixel, from the render's depth.
-pub fn point_at(render: &Render, camera: &PinholeCamera, col: u32, row: u32) -> Option<Point3<f64>> {
+pub fn point_at(
+    render: &Render,
+    camera: &PinholeCamera,
+    col: u32,
+    row: u32,
+) -> Option<Point3<f64>> {
     let z = render.depth.get(col, row)?;
-    Some(camera.unproject(&nalgebra::Point2::new(f64::from(col), f64::from(row)), f64::from(z)))
+    Some(camera.unproject(
+        &nalgebra::Point2::new(f64::from(col), f64::from(row)),
+        f64::from(z),
+    ))
 }

@@ -24,7 +24,7 @@ pub fn sample_surface(mesh: &TriangleMesh, count: usize, seed: u64) -> Vec<Surfa
         total += mesh.triangle_area(t);
         cumulative.push(total);
     }
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         return Vec::new();
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -61,11 +61,17 @@ mod tests {
         let mesh = box_mesh(Vector3::new(1.0, 2.0, 3.0));
         let n = 40_000;
         let samples = sample_surface(&mesh, n, 7);
-        let on_x = samples.iter().filter(|s| (s.point.x.abs() - 1.0).abs() < 1e-9).count();
+        let on_x = samples
+            .iter()
+            .filter(|s| (s.point.x.abs() - 1.0).abs() < 1e-9)
+            .count();
         let p = 48.0 / 88.0;
         let expected = p * n as f64;
         let se = (n as f64 * p * (1.0 - p)).sqrt();
-        assert!((on_x as f64 - expected).abs() < 4.0 * se, "{on_x} vs {expected}");
+        assert!(
+            (on_x as f64 - expected).abs() < 4.0 * se,
+            "{on_x} vs {expected}"
+        );
         assert!(samples.iter().all(|s| s.point.x.abs() <= 1.0 + 1e-12
             && s.point.y.abs() <= 2.0 + 1e-12
             && s.point.z.abs() <= 3.0 + 1e-12));

@@ -218,9 +218,17 @@ pub fn uv_sphere(radius: f64, stacks: usize, slices: usize) -> TriangleMesh {
         let theta = std::f64::consts::PI * i as f64 / stacks as f64;
         for j in 0..=slices {
             let phi = 2.0 * std::f64::consts::PI * j as f64 / slices as f64;
-            let p = Vector3::new(theta.sin() * phi.cos(), theta.cos(), theta.sin() * phi.sin());
+            let p = Vector3::new(
+                theta.sin() * phi.cos(),
+                theta.cos(),
+                theta.sin() * phi.sin(),
+            );
             positions.push(Point3::from(p * radius));
-            colors.push([(p.x * 0.5 + 0.5) as f32, (p.y * 0.5 + 0.5) as f32, (p.z * 0.5 + 0.5) as f32]);
+            colors.push([
+                (p.x * 0.5 + 0.5) as f32,
+                (p.y * 0.5 + 0.5) as f32,
+                (p.z * 0.5 + 0.5) as f32,
+            ]);
         }
     }
     let row = slices + 1;
@@ -258,7 +266,12 @@ pub enum ScaleOutliers {
 
 /// Depth-alignment-like data: x in [0.5, 20], y = s x (1 + 2 % Gaussian noise), and 40 %
 /// of the points replaced by outliers of the given kind.
-pub fn scale_fit_data<R: Rng>(rng: &mut R, n: usize, s: f64, outliers: ScaleOutliers) -> (Vec<f64>, Vec<f64>) {
+pub fn scale_fit_data<R: Rng>(
+    rng: &mut R,
+    n: usize,
+    s: f64,
+    outliers: ScaleOutliers,
+) -> (Vec<f64>, Vec<f64>) {
     let mut x = Vec::with_capacity(n);
     let mut y = Vec::with_capacity(n);
     for i in 0..n {
@@ -285,8 +298,11 @@ pub fn scale_fit_data<R: Rng>(rng: &mut R, n: usize, s: f64, outliers: ScaleOutl
     (x, y)
 }
 
+/// Two boxes' corners, Omni3D order.
+pub type CornerPair = ([Point3<f64>; 8], [Point3<f64>; 8]);
+
 /// `n` pairs of overlapping random boxes as corner arrays (the IoU benchmark's load).
-pub fn overlapping_corner_pairs<R: Rng>(rng: &mut R, n: usize) -> Vec<([Point3<f64>; 8], [Point3<f64>; 8])> {
+pub fn overlapping_corner_pairs<R: Rng>(rng: &mut R, n: usize) -> Vec<CornerPair> {
     (0..n)
         .map(|_| {
             let a = random_box(rng);
@@ -309,6 +325,10 @@ pub fn raster_workload() -> (TriangleMesh, PinholeCamera, crate::frames::Similar
         width: 512,
         height: 512,
     };
-    let pose = crate::frames::similarity(1.0, Rotation3::from_euler_angles(0.3, 0.7, 0.0), Vector3::new(0.0, 0.0, 1.5));
+    let pose = crate::frames::similarity(
+        1.0,
+        Rotation3::from_euler_angles(0.3, 0.7, 0.0),
+        Vector3::new(0.0, 0.0, 1.5),
+    );
     (mesh, camera, pose)
 }

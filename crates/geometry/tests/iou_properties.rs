@@ -21,21 +21,39 @@ fn self_iou_symmetry_bounds_and_rigid_invariance() {
             random_overlapping_box(&mut rng, &a)
         };
         let aa = box3d_overlap(&a.corners(), &a.corners()).unwrap();
-        assert!((aa.iou - 1.0).abs() < 1e-12, "pair {i}: self IoU {}", aa.iou);
+        assert!(
+            (aa.iou - 1.0).abs() < 1e-12,
+            "pair {i}: self IoU {}",
+            aa.iou
+        );
         assert!((aa.volume_first - a.volume_m3()).abs() < 1e-12 * a.volume_m3());
 
         let ab = box_overlap(&a, &b);
         let ba = box_overlap(&b, &a);
         assert!((0.0..=1.0).contains(&ab.iou), "pair {i}: {}", ab.iou);
-        assert!((ab.iou - ba.iou).abs() < 1e-12, "pair {i}: {} vs {}", ab.iou, ba.iou);
+        assert!(
+            (ab.iou - ba.iou).abs() < 1e-12,
+            "pair {i}: {} vs {}",
+            ab.iou,
+            ba.iou
+        );
         assert!(ab.intersection <= a.volume_m3().min(b.volume_m3()) + 1e-12);
 
         let motion = rigid(
             random_rotation(&mut rng),
-            Vector3::new(rng.gen_range(-50.0..50.0), rng.gen_range(-50.0..50.0), rng.gen_range(-50.0..50.0)),
+            Vector3::new(
+                rng.gen_range(-50.0..50.0),
+                rng.gen_range(-50.0..50.0),
+                rng.gen_range(-50.0..50.0),
+            ),
         );
         let moved = box_overlap(&a.transformed(&motion), &b.transformed(&motion));
-        assert!((moved.iou - ab.iou).abs() < 1e-10, "pair {i}: {} vs {}", moved.iou, ab.iou);
+        assert!(
+            (moved.iou - ab.iou).abs() < 1e-10,
+            "pair {i}: {} vs {}",
+            moved.iou,
+            ab.iou
+        );
     }
 }
 
@@ -81,7 +99,10 @@ fn agrees_with_monte_carlo_within_three_standard_errors() {
         if z.abs() <= 3.0 {
             within += 1;
         } else {
-            eprintln!("pair {i}: exact {} MC {estimate} z {z:.2}", exact.intersection);
+            eprintln!(
+                "pair {i}: exact {} MC {estimate} z {z:.2}",
+                exact.intersection
+            );
         }
     }
     let rate = within as f64 / pairs as f64;
@@ -89,6 +110,9 @@ fn agrees_with_monte_carlo_within_three_standard_errors() {
     eprintln!("{within}/{pairs} within 3 SE, mean z {mean_z:.3}");
     // 99.73 % are expected within 3 SE; allow for chance, and catch any bias via mean z
     // (its own standard error is 1/sqrt(pairs) = 0.04).
-    assert!(rate >= 0.99, "only {within}/{pairs} within 3 SE (seed {SEED})");
+    assert!(
+        rate >= 0.99,
+        "only {within}/{pairs} within 3 SE (seed {SEED})"
+    );
     assert!(mean_z.abs() < 0.2, "biased: mean z {mean_z} (seed {SEED})");
 }

@@ -14,7 +14,14 @@ fn f32_bytes(values: &[f32]) -> Vec<u8> {
 
 fn png_2x2() -> Vec<u8> {
     // Top row red and green, bottom row blue and white.
-    let img = image::RgbaImage::from_raw(2, 2, vec![255, 0, 0, 255, 0, 255, 0, 255, 0, 0, 255, 255, 255, 255, 255, 255]).unwrap();
+    let img = image::RgbaImage::from_raw(
+        2,
+        2,
+        vec![
+            255, 0, 0, 255, 0, 255, 0, 255, 0, 0, 255, 255, 255, 255, 255, 255,
+        ],
+    )
+    .unwrap();
     let mut out = std::io::Cursor::new(Vec::new());
     img.write_to(&mut out, image::ImageFormat::Png).unwrap();
     out.into_inner()
@@ -23,16 +30,21 @@ fn png_2x2() -> Vec<u8> {
 /// A textured, vertex-coloured unit quad in the z = 0 plane under a two-node hierarchy
 /// (parent translated by +1 in x, child scaled by 2). Returns (json, binary buffer).
 fn quad_gltf(index_override: Option<u16>) -> (serde_json::Value, Vec<u8>) {
-    let positions = f32_bytes(&[-0.5, -0.5, 0.0, 0.5, -0.5, 0.0, 0.5, 0.5, 0.0, -0.5, 0.5, 0.0]);
+    let positions = f32_bytes(&[
+        -0.5, -0.5, 0.0, 0.5, -0.5, 0.0, 0.5, 0.5, 0.0, -0.5, 0.5, 0.0,
+    ]);
     let colors = f32_bytes(&[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
     let uvs = f32_bytes(&[0.25, 0.25, 0.25, 0.25, 0.25, 0.25, 0.25, 0.25]);
     let last = index_override.unwrap_or(3);
-    let indices: Vec<u8> = [0u16, 1, 2, 0, 2, last].iter().flat_map(|v| v.to_le_bytes()).collect();
+    let indices: Vec<u8> = [0u16, 1, 2, 0, 2, last]
+        .iter()
+        .flat_map(|v| v.to_le_bytes())
+        .collect();
     let png = png_2x2();
     let mut bin = Vec::new();
     let mut views = Vec::new();
     for part in [&positions, &colors, &uvs, &indices, &png] {
-        while bin.len() % 4 != 0 {
+        while !bin.len().is_multiple_of(4) {
             bin.push(0);
         }
         views.push(json!({"buffer": 0, "byteOffset": bin.len(), "byteLength": part.len()}));
@@ -63,11 +75,11 @@ fn quad_gltf(index_override: Option<u16>) -> (serde_json::Value, Vec<u8>) {
 
 fn glb(doc: &serde_json::Value, bin: &[u8]) -> Vec<u8> {
     let mut json = serde_json::to_vec(doc).unwrap();
-    while json.len() % 4 != 0 {
+    while !json.len().is_multiple_of(4) {
         json.push(b' ');
     }
     let mut bin = bin.to_vec();
-    while bin.len() % 4 != 0 {
+    while !bin.len().is_multiple_of(4) {
         bin.push(0);
     }
     let total = 12 + 8 + json.len() + 8 + bin.len();
@@ -114,7 +126,9 @@ fn glb_with_hierarchy_colours_and_texture() {
         }
     }
     let samples = sample_surface(&mesh, 1000, 1);
-    assert!(samples.iter().all(|s| s.point.z == 0.0 && (0.0..=2.0).contains(&s.point.x)));
+    assert!(samples
+        .iter()
+        .all(|s| s.point.z == 0.0 && (0.0..=2.0).contains(&s.point.x)));
 }
 
 #[test]
@@ -136,7 +150,10 @@ fn gltf_json_with_data_uri_and_with_external_buffer() {
     };
     check_quad(&mesh_from_gltf(&text, &resolver).unwrap());
     let err = mesh_from_gltf(&text, &no_external_resources).unwrap_err();
-    assert!(matches!(err, MeshError::Resource { ref uri, .. } if uri == "quad.bin"), "{err}");
+    assert!(
+        matches!(err, MeshError::Resource { ref uri, .. } if uri == "quad.bin"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -144,8 +161,14 @@ fn broken_gltf_files_give_clear_errors() {
     let (doc, bin) = quad_gltf(None);
     let good = glb(&doc, &bin);
     let truncated = &good[..good.len() / 2];
-    assert!(matches!(mesh_from_gltf(truncated, &no_external_resources), Err(MeshError::Gltf(_))));
-    assert!(matches!(mesh_from_gltf(b"not a mesh", &no_external_resources), Err(MeshError::Gltf(_))));
+    assert!(matches!(
+        mesh_from_gltf(truncated, &no_external_resources),
+        Err(MeshError::Gltf(_))
+    ));
+    assert!(matches!(
+        mesh_from_gltf(b"not a mesh", &no_external_resources),
+        Err(MeshError::Gltf(_))
+    ));
     let (doc, bin) = quad_gltf(Some(9));
     let err = mesh_from_gltf(&glb(&doc, &bin), &no_external_resources).unwrap_err();
     let text = err.to_string();
@@ -206,7 +229,13 @@ fn broken_obj_files_give_clear_errors() {
     let bad_index = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n";
     assert!(mesh_from_obj(bad_index.as_bytes(), &no_external_resources).is_err());
     let empty = "# nothing\n";
-    assert_eq!(mesh_from_obj(empty.as_bytes(), &no_external_resources), Err(MeshError::NoTriangles));
+    assert_eq!(
+        mesh_from_obj(empty.as_bytes(), &no_external_resources),
+        Err(MeshError::NoTriangles)
+    );
     let garbage = "v 0 zero 0\nf 1 1 1\n";
-    assert!(matches!(mesh_from_obj(garbage.as_bytes(), &no_external_resources), Err(MeshError::Obj(_))));
+    assert!(matches!(
+        mesh_from_obj(garbage.as_bytes(), &no_external_resources),
+        Err(MeshError::Obj(_))
+    ));
 }

@@ -44,12 +44,18 @@ fn success_rate(regime: PnpRegime, trials: usize, seed: u64) -> f64 {
 fn opencv_protocol_at_least_99_percent() {
     let seed = 20261213;
     let rate = success_rate(PnpRegime::OpenCv, 1000, seed);
-    assert!(rate >= PnpRegime::OpenCv.acceptance().2, "rate {rate} (seed {seed})");
+    assert!(
+        rate >= PnpRegime::OpenCv.acceptance().2,
+        "rate {rate} (seed {seed})"
+    );
 }
 
 #[test]
 fn small_far_objects_at_least_95_percent() {
     let seed = 7;
     let rate = success_rate(PnpRegime::SmallFar, 1000, seed);
-    assert!(rate >= PnpRegime::SmallFar.acceptance().2, "rate {rate} (seed {seed})");
+    assert!(
+        rate >= PnpRegime::SmallFar.acceptance().2,
+        "rate {rate} (seed {seed})"
+    );
 }

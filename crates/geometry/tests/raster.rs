@@ -10,7 +10,15 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 fn camera(w: u32, h: u32, f: f64) -> PinholeCamera {
-    PinholeCamera::new(f, f, (f64::from(w) - 1.0) / 2.0, (f64::from(h) - 1.0) / 2.0, w, h).unwrap()
+    PinholeCamera::new(
+        f,
+        f,
+        (f64::from(w) - 1.0) / 2.0,
+        (f64::from(h) - 1.0) / 2.0,
+        w,
+        h,
+    )
+    .unwrap()
 }
 
 fn quad(half: f64, z: f64) -> TriangleMesh {
@@ -34,7 +42,12 @@ fn plane_seen_head_on_has_the_projected_area_and_exact_depth() {
     let cam = camera(512, 512, 500.0);
     // Sides of 300 px and more, so that one row or column of pixels is under 1 %.
     for (half, z) in [(0.5, 1.5), (0.2, 0.6), (1.0, 3.1)] {
-        let r = render(&quad(half, z), &cam, &Similarity3::identity(), &RenderOptions::default());
+        let r = render(
+            &quad(half, z),
+            &cam,
+            &Similarity3::identity(),
+            &RenderOptions::default(),
+        );
         let expected = (cam.fx * 2.0 * half / z).powi(2);
         let got = r.covered_pixels() as f64;
         assert!((got / expected - 1.0).abs() < 0.01, "{got} vs {expected}");
@@ -67,18 +80,41 @@ fn boxes_cover_their_projected_silhouette() {
     let cam = camera(640, 480, 600.0);
     for i in 0..50 {
         let b = Box3D::new(
-            Point3::new(rng.gen_range(-0.5..0.5), rng.gen_range(-0.3..0.3), rng.gen_range(4.0..8.0)),
-            [rng.gen_range(0.5..1.5), rng.gen_range(0.5..1.5), rng.gen_range(0.5..1.5)],
+            Point3::new(
+                rng.gen_range(-0.5..0.5),
+                rng.gen_range(-0.3..0.3),
+                rng.gen_range(4.0..8.0),
+            ),
+            [
+                rng.gen_range(0.5..1.5),
+                rng.gen_range(0.5..1.5),
+                rng.gen_range(0.5..1.5),
+            ],
             random_rotation(&mut rng),
         )
         .unwrap();
         let mesh = box_mesh(b.half_extents_local());
         let pose = similarity(1.0, b.cam_from_obj, b.center_in_cam.coords);
-        let r = render(&mesh, &cam, &pose, &RenderOptions { shade: false, ..Default::default() });
-        let projected: Vec<Point2<f64>> = b.corners().iter().map(|c| cam.project(c).unwrap()).collect();
+        let r = render(
+            &mesh,
+            &cam,
+            &pose,
+            &RenderOptions {
+                shade: false,
+                ..Default::default()
+            },
+        );
+        let projected: Vec<Point2<f64>> = b
+            .corners()
+            .iter()
+            .map(|c| cam.project(c).unwrap())
+            .collect();
         let expected = hull_area(&projected);
         let got = r.covered_pixels() as f64;
-        assert!((got / expected - 1.0).abs() < 0.01, "box {i}: {got} vs {expected}");
+        assert!(
+            (got / expected - 1.0).abs() < 0.01,
+            "box {i}: {got} vs {expected}"
+        );
         // The depth at the centre pixel is on the box surface, in front of the centre.
         let c = cam.project(&b.center_in_cam).unwrap();
         let (col, row) = (c.x.round() as u32, c.y.round() as u32);
@@ -86,7 +122,12 @@ fn boxes_cover_their_projected_silhouette() {
         assert!(z < b.center_in_cam.z && z > b.center_in_cam.z - b.half_extents_local().norm());
         // Unprojecting the depth lands on the box (within a pixel's footprint).
         let p = la3d_geometry::raster::point_at(&r, &cam, col, row).unwrap();
-        let grown = Box3D::new(b.center_in_cam, b.dimensions_whl_m.map(|d| d + 0.01), b.cam_from_obj).unwrap();
+        let grown = Box3D::new(
+            b.center_in_cam,
+            b.dimensions_whl_m.map(|d| d + 0.01),
+            b.cam_from_obj,
+        )
+        .unwrap();
         assert!(grown.contains(&p));
     }
 }
@@ -109,7 +150,12 @@ fn near_plane_clipping_of_a_ground_plane_through_the_camera() {
         materials: vec![Material::default()],
     };
     let cam = camera(320, 240, 300.0);
-    let r = render(&floor, &cam, &Similarity3::identity(), &RenderOptions::default());
+    let r = render(
+        &floor,
+        &cam,
+        &Similarity3::identity(),
+        &RenderOptions::default(),
+    );
     for row in 0..240u32 {
         let v = f64::from(row) - cam.cy;
         // Rows below the horizon see the floor at z = h fy / v, up to 50 m.
@@ -126,7 +172,12 @@ fn near_plane_clipping_of_a_ground_plane_through_the_camera() {
         }
     }
     // Everything behind the near plane was clipped away, so nothing is nearer than it.
-    assert!(r.depth.values_m.iter().filter(|d| !d.is_nan()).all(|d| *d >= 1e-3));
+    assert!(r
+        .depth
+        .values_m
+        .iter()
+        .filter(|d| !d.is_nan())
+        .all(|d| *d >= 1e-3));
 }
 
 #[test]
@@ -155,7 +206,12 @@ fn texture_is_perspective_correct() {
         }],
     };
     let cam = camera(400, 200, 200.0);
-    let r = render(&mesh, &cam, &Similarity3::identity(), &RenderOptions::default());
+    let r = render(
+        &mesh,
+        &cam,
+        &Similarity3::identity(),
+        &RenderOptions::default(),
+    );
     let rgb = r.rgb.unwrap();
     let row = 100usize;
     // 3D midpoint (0, 0, 5) projects to the centre column; the screen midpoint of the
@@ -164,7 +220,11 @@ fn texture_is_perspective_correct() {
         .filter(|&c| r.mask[row * 400 + c])
         .find(|&c| rgb[row * 400 + c][2] > rgb[row * 400 + c][0])
         .unwrap() as f64;
-    assert!((boundary - cam.cx).abs() <= 1.5, "boundary at {boundary}, expected {}", cam.cx);
+    assert!(
+        (boundary - cam.cx).abs() <= 1.5,
+        "boundary at {boundary}, expected {}",
+        cam.cx
+    );
 }
 
 #[test]
@@ -176,7 +236,12 @@ fn vertex_colours_are_interpolated_and_hidden_surfaces_removed() {
     let mut scene = back.clone();
     scene.append(front);
     let cam = camera(200, 200, 200.0);
-    let r = render(&scene, &cam, &Similarity3::identity(), &RenderOptions::default());
+    let r = render(
+        &scene,
+        &cam,
+        &Similarity3::identity(),
+        &RenderOptions::default(),
+    );
     let rgb = r.rgb.unwrap();
     assert_eq!(rgb[100 * 200 + 100], [255, 0, 0]);
     assert_eq!(rgb[100 * 200 + 30], [0, 255, 0]);
@@ -192,7 +257,15 @@ fn a_similarity_pose_scales_the_mesh() {
     let pose = similarity(2.0, Rotation3::identity(), Vector3::new(0.0, 0.0, 6.0));
     let a = render(&unit, &cam, &pose, &RenderOptions::default());
     let big = box_mesh(Vector3::new(1.0, 1.0, 1.0));
-    let b = render(&big, &cam, &Similarity3::from_isometry(rigid(Rotation3::identity(), Vector3::new(0.0, 0.0, 6.0)), 1.0), &RenderOptions::default());
+    let b = render(
+        &big,
+        &cam,
+        &Similarity3::from_isometry(
+            rigid(Rotation3::identity(), Vector3::new(0.0, 0.0, 6.0)),
+            1.0,
+        ),
+        &RenderOptions::default(),
+    );
     assert_eq!(a.mask, b.mask);
     let unit_box = Box3D::new(Point3::new(0.0, 0.0, 6.0), [2.0; 3], Rotation3::identity()).unwrap();
     assert!((box_overlap(&unit_box, &unit_box).iou - 1.0).abs() < 1e-12);

@@ -31,7 +31,11 @@ fn every_pytorch3d_iou_case() {
         for (x, y) in [(a, b), (b, a)] {
             let o = box3d_overlap(&x, &y).unwrap_or_else(|e| panic!("{name}: {e}"));
             if let (Some(iou), Some(tol)) = (opt_f64(case, "iou"), opt_f64(case, "atol_iou")) {
-                assert!((o.iou - iou).abs() <= tol, "{name}: iou {} vs {iou} (tol {tol})", o.iou);
+                assert!(
+                    (o.iou - iou).abs() <= tol,
+                    "{name}: iou {} vs {iou} (tol {tol})",
+                    o.iou
+                );
             }
             if let (Some(vol), Some(tol)) = (opt_f64(case, "vol"), opt_f64(case, "atol_vol")) {
                 assert!(
@@ -49,13 +53,20 @@ fn every_pytorch3d_iou_case() {
                 .max(opt_f64(case, "box2_coplanar_resid_max").unwrap_or(0.0));
             // A face moved by the residual changes a volume by about residual x area.
             let area_scale = o.volume_first.max(o.volume_second).powf(2.0 / 3.0);
-            let smallest = o.volume_first.min(o.volume_second).min(o.intersection.max(1e-12));
+            let smallest = o
+                .volume_first
+                .min(o.volume_second)
+                .min(o.intersection.max(1e-12));
             // 2e-6: for t18 / t19 (parallelepipeds ~100 m from the origin) the file's f64
             // values differ by 1e-6 from an exact half-space intersection (Qhull), which
             // la3d matches to 1e-12; everywhere else the agreement is 1e-9 or better.
             if let Some(r) = opt_f64(case, "ref_f64_iou") {
                 let tol = 2e-6 + residual * area_scale / smallest;
-                assert!((o.iou - r).abs() <= tol, "{name}: iou {} vs f64 reference {r}", o.iou);
+                assert!(
+                    (o.iou - r).abs() <= tol,
+                    "{name}: iou {} vs f64 reference {r}",
+                    o.iou
+                );
             }
             if let Some(r) = opt_f64(case, "ref_f64_vol") {
                 assert!(
@@ -84,12 +95,23 @@ fn known_pytorch3d_bugs_get_the_independent_values() {
         let wrong = opt_f64(case, "pytorch3d_reported_iou").unwrap();
         for (x, y) in [(a, b), (b, a)] {
             let o = box3d_overlap(&x, &y).unwrap_or_else(|e| panic!("{name}: {e}"));
-            assert!((o.iou - expected).abs() < 1e-9, "{name}: {} vs {expected}", o.iou);
-            assert!((o.iou - wrong).abs() > 0.05, "{name}: matches PyTorch3D's wrong value");
+            assert!(
+                (o.iou - expected).abs() < 1e-9,
+                "{name}: {} vs {expected}",
+                o.iou
+            );
+            assert!(
+                (o.iou - wrong).abs() > 0.05,
+                "{name}: matches PyTorch3D's wrong value"
+            );
             let vol = opt_f64(case, "ref_f64_vol").unwrap();
             assert!((o.intersection - vol).abs() < 1e-9 * vol, "{name}");
             let v1 = opt_f64(case, "ref_f64_vol1").unwrap();
-            assert!((o.volume_first + o.volume_second - v1 - opt_f64(case, "ref_f64_vol2").unwrap()).abs() < 1e-8 * v1);
+            assert!(
+                (o.volume_first + o.volume_second - v1 - opt_f64(case, "ref_f64_vol2").unwrap())
+                    .abs()
+                    < 1e-8 * v1
+            );
         }
     }
 }
@@ -105,7 +127,12 @@ fn cuboid_conversions_reproduce_real_annotations() {
     for case in data["cases"].as_array().unwrap() {
         let name = case["name"].as_str().unwrap();
         let (center, dims, r, stored, tol) = if let Some(xyzwhl) = case.get("box3d_XYZWHL") {
-            let v: Vec<f64> = xyzwhl.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            let v: Vec<f64> = xyzwhl
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
             (
                 la3d_geometry::Point3::new(v[0], v[1], v[2]),
                 [v[3], v[4], v[5]],
@@ -116,21 +143,41 @@ fn cuboid_conversions_reproduce_real_annotations() {
             )
         } else {
             let ann = &case["annotation"];
-            let d: Vec<f64> = ann["dimensions"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-            (point(&ann["center_cam"]), [d[0], d[1], d[2]], matrix(&ann["R_cam"]), corners(&ann["bbox3D_cam"]), 5e-7)
+            let d: Vec<f64> = ann["dimensions"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
+            (
+                point(&ann["center_cam"]),
+                [d[0], d[1], d[2]],
+                matrix(&ann["R_cam"]),
+                corners(&ann["bbox3D_cam"]),
+                5e-7,
+            )
         };
         let rotation = Rotation3::from_matrix_unchecked(r);
         let b = Box3D::new(center, dims, rotation).unwrap();
         for (k, (got, want)) in b.corners().iter().zip(&stored).enumerate() {
-            assert!((got - want).norm() < tol, "{name} corner {k}: {got} vs {want}");
+            assert!(
+                (got - want).norm() < tol,
+                "{name} corner {k}: {got} vs {want}"
+            );
         }
         // And back: corners to centre, dimensions and rotation.
         let back = Box3D::from_corners(&stored, 1e-4).unwrap();
         assert!((back.center_in_cam - center).norm() < tol, "{name} centre");
-        for k in 0..3 {
-            assert!((back.dimensions_whl_m[k] - dims[k]).abs() < 2.0 * tol, "{name} dims");
+        for (got, want) in back.dimensions_whl_m.iter().zip(&dims) {
+            assert!(
+                (got - want).abs() < 2.0 * tol,
+                "{name} dims {got} vs {want}"
+            );
         }
-        assert!((back.cam_from_obj.matrix() - r).abs().max() < 1e-5, "{name} rotation");
+        assert!(
+            (back.cam_from_obj.matrix() - r).abs().max() < 1e-5,
+            "{name} rotation"
+        );
         if let Some(identity) = case.get("bbox3D_cam_with_identity_R") {
             let b = Box3D::new(center, dims, Rotation3::identity()).unwrap();
             for (got, want) in b.corners().iter().zip(&corners(identity)) {

@@ -3,10 +3,10 @@
 use la3d_geometry::boxfit::{fit_upright_box, BoxFitOptions, YawRule};
 use la3d_geometry::iou::box_overlap;
 use la3d_geometry::ransac::{fit_scale_ransac, ScaleFitMethod, ScaleRansacConfig};
+use la3d_geometry::scenarios::{scale_fit_data, ScaleOutliers};
 use la3d_geometry::{Box3D, Point3, Rotation3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use la3d_geometry::scenarios::{scale_fit_data, ScaleOutliers};
 
 fn worst_relative_error(outliers: ScaleOutliers, method: ScaleFitMethod, seed: u64) -> f64 {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -74,7 +74,13 @@ fn surface_points(rng: &mut ChaCha8Rng, b: &Box3D, n: usize) -> Vec<Point3<f64>>
     (0..n)
         .map(|_| {
             let r = rng.gen_range(0.0..total);
-            let axis = if r < areas[0] { 0 } else if r < areas[0] + areas[1] { 1 } else { 2 };
+            let axis = if r < areas[0] {
+                0
+            } else if r < areas[0] + areas[1] {
+                1
+            } else {
+                2
+            };
             let mut local = Vector3::new(
                 rng.gen_range(-h.x..h.x),
                 rng.gen_range(-h.y..h.y),
@@ -98,7 +104,11 @@ fn upright_box(rng: &mut ChaCha8Rng, min_aspect: f64, max_aspect: f64) -> Box3D 
     let tilt = Rotation3::from_euler_angles(pitch, 0.0, roll);
     let r = tilt * Rotation3::from_axis_angle(&Vector3::y_axis(), yaw);
     Box3D::new(
-        Point3::new(rng.gen_range(-2.0..2.0), rng.gen_range(0.0..1.5), rng.gen_range(3.0..15.0)),
+        Point3::new(
+            rng.gen_range(-2.0..2.0),
+            rng.gen_range(0.0..1.5),
+            rng.gen_range(3.0..15.0),
+        ),
         [w, h, l],
         r,
     )
@@ -147,7 +157,10 @@ fn min_area_yaw_handles_square_footprints_where_pca_cannot() {
         pca_worst = pca_worst.min(box_overlap(&pca, &b).iou);
     }
     eprintln!("PCA on the same square footprints: worst IoU {pca_worst:.3}");
-    assert!(pca_worst < 0.95, "PCA was expected to fail on some square footprint");
+    assert!(
+        pca_worst < 0.95,
+        "PCA was expected to fail on some square footprint"
+    );
 }
 
 #[test]
@@ -189,4 +202,3 @@ fn box_fit_refuses_bad_input() {
     let pts = vec![Point3::new(0.0, 0.0, 1.0); 10];
     assert!(fit_upright_box(&pts, &Vector3::zeros(), &BoxFitOptions::default()).is_err());
 }
-

@@ -1,0 +1,265 @@
+//! `la3d bench`: the geometry benchmarks as a table, with the targets they must meet.
+//!
+//! The same loads as the criterion benchmarks (`cargo bench -p la3d-geometry`), timed with a
+//! plain clock on one thread, plus accuracy rates of the PnP acceptance regimes.
+
+use std::hint::black_box;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use la3d_geometry::iou::{box3d_overlap, overlap_unchecked};
+use la3d_geometry::pnp::{solve_pnp_ransac, PnpRansacConfig};
+use la3d_geometry::ransac::{fit_scale_ransac, ScaleFitMethod, ScaleRansacConfig};
+use la3d_geometry::raster::{render_into, Render, RenderOptions};
+use la3d_geometry::scenarios::{
+    overlapping_corner_pairs, pnp_trial, pose_errors, raster_workload, scale_fit_data, PnpRegime,
+    ScaleOutliers,
+};
+use la3d_geometry::Vector3;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Short runs (about 10 s in all) instead of the full measurement.
+    #[arg(long)]
+    quick: bool,
+    /// Seed of every generated load.
+    #[arg(long, default_value_t = 20261213)]
+    seed: u64,
+    /// Also write the results as JSON.
+    #[arg(long)]
+    json: Option<std::path::PathBuf>,
+    /// Exit with an error when a target is missed.
+    #[arg(long)]
+    check: bool,
+}
+
+#[derive(Serialize)]
+struct Row {
+    name: String,
+    unit: &'static str,
+    value: f64,
+    /// `(">=", x)` or `("<=", x)`.
+    target: Option<(&'static str, f64)>,
+}
+
+impl Row {
+    fn met(&self) -> Option<bool> {
+        self.target.map(|(op, t)| {
+            if op == ">=" {
+                self.value >= t
+            } else {
+                self.value <= t
+            }
+        })
+    }
+}
+
+/// Runs `f` repeatedly for at least `budget`, returning seconds per call (best of the
+/// batches, to keep scheduler noise out).
+fn time_per_call(budget: Duration, mut f: impl FnMut()) -> f64 {
+    f();
+    let start = Instant::now();
+    let mut best = f64::INFINITY;
+    while start.elapsed() < budget {
+        let t = Instant::now();
+        let mut calls = 0u32;
+        while t.elapsed() < budget / 10 || calls == 0 {
+            f();
+            calls += 1;
+        }
+        best = best.min(t.elapsed().as_secs_f64() / f64::from(calls));
+    }
+    best
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let budget = if args.quick {
+        Duration::from_millis(700)
+    } else {
+        Duration::from_secs(3)
+    };
+    let pnp_trials = if args.quick { 200 } else { 1000 };
+    println!(
+        "la3d bench: seed {}, {} mode, one thread",
+        args.seed,
+        if args.quick { "quick" } else { "full" }
+    );
+    let mut rows = Vec::new();
+
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+    let pairs = overlapping_corner_pairs(&mut rng, 1000);
+    let per = time_per_call(budget, || {
+        for (a, b) in &pairs {
+            black_box(box3d_overlap(black_box(a), black_box(b)).ok());
+        }
+    });
+    rows.push(Row {
+        name: "IoU, overlapping pairs (strict, checked)".into(),
+        unit: "pairs/s",
+        value: pairs.len() as f64 / per,
+        target: Some((">=", 250_000.0)),
+    });
+    let far: Vec<_> = pairs
+        .iter()
+        .map(|(a, b)| (*a, b.map(|p| p + Vector3::new(100.0, 0.0, 0.0))))
+        .collect();
+    let per = time_per_call(budget, || {
+        for (a, b) in &far {
+            black_box(overlap_unchecked(black_box(a), black_box(b)));
+        }
+    });
+    rows.push(Row {
+        name: "IoU, disjoint pairs (bounding-sphere exit)".into(),
+        unit: "pairs/s",
+        value: far.len() as f64 / per,
+        target: None,
+    });
+
+    for regime in [PnpRegime::OpenCv, PnpRegime::SmallFar] {
+        let (max_deg, max_rel, rate) = regime.acceptance();
+        let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+        let mut ok = 0;
+        let mut seconds = 0.0;
+        for i in 0..pnp_trials {
+            let t = pnp_trial(regime, &mut rng);
+            let config = PnpRansacConfig {
+                seed: args.seed ^ i as u64,
+                ..Default::default()
+            };
+            let start = Instant::now();
+            let solution = solve_pnp_ransac(&t.points_in_obj, &t.pixels, &t.camera, &config);
+            seconds += start.elapsed().as_secs_f64();
+            if let Ok(s) = solution {
+                let (deg, rel) = pose_errors(&s.cam_from_obj, &t.cam_from_obj);
+                ok += usize::from(deg < max_deg && rel < max_rel);
+            }
+        }
+        rows.push(Row {
+            name: format!(
+                "PnP {} regime: success ({pnp_trials} trials)",
+                regime.name()
+            ),
+            unit: "%",
+            value: 100.0 * ok as f64 / pnp_trials as f64,
+            target: Some((">=", 100.0 * rate)),
+        });
+        rows.push(Row {
+            name: format!("PnP {} regime: time per solve", regime.name()),
+            unit: "ms",
+            value: 1e3 * seconds / pnp_trials as f64,
+            target: None,
+        });
+    }
+
+    let (mesh, camera, pose) = raster_workload();
+    let mut out = Render::empty();
+    for (shade, label, target) in [
+        (false, "depth + mask", Some(("<=", 5.0))),
+        (true, "depth + mask + RGB", None),
+    ] {
+        let options = RenderOptions {
+            shade,
+            ..Default::default()
+        };
+        let per = time_per_call(budget, || {
+            render_into(&mut out, &mesh, &camera, &pose, &options)
+        });
+        rows.push(Row {
+            name: format!(
+                "Rasterise {} triangles at 512x512, {label}",
+                mesh.triangles.len()
+            ),
+            unit: "ms",
+            value: per * 1e3,
+            target,
+        });
+    }
+
+    let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+    let (x, y) = scale_fit_data(&mut rng, 100_000, 2.0, ScaleOutliers::Multiplicative);
+    for (label, method) in [
+        ("reference (scikit-learn)", ScaleFitMethod::Reference),
+        (
+            "one-point",
+            ScaleFitMethod::OnePoint {
+                relative_threshold: 0.1,
+            },
+        ),
+    ] {
+        let config = ScaleRansacConfig {
+            method,
+            ..Default::default()
+        };
+        let per = time_per_call(budget, || {
+            black_box(fit_scale_ransac(&x, &y, &config).ok());
+        });
+        rows.push(Row {
+            name: format!("Scale fit, 100,000 points, {label}"),
+            unit: "ms",
+            value: per * 1e3,
+            target: None,
+        });
+    }
+
+    print_table(&rows);
+    if let Some(path) = &args.json {
+        let text = serde_json::to_string_pretty(&rows)?;
+        std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let missed: Vec<&str> = rows
+        .iter()
+        .filter(|r| r.met() == Some(false))
+        .map(|r| r.name.as_str())
+        .collect();
+    if args.check && !missed.is_empty() {
+        bail!("targets missed: {}", missed.join("; "));
+    }
+    Ok(())
+}
+
+fn print_table(rows: &[Row]) {
+    let width = rows.iter().map(|r| r.name.len()).max().unwrap_or(10);
+    println!(
+        "{:<width$}  {:>14}  {:<8}  {:<14}  status",
+        "benchmark", "value", "unit", "target"
+    );
+    for r in rows {
+        let target = r
+            .target
+            .map(|(op, t)| format!("{op} {}", fmt_value(t)))
+            .unwrap_or_else(|| "-".into());
+        let status = match r.met() {
+            Some(true) => "met",
+            Some(false) => "MISSED",
+            None => "",
+        };
+        println!(
+            "{:<width$}  {:>14}  {:<8}  {:<14}  {status}",
+            r.name,
+            fmt_value(r.value),
+            r.unit,
+            target
+        );
+    }
+}
+
+fn fmt_value(v: f64) -> String {
+    if v >= 1000.0 {
+        let s = format!("{:.0}", v);
+        let mut out = String::new();
+        for (i, c) in s.chars().enumerate() {
+            if i > 0 && (s.len() - i) % 3 == 0 {
+                out.push(',');
+            }
+            out.push(c);
+        }
+        out
+    } else if v >= 10.0 {
+        format!("{v:.1}")
+    } else {
+        format!("{v:.3}")
+    }
+}
