@@ -326,7 +326,8 @@ impl RayBary {
         if det.abs() < f64::MIN_POSITIVE {
             return [0.0, 0.0];
         }
-        [dir.dot(&self.n1) / det, dir.dot(&self.n2) / det]
+        let inv = 1.0 / det;
+        [dir.dot(&self.n1) * inv, dir.dot(&self.n2) * inv]
     }
 }
 

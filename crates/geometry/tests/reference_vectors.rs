@@ -186,3 +186,55 @@ fn cuboid_conversions_reproduce_real_annotations() {
         }
     }
 }
+
+/// Against Qhull's half-space intersection (fixture made by scripts/fixtures/iou_qhull.py):
+/// the shared cases by name, plus seeded random pairs, some 10 km from the origin.
+#[test]
+fn agrees_with_qhull_half_space_intersection() {
+    let fixture_path =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/iou_qhull.json");
+    let fixture: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(fixture_path).unwrap()).unwrap();
+    let shared = load_json("iou_box3d_cases.json");
+    let by_name = |name: &str| {
+        shared["cases"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .chain(shared["known_issue_cases"].as_array().unwrap())
+            .find(|c| c["name"] == name)
+            .cloned()
+            .unwrap_or_else(|| panic!("{name} not in the shared cases"))
+    };
+    let pairs = fixture["pairs"].as_array().unwrap();
+    assert!(pairs.len() >= 140);
+    for p in pairs {
+        let name = p["name"].as_str().unwrap();
+        let source = if p.get("box1").is_some() {
+            p.clone()
+        } else {
+            by_name(name)
+        };
+        let (a, b) = (corners(&source["box1"]), corners(&source["box2"]));
+        let o = la3d_geometry::iou::overlap_unchecked(&a, &b);
+        let want = opt_f64(p, "qhull_vol").unwrap();
+        let scale = opt_f64(p, "qhull_vol1")
+            .unwrap()
+            .max(opt_f64(p, "qhull_vol2").unwrap());
+        // Float32 inputs with faces non-planar by up to 8e-5 m make the exact value depend
+        // on the plane fit; elsewhere the two agree to rounding.
+        let residual = opt_f64(&source, "box1_coplanar_resid_max")
+            .unwrap_or(0.0)
+            .max(opt_f64(&source, "box2_coplanar_resid_max").unwrap_or(0.0));
+        let tol = 1e-9 * scale + residual * scale.powf(2.0 / 3.0);
+        assert!(
+            (o.intersection - want).abs() <= tol,
+            "{name}: {} vs Qhull {want}",
+            o.intersection
+        );
+        assert!(
+            (o.volume_first - opt_f64(p, "qhull_vol1").unwrap()).abs() <= tol,
+            "{name} volume"
+        );
+    }
+}
