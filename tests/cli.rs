@@ -16,11 +16,8 @@ fn help_lists_the_subcommands() {
     }
 }
 
-#[test]
-fn pnp_trials_writes_trials_and_answers() {
-    let dir = std::env::temp_dir().join(format!("la3d-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("trials.json");
+/// Runs `la3d pnp-trials` for 5 small-far trials with seed 3 and returns the parsed output.
+fn small_far_trials(path: &std::path::Path) -> serde_json::Value {
     let out = la3d()
         .args([
             "pnp-trials",
@@ -32,7 +29,7 @@ fn pnp_trials_writes_trials_and_answers() {
             "3",
             "--out",
         ])
-        .arg(&path)
+        .arg(path)
         .output()
         .unwrap();
     assert!(
@@ -40,8 +37,14 @@ fn pnp_trials_writes_trials_and_answers() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let data: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn pnp_trials_writes_trials_and_answers() {
+    let dir = std::env::temp_dir().join(format!("la3d-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let data = small_far_trials(&dir.join("trials.json"));
     let trials = data["trials"].as_array().unwrap();
     assert_eq!(trials.len(), 5);
     assert_eq!(data["regime"], "small-far");
@@ -51,23 +54,7 @@ fn pnp_trials_writes_trials_and_answers() {
         assert!(t["la3d"]["t"].is_array(), "la3d found no pose: {t}");
     }
     // Same seed, same trials.
-    let again = dir.join("again.json");
-    la3d()
-        .args([
-            "pnp-trials",
-            "--regime",
-            "small-far",
-            "--trials",
-            "5",
-            "--seed",
-            "3",
-            "--out",
-        ])
-        .arg(&again)
-        .output()
-        .unwrap();
-    let other: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&again).unwrap()).unwrap();
+    let other = small_far_trials(&dir.join("again.json"));
     assert_eq!(data["trials"][4]["pixels"], other["trials"][4]["pixels"]);
     std::fs::remove_dir_all(&dir).unwrap();
 }
