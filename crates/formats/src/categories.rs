@@ -1,0 +1,455 @@
+//! The 80 COCO categories with their Omni3D (COCO3D) category ids.
+//!
+//! la3d carries its own copy of the ids LabelAny3D's release uses; a test checks it
+//! against the shared reference table.
+
+/// One COCO category and its Omni3D id.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Category {
+    pub omni3d_id: u32,
+    pub name: &'static str,
+    pub supercategory: &'static str,
+}
+
+/// COCO3D's `info.id` / `dataset_id` for val and train.
+pub const COCO3D_DATASET_ID_VAL: u32 = 22;
+pub const COCO3D_DATASET_ID_TRAIN: u32 = 23;
+/// First COCO3D image and annotation ids of each split.
+pub const COCO3D_IMAGE_ID_START_VAL: u64 = 1000000;
+pub const COCO3D_IMAGE_ID_START_TRAIN: u64 = 2000000;
+pub const COCO3D_ANNOTATION_ID_START_VAL: u64 = 100000000;
+pub const COCO3D_ANNOTATION_ID_START_TRAIN: u64 = 200000000;
+
+/// The ten COCO categories COCO3D's evaluation leaves out (too few instances or extreme
+/// aspect ratios).
+pub const COCO3D_EXCLUDED: [&str; 10] = [
+    "stop sign",
+    "baseball bat",
+    "baseball glove",
+    "knife",
+    "spoon",
+    "hot dog",
+    "toaster",
+    "scissors",
+    "hair drier",
+    "toothbrush",
+];
+
+/// In COCO's category order.
+pub const CATEGORIES: [Category; 80] = [
+    Category {
+        omni3d_id: 7,
+        name: "person",
+        supercategory: "person",
+    },
+    Category {
+        omni3d_id: 11,
+        name: "bicycle",
+        supercategory: "vehicle",
+    },
+    Category {
+        omni3d_id: 1,
+        name: "car",
+        supercategory: "vehicle",
+    },
+    Category {
+        omni3d_id: 10,
+        name: "motorcycle",
+        supercategory: "vehicle",
+    },
+    Category {
+        omni3d_id: 98,
+        name: "airplane",
+        supercategory: "vehicle",
+    },
+    Category {
+        omni3d_id: 12,
+        name: "bus",
+        supercategory: "vehicle",
+    },
+    Category {
+        omni3d_id: 99,
+        name: "train",
+        supercategory: "vehicle",
+    },
+    Category {
+        omni3d_id: 5,
+        name: "truck",
+        supercategory: "vehicle",
+    },
+    Category {
+        omni3d_id: 100,
+        name: "boat",
+        supercategory: "vehicle",
+    },
+    Category {
+        omni3d_id: 101,
+        name: "traffic light",
+        supercategory: "outdoor",
+    },
+    Category {
+        omni3d_id: 102,
+        name: "fire hydrant",
+        supercategory: "outdoor",
+    },
+    Category {
+        omni3d_id: 103,
+        name: "stop sign",
+        supercategory: "outdoor",
+    },
+    Category {
+        omni3d_id: 104,
+        name: "parking meter",
+        supercategory: "outdoor",
+    },
+    Category {
+        omni3d_id: 105,
+        name: "bench",
+        supercategory: "outdoor",
+    },
+    Category {
+        omni3d_id: 106,
+        name: "bird",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 107,
+        name: "cat",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 108,
+        name: "dog",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 109,
+        name: "horse",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 110,
+        name: "sheep",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 111,
+        name: "cow",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 112,
+        name: "elephant",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 113,
+        name: "bear",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 114,
+        name: "zebra",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 115,
+        name: "giraffe",
+        supercategory: "animal",
+    },
+    Category {
+        omni3d_id: 116,
+        name: "backpack",
+        supercategory: "accessory",
+    },
+    Category {
+        omni3d_id: 117,
+        name: "umbrella",
+        supercategory: "accessory",
+    },
+    Category {
+        omni3d_id: 118,
+        name: "handbag",
+        supercategory: "accessory",
+    },
+    Category {
+        omni3d_id: 119,
+        name: "tie",
+        supercategory: "accessory",
+    },
+    Category {
+        omni3d_id: 120,
+        name: "suitcase",
+        supercategory: "accessory",
+    },
+    Category {
+        omni3d_id: 121,
+        name: "frisbee",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 122,
+        name: "skis",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 123,
+        name: "snowboard",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 124,
+        name: "sports ball",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 125,
+        name: "kite",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 126,
+        name: "baseball bat",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 127,
+        name: "baseball glove",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 128,
+        name: "skateboard",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 129,
+        name: "surfboard",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 130,
+        name: "tennis racket",
+        supercategory: "sports",
+    },
+    Category {
+        omni3d_id: 15,
+        name: "bottle",
+        supercategory: "kitchen",
+    },
+    Category {
+        omni3d_id: 131,
+        name: "wine glass",
+        supercategory: "kitchen",
+    },
+    Category {
+        omni3d_id: 19,
+        name: "cup",
+        supercategory: "kitchen",
+    },
+    Category {
+        omni3d_id: 132,
+        name: "fork",
+        supercategory: "kitchen",
+    },
+    Category {
+        omni3d_id: 133,
+        name: "knife",
+        supercategory: "kitchen",
+    },
+    Category {
+        omni3d_id: 134,
+        name: "spoon",
+        supercategory: "kitchen",
+    },
+    Category {
+        omni3d_id: 56,
+        name: "bowl",
+        supercategory: "kitchen",
+    },
+    Category {
+        omni3d_id: 135,
+        name: "banana",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 136,
+        name: "apple",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 137,
+        name: "sandwich",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 138,
+        name: "orange",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 139,
+        name: "broccoli",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 140,
+        name: "carrot",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 141,
+        name: "hot dog",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 142,
+        name: "pizza",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 143,
+        name: "donut",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 144,
+        name: "cake",
+        supercategory: "food",
+    },
+    Category {
+        omni3d_id: 18,
+        name: "chair",
+        supercategory: "furniture",
+    },
+    Category {
+        omni3d_id: 145,
+        name: "couch",
+        supercategory: "furniture",
+    },
+    Category {
+        omni3d_id: 73,
+        name: "potted plant",
+        supercategory: "furniture",
+    },
+    Category {
+        omni3d_id: 39,
+        name: "bed",
+        supercategory: "furniture",
+    },
+    Category {
+        omni3d_id: 146,
+        name: "dining table",
+        supercategory: "furniture",
+    },
+    Category {
+        omni3d_id: 32,
+        name: "toilet",
+        supercategory: "furniture",
+    },
+    Category {
+        omni3d_id: 147,
+        name: "tv",
+        supercategory: "electronic",
+    },
+    Category {
+        omni3d_id: 20,
+        name: "laptop",
+        supercategory: "electronic",
+    },
+    Category {
+        omni3d_id: 81,
+        name: "mouse",
+        supercategory: "electronic",
+    },
+    Category {
+        omni3d_id: 95,
+        name: "remote",
+        supercategory: "electronic",
+    },
+    Category {
+        omni3d_id: 77,
+        name: "keyboard",
+        supercategory: "electronic",
+    },
+    Category {
+        omni3d_id: 148,
+        name: "cell phone",
+        supercategory: "electronic",
+    },
+    Category {
+        omni3d_id: 54,
+        name: "microwave",
+        supercategory: "appliance",
+    },
+    Category {
+        omni3d_id: 57,
+        name: "oven",
+        supercategory: "appliance",
+    },
+    Category {
+        omni3d_id: 72,
+        name: "toaster",
+        supercategory: "appliance",
+    },
+    Category {
+        omni3d_id: 28,
+        name: "sink",
+        supercategory: "appliance",
+    },
+    Category {
+        omni3d_id: 49,
+        name: "refrigerator",
+        supercategory: "appliance",
+    },
+    Category {
+        omni3d_id: 149,
+        name: "book",
+        supercategory: "indoor",
+    },
+    Category {
+        omni3d_id: 87,
+        name: "clock",
+        supercategory: "indoor",
+    },
+    Category {
+        omni3d_id: 58,
+        name: "vase",
+        supercategory: "indoor",
+    },
+    Category {
+        omni3d_id: 150,
+        name: "scissors",
+        supercategory: "indoor",
+    },
+    Category {
+        omni3d_id: 151,
+        name: "teddy bear",
+        supercategory: "indoor",
+    },
+    Category {
+        omni3d_id: 152,
+        name: "hair drier",
+        supercategory: "indoor",
+    },
+    Category {
+        omni3d_id: 153,
+        name: "toothbrush",
+        supercategory: "indoor",
+    },
+];
+
+/// The category of a COCO name.
+pub fn by_name(name: &str) -> Option<&'static Category> {
+    CATEGORIES.iter().find(|c| c.name == name)
+}
+
+/// The category of an Omni3D id.
+pub fn by_omni3d_id(id: u32) -> Option<&'static Category> {
+    CATEGORIES.iter().find(|c| c.omni3d_id == id)
+}
+
+/// Whether COCO3D's evaluation includes the category.
+pub fn in_coco3d_eval(name: &str) -> bool {
+    !COCO3D_EXCLUDED.contains(&name)
+}

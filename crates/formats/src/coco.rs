@@ -1,0 +1,429 @@
+//! COCO `instances_*.json`: parsing with errors that name the file, the record and the
+//! field, and the indexes the pipeline needs.
+//!
+//! Parsing is typed (serde) in one pass over the bytes. Only when that fails is the file
+//! read again, with `serde_path_to_error`, to find the record and field at fault, so the
+//! common case pays nothing for good error messages.
+
+use std::collections::HashMap;
+
+use serde::de::IgnoredAny;
+use serde::{Deserialize, Deserializer};
+use thiserror::Error;
+
+use crate::mask::Segmentation;
+
+/// An error in a dataset file, naming where it is.
+#[derive(Debug, Error, Clone, PartialEq)]
+#[error("{file}: {record}: field `{field}`: {message}")]
+pub struct RecordError {
+    pub file: String,
+    /// e.g. `annotation 123`, `image 42`, or `top level`.
+    pub record: String,
+    pub field: String,
+    pub message: String,
+}
+
+#[derive(Debug, Error)]
+pub enum CocoError {
+    #[error("{file}: not valid JSON: {message}")]
+    Json { file: String, message: String },
+    #[error(transparent)]
+    Record(#[from] RecordError),
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct Image {
+    pub id: u64,
+    pub file_name: String,
+    pub width: u32,
+    pub height: u32,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct Category {
+    pub id: u64,
+    pub name: String,
+    #[serde(default)]
+    pub supercategory: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct Annotation {
+    pub id: u64,
+    pub image_id: u64,
+    pub category_id: u64,
+    /// `[x, y, w, h]` in pixels.
+    pub bbox: Vec<f64>,
+    #[serde(default)]
+    pub area: f64,
+    #[serde(default, deserialize_with = "crowd_flag")]
+    pub iscrowd: bool,
+    #[serde(default, deserialize_with = "segmentation")]
+    pub segmentation: Option<Segmentation>,
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct Dataset {
+    pub images: Vec<Image>,
+    #[serde(default)]
+    pub annotations: Vec<Annotation>,
+    pub categories: Vec<Category>,
+}
+
+fn crowd_flag<'de, D: Deserializer<'de>>(d: D) -> Result<bool, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Flag {
+        Int(i64),
+        Bool(bool),
+    }
+    Ok(match Flag::deserialize(d)? {
+        Flag::Int(v) => v != 0,
+        Flag::Bool(b) => b,
+    })
+}
+
+fn segmentation<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Segmentation>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Counts {
+        Compressed(String),
+        Runs(Vec<u32>),
+    }
+    #[derive(Deserialize)]
+    struct Rle {
+        size: [u32; 2],
+        counts: Counts,
+    }
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Raw {
+        Polygons(Vec<Vec<f64>>),
+        Rle(Rle),
+    }
+    let raw: Option<Raw> = Option::deserialize(d)?;
+    Ok(raw.map(|r| match r {
+        Raw::Polygons(p) => Segmentation::Polygons(p),
+        Raw::Rle(Rle {
+            size: [height, width],
+            counts: Counts::Compressed(counts),
+        }) => Segmentation::Compressed {
+            height,
+            width,
+            counts,
+        },
+        Raw::Rle(Rle {
+            size: [height, width],
+            counts: Counts::Runs(counts),
+        }) => Segmentation::Counts {
+            height,
+            width,
+            counts,
+        },
+    }))
+}
+
+/// The `id` of every image and annotation, in order, skipping everything else: the cheap
+/// second pass that turns an array index from an error path into a record id.
+#[derive(Deserialize)]
+struct Ids {
+    #[serde(default)]
+    images: Vec<IdOnly>,
+    #[serde(default)]
+    annotations: Vec<IdOnly>,
+}
+
+#[derive(Deserialize)]
+struct IdOnly {
+    #[serde(default)]
+    id: Option<IdValue>,
+}
+
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum IdValue {
+    Int(i64),
+    Text(String),
+    Other(IgnoredAny),
+}
+
+impl IdValue {
+    fn text(&self) -> Option<String> {
+        match self {
+            IdValue::Int(v) => Some(v.to_string()),
+            IdValue::Text(s) => Some(s.clone()),
+            IdValue::Other(_) => None,
+        }
+    }
+}
+
+/// Turns a serde path like `annotations[12].bbox[2]` into (record, field).
+fn locate(bytes: &[u8], path: &str) -> (String, String) {
+    let Some((head, rest)) = path.split_once('[') else {
+        return ("top level".to_string(), path.to_string());
+    };
+    let Some((index, tail)) = rest.split_once(']') else {
+        return ("top level".to_string(), path.to_string());
+    };
+    let field = tail.trim_start_matches('.').to_string();
+    let kind = match head {
+        "images" => "image",
+        "annotations" => "annotation",
+        "categories" => "category",
+        other => other,
+    };
+    let index: usize = index.parse().unwrap_or(usize::MAX);
+    let id = serde_json::from_slice::<Ids>(bytes).ok().and_then(|ids| {
+        let list = if head == "images" {
+            ids.images
+        } else {
+            ids.annotations
+        };
+        list.into_iter()
+            .nth(index)
+            .and_then(|r| r.id)
+            .and_then(|v| v.text())
+    });
+    let record = match id {
+        Some(id) => format!("{kind} {id} (entry {index})"),
+        None => format!("{kind} entry {index}"),
+    };
+    (
+        record,
+        if field.is_empty() {
+            "(the record)".into()
+        } else {
+            field
+        },
+    )
+}
+
+/// Parses and validates a COCO instances file held in memory. `file` names it in errors.
+pub fn parse_instances(file: &str, bytes: &[u8]) -> Result<Dataset, CocoError> {
+    let dataset: Dataset = match serde_json::from_slice(bytes) {
+        Ok(d) => d,
+        Err(first) => {
+            let mut de = serde_json::Deserializer::from_slice(bytes);
+            let located = serde_path_to_error::deserialize::<_, Dataset>(&mut de);
+            return Err(match located {
+                Err(e) if e.inner().is_data() => {
+                    let path = e.path().to_string();
+                    let (record, field) = locate(bytes, &path);
+                    RecordError {
+                        file: file.to_string(),
+                        record,
+                        field,
+                        message: e.inner().to_string(),
+                    }
+                    .into()
+                }
+                _ => CocoError::Json {
+                    file: file.to_string(),
+                    message: first.to_string(),
+                },
+            });
+        }
+    };
+    validate(file, &dataset)?;
+    Ok(dataset)
+}
+
+fn validate(file: &str, d: &Dataset) -> Result<(), RecordError> {
+    let err = |record: String, field: &str, message: String| RecordError {
+        file: file.to_string(),
+        record,
+        field: field.to_string(),
+        message,
+    };
+    let mut images: HashMap<u64, &Image> = HashMap::with_capacity(d.images.len());
+    for im in &d.images {
+        if im.width == 0 || im.height == 0 {
+            return Err(err(
+                format!("image {}", im.id),
+                "width",
+                format!("image size {}x{} is empty", im.width, im.height),
+            ));
+        }
+        if images.insert(im.id, im).is_some() {
+            return Err(err(
+                format!("image {}", im.id),
+                "id",
+                "duplicate image id".into(),
+            ));
+        }
+    }
+    let categories: std::collections::HashSet<u64> = d.categories.iter().map(|c| c.id).collect();
+    let mut seen = std::collections::HashSet::with_capacity(d.annotations.len());
+    for a in &d.annotations {
+        let record = || format!("annotation {}", a.id);
+        if !seen.insert(a.id) {
+            return Err(err(record(), "id", "duplicate annotation id".into()));
+        }
+        let Some(im) = images.get(&a.image_id) else {
+            return Err(err(
+                record(),
+                "image_id",
+                format!("no image has id {}", a.image_id),
+            ));
+        };
+        if !categories.contains(&a.category_id) {
+            return Err(err(
+                record(),
+                "category_id",
+                format!("no category has id {}", a.category_id),
+            ));
+        }
+        if a.bbox.len() != 4 || a.bbox.iter().any(|v| !v.is_finite()) {
+            return Err(err(
+                record(),
+                "bbox",
+                format!("expected 4 finite numbers [x, y, w, h], got {:?}", a.bbox),
+            ));
+        }
+        if a.bbox[2] < 0.0 || a.bbox[3] < 0.0 {
+            return Err(err(
+                record(),
+                "bbox",
+                format!("negative width or height in {:?}", a.bbox),
+            ));
+        }
+        match &a.segmentation {
+            Some(Segmentation::Counts { height, width, .. })
+            | Some(Segmentation::Compressed { height, width, .. }) => {
+                if (*height, *width) != (im.height, im.width) {
+                    return Err(err(
+                        record(),
+                        "segmentation.size",
+                        format!(
+                            "[{height}, {width}] differs from image {}'s [{}, {}]",
+                            im.id, im.height, im.width
+                        ),
+                    ));
+                }
+            }
+            Some(Segmentation::Polygons(polys)) => {
+                for (i, p) in polys.iter().enumerate() {
+                    if p.len() % 2 != 0 || p.len() < 6 {
+                        return Err(err(
+                            record(),
+                            &format!("segmentation[{i}]"),
+                            format!("a polygon needs an even number (at least 6) of coordinates, got {}", p.len()),
+                        ));
+                    }
+                }
+            }
+            None => {}
+        }
+    }
+    Ok(())
+}
+
+/// Lookups over a parsed dataset.
+pub struct DatasetIndex<'a> {
+    pub images: HashMap<u64, &'a Image>,
+    pub categories: HashMap<u64, &'a Category>,
+    /// Annotation indices per image, in file order.
+    pub annotations_by_image: HashMap<u64, Vec<usize>>,
+}
+
+impl<'a> DatasetIndex<'a> {
+    pub fn new(d: &'a Dataset) -> Self {
+        let mut annotations_by_image: HashMap<u64, Vec<usize>> = HashMap::new();
+        for (i, a) in d.annotations.iter().enumerate() {
+            annotations_by_image.entry(a.image_id).or_default().push(i);
+        }
+        Self {
+            images: d.images.iter().map(|i| (i.id, i)).collect(),
+            categories: d.categories.iter().map(|c| (c.id, c)).collect(),
+            annotations_by_image,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const GOOD: &str = r#"{
+      "images": [{"id": 1, "file_name": "a.jpg", "width": 4, "height": 3}],
+      "categories": [{"id": 18, "name": "dog", "supercategory": "animal"}],
+      "annotations": [
+        {"id": 7, "image_id": 1, "category_id": 18, "bbox": [0, 0, 2, 2], "area": 4, "iscrowd": 0,
+         "segmentation": [[0, 0, 2, 0, 2, 2, 0, 2]]},
+        {"id": 8, "image_id": 1, "category_id": 18, "bbox": [0, 0, 1, 1], "area": 1, "iscrowd": 1,
+         "segmentation": {"size": [3, 4], "counts": [0, 1, 11]}},
+        {"id": 9, "image_id": 1, "category_id": 18, "bbox": [0, 0, 1, 1], "area": 1, "iscrowd": 0,
+         "segmentation": {"size": [3, 4], "counts": "01;"}}
+      ]
+    }"#;
+
+    #[test]
+    fn parses_all_three_segmentation_forms() {
+        let d = parse_instances("good.json", GOOD.as_bytes()).unwrap();
+        assert_eq!(d.annotations.len(), 3);
+        assert!(matches!(
+            d.annotations[0].segmentation,
+            Some(Segmentation::Polygons(_))
+        ));
+        assert!(d.annotations[1].iscrowd);
+        assert!(matches!(
+            d.annotations[1].segmentation,
+            Some(Segmentation::Counts {
+                height: 3,
+                width: 4,
+                ..
+            })
+        ));
+        assert!(matches!(
+            d.annotations[2].segmentation,
+            Some(Segmentation::Compressed { .. })
+        ));
+        let index = DatasetIndex::new(&d);
+        assert_eq!(index.annotations_by_image[&1], vec![0, 1, 2]);
+    }
+
+    #[test]
+    fn type_errors_name_the_record_and_field() {
+        let bad = GOOD.replace(
+            r#""bbox": [0, 0, 1, 1], "area": 1, "iscrowd": 1"#,
+            r#""bbox": [0, "x", 1, 1], "area": 1, "iscrowd": 1"#,
+        );
+        let e = parse_instances("bad.json", bad.as_bytes())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("bad.json: annotation 8 (entry 1): field `bbox[1]`"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn semantic_errors_name_the_record_and_field() {
+        let bad = GOOD.replace(r#""id": 9, "image_id": 1"#, r#""id": 9, "image_id": 5"#);
+        let e = parse_instances("bad.json", bad.as_bytes())
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "bad.json: annotation 9: field `image_id`: no image has id 5"
+        );
+        let bad = GOOD.replace(
+            r#""size": [3, 4], "counts": "01;""#,
+            r#""size": [4, 4], "counts": "01;""#,
+        );
+        let e = parse_instances("bad.json", bad.as_bytes())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("annotation 9: field `segmentation.size`"), "{e}");
+        let bad = GOOD.replace(r#""bbox": [0, 0, 2, 2]"#, r#""bbox": [0, 0, 2]"#);
+        let e = parse_instances("bad.json", bad.as_bytes())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("annotation 7: field `bbox`"), "{e}");
+        let e = parse_instances("trunc.json", &GOOD.as_bytes()[..100])
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("trunc.json: not valid JSON"), "{e}");
+    }
+}
