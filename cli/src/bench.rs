@@ -34,6 +34,10 @@ pub struct Args {
     /// Exit with an error when a target is missed.
     #[arg(long)]
     check: bool,
+    /// Write the evaluation benchmark's ground truth and predictions (gt.json, pred.json)
+    /// into this folder, for timing other evaluators on the same data.
+    #[arg(long)]
+    write_eval_data: Option<std::path::PathBuf>,
 }
 
 #[derive(Serialize)]
@@ -204,6 +208,34 @@ pub fn run(args: &Args) -> Result<()> {
         });
     }
 
+    let gt = la3d_eval::scenarios::ground_truth(1800, 3, 40, args.seed);
+    let pred = la3d_eval::scenarios::predictions(&gt, 10, 0.1, args.seed + 1);
+    if let Some(dir) = &args.write_eval_data {
+        write_eval_data(dir, &gt, &pred)?;
+    }
+    let n_pred = match &pred {
+        la3d_formats::coco3d::Predictions::List(l) => l.len(),
+        la3d_formats::coco3d::Predictions::Coco3d(f) => f.annotations.len(),
+    };
+    for (relative, target) in [(false, 2.0), (true, 10.0)] {
+        let options = la3d_eval::omni3d::Options {
+            relative,
+            ..Default::default()
+        };
+        let start = Instant::now();
+        black_box(la3d_eval::omni3d::evaluate_3d(&gt, &pred, &options));
+        rows.push(Row {
+            name: format!(
+                "Evaluate {} GT, {n_pred} predictions{}",
+                gt.annotations.len(),
+                if relative { ", relative layout" } else { "" }
+            ),
+            unit: "s",
+            value: start.elapsed().as_secs_f64(),
+            target: Some(("<=", target)),
+        });
+    }
+
     print_table(&rows);
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&rows)?;
@@ -217,6 +249,24 @@ pub fn run(args: &Args) -> Result<()> {
     if args.check && !missed.is_empty() {
         bail!("targets missed: {}", missed.join("; "));
     }
+    Ok(())
+}
+
+fn write_eval_data(
+    dir: &std::path::Path,
+    gt: &la3d_formats::coco3d::Coco3dFile,
+    pred: &la3d_formats::coco3d::Predictions,
+) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let gt_path = dir.join("gt.json");
+    std::fs::write(&gt_path, serde_json::to_vec(gt)?)
+        .with_context(|| format!("writing {}", gt_path.display()))?;
+    let pred_path = dir.join("pred.json");
+    let list = match pred {
+        la3d_formats::coco3d::Predictions::List(l) => serde_json::to_vec(l)?,
+        la3d_formats::coco3d::Predictions::Coco3d(f) => serde_json::to_vec(f)?,
+    };
+    std::fs::write(&pred_path, list).with_context(|| format!("writing {}", pred_path.display()))?;
     Ok(())
 }
 

@@ -1,6 +1,7 @@
 //! `la3d`: one binary, one subcommand per job.
 
 mod bench;
+mod eval;
 mod pnp_trials;
 
 use anyhow::Result;
@@ -21,6 +22,8 @@ struct Cli {
 enum Command {
     /// Measure the geometry core (IoU, PnP, rasteriser, scale fit) and compare with targets.
     Bench(bench::Args),
+    /// Score 3D box predictions against COCO3D ground truth (AP3D, AR3D, relative layout).
+    Eval(eval::Args),
     /// Write seeded PnP trials and la3d's answers as JSON, for comparison with other solvers.
     PnpTrials(pnp_trials::Args),
 }
@@ -28,6 +31,7 @@ enum Command {
 fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Bench(args) => bench::run(&args),
+        Command::Eval(args) => eval::run(&args),
         Command::PnpTrials(args) => pnp_trials::run(&args),
     }
 }

@@ -5,3 +5,4 @@
 
 pub mod engine;
 pub mod omni3d;
+pub mod scenarios;

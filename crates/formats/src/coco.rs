@@ -290,17 +290,17 @@ fn validate(file: &str, d: &Dataset) -> Result<(), RecordError> {
         }
         match &a.segmentation {
             Some(Segmentation::Counts { height, width, .. })
-            | Some(Segmentation::Compressed { height, width, .. }) => {
-                if (*height, *width) != (im.height, im.width) {
-                    return Err(err(
-                        record(),
-                        "segmentation.size",
-                        format!(
-                            "[{height}, {width}] differs from image {}'s [{}, {}]",
-                            im.id, im.height, im.width
-                        ),
-                    ));
-                }
+            | Some(Segmentation::Compressed { height, width, .. })
+                if (*height, *width) != (im.height, im.width) =>
+            {
+                return Err(err(
+                    record(),
+                    "segmentation.size",
+                    format!(
+                        "[{height}, {width}] differs from image {}'s [{}, {}]",
+                        im.id, im.height, im.width
+                    ),
+                ));
             }
             Some(Segmentation::Polygons(polys)) => {
                 for (i, p) in polys.iter().enumerate() {
@@ -313,7 +313,7 @@ fn validate(file: &str, d: &Dataset) -> Result<(), RecordError> {
                     }
                 }
             }
-            None => {}
+            _ => {}
         }
     }
     Ok(())

@@ -1,0 +1,101 @@
+//! `la3d eval`: AP3D / AR3D of predictions against COCO3D ground truth.
+
+use std::io::Write;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use la3d_eval::omni3d::{evaluate_3d, format_table, CategorySet, Options};
+use la3d_formats::coco3d::{parse_coco3d, parse_predictions, read_box};
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum Categories {
+    All,
+    Coco3d,
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Ground truth: an Omni3D / COCO3D JSON file.
+    #[arg(long)]
+    gt: PathBuf,
+    /// Predictions: an Omni3D prediction list or a COCO3D file (score from `score`, else 1).
+    #[arg(long)]
+    pred: PathBuf,
+    /// Also score the layout up to one global scale per image (LabelAny3D's relative AP).
+    #[arg(long)]
+    relative: bool,
+    /// `coco3d`: the 70 categories of COCO3D's evaluation.
+    #[arg(long, value_enum, default_value = "all")]
+    categories: Categories,
+    /// Write the summary and the per-category table as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Write one JSON line per ground-truth box with its best prediction.
+    #[arg(long)]
+    per_object: Option<PathBuf>,
+}
+
+fn read(path: &PathBuf) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("reading {}", path.display()))
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let gt_name = args.gt.display().to_string();
+    let gt = parse_coco3d(&gt_name, &read(&args.gt)?)?;
+    let pred = parse_predictions(&args.pred.display().to_string(), &read(&args.pred)?)?;
+
+    let mut disagreements = Vec::new();
+    for a in &gt.annotations {
+        read_box(
+            a.id,
+            &a.bbox3D_cam,
+            a.center_cam,
+            a.dimensions,
+            a.R_cam,
+            &mut disagreements,
+        );
+    }
+    if !disagreements.is_empty() {
+        eprintln!(
+            "warning: {gt_name}: {} fields of {} annotations disagree with their corners (first: annotation {} {} off by {:.4}); the corners are used",
+            disagreements.len(),
+            gt.annotations.len(),
+            disagreements[0].annotation_id,
+            disagreements[0].field,
+            disagreements[0].difference
+        );
+    }
+
+    let options = Options {
+        categories: match args.categories {
+            Categories::All => CategorySet::All,
+            Categories::Coco3d => CategorySet::Coco3d,
+        },
+        relative: args.relative,
+        ..Default::default()
+    };
+    let (report, per_object) = evaluate_3d(&gt, &pred, &options);
+    print!("{}", format_table(&report));
+    println!(
+        "{} ground-truth boxes ({} ignored), {} predictions",
+        report.ground_truth, report.ground_truth_ignored, report.predictions
+    );
+    if let Some(path) = &args.json {
+        let mut value = serde_json::to_value(&report)?;
+        value["disagreements"] = serde_json::to_value(&disagreements)?;
+        std::fs::write(path, serde_json::to_string_pretty(&value)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &args.per_object {
+        let file =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut w = std::io::BufWriter::new(file);
+        for o in &per_object {
+            serde_json::to_writer(&mut w, o)?;
+            w.write_all(b"\n")?;
+        }
+        w.flush()
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
