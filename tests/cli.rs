@@ -77,3 +77,92 @@ fn an_unwritable_output_is_a_clear_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("/nonexistent-dir/x.json"), "{err}");
 }
+
+fn temp_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("la3d-cli-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn eval_prints_the_table_and_writes_json_and_per_object_lines() {
+    let dir = temp_dir("eval");
+    let gt = la3d_eval::scenarios::ground_truth(12, 3, 5, 1);
+    let la3d_formats::coco3d::Predictions::List(pred) =
+        la3d_eval::scenarios::predictions(&gt, 2, 0.05, 2)
+    else {
+        unreachable!("the scenario writes a prediction list")
+    };
+    std::fs::write(dir.join("gt.json"), serde_json::to_vec(&gt).unwrap()).unwrap();
+    std::fs::write(dir.join("pred.json"), serde_json::to_vec(&pred).unwrap()).unwrap();
+    let out = la3d()
+        .arg("eval")
+        .arg("--gt")
+        .arg(dir.join("gt.json"))
+        .arg("--pred")
+        .arg(dir.join("pred.json"))
+        .arg("--relative")
+        .arg("--json")
+        .arg(dir.join("report.json"))
+        .arg("--per-object")
+        .arg(dir.join("objects.jsonl"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(
+        text.contains("AP3D") && text.contains("relative layout"),
+        "{text}"
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();
+    let ap = report["summary"]["AP"].as_f64().unwrap();
+    assert!((0.0..=100.0).contains(&ap), "{ap}");
+    assert_eq!(report["categories"].as_array().unwrap().len(), 5);
+    assert!(report["relative"]["mean_scale"].is_number());
+    let lines = std::fs::read_to_string(dir.join("objects.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), gt.annotations.len());
+    let first: serde_json::Value = serde_json::from_str(lines.lines().next().unwrap()).unwrap();
+    for key in [
+        "image_id",
+        "annotation_id",
+        "category",
+        "best_prediction_id",
+        "iou3d",
+        "iou2d",
+    ] {
+        assert!(
+            first.get(key).is_some(),
+            "per-object line lacks {key}: {first}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn eval_names_the_file_record_and_field_of_bad_input() {
+    let dir = temp_dir("eval-bad");
+    let gt = la3d_eval::scenarios::ground_truth(2, 1, 2, 1);
+    std::fs::write(dir.join("gt.json"), serde_json::to_vec(&gt).unwrap()).unwrap();
+    let bad = r#"[{"image_id": 1000000, "category_id": 7, "score": 0.5, "bbox3D": [[0, 0, 1]]}]"#;
+    std::fs::write(dir.join("pred.json"), bad).unwrap();
+    let out = la3d()
+        .arg("eval")
+        .arg("--gt")
+        .arg(dir.join("gt.json"))
+        .arg("--pred")
+        .arg(dir.join("pred.json"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("pred.json: prediction entry 0: field `bbox3D`"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -208,6 +208,39 @@ pub fn run(args: &Args) -> Result<()> {
         });
     }
 
+    // COCO train2017's shape (118k images, 860k annotations, 450 MB); a tenth in quick mode.
+    let images = if args.quick { 11_800 } else { 118_000 };
+    let bytes = la3d_formats::scenarios::synthetic_instances_json(images, 7, 24, args.seed);
+    let size_mb = bytes.len() as f64 / 1e6;
+    let before = memory_kb("VmRSS:");
+    let reset = std::fs::write("/proc/self/clear_refs", "5").is_ok();
+    let start = Instant::now();
+    let dataset = la3d_formats::coco::parse_instances("synthetic instances.json", &bytes)
+        .context("parsing the synthetic COCO file")?;
+    let seconds = start.elapsed().as_secs_f64();
+    let peak = memory_kb("VmHWM:");
+    rows.push(Row {
+        name: format!(
+            "Parse COCO instances, {size_mb:.0} MB, {} annotations",
+            dataset.annotations.len()
+        ),
+        unit: "MB/s",
+        value: size_mb / seconds,
+        target: None,
+    });
+    if let (true, Some(peak), Some(before)) = (reset, peak, before) {
+        // The file's bytes are resident throughout, so the ratio counts them too.
+        let base_without_file = before.saturating_sub(bytes.len() as u64 / 1024);
+        rows.push(Row {
+            name: "Parse COCO instances: peak memory / file size".into(),
+            unit: "x",
+            value: peak.saturating_sub(base_without_file) as f64 * 1024.0 / bytes.len() as f64,
+            target: Some(("<=", 3.0)),
+        });
+    }
+    drop(dataset);
+    drop(bytes);
+
     let gt = la3d_eval::scenarios::ground_truth(1800, 3, 40, args.seed);
     let pred = la3d_eval::scenarios::predictions(&gt, 10, 0.1, args.seed + 1);
     if let Some(dir) = &args.write_eval_data {
@@ -250,6 +283,13 @@ pub fn run(args: &Args) -> Result<()> {
         bail!("targets missed: {}", missed.join("; "));
     }
     Ok(())
+}
+
+/// A `/proc/self/status` field in kB (Linux).
+fn memory_kb(field: &str) -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with(field))?;
+    line.split_whitespace().nth(1)?.parse().ok()
 }
 
 fn write_eval_data(

@@ -8,4 +8,5 @@ pub mod categories;
 pub mod coco;
 pub mod coco3d;
 pub mod mask;
+pub mod scenarios;
 pub mod selection;
