@@ -82,6 +82,25 @@ pub fn ground_truth(images: usize, per_image: usize, n_categories: usize, seed: 
     file
 }
 
+/// A prediction that is exactly the annotation's box, with the given score.
+pub fn prediction_from_annotation(
+    a: &la3d_formats::coco3d::Annotation,
+    score: f64,
+) -> Omni3dPrediction {
+    let b = a.bbox2D_proj;
+    Omni3dPrediction {
+        image_id: a.image_id,
+        category_id: a.category_id,
+        bbox: Some([b[0], b[1], b[2] - b[0], b[3] - b[1]]),
+        score,
+        bbox3D: a.bbox3D_cam,
+        center_cam: a.center_cam,
+        dimensions: a.dimensions,
+        pose: a.R_cam,
+        depth: None,
+    }
+}
+
 /// `per_gt` predictions per ground-truth box: the first a jittered copy (centre noise
 /// proportional to depth, size and yaw noise) with a high score, the rest false positives
 /// of the same category elsewhere in the image with lower scores.

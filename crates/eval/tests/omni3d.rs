@@ -7,22 +7,7 @@ use la3d_formats::coco3d::{Omni3dPrediction, Predictions};
 fn perfect(gt: &la3d_formats::coco3d::Coco3dFile) -> Vec<Omni3dPrediction> {
     gt.annotations
         .iter()
-        .map(|a| Omni3dPrediction {
-            image_id: a.image_id,
-            category_id: a.category_id,
-            bbox: Some([
-                a.bbox2D_proj[0],
-                a.bbox2D_proj[1],
-                a.bbox2D_proj[2] - a.bbox2D_proj[0],
-                a.bbox2D_proj[3] - a.bbox2D_proj[1],
-            ]),
-            score: 0.9,
-            bbox3D: a.bbox3D_cam,
-            center_cam: a.center_cam,
-            dimensions: a.dimensions,
-            pose: a.R_cam,
-            depth: None,
-        })
+        .map(|a| scenarios::prediction_from_annotation(a, 0.9))
         .collect()
 }
 

@@ -9,28 +9,11 @@ use std::collections::HashMap;
 
 use serde::de::IgnoredAny;
 use serde::{Deserialize, Deserializer};
-use thiserror::Error;
 
+use crate::located::{parse_located, split_indexed};
 use crate::mask::Segmentation;
 
-/// An error in a dataset file, naming where it is.
-#[derive(Debug, Error, Clone, PartialEq)]
-#[error("{file}: {record}: field `{field}`: {message}")]
-pub struct RecordError {
-    pub file: String,
-    /// e.g. `annotation 123`, `image 42`, or `top level`.
-    pub record: String,
-    pub field: String,
-    pub message: String,
-}
-
-#[derive(Debug, Error)]
-pub enum CocoError {
-    #[error("{file}: not valid JSON: {message}")]
-    Json { file: String, message: String },
-    #[error(transparent)]
-    Record(#[from] RecordError),
-}
+pub use crate::located::{FileError, RecordError};
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 pub struct Image {
@@ -158,22 +141,19 @@ impl IdValue {
     }
 }
 
-/// Turns a serde path like `annotations[12].bbox[2]` into (record, field).
+/// Turns a serde path like `annotations[12].bbox[2]` into (record, field), naming the
+/// record by its id when the file has one.
 fn locate(bytes: &[u8], path: &str) -> (String, String) {
-    let Some((head, rest)) = path.split_once('[') else {
+    let Some((head, index, field)) = split_indexed(path) else {
         return ("top level".to_string(), path.to_string());
     };
-    let Some((index, tail)) = rest.split_once(']') else {
-        return ("top level".to_string(), path.to_string());
-    };
-    let field = tail.trim_start_matches('.').to_string();
     let kind = match head {
         "images" => "image",
         "annotations" => "annotation",
         "categories" => "category",
         other => other,
     };
-    let index: usize = index.parse().unwrap_or(usize::MAX);
+    let position: usize = index.parse().unwrap_or(usize::MAX);
     let id = serde_json::from_slice::<Ids>(bytes).ok().and_then(|ids| {
         let list = if head == "images" {
             ids.images
@@ -181,7 +161,7 @@ fn locate(bytes: &[u8], path: &str) -> (String, String) {
             ids.annotations
         };
         list.into_iter()
-            .nth(index)
+            .nth(position)
             .and_then(|r| r.id)
             .and_then(|v| v.text())
     });
@@ -189,42 +169,12 @@ fn locate(bytes: &[u8], path: &str) -> (String, String) {
         Some(id) => format!("{kind} {id} (entry {index})"),
         None => format!("{kind} entry {index}"),
     };
-    (
-        record,
-        if field.is_empty() {
-            "(the record)".into()
-        } else {
-            field
-        },
-    )
+    (record, field.to_string())
 }
 
 /// Parses and validates a COCO instances file held in memory. `file` names it in errors.
-pub fn parse_instances(file: &str, bytes: &[u8]) -> Result<Dataset, CocoError> {
-    let dataset: Dataset = match serde_json::from_slice(bytes) {
-        Ok(d) => d,
-        Err(first) => {
-            let mut de = serde_json::Deserializer::from_slice(bytes);
-            let located = serde_path_to_error::deserialize::<_, Dataset>(&mut de);
-            return Err(match located {
-                Err(e) if e.inner().is_data() => {
-                    let path = e.path().to_string();
-                    let (record, field) = locate(bytes, &path);
-                    RecordError {
-                        file: file.to_string(),
-                        record,
-                        field,
-                        message: e.inner().to_string(),
-                    }
-                    .into()
-                }
-                _ => CocoError::Json {
-                    file: file.to_string(),
-                    message: first.to_string(),
-                },
-            });
-        }
-    };
+pub fn parse_instances(file: &str, bytes: &[u8]) -> Result<Dataset, FileError> {
+    let dataset: Dataset = parse_located(file, bytes, |path| locate(bytes, path))?;
     validate(file, &dataset)?;
     Ok(dataset)
 }

@@ -9,18 +9,11 @@
 
 use la3d_geometry::{Box3D, Matrix3, PinholeCamera, Point3, Rotation3};
 use serde::{Deserialize, Serialize};
-use thiserror::Error;
 
 use crate::categories::Category as Omni3dCategory;
-use crate::coco::RecordError;
+use crate::located::{describe_entry, describe_member, parse_located};
 
-#[derive(Debug, Error)]
-pub enum Coco3dError {
-    #[error("{file}: not valid JSON: {message}")]
-    Json { file: String, message: String },
-    #[error(transparent)]
-    Record(#[from] RecordError),
-}
+pub use crate::located::FileError as Coco3dError;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Info {
@@ -177,64 +170,16 @@ pub enum Predictions {
     Coco3d(Coco3dFile),
 }
 
-fn json_error(file: &str, bytes: &[u8], e: serde_json::Error) -> Coco3dError {
-    if e.is_data() {
-        let mut de = serde_json::Deserializer::from_slice(bytes);
-        if let Err(located) = serde_path_to_error::deserialize::<_, Coco3dFile>(&mut de) {
-            let path = located.path().to_string();
-            let (record, field) = match path.split_once('[') {
-                Some((head, rest)) => {
-                    let (index, tail) = rest.split_once(']').unwrap_or((rest, ""));
-                    (
-                        format!("{head} entry {index}"),
-                        tail.trim_start_matches('.').to_string(),
-                    )
-                }
-                None => ("top level".to_string(), path),
-            };
-            return RecordError {
-                file: file.to_string(),
-                record,
-                field,
-                message: located.inner().to_string(),
-            }
-            .into();
-        }
-    }
-    Coco3dError::Json {
-        file: file.to_string(),
-        message: e.to_string(),
-    }
-}
-
 pub fn parse_coco3d(file: &str, bytes: &[u8]) -> Result<Coco3dFile, Coco3dError> {
-    serde_json::from_slice(bytes).map_err(|e| json_error(file, bytes, e))
+    parse_located(file, bytes, describe_member)
 }
 
 /// A prediction list (JSON array) or a COCO3D annotation file (JSON object).
 pub fn parse_predictions(file: &str, bytes: &[u8]) -> Result<Predictions, Coco3dError> {
     let first = bytes.iter().find(|b| !b.is_ascii_whitespace());
     if first == Some(&b'[') {
-        let mut de = serde_json::Deserializer::from_slice(bytes);
-        return serde_path_to_error::deserialize::<_, Vec<Omni3dPrediction>>(&mut de)
-            .map(Predictions::List)
-            .map_err(|e| {
-                let path = e.path().to_string();
-                let (record, field) = match path.split_once(']') {
-                    Some((head, tail)) => (
-                        format!("prediction entry {}", head.trim_start_matches('[')),
-                        tail.trim_start_matches('.').to_string(),
-                    ),
-                    None => ("top level".into(), path),
-                };
-                RecordError {
-                    file: file.to_string(),
-                    record,
-                    field,
-                    message: e.inner().to_string(),
-                }
-                .into()
-            });
+        return parse_located(file, bytes, |path| describe_entry("prediction", path))
+            .map(Predictions::List);
     }
     parse_coco3d(file, bytes).map(Predictions::Coco3d)
 }

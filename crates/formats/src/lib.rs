@@ -7,6 +7,7 @@
 pub mod categories;
 pub mod coco;
 pub mod coco3d;
+pub mod located;
 pub mod mask;
 pub mod scenarios;
 pub mod selection;
