@@ -9,5 +9,6 @@ pub mod coco;
 pub mod coco3d;
 pub mod located;
 pub mod mask;
+pub mod npy;
 pub mod scenarios;
 pub mod selection;
