@@ -11,7 +11,7 @@ fn help_lists_the_subcommands() {
     let out = la3d().arg("--help").output().unwrap();
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
-    for sub in ["bench", "pnp-trials"] {
+    for sub in ["bench", "eval", "pnp-trials", "synth"] {
         assert!(text.contains(sub), "--help does not list {sub}:\n{text}");
     }
 }
@@ -164,5 +164,43 @@ fn eval_names_the_file_record_and_field_of_bad_input() {
         err.contains("pred.json: prediction entry 0: field `bbox3D`"),
         "{err}"
     );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn synth_writes_a_dataset_and_refuses_unavailable_profiles() {
+    let dir = temp_dir("synth");
+    let cameras = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/coco3d_val_oracle2d.json");
+    let out = la3d()
+        .args(["synth", "--images", "3", "--seed", "2", "--out"])
+        .arg(&dir)
+        .arg("--cameras")
+        .arg(&cameras)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for f in [
+        "instances.json",
+        "coco3d_gt.json",
+        "images/000003.jpg",
+        "artifacts/000001/cam_params.json",
+        "artifacts/000001/depth_map.npy",
+    ] {
+        assert!(dir.join(f).is_file(), "{f} missing");
+    }
+    let out = la3d()
+        .args(["synth", "--images", "1", "--profile", "realistic", "--out"])
+        .arg(&dir)
+        .arg("--cameras")
+        .arg(&cameras)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not available yet"));
     std::fs::remove_dir_all(&dir).unwrap();
 }

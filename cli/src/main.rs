@@ -3,6 +3,7 @@
 mod bench;
 mod eval;
 mod pnp_trials;
+mod synth;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -26,6 +27,8 @@ enum Command {
     Eval(eval::Args),
     /// Write seeded PnP trials and la3d's answers as JSON, for comparison with other solvers.
     PnpTrials(pnp_trials::Args),
+    /// Generate a synthetic COCO-style dataset with known 3D truth.
+    Synth(synth::Args),
 }
 
 fn main() -> Result<()> {
@@ -33,5 +36,6 @@ fn main() -> Result<()> {
         Command::Bench(args) => bench::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::PnpTrials(args) => pnp_trials::run(&args),
+        Command::Synth(args) => synth::run(&args),
     }
 }

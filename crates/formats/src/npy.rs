@@ -16,7 +16,12 @@ pub enum NpyError {
     #[error("unsupported dtype '{0}' (expected little-endian <f4 or <f8)")]
     Dtype(String),
     #[error("data holds {got} bytes but shape {shape:?} of {item} bytes needs {expected}")]
-    Size { shape: Vec<usize>, item: usize, expected: usize, got: usize },
+    Size {
+        shape: Vec<usize>,
+        item: usize,
+        expected: usize,
+        got: usize,
+    },
 }
 
 /// An array read from `.npy`, converted to f64 in C (row-major) order.
@@ -31,7 +36,9 @@ fn header_value<'a>(header: &'a str, key: &str) -> Result<&'a str, NpyError> {
         .find(&format!("'{key}'"))
         .ok_or_else(|| NpyError::Header(format!("no '{key}' in {header}")))?;
     let rest = &header[at + key.len() + 2..];
-    let colon = rest.find(':').ok_or_else(|| NpyError::Header(format!("no value for '{key}'")))?;
+    let colon = rest
+        .find(':')
+        .ok_or_else(|| NpyError::Header(format!("no value for '{key}'")))?;
     Ok(rest[colon + 1..].trim_start())
 }
 
@@ -46,7 +53,10 @@ pub fn read_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
             if bytes.len() < 12 {
                 return Err(NpyError::Truncated("header length"));
             }
-            (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12)
+            (
+                u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+                12,
+            )
         }
         _ => return Err(NpyError::Version(major, minor)),
     };
@@ -75,7 +85,10 @@ pub fn read_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse().map_err(|_| NpyError::Header(format!("bad dimension '{s}'"))))
+        .map(|s| {
+            s.parse()
+                .map_err(|_| NpyError::Header(format!("bad dimension '{s}'")))
+        })
         .collect::<Result<_, _>>()?;
     let count: usize = shape.iter().product();
     let data = &bytes[start + header_len..];
@@ -99,11 +112,14 @@ pub fn read_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
     let data = if fortran && shape.len() > 1 {
         // Column-major to row-major.
         let mut out = vec![0.0; count];
-        let strides_f: Vec<usize> = shape.iter().scan(1, |s, &d| {
-            let v = *s;
-            *s *= d;
-            Some(v)
-        }).collect();
+        let strides_f: Vec<usize> = shape
+            .iter()
+            .scan(1, |s, &d| {
+                let v = *s;
+                *s *= d;
+                Some(v)
+            })
+            .collect();
         for (c_index, slot) in out.iter_mut().enumerate() {
             let mut rem = c_index;
             let mut f_index = 0;
@@ -122,7 +138,11 @@ pub fn read_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
 
 fn header(descr: &str, shape: &[usize]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(usize::to_string).collect();
-    let shape_text = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
+    let shape_text = if dims.len() == 1 {
+        format!("({},)", dims[0])
+    } else {
+        format!("({})", dims.join(", "))
+    };
     let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_text}, }}");
     // Pad so that the data starts on a 64-byte boundary, as numpy does.
     while (10 + h.len() + 1) % 64 != 0 {
@@ -163,14 +183,21 @@ mod tests {
     /// Replaces a same-length byte string inside the header.
     fn replace_in_header(bytes: &[u8], from: &[u8], to: &[u8]) -> Vec<u8> {
         let mut out = bytes.to_vec();
-        let at = out[..128].windows(from.len()).position(|w| w == from).unwrap();
+        let at = out[..128]
+            .windows(from.len())
+            .position(|w| w == from)
+            .unwrap();
         out[at..at + to.len()].copy_from_slice(to);
         out
     }
 
     #[test]
     fn round_trip_f32_and_f64() {
-        let a = read_npy(&write_npy_f32(&[2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, f32::NAN])).unwrap();
+        let a = read_npy(&write_npy_f32(
+            &[2, 3],
+            &[1.0, 2.0, 3.0, 4.0, 5.0, f32::NAN],
+        ))
+        .unwrap();
         assert_eq!(a.shape, vec![2, 3]);
         assert_eq!(&a.data[..5], &[1.0, 2.0, 3.0, 4.0, 5.0]);
         assert!(a.data[5].is_nan());
@@ -190,7 +217,10 @@ mod tests {
     fn bad_files_are_refused() {
         assert_eq!(read_npy(b"not numpy at all"), Err(NpyError::Magic));
         let good = write_npy_f32(&[2, 2], &[1.0; 4]);
-        assert!(matches!(read_npy(&good[..good.len() - 1]), Err(NpyError::Size { .. })));
+        assert!(matches!(
+            read_npy(&good[..good.len() - 1]),
+            Err(NpyError::Size { .. })
+        ));
         let int = replace_in_header(&good, b"<f4", b"<i4");
         assert_eq!(read_npy(&int), Err(NpyError::Dtype("<i4".into())));
     }

@@ -455,6 +455,88 @@ pub fn mesh_from_obj(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, M
     Ok(out)
 }
 
+/// Encodes a mesh as GLB: one primitive with positions, vertex colours (when present) and
+/// u32 indices, and the first material's base colour. Textures are not written.
+pub fn mesh_to_glb(mesh: &TriangleMesh) -> Vec<u8> {
+    let mut bin: Vec<u8> = Vec::new();
+    let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+    for p in &mesh.positions {
+        let v = [p.x as f32, p.y as f32, p.z as f32];
+        for k in 0..3 {
+            lo[k] = lo[k].min(v[k]);
+            hi[k] = hi[k].max(v[k]);
+            bin.extend_from_slice(&v[k].to_le_bytes());
+        }
+    }
+    let positions_len = bin.len();
+    let colors_offset = bin.len();
+    if let Some(colors) = &mesh.colors {
+        for c in colors {
+            for v in c {
+                bin.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+    }
+    let colors_len = bin.len() - colors_offset;
+    let indices_offset = bin.len();
+    for t in &mesh.triangles {
+        for i in t {
+            bin.extend_from_slice(&i.to_le_bytes());
+        }
+    }
+    let indices_len = bin.len() - indices_offset;
+    let n = mesh.positions.len();
+    let color = mesh.materials.first().map_or([1.0; 4], |m| m.base_color);
+    let mut attributes = "\"POSITION\": 0".to_string();
+    let mut accessors = format!(
+        "{{\"bufferView\": 0, \"componentType\": 5126, \"count\": {n}, \"type\": \"VEC3\", \"min\": [{}, {}, {}], \"max\": [{}, {}, {}]}}",
+        lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+    );
+    let mut views =
+        format!("{{\"buffer\": 0, \"byteOffset\": 0, \"byteLength\": {positions_len}}}");
+    let mut next = 1;
+    if colors_len > 0 {
+        attributes.push_str(&format!(", \"COLOR_0\": {next}"));
+        accessors.push_str(&format!(
+            ", {{\"bufferView\": {next}, \"componentType\": 5126, \"count\": {n}, \"type\": \"VEC3\"}}"
+        ));
+        views.push_str(&format!(
+            ", {{\"buffer\": 0, \"byteOffset\": {colors_offset}, \"byteLength\": {colors_len}}}"
+        ));
+        next += 1;
+    }
+    accessors.push_str(&format!(
+        ", {{\"bufferView\": {next}, \"componentType\": 5125, \"count\": {}, \"type\": \"SCALAR\"}}",
+        mesh.triangles.len() * 3
+    ));
+    views.push_str(&format!(
+        ", {{\"buffer\": 0, \"byteOffset\": {indices_offset}, \"byteLength\": {indices_len}}}"
+    ));
+    let json = format!(
+        "{{\"asset\": {{\"version\": \"2.0\", \"generator\": \"la3d\"}}, \"scene\": 0, \"scenes\": [{{\"nodes\": [0]}}], \"nodes\": [{{\"mesh\": 0}}], \"meshes\": [{{\"primitives\": [{{\"attributes\": {{{attributes}}}, \"indices\": {next}, \"material\": 0}}]}}], \"materials\": [{{\"pbrMetallicRoughness\": {{\"baseColorFactor\": [{}, {}, {}, {}]}}}}], \"accessors\": [{accessors}], \"bufferViews\": [{views}], \"buffers\": [{{\"byteLength\": {}}}]}}",
+        color[0], color[1], color[2], color[3], bin.len()
+    );
+    let mut json = json.into_bytes();
+    while !json.len().is_multiple_of(4) {
+        json.push(b' ');
+    }
+    while !bin.len().is_multiple_of(4) {
+        bin.push(0);
+    }
+    let total = 12 + 8 + json.len() + 8 + bin.len();
+    let mut out = Vec::with_capacity(total);
+    out.extend_from_slice(b"glTF");
+    out.extend_from_slice(&2u32.to_le_bytes());
+    out.extend_from_slice(&(total as u32).to_le_bytes());
+    out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"JSON");
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&(bin.len() as u32).to_le_bytes());
+    out.extend_from_slice(b"BIN\0");
+    out.extend_from_slice(&bin);
+    out
+}
+
 /// The 12-triangle mesh of an axis-aligned box centred at the origin with the given
 /// half-extents, outward winding (used by tests, the synthetic world and renderers).
 pub fn box_mesh(half_extents: Vector3<f64>) -> TriangleMesh {
@@ -515,6 +597,22 @@ mod tests {
             })
             .sum();
         assert!((vol - 48.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn glb_round_trip() {
+        let mut m = box_mesh(Vector3::new(0.5, 1.0, 0.25));
+        m.colors = Some((0..8).map(|i| [i as f32 / 8.0, 0.5, 0.25]).collect());
+        let back = mesh_from_gltf(&mesh_to_glb(&m), &no_external_resources).unwrap();
+        assert_eq!(back.triangles, m.triangles);
+        assert_eq!(back.positions, m.positions);
+        assert_eq!(back.colors, m.colors);
+        let plain = mesh_from_gltf(
+            &mesh_to_glb(&box_mesh(Vector3::new(1.0, 1.0, 1.0))),
+            &no_external_resources,
+        )
+        .unwrap();
+        assert!(plain.colors.is_none());
     }
 
     #[test]

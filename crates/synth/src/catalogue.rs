@@ -63,50 +63,165 @@ pub struct Blueprint {
 /// Twenty-one classes; several have nearly square footprints (fire hydrant, chair, dining
 /// table, suitcase, potted-plant-like bin), because real classes do.
 pub const CATALOGUE: &[Blueprint] = &[
-    Blueprint { name: "person", shape: Shape::Person, colors: [[0.8, 0.6, 0.5], [0.2, 0.3, 0.6], [0.3, 0.3, 0.3]],
-        sizes: &[mode(0.3, [0.25, 0.4], [1.0, 1.4], [0.15, 0.25]), mode(0.7, [0.4, 0.55], [1.5, 1.95], [0.22, 0.32])] },
-    Blueprint { name: "car", shape: Shape::Car, colors: [[0.7, 0.1, 0.1], [0.2, 0.2, 0.25], [0.05, 0.05, 0.05]],
-        sizes: &[mode(1.0, [3.6, 5.0], [1.35, 1.9], [1.6, 2.0])] },
-    Blueprint { name: "bus", shape: Shape::Bus, colors: [[0.9, 0.7, 0.1], [0.2, 0.3, 0.4], [0.05, 0.05, 0.05]],
-        sizes: &[mode(0.3, [6.0, 8.0], [2.6, 3.0], [2.2, 2.5]), mode(0.7, [10.0, 13.0], [2.9, 3.6], [2.4, 2.6])] },
-    Blueprint { name: "truck", shape: Shape::Truck, colors: [[0.2, 0.4, 0.7], [0.8, 0.8, 0.8], [0.05, 0.05, 0.05]],
-        sizes: &[mode(0.5, [4.5, 6.0], [1.8, 2.4], [1.8, 2.1]), mode(0.5, [7.0, 12.0], [3.0, 4.0], [2.4, 2.6])] },
-    Blueprint { name: "boat", shape: Shape::Boat, colors: [[0.9, 0.9, 0.95], [0.3, 0.2, 0.1], [0.1, 0.3, 0.6]],
-        sizes: &[mode(0.6, [2.5, 5.0], [0.6, 1.5], [1.0, 2.0]), mode(0.4, [15.0, 40.0], [4.0, 10.0], [5.0, 10.0])] },
-    Blueprint { name: "bicycle", shape: Shape::Bicycle, colors: [[0.1, 0.5, 0.2], [0.1, 0.1, 0.1], [0.6, 0.6, 0.6]],
-        sizes: &[mode(1.0, [1.5, 1.85], [0.9, 1.1], [0.45, 0.65])] },
-    Blueprint { name: "chair", shape: Shape::Chair, colors: [[0.5, 0.3, 0.15], [0.4, 0.25, 0.1], [0.6, 0.4, 0.2]],
-        sizes: &[mode(1.0, [0.45, 0.6], [0.8, 1.0], [0.45, 0.58])] },
-    Blueprint { name: "couch", shape: Shape::Couch, colors: [[0.3, 0.35, 0.5], [0.25, 0.3, 0.45], [0.2, 0.2, 0.2]],
-        sizes: &[mode(1.0, [1.6, 2.4], [0.75, 0.95], [0.8, 1.0])] },
-    Blueprint { name: "bed", shape: Shape::Bed, colors: [[0.9, 0.9, 0.85], [0.4, 0.25, 0.15], [0.6, 0.2, 0.2]],
-        sizes: &[mode(1.0, [1.9, 2.2], [0.6, 1.1], [0.9, 1.9])] },
-    Blueprint { name: "dining table", shape: Shape::Table, colors: [[0.55, 0.35, 0.2], [0.45, 0.3, 0.15], [0.5, 0.3, 0.2]],
-        sizes: &[mode(0.5, [0.8, 1.1], [0.72, 0.78], [0.8, 1.1]), mode(0.5, [1.4, 2.2], [0.72, 0.78], [0.8, 1.0])] },
-    Blueprint { name: "bench", shape: Shape::Bench, colors: [[0.45, 0.3, 0.15], [0.2, 0.2, 0.2], [0.4, 0.25, 0.1]],
-        sizes: &[mode(1.0, [1.2, 2.0], [0.75, 0.9], [0.45, 0.65])] },
-    Blueprint { name: "tv", shape: Shape::Tv, colors: [[0.05, 0.05, 0.08], [0.2, 0.25, 0.35], [0.1, 0.1, 0.1]],
-        sizes: &[mode(1.0, [0.6, 1.5], [0.4, 0.95], [0.15, 0.3])] },
-    Blueprint { name: "laptop", shape: Shape::Laptop, colors: [[0.7, 0.7, 0.72], [0.1, 0.1, 0.12], [0.5, 0.5, 0.5]],
-        sizes: &[mode(1.0, [0.3, 0.4], [0.2, 0.26], [0.22, 0.3])] },
-    Blueprint { name: "refrigerator", shape: Shape::Refrigerator, colors: [[0.92, 0.92, 0.92], [0.7, 0.7, 0.7], [0.3, 0.3, 0.3]],
-        sizes: &[mode(1.0, [0.6, 0.9], [1.5, 1.9], [0.6, 0.75])] },
-    Blueprint { name: "dog", shape: Shape::Quadruped, colors: [[0.55, 0.4, 0.25], [0.3, 0.2, 0.1], [0.1, 0.1, 0.1]],
-        sizes: &[mode(0.5, [0.35, 0.6], [0.3, 0.45], [0.15, 0.22]), mode(0.5, [0.8, 1.1], [0.6, 0.85], [0.25, 0.35])] },
-    Blueprint { name: "cat", shape: Shape::Quadruped, colors: [[0.6, 0.5, 0.4], [0.2, 0.2, 0.2], [0.9, 0.9, 0.9]],
-        sizes: &[mode(1.0, [0.35, 0.5], [0.22, 0.3], [0.1, 0.15])] },
-    Blueprint { name: "horse", shape: Shape::Quadruped, colors: [[0.4, 0.25, 0.12], [0.15, 0.1, 0.05], [0.3, 0.2, 0.1]],
-        sizes: &[mode(0.2, [1.0, 1.5], [1.0, 1.3], [0.35, 0.45]), mode(0.8, [2.0, 2.5], [1.5, 1.8], [0.5, 0.65])] },
-    Blueprint { name: "cow", shape: Shape::Quadruped, colors: [[0.95, 0.95, 0.95], [0.1, 0.1, 0.1], [0.8, 0.6, 0.6]],
-        sizes: &[mode(0.3, [1.0, 1.5], [0.8, 1.1], [0.4, 0.5]), mode(0.7, [2.0, 2.6], [1.3, 1.6], [0.6, 0.8])] },
-    Blueprint { name: "elephant", shape: Shape::Elephant, colors: [[0.5, 0.5, 0.52], [0.4, 0.4, 0.42], [0.9, 0.9, 0.85]],
-        sizes: &[mode(0.3, [1.2, 2.0], [1.0, 1.5], [0.6, 0.9]), mode(0.7, [4.5, 6.5], [2.6, 3.5], [1.6, 2.2])] },
-    Blueprint { name: "suitcase", shape: Shape::Suitcase, colors: [[0.1, 0.2, 0.4], [0.15, 0.15, 0.15], [0.6, 0.6, 0.6]],
-        sizes: &[mode(1.0, [0.35, 0.5], [0.5, 0.8], [0.2, 0.3])] },
-    Blueprint { name: "fire hydrant", shape: Shape::Hydrant, colors: [[0.8, 0.1, 0.1], [0.9, 0.8, 0.1], [0.7, 0.1, 0.1]],
-        sizes: &[mode(1.0, [0.35, 0.45], [0.6, 0.9], [0.35, 0.45])] },
-    Blueprint { name: "potted plant", shape: Shape::Bin, colors: [[0.6, 0.35, 0.2], [0.1, 0.5, 0.15], [0.15, 0.4, 0.1]],
-        sizes: &[mode(1.0, [0.3, 0.6], [0.4, 1.2], [0.3, 0.6])] },
+    Blueprint {
+        name: "person",
+        shape: Shape::Person,
+        colors: [[0.8, 0.6, 0.5], [0.2, 0.3, 0.6], [0.3, 0.3, 0.3]],
+        sizes: &[
+            mode(0.3, [0.25, 0.4], [1.0, 1.4], [0.15, 0.25]),
+            mode(0.7, [0.4, 0.55], [1.5, 1.95], [0.22, 0.32]),
+        ],
+    },
+    Blueprint {
+        name: "car",
+        shape: Shape::Car,
+        colors: [[0.7, 0.1, 0.1], [0.2, 0.2, 0.25], [0.05, 0.05, 0.05]],
+        sizes: &[mode(1.0, [3.6, 5.0], [1.35, 1.9], [1.6, 2.0])],
+    },
+    Blueprint {
+        name: "bus",
+        shape: Shape::Bus,
+        colors: [[0.9, 0.7, 0.1], [0.2, 0.3, 0.4], [0.05, 0.05, 0.05]],
+        sizes: &[
+            mode(0.3, [6.0, 8.0], [2.6, 3.0], [2.2, 2.5]),
+            mode(0.7, [10.0, 13.0], [2.9, 3.6], [2.4, 2.6]),
+        ],
+    },
+    Blueprint {
+        name: "truck",
+        shape: Shape::Truck,
+        colors: [[0.2, 0.4, 0.7], [0.8, 0.8, 0.8], [0.05, 0.05, 0.05]],
+        sizes: &[
+            mode(0.5, [4.5, 6.0], [1.8, 2.4], [1.8, 2.1]),
+            mode(0.5, [7.0, 12.0], [3.0, 4.0], [2.4, 2.6]),
+        ],
+    },
+    Blueprint {
+        name: "boat",
+        shape: Shape::Boat,
+        colors: [[0.9, 0.9, 0.95], [0.3, 0.2, 0.1], [0.1, 0.3, 0.6]],
+        sizes: &[
+            mode(0.6, [2.5, 5.0], [0.6, 1.5], [1.0, 2.0]),
+            mode(0.4, [15.0, 40.0], [4.0, 10.0], [5.0, 10.0]),
+        ],
+    },
+    Blueprint {
+        name: "bicycle",
+        shape: Shape::Bicycle,
+        colors: [[0.1, 0.5, 0.2], [0.1, 0.1, 0.1], [0.6, 0.6, 0.6]],
+        sizes: &[mode(1.0, [1.5, 1.85], [0.9, 1.1], [0.45, 0.65])],
+    },
+    Blueprint {
+        name: "chair",
+        shape: Shape::Chair,
+        colors: [[0.5, 0.3, 0.15], [0.4, 0.25, 0.1], [0.6, 0.4, 0.2]],
+        sizes: &[mode(1.0, [0.45, 0.6], [0.8, 1.0], [0.45, 0.58])],
+    },
+    Blueprint {
+        name: "couch",
+        shape: Shape::Couch,
+        colors: [[0.3, 0.35, 0.5], [0.25, 0.3, 0.45], [0.2, 0.2, 0.2]],
+        sizes: &[mode(1.0, [1.6, 2.4], [0.75, 0.95], [0.8, 1.0])],
+    },
+    Blueprint {
+        name: "bed",
+        shape: Shape::Bed,
+        colors: [[0.9, 0.9, 0.85], [0.4, 0.25, 0.15], [0.6, 0.2, 0.2]],
+        sizes: &[mode(1.0, [1.9, 2.2], [0.6, 1.1], [0.9, 1.9])],
+    },
+    Blueprint {
+        name: "dining table",
+        shape: Shape::Table,
+        colors: [[0.55, 0.35, 0.2], [0.45, 0.3, 0.15], [0.5, 0.3, 0.2]],
+        sizes: &[
+            mode(0.5, [0.8, 1.1], [0.72, 0.78], [0.8, 1.1]),
+            mode(0.5, [1.4, 2.2], [0.72, 0.78], [0.8, 1.0]),
+        ],
+    },
+    Blueprint {
+        name: "bench",
+        shape: Shape::Bench,
+        colors: [[0.45, 0.3, 0.15], [0.2, 0.2, 0.2], [0.4, 0.25, 0.1]],
+        sizes: &[mode(1.0, [1.2, 2.0], [0.75, 0.9], [0.45, 0.65])],
+    },
+    Blueprint {
+        name: "tv",
+        shape: Shape::Tv,
+        colors: [[0.05, 0.05, 0.08], [0.2, 0.25, 0.35], [0.1, 0.1, 0.1]],
+        sizes: &[mode(1.0, [0.6, 1.5], [0.4, 0.95], [0.15, 0.3])],
+    },
+    Blueprint {
+        name: "laptop",
+        shape: Shape::Laptop,
+        colors: [[0.7, 0.7, 0.72], [0.1, 0.1, 0.12], [0.5, 0.5, 0.5]],
+        sizes: &[mode(1.0, [0.3, 0.4], [0.2, 0.26], [0.22, 0.3])],
+    },
+    Blueprint {
+        name: "refrigerator",
+        shape: Shape::Refrigerator,
+        colors: [[0.92, 0.92, 0.92], [0.7, 0.7, 0.7], [0.3, 0.3, 0.3]],
+        sizes: &[mode(1.0, [0.6, 0.9], [1.5, 1.9], [0.6, 0.75])],
+    },
+    Blueprint {
+        name: "dog",
+        shape: Shape::Quadruped,
+        colors: [[0.55, 0.4, 0.25], [0.3, 0.2, 0.1], [0.1, 0.1, 0.1]],
+        sizes: &[
+            mode(0.5, [0.35, 0.6], [0.3, 0.45], [0.15, 0.22]),
+            mode(0.5, [0.8, 1.1], [0.6, 0.85], [0.25, 0.35]),
+        ],
+    },
+    Blueprint {
+        name: "cat",
+        shape: Shape::Quadruped,
+        colors: [[0.6, 0.5, 0.4], [0.2, 0.2, 0.2], [0.9, 0.9, 0.9]],
+        sizes: &[mode(1.0, [0.35, 0.5], [0.22, 0.3], [0.1, 0.15])],
+    },
+    Blueprint {
+        name: "horse",
+        shape: Shape::Quadruped,
+        colors: [[0.4, 0.25, 0.12], [0.15, 0.1, 0.05], [0.3, 0.2, 0.1]],
+        sizes: &[
+            mode(0.2, [1.0, 1.5], [1.0, 1.3], [0.35, 0.45]),
+            mode(0.8, [2.0, 2.5], [1.5, 1.8], [0.5, 0.65]),
+        ],
+    },
+    Blueprint {
+        name: "cow",
+        shape: Shape::Quadruped,
+        colors: [[0.95, 0.95, 0.95], [0.1, 0.1, 0.1], [0.8, 0.6, 0.6]],
+        sizes: &[
+            mode(0.3, [1.0, 1.5], [0.8, 1.1], [0.4, 0.5]),
+            mode(0.7, [2.0, 2.6], [1.3, 1.6], [0.6, 0.8]),
+        ],
+    },
+    Blueprint {
+        name: "elephant",
+        shape: Shape::Elephant,
+        colors: [[0.5, 0.5, 0.52], [0.4, 0.4, 0.42], [0.9, 0.9, 0.85]],
+        sizes: &[
+            mode(0.3, [1.2, 2.0], [1.0, 1.5], [0.6, 0.9]),
+            mode(0.7, [4.5, 6.5], [2.6, 3.5], [1.6, 2.2]),
+        ],
+    },
+    Blueprint {
+        name: "suitcase",
+        shape: Shape::Suitcase,
+        colors: [[0.1, 0.2, 0.4], [0.15, 0.15, 0.15], [0.6, 0.6, 0.6]],
+        sizes: &[mode(1.0, [0.35, 0.5], [0.5, 0.8], [0.2, 0.3])],
+    },
+    Blueprint {
+        name: "fire hydrant",
+        shape: Shape::Hydrant,
+        colors: [[0.8, 0.1, 0.1], [0.9, 0.8, 0.1], [0.7, 0.1, 0.1]],
+        sizes: &[mode(1.0, [0.35, 0.45], [0.6, 0.9], [0.35, 0.45])],
+    },
+    Blueprint {
+        name: "potted plant",
+        shape: Shape::Bin,
+        colors: [[0.6, 0.35, 0.2], [0.1, 0.5, 0.15], [0.15, 0.4, 0.1]],
+        sizes: &[mode(1.0, [0.3, 0.6], [0.4, 1.2], [0.3, 0.6])],
+    },
 ];
 
 /// Draws a size `[length, height, width]` from the class's modes.
@@ -121,7 +236,13 @@ pub fn sample_size<R: Rng>(b: &Blueprint, rng: &mut R) -> [f64; 3] {
         }
         pick -= m.weight;
     }
-    let draw = |r: [f64; 2], rng: &mut R| if r[1] > r[0] { rng.gen_range(r[0]..r[1]) } else { r[0] };
+    let draw = |r: [f64; 2], rng: &mut R| {
+        if r[1] > r[0] {
+            rng.gen_range(r[0]..r[1])
+        } else {
+            r[0]
+        }
+    };
     let l = draw(chosen.length, rng);
     let h = draw(chosen.height, rng);
     let w = draw(chosen.width, rng);
@@ -131,10 +252,24 @@ pub fn sample_size<R: Rng>(b: &Blueprint, rng: &mut R) -> [f64; 3] {
 /// Parts in a unit frame: x in [-0.5, 0.5], y in [0, 1], z in [-0.5, 0.5]; scaled to the
 /// object's size afterwards.
 enum Part {
-    Box { min: [f64; 3], max: [f64; 3], color: usize },
-    Ellipsoid { center: [f64; 3], radii: [f64; 3], color: usize },
+    Box {
+        min: [f64; 3],
+        max: [f64; 3],
+        color: usize,
+    },
+    Ellipsoid {
+        center: [f64; 3],
+        radii: [f64; 3],
+        color: usize,
+    },
     /// A cylinder along axis 0 (x), 1 (y) or 2 (z).
-    Cylinder { center: [f64; 3], radius: [f64; 2], half_length: f64, axis: usize, color: usize },
+    Cylinder {
+        center: [f64; 3],
+        radius: [f64; 2],
+        half_length: f64,
+        axis: usize,
+        color: usize,
+    },
 }
 
 fn b(min: [f64; 3], max: [f64; 3], color: usize) -> Part {
@@ -142,11 +277,21 @@ fn b(min: [f64; 3], max: [f64; 3], color: usize) -> Part {
 }
 
 fn e(center: [f64; 3], radii: [f64; 3], color: usize) -> Part {
-    Part::Ellipsoid { center, radii, color }
+    Part::Ellipsoid {
+        center,
+        radii,
+        color,
+    }
 }
 
 fn cyl(center: [f64; 3], radius: [f64; 2], half_length: f64, axis: usize, color: usize) -> Part {
-    Part::Cylinder { center, radius, half_length, axis, color }
+    Part::Cylinder {
+        center,
+        radius,
+        half_length,
+        axis,
+        color,
+    }
 }
 
 fn wheels(y: f64, r: f64, xs: &[f64]) -> Vec<Part> {
@@ -324,13 +469,24 @@ fn add_part(m: &mut TriangleMesh, part: &Part, scale: &Vector3<f64>, colors: &[[
                 ])
             };
             // Outward-wound faces of the box with corners indexed by bits (x, y, z).
-            for f in [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]] {
+            for f in [
+                [0, 2, 3, 1],
+                [4, 5, 7, 6],
+                [0, 1, 5, 4],
+                [2, 6, 7, 3],
+                [0, 4, 6, 2],
+                [1, 3, 7, 5],
+            ] {
                 let q = f.map(c);
                 let col = textured(colors[*color], &q[0]);
                 push_quad(m, q, col);
             }
         }
-        Part::Ellipsoid { center, radii, color } => {
+        Part::Ellipsoid {
+            center,
+            radii,
+            color,
+        } => {
             let (stacks, slices) = (8, 12);
             let point = |i: usize, j: usize| {
                 let th = std::f64::consts::PI * i as f64 / stacks as f64;
@@ -343,13 +499,24 @@ fn add_part(m: &mut TriangleMesh, part: &Part, scale: &Vector3<f64>, colors: &[[
             };
             for i in 0..stacks {
                 for j in 0..slices {
-                    let q = [point(i, j), point(i, j + 1), point(i + 1, j + 1), point(i + 1, j)];
+                    let q = [
+                        point(i, j),
+                        point(i, j + 1),
+                        point(i + 1, j + 1),
+                        point(i + 1, j),
+                    ];
                     let col = textured(colors[*color], &q[0]);
                     push_quad(m, q, col);
                 }
             }
         }
-        Part::Cylinder { center, radius, half_length, axis, color } => {
+        Part::Cylinder {
+            center,
+            radius,
+            half_length,
+            axis,
+            color,
+        } => {
             let segments = 12;
             let point = |end: f64, k: usize| {
                 let a = std::f64::consts::TAU * k as f64 / segments as f64;
@@ -371,12 +538,35 @@ fn add_part(m: &mut TriangleMesh, part: &Part, scale: &Vector3<f64>, colors: &[[
                 at(p)
             };
             for k in 0..segments {
-                let q = [point(-1.0, k), point(-1.0, k + 1), point(1.0, k + 1), point(1.0, k)];
+                let q = [
+                    point(-1.0, k),
+                    point(-1.0, k + 1),
+                    point(1.0, k + 1),
+                    point(1.0, k),
+                ];
                 let col = textured(colors[*color], &q[0]);
                 push_quad(m, q, col);
                 // Caps as degenerate quads (a triangle and a repeated point).
-                push_quad(m, [mid(1.0), point(1.0, k), point(1.0, k + 1), point(1.0, k + 1)], colors[*color]);
-                push_quad(m, [mid(-1.0), point(-1.0, k + 1), point(-1.0, k), point(-1.0, k)], colors[*color]);
+                push_quad(
+                    m,
+                    [
+                        mid(1.0),
+                        point(1.0, k),
+                        point(1.0, k + 1),
+                        point(1.0, k + 1),
+                    ],
+                    colors[*color],
+                );
+                push_quad(
+                    m,
+                    [
+                        mid(-1.0),
+                        point(-1.0, k + 1),
+                        point(-1.0, k),
+                        point(-1.0, k),
+                    ],
+                    colors[*color],
+                );
             }
         }
     }

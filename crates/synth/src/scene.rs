@@ -83,8 +83,9 @@ pub fn sample_scene<R: Rng>(rng: &mut R, model: &CameraModel) -> Scene {
     let z_cam = Vector3::new(0.0, p.sin(), p.cos());
     let x_cam = Vector3::x();
     let y_cam = z_cam.cross(&x_cam);
-    let world_from_cam_rot = Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x_cam, y_cam, z_cam]))
-        * Rotation3::from_axis_angle(&Vector3::z_axis(), r);
+    let world_from_cam_rot =
+        Rotation3::from_matrix_unchecked(Matrix3::from_columns(&[x_cam, y_cam, z_cam]))
+            * Rotation3::from_axis_angle(&Vector3::z_axis(), r);
     let world_from_cam = rigid(world_from_cam_rot, Vector3::new(0.0, -camera_height_m, 0.0));
     let cam_from_world = world_from_cam.inverse();
 
@@ -96,7 +97,8 @@ pub fn sample_scene<R: Rng>(rng: &mut R, model: &CameraModel) -> Scene {
         let blueprint = &CATALOGUE[rng.gen_range(0..CATALOGUE.len())];
         let size = sample_size(blueprint, rng);
         // A distance at which the object is 40 px to 90 % of the image tall.
-        let near = (model.focal_px * size[1] / (0.9 * f64::from(model.height))).max(1.5 + size[0].max(size[2]) / 2.0);
+        let near = (model.focal_px * size[1] / (0.9 * f64::from(model.height)))
+            .max(1.5 + size[0].max(size[2]) / 2.0);
         let far = (model.focal_px * size[1] / 40.0).min(70.0).max(near + 0.5);
         let mut placed = None;
         for _ in 0..50 {
@@ -113,7 +115,9 @@ pub fn sample_scene<R: Rng>(rng: &mut R, model: &CameraModel) -> Scene {
                 break;
             }
         }
-        let Some((x, z, radius)) = placed else { continue };
+        let Some((x, z, radius)) = placed else {
+            continue;
+        };
         footprints.push((x, z, radius));
         let yaw = rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
         // Object +Y up to world -Y, then a turn about the vertical.
@@ -123,7 +127,9 @@ pub fn sample_scene<R: Rng>(rng: &mut R, model: &CameraModel) -> Scene {
         );
         let cam_from_obj = cam_from_world * world_from_obj;
         let mesh = build_mesh(blueprint, size);
-        let Some(box_in_cam) = tight_box(&mesh, &cam_from_obj) else { continue };
+        let Some(box_in_cam) = tight_box(&mesh, &cam_from_obj) else {
+            continue;
+        };
         objects.push(SceneObject {
             blueprint,
             size,
@@ -219,7 +225,11 @@ pub fn render_scene(scene: &Scene) -> Rendered {
         world.append(o.mesh.map_positions(|p| o.world_from_obj * p));
     }
     let end = world.triangles.len() as u32;
-    let pose = similarity(1.0, scene.cam_from_world.rotation, scene.cam_from_world.translation.vector);
+    let pose = similarity(
+        1.0,
+        scene.cam_from_world.rotation,
+        scene.cam_from_world.translation.vector,
+    );
     let r = render(&world, &scene.camera, &pose, &RenderOptions::default());
     let (w, h) = (scene.camera.width, scene.camera.height);
     let mut visible_masks: Vec<Mask> = scene
@@ -232,7 +242,10 @@ pub fn render_scene(scene: &Scene) -> Rendered {
         })
         .collect();
     for (i, &t) in r.triangle_ids.iter().enumerate() {
-        if t == la3d_geometry::raster::Render::NO_TRIANGLE || starts.first().is_none_or(|&s| t < s) || t >= end {
+        if t == la3d_geometry::raster::Render::NO_TRIANGLE
+            || starts.first().is_none_or(|&s| t < s)
+            || t >= end
+        {
             continue;
         }
         let k = starts.partition_point(|&s| s <= t) - 1;
@@ -242,8 +255,21 @@ pub fn render_scene(scene: &Scene) -> Rendered {
         .objects
         .iter()
         .map(|o| {
-            let pose = similarity(1.0, o.cam_from_obj.rotation, o.cam_from_obj.translation.vector);
-            render(&o.mesh, &scene.camera, &pose, &RenderOptions { shade: false, ..Default::default() }).covered_pixels() as u64
+            let pose = similarity(
+                1.0,
+                o.cam_from_obj.rotation,
+                o.cam_from_obj.translation.vector,
+            );
+            render(
+                &o.mesh,
+                &scene.camera,
+                &pose,
+                &RenderOptions {
+                    shade: false,
+                    ..Default::default()
+                },
+            )
+            .covered_pixels() as u64
         })
         .collect();
     Rendered {

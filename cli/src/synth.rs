@@ -1,0 +1,70 @@
+//! `la3d synth`: a synthetic COCO-style dataset with known 3D truth.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum ProfileArg {
+    Clean,
+    Realistic,
+    Hard,
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long, default_value_t = 20)]
+    images: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[arg(long, value_enum, default_value = "clean")]
+    profile: ProfileArg,
+    /// Output folder (created).
+    #[arg(long)]
+    out: PathBuf,
+    /// Image sizes and intrinsics to draw from: COCO3D's coco3d_val_oracle2d.json.
+    #[arg(long, default_value = "../shared/data/coco3d_val_oracle2d.json")]
+    cameras: PathBuf,
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let text = std::fs::read(&args.cameras).with_context(|| {
+        format!(
+            "reading the camera distribution {} (pass --cameras)",
+            args.cameras.display()
+        )
+    })?;
+    let value: serde_json::Value = serde_json::from_slice(&text)
+        .with_context(|| format!("{} is not JSON", args.cameras.display()))?;
+    let cameras = cameras_from_oracle_json(&value);
+    let options = SynthOptions {
+        images: args.images,
+        seed: args.seed,
+        profile: match args.profile {
+            ProfileArg::Clean => Profile::Clean,
+            ProfileArg::Realistic => Profile::Realistic,
+            ProfileArg::Hard => Profile::Hard,
+        },
+        cameras,
+    };
+    let out = &args.out;
+    let mut sink = |file: &str, bytes: Vec<u8>| -> Result<(), String> {
+        let path = out.join(file);
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        }
+        std::fs::write(&path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+    };
+    let summary = generate(&options, &mut sink)?;
+    println!(
+        "{} images, {} objects ({} placed objects not visible) written to {} (profile {}, seed {})",
+        summary.images,
+        summary.objects,
+        summary.hidden_objects,
+        out.display(),
+        options.profile.name(),
+        options.seed
+    );
+    Ok(())
+}
