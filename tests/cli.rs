@@ -168,12 +168,21 @@ fn eval_names_the_file_record_and_field_of_bad_input() {
 }
 
 #[test]
-fn synth_writes_a_dataset_and_refuses_unavailable_profiles() {
+fn synth_writes_a_dataset_with_model_outputs() {
     let dir = temp_dir("synth");
     let cameras = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../shared/data/coco3d_val_oracle2d.json");
     let out = la3d()
-        .args(["synth", "--images", "3", "--seed", "2", "--out"])
+        .args([
+            "synth",
+            "--images",
+            "3",
+            "--seed",
+            "2",
+            "--profile",
+            "realistic",
+            "--out",
+        ])
         .arg(&dir)
         .arg("--cameras")
         .arg(&cameras)
@@ -187,20 +196,24 @@ fn synth_writes_a_dataset_and_refuses_unavailable_profiles() {
     for f in [
         "instances.json",
         "coco3d_gt.json",
+        "synth_truth.json",
         "images/000003.jpg",
         "artifacts/000001/cam_params.json",
-        "artifacts/000001/depth_map.npy",
+        "artifacts/000001/relative_depth.npy",
+        "artifacts/000001/metric_depth.npy",
+        "artifacts/000001/objects/1.glb",
+        "artifacts/000001/objects/1.matches.npy",
+        "artifacts/000001/objects/1.elevation.json",
     ] {
         assert!(dir.join(f).is_file(), "{f} missing");
     }
-    let out = la3d()
-        .args(["synth", "--images", "1", "--profile", "realistic", "--out"])
+    let missing = la3d()
+        .args(["synth", "--images", "1", "--out"])
         .arg(&dir)
-        .arg("--cameras")
-        .arg(&cameras)
+        .args(["--cameras", "/nonexistent/cameras.json"])
         .output()
         .unwrap();
-    assert!(!out.status.success());
-    assert!(String::from_utf8_lossy(&out.stderr).contains("not available yet"));
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/cameras.json"));
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -269,6 +269,35 @@ pub fn run(args: &Args) -> Result<()> {
         });
     }
 
+    // The synthetic world: 200 realistic images (20 in quick mode), files discarded.
+    let images = if args.quick { 20 } else { 200 };
+    let options = la3d_synth::SynthOptions {
+        images,
+        seed: args.seed,
+        profile: la3d_synth::Profile::Realistic,
+        cameras: vec![la3d_synth::scene::CameraModel {
+            width: 640,
+            height: 480,
+            focal_px: 560.0,
+        }],
+    };
+    let start = Instant::now();
+    let mut bytes_out = 0usize;
+    la3d_synth::generate(&options, &mut |_: &str, b: Vec<u8>| {
+        bytes_out += b.len();
+        Ok(())
+    })?;
+    let seconds = start.elapsed().as_secs_f64();
+    rows.push(Row {
+        name: format!(
+            "Synthesize {images} realistic 640x480 images ({:.0} MB of files)",
+            bytes_out as f64 / 1e6
+        ),
+        unit: "s/200 img",
+        value: seconds * 200.0 / images as f64,
+        target: Some(("<=", 60.0)),
+    });
+
     print_table(&rows);
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&rows)?;

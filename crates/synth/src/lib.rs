@@ -5,11 +5,12 @@
 //! seed gives byte-identical output and the caller decides where files go.
 
 pub mod catalogue;
+pub mod models;
 pub mod scene;
 
 use la3d_formats::categories;
 use la3d_formats::coco3d::{annotation_from_box, AnnotationSource, Image as Coco3dImage};
-use la3d_formats::npy::write_npy_f32;
+use la3d_formats::npy::{write_npy_f32, write_npy_f64};
 use la3d_geometry::mesh::mesh_to_glb;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -22,8 +23,6 @@ use scene::{render_scene, sample_scene, CameraModel};
 pub enum SynthError {
     #[error("no camera models to draw from")]
     NoCameras,
-    #[error("profile '{0}' is not available yet: only 'clean' model outputs are generated")]
-    ProfileUnavailable(String),
     #[error("encoding {file}: {message}")]
     Encode { file: String, message: String },
     #[error("writing {file}: {message}")]
@@ -83,19 +82,31 @@ fn image_seed(seed: u64, index: usize) -> u64 {
     seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (index as u64).wrapping_mul(0xD1B5_4A32_D192_ED03)
 }
 
+/// Image `index`'s scene and render, and the generator state that continues to draw its
+/// model outputs (tests use it to compare files with the scene they came from).
+/// `options.cameras` must not be empty.
+pub fn image_scene(
+    options: &SynthOptions,
+    index: usize,
+) -> (scene::Scene, scene::Rendered, ChaCha8Rng) {
+    let mut rng = ChaCha8Rng::seed_from_u64(image_seed(options.seed, index));
+    let model = options.cameras[rand::Rng::gen_range(&mut rng, 0..options.cameras.len().max(1))];
+    let scene = sample_scene(&mut rng, &model);
+    let rendered = render_scene(&scene);
+    (scene, rendered, rng)
+}
+
 /// Generates the dataset, handing each file (relative path, bytes) to `sink`:
 /// `images/<stem>.jpg`, `instances.json` (COCO, compressed-RLE visible masks),
 /// `coco3d_gt.json` (ground truth) and `artifacts/<stem>/...` (the pipeline's artifacts
-/// layout: `cam_params.json`, `depth_map.npy`, `objects/<annotation id>.glb`).
+/// layout: `cam_params.json`, `depth_map.npy` (clean only), `relative_depth.npy`,
+/// `metric_depth.npy`, `objects/<annotation id>.{glb,elevation.json,matches.npy}`), and
+/// `synth_truth.json` (every error actually drawn, and each mesh's true pose).
 pub fn generate(
     options: &SynthOptions,
     sink: &mut FileSink,
 ) -> Result<GenerationSummary, SynthError> {
-    if options.profile != Profile::Clean {
-        return Err(SynthError::ProfileUnavailable(
-            options.profile.name().to_string(),
-        ));
-    }
+    let errors = models::ErrorModel::of(options.profile);
     if options.cameras.is_empty() {
         return Err(SynthError::NoCameras);
     }
@@ -110,12 +121,10 @@ pub fn generate(
     let mut c3_images = Vec::new();
     let mut c3_annotations = Vec::new();
     let mut used_categories = std::collections::BTreeSet::new();
+    let mut truth_images = Vec::new();
     let mut summary = GenerationSummary::default();
     for index in 0..options.images {
-        let mut rng = ChaCha8Rng::seed_from_u64(image_seed(options.seed, index));
-        let model = options.cameras[rand::Rng::gen_range(&mut rng, 0..options.cameras.len())];
-        let scene = sample_scene(&mut rng, &model);
-        let rendered = render_scene(&scene);
+        let (scene, rendered, mut rng) = image_scene(options, index);
         let stem = format!("{:06}", index + 1);
         let (w, h) = (scene.camera.width, scene.camera.height);
 
@@ -144,15 +153,28 @@ pub fn generate(
             src_flagged: false,
             coco_image_id: Some(image_id),
         };
+        let depth = models::depth_outputs(&mut rng, &rendered.depth, &scene.camera, &errors);
         emit(
             &format!("artifacts/{stem}/cam_params.json"),
-            serde_json::to_vec(&json!({"K": scene.camera.k_rows(), "W": w, "H": h}))
+            serde_json::to_vec(&json!({"K": depth.camera.k_rows(), "W": w, "H": h}))
                 .unwrap_or_default(),
         )?;
+        let shape = [h as usize, w as usize];
+        if options.profile == Profile::Clean {
+            emit(
+                &format!("artifacts/{stem}/depth_map.npy"),
+                write_npy_f32(&shape, &rendered.depth.values_m),
+            )?;
+        }
         emit(
-            &format!("artifacts/{stem}/depth_map.npy"),
-            write_npy_f32(&[h as usize, w as usize], &rendered.depth.values_m),
+            &format!("artifacts/{stem}/relative_depth.npy"),
+            write_npy_f32(&shape, &depth.relative),
         )?;
+        emit(
+            &format!("artifacts/{stem}/metric_depth.npy"),
+            write_npy_f32(&shape, &depth.metric),
+        )?;
+        let mut object_truth = Vec::new();
 
         for (k, object) in scene.objects.iter().enumerate() {
             let mask = &rendered.visible_masks[k];
@@ -187,23 +209,66 @@ pub fn generate(
                     file: "coco3d_gt.json".into(),
                     message: e.to_string(),
                 })?;
-            let amodal = rendered.amodal_areas[k].max(1);
-            a.visibility = (area as f64 / amodal as f64).min(1.0);
+            a.visibility = a_visibility(area, rendered.amodal_areas[k]);
             c3_annotations.push(a);
-            // The canonical mesh an image-to-3D model returns: +Y up, centred on its
-            // bounding box and normalised to a unit cube.
-            let (lo, hi) = object.mesh.bounds().unwrap_or_default();
-            let center = (lo.coords + hi.coords) / 2.0;
-            let scale = (hi - lo).max().max(f64::MIN_POSITIVE);
-            let canonical = object
-                .mesh
-                .map_positions(|p| la3d_geometry::Point3::from((p.coords - center) / scale));
+            let visible: Vec<usize> = mask
+                .bits
+                .iter()
+                .enumerate()
+                .filter(|(_, b)| **b)
+                .map(|(i, _)| i)
+                .collect();
+            let out = models::object_outputs(
+                &mut rng,
+                object,
+                &visible,
+                &rendered.depth,
+                &scene.camera,
+                &errors,
+                image_seed(options.seed, index) ^ annotation_id,
+            );
+            let dir = format!("artifacts/{stem}/objects/{annotation_id}");
+            emit(&format!("{dir}.glb"), mesh_to_glb(&out.mesh))?;
             emit(
-                &format!("artifacts/{stem}/objects/{annotation_id}.glb"),
-                mesh_to_glb(&canonical),
+                &format!("{dir}.elevation.json"),
+                serde_json::to_vec(&json!({"elevation_deg": out.elevation_estimate_deg}))
+                    .unwrap_or_default(),
             )?;
+            let flat: Vec<f64> = out.matches.iter().flatten().copied().collect();
+            emit(
+                &format!("{dir}.matches.npy"),
+                write_npy_f64(&[out.matches.len(), 5], &flat),
+            )?;
+            let m = out.cam_from_mesh;
+            let r = m.isometry.rotation.matrix();
+            let r_rows: Vec<[f64; 3]> = (0..3).map(|i| [r[(i, 0)], r[(i, 1)], r[(i, 2)]]).collect();
+            let c = out.cam_from_canonical;
+            let rc = c.isometry.rotation.matrix();
+            let rc_rows: Vec<[f64; 3]> = (0..3)
+                .map(|i| [rc[(i, 0)], rc[(i, 1)], rc[(i, 2)]])
+                .collect();
+            object_truth.push(json!({
+                "annotation_id": annotation_id,
+                "category": object.blueprint.name,
+                "cam_from_mesh": {"scale": m.scaling(), "R": r_rows,
+                                  "t": [m.isometry.translation.x, m.isometry.translation.y, m.isometry.translation.z]},
+                "cam_from_canonical": {"scale": c.scaling(), "R": rc_rows,
+                                       "t": [c.isometry.translation.x, c.isometry.translation.y, c.isometry.translation.z]},
+                "renorm_center": [out.renorm_center.x, out.renorm_center.y, out.renorm_center.z],
+                "renorm_scale": out.renorm_scale,
+                "heading_deg": out.heading_deg, "stretch_axis": out.stretch_axis, "stretch": out.stretch,
+                "elevation_true_deg": out.elevation_true_deg, "elevation_estimate_deg": out.elevation_estimate_deg,
+                "matches": out.matches.len(), "outliers": out.outliers, "visibility": a_visibility(area, rendered.amodal_areas[k]),
+            }));
             summary.objects += 1;
         }
+        truth_images.push(json!({
+            "image_id": image_id, "file_name": format!("{stem}.jpg"),
+            "relative_depth_scale": depth.errors.relative_scale, "metric_depth_scale": depth.errors.metric_scale,
+            "focal_scale": depth.errors.focal_scale,
+            "camera_height_m": scene.camera_height_m, "pitch_deg": scene.pitch_deg, "roll_deg": scene.roll_deg,
+            "objects": object_truth,
+        }));
         c3_images.push(c3_image);
         summary.images += 1;
     }
@@ -234,7 +299,20 @@ pub fn generate(
         "coco3d_gt.json",
         serde_json::to_vec(&gt).unwrap_or_default(),
     )?;
+    let truth = json!({
+        "profile": options.profile.name(), "seed": options.seed, "errors": format!("{errors:?}"),
+        "images": truth_images,
+    });
+    emit(
+        "synth_truth.json",
+        serde_json::to_vec(&truth).unwrap_or_default(),
+    )?;
     Ok(summary)
+}
+
+/// Visible over amodal area (1 for an unoccluded, uncut object).
+fn a_visibility(visible: u64, amodal: u64) -> f64 {
+    (visible as f64 / amodal.max(1) as f64).min(1.0)
 }
 
 /// Counts of what was generated.

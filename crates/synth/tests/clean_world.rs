@@ -182,6 +182,47 @@ fn point_triangle_distance(
 }
 
 #[test]
+fn coco_masks_decode_to_the_rendered_ones() {
+    let options = SynthOptions {
+        images: 6,
+        seed: 8,
+        profile: Profile::Clean,
+        cameras: cameras(),
+    };
+    let mut files = BTreeMap::new();
+    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
+        files.insert(name.to_string(), bytes);
+        Ok(())
+    })
+    .unwrap();
+    let coco = parse_instances("instances.json", &files["instances.json"]).unwrap();
+    let mut compared = 0;
+    for (index, image) in coco.images.iter().enumerate() {
+        let (_, rendered, _) = la3d_synth::image_scene(&options, index);
+        let visible: Vec<_> = rendered
+            .visible_masks
+            .iter()
+            .filter(|m| m.area() > 0)
+            .collect();
+        let anns: Vec<_> = coco
+            .annotations
+            .iter()
+            .filter(|a| a.image_id == image.id)
+            .collect();
+        assert_eq!(visible.len(), anns.len());
+        for (mask, a) in visible.iter().zip(anns) {
+            let decoded =
+                decode_segmentation(a.segmentation.as_ref().unwrap(), image.height, image.width)
+                    .unwrap()
+                    .to_mask();
+            assert_eq!(&decoded, *mask, "annotation {}", a.id);
+            compared += 1;
+        }
+    }
+    assert!(compared >= 6);
+}
+
+#[test]
 fn the_depth_map_unprojects_onto_the_meshes() {
     let seed = 5;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
