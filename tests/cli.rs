@@ -11,7 +11,7 @@ fn help_lists_the_subcommands() {
     let out = la3d().arg("--help").output().unwrap();
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
-    for sub in ["bench", "eval", "pnp-trials", "synth"] {
+    for sub in ["bench", "eval", "pnp-trials", "render", "synth"] {
         assert!(text.contains(sub), "--help does not list {sub}:\n{text}");
     }
 }
@@ -215,5 +215,72 @@ fn synth_writes_a_dataset_with_model_outputs() {
         .unwrap();
     assert!(!missing.status.success());
     assert!(String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/cameras.json"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn render_draws_the_worst_images_with_overlays_top_down_views_and_ply() {
+    let dir = temp_dir("render");
+    let cameras = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/coco3d_val_oracle2d.json");
+    let data = dir.join("data");
+    let ok = la3d()
+        .args(["synth", "--images", "3", "--seed", "4", "--out"])
+        .arg(&data)
+        .arg("--cameras")
+        .arg(&cameras)
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    let pictures = dir.join("pictures");
+    let out = la3d()
+        .arg("render")
+        .arg("--coco3d")
+        .arg(data.join("coco3d_gt.json"))
+        .arg("--images")
+        .arg(&data)
+        .arg("--artifacts")
+        .arg(data.join("artifacts"))
+        .arg("--gt")
+        .arg(data.join("coco3d_gt.json"))
+        .args(["--only", "worst:2", "--out"])
+        .arg(&pictures)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let names: Vec<String> = std::fs::read_dir(&pictures)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+        .collect();
+    assert_eq!(
+        names.iter().filter(|n| n.ends_with("_boxes.png")).count(),
+        2,
+        "{names:?}"
+    );
+    assert_eq!(
+        names.iter().filter(|n| n.ends_with("_topdown.png")).count(),
+        2
+    );
+    assert_eq!(
+        names.iter().filter(|n| n.ends_with("_scene.ply")).count(),
+        2
+    );
+    let png = names.iter().find(|n| n.ends_with("_boxes.png")).unwrap();
+    let bytes = std::fs::read(pictures.join(png)).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+    let bad = la3d()
+        .arg("render")
+        .arg("--coco3d")
+        .arg(data.join("coco3d_gt.json"))
+        .args(["--images", "/nonexistent", "--out"])
+        .arg(&pictures)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("cannot read /nonexistent"));
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -3,6 +3,7 @@
 mod bench;
 mod eval;
 mod pnp_trials;
+mod render;
 mod synth;
 
 use anyhow::Result;
@@ -29,6 +30,8 @@ enum Command {
     PnpTrials(pnp_trials::Args),
     /// Generate a synthetic COCO-style dataset with known 3D truth.
     Synth(synth::Args),
+    /// Draw 3D labels: box overlays, top-down views, PLY scenes.
+    Render(render::Args),
 }
 
 fn main() -> Result<()> {
@@ -37,5 +40,6 @@ fn main() -> Result<()> {
         Command::Eval(args) => eval::run(&args),
         Command::PnpTrials(args) => pnp_trials::run(&args),
         Command::Synth(args) => synth::run(&args),
+        Command::Render(args) => render::run(&args),
     }
 }
