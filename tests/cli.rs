@@ -11,7 +11,7 @@ fn help_lists_the_subcommands() {
     let out = la3d().arg("--help").output().unwrap();
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
-    for sub in ["bench", "eval", "pnp-trials", "render", "synth"] {
+    for sub in ["bench", "eval", "label", "pnp-trials", "render", "synth"] {
         assert!(text.contains(sub), "--help does not list {sub}:\n{text}");
     }
 }
@@ -282,5 +282,71 @@ fn render_draws_the_worst_images_with_overlays_top_down_views_and_ply() {
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("cannot read /nonexistent"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn label_then_eval_on_a_synthetic_dataset() {
+    let dir = temp_dir("label");
+    let cameras = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/coco3d_val_oracle2d.json");
+    let data = dir.join("data");
+    assert!(la3d()
+        .args(["synth", "--images", "6", "--seed", "5", "--out"])
+        .arg(&data)
+        .arg("--cameras")
+        .arg(&cameras)
+        .status()
+        .unwrap()
+        .success());
+    let out = la3d()
+        .arg("label")
+        .arg("--coco")
+        .arg(data.join("instances.json"))
+        .arg("--artifacts")
+        .arg(data.join("artifacts"))
+        .arg("--out")
+        .arg(dir.join("labels.json"))
+        .arg("--report")
+        .arg(dir.join("report.json"))
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();
+    let objects = report["objects"].as_u64().unwrap();
+    let boxes = report["boxes"].as_u64().unwrap();
+    let unlabelled = report["unlabelled"].as_array().unwrap();
+    assert_eq!(
+        boxes + unlabelled.len() as u64,
+        objects,
+        "every object has a box or a reason"
+    );
+    assert!(boxes > 0);
+    assert!(unlabelled
+        .iter()
+        .all(|u| u["code"].is_string() && u["stage"].is_string()));
+    let eval = la3d()
+        .arg("eval")
+        .arg("--gt")
+        .arg(data.join("coco3d_gt.json"))
+        .arg("--pred")
+        .arg(dir.join("labels.json"))
+        .arg("--json")
+        .arg(dir.join("eval.json"))
+        .output()
+        .unwrap();
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
+    let e: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
+    assert!(e["summary"]["AP15"].as_f64().unwrap() > 0.0);
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -2,6 +2,7 @@
 
 mod bench;
 mod eval;
+mod label;
 mod pnp_trials;
 mod render;
 mod synth;
@@ -24,6 +25,8 @@ struct Cli {
 enum Command {
     /// Measure the geometry core (IoU, PnP, rasteriser, scale fit) and compare with targets.
     Bench(bench::Args),
+    /// 3D boxes for a COCO dataset from precomputed model outputs (the artifacts layout).
+    Label(label::Args),
     /// Score 3D box predictions against COCO3D ground truth (AP3D, AR3D, relative layout).
     Eval(eval::Args),
     /// Write seeded PnP trials and la3d's answers as JSON, for comparison with other solvers.
@@ -38,6 +41,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Bench(args) => bench::run(&args),
         Command::Eval(args) => eval::run(&args),
+        Command::Label(args) => label::run(&args),
         Command::PnpTrials(args) => pnp_trials::run(&args),
         Command::Synth(args) => synth::run(&args),
         Command::Render(args) => render::run(&args),

@@ -1,0 +1,108 @@
+//! Precomputed model outputs from a folder (the layout `la3d synth` writes):
+//!
+//! ```text
+//! <root>/<image stem>/cam_params.json      {"K": [[fx,0,cx],[0,fy,cy],[0,0,1]], "W": w, "H": h}
+//! <root>/<image stem>/depth_map.npy        optional aligned metric z-depth (H x W)
+//! <root>/<image stem>/relative_depth.npy   optional scale-invariant depth
+//! <root>/<image stem>/metric_depth.npy     optional metric depth
+//! <root>/<image stem>/objects/<ann id>.glb or .obj, .elevation.json, .matches.npy (N x 5)
+//! ```
+//!
+//! Depth values that are <= 0, non-finite or the reference's 10000.0 are invalid. Every
+//! error names the file.
+
+use std::path::{Path, PathBuf};
+
+use la3d_formats::npy::read_npy;
+use la3d_geometry::camera::REFERENCE_INVALID_DEPTH;
+use la3d_geometry::mesh::{mesh_from_gltf, mesh_from_obj, TriangleMesh};
+use la3d_geometry::{DepthMap, PinholeCamera};
+
+fn read(path: &Path) -> Result<Vec<u8>, String> {
+    std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+pub fn image_dir(root: &Path, stem: &str) -> PathBuf {
+    root.join(stem)
+}
+
+pub fn read_camera(dir: &Path) -> Result<PinholeCamera, String> {
+    let path = dir.join("cam_params.json");
+    let v: serde_json::Value =
+        serde_json::from_slice(&read(&path)?).map_err(|e| format!("{}: {e}", path.display()))?;
+    let k: [[f64; 3]; 3] = serde_json::from_value(v["K"].clone())
+        .map_err(|e| format!("{}: field `K`: {e}", path.display()))?;
+    let w = v["W"]
+        .as_u64()
+        .ok_or_else(|| format!("{}: field `W` missing", path.display()))?;
+    let h = v["H"]
+        .as_u64()
+        .ok_or_else(|| format!("{}: field `H` missing", path.display()))?;
+    PinholeCamera::from_k(k, w as u32, h as u32).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// A depth map file, or `None` when it does not exist.
+pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Option<DepthMap>, String> {
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let a = read_npy(&read(path)?).map_err(|e| format!("{}: {e}", path.display()))?;
+    if a.shape != [height as usize, width as usize] {
+        return Err(format!(
+            "{}: shape {:?}, expected [{height}, {width}]",
+            path.display(),
+            a.shape
+        ));
+    }
+    let values: Vec<f32> = a.data.iter().map(|v| *v as f32).collect();
+    DepthMap::with_invalid_marker(width, height, values, REFERENCE_INVALID_DEPTH)
+        .map(Some)
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// The object's mesh: `<id>.glb`, else `<id>.gltf`, else `<id>.obj`.
+pub fn read_mesh(dir: &Path, annotation_id: u64) -> Result<TriangleMesh, String> {
+    let objects = dir.join("objects");
+    for ext in ["glb", "gltf", "obj"] {
+        let path = objects.join(format!("{annotation_id}.{ext}"));
+        if !path.is_file() {
+            continue;
+        }
+        let bytes = read(&path)?;
+        let resolver = |uri: &str| read(&objects.join(uri));
+        let mesh = if ext == "obj" {
+            mesh_from_obj(&bytes, &resolver)
+        } else {
+            mesh_from_gltf(&bytes, &resolver)
+        };
+        return mesh.map_err(|e| format!("{}: {e}", path.display()));
+    }
+    Err(format!(
+        "{}: no {annotation_id}.glb, .gltf or .obj",
+        objects.display()
+    ))
+}
+
+/// `N x 5` matches, or `None` when the file does not exist.
+pub fn read_matches(dir: &Path, annotation_id: u64) -> Result<Option<Vec<[f64; 5]>>, String> {
+    let path = dir
+        .join("objects")
+        .join(format!("{annotation_id}.matches.npy"));
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let a = read_npy(&read(&path)?).map_err(|e| format!("{}: {e}", path.display()))?;
+    if a.shape.len() != 2 || a.shape[1] != 5 {
+        return Err(format!(
+            "{}: shape {:?}, expected [N, 5]",
+            path.display(),
+            a.shape
+        ));
+    }
+    Ok(Some(
+        a.data
+            .chunks_exact(5)
+            .map(|r| [r[0], r[1], r[2], r[3], r[4]])
+            .collect(),
+    ))
+}

@@ -1,0 +1,302 @@
+//! The LabelAny3D method from model outputs to boxes: the scene stage (metric depth and
+//! intrinsics per image) and the object stage (pose by 2D-3D matches and PnP, metric scale
+//! by depth ratios, an upright box), each ending in a box or a recorded reason.
+//!
+//! This first part runs on precomputed artifacts (the layout `la3d synth` writes and the
+//! README documents); model backends (ONNX, remote) plug in behind the same stages later.
+
+pub mod artifacts;
+pub mod run;
+
+use la3d_formats::mask::Mask;
+use la3d_geometry::boxfit::{fit_upright_box, BoxFitOptions, YawRule};
+use la3d_geometry::depth_scale::median_depth_ratio_masked;
+use la3d_geometry::frames::Similarity3;
+use la3d_geometry::mesh::TriangleMesh;
+use la3d_geometry::pnp::{solve_pnp_ransac, PnpRansacConfig};
+use la3d_geometry::ransac::{fit_scale_ransac, ScaleFitMethod, ScaleRansacConfig};
+use la3d_geometry::raster::{render, RenderOptions};
+use la3d_geometry::sampling::sample_surface;
+use la3d_geometry::{Box3D, DepthMap, PinholeCamera, Point2, Point3, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Settings of a run; every number of the reference is here.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct PipelineConfig {
+    /// Metric depth above this is not used for alignment (the reference: 400 m).
+    pub max_metric_depth_m: f64,
+    /// Every n-th valid pixel (in both directions) enters the alignment fit.
+    pub alignment_stride: usize,
+    /// `true`: the reference's scikit-learn procedure; `false`: one-point RANSAC.
+    pub reference_alignment: bool,
+    pub pnp_iterations: usize,
+    pub pnp_threshold_px: f64,
+    pub pnp_confidence: f64,
+    /// Points sampled on the posed mesh for the box fit (the reference: 500).
+    pub box_points: usize,
+    /// `true`: minimum-area footprint yaw; `false`: the reference's PCA.
+    pub min_area_yaw: bool,
+    pub seed: u64,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            max_metric_depth_m: 400.0,
+            alignment_stride: 2,
+            reference_alignment: false,
+            pnp_iterations: 1000,
+            pnp_threshold_px: 20.0,
+            pnp_confidence: 0.99,
+            box_points: 500,
+            min_area_yaw: false,
+            seed: 0,
+        }
+    }
+}
+
+/// Why an object got no box.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum Failure {
+    NoMesh { message: String },
+    MeshInvalid { message: String },
+    NoMatches,
+    PnpFailed { message: String },
+    NoMaskOverlap,
+    BoxFailed { message: String },
+}
+
+impl Failure {
+    pub fn code(&self) -> &'static str {
+        match self {
+            Failure::NoMesh { .. } => "no_mesh",
+            Failure::MeshInvalid { .. } => "mesh_invalid",
+            Failure::NoMatches => "no_matches",
+            Failure::PnpFailed { .. } => "pnp_failed",
+            Failure::NoMaskOverlap => "no_mask_overlap",
+            Failure::BoxFailed { .. } => "box_failed",
+        }
+    }
+}
+
+/// The scene stage's output: what every object of the image shares.
+#[derive(Debug, Clone)]
+pub struct SceneGeometry {
+    pub camera: PinholeCamera,
+    /// Metric z-depth aligned to the image, metres.
+    pub depth: DepthMap,
+    /// Scale applied to the relative depth (1 when an aligned map was given).
+    pub alignment_scale: f64,
+}
+
+/// Scene stage: an aligned depth map as given, or relative depth aligned to metric depth by
+/// a scale-only robust fit.
+pub fn scene_stage(
+    camera: PinholeCamera,
+    aligned: Option<DepthMap>,
+    relative: Option<&DepthMap>,
+    metric: Option<&DepthMap>,
+    config: &PipelineConfig,
+) -> Result<SceneGeometry, String> {
+    if let Some(depth) = aligned {
+        return Ok(SceneGeometry {
+            camera,
+            depth,
+            alignment_scale: 1.0,
+        });
+    }
+    let (Some(rel), Some(met)) = (relative, metric) else {
+        return Err("neither an aligned depth map nor relative and metric depth".into());
+    };
+    let (w, h) = (rel.width as usize, rel.height as usize);
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    let stride = config.alignment_stride.max(1);
+    for row in (0..h).step_by(stride) {
+        for col in (0..w).step_by(stride) {
+            let i = row * w + col;
+            let (r, m) = (rel.values_m[i], met.values_m[i]);
+            if DepthMap::is_valid_value(r)
+                && DepthMap::is_valid_value(m)
+                && f64::from(m) < config.max_metric_depth_m
+            {
+                x.push(f64::from(r));
+                y.push(f64::from(m));
+            }
+        }
+    }
+    let fit = fit_scale_ransac(
+        &x,
+        &y,
+        &ScaleRansacConfig {
+            method: if config.reference_alignment {
+                ScaleFitMethod::Reference
+            } else {
+                ScaleFitMethod::OnePoint {
+                    relative_threshold: 0.1,
+                }
+            },
+            seed: config.seed,
+            ..Default::default()
+        },
+    )
+    .map_err(|e| format!("depth alignment: {e}"))?;
+    let depth = DepthMap {
+        width: rel.width,
+        height: rel.height,
+        values_m: rel
+            .values_m
+            .iter()
+            .map(|v| {
+                if DepthMap::is_valid_value(*v) {
+                    (f64::from(*v) * fit.scale) as f32
+                } else {
+                    DepthMap::INVALID
+                }
+            })
+            .collect(),
+    };
+    Ok(SceneGeometry {
+        camera,
+        depth,
+        alignment_scale: fit.scale,
+    })
+}
+
+/// Per-box quality measurements, stored with the box.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Diagnostics {
+    pub pnp_inliers: usize,
+    pub pnp_inlier_ratio: f64,
+    pub reprojection_rmse_px: f64,
+    pub mask_iou: f64,
+    /// Median of |real - rendered| / real over the mask overlap.
+    pub depth_residual: f64,
+    pub metric_scale: f64,
+    /// In [0, 1], higher is better: the product of the inlier ratio, the mask IoU and a
+    /// depth-agreement term.
+    pub score: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct ObjectResult {
+    pub box_in_cam: Box3D,
+    pub cam_from_mesh: Similarity3,
+    pub diagnostics: Diagnostics,
+}
+
+fn mask_iou(a: &[bool], b: &[bool]) -> f64 {
+    let (mut inter, mut union) = (0usize, 0usize);
+    for (x, y) in a.iter().zip(b) {
+        inter += usize::from(*x && *y);
+        union += usize::from(*x || *y);
+    }
+    if union == 0 {
+        0.0
+    } else {
+        inter as f64 / union as f64
+    }
+}
+
+/// Object stage with precomputed 2D-3D matches (`u, v, X, Y, Z` rows: original-image
+/// pixels and mesh-frame points): PnP with RANSAC, metric scale by the median depth ratio
+/// over the observed and rendered masks, and an upright box from surface samples.
+pub fn object_stage_with_matches(
+    scene: &SceneGeometry,
+    mesh: &TriangleMesh,
+    matches: &[[f64; 5]],
+    observed: &Mask,
+    config: &PipelineConfig,
+) -> Result<ObjectResult, Failure> {
+    mesh.validate().map_err(|e| Failure::MeshInvalid {
+        message: e.to_string(),
+    })?;
+    if matches.len() < 6 {
+        return Err(Failure::NoMatches);
+    }
+    let pixels: Vec<Point2<f64>> = matches.iter().map(|m| Point2::new(m[0], m[1])).collect();
+    let points: Vec<Point3<f64>> = matches
+        .iter()
+        .map(|m| Point3::new(m[2], m[3], m[4]))
+        .collect();
+    let pnp = solve_pnp_ransac(
+        &points,
+        &pixels,
+        &scene.camera,
+        &PnpRansacConfig {
+            max_iterations: config.pnp_iterations,
+            reprojection_threshold_px: config.pnp_threshold_px,
+            confidence: config.pnp_confidence,
+            seed: config.seed,
+            ..Default::default()
+        },
+    )
+    .map_err(|e| Failure::PnpFailed {
+        message: e.to_string(),
+    })?;
+    let unit = Similarity3::from_isometry(pnp.cam_from_obj, 1.0);
+    let options = RenderOptions {
+        shade: false,
+        ..Default::default()
+    };
+    let rendered = render(mesh, &scene.camera, &unit, &options);
+    let (scale, used) = median_depth_ratio_masked(
+        &scene.depth,
+        &rendered.depth,
+        &observed.bits,
+        &rendered.mask,
+    )
+    .map_err(|_| Failure::NoMaskOverlap)?;
+    if used == 0 || !(scale.is_finite() && scale > 0.0) {
+        return Err(Failure::NoMaskOverlap);
+    }
+    // Scaling about the camera centre keeps the projection, so the pose stays valid.
+    let cam_from_mesh = Similarity3::from_scaling(scale) * unit;
+    let metric = render(mesh, &scene.camera, &cam_from_mesh, &options);
+    let mask_iou = mask_iou(&metric.mask, &observed.bits);
+    let mut residuals: Vec<f64> = metric
+        .depth
+        .values_m
+        .iter()
+        .zip(&scene.depth.values_m)
+        .zip(&observed.bits)
+        .filter(|((r, d), m)| **m && DepthMap::is_valid_value(**r) && DepthMap::is_valid_value(**d))
+        .map(|((r, d), _)| (f64::from(*d - *r) / f64::from(*d)).abs())
+        .collect();
+    let depth_residual = la3d_geometry::ransac::median(&mut residuals).unwrap_or(1.0);
+
+    let samples = sample_surface(mesh, config.box_points.max(4), config.seed);
+    let points_in_cam: Vec<Point3<f64>> = samples.iter().map(|s| cam_from_mesh * s.point).collect();
+    let up = cam_from_mesh.isometry.rotation * Vector3::y();
+    let box_in_cam = fit_upright_box(
+        &points_in_cam,
+        &up,
+        &BoxFitOptions {
+            yaw: if config.min_area_yaw {
+                YawRule::MinAreaFootprint
+            } else {
+                YawRule::Pca
+            },
+            ..Default::default()
+        },
+    )
+    .map_err(|e| Failure::BoxFailed {
+        message: e.to_string(),
+    })?;
+    let inlier_ratio = pnp.inlier_ratio(matches.len());
+    let score = (inlier_ratio * mask_iou * (1.0 - (depth_residual / 0.2).min(1.0))).clamp(0.0, 1.0);
+    Ok(ObjectResult {
+        box_in_cam,
+        cam_from_mesh,
+        diagnostics: Diagnostics {
+            pnp_inliers: pnp.inliers.len(),
+            pnp_inlier_ratio: inlier_ratio,
+            reprojection_rmse_px: pnp.inlier_rmse_px,
+            mask_iou,
+            depth_residual,
+            metric_scale: scale,
+            score,
+        },
+    })
+}

@@ -1,0 +1,143 @@
+//! The pipeline on the synthetic world, whose truth it never sees.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use la3d_formats::coco::parse_instances;
+use la3d_formats::coco3d::{corners_of, parse_coco3d};
+use la3d_formats::selection::SelectionRules;
+use la3d_geometry::iou::iou_omni3d;
+use la3d_geometry::{DepthMap, PinholeCamera};
+use la3d_pipeline::run::label_dataset;
+use la3d_pipeline::{scene_stage, PipelineConfig};
+use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+
+fn synth(dir: &Path, images: usize, seed: u64, profile: Profile) {
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/coco3d_val_oracle2d.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let options = SynthOptions {
+        images,
+        seed,
+        profile,
+        cameras: cameras_from_oracle_json(&v),
+    };
+    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
+        let p = dir.join(name);
+        std::fs::create_dir_all(p.parent().unwrap()).map_err(|e| e.to_string())?;
+        std::fs::write(p, bytes).map_err(|e| e.to_string())
+    })
+    .unwrap();
+}
+
+/// Per labelled object, the 3D IoU with its own ground truth (joined by COCO id).
+fn own_ious(dir: &Path, config: &PipelineConfig) -> (Vec<f64>, la3d_pipeline::run::RunReport) {
+    let coco = parse_instances(
+        "instances.json",
+        &std::fs::read(dir.join("instances.json")).unwrap(),
+    )
+    .unwrap();
+    let (labels, report) = label_dataset(
+        &coco,
+        &dir.join("artifacts"),
+        &SelectionRules::default(),
+        config,
+    );
+    let gt = parse_coco3d("gt", &std::fs::read(dir.join("coco3d_gt.json")).unwrap()).unwrap();
+    let by_coco: HashMap<u64, _> = gt
+        .annotations
+        .iter()
+        .map(|a| (a.coco_annotation_id.unwrap(), a))
+        .collect();
+    let ious = labels
+        .annotations
+        .iter()
+        .map(|a| {
+            let g = by_coco[&a.coco_annotation_id.unwrap()];
+            iou_omni3d(&corners_of(&a.bbox3D_cam), &corners_of(&g.bbox3D_cam))
+        })
+        .collect();
+    (ious, report)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[test]
+fn clean_world_every_object_gets_a_box_or_a_reason_and_boxes_are_right() {
+    let dir = std::env::temp_dir().join(format!("la3d-pipeline-clean-{}", std::process::id()));
+    synth(&dir, 24, 21, Profile::Clean);
+    let (pca, report) = own_ious(&dir, &PipelineConfig::default());
+    assert_eq!(
+        report.boxes + report.unlabelled.len(),
+        report.objects,
+        "an object vanished"
+    );
+    assert!(
+        report.boxes >= 20 && report.boxes == report.selected,
+        "{report:?}"
+    );
+    let (min_area, _) = own_ious(
+        &dir,
+        &PipelineConfig {
+            min_area_yaw: true,
+            ..Default::default()
+        },
+    );
+    let (m_pca, m_area) = (median(pca.clone()), median(min_area.clone()));
+    eprintln!("clean: median 3D IoU with the truth: PCA yaw {m_pca:.3}, min-area yaw {m_area:.3} over {} boxes", pca.len());
+    assert!(m_pca > 0.85, "{m_pca}");
+    assert!(m_area > 0.85, "{m_area}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn realistic_world_runs_and_records_failures() {
+    let dir = std::env::temp_dir().join(format!("la3d-pipeline-realistic-{}", std::process::id()));
+    synth(&dir, 12, 22, Profile::Realistic);
+    let (ious, report) = own_ious(&dir, &PipelineConfig::default());
+    assert_eq!(report.boxes + report.unlabelled.len(), report.objects);
+    assert!(
+        report.boxes as f64 >= 0.9 * report.selected as f64,
+        "{report:?}"
+    );
+    assert!(ious.iter().all(|v| (0.0..=1.0).contains(v)));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn relative_depth_is_aligned_to_metric_depth() {
+    let camera = PinholeCamera::new(100.0, 100.0, 49.5, 49.5, 100, 100).unwrap();
+    let truth: Vec<f32> = (0..10_000).map(|i| 2.0 + (i % 97) as f32 * 0.1).collect();
+    let relative = DepthMap::new(100, 100, truth.iter().map(|z| z * 0.3).collect()).unwrap();
+    let mut metric_values: Vec<f32> = truth.iter().map(|z| z * 1.1).collect();
+    for v in metric_values.iter_mut().step_by(3) {
+        *v *= 3.0; // a third of the pixels grossly wrong
+    }
+    let metric = DepthMap::new(100, 100, metric_values).unwrap();
+    let s = scene_stage(
+        camera,
+        None,
+        Some(&relative),
+        Some(&metric),
+        &PipelineConfig::default(),
+    )
+    .unwrap();
+    assert!(
+        (s.alignment_scale / (1.1 / 0.3) - 1.0).abs() < 1e-3,
+        "{}",
+        s.alignment_scale
+    );
+    assert!((f64::from(s.depth.values_m[5]) / (f64::from(truth[5]) * 1.1) - 1.0).abs() < 1e-3);
+    assert!(scene_stage(
+        camera,
+        None,
+        Some(&relative),
+        None,
+        &PipelineConfig::default()
+    )
+    .is_err());
+}
