@@ -167,32 +167,41 @@ fn eval_names_the_file_record_and_field_of_bad_input() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-#[test]
-fn synth_writes_a_dataset_with_model_outputs() {
-    let dir = temp_dir("synth");
-    let cameras = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data/coco3d_val_oracle2d.json");
-    let out = la3d()
+/// COCO3D val's cameras, for `la3d synth`.
+fn cameras() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/coco3d_val_oracle2d.json")
+}
+
+/// Runs `la3d synth` into `out`, asserting success.
+fn synth_into(out: &std::path::Path, images: u32, seed: u64, profile: &str) {
+    let result = la3d()
         .args([
             "synth",
             "--images",
-            "3",
+            &images.to_string(),
             "--seed",
-            "2",
+            &seed.to_string(),
             "--profile",
-            "realistic",
+            profile,
             "--out",
         ])
-        .arg(&dir)
+        .arg(out)
         .arg("--cameras")
-        .arg(&cameras)
+        .arg(cameras())
         .output()
         .unwrap();
     assert!(
-        out.status.success(),
+        result.status.success(),
         "{}",
-        String::from_utf8_lossy(&out.stderr)
+        String::from_utf8_lossy(&result.stderr)
     );
+}
+
+#[test]
+fn synth_writes_a_dataset_with_model_outputs() {
+    let dir = temp_dir("synth");
+    synth_into(&dir, 3, 2, "realistic");
     for f in [
         "instances.json",
         "coco3d_gt.json",
@@ -221,17 +230,8 @@ fn synth_writes_a_dataset_with_model_outputs() {
 #[test]
 fn render_draws_the_worst_images_with_overlays_top_down_views_and_ply() {
     let dir = temp_dir("render");
-    let cameras = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data/coco3d_val_oracle2d.json");
     let data = dir.join("data");
-    let ok = la3d()
-        .args(["synth", "--images", "3", "--seed", "4", "--out"])
-        .arg(&data)
-        .arg("--cameras")
-        .arg(&cameras)
-        .status()
-        .unwrap();
-    assert!(ok.success());
+    synth_into(&data, 3, 4, "clean");
     let pictures = dir.join("pictures");
     let out = la3d()
         .arg("render")
@@ -288,17 +288,8 @@ fn render_draws_the_worst_images_with_overlays_top_down_views_and_ply() {
 #[test]
 fn label_then_eval_on_a_synthetic_dataset() {
     let dir = temp_dir("label");
-    let cameras = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data/coco3d_val_oracle2d.json");
     let data = dir.join("data");
-    assert!(la3d()
-        .args(["synth", "--images", "6", "--seed", "5", "--out"])
-        .arg(&data)
-        .arg("--cameras")
-        .arg(&cameras)
-        .status()
-        .unwrap()
-        .success());
+    synth_into(&data, 6, 5, "clean");
     let out = la3d()
         .arg("label")
         .arg("--coco")

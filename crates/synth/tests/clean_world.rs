@@ -1,7 +1,10 @@
 //! The clean synthetic world against its own truth, through la3d's readers.
 
+mod common;
+
 use std::collections::BTreeMap;
 
+use common::cameras;
 use la3d_formats::coco::parse_instances;
 use la3d_formats::coco3d::{parse_coco3d, projected_bbox, read_box};
 use la3d_formats::mask::decode_segmentation;
@@ -9,34 +12,12 @@ use la3d_formats::npy::read_npy;
 use la3d_geometry::mesh::{mesh_from_gltf, no_external_resources};
 use la3d_geometry::{PinholeCamera, Point2, Point3};
 use la3d_synth::scene::{render_scene, sample_scene};
-use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use la3d_synth::Profile;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-fn cameras() -> Vec<la3d_synth::scene::CameraModel> {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/coco3d_val_oracle2d.json");
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let c = cameras_from_oracle_json(&v);
-    assert_eq!(c.len(), 2010);
-    c
-}
-
 fn run(images: usize, seed: u64) -> BTreeMap<String, Vec<u8>> {
-    let options = SynthOptions {
-        images,
-        seed,
-        profile: Profile::Clean,
-        cameras: cameras(),
-    };
-    let mut files = BTreeMap::new();
-    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
-        files.insert(name.to_string(), bytes);
-        Ok(())
-    })
-    .unwrap();
-    files
+    common::run(images, seed, Profile::Clean)
 }
 
 fn iou_xyxy(a: &[f64; 4], b: &[f64; 4]) -> f64 {
@@ -183,18 +164,8 @@ fn point_triangle_distance(
 
 #[test]
 fn coco_masks_decode_to_the_rendered_ones() {
-    let options = SynthOptions {
-        images: 6,
-        seed: 8,
-        profile: Profile::Clean,
-        cameras: cameras(),
-    };
-    let mut files = BTreeMap::new();
-    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
-        files.insert(name.to_string(), bytes);
-        Ok(())
-    })
-    .unwrap();
+    let options = common::options(6, 8, Profile::Clean);
+    let files = run(6, 8);
     let coco = parse_instances("instances.json", &files["instances.json"]).unwrap();
     let mut compared = 0;
     for (index, image) in coco.images.iter().enumerate() {

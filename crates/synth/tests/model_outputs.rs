@@ -1,32 +1,14 @@
 //! The simulated model outputs have the errors their profile promises, and no others.
 
-use std::collections::BTreeMap;
+mod common;
 
+use common::run;
 use la3d_formats::coco3d::parse_coco3d;
 use la3d_formats::npy::read_npy;
 use la3d_geometry::frames::similarity;
 use la3d_geometry::{Matrix3, PinholeCamera, Point3, Rotation3, Vector3};
-use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use la3d_synth::Profile;
 use serde_json::Value;
-
-fn run(images: usize, seed: u64, profile: Profile) -> BTreeMap<String, Vec<u8>> {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../../shared/data/coco3d_val_oracle2d.json");
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let options = SynthOptions {
-        images,
-        seed,
-        profile,
-        cameras: cameras_from_oracle_json(&v),
-    };
-    let mut files = BTreeMap::new();
-    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
-        files.insert(name.to_string(), bytes);
-        Ok(())
-    })
-    .unwrap();
-    files
-}
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);

@@ -1,0 +1,41 @@
+//! Helpers shared by the synthetic-world tests.
+#![allow(dead_code)]
+
+use std::collections::BTreeMap;
+
+use la3d_synth::scene::CameraModel;
+use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+
+/// COCO3D val's 2,010 cameras from the shared reference data.
+pub fn cameras() -> Vec<CameraModel> {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../../shared/data/coco3d_val_oracle2d.json");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let c = cameras_from_oracle_json(&v);
+    assert_eq!(c.len(), 2010);
+    c
+}
+
+pub fn options(images: usize, seed: u64, profile: Profile) -> SynthOptions {
+    SynthOptions {
+        images,
+        seed,
+        profile,
+        cameras: cameras(),
+    }
+}
+
+/// Every generated file, by path, in memory.
+pub fn run(images: usize, seed: u64, profile: Profile) -> BTreeMap<String, Vec<u8>> {
+    let mut files = BTreeMap::new();
+    generate(
+        &options(images, seed, profile),
+        &mut |name: &str, bytes: Vec<u8>| {
+            files.insert(name.to_string(), bytes);
+            Ok(())
+        },
+    )
+    .unwrap();
+    files
+}
