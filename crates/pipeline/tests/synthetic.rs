@@ -108,6 +108,75 @@ fn realistic_world_runs_and_records_failures() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Spearman's rank correlation (average ranks for ties).
+fn spearman(a: &[f64], b: &[f64]) -> f64 {
+    fn ranks(v: &[f64]) -> Vec<f64> {
+        let mut idx: Vec<usize> = (0..v.len()).collect();
+        idx.sort_by(|&i, &j| v[i].total_cmp(&v[j]));
+        let mut r = vec![0.0; v.len()];
+        let mut i = 0;
+        while i < idx.len() {
+            let mut j = i;
+            while j + 1 < idx.len() && v[idx[j + 1]] == v[idx[i]] {
+                j += 1;
+            }
+            for k in i..=j {
+                r[idx[k]] = (i + j) as f64 / 2.0;
+            }
+            i = j + 1;
+        }
+        r
+    }
+    let (ra, rb) = (ranks(a), ranks(b));
+    let n = ra.len() as f64;
+    let (ma, mb) = (ra.iter().sum::<f64>() / n, rb.iter().sum::<f64>() / n);
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f64 = ra.iter().map(|x| (x - ma).powi(2)).sum();
+    let vb: f64 = rb.iter().map(|y| (y - mb).powi(2)).sum();
+    cov / (va * vb).sqrt()
+}
+
+#[test]
+fn the_score_ranks_boxes_by_true_iou_on_the_realistic_world() {
+    let seed = 9;
+    let dir = std::env::temp_dir().join(format!("la3d-pipeline-score-{}", std::process::id()));
+    synth(&dir, 200, seed, Profile::Realistic);
+    let coco = parse_instances(
+        "instances.json",
+        &std::fs::read(dir.join("instances.json")).unwrap(),
+    )
+    .unwrap();
+    let (labels, _) = label_dataset(
+        &coco,
+        &dir.join("artifacts"),
+        &SelectionRules::default(),
+        &PipelineConfig::default(),
+    );
+    let gt = parse_coco3d("gt", &std::fs::read(dir.join("coco3d_gt.json")).unwrap()).unwrap();
+    let by_coco: HashMap<u64, _> = gt
+        .annotations
+        .iter()
+        .map(|a| (a.coco_annotation_id.unwrap(), a))
+        .collect();
+    let (mut scores, mut ious) = (Vec::new(), Vec::new());
+    for a in &labels.annotations {
+        let g = by_coco[&a.coco_annotation_id.unwrap()];
+        ious.push(iou_omni3d(
+            &corners_of(&a.bbox3D_cam),
+            &corners_of(&g.bbox3D_cam),
+        ));
+        scores.push(a.score.unwrap());
+    }
+    let rho = spearman(&scores, &ious);
+    eprintln!(
+        "seed {seed}: Spearman(score, true 3D IoU) = {rho:.3} over {} boxes",
+        scores.len()
+    );
+    assert!(scores.len() > 300);
+    assert!(rho >= 0.5, "{rho}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn relative_depth_is_aligned_to_metric_depth() {
     let camera = PinholeCamera::new(100.0, 100.0, 49.5, 49.5, 100, 100).unwrap();
