@@ -58,40 +58,45 @@ fn draw_box(a: &Annotation) -> DrawBox {
     }
 }
 
+fn box_score(a: &Annotation) -> Option<f64> {
+    a.score.or_else(|| {
+        a.diagnostics
+            .as_ref()
+            .and_then(|d| d.get("score"))
+            .and_then(|s| s.as_f64())
+    })
+}
+
 /// Lower is worse: the image's worst box.
 fn image_scores(labels: &Coco3dFile, gt: Option<&Coco3dFile>) -> HashMap<u64, f64> {
+    let mut gt_cells: HashMap<(u64, u64), Vec<&Annotation>> = HashMap::new();
+    for b in gt.iter().flat_map(|g| &g.annotations) {
+        gt_cells
+            .entry((b.image_id, b.category_id))
+            .or_default()
+            .push(b);
+    }
+    let mut labelled: std::collections::HashSet<(u64, u64)> = std::collections::HashSet::new();
     let mut scores: HashMap<u64, f64> = HashMap::new();
     for a in &labels.annotations {
-        let s = match gt {
-            Some(g) => g
-                .annotations
-                .iter()
-                .filter(|b| b.image_id == a.image_id && b.category_id == a.category_id)
+        labelled.insert((a.image_id, a.category_id));
+        let s = if gt.is_some() {
+            gt_cells
+                .get(&(a.image_id, a.category_id))
+                .into_iter()
+                .flatten()
                 .map(|b| iou_omni3d(&corners_of(&a.bbox3D_cam), &corners_of(&b.bbox3D_cam)))
-                .fold(0.0, f64::max),
-            None => a
-                .score
-                .or_else(|| {
-                    a.diagnostics
-                        .as_ref()
-                        .and_then(|d| d.get("score"))
-                        .and_then(|s| s.as_f64())
-                })
-                .unwrap_or(1.0),
+                .fold(0.0, f64::max)
+        } else {
+            box_score(a).unwrap_or(1.0)
         };
         let e = scores.entry(a.image_id).or_insert(f64::INFINITY);
         *e = e.min(s);
     }
-    if let Some(g) = gt {
-        // A ground-truth box nobody labelled is as bad as it gets.
-        for b in &g.annotations {
-            let labelled = labels
-                .annotations
-                .iter()
-                .any(|a| a.image_id == b.image_id && a.category_id == b.category_id);
-            if !labelled {
-                scores.insert(b.image_id, 0.0);
-            }
+    // A ground-truth box nobody labelled is as bad as it gets.
+    for key in gt_cells.keys() {
+        if !labelled.contains(key) {
+            scores.insert(key.0, 0.0);
         }
     }
     scores

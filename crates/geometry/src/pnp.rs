@@ -13,8 +13,7 @@
 //! of pixels wide, which none of the crates offered.
 
 use nalgebra::{
-    DMatrix, Matrix3, Matrix4, Matrix6, Point2, Point3, Rotation3, SMatrix, SVector, Vector3,
-    Vector6,
+    DMatrix, Matrix3, Matrix6, Point2, Point3, Rotation3, SMatrix, SVector, Vector3, Vector6,
 };
 use rand::seq::index::sample;
 use rand::SeedableRng;
@@ -650,11 +649,6 @@ pub fn solve_pnp_ransac(
         inlier_rmse_px,
         iterations,
     })
-}
-
-/// Homogeneous 4x4 matrix of a pose (for callers that export OpenCV-style matrices).
-pub fn pose_matrix(cam_from_obj: &Rigid3) -> Matrix4<f64> {
-    cam_from_obj.to_homogeneous()
 }
 
 #[cfg(test)]

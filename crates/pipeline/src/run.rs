@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use la3d_formats::categories;
-use la3d_formats::coco::Dataset;
+use la3d_formats::coco::{Dataset, DatasetIndex};
 use la3d_formats::coco3d::{
     annotation_from_box, AnnotationSource, Category, Coco3dFile, Image, Info,
 };
@@ -84,12 +84,13 @@ pub fn label_dataset(
             detail,
         });
     };
+    let index_of = DatasetIndex::new(coco);
     for (index, image) in coco.images.iter().enumerate() {
-        let anns: Vec<_> = coco
-            .annotations
-            .iter()
-            .filter(|a| a.image_id == image.id)
-            .collect();
+        let anns: Vec<_> = index_of
+            .annotations_by_image
+            .get(&image.id)
+            .map(|v| v.iter().map(|&i| &coco.annotations[i]).collect())
+            .unwrap_or_default();
         let stem = Path::new(&image.file_name)
             .file_stem()
             .map_or_else(|| image.id.to_string(), |s| s.to_string_lossy().to_string());
