@@ -11,7 +11,15 @@ fn help_lists_the_subcommands() {
     let out = la3d().arg("--help").output().unwrap();
     assert!(out.status.success());
     let text = String::from_utf8(out.stdout).unwrap();
-    for sub in ["bench", "eval", "label", "pnp-trials", "render", "synth"] {
+    for sub in [
+        "bench",
+        "eval",
+        "label",
+        "pnp-trials",
+        "quality",
+        "render",
+        "synth",
+    ] {
         assert!(text.contains(sub), "--help does not list {sub}:\n{text}");
     }
 }
@@ -340,4 +348,26 @@ fn label_then_eval_on_a_synthetic_dataset() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
     assert!(e["summary"]["AP15"].as_f64().unwrap() > 0.0);
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn quality_prints_a_row_per_profile_and_variant() {
+    let out = la3d()
+        .args(["quality", "--images", "3", "--seed", "2", "--cameras"])
+        .arg(cameras())
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    for profile in ["clean", "realistic", "hard"] {
+        assert_eq!(
+            text.lines().filter(|l| l.starts_with(profile)).count(),
+            2,
+            "{text}"
+        );
+    }
 }

@@ -4,6 +4,7 @@ mod bench;
 mod eval;
 mod label;
 mod pnp_trials;
+mod quality;
 mod render;
 mod synth;
 
@@ -35,6 +36,8 @@ enum Command {
     Synth(synth::Args),
     /// Draw 3D labels: box overlays, top-down views, PLY scenes.
     Render(render::Args),
+    /// The label-quality table of the pipeline on the synthetic world.
+    Quality(quality::Args),
 }
 
 fn main() -> Result<()> {
@@ -45,5 +48,6 @@ fn main() -> Result<()> {
         Command::PnpTrials(args) => pnp_trials::run(&args),
         Command::Synth(args) => synth::run(&args),
         Command::Render(args) => render::run(&args),
+        Command::Quality(args) => quality::run(&args),
     }
 }

@@ -1,0 +1,112 @@
+//! `la3d quality`: the label-quality table on the synthetic world: the pipeline's boxes
+//! scored against the world's truth with `la3d eval`'s metrics, per profile and variant.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use la3d_eval::omni3d::{evaluate_3d, Options};
+use la3d_formats::coco::parse_instances;
+use la3d_formats::coco3d::{parse_coco3d, Predictions};
+use la3d_formats::selection::SelectionRules;
+use la3d_pipeline::run::label_dataset;
+use la3d_pipeline::PipelineConfig;
+use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(long, default_value_t = 200)]
+    images: usize,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Image sizes and intrinsics to draw from: COCO3D's coco3d_val_oracle2d.json.
+    #[arg(long, default_value = "../shared/data/coco3d_val_oracle2d.json")]
+    cameras: PathBuf,
+    /// Keep the generated datasets here (a temporary folder otherwise).
+    #[arg(long)]
+    work: Option<PathBuf>,
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let text = std::fs::read(&args.cameras)
+        .with_context(|| format!("reading {} (pass --cameras)", args.cameras.display()))?;
+    let cameras = cameras_from_oracle_json(&serde_json::from_slice(&text)?);
+    let work = args.work.clone().unwrap_or_else(|| {
+        std::env::temp_dir().join(format!("la3d-quality-{}", std::process::id()))
+    });
+    println!(
+        "la3d quality: {} synthetic images per profile, seed {}; AP3D and AR3D x100 against the world's truth",
+        args.images, args.seed
+    );
+    println!(
+        "{:<10} {:<28} {:>6} {:>7} {:>7} {:>7} {:>7} {:>9} {:>8}",
+        "profile", "variant", "boxes", "AP3D", "AP25", "AP50", "AR3D", "rel AP3D", "rel s"
+    );
+    for profile in [Profile::Clean, Profile::Realistic, Profile::Hard] {
+        let dir = work.join(profile.name());
+        let options = SynthOptions {
+            images: args.images,
+            seed: args.seed,
+            profile,
+            cameras: cameras.clone(),
+        };
+        generate(&options, &mut |name: &str, bytes: Vec<u8>| {
+            let path = dir.join(name);
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent)
+                    .map_err(|e| format!("{}: {e}", parent.display()))?;
+            }
+            std::fs::write(&path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+        })?;
+        let coco_path = dir.join("instances.json");
+        let coco = parse_instances(
+            &coco_path.display().to_string(),
+            &std::fs::read(&coco_path)?,
+        )?;
+        let gt_path = dir.join("coco3d_gt.json");
+        let gt = parse_coco3d(&gt_path.display().to_string(), &std::fs::read(&gt_path)?)?;
+        for (name, config) in [
+            ("matches + PnP, PCA yaw", PipelineConfig::default()),
+            (
+                "matches + PnP, min-area yaw",
+                PipelineConfig {
+                    min_area_yaw: true,
+                    ..Default::default()
+                },
+            ),
+        ] {
+            let (labels, report) = label_dataset(
+                &coco,
+                &dir.join("artifacts"),
+                &SelectionRules::default(),
+                &config,
+            );
+            let pred = Predictions::Coco3d(labels);
+            let (metric, _) = evaluate_3d(&gt, &pred, &Options::default());
+            let (relative, _) = evaluate_3d(
+                &gt,
+                &pred,
+                &Options {
+                    relative: true,
+                    ..Default::default()
+                },
+            );
+            let s = &metric.summary;
+            println!(
+                "{:<10} {:<28} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.2} {:>8.3}",
+                profile.name(),
+                name,
+                report.boxes,
+                s.AP,
+                s.AP25,
+                s.AP50,
+                s.AR3D,
+                relative.summary.AP,
+                relative.relative.as_ref().map_or(1.0, |r| r.mean_scale)
+            );
+        }
+    }
+    if args.work.is_none() {
+        let _ = std::fs::remove_dir_all(&work);
+    }
+    Ok(())
+}
