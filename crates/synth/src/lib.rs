@@ -210,6 +210,7 @@ pub fn generate(
                     message: e.to_string(),
                 })?;
             a.visibility = a_visibility(area, rendered.amodal_areas[k]);
+            a.truncation = truncation(&a.bbox2D_proj, &a.bbox2D_trunc);
             c3_annotations.push(a);
             let visible: Vec<usize> = mask
                 .bits
@@ -313,6 +314,24 @@ pub fn generate(
 /// Visible over amodal area (1 for an unoccluded, uncut object).
 fn a_visibility(visible: u64, amodal: u64) -> f64 {
     (visible as f64 / amodal.max(1) as f64).min(1.0)
+}
+
+/// Omni3D's truncation: the fraction of the projected box outside the image (-1 unknown).
+fn truncation(proj: &[f64; 4], trunc: &[f64; 4]) -> f64 {
+    let area = |b: &[f64; 4]| (b[2] - b[0]).max(0.0) * (b[3] - b[1]).max(0.0);
+    if proj[0] == -1.0 && proj[2] == -1.0 {
+        return -1.0;
+    }
+    let full = area(proj);
+    if full <= 0.0 {
+        return -1.0;
+    }
+    let inside = if trunc[0] == -1.0 && trunc[2] == -1.0 {
+        0.0
+    } else {
+        area(trunc)
+    };
+    (1.0 - inside / full).clamp(0.0, 1.0)
 }
 
 /// Counts of what was generated.

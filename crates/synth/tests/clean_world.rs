@@ -51,6 +51,14 @@ fn files_read_back_and_truth_lies_on_the_masks() {
     let mut checked = 0;
     for (coco_ann, a) in coco.annotations.iter().zip(&gt.annotations) {
         assert_eq!(a.coco_annotation_id, Some(coco_ann.id));
+        assert!(
+            (0.0..=1.0).contains(&a.truncation),
+            "annotation {}: truncation {}",
+            a.id,
+            a.truncation
+        );
+        let inside = a.bbox2D_proj == a.bbox2D_trunc;
+        assert_eq!(inside, a.truncation == 0.0, "annotation {}", a.id);
         read_box(
             a.id,
             &a.bbox3D_cam,
