@@ -63,6 +63,31 @@ pub fn tight_box(mesh: &TriangleMesh, cam_from_obj: &Rigid3) -> Option<Box3D> {
     .ok()
 }
 
+/// Whether the box around an object of `size` (its own frame: footprint centred at the
+/// origin, +Y up) projects inside the image with `margin_px` to spare.
+fn inside_view(
+    camera: &PinholeCamera,
+    cam_from_obj: &Rigid3,
+    size: [f64; 3],
+    margin_px: f64,
+) -> bool {
+    let [l, h, w] = size;
+    let (wd, ht) = (f64::from(camera.width), f64::from(camera.height));
+    (0..8).all(|k| {
+        let p = Point3::new(
+            if k & 1 == 0 { -l / 2.0 } else { l / 2.0 },
+            if k & 2 == 0 { 0.0 } else { h },
+            if k & 4 == 0 { -w / 2.0 } else { w / 2.0 },
+        );
+        camera.project(&(cam_from_obj * p)).is_some_and(|px| {
+            px.x >= margin_px
+                && px.y >= margin_px
+                && px.x <= wd - 1.0 - margin_px
+                && px.y <= ht - 1.0 - margin_px
+        })
+    })
+}
+
 /// Draws a scene: camera height 1 to 2 m, pitch -5 to -25 degrees, roll within 3 degrees,
 /// 1 to 8 objects of the catalogue standing on the ground in and around the view.
 pub fn sample_scene<R: Rng>(rng: &mut R, model: &CameraModel) -> Scene {
@@ -100,31 +125,39 @@ pub fn sample_scene<R: Rng>(rng: &mut R, model: &CameraModel) -> Scene {
         let near = (model.focal_px * size[1] / (0.9 * f64::from(model.height)))
             .max(1.5 + size[0].max(size[2]) / 2.0);
         let far = (model.focal_px * size[1] / 40.0).min(70.0).max(near + 0.5);
+        // Most objects are placed wholly inside the view, clear of the 10-px border bands
+        // the selection rules look at; one in five may be cut by the border.
+        let inside_only = rng.gen_bool(0.8);
+        let radius = 0.5 * (size[0].powi(2) + size[2].powi(2)).sqrt();
         let mut placed = None;
-        for _ in 0..50 {
+        for _ in 0..60 {
             let z = (rng.gen_range(near.ln()..far.ln())).exp();
             // Up to 10 % beyond the field of view, so some objects are cut by the border.
             let angle = rng.gen_range(-1.1 * half_fov..1.1 * half_fov);
             let x = z * angle.tan();
-            let radius = 0.5 * (size[0].powi(2) + size[2].powi(2)).sqrt();
-            if footprints
+            let yaw = rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
+            if !footprints
                 .iter()
                 .all(|&(fx, fz, fr)| ((fx - x).powi(2) + (fz - z).powi(2)).sqrt() > fr + radius)
             {
-                placed = Some((x, z, radius));
-                break;
+                continue;
             }
+            // Object +Y up to world -Y, then a turn about the vertical.
+            let world_from_obj = rigid(
+                Rotation3::from_axis_angle(&Vector3::y_axis(), yaw) * box_from_obj_axes(),
+                Vector3::new(x, 0.0, z),
+            );
+            if inside_only && !inside_view(&camera, &(cam_from_world * world_from_obj), size, 12.0)
+            {
+                continue;
+            }
+            placed = Some((x, z, world_from_obj));
+            break;
         }
-        let Some((x, z, radius)) = placed else {
+        let Some((x, z, world_from_obj)) = placed else {
             continue;
         };
         footprints.push((x, z, radius));
-        let yaw = rng.gen_range(-std::f64::consts::PI..std::f64::consts::PI);
-        // Object +Y up to world -Y, then a turn about the vertical.
-        let world_from_obj = rigid(
-            Rotation3::from_axis_angle(&Vector3::y_axis(), yaw) * box_from_obj_axes(),
-            Vector3::new(x, 0.0, z),
-        );
         let cam_from_obj = cam_from_world * world_from_obj;
         let mesh = build_mesh(blueprint, size);
         let Some(box_in_cam) = tight_box(&mesh, &cam_from_obj) else {

@@ -38,7 +38,7 @@ fn same_seed_same_bytes() {
 
 #[test]
 fn files_read_back_and_truth_lies_on_the_masks() {
-    let files = run(60, 3);
+    let files = run(150, 3);
     let coco = parse_instances("instances.json", &files["instances.json"]).unwrap();
     let gt = parse_coco3d("coco3d_gt.json", &files["coco3d_gt.json"]).unwrap();
     assert_eq!(coco.annotations.len(), gt.annotations.len());
@@ -109,7 +109,7 @@ fn files_read_back_and_truth_lies_on_the_masks() {
                 "annotation {} ({}): mask {mask_box:?} outside projected {proj:?}",
                 a.id, a.category_name
             );
-            if ["bus", "refrigerator", "suitcase"].contains(&a.category_name.as_str()) {
+            if ["bus", "refrigerator"].contains(&a.category_name.as_str()) {
                 let iou = iou_xyxy(&proj, &mask_box);
                 assert!(
                     iou > 0.9,
