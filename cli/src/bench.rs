@@ -298,6 +298,68 @@ pub fn run(args: &Args) -> Result<()> {
         target: Some(("<=", 60.0)),
     });
 
+    // The pipeline's geometry per object (everything but model inference), on the
+    // synthetic world's realistic artifacts.
+    let dir = std::env::temp_dir().join(format!("la3d-bench-pipeline-{}", std::process::id()));
+    let options = la3d_synth::SynthOptions {
+        images: if args.quick { 10 } else { 40 },
+        seed: args.seed,
+        profile: la3d_synth::Profile::Realistic,
+        cameras: vec![la3d_synth::scene::CameraModel {
+            width: 640,
+            height: 480,
+            focal_px: 560.0,
+        }],
+    };
+    la3d_synth::generate(&options, &mut |name: &str, b: Vec<u8>| {
+        let path = dir.join(name);
+        if let Some(p) = path.parent() {
+            std::fs::create_dir_all(p).map_err(|e| format!("{}: {e}", p.display()))?;
+        }
+        std::fs::write(&path, b).map_err(|e| format!("{}: {e}", path.display()))
+    })?;
+    let coco_path = dir.join("instances.json");
+    let coco = la3d_formats::coco::parse_instances(
+        &coco_path.display().to_string(),
+        &std::fs::read(&coco_path)?,
+    )?;
+    let (labels, _) = la3d_pipeline::run::label_dataset(
+        &coco,
+        &dir.join("artifacts"),
+        &la3d_formats::selection::SelectionRules::default(),
+        &la3d_pipeline::PipelineConfig::default(),
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    let mut stages: Vec<[f64; 4]> = labels
+        .annotations
+        .iter()
+        .filter_map(|a| a.diagnostics.as_ref()?.get("stage_ms").cloned())
+        .filter_map(|t| {
+            let get = |k: &str| t.get(k).and_then(|v| v.as_f64());
+            let (p, s, b) = (get("pnp")?, get("scale")?, get("box_fit")?);
+            Some([p, s, b, p + s + b])
+        })
+        .collect();
+    for (k, name) in [
+        "PnP",
+        "metric scale (renders, depth ratio)",
+        "box fit",
+        "all geometry",
+    ]
+    .iter()
+    .enumerate()
+    {
+        stages.sort_by(|a, b| a[k].total_cmp(&b[k]));
+        if let Some(median) = stages.get(stages.len() / 2) {
+            rows.push(Row {
+                name: format!("Object stage, {name}: median over {} objects", stages.len()),
+                unit: "ms",
+                value: median[k],
+                target: (k == 3).then_some(("<=", 50.0)),
+            });
+        }
+    }
+
     print_table(&rows);
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&rows)?;

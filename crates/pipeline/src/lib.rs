@@ -169,6 +169,23 @@ pub fn scene_stage(
     })
 }
 
+/// Wall-clock time of each part of the object stage's geometry, milliseconds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StageTimes {
+    /// PnP with RANSAC and refinement.
+    pub pnp: f64,
+    /// Rendering at unit scale, the depth ratio, the metric re-render and the checks.
+    pub scale: f64,
+    /// Surface sampling and the box fit.
+    pub box_fit: f64,
+}
+
+impl StageTimes {
+    pub fn total(&self) -> f64 {
+        self.pnp + self.scale + self.box_fit
+    }
+}
+
 /// Per-box quality measurements, stored with the box.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Diagnostics {
@@ -185,6 +202,7 @@ pub struct Diagnostics {
     /// In [0, 1], higher is better: `depth_term`, cut down when the rendered mask agrees
     /// poorly with the observed one (`min(1, mask_iou / 0.5)`).
     pub score: f64,
+    pub stage_ms: StageTimes,
 }
 
 #[derive(Debug, Clone)]
@@ -228,6 +246,7 @@ pub fn object_stage_with_matches(
         .iter()
         .map(|m| Point3::new(m[2], m[3], m[4]))
         .collect();
+    let started = std::time::Instant::now();
     let pnp = solve_pnp_ransac(
         &points,
         &pixels,
@@ -243,6 +262,8 @@ pub fn object_stage_with_matches(
     .map_err(|e| Failure::PnpFailed {
         message: e.to_string(),
     })?;
+    let pnp_ms = started.elapsed().as_secs_f64() * 1e3;
+    let scale_started = std::time::Instant::now();
     let unit = Similarity3::from_isometry(pnp.cam_from_obj, 1.0);
     let options = RenderOptions {
         shade: false,
@@ -274,6 +295,8 @@ pub fn object_stage_with_matches(
         .collect();
     let depth_residual = la3d_geometry::ransac::median(&mut residuals).unwrap_or(1.0);
 
+    let scale_ms = scale_started.elapsed().as_secs_f64() * 1e3;
+    let box_started = std::time::Instant::now();
     let samples = sample_surface(mesh, config.box_points.max(4), config.seed);
     let points_in_cam: Vec<Point3<f64>> = samples.iter().map(|s| cam_from_mesh * s.point).collect();
     let up = cam_from_mesh.isometry.rotation * Vector3::y();
@@ -306,6 +329,7 @@ pub fn object_stage_with_matches(
     let depth_term =
         extent / (extent + config.metric_depth_relative_error * distance).max(f64::MIN_POSITIVE);
     let score = (depth_term * (mask_iou / 0.5).min(1.0)).clamp(0.0, 1.0);
+    let box_ms = box_started.elapsed().as_secs_f64() * 1e3;
     Ok(ObjectResult {
         box_in_cam,
         cam_from_mesh,
@@ -318,6 +342,11 @@ pub fn object_stage_with_matches(
             metric_scale: scale,
             depth_term,
             score,
+            stage_ms: StageTimes {
+                pnp: pnp_ms,
+                scale: scale_ms,
+                box_fit: box_ms,
+            },
         },
     })
 }
