@@ -271,16 +271,7 @@ pub fn run(args: &Args) -> Result<()> {
 
     // The synthetic world: 200 realistic images (20 in quick mode), files discarded.
     let images = if args.quick { 20 } else { 200 };
-    let options = la3d_synth::SynthOptions {
-        images,
-        seed: args.seed,
-        profile: la3d_synth::Profile::Realistic,
-        cameras: vec![la3d_synth::scene::CameraModel {
-            width: 640,
-            height: 480,
-            focal_px: 560.0,
-        }],
-    };
+    let options = crate::synth::bench_options(images, args.seed, la3d_synth::Profile::Realistic);
     let start = Instant::now();
     let mut bytes_out = 0usize;
     la3d_synth::generate(&options, &mut |_: &str, b: Vec<u8>| {
@@ -301,23 +292,12 @@ pub fn run(args: &Args) -> Result<()> {
     // The pipeline's geometry per object (everything but model inference), on the
     // synthetic world's realistic artifacts.
     let dir = std::env::temp_dir().join(format!("la3d-bench-pipeline-{}", std::process::id()));
-    let options = la3d_synth::SynthOptions {
-        images: if args.quick { 10 } else { 40 },
-        seed: args.seed,
-        profile: la3d_synth::Profile::Realistic,
-        cameras: vec![la3d_synth::scene::CameraModel {
-            width: 640,
-            height: 480,
-            focal_px: 560.0,
-        }],
-    };
-    la3d_synth::generate(&options, &mut |name: &str, b: Vec<u8>| {
-        let path = dir.join(name);
-        if let Some(p) = path.parent() {
-            std::fs::create_dir_all(p).map_err(|e| format!("{}: {e}", p.display()))?;
-        }
-        std::fs::write(&path, b).map_err(|e| format!("{}: {e}", path.display()))
-    })?;
+    let options = crate::synth::bench_options(
+        if args.quick { 10 } else { 40 },
+        args.seed,
+        la3d_synth::Profile::Realistic,
+    );
+    la3d_synth::generate(&options, &mut crate::synth::write_into(&dir))?;
     let coco_path = dir.join("instances.json");
     let coco = la3d_formats::coco::parse_instances(
         &coco_path.display().to_string(),

@@ -49,14 +49,7 @@ pub fn run(args: &Args) -> Result<()> {
             profile,
             cameras: cameras.clone(),
         };
-        generate(&options, &mut |name: &str, bytes: Vec<u8>| {
-            let path = dir.join(name);
-            if let Some(parent) = path.parent() {
-                std::fs::create_dir_all(parent)
-                    .map_err(|e| format!("{}: {e}", parent.display()))?;
-            }
-            std::fs::write(&path, bytes).map_err(|e| format!("{}: {e}", path.display()))
-        })?;
+        generate(&options, &mut crate::synth::write_into(&dir))?;
         let coco_path = dir.join("instances.json");
         let coco = parse_instances(
             &coco_path.display().to_string(),

@@ -28,6 +28,31 @@ pub struct Args {
     cameras: PathBuf,
 }
 
+/// A sink for generated files that writes them under `dir`, creating folders.
+pub fn write_into(dir: &std::path::Path) -> impl FnMut(&str, Vec<u8>) -> Result<(), String> + '_ {
+    move |file: &str, bytes: Vec<u8>| {
+        let path = dir.join(file);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
+        }
+        std::fs::write(&path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+    }
+}
+
+/// A fixed 640x480 camera, for benchmarks that must not depend on the shared data.
+pub fn bench_options(images: usize, seed: u64, profile: Profile) -> SynthOptions {
+    SynthOptions {
+        images,
+        seed,
+        profile,
+        cameras: vec![la3d_synth::scene::CameraModel {
+            width: 640,
+            height: 480,
+            focal_px: 560.0,
+        }],
+    }
+}
+
 pub fn run(args: &Args) -> Result<()> {
     let text = std::fs::read(&args.cameras).with_context(|| {
         format!(
@@ -49,14 +74,7 @@ pub fn run(args: &Args) -> Result<()> {
         cameras,
     };
     let out = &args.out;
-    let mut sink = |file: &str, bytes: Vec<u8>| -> Result<(), String> {
-        let path = out.join(file);
-        if let Some(dir) = path.parent() {
-            std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        }
-        std::fs::write(&path, bytes).map_err(|e| format!("{}: {e}", path.display()))
-    };
-    let summary = generate(&options, &mut sink)?;
+    let summary = generate(&options, &mut write_into(out))?;
     println!(
         "{} images, {} objects ({} placed objects not visible) written to {} (profile {}, seed {})",
         summary.images,
