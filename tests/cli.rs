@@ -6,6 +6,17 @@ fn la3d() -> Command {
     Command::new(env!("CARGO_BIN_EXE_la3d"))
 }
 
+/// Runs the command, failing the test with its stderr unless it succeeds.
+fn run_ok(cmd: &mut Command) -> std::process::Output {
+    let out = cmd.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
 #[test]
 fn help_lists_the_subcommands() {
     let out = la3d().arg("--help").output().unwrap();
@@ -26,24 +37,19 @@ fn help_lists_the_subcommands() {
 
 /// Runs `la3d pnp-trials` for 5 small-far trials with seed 3 and returns the parsed output.
 fn small_far_trials(path: &std::path::Path) -> serde_json::Value {
-    let out = la3d()
-        .args([
-            "pnp-trials",
-            "--regime",
-            "small-far",
-            "--trials",
-            "5",
-            "--seed",
-            "3",
-            "--out",
-        ])
-        .arg(path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        la3d()
+            .args([
+                "pnp-trials",
+                "--regime",
+                "small-far",
+                "--trials",
+                "5",
+                "--seed",
+                "3",
+                "--out",
+            ])
+            .arg(path),
     );
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
 }
@@ -103,23 +109,18 @@ fn eval_prints_the_table_and_writes_json_and_per_object_lines() {
     };
     std::fs::write(dir.join("gt.json"), serde_json::to_vec(&gt).unwrap()).unwrap();
     std::fs::write(dir.join("pred.json"), serde_json::to_vec(&pred).unwrap()).unwrap();
-    let out = la3d()
-        .arg("eval")
-        .arg("--gt")
-        .arg(dir.join("gt.json"))
-        .arg("--pred")
-        .arg(dir.join("pred.json"))
-        .arg("--relative")
-        .arg("--json")
-        .arg(dir.join("report.json"))
-        .arg("--per-object")
-        .arg(dir.join("objects.jsonl"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = run_ok(
+        la3d()
+            .arg("eval")
+            .arg("--gt")
+            .arg(dir.join("gt.json"))
+            .arg("--pred")
+            .arg(dir.join("pred.json"))
+            .arg("--relative")
+            .arg("--json")
+            .arg(dir.join("report.json"))
+            .arg("--per-object")
+            .arg(dir.join("objects.jsonl")),
     );
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(
@@ -183,26 +184,21 @@ fn cameras() -> std::path::PathBuf {
 
 /// Runs `la3d synth` into `out`, asserting success.
 fn synth_into(out: &std::path::Path, images: u32, seed: u64, profile: &str) {
-    let result = la3d()
-        .args([
-            "synth",
-            "--images",
-            &images.to_string(),
-            "--seed",
-            &seed.to_string(),
-            "--profile",
-            profile,
-            "--out",
-        ])
-        .arg(out)
-        .arg("--cameras")
-        .arg(cameras())
-        .output()
-        .unwrap();
-    assert!(
-        result.status.success(),
-        "{}",
-        String::from_utf8_lossy(&result.stderr)
+    run_ok(
+        la3d()
+            .args([
+                "synth",
+                "--images",
+                &images.to_string(),
+                "--seed",
+                &seed.to_string(),
+                "--profile",
+                profile,
+                "--out",
+            ])
+            .arg(out)
+            .arg("--cameras")
+            .arg(cameras()),
     );
 }
 
@@ -241,24 +237,19 @@ fn render_draws_the_worst_images_with_overlays_top_down_views_and_ply() {
     let data = dir.join("data");
     synth_into(&data, 3, 4, "clean");
     let pictures = dir.join("pictures");
-    let out = la3d()
-        .arg("render")
-        .arg("--coco3d")
-        .arg(data.join("coco3d_gt.json"))
-        .arg("--images")
-        .arg(&data)
-        .arg("--artifacts")
-        .arg(data.join("artifacts"))
-        .arg("--gt")
-        .arg(data.join("coco3d_gt.json"))
-        .args(["--only", "worst:2", "--out"])
-        .arg(&pictures)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        la3d()
+            .arg("render")
+            .arg("--coco3d")
+            .arg(data.join("coco3d_gt.json"))
+            .arg("--images")
+            .arg(&data)
+            .arg("--artifacts")
+            .arg(data.join("artifacts"))
+            .arg("--gt")
+            .arg(data.join("coco3d_gt.json"))
+            .args(["--only", "worst:2", "--out"])
+            .arg(&pictures),
     );
     let names: Vec<String> = std::fs::read_dir(&pictures)
         .unwrap()
@@ -298,22 +289,17 @@ fn label_then_eval_on_a_synthetic_dataset() {
     let dir = temp_dir("label");
     let data = dir.join("data");
     synth_into(&data, 6, 5, "clean");
-    let out = la3d()
-        .arg("label")
-        .arg("--coco")
-        .arg(data.join("instances.json"))
-        .arg("--artifacts")
-        .arg(data.join("artifacts"))
-        .arg("--out")
-        .arg(dir.join("labels.json"))
-        .arg("--report")
-        .arg(dir.join("report.json"))
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    run_ok(
+        la3d()
+            .arg("label")
+            .arg("--coco")
+            .arg(data.join("instances.json"))
+            .arg("--artifacts")
+            .arg(data.join("artifacts"))
+            .arg("--out")
+            .arg(dir.join("labels.json"))
+            .arg("--report")
+            .arg(dir.join("report.json")),
     );
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("report.json")).unwrap()).unwrap();
@@ -329,20 +315,15 @@ fn label_then_eval_on_a_synthetic_dataset() {
     assert!(unlabelled
         .iter()
         .all(|u| u["code"].is_string() && u["stage"].is_string()));
-    let eval = la3d()
-        .arg("eval")
-        .arg("--gt")
-        .arg(data.join("coco3d_gt.json"))
-        .arg("--pred")
-        .arg(dir.join("labels.json"))
-        .arg("--json")
-        .arg(dir.join("eval.json"))
-        .output()
-        .unwrap();
-    assert!(
-        eval.status.success(),
-        "{}",
-        String::from_utf8_lossy(&eval.stderr)
+    run_ok(
+        la3d()
+            .arg("eval")
+            .arg("--gt")
+            .arg(data.join("coco3d_gt.json"))
+            .arg("--pred")
+            .arg(dir.join("labels.json"))
+            .arg("--json")
+            .arg(dir.join("eval.json")),
     );
     let e: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
@@ -352,15 +333,10 @@ fn label_then_eval_on_a_synthetic_dataset() {
 
 #[test]
 fn quality_prints_a_row_per_profile_and_variant() {
-    let out = la3d()
-        .args(["quality", "--images", "3", "--seed", "2", "--cameras"])
-        .arg(cameras())
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let out = run_ok(
+        la3d()
+            .args(["quality", "--images", "3", "--seed", "2", "--cameras"])
+            .arg(cameras()),
     );
     let text = String::from_utf8(out.stdout).unwrap();
     for profile in ["clean", "realistic", "hard"] {

@@ -174,7 +174,7 @@ pub fn scene_stage(
 pub struct StageTimes {
     /// PnP with RANSAC and refinement.
     pub pnp: f64,
-    /// Rendering at unit scale, the depth ratio, the metric re-render and the checks.
+    /// Rendering at unit scale, the depth ratio and the mask and depth checks.
     pub scale: f64,
     /// Surface sampling and the box fit.
     pub box_fit: f64,
@@ -282,16 +282,17 @@ pub fn object_stage_with_matches(
     }
     // Scaling about the camera centre keeps the projection, so the pose stays valid.
     let cam_from_mesh = Similarity3::from_scaling(scale) * unit;
-    let metric = render(mesh, &scene.camera, &cam_from_mesh, &options);
-    let mask_iou = mask_iou(&metric.mask, &observed.bits);
-    let mut residuals: Vec<f64> = metric
+    // The metric pose renders the same mask with every depth times `scale`, so the unit
+    // render serves for the checks too.
+    let mask_iou = mask_iou(&rendered.mask, &observed.bits);
+    let mut residuals: Vec<f64> = rendered
         .depth
         .values_m
         .iter()
         .zip(&scene.depth.values_m)
         .zip(&observed.bits)
         .filter(|((r, d), m)| **m && DepthMap::is_valid_value(**r) && DepthMap::is_valid_value(**d))
-        .map(|((r, d), _)| (f64::from(*d - *r) / f64::from(*d)).abs())
+        .map(|((r, d), _)| ((f64::from(*d) - scale * f64::from(*r)) / f64::from(*d)).abs())
         .collect();
     let depth_residual = la3d_geometry::ransac::median(&mut residuals).unwrap_or(1.0);
 

@@ -31,8 +31,12 @@ fn synth(dir: &Path, images: usize, seed: u64, profile: Profile) {
     .unwrap();
 }
 
-/// Per labelled object, the 3D IoU with its own ground truth (joined by COCO id).
-fn own_ious(dir: &Path, config: &PipelineConfig) -> (Vec<f64>, la3d_pipeline::run::RunReport) {
+/// Per labelled object, its 3D IoU with its own ground truth (joined by COCO id) and its
+/// score.
+fn own_ious_and_scores(
+    dir: &Path,
+    config: &PipelineConfig,
+) -> (Vec<(f64, f64)>, la3d_pipeline::run::RunReport) {
     let coco = parse_instances(
         "instances.json",
         &std::fs::read(dir.join("instances.json")).unwrap(),
@@ -50,15 +54,23 @@ fn own_ious(dir: &Path, config: &PipelineConfig) -> (Vec<f64>, la3d_pipeline::ru
         .iter()
         .map(|a| (a.coco_annotation_id.unwrap(), a))
         .collect();
-    let ious = labels
+    let pairs = labels
         .annotations
         .iter()
         .map(|a| {
             let g = by_coco[&a.coco_annotation_id.unwrap()];
-            iou_omni3d(&corners_of(&a.bbox3D_cam), &corners_of(&g.bbox3D_cam))
+            (
+                iou_omni3d(&corners_of(&a.bbox3D_cam), &corners_of(&g.bbox3D_cam)),
+                a.score.unwrap(),
+            )
         })
         .collect();
-    (ious, report)
+    (pairs, report)
+}
+
+fn own_ious(dir: &Path, config: &PipelineConfig) -> (Vec<f64>, la3d_pipeline::run::RunReport) {
+    let (pairs, report) = own_ious_and_scores(dir, config);
+    (pairs.into_iter().map(|(iou, _)| iou).collect(), report)
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -141,32 +153,8 @@ fn the_score_ranks_boxes_by_true_iou_on_the_realistic_world() {
     let seed = 9;
     let dir = std::env::temp_dir().join(format!("la3d-pipeline-score-{}", std::process::id()));
     synth(&dir, 200, seed, Profile::Realistic);
-    let coco = parse_instances(
-        "instances.json",
-        &std::fs::read(dir.join("instances.json")).unwrap(),
-    )
-    .unwrap();
-    let (labels, _) = label_dataset(
-        &coco,
-        &dir.join("artifacts"),
-        &SelectionRules::default(),
-        &PipelineConfig::default(),
-    );
-    let gt = parse_coco3d("gt", &std::fs::read(dir.join("coco3d_gt.json")).unwrap()).unwrap();
-    let by_coco: HashMap<u64, _> = gt
-        .annotations
-        .iter()
-        .map(|a| (a.coco_annotation_id.unwrap(), a))
-        .collect();
-    let (mut scores, mut ious) = (Vec::new(), Vec::new());
-    for a in &labels.annotations {
-        let g = by_coco[&a.coco_annotation_id.unwrap()];
-        ious.push(iou_omni3d(
-            &corners_of(&a.bbox3D_cam),
-            &corners_of(&g.bbox3D_cam),
-        ));
-        scores.push(a.score.unwrap());
-    }
+    let (pairs, _) = own_ious_and_scores(&dir, &PipelineConfig::default());
+    let (ious, scores): (Vec<f64>, Vec<f64>) = pairs.into_iter().unzip();
     let rho = spearman(&scores, &ious);
     eprintln!(
         "seed {seed}: Spearman(score, true 3D IoU) = {rho:.3} over {} boxes",
