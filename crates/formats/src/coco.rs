@@ -8,14 +8,14 @@
 use std::collections::HashMap;
 
 use serde::de::IgnoredAny;
-use serde::{Deserialize, Deserializer};
+use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::located::{parse_located, split_indexed};
 use crate::mask::Segmentation;
 
 pub use crate::located::{FileError, RecordError};
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Image {
     pub id: u64,
     pub file_name: String,
@@ -23,7 +23,7 @@ pub struct Image {
     pub height: u32,
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Category {
     pub id: u64,
     pub name: String,
@@ -31,7 +31,7 @@ pub struct Category {
     pub supercategory: String,
 }
 
-#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Annotation {
     pub id: u64,
     pub image_id: u64,
@@ -307,6 +307,19 @@ mod tests {
          "segmentation": {"size": [3, 4], "counts": "01;"}}
       ]
     }"#;
+
+    #[test]
+    fn records_round_trip_through_their_json_form() {
+        let d = parse_instances("good.json", GOOD.as_bytes()).unwrap();
+        for a in &d.annotations {
+            let back: Annotation =
+                serde_json::from_value(serde_json::to_value(a).unwrap()).unwrap();
+            assert_eq!(&back, a);
+        }
+        let image: Image =
+            serde_json::from_value(serde_json::to_value(&d.images[0]).unwrap()).unwrap();
+        assert_eq!(image, d.images[0]);
+    }
 
     #[test]
     fn parses_all_three_segmentation_forms() {

@@ -6,6 +6,7 @@
 //! README documents); model backends (ONNX, remote) plug in behind the same stages later.
 
 pub mod artifacts;
+pub mod jobs;
 pub mod run;
 
 use la3d_formats::mask::Mask;

@@ -8,6 +8,7 @@ use la3d_formats::coco3d::{corners_of, parse_coco3d};
 use la3d_formats::selection::SelectionRules;
 use la3d_geometry::iou::iou_omni3d;
 use la3d_geometry::{DepthMap, PinholeCamera};
+use la3d_pipeline::jobs::{image_stem, load_scene, run_scene, DepthSource};
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::{scene_stage, PipelineConfig};
 use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
@@ -197,4 +198,45 @@ fn relative_depth_is_aligned_to_metric_depth() {
         &PipelineConfig::default()
     )
     .is_err());
+}
+
+#[test]
+fn a_scene_rebuilt_from_its_summary_is_the_scene_the_stage_computed() {
+    let dir = std::env::temp_dir().join(format!("la3d-pipeline-summary-{}", std::process::id()));
+    // The clean world writes an aligned depth map beside relative and metric depth.
+    synth(&dir, 2, 5, Profile::Clean);
+    let coco = parse_instances(
+        "instances.json",
+        &std::fs::read(dir.join("instances.json")).unwrap(),
+    )
+    .unwrap();
+    let root = dir.join("artifacts");
+    let config = PipelineConfig::default();
+    for image in &coco.images {
+        for drop_aligned in [false, true] {
+            let stem_dir = root.join(image_stem(image));
+            if drop_aligned {
+                std::fs::remove_file(stem_dir.join("depth_map.npy")).unwrap();
+            }
+            assert!(stem_dir.join("relative_depth.npy").is_file());
+            let (scene, summary) = run_scene(&root, image, &config).unwrap();
+            let expected = if drop_aligned {
+                DepthSource::RelativeDepth
+            } else {
+                DepthSource::DepthMap
+            };
+            assert_eq!(summary.depth_source, expected);
+            let json = serde_json::to_string(&summary).unwrap();
+            let back = load_scene(&root, image, &serde_json::from_str(&json).unwrap()).unwrap();
+            let bits = |d: &DepthMap| d.values_m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert!(bits(&back.depth) == bits(&scene.depth), "depth differs");
+            assert_eq!(back.camera, scene.camera);
+        }
+    }
+    let gone = coco.images[0].clone();
+    std::fs::remove_file(root.join(image_stem(&gone)).join("relative_depth.npy")).unwrap();
+    let summary = run_scene(&root, &coco.images[1], &config).unwrap().1;
+    let err = load_scene(&root, &gone, &summary).unwrap_err();
+    assert!(err.contains("relative_depth.npy"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
