@@ -354,6 +354,37 @@ impl Mask {
     }
 }
 
+impl serde::Serialize for Segmentation {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        #[derive(serde::Serialize)]
+        struct Rle<'a, C> {
+            size: [u32; 2],
+            counts: &'a C,
+        }
+        match self {
+            Segmentation::Polygons(p) => p.serialize(s),
+            Segmentation::Counts {
+                height,
+                width,
+                counts,
+            } => Rle {
+                size: [*height, *width],
+                counts,
+            }
+            .serialize(s),
+            Segmentation::Compressed {
+                height,
+                width,
+                counts,
+            } => Rle {
+                size: [*height, *width],
+                counts,
+            }
+            .serialize(s),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -439,36 +470,5 @@ mod tests {
         assert!(opened.get(6, 6) && opened.get(7, 7) && opened.get(1, 1) && !opened.get(0, 0));
         let thin = mask_from(&["........", "########", "........"]);
         assert_eq!(thin.open_square(3).area(), 0);
-    }
-}
-
-impl serde::Serialize for Segmentation {
-    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
-        #[derive(serde::Serialize)]
-        struct Rle<'a, C> {
-            size: [u32; 2],
-            counts: &'a C,
-        }
-        match self {
-            Segmentation::Polygons(p) => p.serialize(s),
-            Segmentation::Counts {
-                height,
-                width,
-                counts,
-            } => Rle {
-                size: [*height, *width],
-                counts,
-            }
-            .serialize(s),
-            Segmentation::Compressed {
-                height,
-                width,
-                counts,
-            } => Rle {
-                size: [*height, *width],
-                counts,
-            }
-            .serialize(s),
-        }
     }
 }
