@@ -1,0 +1,334 @@
+//! The durable job store: datasets, jobs with leases, attempts, results, skipped objects,
+//! workers and counters, behind one interface ([`Store`]) with a SQLite and a PostgreSQL
+//! backend ([`SqlStore`]). One conformance suite (`tests/conformance.rs`) runs against
+//! both.
+//!
+//! Leases follow the lessons of mature queues: a claim takes several jobs in one atomic
+//! statement and gives them a fresh random lease token; heartbeat, complete and fail
+//! must carry it, and every state change is guarded by `state = 'running' AND lease_token
+//! = $token`, so a result that arrives after its lease was reaped is refused
+//! ([`StoreError::LeaseLost`]) and counted, never applied. Times are milliseconds since
+//! the Unix epoch and are passed in by the caller, which keeps the store deterministic
+//! under test.
+
+mod sql;
+#[cfg(feature = "testing")]
+pub mod testing;
+
+use async_trait::async_trait;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+pub use sql::{Backend, SqlStore};
+
+#[derive(Debug, Error)]
+pub enum StoreError {
+    #[error("database: {0}")]
+    Database(#[from] sqlx::Error),
+    #[error("job {job} is not running under this lease (it was reaped, cancelled or finished)")]
+    LeaseLost { job: i64 },
+    #[error("{what} {id} not found")]
+    NotFound { what: &'static str, id: i64 },
+    #[error("stored {what} is not valid JSON: {message}")]
+    Corrupt { what: &'static str, message: String },
+    #[error("unsupported database URL {0:?}: expected sqlite://FILE or postgres://...")]
+    BadUrl(String),
+}
+
+pub type Result<T> = std::result::Result<T, StoreError>;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
+#[serde(rename_all = "snake_case")]
+pub enum JobKind {
+    /// One per image: depth and intrinsics.
+    Scene,
+    /// One per selected annotation; runnable once its image's scene job has succeeded.
+    Object,
+    /// Does nothing: the queue benchmark's job.
+    Noop,
+}
+
+impl JobKind {
+    pub const ALL: [JobKind; 3] = [JobKind::Scene, JobKind::Object, JobKind::Noop];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobKind::Scene => "scene",
+            JobKind::Object => "object",
+            JobKind::Noop => "noop",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.as_str() == s)
+    }
+}
+
+/// Job states. `blocked` object jobs wait for their scene job; `failed` is the dead state
+/// (attempts used up or a permanent error), kept with its attempt history.
+pub const STATES: [&str; 6] = [
+    "blocked",
+    "available",
+    "running",
+    "succeeded",
+    "failed",
+    "cancelled",
+];
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewJob {
+    pub kind: JobKind,
+    /// The image's position in the COCO file: object jobs wait for the scene job with the
+    /// same key.
+    pub image_key: i64,
+    pub annotation_id: Option<i64>,
+    pub payload: serde_json::Value,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SkippedObject {
+    pub image_id: i64,
+    pub annotation_id: i64,
+    pub code: String,
+    pub detail: serde_json::Value,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct NewDataset {
+    pub name: String,
+    pub spec: serde_json::Value,
+    pub images_total: i64,
+    pub objects_total: i64,
+    pub jobs: Vec<NewJob>,
+    pub skipped: Vec<SkippedObject>,
+    pub max_attempts: i64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct Created {
+    pub id: i64,
+    /// `false` when a dataset of that name existed: submission is idempotent by name.
+    pub created: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetRow {
+    pub id: i64,
+    pub name: String,
+    pub spec: serde_json::Value,
+    pub cancelled: bool,
+    pub images_total: i64,
+    pub objects_total: i64,
+    pub created_ms: i64,
+}
+
+/// Counts a progress report is built from.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct DatasetCounts {
+    /// (kind, state) -> jobs.
+    pub jobs: Vec<(JobKind, String, i64)>,
+    /// Skipped at submission, by reason.
+    pub skipped: Vec<(String, i64)>,
+    /// Dead jobs, by error code.
+    pub failed: Vec<(String, i64)>,
+    /// Object jobs that succeeded, by outcome (`box` or why there is none).
+    pub object_outcomes: Vec<(String, i64)>,
+    /// Jobs that succeeded at or after the `since_ms` asked for.
+    pub succeeded_since: i64,
+    /// Recent stage durations (stage, milliseconds), newest first.
+    pub stage_ms: Vec<(String, f64)>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ClaimRequest<'a> {
+    pub worker: &'a str,
+    pub kinds: &'a [JobKind],
+    pub max: usize,
+    pub lease_ms: i64,
+    pub now_ms: i64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClaimedJob {
+    pub id: i64,
+    pub dataset_id: i64,
+    pub kind: JobKind,
+    pub attempt: i64,
+    pub lease_token: String,
+    pub lease_expires_ms: i64,
+    pub payload: serde_json::Value,
+    pub dataset_spec: serde_json::Value,
+    /// For object jobs: the result of the image's scene job.
+    pub scene: Option<serde_json::Value>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum HeartbeatReply {
+    Extended {
+        lease_expires_ms: i64,
+    },
+    /// The dataset was cancelled: stop, and do not post a result.
+    Cancelled,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobSuccess {
+    /// For object jobs `box` or the reason there is none; `ok` otherwise.
+    pub outcome: String,
+    pub result: serde_json::Value,
+    /// Stage durations to record (stage, milliseconds).
+    #[serde(default)]
+    pub stage_ms: Vec<(String, f64)>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct JobFailure {
+    pub code: String,
+    pub message: String,
+    /// Worth retrying (a model server timed out) or not (the image is corrupt).
+    pub transient: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RetryPolicy {
+    pub base_ms: i64,
+    pub cap_ms: i64,
+    /// Multiplies the delay: drawn by the caller from e.g. [0.9, 1.1].
+    pub jitter: f64,
+}
+
+impl RetryPolicy {
+    /// Capped exponential backoff: `base * 2^(attempt-1)`, at most `cap`, times the jitter.
+    pub fn delay_ms(&self, attempt: i64) -> i64 {
+        let doublings = (attempt - 1).clamp(0, 40) as u32;
+        let raw = self.base_ms.saturating_mul(1i64 << doublings.min(62));
+        ((raw.min(self.cap_ms) as f64) * self.jitter).round() as i64
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum FailOutcome {
+    /// Back in the queue, runnable at this time.
+    Retrying { run_at_ms: i64 },
+    /// Dead: attempts used up or the error was permanent.
+    Dead,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Attempt {
+    pub attempt: i64,
+    pub worker: String,
+    pub started_ms: i64,
+    pub finished_ms: Option<i64>,
+    pub outcome: Option<String>,
+    pub error_code: Option<String>,
+    pub error_message: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FailedJob {
+    pub id: i64,
+    pub kind: JobKind,
+    pub image_key: i64,
+    pub annotation_id: Option<i64>,
+    pub code: String,
+    pub message: String,
+    pub attempts: Vec<Attempt>,
+}
+
+/// A page of stored results, in job id order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResultRow {
+    pub job_id: i64,
+    pub image_key: i64,
+    pub annotation_id: Option<i64>,
+    pub outcome: String,
+    pub result: serde_json::Value,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WorkerRow {
+    pub id: String,
+    pub started_ms: i64,
+    pub last_seen_ms: i64,
+}
+
+#[async_trait]
+pub trait Store: Send + Sync {
+    /// Creates the dataset with its jobs and skipped objects in one transaction, or returns
+    /// the existing dataset of that name untouched.
+    async fn create_dataset(&self, new: &NewDataset, now_ms: i64) -> Result<Created>;
+    async fn dataset(&self, id: i64) -> Result<DatasetRow>;
+    async fn datasets(&self) -> Result<Vec<DatasetRow>>;
+    /// Counts for a progress report; `since_ms` bounds the throughput window and
+    /// `stage_samples` the durations returned.
+    async fn dataset_counts(
+        &self,
+        id: i64,
+        since_ms: i64,
+        stage_samples: i64,
+    ) -> Result<DatasetCounts>;
+
+    /// Atomically leases up to `max` runnable jobs of the given kinds.
+    async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<ClaimedJob>>;
+    async fn heartbeat(
+        &self,
+        job: i64,
+        token: &str,
+        lease_ms: i64,
+        now_ms: i64,
+    ) -> Result<HeartbeatReply>;
+    async fn complete(
+        &self,
+        job: i64,
+        token: &str,
+        success: &JobSuccess,
+        now_ms: i64,
+    ) -> Result<()>;
+    async fn fail(
+        &self,
+        job: i64,
+        token: &str,
+        failure: &JobFailure,
+        policy: &RetryPolicy,
+        now_ms: i64,
+    ) -> Result<FailOutcome>;
+    /// Returns expired leases to the queue (or to the dead state when their attempts are
+    /// used up); returns how many.
+    async fn reap_expired(&self, policy: &RetryPolicy, now_ms: i64) -> Result<i64>;
+
+    /// Dead jobs back to the queue (object jobs wait again if their scene has not
+    /// succeeded), each with `extra_attempts` more; returns how many.
+    async fn retry_failed(&self, dataset: i64, extra_attempts: i64, now_ms: i64) -> Result<i64>;
+    /// Cancels every unfinished job of the dataset, running ones included (their workers
+    /// learn of it in the heartbeat reply); returns how many.
+    async fn cancel(&self, dataset: i64) -> Result<i64>;
+    async fn failures(&self, dataset: i64, limit: i64) -> Result<Vec<FailedJob>>;
+    async fn skipped(&self, dataset: i64) -> Result<Vec<SkippedObject>>;
+    /// Succeeded jobs of `kind` with id > `after`, at most `limit`, in id order: the
+    /// export streams pages of these.
+    async fn results_page(
+        &self,
+        dataset: i64,
+        kind: JobKind,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<ResultRow>>;
+
+    async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()>;
+    async fn workers(&self) -> Result<Vec<WorkerRow>>;
+    /// Jobs by (kind, state) over every dataset.
+    async fn job_counts(&self) -> Result<Vec<(JobKind, String, i64)>>;
+    /// `stale_results`, `lease_expiries`, `attempts`.
+    async fn counters(&self) -> Result<Vec<(String, i64)>>;
+    /// Recent stage durations over every dataset, newest first.
+    async fn recent_stage_ms(&self, limit: i64) -> Result<Vec<(String, f64)>>;
+    /// A cheap round trip, for readiness.
+    async fn ping(&self) -> Result<()>;
+}
+
+/// A fresh random lease token (128 bits, hex).
+pub fn new_token() -> String {
+    let v: u128 = rand::random();
+    format!("{v:032x}")
+}

@@ -1,0 +1,966 @@
+//! [`Store`] on SQLite and PostgreSQL through sqlx's runtime-chosen `Any` driver with
+//! runtime (not compile-time checked) queries. The SQL is shared; where the dialects
+//! differ (claiming with `FOR UPDATE SKIP LOCKED`, write transactions, start-up pragmas,
+//! the migration lock) [`Backend`] picks the text.
+//!
+//! SQLite write transactions start with `BEGIN IMMEDIATE`: a deferred transaction that
+//! reads and then writes fails with SQLITE_BUSY, without waiting, when another writer
+//! committed in between.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use async_trait::async_trait;
+use sqlx::any::{AnyPoolOptions, AnyRow};
+use sqlx::{AnyPool, Executor, Row};
+
+use crate::{
+    Attempt, ClaimRequest, ClaimedJob, Created, DatasetCounts, DatasetRow, FailOutcome, FailedJob,
+    HeartbeatReply, JobFailure, JobKind, JobSuccess, NewDataset, Result, ResultRow, RetryPolicy,
+    SkippedObject, Store, StoreError, WorkerRow,
+};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    Postgres,
+}
+
+const MIGRATIONS_SQLITE: &[(i64, &str)] =
+    &[(1, include_str!("../../../migrations/sqlite/0001_init.sql"))];
+const MIGRATIONS_POSTGRES: &[(i64, &str)] = &[(
+    1,
+    include_str!("../../../migrations/postgres/0001_init.sql"),
+)];
+
+/// Job rows are inserted this many at a time when a dataset is created.
+const INSERT_BATCH: usize = 200;
+
+pub struct SqlStore {
+    pool: AnyPool,
+    backend: Backend,
+}
+
+type Tx = sqlx::Transaction<'static, sqlx::Any>;
+
+fn json_text(v: &serde_json::Value) -> String {
+    v.to_string()
+}
+
+fn parse_json(what: &'static str, text: &str) -> Result<serde_json::Value> {
+    serde_json::from_str(text).map_err(|e| StoreError::Corrupt {
+        what,
+        message: e.to_string(),
+    })
+}
+
+fn kind_of(row: &AnyRow, column: &str) -> Result<JobKind> {
+    let text: String = row.try_get(column)?;
+    JobKind::parse(&text).ok_or(StoreError::Corrupt {
+        what: "job kind",
+        message: text,
+    })
+}
+
+/// `$first, $first+1, ...`: placeholders for an `IN (...)` list.
+fn placeholders(first: usize, n: usize) -> String {
+    (first..first + n)
+        .map(|i| format!("${i}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+impl SqlStore {
+    /// Connects to `sqlite://FILE` (created if missing) or `postgres://...` and applies the
+    /// migrations not yet applied.
+    pub async fn connect(url: &str) -> Result<Self> {
+        sqlx::any::install_default_drivers();
+        let (backend, url) = if let Some(rest) = url.strip_prefix("sqlite://") {
+            let with_mode = if rest.contains('?') {
+                format!("sqlite://{rest}")
+            } else {
+                format!("sqlite://{rest}?mode=rwc")
+            };
+            (Backend::Sqlite, with_mode)
+        } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            (Backend::Postgres, url.to_string())
+        } else {
+            return Err(StoreError::BadUrl(url.to_string()));
+        };
+        let options = AnyPoolOptions::new()
+            .max_connections(match backend {
+                Backend::Sqlite => 4,
+                Backend::Postgres => 16,
+            })
+            .after_connect(move |conn, _| {
+                Box::pin(async move {
+                    if backend == Backend::Sqlite {
+                        // WAL lets readers run beside the writer; NORMAL syncs at
+                        // checkpoints, durable against process crashes (not power loss).
+                        conn.execute(
+                            "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; \
+                             PRAGMA busy_timeout = 30000; PRAGMA foreign_keys = ON;",
+                        )
+                        .await?;
+                    }
+                    Ok(())
+                })
+            });
+        let pool = options.connect(&url).await?;
+        let store = Self { pool, backend };
+        store.migrate().await?;
+        Ok(store)
+    }
+
+    pub fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    async fn begin_write(&self) -> Result<Tx> {
+        Ok(match self.backend {
+            Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
+            Backend::Postgres => self.pool.begin().await?,
+        })
+    }
+
+    async fn migrate(&self) -> Result<()> {
+        let mut tx = self.begin_write().await?;
+        if self.backend == Backend::Postgres {
+            // Several coordinators may start at once; one applies, the others wait.
+            tx.execute("SELECT pg_advisory_xact_lock(74263001)").await?;
+        }
+        tx.execute("CREATE TABLE IF NOT EXISTS la3d_migrations (version BIGINT PRIMARY KEY)")
+            .await?;
+        let applied: BTreeSet<i64> = sqlx::query("SELECT version FROM la3d_migrations")
+            .fetch_all(&mut *tx)
+            .await?
+            .iter()
+            .map(|r| r.try_get::<i64, _>(0))
+            .collect::<std::result::Result<_, _>>()?;
+        let all = match self.backend {
+            Backend::Sqlite => MIGRATIONS_SQLITE,
+            Backend::Postgres => MIGRATIONS_POSTGRES,
+        };
+        for (version, text) in all {
+            if applied.contains(version) {
+                continue;
+            }
+            sqlx::raw_sql(sqlx::AssertSqlSafe(*text))
+                .execute(&mut *tx)
+                .await?;
+            sqlx::query("INSERT INTO la3d_migrations (version) VALUES ($1)")
+                .bind(*version)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn bump_counter(&self, name: &str, by: i64) -> Result<()> {
+        sqlx::query("UPDATE counters SET value = value + $1 WHERE name = $2")
+            .bind(by)
+            .bind(name)
+            .execute(&self.pool)
+            .await?;
+        Ok(())
+    }
+}
+
+fn dataset_row(r: &AnyRow) -> Result<DatasetRow> {
+    Ok(DatasetRow {
+        id: r.try_get("id")?,
+        name: r.try_get("name")?,
+        spec: parse_json("dataset spec", &r.try_get::<String, _>("spec")?)?,
+        cancelled: r.try_get::<i64, _>("cancelled")? != 0,
+        images_total: r.try_get("images_total")?,
+        objects_total: r.try_get("objects_total")?,
+        created_ms: r.try_get("created_ms")?,
+    })
+}
+
+const DATASET_COLUMNS: &str = "id, name, spec, cancelled, images_total, objects_total, created_ms";
+
+/// Object jobs of a scene that died can never run: they end with the scene's failure as
+/// their reason, so that every selected object has one.
+async fn propagate_scene_death(
+    tx: &mut Tx,
+    dataset: i64,
+    image_key: i64,
+    now_ms: i64,
+) -> Result<()> {
+    sqlx::query(
+        "UPDATE jobs SET state = 'failed', error_code = 'scene_failed', \
+         error_message = 'the scene job of this image failed', finished_ms = $1 \
+         WHERE dataset_id = $2 AND image_key = $3 AND kind = 'object' AND state = 'blocked'",
+    )
+    .bind(now_ms)
+    .bind(dataset)
+    .bind(image_key)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+async fn finish_attempt(
+    tx: &mut Tx,
+    job: i64,
+    attempt: i64,
+    outcome: &str,
+    error: Option<(&str, &str)>,
+    now_ms: i64,
+) -> Result<()> {
+    sqlx::query(
+        "UPDATE attempts SET finished_ms = $1, outcome = $2, error_code = $3, error_message = $4 \
+         WHERE job_id = $5 AND attempt = $6",
+    )
+    .bind(now_ms)
+    .bind(outcome)
+    .bind(error.map(|e| e.0.to_string()))
+    .bind(error.map(|e| e.1.to_string()))
+    .bind(job)
+    .bind(attempt)
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
+}
+
+#[async_trait]
+impl Store for SqlStore {
+    async fn create_dataset(&self, new: &NewDataset, now_ms: i64) -> Result<Created> {
+        let mut tx = self.begin_write().await?;
+        let existing = sqlx::query("SELECT id FROM datasets WHERE name = $1")
+            .bind(&new.name)
+            .fetch_optional(&mut *tx)
+            .await?;
+        if let Some(row) = existing {
+            return Ok(Created {
+                id: row.try_get(0)?,
+                created: false,
+            });
+        }
+        let id: i64 = sqlx::query(
+            "INSERT INTO datasets (name, spec, cancelled, images_total, objects_total, created_ms) \
+             VALUES ($1, $2, 0, $3, $4, $5) RETURNING id",
+        )
+        .bind(&new.name)
+        .bind(json_text(&new.spec))
+        .bind(new.images_total)
+        .bind(new.objects_total)
+        .bind(now_ms)
+        .fetch_one(&mut *tx)
+        .await?
+        .try_get(0)?;
+        for chunk in new.jobs.chunks(INSERT_BATCH) {
+            let rows: Vec<String> = (0..chunk.len())
+                .map(|i| format!("({})", placeholders(i * 8 + 1, 8)))
+                .collect();
+            let text = format!(
+                "INSERT INTO jobs (dataset_id, kind, image_key, annotation_id, payload, state, \
+                 max_attempts, run_at_ms) VALUES {}",
+                rows.join(", ")
+            );
+            let mut q = sqlx::query(sqlx::AssertSqlSafe(text));
+            for job in chunk {
+                let state = if job.kind == JobKind::Object {
+                    "blocked"
+                } else {
+                    "available"
+                };
+                q = q
+                    .bind(id)
+                    .bind(job.kind.as_str())
+                    .bind(job.image_key)
+                    .bind(job.annotation_id)
+                    .bind(json_text(&job.payload))
+                    .bind(state)
+                    .bind(new.max_attempts)
+                    .bind(now_ms);
+            }
+            q.execute(&mut *tx).await?;
+        }
+        for chunk in new.skipped.chunks(INSERT_BATCH) {
+            let rows: Vec<String> = (0..chunk.len())
+                .map(|i| format!("({})", placeholders(i * 5 + 1, 5)))
+                .collect();
+            let text = format!(
+                "INSERT INTO skipped (dataset_id, image_id, annotation_id, code, detail) VALUES {}",
+                rows.join(", ")
+            );
+            let mut q = sqlx::query(sqlx::AssertSqlSafe(text));
+            for s in chunk {
+                q = q
+                    .bind(id)
+                    .bind(s.image_id)
+                    .bind(s.annotation_id)
+                    .bind(s.code.clone())
+                    .bind(json_text(&s.detail));
+            }
+            q.execute(&mut *tx).await?;
+        }
+        tx.commit().await?;
+        Ok(Created { id, created: true })
+    }
+
+    async fn dataset(&self, id: i64) -> Result<DatasetRow> {
+        let text = format!("SELECT {DATASET_COLUMNS} FROM datasets WHERE id = $1");
+        let row = sqlx::query(sqlx::AssertSqlSafe(text))
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or(StoreError::NotFound {
+                what: "dataset",
+                id,
+            })?;
+        dataset_row(&row)
+    }
+
+    async fn datasets(&self) -> Result<Vec<DatasetRow>> {
+        let text = format!("SELECT {DATASET_COLUMNS} FROM datasets ORDER BY id");
+        sqlx::query(sqlx::AssertSqlSafe(text))
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(dataset_row)
+            .collect()
+    }
+
+    async fn dataset_counts(
+        &self,
+        id: i64,
+        since_ms: i64,
+        stage_samples: i64,
+    ) -> Result<DatasetCounts> {
+        let mut counts = DatasetCounts::default();
+        for r in sqlx::query(
+            "SELECT kind, state, COUNT(*) AS n FROM jobs WHERE dataset_id = $1 \
+             GROUP BY kind, state ORDER BY kind, state",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?
+        {
+            counts
+                .jobs
+                .push((kind_of(&r, "kind")?, r.try_get("state")?, r.try_get("n")?));
+        }
+        let grouped = |sql: &'static str| {
+            let pool = &self.pool;
+            async move {
+                sqlx::query(sql)
+                    .bind(id)
+                    .fetch_all(pool)
+                    .await?
+                    .iter()
+                    .map(|r| Ok((r.try_get::<String, _>(0)?, r.try_get::<i64, _>(1)?)))
+                    .collect::<Result<Vec<_>>>()
+            }
+        };
+        counts.skipped = grouped(
+            "SELECT code, COUNT(*) FROM skipped WHERE dataset_id = $1 GROUP BY code ORDER BY code",
+        )
+        .await?;
+        counts.failed = grouped(
+            "SELECT COALESCE(error_code, 'unknown'), COUNT(*) FROM jobs \
+             WHERE dataset_id = $1 AND state = 'failed' GROUP BY error_code ORDER BY 1",
+        )
+        .await?;
+        counts.object_outcomes = grouped(
+            "SELECT COALESCE(outcome, 'unknown'), COUNT(*) FROM jobs WHERE dataset_id = $1 \
+             AND kind = 'object' AND state = 'succeeded' GROUP BY outcome ORDER BY 1",
+        )
+        .await?;
+        counts.succeeded_since = sqlx::query(
+            "SELECT COUNT(*) FROM jobs WHERE dataset_id = $1 AND state = 'succeeded' \
+             AND finished_ms >= $2",
+        )
+        .bind(id)
+        .bind(since_ms)
+        .fetch_one(&self.pool)
+        .await?
+        .try_get(0)?;
+        counts.stage_ms = sqlx::query(
+            "SELECT stage, ms FROM stage_times WHERE dataset_id = $1 ORDER BY id DESC LIMIT $2",
+        )
+        .bind(id)
+        .bind(stage_samples)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|r| Ok((r.try_get::<String, _>(0)?, r.try_get::<f64, _>(1)?)))
+        .collect::<Result<_>>()?;
+        Ok(counts)
+    }
+
+    async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<ClaimedJob>> {
+        if request.max == 0 || request.kinds.is_empty() {
+            return Ok(Vec::new());
+        }
+        let token = crate::new_token();
+        let expires = request.now_ms + request.lease_ms;
+        let lock = match self.backend {
+            Backend::Postgres => " FOR UPDATE SKIP LOCKED",
+            Backend::Sqlite => "",
+        };
+        let text = format!(
+            "UPDATE jobs SET state = 'running', attempt = attempt + 1, lease_token = $1, \
+             lease_expires_ms = $2, worker = $3 WHERE id IN (SELECT id FROM jobs \
+             WHERE state = 'available' AND run_at_ms <= $4 AND kind IN ({}) \
+             ORDER BY run_at_ms, id LIMIT $5{lock}) \
+             RETURNING id, dataset_id, kind, attempt, payload, image_key",
+            placeholders(6, request.kinds.len())
+        );
+        let mut tx = self.begin_write().await?;
+        let mut q = sqlx::query(sqlx::AssertSqlSafe(text))
+            .bind(token.clone())
+            .bind(expires)
+            .bind(request.worker)
+            .bind(request.now_ms)
+            .bind(request.max as i64);
+        for k in request.kinds {
+            q = q.bind(k.as_str());
+        }
+        let rows = q.fetch_all(&mut *tx).await?;
+        let mut jobs = Vec::with_capacity(rows.len());
+        let mut images: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
+        for r in &rows {
+            let kind = kind_of(r, "kind")?;
+            let job = ClaimedJob {
+                id: r.try_get("id")?,
+                dataset_id: r.try_get("dataset_id")?,
+                kind,
+                attempt: r.try_get("attempt")?,
+                lease_token: token.clone(),
+                lease_expires_ms: expires,
+                payload: parse_json("job payload", &r.try_get::<String, _>("payload")?)?,
+                dataset_spec: serde_json::Value::Null,
+                scene: None,
+            };
+            if kind == JobKind::Object {
+                images
+                    .entry(job.dataset_id)
+                    .or_default()
+                    .push(r.try_get("image_key")?);
+            }
+            jobs.push((job, r.try_get::<i64, _>("image_key")?));
+        }
+        if !jobs.is_empty() {
+            let rows: Vec<String> = (0..jobs.len())
+                .map(|i| format!("({})", placeholders(i * 4 + 1, 4)))
+                .collect();
+            let text = format!(
+                "INSERT INTO attempts (job_id, attempt, worker, started_ms) VALUES {}",
+                rows.join(", ")
+            );
+            let mut q = sqlx::query(sqlx::AssertSqlSafe(text));
+            for (j, _) in &jobs {
+                q = q
+                    .bind(j.id)
+                    .bind(j.attempt)
+                    .bind(request.worker)
+                    .bind(request.now_ms);
+            }
+            q.execute(&mut *tx).await?;
+        }
+        sqlx::query(
+            "INSERT INTO workers (id, started_ms, last_seen_ms) VALUES ($1, $2, $2) \
+             ON CONFLICT (id) DO UPDATE SET last_seen_ms = excluded.last_seen_ms",
+        )
+        .bind(request.worker)
+        .bind(request.now_ms)
+        .execute(&mut *tx)
+        .await?;
+        tx.commit().await?;
+
+        let datasets: BTreeSet<i64> = jobs.iter().map(|(j, _)| j.dataset_id).collect();
+        let mut specs = BTreeMap::new();
+        for d in datasets {
+            let row = sqlx::query("SELECT spec FROM datasets WHERE id = $1")
+                .bind(d)
+                .fetch_one(&self.pool)
+                .await?;
+            specs.insert(
+                d,
+                parse_json("dataset spec", &row.try_get::<String, _>(0)?)?,
+            );
+        }
+        let mut scenes: BTreeMap<(i64, i64), serde_json::Value> = BTreeMap::new();
+        for (dataset, keys) in images {
+            let text = format!(
+                "SELECT image_key, result FROM jobs WHERE dataset_id = $1 AND kind = 'scene' \
+                 AND state = 'succeeded' AND image_key IN ({})",
+                placeholders(2, keys.len())
+            );
+            let mut q = sqlx::query(sqlx::AssertSqlSafe(text)).bind(dataset);
+            for k in &keys {
+                q = q.bind(*k);
+            }
+            for r in q.fetch_all(&self.pool).await? {
+                let result: Option<String> = r.try_get(1)?;
+                if let Some(text) = result {
+                    scenes.insert((dataset, r.try_get(0)?), parse_json("scene result", &text)?);
+                }
+            }
+        }
+        Ok(jobs
+            .into_iter()
+            .map(|(mut j, image_key)| {
+                j.dataset_spec = specs.get(&j.dataset_id).cloned().unwrap_or_default();
+                if j.kind == JobKind::Object {
+                    j.scene = scenes.get(&(j.dataset_id, image_key)).cloned();
+                }
+                j
+            })
+            .collect())
+    }
+
+    async fn heartbeat(
+        &self,
+        job: i64,
+        token: &str,
+        lease_ms: i64,
+        now_ms: i64,
+    ) -> Result<HeartbeatReply> {
+        let expires = now_ms + lease_ms;
+        let extended = sqlx::query(
+            "UPDATE jobs SET lease_expires_ms = $1 WHERE id = $2 AND lease_token = $3 \
+             AND state = 'running' RETURNING worker",
+        )
+        .bind(expires)
+        .bind(job)
+        .bind(token)
+        .fetch_optional(&self.pool)
+        .await?;
+        if let Some(row) = extended {
+            let worker: Option<String> = row.try_get(0)?;
+            if let Some(w) = worker {
+                self.touch_worker(&w, now_ms).await?;
+            }
+            return Ok(HeartbeatReply::Extended {
+                lease_expires_ms: expires,
+            });
+        }
+        let state = sqlx::query("SELECT state FROM jobs WHERE id = $1 AND lease_token = $2")
+            .bind(job)
+            .bind(token)
+            .fetch_optional(&self.pool)
+            .await?;
+        match state {
+            Some(r) if r.try_get::<String, _>(0)? == "cancelled" => Ok(HeartbeatReply::Cancelled),
+            _ => Err(StoreError::LeaseLost { job }),
+        }
+    }
+
+    async fn complete(
+        &self,
+        job: i64,
+        token: &str,
+        success: &JobSuccess,
+        now_ms: i64,
+    ) -> Result<()> {
+        let mut tx = self.begin_write().await?;
+        let row = sqlx::query(
+            "UPDATE jobs SET state = 'succeeded', result = $1, outcome = $2, finished_ms = $3, \
+             lease_token = NULL, lease_expires_ms = NULL WHERE id = $4 AND lease_token = $5 \
+             AND state = 'running' RETURNING kind, dataset_id, image_key, attempt",
+        )
+        .bind(json_text(&success.result))
+        .bind(&success.outcome)
+        .bind(now_ms)
+        .bind(job)
+        .bind(token)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(row) = row else {
+            tx.rollback().await?;
+            self.bump_counter("stale_results", 1).await?;
+            return Err(StoreError::LeaseLost { job });
+        };
+        let kind = kind_of(&row, "kind")?;
+        let dataset: i64 = row.try_get("dataset_id")?;
+        let image_key: i64 = row.try_get("image_key")?;
+        let attempt: i64 = row.try_get("attempt")?;
+        finish_attempt(&mut tx, job, attempt, "succeeded", None, now_ms).await?;
+        if kind == JobKind::Scene {
+            sqlx::query(
+                "UPDATE jobs SET state = 'available', run_at_ms = $1 WHERE dataset_id = $2 \
+                 AND image_key = $3 AND kind = 'object' AND state = 'blocked'",
+            )
+            .bind(now_ms)
+            .bind(dataset)
+            .bind(image_key)
+            .execute(&mut *tx)
+            .await?;
+        }
+        if !success.stage_ms.is_empty() {
+            let rows: Vec<String> = (0..success.stage_ms.len())
+                .map(|i| format!("({})", placeholders(i * 3 + 1, 3)))
+                .collect();
+            let text = format!(
+                "INSERT INTO stage_times (dataset_id, stage, ms) VALUES {}",
+                rows.join(", ")
+            );
+            let mut q = sqlx::query(sqlx::AssertSqlSafe(text));
+            for (stage, ms) in &success.stage_ms {
+                q = q.bind(dataset).bind(stage.clone()).bind(*ms);
+            }
+            q.execute(&mut *tx).await?;
+        }
+        tx.commit().await?;
+        Ok(())
+    }
+
+    async fn fail(
+        &self,
+        job: i64,
+        token: &str,
+        failure: &JobFailure,
+        policy: &RetryPolicy,
+        now_ms: i64,
+    ) -> Result<FailOutcome> {
+        let mut tx = self.begin_write().await?;
+        let row = sqlx::query(
+            "SELECT attempt, max_attempts, kind, dataset_id, image_key FROM jobs \
+             WHERE id = $1 AND lease_token = $2 AND state = 'running'",
+        )
+        .bind(job)
+        .bind(token)
+        .fetch_optional(&mut *tx)
+        .await?;
+        let Some(row) = row else {
+            tx.rollback().await?;
+            self.bump_counter("stale_results", 1).await?;
+            return Err(StoreError::LeaseLost { job });
+        };
+        let attempt: i64 = row.try_get("attempt")?;
+        let max_attempts: i64 = row.try_get("max_attempts")?;
+        let kind = kind_of(&row, "kind")?;
+        let outcome = if failure.transient && attempt < max_attempts {
+            FailOutcome::Retrying {
+                run_at_ms: now_ms + policy.delay_ms(attempt),
+            }
+        } else {
+            FailOutcome::Dead
+        };
+        let (state, run_at, finished) = match outcome {
+            FailOutcome::Retrying { run_at_ms } => ("available", run_at_ms, None),
+            FailOutcome::Dead => ("failed", now_ms, Some(now_ms)),
+        };
+        sqlx::query(
+            "UPDATE jobs SET state = $1, run_at_ms = $2, error_code = $3, error_message = $4, \
+             finished_ms = $5, lease_token = NULL, lease_expires_ms = NULL \
+             WHERE id = $6 AND lease_token = $7 AND state = 'running'",
+        )
+        .bind(state)
+        .bind(run_at)
+        .bind(&failure.code)
+        .bind(&failure.message)
+        .bind(finished)
+        .bind(job)
+        .bind(token)
+        .execute(&mut *tx)
+        .await?;
+        finish_attempt(
+            &mut tx,
+            job,
+            attempt,
+            "failed",
+            Some((&failure.code, &failure.message)),
+            now_ms,
+        )
+        .await?;
+        if kind == JobKind::Scene && outcome == FailOutcome::Dead {
+            let dataset: i64 = row.try_get("dataset_id")?;
+            let image_key: i64 = row.try_get("image_key")?;
+            propagate_scene_death(&mut tx, dataset, image_key, now_ms).await?;
+        }
+        tx.commit().await?;
+        Ok(outcome)
+    }
+
+    async fn reap_expired(&self, policy: &RetryPolicy, now_ms: i64) -> Result<i64> {
+        let mut tx = self.begin_write().await?;
+        let rows = sqlx::query(
+            "SELECT id, attempt, max_attempts, kind, dataset_id, image_key FROM jobs \
+             WHERE state = 'running' AND lease_expires_ms < $1 ORDER BY id LIMIT 1000",
+        )
+        .bind(now_ms)
+        .fetch_all(&mut *tx)
+        .await?;
+        let mut reaped = 0;
+        for r in &rows {
+            let id: i64 = r.try_get("id")?;
+            let attempt: i64 = r.try_get("attempt")?;
+            let retry = attempt < r.try_get::<i64, _>("max_attempts")?;
+            let (state, run_at) = if retry {
+                ("available", now_ms + policy.delay_ms(attempt))
+            } else {
+                ("failed", now_ms)
+            };
+            // Guarded again: a heartbeat may have extended the lease since the select.
+            let done = sqlx::query(
+                "UPDATE jobs SET state = $1, run_at_ms = $2, lease_token = NULL, \
+                 lease_expires_ms = NULL, error_code = 'lease_expired', \
+                 error_message = 'the worker stopped heartbeating', \
+                 finished_ms = $3 WHERE id = $4 AND state = 'running' AND lease_expires_ms < $5",
+            )
+            .bind(state)
+            .bind(run_at)
+            .bind((!retry).then_some(now_ms))
+            .bind(id)
+            .bind(now_ms)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+            if done == 0 {
+                continue;
+            }
+            reaped += 1;
+            finish_attempt(
+                &mut tx,
+                id,
+                attempt,
+                "lease_expired",
+                Some(("lease_expired", "the worker stopped heartbeating")),
+                now_ms,
+            )
+            .await?;
+            if !retry && kind_of(r, "kind")? == JobKind::Scene {
+                let dataset: i64 = r.try_get("dataset_id")?;
+                let image_key: i64 = r.try_get("image_key")?;
+                propagate_scene_death(&mut tx, dataset, image_key, now_ms).await?;
+            }
+        }
+        if reaped > 0 {
+            sqlx::query("UPDATE counters SET value = value + $1 WHERE name = 'lease_expiries'")
+                .bind(reaped)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(reaped)
+    }
+
+    async fn retry_failed(&self, dataset: i64, extra_attempts: i64, now_ms: i64) -> Result<i64> {
+        let mut tx = self.begin_write().await?;
+        let reset = "max_attempts = attempt + $1, run_at_ms = $2, error_code = NULL, \
+                     error_message = NULL, finished_ms = NULL";
+        let others = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "UPDATE jobs SET state = 'available', {reset} \
+             WHERE dataset_id = $3 AND state = 'failed' AND kind <> 'object'"
+        )))
+        .bind(extra_attempts)
+        .bind(now_ms)
+        .bind(dataset)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        let objects = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "UPDATE jobs SET state = CASE WHEN EXISTS (SELECT 1 FROM jobs s \
+             WHERE s.dataset_id = jobs.dataset_id AND s.image_key = jobs.image_key \
+             AND s.kind = 'scene' AND s.state = 'succeeded') THEN 'available' ELSE 'blocked' END, \
+             {reset} WHERE dataset_id = $3 AND state = 'failed' AND kind = 'object'"
+        )))
+        .bind(extra_attempts)
+        .bind(now_ms)
+        .bind(dataset)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok((others + objects) as i64)
+    }
+
+    async fn cancel(&self, dataset: i64) -> Result<i64> {
+        let mut tx = self.begin_write().await?;
+        let found = sqlx::query("UPDATE datasets SET cancelled = 1 WHERE id = $1")
+            .bind(dataset)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        if found == 0 {
+            return Err(StoreError::NotFound {
+                what: "dataset",
+                id: dataset,
+            });
+        }
+        let n = sqlx::query(
+            "UPDATE jobs SET state = 'cancelled' WHERE dataset_id = $1 \
+             AND state IN ('blocked', 'available', 'running')",
+        )
+        .bind(dataset)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(n as i64)
+    }
+
+    async fn failures(&self, dataset: i64, limit: i64) -> Result<Vec<FailedJob>> {
+        let rows = sqlx::query(
+            "SELECT id, kind, image_key, annotation_id, error_code, error_message FROM jobs \
+             WHERE dataset_id = $1 AND state = 'failed' ORDER BY id LIMIT $2",
+        )
+        .bind(dataset)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?;
+        let mut out = Vec::with_capacity(rows.len());
+        for r in &rows {
+            let id: i64 = r.try_get("id")?;
+            let attempts = sqlx::query(
+                "SELECT attempt, worker, started_ms, finished_ms, outcome, error_code, \
+                 error_message FROM attempts WHERE job_id = $1 ORDER BY attempt",
+            )
+            .bind(id)
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|a| {
+                Ok(Attempt {
+                    attempt: a.try_get("attempt")?,
+                    worker: a.try_get("worker")?,
+                    started_ms: a.try_get("started_ms")?,
+                    finished_ms: a.try_get("finished_ms")?,
+                    outcome: a.try_get("outcome")?,
+                    error_code: a.try_get("error_code")?,
+                    error_message: a.try_get("error_message")?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+            out.push(FailedJob {
+                id,
+                kind: kind_of(r, "kind")?,
+                image_key: r.try_get("image_key")?,
+                annotation_id: r.try_get("annotation_id")?,
+                code: r
+                    .try_get::<Option<String>, _>("error_code")?
+                    .unwrap_or_default(),
+                message: r
+                    .try_get::<Option<String>, _>("error_message")?
+                    .unwrap_or_default(),
+                attempts,
+            });
+        }
+        Ok(out)
+    }
+
+    async fn skipped(&self, dataset: i64) -> Result<Vec<SkippedObject>> {
+        sqlx::query(
+            "SELECT image_id, annotation_id, code, detail FROM skipped WHERE dataset_id = $1 \
+             ORDER BY annotation_id",
+        )
+        .bind(dataset)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|r| {
+            Ok(SkippedObject {
+                image_id: r.try_get(0)?,
+                annotation_id: r.try_get(1)?,
+                code: r.try_get(2)?,
+                detail: parse_json("skip detail", &r.try_get::<String, _>(3)?)?,
+            })
+        })
+        .collect()
+    }
+
+    async fn results_page(
+        &self,
+        dataset: i64,
+        kind: JobKind,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<ResultRow>> {
+        sqlx::query(
+            "SELECT id, image_key, annotation_id, outcome, result FROM jobs \
+             WHERE dataset_id = $1 AND kind = $2 AND state = 'succeeded' AND id > $3 \
+             ORDER BY id LIMIT $4",
+        )
+        .bind(dataset)
+        .bind(kind.as_str())
+        .bind(after)
+        .bind(limit)
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|r| {
+            Ok(ResultRow {
+                job_id: r.try_get(0)?,
+                image_key: r.try_get(1)?,
+                annotation_id: r.try_get(2)?,
+                outcome: r.try_get::<Option<String>, _>(3)?.unwrap_or_default(),
+                result: parse_json("job result", &r.try_get::<String, _>(4)?)?,
+            })
+        })
+        .collect()
+    }
+
+    async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO workers (id, started_ms, last_seen_ms) VALUES ($1, $2, $2) \
+             ON CONFLICT (id) DO UPDATE SET last_seen_ms = excluded.last_seen_ms",
+        )
+        .bind(worker)
+        .bind(now_ms)
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    async fn workers(&self) -> Result<Vec<WorkerRow>> {
+        sqlx::query("SELECT id, started_ms, last_seen_ms FROM workers ORDER BY id")
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|r| {
+                Ok(WorkerRow {
+                    id: r.try_get(0)?,
+                    started_ms: r.try_get(1)?,
+                    last_seen_ms: r.try_get(2)?,
+                })
+            })
+            .collect()
+    }
+
+    async fn job_counts(&self) -> Result<Vec<(JobKind, String, i64)>> {
+        sqlx::query(
+            "SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state ORDER BY kind, state",
+        )
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|r| Ok((kind_of(r, "kind")?, r.try_get(1)?, r.try_get(2)?)))
+        .collect()
+    }
+
+    async fn counters(&self) -> Result<Vec<(String, i64)>> {
+        let mut out: Vec<(String, i64)> =
+            sqlx::query("SELECT name, value FROM counters ORDER BY name")
+                .fetch_all(&self.pool)
+                .await?
+                .iter()
+                .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
+                .collect::<Result<_>>()?;
+        let attempts: i64 = sqlx::query("SELECT COUNT(*) FROM attempts")
+            .fetch_one(&self.pool)
+            .await?
+            .try_get(0)?;
+        out.push(("attempts".to_string(), attempts));
+        Ok(out)
+    }
+
+    async fn recent_stage_ms(&self, limit: i64) -> Result<Vec<(String, f64)>> {
+        sqlx::query("SELECT stage, ms FROM stage_times ORDER BY id DESC LIMIT $1")
+            .bind(limit)
+            .fetch_all(&self.pool)
+            .await?
+            .iter()
+            .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
+            .collect()
+    }
+
+    async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1").fetch_one(&self.pool).await?;
+        Ok(())
+    }
+}

@@ -1,0 +1,573 @@
+//! One conformance suite, run against every backend: each case is an async fn taking a
+//! fresh store, instantiated once per backend by the macro at the bottom.
+
+use std::collections::BTreeSet;
+use std::sync::Arc;
+
+use la3d_store::testing::fresh_url;
+use la3d_store::{
+    Backend, ClaimRequest, FailOutcome, HeartbeatReply, JobFailure, JobKind, JobSuccess,
+    NewDataset, NewJob, RetryPolicy, SkippedObject, SqlStore, Store, StoreError,
+};
+use serde_json::json;
+
+const POLICY: RetryPolicy = RetryPolicy {
+    base_ms: 1000,
+    cap_ms: 60_000,
+    jitter: 1.0,
+};
+
+/// `images` scene jobs, `per_image` object jobs each, one skipped object.
+fn dataset(name: &str, images: i64, per_image: i64) -> NewDataset {
+    let mut jobs = Vec::new();
+    for image in 0..images {
+        jobs.push(NewJob {
+            kind: JobKind::Scene,
+            image_key: image,
+            annotation_id: None,
+            payload: json!({"image": image}),
+        });
+        for k in 0..per_image {
+            jobs.push(NewJob {
+                kind: JobKind::Object,
+                image_key: image,
+                annotation_id: Some(image * 100 + k),
+                payload: json!({"image": image, "annotation": image * 100 + k}),
+            });
+        }
+    }
+    NewDataset {
+        name: name.to_string(),
+        spec: json!({"coco": "instances.json"}),
+        images_total: images,
+        objects_total: images * per_image + 1,
+        jobs,
+        skipped: vec![SkippedObject {
+            image_id: 0,
+            annotation_id: 9999,
+            code: "too_small".into(),
+            detail: json!({"area": 3}),
+        }],
+        max_attempts: 3,
+    }
+}
+
+fn noops(name: &str, n: i64) -> NewDataset {
+    NewDataset {
+        name: name.to_string(),
+        spec: json!({}),
+        images_total: 0,
+        objects_total: 0,
+        jobs: (0..n)
+            .map(|i| NewJob {
+                kind: JobKind::Noop,
+                image_key: i,
+                annotation_id: None,
+                payload: json!(null),
+            })
+            .collect(),
+        skipped: Vec::new(),
+        max_attempts: 3,
+    }
+}
+
+fn claim<'a>(worker: &'a str, kinds: &'a [JobKind], max: usize, now_ms: i64) -> ClaimRequest<'a> {
+    ClaimRequest {
+        worker,
+        kinds,
+        max,
+        lease_ms: 1000,
+        now_ms,
+    }
+}
+
+fn ok(outcome: &str) -> JobSuccess {
+    JobSuccess {
+        outcome: outcome.to_string(),
+        result: json!({"outcome": outcome}),
+        stage_ms: vec![("object".into(), 2.5)],
+    }
+}
+
+fn transient(code: &str) -> JobFailure {
+    JobFailure {
+        code: code.into(),
+        message: format!("{code} happened"),
+        transient: true,
+    }
+}
+
+async fn count(store: &SqlStore, dataset: i64, kind: JobKind, state: &str) -> i64 {
+    store
+        .dataset_counts(dataset, 0, 10)
+        .await
+        .unwrap()
+        .jobs
+        .iter()
+        .filter(|(k, s, _)| *k == kind && s == state)
+        .map(|(_, _, n)| n)
+        .sum()
+}
+
+async fn submission_is_idempotent_by_name(store: SqlStore) {
+    let a = store
+        .create_dataset(&dataset("coco-val", 3, 2), 10)
+        .await
+        .unwrap();
+    assert!(a.created);
+    let again = store
+        .create_dataset(&dataset("coco-val", 5, 5), 20)
+        .await
+        .unwrap();
+    assert_eq!((again.id, again.created), (a.id, false));
+    let row = store.dataset(a.id).await.unwrap();
+    assert_eq!(
+        (row.images_total, row.objects_total, row.created_ms),
+        (3, 7, 10)
+    );
+    assert_eq!(count(&store, a.id, JobKind::Scene, "available").await, 3);
+    assert_eq!(count(&store, a.id, JobKind::Object, "blocked").await, 6);
+    let counts = store.dataset_counts(a.id, 0, 10).await.unwrap();
+    assert_eq!(counts.skipped, vec![("too_small".to_string(), 1)]);
+    assert_eq!(
+        store.skipped(a.id).await.unwrap()[0].detail,
+        json!({"area": 3})
+    );
+    assert_eq!(store.datasets().await.unwrap().len(), 1);
+    assert!(matches!(
+        store.dataset(a.id + 1).await,
+        Err(StoreError::NotFound { .. })
+    ));
+}
+
+async fn object_jobs_wait_for_their_scene_and_carry_its_result(store: SqlStore) {
+    let d = store
+        .create_dataset(&dataset("d", 2, 2), 0)
+        .await
+        .unwrap()
+        .id;
+    let all = [JobKind::Scene, JobKind::Object];
+    let scenes = store.claim(&claim("w1", &all, 10, 1)).await.unwrap();
+    assert_eq!(scenes.len(), 2, "only the scene jobs are runnable");
+    assert!(scenes
+        .iter()
+        .all(|j| j.kind == JobKind::Scene && j.attempt == 1));
+    assert_eq!(scenes[0].dataset_spec, json!({"coco": "instances.json"}));
+    assert!(store
+        .claim(&claim("w1", &all, 10, 2))
+        .await
+        .unwrap()
+        .is_empty());
+    let first = &scenes[0];
+    store
+        .complete(
+            first.id,
+            &first.lease_token,
+            &JobSuccess {
+                outcome: "ok".into(),
+                result: json!({"alignment_scale": 2.0}),
+                stage_ms: vec![("scene".into(), 40.0)],
+            },
+            3,
+        )
+        .await
+        .unwrap();
+    let objects = store.claim(&claim("w2", &all, 10, 4)).await.unwrap();
+    assert_eq!(objects.len(), 2, "the first image's objects");
+    for o in &objects {
+        assert_eq!(o.kind, JobKind::Object);
+        assert_eq!(o.payload["image"], first.payload["image"]);
+        assert_eq!(o.scene, Some(json!({"alignment_scale": 2.0})));
+    }
+    let counts = store.dataset_counts(d, 0, 10).await.unwrap();
+    assert_eq!(counts.stage_ms, vec![("scene".to_string(), 40.0)]);
+    assert_eq!(counts.succeeded_since, 1);
+}
+
+async fn concurrent_claims_never_hand_out_a_job_twice(store: SqlStore) {
+    store.create_dataset(&noops("n", 300), 0).await.unwrap();
+    let store = Arc::new(store);
+    let mut tasks = Vec::new();
+    for w in 0..8 {
+        let store = store.clone();
+        tasks.push(tokio::spawn(async move {
+            let name = format!("w{w}");
+            let mut mine = Vec::new();
+            loop {
+                let got = store
+                    .claim(&claim(&name, &[JobKind::Noop], 7, 1))
+                    .await
+                    .unwrap();
+                if got.is_empty() {
+                    return mine;
+                }
+                let tokens: BTreeSet<_> = got.iter().map(|j| j.lease_token.clone()).collect();
+                assert_eq!(tokens.len(), 1, "one lease token per claim");
+                mine.extend(got.into_iter().map(|j| (j.id, j.lease_token)));
+            }
+        }));
+    }
+    let mut ids = Vec::new();
+    let mut tokens = BTreeSet::new();
+    for t in tasks {
+        for (id, token) in t.await.unwrap() {
+            ids.push(id);
+            tokens.insert(token);
+        }
+    }
+    let unique: BTreeSet<_> = ids.iter().copied().collect();
+    assert_eq!(ids.len(), 300, "every job claimed");
+    assert_eq!(unique.len(), 300, "no job claimed twice");
+    assert!(tokens.len() >= 300 / 7, "a fresh token per claim");
+}
+
+async fn heartbeats_keep_a_long_job_and_a_reaped_lease_refuses_its_late_result(store: SqlStore) {
+    store.create_dataset(&noops("n", 2), 0).await.unwrap();
+    let k = [JobKind::Noop];
+    let jobs = store.claim(&claim("slow", &k, 2, 0)).await.unwrap();
+    let (long, lost) = (&jobs[0], &jobs[1]);
+    // The long job heartbeats every 600 ms with a 1000 ms lease; the other never does.
+    for t in [600, 1200, 1800, 2400] {
+        let reply = store
+            .heartbeat(long.id, &long.lease_token, 1000, t)
+            .await
+            .unwrap();
+        assert_eq!(
+            reply,
+            HeartbeatReply::Extended {
+                lease_expires_ms: t + 1000
+            }
+        );
+        store.reap_expired(&POLICY, t + 1).await.unwrap();
+    }
+    // Reaped at 1201 ms; back in the queue after the 1000 ms backoff of attempt 1.
+    assert!(store
+        .claim(&claim("other", &k, 1, 2100))
+        .await
+        .unwrap()
+        .is_empty());
+    let rescued = store.claim(&claim("other", &k, 1, 2201)).await.unwrap();
+    assert_eq!(rescued.len(), 1);
+    assert_eq!((rescued[0].id, rescued[0].attempt), (lost.id, 2));
+    assert_ne!(rescued[0].lease_token, lost.lease_token);
+
+    // The cut-off worker comes back: its heartbeat and its result are refused.
+    assert!(matches!(
+        store
+            .heartbeat(lost.id, &lost.lease_token, 1000, 2250)
+            .await,
+        Err(StoreError::LeaseLost { .. })
+    ));
+    assert!(matches!(
+        store
+            .complete(lost.id, &lost.lease_token, &ok("late"), 2300)
+            .await,
+        Err(StoreError::LeaseLost { .. })
+    ));
+    store
+        .complete(rescued[0].id, &rescued[0].lease_token, &ok("rescuer"), 2450)
+        .await
+        .unwrap();
+    store
+        .complete(long.id, &long.lease_token, &ok("long"), 3000)
+        .await
+        .unwrap();
+    let page = store.results_page(1, JobKind::Noop, 0, 10).await.unwrap();
+    let outcomes: Vec<_> = page
+        .iter()
+        .map(|r| (r.job_id, r.outcome.as_str()))
+        .collect();
+    assert_eq!(outcomes, vec![(long.id, "long"), (lost.id, "rescuer")]);
+    let counters: std::collections::BTreeMap<_, _> =
+        store.counters().await.unwrap().into_iter().collect();
+    assert_eq!(counters["stale_results"], 1);
+    assert_eq!(counters["lease_expiries"], 1);
+    assert_eq!(counters["attempts"], 3);
+    // A second result for a finished job is refused too.
+    assert!(matches!(
+        store
+            .complete(long.id, &long.lease_token, &ok("again"), 3100)
+            .await,
+        Err(StoreError::LeaseLost { .. })
+    ));
+}
+
+async fn failures_back_off_then_die_with_their_history(store: SqlStore) {
+    let d = store.create_dataset(&noops("n", 2), 0).await.unwrap().id;
+    let k = [JobKind::Noop];
+    let mut now = 0;
+    let first = store
+        .claim(&claim("w", &k, 1, now))
+        .await
+        .unwrap()
+        .remove(0);
+    // Transient failures back off 1 s, 2 s, then the third attempt is the last.
+    let mut job = first.clone();
+    for (attempt, delay) in [(1, 1000), (2, 2000)] {
+        let out = store
+            .fail(
+                job.id,
+                &job.lease_token,
+                &transient("model_timeout"),
+                &POLICY,
+                now,
+            )
+            .await
+            .unwrap();
+        assert_eq!(
+            out,
+            FailOutcome::Retrying {
+                run_at_ms: now + delay
+            },
+            "attempt {attempt}"
+        );
+        let early = store
+            .claim(&claim("w", &k, 2, now + delay - 1))
+            .await
+            .unwrap();
+        assert!(
+            early.iter().all(|j| j.id != job.id),
+            "claimable before its backoff"
+        );
+        for e in early {
+            store
+                .complete(e.id, &e.lease_token, &ok("ok"), now)
+                .await
+                .unwrap();
+        }
+        now += delay;
+        job = store
+            .claim(&claim("w", &k, 1, now))
+            .await
+            .unwrap()
+            .remove(0);
+        assert_eq!((job.id, job.attempt), (first.id, attempt + 1));
+    }
+    let out = store
+        .fail(
+            job.id,
+            &job.lease_token,
+            &transient("model_timeout"),
+            &POLICY,
+            now,
+        )
+        .await
+        .unwrap();
+    assert_eq!(out, FailOutcome::Dead);
+    let failures = store.failures(d, 10).await.unwrap();
+    assert_eq!(failures.len(), 1);
+    assert_eq!(failures[0].code, "model_timeout");
+    let history: Vec<_> = failures[0]
+        .attempts
+        .iter()
+        .map(|a| {
+            (
+                a.attempt,
+                a.outcome.clone().unwrap(),
+                a.error_code.clone().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(history.len(), 3);
+    assert!(history
+        .iter()
+        .all(|(_, o, c)| o == "failed" && c == "model_timeout"));
+    assert_eq!(
+        store.dataset_counts(d, 0, 10).await.unwrap().failed,
+        vec![("model_timeout".to_string(), 1)]
+    );
+    // Retry-failed gives it another round.
+    assert_eq!(store.retry_failed(d, 3, now).await.unwrap(), 1);
+    let again = store
+        .claim(&claim("w", &k, 1, now))
+        .await
+        .unwrap()
+        .remove(0);
+    assert_eq!((again.id, again.attempt), (first.id, 4));
+    let permanent = JobFailure {
+        code: "corrupt_image".into(),
+        message: "bad bytes".into(),
+        transient: false,
+    };
+    assert_eq!(
+        store
+            .fail(again.id, &again.lease_token, &permanent, &POLICY, now)
+            .await
+            .unwrap(),
+        FailOutcome::Dead,
+        "a permanent error is not retried"
+    );
+}
+
+async fn a_dead_scene_ends_its_objects_and_retry_brings_them_back(store: SqlStore) {
+    let d = store
+        .create_dataset(&dataset("d", 1, 3), 0)
+        .await
+        .unwrap()
+        .id;
+    let all = [JobKind::Scene, JobKind::Object];
+    let scene = store
+        .claim(&claim("w", &all, 5, 0))
+        .await
+        .unwrap()
+        .remove(0);
+    let permanent = JobFailure {
+        code: "artifact_missing".into(),
+        message: "cam_params.json: not found".into(),
+        transient: false,
+    };
+    store
+        .fail(scene.id, &scene.lease_token, &permanent, &POLICY, 1)
+        .await
+        .unwrap();
+    let failed = store.dataset_counts(d, 0, 10).await.unwrap().failed;
+    assert_eq!(
+        failed,
+        vec![
+            ("artifact_missing".to_string(), 1),
+            ("scene_failed".to_string(), 3)
+        ]
+    );
+    assert_eq!(store.retry_failed(d, 3, 2).await.unwrap(), 4);
+    assert_eq!(count(&store, d, JobKind::Object, "blocked").await, 3);
+    let scene = store
+        .claim(&claim("w", &all, 5, 3))
+        .await
+        .unwrap()
+        .remove(0);
+    assert_eq!(scene.kind, JobKind::Scene);
+    store
+        .complete(scene.id, &scene.lease_token, &ok("ok"), 4)
+        .await
+        .unwrap();
+    assert_eq!(store.claim(&claim("w", &all, 5, 5)).await.unwrap().len(), 3);
+}
+
+async fn cancel_stops_queued_jobs_and_tells_running_workers(store: SqlStore) {
+    let d = store.create_dataset(&noops("n", 5), 0).await.unwrap().id;
+    let k = [JobKind::Noop];
+    let running = store.claim(&claim("w", &k, 1, 0)).await.unwrap().remove(0);
+    assert_eq!(store.cancel(d).await.unwrap(), 5);
+    assert!(store.claim(&claim("w", &k, 5, 1)).await.unwrap().is_empty());
+    assert_eq!(
+        store
+            .heartbeat(running.id, &running.lease_token, 1000, 2)
+            .await
+            .unwrap(),
+        HeartbeatReply::Cancelled
+    );
+    assert!(matches!(
+        store
+            .complete(running.id, &running.lease_token, &ok("x"), 3)
+            .await,
+        Err(StoreError::LeaseLost { .. })
+    ));
+    assert!(store.dataset(d).await.unwrap().cancelled);
+    assert!(matches!(
+        store.cancel(d + 7).await,
+        Err(StoreError::NotFound { .. })
+    ));
+}
+
+async fn results_page_in_id_order(store: SqlStore) {
+    let d = store.create_dataset(&noops("n", 25), 0).await.unwrap().id;
+    let k = [JobKind::Noop];
+    for j in store.claim(&claim("w", &k, 25, 0)).await.unwrap() {
+        store
+            .complete(j.id, &j.lease_token, &ok("ok"), 1)
+            .await
+            .unwrap();
+    }
+    let mut after = 0;
+    let mut seen = Vec::new();
+    loop {
+        let page = store
+            .results_page(d, JobKind::Noop, after, 10)
+            .await
+            .unwrap();
+        let Some(last) = page.last() else { break };
+        after = last.job_id;
+        seen.extend(page.iter().map(|r| r.job_id));
+    }
+    assert_eq!(seen.len(), 25);
+    assert!(seen.windows(2).all(|w| w[0] < w[1]));
+    let workers = store.workers().await.unwrap();
+    assert_eq!(workers.len(), 1);
+    assert_eq!(workers[0].id, "w");
+    let counts = store.job_counts().await.unwrap();
+    assert_eq!(counts, vec![(JobKind::Noop, "succeeded".to_string(), 25)]);
+    store.ping().await.unwrap();
+}
+
+async fn migrations_apply_once(backend: Backend) {
+    let Some(url) = fresh_url(backend).await else {
+        return;
+    };
+    let a = SqlStore::connect(&url).await.unwrap();
+    a.create_dataset(&noops("n", 3), 0).await.unwrap();
+    drop(a);
+    let b = SqlStore::connect(&url).await.unwrap();
+    assert_eq!(
+        b.datasets().await.unwrap().len(),
+        1,
+        "reconnecting keeps the data"
+    );
+}
+
+macro_rules! conformance {
+    ($($case:ident),* $(,)?) => {
+        mod sqlite {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $case() {
+                    let store = la3d_store::testing::fresh_store(la3d_store::Backend::Sqlite)
+                        .await
+                        .expect("SQLite is always available");
+                    super::$case(store).await;
+                }
+            )*
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn migrations_apply_once() {
+                super::migrations_apply_once(la3d_store::Backend::Sqlite).await;
+            }
+        }
+        mod postgres {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $case() {
+                    if let Some(store) =
+                        la3d_store::testing::fresh_store(la3d_store::Backend::Postgres).await
+                    {
+                        super::$case(store).await;
+                    }
+                }
+            )*
+            #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+            async fn migrations_apply_once() {
+                super::migrations_apply_once(la3d_store::Backend::Postgres).await;
+            }
+        }
+    };
+}
+
+conformance!(
+    submission_is_idempotent_by_name,
+    object_jobs_wait_for_their_scene_and_carry_its_result,
+    concurrent_claims_never_hand_out_a_job_twice,
+    heartbeats_keep_a_long_job_and_a_reaped_lease_refuses_its_late_result,
+    failures_back_off_then_die_with_their_history,
+    a_dead_scene_ends_its_objects_and_retry_brings_them_back,
+    cancel_stops_queued_jobs_and_tells_running_workers,
+    results_page_in_id_order,
+);
+
+#[test]
+fn backoff_is_exponential_capped_and_jittered() {
+    let p = RetryPolicy {
+        base_ms: 100,
+        cap_ms: 5000,
+        jitter: 1.1,
+    };
+    let d: Vec<i64> = (1..=8).map(|a| p.delay_ms(a)).collect();
+    assert_eq!(d, vec![110, 220, 440, 880, 1760, 3520, 5500, 5500]);
+}
