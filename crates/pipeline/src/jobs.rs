@@ -240,3 +240,39 @@ pub fn run_object(
         ),
     }
 }
+
+/// A dataset's settings as the coordinator stores them and the workers read them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetSpec {
+    /// Paths as the workers see them.
+    pub coco: String,
+    pub images: String,
+    pub artifacts: Option<String>,
+    pub pipeline: PipelineConfig,
+    pub selection: SelectionRules,
+}
+
+/// What a scene job works on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScenePayload {
+    /// The image's position in the COCO file.
+    pub position: usize,
+    pub image: coco::Image,
+}
+
+/// What an object job works on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectPayload {
+    pub position: usize,
+    pub image: coco::Image,
+    pub annotation: coco::Annotation,
+    pub category_name: String,
+}
+
+/// A scene job's result: the summary its object jobs rebuild the scene from, and the
+/// image's COCO3D record for the export.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SceneResult {
+    pub summary: SceneSummary,
+    pub image: Image,
+}

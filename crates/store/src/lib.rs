@@ -315,7 +315,14 @@ pub trait Store: Send + Sync {
         limit: i64,
     ) -> Result<Vec<ResultRow>>;
 
+    /// Every running job back to the queue at once, its attempt recorded as `abandoned`:
+    /// for an embedded run restarting after a crash, when no other process can hold a
+    /// lease. Returns how many.
+    async fn release_all_running(&self, now_ms: i64) -> Result<i64>;
+
     async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()>;
+    /// Running jobs per worker.
+    async fn running_by_worker(&self) -> Result<Vec<(String, i64)>>;
     async fn workers(&self) -> Result<Vec<WorkerRow>>;
     /// Jobs by (kind, state) over every dataset.
     async fn job_counts(&self) -> Result<Vec<(JobKind, String, i64)>>;

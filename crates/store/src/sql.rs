@@ -895,6 +895,40 @@ impl Store for SqlStore {
         .collect()
     }
 
+    async fn release_all_running(&self, now_ms: i64) -> Result<i64> {
+        let mut tx = self.begin_write().await?;
+        sqlx::query(
+            "UPDATE attempts SET finished_ms = $1, outcome = 'abandoned' WHERE finished_ms IS NULL \
+             AND EXISTS (SELECT 1 FROM jobs j WHERE j.id = attempts.job_id \
+             AND j.attempt = attempts.attempt AND j.state = 'running')",
+        )
+        .bind(now_ms)
+        .execute(&mut *tx)
+        .await?;
+        let n = sqlx::query(
+            "UPDATE jobs SET state = 'available', run_at_ms = $1, lease_token = NULL, \
+             lease_expires_ms = NULL WHERE state = 'running'",
+        )
+        .bind(now_ms)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        tx.commit().await?;
+        Ok(n as i64)
+    }
+
+    async fn running_by_worker(&self) -> Result<Vec<(String, i64)>> {
+        sqlx::query(
+            "SELECT worker, COUNT(*) FROM jobs WHERE state = 'running' AND worker IS NOT NULL \
+             GROUP BY worker ORDER BY worker",
+        )
+        .fetch_all(&self.pool)
+        .await?
+        .iter()
+        .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
+        .collect()
+    }
+
     async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()> {
         sqlx::query(
             "INSERT INTO workers (id, started_ms, last_seen_ms) VALUES ($1, $2, $2) \

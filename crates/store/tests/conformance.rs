@@ -499,6 +499,26 @@ async fn results_page_in_id_order(store: SqlStore) {
     store.ping().await.unwrap();
 }
 
+async fn an_embedded_restart_releases_every_lease_at_once(store: SqlStore) {
+    store.create_dataset(&noops("n", 4), 0).await.unwrap();
+    let k = [JobKind::Noop];
+    let held = store.claim(&claim("crashed", &k, 3, 0)).await.unwrap();
+    assert_eq!(
+        store.running_by_worker().await.unwrap(),
+        vec![("crashed".to_string(), 3)]
+    );
+    assert_eq!(store.release_all_running(10).await.unwrap(), 3);
+    assert!(store.running_by_worker().await.unwrap().is_empty());
+    let again = store.claim(&claim("next", &k, 4, 10)).await.unwrap();
+    assert_eq!(again.len(), 4, "released at once, no backoff");
+    assert!(matches!(
+        store
+            .complete(held[0].id, &held[0].lease_token, &ok("old"), 11)
+            .await,
+        Err(StoreError::LeaseLost { .. })
+    ));
+}
+
 async fn migrations_apply_once(backend: Backend) {
     let Some(url) = fresh_url(backend).await else {
         return;
@@ -559,6 +579,7 @@ conformance!(
     a_dead_scene_ends_its_objects_and_retry_brings_them_back,
     cancel_stops_queued_jobs_and_tells_running_workers,
     results_page_in_id_order,
+    an_embedded_restart_releases_every_lease_at_once,
 );
 
 #[test]

@@ -1,0 +1,418 @@
+//! Routes and handlers. Each handler turns a request into store calls and answers JSON;
+//! every error leaves as an [`ApiError`] with a stable code.
+
+use std::collections::BTreeMap;
+
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{FromRequest, Path, Request, State};
+use axum::http::StatusCode;
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use la3d_store::{ClaimRequest, FailOutcome, HeartbeatReply, JobFailure, JobKind, JobSuccess};
+
+use crate::model::*;
+use crate::{now_ms, ApiError, SharedState};
+
+/// `Json<T>` whose rejections are [`ApiError`]s (JSON bodies with codes), not plain text.
+pub struct ApiJson<T>(pub T);
+
+impl<S, T> FromRequest<S> for ApiJson<T>
+where
+    Json<T>: FromRequest<S, Rejection = JsonRejection>,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        match Json::<T>::from_request(req, state).await {
+            Ok(Json(v)) => Ok(ApiJson(v)),
+            Err(rejection) => {
+                // One status for every malformed body (axum says 422 for some), so
+                // clients need one rule; only an oversized body differs.
+                let (status, code) = if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
+                    (StatusCode::PAYLOAD_TOO_LARGE, "payload_too_large")
+                } else {
+                    (StatusCode::BAD_REQUEST, "bad_request")
+                };
+                Err(ApiError::new(status, code, rejection.body_text()))
+            }
+        }
+    }
+}
+
+fn parse_id(what: &str, text: &str) -> Result<i64, ApiError> {
+    text.parse()
+        .map_err(|_| ApiError::bad_request(format!("{what} id {text:?} is not an integer")))
+}
+
+pub fn routes() -> Router<SharedState> {
+    Router::new()
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(crate::metrics::metrics))
+        .route("/v1/openapi.json", get(openapi_json))
+        .route("/v1/datasets", post(submit).get(list_datasets))
+        .route("/v1/datasets/{id}", get(dataset))
+        .route("/v1/datasets/{id}/failures", get(failures))
+        .route("/v1/datasets/{id}/skipped", get(skipped))
+        .route("/v1/datasets/{id}/retry-failed", post(retry_failed))
+        .route("/v1/datasets/{id}/cancel", post(cancel))
+        .route("/v1/datasets/{id}/export", get(crate::export::export))
+        .route("/v1/workers", get(workers))
+        .route("/v1/jobs/claim", post(claim))
+        .route("/v1/jobs/{id}/heartbeat", post(heartbeat))
+        .route("/v1/jobs/{id}/complete", post(complete))
+        .route("/v1/jobs/{id}/fail", post(fail))
+}
+
+/// The process is up.
+#[utoipa::path(get, path = "/healthz", responses((status = 200, description = "alive")))]
+pub async fn healthz() -> &'static str {
+    "ok"
+}
+
+/// The store answers.
+#[utoipa::path(get, path = "/readyz", responses(
+    (status = 200, description = "ready"),
+    (status = 503, description = "the store does not answer", body = ErrorBody)))]
+pub async fn readyz(State(state): State<SharedState>) -> Result<&'static str, ApiError> {
+    state.store.ping().await?;
+    Ok("ready")
+}
+
+async fn openapi_json() -> Response {
+    Json(crate::openapi::document()).into_response()
+}
+
+/// Submits a COCO dataset: parses it, applies the selection rules and creates the jobs.
+#[utoipa::path(post, path = "/v1/datasets", request_body = SubmitDataset, responses(
+    (status = 201, description = "created", body = Submitted),
+    (status = 200, description = "a dataset of that name exists; returned unchanged", body = Submitted),
+    (status = 400, body = ErrorBody), (status = 403, body = ErrorBody)))]
+pub async fn submit(
+    State(state): State<SharedState>,
+    ApiJson(body): ApiJson<SubmitDataset>,
+) -> Result<Response, ApiError> {
+    let existing = state
+        .store
+        .datasets()
+        .await?
+        .into_iter()
+        .find(|d| d.name == body.name);
+    let (id, created) = match existing {
+        Some(d) => (d.id, false),
+        None => {
+            let roots = state.config.data_roots.clone();
+            let max_attempts = state.config.max_attempts;
+            let request = body.clone();
+            let new = tokio::task::spawn_blocking(move || {
+                crate::submit::build_dataset(&request, &roots, max_attempts)
+            })
+            .await
+            .map_err(|e| ApiError::internal(format!("submission task: {e}")))??;
+            let c = state.store.create_dataset(&new, now_ms()).await?;
+            (c.id, c.created)
+        }
+    };
+    let progress = crate::progress::progress(state.store.as_ref(), id, now_ms()).await?;
+    let status = if created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
+    Ok((
+        status,
+        Json(Submitted {
+            id,
+            name: progress.name.clone(),
+            created,
+            progress,
+        }),
+    )
+        .into_response())
+}
+
+/// Every dataset with its progress.
+#[utoipa::path(get, path = "/v1/datasets", responses((status = 200, body = DatasetList)))]
+pub async fn list_datasets(
+    State(state): State<SharedState>,
+) -> Result<Json<DatasetList>, ApiError> {
+    let mut datasets = Vec::new();
+    let now = now_ms();
+    for d in state.store.datasets().await? {
+        datasets.push(crate::progress::progress(state.store.as_ref(), d.id, now).await?);
+    }
+    Ok(Json(DatasetList { datasets }))
+}
+
+/// One dataset's progress.
+#[utoipa::path(get, path = "/v1/datasets/{id}", params(("id" = i64, Path)), responses(
+    (status = 200, body = Progress), (status = 404, body = ErrorBody)))]
+pub async fn dataset(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+) -> Result<Json<Progress>, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    Ok(Json(
+        crate::progress::progress(state.store.as_ref(), id, now_ms()).await?,
+    ))
+}
+
+/// Dead jobs grouped by reason, each with its attempt history.
+#[utoipa::path(get, path = "/v1/datasets/{id}/failures", params(("id" = i64, Path)), responses(
+    (status = 200, body = Failures), (status = 404, body = ErrorBody)))]
+pub async fn failures(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+) -> Result<Json<Failures>, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    state.store.dataset(id).await?;
+    let counts = state.store.dataset_counts(id, now_ms(), 0).await?;
+    let jobs = state.store.failures(id, 5_000).await?;
+    let mut groups: Vec<FailureGroup> = counts
+        .failed
+        .iter()
+        .map(|(code, count)| FailureGroup {
+            code: code.clone(),
+            count: *count,
+            jobs: Vec::new(),
+        })
+        .collect();
+    for j in jobs {
+        if let Some(g) = groups.iter_mut().find(|g| g.code == j.code) {
+            if g.jobs.len() < 50 {
+                g.jobs.push(FailedJobView {
+                    job: j.id,
+                    kind: j.kind.as_str().to_string(),
+                    image_key: j.image_key,
+                    annotation_id: j.annotation_id,
+                    message: j.message,
+                    attempts: j
+                        .attempts
+                        .into_iter()
+                        .map(|a| AttemptView {
+                            attempt: a.attempt,
+                            worker: a.worker,
+                            started_ms: a.started_ms,
+                            finished_ms: a.finished_ms,
+                            outcome: a.outcome,
+                            error_code: a.error_code,
+                            error_message: a.error_message,
+                        })
+                        .collect(),
+                });
+            }
+        }
+    }
+    Ok(Json(Failures {
+        dataset: id,
+        total: counts.failed.iter().map(|(_, n)| n).sum(),
+        groups,
+    }))
+}
+
+/// Objects the selection rules skipped, each with its reason.
+#[utoipa::path(get, path = "/v1/datasets/{id}/skipped", params(("id" = i64, Path)), responses(
+    (status = 200, description = "a list of {image_id, annotation_id, code, detail}"),
+    (status = 404, body = ErrorBody)))]
+pub async fn skipped(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    state.store.dataset(id).await?;
+    Ok(Json(state.store.skipped(id).await?).into_response())
+}
+
+/// Dead jobs back to the queue with fresh attempts.
+#[utoipa::path(post, path = "/v1/datasets/{id}/retry-failed", params(("id" = i64, Path)), responses(
+    (status = 200, body = Changed), (status = 404, body = ErrorBody)))]
+pub async fn retry_failed(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+) -> Result<Json<Changed>, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    state.store.dataset(id).await?;
+    let jobs = state
+        .store
+        .retry_failed(id, state.config.max_attempts, now_ms())
+        .await?;
+    Ok(Json(Changed { jobs }))
+}
+
+/// Cancels the dataset: queued jobs stop at once, running workers learn it from their
+/// next heartbeat.
+#[utoipa::path(post, path = "/v1/datasets/{id}/cancel", params(("id" = i64, Path)), responses(
+    (status = 200, body = Changed), (status = 404, body = ErrorBody)))]
+pub async fn cancel(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+) -> Result<Json<Changed>, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    Ok(Json(Changed {
+        jobs: state.store.cancel(id).await?,
+    }))
+}
+
+/// Workers seen, with the jobs each holds now.
+#[utoipa::path(get, path = "/v1/workers", responses((status = 200, body = WorkerList)))]
+pub async fn workers(State(state): State<SharedState>) -> Result<Json<WorkerList>, ApiError> {
+    let running: BTreeMap<String, i64> =
+        state.store.running_by_worker().await?.into_iter().collect();
+    let workers = state
+        .store
+        .workers()
+        .await?
+        .into_iter()
+        .map(|w| WorkerView {
+            running: running.get(&w.id).copied().unwrap_or(0),
+            id: w.id,
+            started_ms: w.started_ms,
+            last_seen_ms: w.last_seen_ms,
+        })
+        .collect();
+    Ok(Json(WorkerList { workers }))
+}
+
+/// Leases up to `max` runnable jobs of the given kinds.
+#[utoipa::path(post, path = "/v1/jobs/claim", request_body = ClaimBody, responses(
+    (status = 200, body = Claimed), (status = 400, body = ErrorBody)))]
+pub async fn claim(
+    State(state): State<SharedState>,
+    ApiJson(body): ApiJson<ClaimBody>,
+) -> Result<Json<Claimed>, ApiError> {
+    let kinds = body
+        .kinds
+        .iter()
+        .map(|k| {
+            JobKind::parse(k).ok_or_else(|| {
+                ApiError::bad_request(format!(
+                    "field `kinds`: unknown kind {k:?} (expected scene, object or noop)"
+                ))
+            })
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if body.worker.is_empty() {
+        return Err(ApiError::bad_request(
+            "field `worker`: must not be empty".into(),
+        ));
+    }
+    let jobs = state
+        .store
+        .claim(&ClaimRequest {
+            worker: &body.worker,
+            kinds: &kinds,
+            max: body.max.min(256),
+            lease_ms: state.config.lease_ms,
+            now_ms: now_ms(),
+        })
+        .await?;
+    Ok(Json(Claimed {
+        jobs: jobs
+            .into_iter()
+            .map(|j| LeasedJob {
+                id: j.id,
+                dataset: j.dataset_id,
+                kind: j.kind.as_str().to_string(),
+                attempt: j.attempt,
+                lease_token: j.lease_token,
+                lease_expires_ms: j.lease_expires_ms,
+                payload: j.payload,
+                dataset_spec: j.dataset_spec,
+                scene: j.scene,
+            })
+            .collect(),
+        lease_ms: state.config.lease_ms,
+        heartbeat_ms: (state.config.lease_ms / 3).max(1),
+    }))
+}
+
+/// Extends the job's lease; the answer says whether its dataset was cancelled.
+#[utoipa::path(post, path = "/v1/jobs/{id}/heartbeat", params(("id" = i64, Path)),
+    request_body = HeartbeatBody, responses(
+    (status = 200, body = HeartbeatAnswer),
+    (status = 409, description = "the lease was lost", body = ErrorBody)))]
+pub async fn heartbeat(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    ApiJson(body): ApiJson<HeartbeatBody>,
+) -> Result<Json<HeartbeatAnswer>, ApiError> {
+    let id = parse_id("job", &id)?;
+    let reply = state
+        .store
+        .heartbeat(id, &body.token, state.config.lease_ms, now_ms())
+        .await?;
+    Ok(Json(match reply {
+        HeartbeatReply::Extended { lease_expires_ms } => HeartbeatAnswer {
+            cancel: false,
+            lease_expires_ms: Some(lease_expires_ms),
+        },
+        HeartbeatReply::Cancelled => HeartbeatAnswer {
+            cancel: true,
+            lease_expires_ms: None,
+        },
+    }))
+}
+
+/// Posts the job's result. A result whose lease was lost is refused with 409.
+#[utoipa::path(post, path = "/v1/jobs/{id}/complete", params(("id" = i64, Path)),
+    request_body = CompleteBody, responses(
+    (status = 204, description = "recorded"),
+    (status = 409, description = "the lease was lost: the result is not applied", body = ErrorBody)))]
+pub async fn complete(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    ApiJson(body): ApiJson<CompleteBody>,
+) -> Result<StatusCode, ApiError> {
+    let id = parse_id("job", &id)?;
+    let success = JobSuccess {
+        outcome: body.outcome,
+        result: body.result,
+        stage_ms: body.stage_ms.into_iter().collect(),
+    };
+    state
+        .store
+        .complete(id, &body.token, &success, now_ms())
+        .await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+/// Reports a failed attempt: transient errors are retried with backoff, permanent ones
+/// and the last attempt go to the dead state.
+#[utoipa::path(post, path = "/v1/jobs/{id}/fail", params(("id" = i64, Path)),
+    request_body = FailBody, responses(
+    (status = 200, body = FailAnswer),
+    (status = 409, description = "the lease was lost", body = ErrorBody)))]
+pub async fn fail(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    ApiJson(body): ApiJson<FailBody>,
+) -> Result<Json<FailAnswer>, ApiError> {
+    let id = parse_id("job", &id)?;
+    let failure = JobFailure {
+        code: body.code,
+        message: body.message,
+        transient: body.transient,
+    };
+    let outcome = state
+        .store
+        .fail(
+            id,
+            &body.token,
+            &failure,
+            &state.config.retry_policy(),
+            now_ms(),
+        )
+        .await?;
+    Ok(Json(match outcome {
+        FailOutcome::Retrying { run_at_ms } => FailAnswer {
+            outcome: "retrying".into(),
+            run_at_ms: Some(run_at_ms),
+        },
+        FailOutcome::Dead => FailAnswer {
+            outcome: "dead".into(),
+            run_at_ms: None,
+        },
+    }))
+}

@@ -1,0 +1,263 @@
+//! The coordinator: an axum HTTP API over the job store. It keeps no state outside the
+//! database, so several can run behind a load balancer: submission, progress, failures,
+//! retry and cancel, the streamed COCO3D export, the workers' claim / heartbeat / complete /
+//! fail, Prometheus metrics, health, and a reaper that returns expired leases to the queue.
+
+pub mod api;
+pub mod export;
+pub mod metrics;
+pub mod model;
+pub mod openapi;
+pub mod progress;
+pub mod submit;
+#[cfg(feature = "testing")]
+pub mod testing;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::http::{header, Request, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use axum::Json;
+use la3d_store::{RetryPolicy, Store, StoreError};
+use rand::Rng;
+
+use crate::model::{ErrorBody, ErrorDetail};
+
+/// Settings of a coordinator.
+#[derive(Debug, Clone)]
+pub struct Config {
+    /// How long a claim holds a job without a heartbeat.
+    pub lease_ms: i64,
+    /// Attempts a job gets before it is dead.
+    pub max_attempts: i64,
+    pub retry_base_ms: i64,
+    pub retry_cap_ms: i64,
+    /// Dataset paths must resolve under one of these (canonical) folders.
+    pub data_roots: Vec<PathBuf>,
+    /// Bearer token of submitters and admins; `None` disables authentication (loopback).
+    pub admin_token: Option<String>,
+    /// Bearer token of workers.
+    pub worker_token: Option<String>,
+    /// Largest request body accepted, bytes.
+    pub body_limit: usize,
+    /// How often this coordinator reaps expired leases.
+    pub reap_interval_ms: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            lease_ms: 30_000,
+            max_attempts: 5,
+            retry_base_ms: 1_000,
+            retry_cap_ms: 300_000,
+            data_roots: Vec::new(),
+            admin_token: None,
+            worker_token: None,
+            body_limit: 16 << 20,
+            reap_interval_ms: 1_000,
+        }
+    }
+}
+
+impl Config {
+    /// Capped exponential backoff with +-10 % jitter.
+    pub fn retry_policy(&self) -> RetryPolicy {
+        RetryPolicy {
+            base_ms: self.retry_base_ms,
+            cap_ms: self.retry_cap_ms,
+            jitter: rand::thread_rng().gen_range(0.9..1.1),
+        }
+    }
+
+    /// Authentication is required whenever the coordinator listens beyond loopback.
+    pub fn check_exposure(&self, listen: &SocketAddr) -> Result<(), String> {
+        if !listen.ip().is_loopback() && (self.admin_token.is_none() || self.worker_token.is_none())
+        {
+            return Err(format!(
+                "listening on {listen} (beyond loopback) needs both an admin and a worker token"
+            ));
+        }
+        Ok(())
+    }
+}
+
+pub struct AppState {
+    pub store: Arc<dyn Store>,
+    pub config: Config,
+}
+
+pub type SharedState = Arc<AppState>;
+
+/// An error answer: a status and a JSON body with a stable code.
+#[derive(Debug)]
+pub struct ApiError {
+    pub status: StatusCode,
+    pub code: &'static str,
+    pub message: String,
+}
+
+impl ApiError {
+    pub fn new(status: StatusCode, code: &'static str, message: String) -> Self {
+        Self {
+            status,
+            code,
+            message,
+        }
+    }
+
+    pub fn bad_request(message: String) -> Self {
+        Self::new(StatusCode::BAD_REQUEST, "bad_request", message)
+    }
+
+    pub fn internal(message: String) -> Self {
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "internal", message)
+    }
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> Self {
+        match e {
+            StoreError::LeaseLost { .. } => {
+                Self::new(StatusCode::CONFLICT, "lease_lost", e.to_string())
+            }
+            StoreError::NotFound { .. } => {
+                Self::new(StatusCode::NOT_FOUND, "not_found", e.to_string())
+            }
+            StoreError::Database(_) => {
+                tracing::error!("store: {e}");
+                Self::new(
+                    StatusCode::SERVICE_UNAVAILABLE,
+                    "store_unavailable",
+                    e.to_string(),
+                )
+            }
+            StoreError::Corrupt { .. } | StoreError::BadUrl(_) => {
+                tracing::error!("store: {e}");
+                Self::internal(e.to_string())
+            }
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = ErrorBody {
+            error: ErrorDetail {
+                code: self.code.to_string(),
+                message: self.message,
+            },
+        };
+        (self.status, Json(body)).into_response()
+    }
+}
+
+pub fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_millis() as i64)
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Role {
+    Admin,
+    Worker,
+}
+
+/// Bearer-token check: `/v1/jobs/*` takes the worker (or admin) token, the rest of `/v1`
+/// the admin token; health, metrics, the OpenAPI document and the dashboard are open.
+async fn authenticate(
+    axum::extract::State(state): axum::extract::State<SharedState>,
+    request: Request<axum::body::Body>,
+    next: Next,
+) -> Response {
+    let path = request.uri().path();
+    let needed = if path.starts_with("/v1/jobs") {
+        Some(Role::Worker)
+    } else if path.starts_with("/v1/") && path != "/v1/openapi.json" {
+        Some(Role::Admin)
+    } else {
+        None
+    };
+    let (Some(needed), Some(admin)) = (needed, state.config.admin_token.as_deref()) else {
+        return next.run(request).await;
+    };
+    let given = request
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.strip_prefix("Bearer "));
+    let role = match given {
+        Some(t) if t == admin => Some(Role::Admin),
+        Some(t) if Some(t) == state.config.worker_token.as_deref() => Some(Role::Worker),
+        _ => None,
+    };
+    match role {
+        None => ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "unauthorized",
+            "a valid bearer token is required".into(),
+        )
+        .into_response(),
+        Some(Role::Worker) if needed == Role::Admin => ApiError::new(
+            StatusCode::FORBIDDEN,
+            "forbidden",
+            "the worker token cannot do this".into(),
+        )
+        .into_response(),
+        Some(_) => next.run(request).await,
+    }
+}
+
+/// The whole application, ready to serve.
+pub fn app(state: SharedState) -> axum::Router {
+    api::routes()
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            authenticate,
+        ))
+        .layer(axum::extract::DefaultBodyLimit::max(
+            state.config.body_limit,
+        ))
+        .with_state(state)
+}
+
+/// Reaps expired leases every `reap_interval_ms` until the process ends.
+pub fn spawn_reaper(state: SharedState) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut tick = tokio::time::interval(Duration::from_millis(state.config.reap_interval_ms));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        loop {
+            tick.tick().await;
+            match state
+                .store
+                .reap_expired(&state.config.retry_policy(), now_ms())
+                .await
+            {
+                Ok(0) => {}
+                Ok(n) => tracing::warn!("reaped {n} expired leases"),
+                Err(e) => tracing::error!("reaper: {e}"),
+            }
+        }
+    })
+}
+
+/// Serves on `listener` until `shutdown` resolves, reaping leases meanwhile.
+pub async fn serve(
+    store: Arc<dyn Store>,
+    config: Config,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let state = Arc::new(AppState { store, config });
+    let reaper = spawn_reaper(state.clone());
+    let result = axum::serve(listener, app(state))
+        .with_graceful_shutdown(shutdown)
+        .await;
+    reaper.abort();
+    result
+}

@@ -1,0 +1,74 @@
+//! `GET /metrics`: Prometheus text exposition, computed from the store on each scrape so
+//! that every coordinator behind a load balancer reports the same numbers.
+
+use std::fmt::Write;
+
+use axum::extract::State;
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+
+use crate::progress::stage_percentiles;
+use crate::{now_ms, ApiError, SharedState};
+
+/// Workers seen within this window count as active.
+const ACTIVE_MS: i64 = 60_000;
+
+#[utoipa::path(get, path = "/metrics", responses(
+    (status = 200, description = "Prometheus text format", content_type = "text/plain")))]
+pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiError> {
+    let store = state.store.as_ref();
+    let mut out = String::new();
+    // Writing to a String cannot fail.
+    let _ = writeln!(
+        out,
+        "# HELP la3d_jobs Jobs by kind and state.\n# TYPE la3d_jobs gauge"
+    );
+    for (kind, s, n) in store.job_counts().await? {
+        let _ = writeln!(
+            out,
+            "la3d_jobs{{kind=\"{}\",state=\"{s}\"}} {n}",
+            kind.as_str()
+        );
+    }
+    for (name, value) in store.counters().await? {
+        let help = match name.as_str() {
+            "lease_expiries" => "Leases that expired and were reaped.",
+            "stale_results" => "Results and failures refused because their lease was lost.",
+            "attempts" => "Job attempts started.",
+            _ => "Counter.",
+        };
+        let _ = writeln!(
+            out,
+            "# HELP la3d_{name}_total {help}\n# TYPE la3d_{name}_total counter\nla3d_{name}_total {value}"
+        );
+    }
+    let now = now_ms();
+    let active = store
+        .workers()
+        .await?
+        .iter()
+        .filter(|w| now - w.last_seen_ms < ACTIVE_MS)
+        .count();
+    let _ = writeln!(
+        out,
+        "# HELP la3d_workers_active Workers seen in the last minute.\n# TYPE la3d_workers_active gauge\nla3d_workers_active {active}"
+    );
+    let _ = writeln!(
+        out,
+        "# HELP la3d_stage_duration_ms Stage durations over recent jobs, milliseconds.\n# TYPE la3d_stage_duration_ms summary"
+    );
+    for (stage, p) in stage_percentiles(&store.recent_stage_ms(20_000).await?) {
+        for (q, v) in [("0.5", p.p50), ("0.9", p.p90), ("0.99", p.p99)] {
+            let _ = writeln!(
+                out,
+                "la3d_stage_duration_ms{{stage=\"{stage}\",quantile=\"{q}\"}} {v}"
+            );
+        }
+        let _ = writeln!(
+            out,
+            "la3d_stage_duration_ms_count{{stage=\"{stage}\"}} {}",
+            p.count
+        );
+    }
+    Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
+}

@@ -1,0 +1,242 @@
+//! The JSON bodies of the HTTP API. These types are the API: the OpenAPI document is
+//! generated from them, and the worker and the CLI deserialise the same ones.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+/// `POST /v1/datasets`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SubmitDataset {
+    /// Submitting the same name again returns the existing dataset.
+    pub name: String,
+    /// COCO instances JSON: a path (or `file://` URI) under one of the coordinator's data
+    /// roots, readable by the workers at the same path.
+    pub coco: String,
+    /// The images folder.
+    pub images: String,
+    /// Precomputed model outputs (see the README's layout).
+    #[serde(default)]
+    pub artifacts: Option<String>,
+    /// Overrides of the pipeline's settings (`PipelineConfig` fields).
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub pipeline: Option<serde_json::Value>,
+    /// Overrides of the selection rules (`SelectionRules` fields).
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub selection: Option<serde_json::Value>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Submitted {
+    pub id: i64,
+    pub name: String,
+    /// `false` when the name existed: nothing was changed.
+    pub created: bool,
+    pub progress: Progress,
+}
+
+/// Time percentiles of one stage, milliseconds, over its most recent runs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Percentiles {
+    pub count: usize,
+    pub p50: f64,
+    pub p90: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+/// A dataset's progress, as users want it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Progress {
+    pub id: i64,
+    pub name: String,
+    /// `queued`, `running`, `done` or `cancelled`.
+    pub state: String,
+    pub created_ms: i64,
+    pub images: i64,
+    /// Annotations in the COCO file.
+    pub objects_total: i64,
+    /// Objects that passed the selection rules (one object job each).
+    pub selected: i64,
+    /// Skipped by the selection rules, by reason.
+    pub skipped: BTreeMap<String, i64>,
+    /// Jobs by kind, then state.
+    pub jobs: BTreeMap<String, BTreeMap<String, i64>>,
+    /// Dead jobs by error code.
+    pub failed: BTreeMap<String, i64>,
+    pub boxes: i64,
+    /// Objects whose job finished without a box, by the pipeline's reason.
+    pub no_box: BTreeMap<String, i64>,
+    /// Selected objects that have their final answer: a box, a reason, or a dead job.
+    pub objects_done: i64,
+    /// Jobs finished per minute over the last five minutes.
+    pub throughput_per_min: f64,
+    /// Seconds to go at that rate; absent when nothing finished lately.
+    pub eta_seconds: Option<f64>,
+    /// Per-stage time percentiles, milliseconds.
+    pub stage_ms: BTreeMap<String, Percentiles>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct DatasetList {
+    pub datasets: Vec<Progress>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct AttemptView {
+    pub attempt: i64,
+    pub worker: String,
+    pub started_ms: i64,
+    pub finished_ms: Option<i64>,
+    pub outcome: Option<String>,
+    pub error_code: Option<String>,
+    pub error_message: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FailedJobView {
+    pub job: i64,
+    pub kind: String,
+    /// The image's position in the COCO file.
+    pub image_key: i64,
+    pub annotation_id: Option<i64>,
+    pub message: String,
+    pub attempts: Vec<AttemptView>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FailureGroup {
+    pub code: String,
+    pub count: i64,
+    /// The first jobs of the group (at most 50).
+    pub jobs: Vec<FailedJobView>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Failures {
+    pub dataset: i64,
+    pub total: i64,
+    pub groups: Vec<FailureGroup>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Changed {
+    /// How many jobs changed state.
+    pub jobs: i64,
+}
+
+/// `POST /v1/jobs/claim`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ClaimBody {
+    /// Unique per worker process start.
+    pub worker: String,
+    /// `scene`, `object`, `noop`.
+    pub kinds: Vec<String>,
+    /// Free slots: at most this many jobs are leased.
+    pub max: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct LeasedJob {
+    pub id: i64,
+    pub dataset: i64,
+    pub kind: String,
+    pub attempt: i64,
+    /// Carry it in every heartbeat, complete and fail of this job.
+    pub lease_token: String,
+    pub lease_expires_ms: i64,
+    /// What the job works on (image, annotation, ...).
+    #[schema(value_type = Object)]
+    pub payload: serde_json::Value,
+    /// The dataset's settings: paths, pipeline and selection settings.
+    #[schema(value_type = Object)]
+    pub dataset_spec: serde_json::Value,
+    /// Object jobs: the result of their image's scene job.
+    #[schema(value_type = Option<Object>)]
+    pub scene: Option<serde_json::Value>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Claimed {
+    pub jobs: Vec<LeasedJob>,
+    pub lease_ms: i64,
+    /// Send a heartbeat at least this often.
+    pub heartbeat_ms: i64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct HeartbeatBody {
+    pub token: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct HeartbeatAnswer {
+    /// The dataset was cancelled: stop the job and post nothing.
+    pub cancel: bool,
+    pub lease_expires_ms: Option<i64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CompleteBody {
+    pub token: String,
+    /// Object jobs: `box` or the reason there is none; `ok` otherwise.
+    pub outcome: String,
+    #[schema(value_type = Object)]
+    pub result: serde_json::Value,
+    /// Stage durations, milliseconds.
+    #[serde(default)]
+    pub stage_ms: BTreeMap<String, f64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FailBody {
+    pub token: String,
+    pub code: String,
+    pub message: String,
+    /// Worth retrying (e.g. a model server timed out); permanent errors are not retried.
+    pub transient: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct FailAnswer {
+    /// `retrying` or `dead`.
+    pub outcome: String,
+    pub run_at_ms: Option<i64>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct WorkerView {
+    pub id: String,
+    pub started_ms: i64,
+    pub last_seen_ms: i64,
+    /// Jobs it holds leases on now.
+    pub running: i64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct WorkerList {
+    pub workers: Vec<WorkerView>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ErrorDetail {
+    /// Stable, machine-readable: `not_found`, `lease_lost`, `bad_request`,
+    /// `unauthorized`, `forbidden`, `path_outside_roots`, `bad_dataset`, `payload_too_large`,
+    /// `store_unavailable`, `internal`.
+    pub code: String,
+    pub message: String,
+}
+
+/// Every error answer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorDetail,
+}

@@ -1,0 +1,130 @@
+//! A dataset's progress report from the store's counts.
+
+use std::collections::BTreeMap;
+
+use la3d_store::{JobKind, Store};
+
+use crate::model::{Percentiles, Progress};
+use crate::ApiError;
+
+/// Throughput is measured over this window.
+const WINDOW_MS: i64 = 5 * 60_000;
+/// Stage percentiles use at most this many recent samples.
+const STAGE_SAMPLES: i64 = 20_000;
+
+/// Nearest-rank percentiles of `values` (sorted in place).
+pub fn percentiles(values: &mut [f64]) -> Option<Percentiles> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let rank =
+        |q: f64| values[((q * values.len() as f64).ceil() as usize).clamp(1, values.len()) - 1];
+    Some(Percentiles {
+        count: values.len(),
+        p50: rank(0.5),
+        p90: rank(0.9),
+        p99: rank(0.99),
+        max: values[values.len() - 1],
+    })
+}
+
+pub fn stage_percentiles(samples: &[(String, f64)]) -> BTreeMap<String, Percentiles> {
+    let mut by_stage: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+    for (stage, ms) in samples {
+        by_stage.entry(stage.clone()).or_default().push(*ms);
+    }
+    by_stage
+        .into_iter()
+        .filter_map(|(stage, mut v)| percentiles(&mut v).map(|p| (stage, p)))
+        .collect()
+}
+
+pub async fn progress(store: &dyn Store, id: i64, now_ms: i64) -> Result<Progress, ApiError> {
+    let row = store.dataset(id).await?;
+    let counts = store
+        .dataset_counts(id, now_ms - WINDOW_MS, STAGE_SAMPLES)
+        .await?;
+    let mut jobs: BTreeMap<String, BTreeMap<String, i64>> = BTreeMap::new();
+    let (mut unfinished, mut started, mut selected, mut objects_failed) = (0, 0, 0, 0);
+    for (kind, state, n) in &counts.jobs {
+        *jobs
+            .entry(kind.as_str().to_string())
+            .or_default()
+            .entry(state.clone())
+            .or_default() += n;
+        match state.as_str() {
+            "blocked" | "available" => unfinished += n,
+            "running" => {
+                unfinished += n;
+                started += n;
+            }
+            _ => started += n,
+        }
+        if *kind == JobKind::Object {
+            selected += n;
+            if state == "failed" {
+                objects_failed += n;
+            }
+        }
+    }
+    let boxes = counts
+        .object_outcomes
+        .iter()
+        .filter(|(o, _)| o == "box")
+        .map(|(_, n)| n)
+        .sum();
+    let no_box: BTreeMap<String, i64> = counts
+        .object_outcomes
+        .iter()
+        .filter(|(o, _)| o != "box")
+        .cloned()
+        .collect();
+    let state = if row.cancelled {
+        "cancelled"
+    } else if unfinished == 0 {
+        "done"
+    } else if started == 0 {
+        "queued"
+    } else {
+        "running"
+    };
+    let throughput_per_min = counts.succeeded_since as f64 / (WINDOW_MS as f64 / 60_000.0);
+    let eta_seconds = (throughput_per_min > 0.0 && unfinished > 0)
+        .then(|| unfinished as f64 / throughput_per_min * 60.0);
+    Ok(Progress {
+        id,
+        name: row.name,
+        state: state.to_string(),
+        created_ms: row.created_ms,
+        images: row.images_total,
+        objects_total: row.objects_total,
+        selected,
+        skipped: counts.skipped.iter().cloned().collect(),
+        jobs,
+        failed: counts.failed.iter().cloned().collect(),
+        boxes,
+        objects_done: boxes + no_box.values().sum::<i64>() + objects_failed,
+        no_box,
+        throughput_per_min,
+        eta_seconds,
+        stage_ms: stage_percentiles(&counts.stage_ms),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_rank_percentiles() {
+        let mut v: Vec<f64> = (1..=100).rev().map(f64::from).collect();
+        let p = percentiles(&mut v).unwrap();
+        assert_eq!(
+            (p.count, p.p50, p.p90, p.p99, p.max),
+            (100, 50.0, 90.0, 99.0, 100.0)
+        );
+        assert_eq!(percentiles(&mut [7.0]).unwrap().p50, 7.0);
+        assert!(percentiles(&mut []).is_none());
+    }
+}

@@ -1,0 +1,170 @@
+//! A submission becomes a dataset: paths checked against the data roots, the COCO file
+//! parsed, the selection rules applied, one scene job per image and one object job per
+//! selected annotation, and every skipped object recorded with its reason.
+
+use std::path::{Component, Path, PathBuf};
+
+use la3d_formats::coco::{parse_instances, DatasetIndex};
+use la3d_formats::selection::{select, Selection, SelectionRules};
+use la3d_pipeline::jobs::{DatasetSpec, ObjectPayload, ScenePayload};
+use la3d_pipeline::PipelineConfig;
+use la3d_store::{JobKind, NewDataset, NewJob, SkippedObject};
+
+use crate::model::SubmitDataset;
+use crate::ApiError;
+
+/// Resolves a submitted path (or `file://` URI) and checks that it lies under one of the
+/// roots. Other URI schemes are refused: the workers could not read them.
+pub fn resolve_under_roots(
+    field: &str,
+    given: &str,
+    roots: &[PathBuf],
+) -> Result<PathBuf, ApiError> {
+    let raw = given.strip_prefix("file://").unwrap_or(given);
+    if raw.contains("://") {
+        return Err(ApiError::bad_request(format!(
+            "field `{field}`: {given:?}: only local paths and file:// URIs are supported"
+        )));
+    }
+    let path = Path::new(raw);
+    if path.components().any(|c| c == Component::ParentDir) {
+        return Err(ApiError::new(
+            axum::http::StatusCode::FORBIDDEN,
+            "path_outside_roots",
+            format!("field `{field}`: {given:?}: `..` is not allowed"),
+        ));
+    }
+    let resolved = std::fs::canonicalize(path).map_err(|e| {
+        ApiError::new(
+            axum::http::StatusCode::BAD_REQUEST,
+            "bad_dataset",
+            format!("field `{field}`: {given}: {e}"),
+        )
+    })?;
+    if roots.iter().any(|r| resolved.starts_with(r)) {
+        Ok(resolved)
+    } else {
+        Err(ApiError::new(
+            axum::http::StatusCode::FORBIDDEN,
+            "path_outside_roots",
+            format!(
+                "field `{field}`: {} is not under a data root of this coordinator",
+                resolved.display()
+            ),
+        ))
+    }
+}
+
+fn overrides<T: serde::de::DeserializeOwned>(
+    field: &str,
+    value: &Option<serde_json::Value>,
+) -> Result<T, ApiError> {
+    serde_json::from_value(value.clone().unwrap_or_else(|| serde_json::json!({})))
+        .map_err(|e| ApiError::bad_request(format!("field `{field}`: {e}")))
+}
+
+/// Builds the dataset (CPU and file work: run it off the async threads).
+pub fn build_dataset(
+    body: &SubmitDataset,
+    roots: &[PathBuf],
+    max_attempts: i64,
+) -> Result<NewDataset, ApiError> {
+    if body.name.trim().is_empty() {
+        return Err(ApiError::bad_request(
+            "field `name`: must not be empty".into(),
+        ));
+    }
+    let coco_path = resolve_under_roots("coco", &body.coco, roots)?;
+    let images = resolve_under_roots("images", &body.images, roots)?;
+    let artifacts = body
+        .artifacts
+        .as_deref()
+        .map(|a| resolve_under_roots("artifacts", a, roots))
+        .transpose()?;
+    let pipeline: PipelineConfig = overrides("pipeline", &body.pipeline)?;
+    let selection: SelectionRules = overrides("selection", &body.selection)?;
+    let bytes = std::fs::read(&coco_path).map_err(|e| {
+        ApiError::new(
+            axum::http::StatusCode::BAD_REQUEST,
+            "bad_dataset",
+            format!("{}: {e}", coco_path.display()),
+        )
+    })?;
+    let name = coco_path.display().to_string();
+    let coco = parse_instances(&name, &bytes).map_err(|e| {
+        ApiError::new(
+            axum::http::StatusCode::BAD_REQUEST,
+            "bad_dataset",
+            e.to_string(),
+        )
+    })?;
+    let spec = DatasetSpec {
+        coco: name,
+        images: images.display().to_string(),
+        artifacts: artifacts.map(|a| a.display().to_string()),
+        pipeline,
+        selection,
+    };
+    let categories: std::collections::HashMap<u64, &str> = coco
+        .categories
+        .iter()
+        .map(|c| (c.id, c.name.as_str()))
+        .collect();
+    let index = DatasetIndex::new(&coco);
+    let mut jobs = Vec::with_capacity(coco.images.len() + coco.annotations.len());
+    let mut skipped = Vec::new();
+    for (position, image) in coco.images.iter().enumerate() {
+        let key = position as i64;
+        jobs.push(NewJob {
+            kind: JobKind::Scene,
+            image_key: key,
+            annotation_id: None,
+            payload: serde_json::to_value(ScenePayload {
+                position,
+                image: image.clone(),
+            })
+            .map_err(|e| ApiError::internal(e.to_string()))?,
+        });
+        for &i in index
+            .annotations_by_image
+            .get(&image.id)
+            .into_iter()
+            .flatten()
+        {
+            let a = &coco.annotations[i];
+            match select(a, image, &selection) {
+                Selection::Selected { .. } => jobs.push(NewJob {
+                    kind: JobKind::Object,
+                    image_key: key,
+                    annotation_id: Some(a.id as i64),
+                    payload: serde_json::to_value(ObjectPayload {
+                        position,
+                        image: image.clone(),
+                        annotation: a.clone(),
+                        category_name: categories
+                            .get(&a.category_id)
+                            .copied()
+                            .unwrap_or("")
+                            .to_string(),
+                    })
+                    .map_err(|e| ApiError::internal(e.to_string()))?,
+                }),
+                Selection::Skipped(reason) => skipped.push(SkippedObject {
+                    image_id: image.id as i64,
+                    annotation_id: a.id as i64,
+                    code: reason.code().to_string(),
+                    detail: serde_json::to_value(&reason).unwrap_or_default(),
+                }),
+            }
+        }
+    }
+    Ok(NewDataset {
+        name: body.name.clone(),
+        spec: serde_json::to_value(&spec).map_err(|e| ApiError::internal(e.to_string()))?,
+        images_total: coco.images.len() as i64,
+        objects_total: coco.annotations.len() as i64,
+        jobs,
+        skipped,
+        max_attempts,
+    })
+}

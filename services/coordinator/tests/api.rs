@@ -1,0 +1,579 @@
+//! The coordinator's HTTP API against a real server on a random port with a fresh
+//! database (SQLite here; the service tests in the worker crate run both backends).
+
+use std::path::{Path, PathBuf};
+
+use la3d_coordinator::testing::{spawn_app, TestApp};
+use la3d_coordinator::Config;
+use la3d_store::Backend;
+use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use serde_json::{json, Value};
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!(
+        "la3d-coord-{tag}-{}-{}",
+        std::process::id(),
+        la3d_store::new_token().get(..8).unwrap_or("0")
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.canonicalize().unwrap()
+}
+
+fn synth(dir: &Path, images: usize, seed: u64) {
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/coco3d_val_oracle2d.json");
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let options = SynthOptions {
+        images,
+        seed,
+        profile: Profile::Realistic,
+        cameras: cameras_from_oracle_json(&v),
+    };
+    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
+        let p = dir.join(name);
+        std::fs::create_dir_all(p.parent().unwrap()).map_err(|e| e.to_string())?;
+        std::fs::write(p, bytes).map_err(|e| e.to_string())
+    })
+    .unwrap();
+}
+
+fn submission(dir: &Path, name: &str) -> Value {
+    json!({
+        "name": name,
+        "coco": dir.join("instances.json"),
+        "images": dir.join("images"),
+        "artifacts": dir.join("artifacts"),
+    })
+}
+
+async fn app_with(config: Config) -> TestApp {
+    spawn_app(Backend::Sqlite, config).await.unwrap()
+}
+
+fn rooted(dir: &Path) -> Config {
+    Config {
+        data_roots: vec![dir.to_path_buf()],
+        ..Config::default()
+    }
+}
+
+async fn post(app: &TestApp, path: &str, body: &Value, token: Option<&str>) -> (u16, Value) {
+    let mut r = reqwest::Client::new().post(app.url(path)).json(body);
+    if let Some(t) = token {
+        r = r.bearer_auth(t);
+    }
+    let resp = r.send().await.unwrap();
+    let status = resp.status().as_u16();
+    let text = resp.text().await.unwrap();
+    (
+        status,
+        serde_json::from_str(&text).unwrap_or(Value::String(text)),
+    )
+}
+
+async fn get(app: &TestApp, path: &str, token: Option<&str>) -> (u16, Value) {
+    let mut r = reqwest::Client::new().get(app.url(path));
+    if let Some(t) = token {
+        r = r.bearer_auth(t);
+    }
+    let resp = r.send().await.unwrap();
+    let status = resp.status().as_u16();
+    let text = resp.text().await.unwrap();
+    (
+        status,
+        serde_json::from_str(&text).unwrap_or(Value::String(text)),
+    )
+}
+
+#[tokio::test]
+async fn submission_creates_jobs_records_skips_and_is_idempotent() {
+    let dir = temp_dir("submit");
+    synth(&dir, 4, 3);
+    let app = app_with(rooted(&dir)).await;
+    let (status, first) = post(&app, "/v1/datasets", &submission(&dir, "val"), None).await;
+    assert_eq!(status, 201, "{first}");
+    let p = &first["progress"];
+    assert_eq!(p["state"], "queued");
+    assert_eq!(p["images"], 4);
+    let coco: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("instances.json")).unwrap()).unwrap();
+    let total = coco["annotations"].as_array().unwrap().len() as i64;
+    let skipped: i64 = p["skipped"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_i64().unwrap())
+        .sum();
+    assert_eq!(p["objects_total"], total);
+    assert_eq!(p["selected"].as_i64().unwrap() + skipped, total, "{p}");
+    assert!(
+        skipped > 0,
+        "the synthetic world has objects the rules skip: {p}"
+    );
+    assert_eq!(p["jobs"]["scene"]["available"], 4);
+    assert_eq!(p["jobs"]["object"]["blocked"], p["selected"]);
+
+    let (status, again) = post(&app, "/v1/datasets", &submission(&dir, "val"), None).await;
+    assert_eq!(status, 200);
+    assert_eq!(
+        (again["id"].clone(), again["created"].clone()),
+        (first["id"].clone(), json!(false))
+    );
+    let (_, list) = get(&app, "/v1/datasets", None).await;
+    assert_eq!(list["datasets"].as_array().unwrap().len(), 1);
+    let id = first["id"].as_i64().unwrap();
+    let (status, skipped_list) = get(&app, &format!("/v1/datasets/{id}/skipped"), None).await;
+    assert_eq!(status, 200);
+    assert_eq!(skipped_list.as_array().unwrap().len() as i64, skipped);
+    assert!(skipped_list[0]["code"].is_string());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test]
+async fn bad_submissions_get_json_errors_with_stable_codes() {
+    let dir = temp_dir("bad");
+    synth(&dir, 1, 4);
+    let outside = temp_dir("outside");
+    std::fs::write(outside.join("instances.json"), "{}").unwrap();
+    let app = app_with(rooted(&dir)).await;
+    let cases = [
+        (
+            json!({"name": "x", "coco": outside.join("instances.json"), "images": dir.join("images")}),
+            403,
+            "path_outside_roots",
+        ),
+        (
+            json!({"name": "x", "coco": format!("{}/images/../instances.json", dir.display()), "images": dir.join("images")}),
+            403,
+            "path_outside_roots",
+        ),
+        (
+            json!({"name": "x", "coco": "s3://bucket/instances.json", "images": dir.join("images")}),
+            400,
+            "bad_request",
+        ),
+        (
+            json!({"name": "x", "coco": dir.join("missing.json"), "images": dir.join("images")}),
+            400,
+            "bad_dataset",
+        ),
+        (json!({"name": "x", "coco": 3}), 400, "bad_request"),
+        (
+            json!({"name": "x", "coco": dir.join("instances.json"), "images": dir.join("images"), "colour": 1}),
+            400,
+            "bad_request",
+        ),
+        (
+            json!({"name": "x", "coco": dir.join("instances.json"), "images": dir.join("images"), "pipeline": {"pnp_iterations": "many"}}),
+            400,
+            "bad_request",
+        ),
+    ];
+    for (body, status, code) in cases {
+        let (got, answer) = post(&app, "/v1/datasets", &body, None).await;
+        assert_eq!(
+            (got, answer["error"]["code"].as_str()),
+            (status, Some(code)),
+            "{body} -> {answer}"
+        );
+        assert!(answer["error"]["message"]
+            .as_str()
+            .is_some_and(|m| !m.is_empty()));
+    }
+    // A broken COCO file: the error names the file, the record and the field.
+    let broken = dir.join("broken.json");
+    std::fs::write(
+        &broken,
+        r#"{"images": [{"id": 1, "file_name": "a.jpg", "width": 4, "height": 3}],
+            "categories": [{"id": 1, "name": "chair"}],
+            "annotations": [{"id": 8, "image_id": 1, "category_id": 1, "bbox": [0, "x", 1, 1]}]}"#,
+    )
+    .unwrap();
+    let (status, answer) = post(
+        &app,
+        "/v1/datasets",
+        &json!({"name": "broken", "coco": broken, "images": dir.join("images")}),
+        None,
+    )
+    .await;
+    assert_eq!(status, 400);
+    let message = answer["error"]["message"].as_str().unwrap();
+    assert!(
+        message.contains("broken.json")
+            && message.contains("annotation 8")
+            && message.contains("bbox"),
+        "{message}"
+    );
+    let (status, answer) = get(&app, "/v1/datasets/77", None).await;
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (404, Some("not_found"))
+    );
+    let (status, answer) = get(&app, "/v1/datasets/seven", None).await;
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (400, Some("bad_request"))
+    );
+    let (status, answer) = post(
+        &app,
+        "/v1/jobs/claim",
+        &json!({"worker": "w", "kinds": ["paint"], "max": 1}),
+        None,
+    )
+    .await;
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (400, Some("bad_request"))
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+    std::fs::remove_dir_all(&outside).unwrap();
+}
+
+#[tokio::test]
+async fn tokens_separate_submitters_from_workers_and_bodies_are_limited() {
+    let dir = temp_dir("auth");
+    synth(&dir, 1, 5);
+    let app = app_with(Config {
+        admin_token: Some("admin-secret".into()),
+        worker_token: Some("worker-secret".into()),
+        body_limit: 4096,
+        ..rooted(&dir)
+    })
+    .await;
+    let claim = json!({"worker": "w", "kinds": ["scene"], "max": 1});
+    let (status, answer) = post(&app, "/v1/jobs/claim", &claim, None).await;
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (401, Some("unauthorized"))
+    );
+    let (status, _) = post(&app, "/v1/jobs/claim", &claim, Some("wrong")).await;
+    assert_eq!(status, 401);
+    let (status, _) = post(&app, "/v1/jobs/claim", &claim, Some("worker-secret")).await;
+    assert_eq!(status, 200);
+    let (status, answer) = post(
+        &app,
+        "/v1/datasets",
+        &submission(&dir, "d"),
+        Some("worker-secret"),
+    )
+    .await;
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (403, Some("forbidden"))
+    );
+    let (status, _) = get(&app, "/v1/datasets", None).await;
+    assert_eq!(status, 401);
+    let (status, _) = post(
+        &app,
+        "/v1/datasets",
+        &submission(&dir, "d"),
+        Some("admin-secret"),
+    )
+    .await;
+    assert_eq!(status, 201);
+    for open in ["/healthz", "/readyz", "/metrics", "/v1/openapi.json"] {
+        assert_eq!(get(&app, open, None).await.0, 200, "{open}");
+    }
+    let big = json!({"worker": "w".repeat(10_000), "kinds": ["scene"], "max": 1});
+    let (status, answer) = post(&app, "/v1/jobs/claim", &big, Some("worker-secret")).await;
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (413, Some("payload_too_large"))
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn listening_beyond_loopback_requires_both_tokens() {
+    let open = Config::default();
+    assert!(open
+        .check_exposure(&"127.0.0.1:80".parse().unwrap())
+        .is_ok());
+    assert!(open.check_exposure(&"0.0.0.0:80".parse().unwrap()).is_err());
+    let half = Config {
+        admin_token: Some("a".into()),
+        ..Config::default()
+    };
+    assert!(half.check_exposure(&"0.0.0.0:80".parse().unwrap()).is_err());
+    let both = Config {
+        worker_token: Some("w".into()),
+        ..half
+    };
+    assert!(both.check_exposure(&"0.0.0.0:80".parse().unwrap()).is_ok());
+}
+
+/// Resolves `$ref`s into the document's components.
+fn resolve<'a>(doc: &'a Value, schema: &'a Value) -> &'a Value {
+    match schema.get("$ref").and_then(Value::as_str) {
+        Some(r) => {
+            let name = r.trim_start_matches("#/components/schemas/");
+            &doc["components"]["schemas"][name]
+        }
+        None => schema,
+    }
+}
+
+/// Checks `value` against the subset of JSON Schema the document uses: types, required
+/// properties, nested objects, arrays, `oneOf` of null.
+fn conforms(doc: &Value, schema: &Value, value: &Value, at: &str) -> Result<(), String> {
+    let schema = resolve(doc, schema);
+    if let Some(options) = schema.get("oneOf").and_then(Value::as_array) {
+        return if options.iter().any(|o| conforms(doc, o, value, at).is_ok()) {
+            Ok(())
+        } else {
+            Err(format!("{at}: {value} matches none of {options:?}"))
+        };
+    }
+    let types: Vec<&str> = match &schema["type"] {
+        Value::String(t) => vec![t.as_str()],
+        Value::Array(ts) => ts.iter().filter_map(Value::as_str).collect(),
+        _ => vec![],
+    };
+    let type_ok = types.is_empty()
+        || types.iter().any(|t| match *t {
+            "object" => value.is_object(),
+            "array" => value.is_array(),
+            "string" => value.is_string(),
+            "integer" => value.is_i64() || value.is_u64(),
+            "number" => value.is_number(),
+            "boolean" => value.is_boolean(),
+            "null" => value.is_null(),
+            _ => true,
+        });
+    if !type_ok {
+        return Err(format!("{at}: {value} is not {types:?}"));
+    }
+    if let (Some(obj), Some(required)) = (value.as_object(), schema["required"].as_array()) {
+        for r in required.iter().filter_map(Value::as_str) {
+            if !obj.contains_key(r) {
+                return Err(format!("{at}: missing required `{r}`"));
+            }
+        }
+    }
+    if let (Some(obj), Some(props)) = (value.as_object(), schema["properties"].as_object()) {
+        for (k, v) in obj {
+            match props.get(k) {
+                Some(s) => conforms(doc, s, v, &format!("{at}.{k}"))?,
+                None => return Err(format!("{at}: `{k}` is not in the schema")),
+            }
+        }
+    }
+    if let (Some(items), Some(extra)) = (value.as_array(), schema.get("items")) {
+        for (i, v) in items.iter().enumerate() {
+            conforms(doc, extra, v, &format!("{at}[{i}]"))?;
+        }
+    }
+    if let (Some(obj), Some(extra)) = (value.as_object(), schema.get("additionalProperties")) {
+        if extra.is_object() {
+            for (k, v) in obj {
+                conforms(doc, extra, v, &format!("{at}.{k}"))?;
+            }
+        }
+    }
+    Ok(())
+}
+
+#[tokio::test]
+async fn the_openapi_document_covers_every_route_and_answers_match_it() {
+    let dir = temp_dir("openapi");
+    synth(&dir, 2, 6);
+    let app = app_with(rooted(&dir)).await;
+    let (status, doc) = get(&app, "/v1/openapi.json", None).await;
+    assert_eq!(status, 200);
+    assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
+    let served = [
+        ("get", "/healthz"),
+        ("get", "/readyz"),
+        ("get", "/metrics"),
+        ("post", "/v1/datasets"),
+        ("get", "/v1/datasets"),
+        ("get", "/v1/datasets/{id}"),
+        ("get", "/v1/datasets/{id}/failures"),
+        ("get", "/v1/datasets/{id}/skipped"),
+        ("post", "/v1/datasets/{id}/retry-failed"),
+        ("post", "/v1/datasets/{id}/cancel"),
+        ("get", "/v1/datasets/{id}/export"),
+        ("get", "/v1/workers"),
+        ("post", "/v1/jobs/claim"),
+        ("post", "/v1/jobs/{id}/heartbeat"),
+        ("post", "/v1/jobs/{id}/complete"),
+        ("post", "/v1/jobs/{id}/fail"),
+    ];
+    let paths = doc["paths"].as_object().unwrap();
+    let documented: usize = paths.values().map(|p| p.as_object().unwrap().len()).sum();
+    assert_eq!(
+        documented,
+        served.len(),
+        "documented operations: {:?}",
+        paths.keys()
+    );
+    for (method, path) in served {
+        assert!(
+            paths[path][method].is_object(),
+            "{method} {path} is not documented"
+        );
+        // Every documented route is served (no 404 or 405 from the router itself).
+        let url = app.url(&path.replace("{id}", "1"));
+        let client = reqwest::Client::new();
+        let resp = if method == "get" {
+            client.get(url).send().await.unwrap()
+        } else {
+            client.post(url).json(&json!({})).send().await.unwrap()
+        };
+        assert_ne!(resp.status().as_u16(), 405, "{method} {path}");
+        if resp.status().as_u16() == 404 {
+            let body: Value = resp.json().await.unwrap();
+            assert_eq!(
+                body["error"]["code"], "not_found",
+                "{method} {path}: router 404"
+            );
+        }
+    }
+    // Live answers conform to their documented schemas.
+    let schema_of = |path: &str, method: &str, status: &str| {
+        doc["paths"][path][method]["responses"][status]["content"]["application/json"]["schema"]
+            .clone()
+    };
+    let (status, submitted) = post(&app, "/v1/datasets", &submission(&dir, "d"), None).await;
+    assert_eq!(status, 201);
+    conforms(
+        &doc,
+        &schema_of("/v1/datasets", "post", "201"),
+        &submitted,
+        "submit",
+    )
+    .unwrap();
+    let (_, list) = get(&app, "/v1/datasets", None).await;
+    conforms(
+        &doc,
+        &schema_of("/v1/datasets", "get", "200"),
+        &list,
+        "list",
+    )
+    .unwrap();
+    let (_, claimed) = post(
+        &app,
+        "/v1/jobs/claim",
+        &json!({"worker": "w", "kinds": ["scene"], "max": 1}),
+        None,
+    )
+    .await;
+    conforms(
+        &doc,
+        &schema_of("/v1/jobs/claim", "post", "200"),
+        &claimed,
+        "claim",
+    )
+    .unwrap();
+    let job = &claimed["jobs"][0];
+    let (_, beat) = post(
+        &app,
+        &format!("/v1/jobs/{}/heartbeat", job["id"]),
+        &json!({"token": job["lease_token"]}),
+        None,
+    )
+    .await;
+    conforms(
+        &doc,
+        &schema_of("/v1/jobs/{id}/heartbeat", "post", "200"),
+        &beat,
+        "heartbeat",
+    )
+    .unwrap();
+    let (status, lost) = post(
+        &app,
+        &format!("/v1/jobs/{}/heartbeat", job["id"]),
+        &json!({"token": "stale"}),
+        None,
+    )
+    .await;
+    assert_eq!(status, 409);
+    conforms(
+        &doc,
+        &schema_of("/v1/jobs/{id}/heartbeat", "post", "409"),
+        &lost,
+        "409",
+    )
+    .unwrap();
+    let (_, failed) = post(
+        &app,
+        &format!("/v1/jobs/{}/fail", job["id"]),
+        &json!({"token": job["lease_token"], "code": "corrupt", "message": "m", "transient": false}),
+        None,
+    )
+    .await;
+    conforms(
+        &doc,
+        &schema_of("/v1/jobs/{id}/fail", "post", "200"),
+        &failed,
+        "fail",
+    )
+    .unwrap();
+    let id = submitted["id"].as_i64().unwrap();
+    let (_, failures) = get(&app, &format!("/v1/datasets/{id}/failures"), None).await;
+    conforms(
+        &doc,
+        &schema_of("/v1/datasets/{id}/failures", "get", "200"),
+        &failures,
+        "failures",
+    )
+    .unwrap();
+    assert_eq!(failures["groups"][0]["code"], "corrupt");
+    let (_, workers) = get(&app, "/v1/workers", None).await;
+    conforms(
+        &doc,
+        &schema_of("/v1/workers", "get", "200"),
+        &workers,
+        "workers",
+    )
+    .unwrap();
+    // The checker itself rejects what does not conform.
+    assert!(conforms(
+        &doc,
+        &schema_of("/v1/workers", "get", "200"),
+        &json!({"workers": [{"id": 3}]}),
+        "w"
+    )
+    .is_err());
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[tokio::test]
+async fn metrics_report_jobs_by_state_and_counters() {
+    let dir = temp_dir("metrics");
+    synth(&dir, 2, 7);
+    let app = app_with(rooted(&dir)).await;
+    post(&app, "/v1/datasets", &submission(&dir, "d"), None).await;
+    let (_, claimed) = post(
+        &app,
+        "/v1/jobs/claim",
+        &json!({"worker": "w", "kinds": ["scene"], "max": 1}),
+        None,
+    )
+    .await;
+    let job = &claimed["jobs"][0];
+    post(
+        &app,
+        &format!("/v1/jobs/{}/complete", job["id"]),
+        &json!({"token": "stale", "outcome": "ok", "result": {}}),
+        None,
+    )
+    .await;
+    let text = reqwest::get(app.url("/metrics"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for needle in [
+        "la3d_jobs{kind=\"scene\",state=\"running\"} 1",
+        "la3d_jobs{kind=\"scene\",state=\"available\"} 1",
+        "la3d_stale_results_total 1",
+        "la3d_lease_expiries_total 0",
+        "la3d_attempts_total 1",
+        "la3d_workers_active 1",
+    ] {
+        assert!(text.contains(needle), "{needle} missing from\n{text}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -1,0 +1,148 @@
+//! One leased job, run to its result: the pipeline's scene or object stage on the
+//! dataset's artifacts, or nothing at all for the queue benchmark's no-op jobs.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use la3d_coordinator::model::LeasedJob;
+use la3d_pipeline::jobs::{
+    coco3d_image, load_scene, run_object, run_scene, DatasetSpec, ObjectOutcome, ObjectPayload,
+    ObjectTask, ScenePayload, SceneResult,
+};
+
+/// A finished job, ready to post.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Executed {
+    pub outcome: String,
+    pub result: serde_json::Value,
+    pub stage_ms: BTreeMap<String, f64>,
+}
+
+/// A failed attempt, ready to post.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Failed {
+    pub code: String,
+    pub message: String,
+    pub transient: bool,
+}
+
+pub fn permanent(code: &str, message: String) -> Failed {
+    Failed {
+        code: code.to_string(),
+        message,
+        transient: false,
+    }
+}
+
+fn decode<T: serde::de::DeserializeOwned>(
+    job: &LeasedJob,
+    what: &str,
+    v: &serde_json::Value,
+) -> Result<T, Failed> {
+    serde_json::from_value(v.clone())
+        .map_err(|e| permanent("bad_job", format!("job {}: {what}: {e}", job.id)))
+}
+
+fn encode<T: serde::Serialize>(v: &T) -> Result<serde_json::Value, Failed> {
+    serde_json::to_value(v).map_err(|e| permanent("internal", e.to_string()))
+}
+
+fn artifacts_root(job: &LeasedJob, spec: &DatasetSpec) -> Result<std::path::PathBuf, Failed> {
+    // Without precomputed artifacts the stages need model backends, which this worker
+    // does not have yet: say so rather than guess.
+    spec.artifacts.as_deref().map(Into::into).ok_or_else(|| {
+        permanent(
+            "no_model_backend",
+            format!(
+                "job {}: the dataset has no artifacts folder and this worker has no model \
+                 backends configured",
+                job.id
+            ),
+        )
+    })
+}
+
+pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
+    let started = Instant::now();
+    match job.kind.as_str() {
+        "noop" => {
+            // A no-op may be told to take a while: how queue behaviour around long jobs
+            // (heartbeats, cancel, drain) is tested without a slow model.
+            if let Some(ms) = job.payload.get("sleep_ms").and_then(|v| v.as_u64()) {
+                std::thread::sleep(std::time::Duration::from_millis(ms));
+            }
+            Ok(Executed {
+                outcome: "ok".into(),
+                result: serde_json::Value::Null,
+                stage_ms: BTreeMap::new(),
+            })
+        }
+        "scene" => {
+            let spec: DatasetSpec = decode(job, "dataset spec", &job.dataset_spec)?;
+            let payload: ScenePayload = decode(job, "payload", &job.payload)?;
+            let root = artifacts_root(job, &spec)?;
+            let (scene, summary) = run_scene(&root, &payload.image, &spec.pipeline)
+                .map_err(|m| permanent("artifact_error", m))?;
+            let result = SceneResult {
+                image: coco3d_image(payload.position, &payload.image, &scene.camera),
+                summary,
+            };
+            Ok(Executed {
+                outcome: "ok".into(),
+                result: encode(&result)?,
+                stage_ms: BTreeMap::from([(
+                    "scene".to_string(),
+                    started.elapsed().as_secs_f64() * 1e3,
+                )]),
+            })
+        }
+        "object" => {
+            let spec: DatasetSpec = decode(job, "dataset spec", &job.dataset_spec)?;
+            let payload: ObjectPayload = decode(job, "payload", &job.payload)?;
+            let scene_result: SceneResult = decode(
+                job,
+                "scene result",
+                job.scene.as_ref().unwrap_or(&serde_json::Value::Null),
+            )?;
+            let root = artifacts_root(job, &spec)?;
+            let scene = load_scene(Path::new(&root), &payload.image, &scene_result.summary)
+                .map_err(|m| permanent("artifact_error", m))?;
+            let image = coco3d_image(payload.position, &payload.image, &scene.camera);
+            let task = ObjectTask {
+                image: &payload.image,
+                coco3d_image: &image,
+                annotation: &payload.annotation,
+                category_name: &payload.category_name,
+            };
+            let outcome = run_object(&root, &scene, &task, &spec.selection, &spec.pipeline);
+            let mut stage_ms =
+                BTreeMap::from([("object".to_string(), started.elapsed().as_secs_f64() * 1e3)]);
+            let code = match &outcome {
+                ObjectOutcome::Labelled { annotation } => {
+                    let times = annotation
+                        .diagnostics
+                        .as_ref()
+                        .and_then(|d| d.get("stage_ms"))
+                        .and_then(|t| t.as_object());
+                    for (stage, ms) in times.into_iter().flatten() {
+                        if let Some(ms) = ms.as_f64() {
+                            stage_ms.insert(format!("object.{stage}"), ms);
+                        }
+                    }
+                    "box".to_string()
+                }
+                ObjectOutcome::Unlabelled { code, .. } => code.clone(),
+            };
+            Ok(Executed {
+                outcome: code,
+                result: encode(&outcome)?,
+                stage_ms,
+            })
+        }
+        other => Err(permanent(
+            "bad_job",
+            format!("job {}: unknown kind {other:?}", job.id),
+        )),
+    }
+}

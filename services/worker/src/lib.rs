@@ -1,0 +1,394 @@
+//! A stateless worker: it claims jobs from a coordinator over HTTP, runs them (the pipeline
+//! on the blocking pool), heartbeats while they run, and posts each result or failure with
+//! its lease token. It never touches the database. When the coordinator is away it
+//! reconnects with capped exponential backoff; on shutdown it stops claiming, lets running
+//! jobs finish within a grace period, and hands back the rest so they run again at once.
+
+pub mod execute;
+
+use std::time::Duration;
+
+use la3d_coordinator::model::{
+    ClaimBody, Claimed, CompleteBody, ErrorBody, FailBody, HeartbeatAnswer, HeartbeatBody,
+    LeasedJob,
+};
+use rand::Rng;
+use thiserror::Error;
+use tokio::sync::watch;
+use tokio::task::JoinSet;
+
+pub use execute::{execute, Executed, Failed};
+
+#[derive(Debug, Clone)]
+pub struct WorkerConfig {
+    /// Base URL, e.g. `http://127.0.0.1:8080`.
+    pub coordinator: String,
+    pub token: Option<String>,
+    /// Jobs run at once.
+    pub slots: usize,
+    pub kinds: Vec<String>,
+    /// Unique per process start (see [`unique_worker_id`]).
+    pub id: String,
+    /// How long running jobs may take to finish after shutdown is asked for.
+    pub grace: Duration,
+    /// Pause between claims when the queue is empty.
+    pub idle_poll: Duration,
+    /// Stop when a claim finds nothing (for batch runs and tests); otherwise poll forever.
+    pub exit_when_idle: bool,
+}
+
+impl WorkerConfig {
+    pub fn new(coordinator: &str) -> Self {
+        Self {
+            coordinator: coordinator.trim_end_matches('/').to_string(),
+            token: None,
+            slots: 2,
+            kinds: vec!["scene".into(), "object".into()],
+            id: unique_worker_id(),
+            grace: Duration::from_secs(30),
+            idle_poll: Duration::from_millis(250),
+            exit_when_idle: false,
+        }
+    }
+}
+
+/// `host-pid-random`: unique per process start, so a restarted worker never inherits
+/// the identity (and the stalled jobs) of its predecessor.
+pub fn unique_worker_id() -> String {
+    let host = std::env::var("HOSTNAME")
+        .ok()
+        .or_else(|| std::fs::read_to_string("/etc/hostname").ok())
+        .map(|h| h.trim().to_string())
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "worker".to_string());
+    let tag: u32 = rand::random();
+    format!("{host}-{}-{tag:08x}", std::process::id())
+}
+
+#[derive(Debug, Error)]
+pub enum ClientError {
+    #[error("coordinator unreachable: {0}")]
+    Unreachable(#[from] reqwest::Error),
+    #[error("coordinator answered {status} {code}: {message}")]
+    Api {
+        status: u16,
+        code: String,
+        message: String,
+    },
+    #[error("coordinator answered {status} with a body that is not the API's: {body}")]
+    Malformed { status: u16, body: String },
+}
+
+impl ClientError {
+    pub fn is_lease_lost(&self) -> bool {
+        matches!(self, ClientError::Api { status: 409, .. })
+    }
+}
+
+/// The worker's side of the HTTP API.
+#[derive(Clone)]
+pub struct Client {
+    http: reqwest::Client,
+    base: String,
+    token: Option<String>,
+}
+
+impl Client {
+    pub fn new(base: &str, token: Option<String>) -> Result<Self, ClientError> {
+        Ok(Self {
+            http: reqwest::Client::builder()
+                .timeout(Duration::from_secs(30))
+                .connect_timeout(Duration::from_secs(5))
+                .build()?,
+            base: base.trim_end_matches('/').to_string(),
+            token,
+        })
+    }
+
+    async fn post<B: serde::Serialize, R: serde::de::DeserializeOwned>(
+        &self,
+        path: &str,
+        body: &B,
+    ) -> Result<Option<R>, ClientError> {
+        let mut request = self.http.post(format!("{}{path}", self.base)).json(body);
+        if let Some(t) = &self.token {
+            request = request.bearer_auth(t);
+        }
+        let response = request.send().await?;
+        let status = response.status();
+        let bytes = response.bytes().await?;
+        if status.is_success() {
+            if bytes.is_empty() {
+                return Ok(None);
+            }
+            return serde_json::from_slice(&bytes)
+                .map(Some)
+                .map_err(|_| ClientError::Malformed {
+                    status: status.as_u16(),
+                    body: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
+                });
+        }
+        match serde_json::from_slice::<ErrorBody>(&bytes) {
+            Ok(e) => Err(ClientError::Api {
+                status: status.as_u16(),
+                code: e.error.code,
+                message: e.error.message,
+            }),
+            Err(_) => Err(ClientError::Malformed {
+                status: status.as_u16(),
+                body: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
+            }),
+        }
+    }
+
+    pub async fn claim(&self, body: &ClaimBody) -> Result<Claimed, ClientError> {
+        self.post("/v1/jobs/claim", body)
+            .await?
+            .ok_or(ClientError::Malformed {
+                status: 200,
+                body: String::new(),
+            })
+    }
+
+    pub async fn heartbeat(&self, job: i64, token: &str) -> Result<HeartbeatAnswer, ClientError> {
+        self.post(
+            &format!("/v1/jobs/{job}/heartbeat"),
+            &HeartbeatBody {
+                token: token.to_string(),
+            },
+        )
+        .await?
+        .ok_or(ClientError::Malformed {
+            status: 200,
+            body: String::new(),
+        })
+    }
+
+    pub async fn complete(&self, job: i64, body: &CompleteBody) -> Result<(), ClientError> {
+        self.post::<_, serde_json::Value>(&format!("/v1/jobs/{job}/complete"), body)
+            .await
+            .map(|_| ())
+    }
+
+    pub async fn fail(&self, job: i64, body: &FailBody) -> Result<(), ClientError> {
+        self.post::<_, serde_json::Value>(&format!("/v1/jobs/{job}/fail"), body)
+            .await
+            .map(|_| ())
+    }
+}
+
+/// What a worker did, for its log line at exit.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Tally {
+    pub completed: u64,
+    pub failed: u64,
+    /// Results refused because the lease was lost (the job is someone else's now).
+    pub lost: u64,
+    /// Jobs stopped because their dataset was cancelled.
+    pub cancelled: u64,
+    /// Jobs handed back at shutdown.
+    pub released: u64,
+}
+
+enum JobEnd {
+    Completed,
+    Failed,
+    Lost,
+    Cancelled,
+    Released,
+}
+
+/// Capped exponential backoff with jitter, for reconnecting.
+fn backoff(attempt: u32) -> Duration {
+    let ms = (100u64 << attempt.min(7)).min(10_000);
+    Duration::from_millis((ms as f64 * rand::thread_rng().gen_range(0.8..1.2)) as u64)
+}
+
+/// Posts with retries while the coordinator is unreachable (a lost lease is final).
+async fn post_until_answered<F, Fut>(mut send: F) -> Result<(), ClientError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<(), ClientError>>,
+{
+    let mut attempt = 0;
+    loop {
+        match send().await {
+            Err(ClientError::Unreachable(e)) if attempt < 8 => {
+                tracing::warn!("posting a result: {e}; retrying");
+                tokio::time::sleep(backoff(attempt)).await;
+                attempt += 1;
+            }
+            other => return other,
+        }
+    }
+}
+
+async fn run_job(
+    client: Client,
+    job: LeasedJob,
+    heartbeat_every: Duration,
+    mut release: watch::Receiver<bool>,
+) -> JobEnd {
+    let id = job.id;
+    let token = job.lease_token.clone();
+    let mut work = tokio::task::spawn_blocking(move || execute(&job));
+    let mut beat = tokio::time::interval(heartbeat_every);
+    beat.tick().await;
+    loop {
+        tokio::select! {
+            done = &mut work => {
+                let executed = done.unwrap_or_else(|e| Err(execute::permanent(
+                    "worker_panic",
+                    format!("the job's task ended abnormally: {e}"),
+                )));
+                let sent = match executed {
+                    Ok(ok) => {
+                        let body = CompleteBody {
+                            token: token.clone(),
+                            outcome: ok.outcome,
+                            result: ok.result,
+                            stage_ms: ok.stage_ms,
+                        };
+                        post_until_answered(|| client.complete(id, &body)).await.map(|_| JobEnd::Completed)
+                    }
+                    Err(f) => {
+                        let body = FailBody { token: token.clone(), code: f.code, message: f.message, transient: f.transient };
+                        post_until_answered(|| client.fail(id, &body)).await.map(|_| JobEnd::Failed)
+                    }
+                };
+                return match sent {
+                    Ok(end) => end,
+                    Err(e) if e.is_lease_lost() => {
+                        tracing::warn!("job {id}: lease lost, result discarded");
+                        JobEnd::Lost
+                    }
+                    Err(e) => {
+                        tracing::error!("job {id}: result not delivered: {e}");
+                        JobEnd::Lost
+                    }
+                };
+            }
+            _ = beat.tick() => {
+                match client.heartbeat(id, &token).await {
+                    Ok(a) if a.cancel => {
+                        tracing::info!("job {id}: dataset cancelled, stopping");
+                        return JobEnd::Cancelled;
+                    }
+                    Ok(_) => {}
+                    Err(e) if e.is_lease_lost() => {
+                        tracing::warn!("job {id}: lease lost, stopping");
+                        return JobEnd::Lost;
+                    }
+                    // The coordinator may be back before the lease ends.
+                    Err(e) => tracing::warn!("job {id}: heartbeat: {e}"),
+                }
+            }
+            _ = release.changed() => {
+                let body = FailBody {
+                    token: token.clone(),
+                    code: "worker_shutdown".into(),
+                    message: "the worker shut down before the job finished".into(),
+                    transient: true,
+                };
+                let _ = client.fail(id, &body).await;
+                return JobEnd::Released;
+            }
+        }
+    }
+}
+
+/// Runs until `shutdown` resolves (or, with `exit_when_idle`, until the queue is empty).
+pub async fn run(
+    config: WorkerConfig,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<Tally, ClientError> {
+    let client = Client::new(&config.coordinator, config.token.clone())?;
+    let (release_tx, release_rx) = watch::channel(false);
+    let mut running: JoinSet<JobEnd> = JoinSet::new();
+    let mut tally = Tally::default();
+    let mut failures = 0u32;
+    tokio::pin!(shutdown);
+    let record = |tally: &mut Tally, end: JobEnd| match end {
+        JobEnd::Completed => tally.completed += 1,
+        JobEnd::Failed => tally.failed += 1,
+        JobEnd::Lost => tally.lost += 1,
+        JobEnd::Cancelled => tally.cancelled += 1,
+        JobEnd::Released => tally.released += 1,
+    };
+    tracing::info!("worker {} on {}", config.id, config.coordinator);
+    'claiming: loop {
+        while let Some(end) = running.try_join_next() {
+            record(&mut tally, end.unwrap_or(JobEnd::Lost));
+        }
+        let free = config.slots.saturating_sub(running.len());
+        let mut pause = None;
+        if free > 0 {
+            let body = ClaimBody {
+                worker: config.id.clone(),
+                kinds: config.kinds.clone(),
+                max: free,
+            };
+            match client.claim(&body).await {
+                Ok(claimed) => {
+                    failures = 0;
+                    if claimed.jobs.is_empty() {
+                        if config.exit_when_idle && running.is_empty() {
+                            break 'claiming;
+                        }
+                        pause = Some(config.idle_poll);
+                    }
+                    let every = Duration::from_millis(claimed.heartbeat_ms.max(1) as u64);
+                    for job in claimed.jobs {
+                        running.spawn(run_job(client.clone(), job, every, release_rx.clone()));
+                    }
+                }
+                Err(ClientError::Api {
+                    status,
+                    code,
+                    message,
+                }) if status < 500 => {
+                    // The coordinator refuses this worker (bad token, bad kinds): retrying
+                    // cannot help.
+                    return Err(ClientError::Api {
+                        status,
+                        code,
+                        message,
+                    });
+                }
+                Err(e) => {
+                    let wait = backoff(failures);
+                    failures += 1;
+                    tracing::warn!("claim: {e}; retrying in {wait:?}");
+                    pause = Some(wait);
+                }
+            }
+        }
+        tokio::select! {
+            _ = &mut shutdown => break 'claiming,
+            Some(end) = running.join_next(), if !running.is_empty() && (free == 0 || pause.is_some()) => {
+                record(&mut tally, end.unwrap_or(JobEnd::Lost));
+            }
+            _ = tokio::time::sleep(pause.unwrap_or(Duration::ZERO)), if pause.is_some() || free > 0 => {}
+        }
+    }
+    // Drain: no more claims; running jobs get the grace period, then are handed back.
+    let deadline = tokio::time::sleep(config.grace);
+    tokio::pin!(deadline);
+    loop {
+        tokio::select! {
+            next = running.join_next() => match next {
+                Some(end) => record(&mut tally, end.unwrap_or(JobEnd::Lost)),
+                None => break,
+            },
+            _ = &mut deadline => {
+                let _ = release_tx.send(true);
+                while let Some(end) = running.join_next().await {
+                    record(&mut tally, end.unwrap_or(JobEnd::Lost));
+                }
+                break;
+            }
+        }
+    }
+    tracing::info!("worker {} stopped: {tally:?}", config.id);
+    Ok(tally)
+}
