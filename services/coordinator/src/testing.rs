@@ -43,14 +43,24 @@ impl Drop for TestApp {
 /// Starts a coordinator; `None` when PostgreSQL tests are skipped (`LA3D_SKIP_POSTGRES=1`).
 pub async fn spawn_app(backend: Backend, config: Config) -> Option<TestApp> {
     let database_url = la3d_store::testing::fresh_url(backend).await?;
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+        .await
+        .unwrap_or_else(|e| panic!("binding a loopback port: {e}"));
+    Some(spawn_app_on(&database_url, config, listener).await)
+}
+
+/// A coordinator on a given listener and database (e.g. to restart one on its port).
+pub async fn spawn_app_on(
+    database_url: &str,
+    config: Config,
+    listener: tokio::net::TcpListener,
+) -> TestApp {
+    let database_url = database_url.to_string();
     let store = Arc::new(
         SqlStore::connect(&database_url)
             .await
             .unwrap_or_else(|e| panic!("{database_url}: {e}")),
     );
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .unwrap_or_else(|e| panic!("binding a loopback port: {e}"));
     let port = listener
         .local_addr()
         .unwrap_or_else(|e| panic!("local address: {e}"))
@@ -59,11 +69,11 @@ pub async fn spawn_app(backend: Backend, config: Config) -> Option<TestApp> {
     let server = tokio::spawn(serve(store.clone(), config, listener, async {
         let _ = rx.await;
     }));
-    Some(TestApp {
+    TestApp {
         base: format!("http://127.0.0.1:{port}"),
         store,
         database_url,
         stop: Some(tx),
         server: Some(server),
-    })
+    }
 }

@@ -33,8 +33,6 @@ pub struct WorkerConfig {
     pub grace: Duration,
     /// Pause between claims when the queue is empty.
     pub idle_poll: Duration,
-    /// Stop when a claim finds nothing (for batch runs and tests); otherwise poll forever.
-    pub exit_when_idle: bool,
 }
 
 impl WorkerConfig {
@@ -47,7 +45,6 @@ impl WorkerConfig {
             id: unique_worker_id(),
             grace: Duration::from_secs(30),
             idle_poll: Duration::from_millis(250),
-            exit_when_idle: false,
         }
     }
 }
@@ -297,7 +294,7 @@ async fn run_job(
     }
 }
 
-/// Runs until `shutdown` resolves (or, with `exit_when_idle`, until the queue is empty).
+/// Runs until `shutdown` resolves, then drains.
 pub async fn run(
     config: WorkerConfig,
     shutdown: impl std::future::Future<Output = ()>,
@@ -332,9 +329,6 @@ pub async fn run(
                 Ok(claimed) => {
                     failures = 0;
                     if claimed.jobs.is_empty() {
-                        if config.exit_when_idle && running.is_empty() {
-                            break 'claiming;
-                        }
                         pause = Some(config.idle_poll);
                     }
                     let every = Duration::from_millis(claimed.heartbeat_ms.max(1) as u64);

@@ -1,0 +1,411 @@
+//! Coordinator and real workers over HTTP, on SQLite and on PostgreSQL: a synthetic
+//! dataset labelled end to end, and the lease rules with jobs longer than their lease,
+//! workers cut off, cancelled datasets, drains and a coordinator that goes away.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use la3d_coordinator::testing::{spawn_app, spawn_app_on, TestApp};
+use la3d_coordinator::Config;
+use la3d_formats::coco::parse_instances;
+use la3d_formats::selection::SelectionRules;
+use la3d_pipeline::run::label_dataset;
+use la3d_pipeline::PipelineConfig;
+use la3d_store::{Backend, JobKind, NewDataset, NewJob, Store};
+use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use la3d_worker::{Client, ClientError, Tally, WorkerConfig};
+use serde_json::{json, Value};
+use tokio::sync::oneshot;
+
+fn temp_dir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!(
+        "la3d-service-{tag}-{}-{}",
+        std::process::id(),
+        la3d_store::new_token().get(..8).unwrap_or("0")
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.canonicalize().unwrap()
+}
+
+fn synth(dir: &Path, images: usize, seed: u64) {
+    let path =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/coco3d_val_oracle2d.json");
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let options = SynthOptions {
+        images,
+        seed,
+        profile: Profile::Realistic,
+        cameras: cameras_from_oracle_json(&v),
+    };
+    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
+        let p = dir.join(name);
+        std::fs::create_dir_all(p.parent().unwrap()).map_err(|e| e.to_string())?;
+        std::fs::write(p, bytes).map_err(|e| e.to_string())
+    })
+    .unwrap();
+}
+
+/// A worker in this process; stop it with the returned sender.
+fn start_worker(
+    base: &str,
+    slots: usize,
+    kinds: &[&str],
+    grace: Duration,
+) -> (
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<Tally, ClientError>>,
+) {
+    let (tx, rx) = oneshot::channel::<()>();
+    let config = WorkerConfig {
+        slots,
+        kinds: kinds.iter().map(|k| k.to_string()).collect(),
+        grace,
+        idle_poll: Duration::from_millis(20),
+        ..WorkerConfig::new(base)
+    };
+    let handle = tokio::spawn(la3d_worker::run(config, async {
+        let _ = rx.await;
+    }));
+    (tx, handle)
+}
+
+async fn progress(app: &TestApp, id: i64) -> Value {
+    reqwest::get(app.url(&format!("/v1/datasets/{id}")))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap()
+}
+
+async fn wait_until<F, Fut>(what: &str, timeout: Duration, mut ready: F)
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    let started = std::time::Instant::now();
+    while !ready().await {
+        assert!(started.elapsed() < timeout, "timed out waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+fn without_timings(mut labels: Value) -> Value {
+    for a in labels["annotations"].as_array_mut().into_iter().flatten() {
+        if let Some(d) = a["diagnostics"].as_object_mut() {
+            d.remove("stage_ms");
+        }
+    }
+    labels
+}
+
+async fn noop_dataset(app: &TestApp, jobs: &[Value]) -> i64 {
+    let new = NewDataset {
+        name: "noops".into(),
+        spec: json!({}),
+        images_total: 0,
+        objects_total: 0,
+        jobs: jobs
+            .iter()
+            .enumerate()
+            .map(|(i, payload)| NewJob {
+                kind: JobKind::Noop,
+                image_key: i as i64,
+                annotation_id: None,
+                payload: payload.clone(),
+            })
+            .collect(),
+        skipped: Vec::new(),
+        max_attempts: 5,
+    };
+    app.store
+        .create_dataset(&new, la3d_coordinator::now_ms())
+        .await
+        .unwrap()
+        .id
+}
+
+async fn counters(app: &TestApp) -> BTreeMap<String, i64> {
+    app.store.counters().await.unwrap().into_iter().collect()
+}
+
+fn quick_leases(lease_ms: i64) -> Config {
+    Config {
+        lease_ms,
+        reap_interval_ms: 25,
+        retry_base_ms: 10,
+        ..Config::default()
+    }
+}
+
+async fn workers_over_http_label_a_dataset_as_the_in_process_run_does(backend: Backend) {
+    let dir = temp_dir("label");
+    synth(&dir, 8, 11);
+    let Some(app) = spawn_app(
+        backend,
+        Config {
+            data_roots: vec![dir.clone()],
+            ..Config::default()
+        },
+    )
+    .await
+    else {
+        return;
+    };
+    let submitted: Value = reqwest::Client::new()
+        .post(app.url("/v1/datasets"))
+        .json(&json!({
+            "name": "synthetic",
+            "coco": dir.join("instances.json"),
+            "images": dir.join("images"),
+            "artifacts": dir.join("artifacts"),
+        }))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = submitted["id"].as_i64().unwrap();
+    let workers: Vec<_> = (0..3)
+        .map(|_| start_worker(&app.base, 2, &["scene", "object"], Duration::from_secs(5)))
+        .collect();
+    wait_until(
+        "the dataset to finish",
+        Duration::from_secs(120),
+        || async { progress(&app, id).await["state"] == "done" },
+    )
+    .await;
+    let mut completed = 0;
+    for (stop, handle) in workers {
+        let _ = stop.send(());
+        completed += handle.await.unwrap().unwrap().completed;
+    }
+    let p = progress(&app, id).await;
+    let jobs = p["jobs"].as_object().unwrap();
+    let total_jobs: i64 = jobs
+        .values()
+        .flat_map(|by_state| by_state.as_object().unwrap().values())
+        .map(|n| n.as_i64().unwrap())
+        .sum();
+    assert_eq!(
+        completed as i64, total_jobs,
+        "every job ran exactly once: {p}"
+    );
+    let no_box: i64 = p["no_box"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_i64().unwrap())
+        .sum();
+    assert_eq!(
+        p["boxes"].as_i64().unwrap() + no_box,
+        p["selected"].as_i64().unwrap(),
+        "every selected object has one box or one reason: {p}"
+    );
+    assert!(p["stage_ms"]["object"]["count"].as_u64().unwrap() > 0);
+    assert!(p["stage_ms"]["scene"]["p50"].as_f64().unwrap() > 0.0);
+
+    let exported: Value = reqwest::get(app.url(&format!("/v1/datasets/{id}/export")))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let coco = parse_instances(
+        "instances.json",
+        &std::fs::read(dir.join("instances.json")).unwrap(),
+    )
+    .unwrap();
+    let (direct, _) = label_dataset(
+        &coco,
+        &dir.join("artifacts"),
+        &SelectionRules::default(),
+        &PipelineConfig::default(),
+    );
+    let direct = serde_json::to_value(&direct).unwrap();
+    assert!(!direct["annotations"].as_array().unwrap().is_empty());
+    assert_eq!(without_timings(exported), without_timings(direct));
+    app.stop().await;
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+async fn heartbeats_carry_a_job_longer_than_its_lease(backend: Backend) {
+    let Some(app) = spawn_app(backend, quick_leases(300)).await else {
+        return;
+    };
+    let id = noop_dataset(&app, &[json!({"sleep_ms": 1200})]).await;
+    let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
+    wait_until("the long job", Duration::from_secs(20), || async {
+        progress(&app, id).await["state"] == "done"
+    })
+    .await;
+    let _ = stop.send(());
+    assert_eq!(handle.await.unwrap().unwrap().completed, 1);
+    let c = counters(&app).await;
+    assert_eq!((c["attempts"], c["lease_expiries"]), (1, 0), "{c:?}");
+}
+
+async fn a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_workers(
+    backend: Backend,
+) {
+    let Some(app) = spawn_app(backend, quick_leases(200)).await else {
+        return;
+    };
+    let id = noop_dataset(&app, &[json!({})]).await;
+    let cut_off = Client::new(&app.base, None).unwrap();
+    let claimed = cut_off
+        .claim(&la3d_coordinator::model::ClaimBody {
+            worker: "cut-off".into(),
+            kinds: vec!["noop".into()],
+            max: 1,
+        })
+        .await
+        .unwrap();
+    let job = &claimed.jobs[0];
+    // No heartbeats: the lease lapses, the reaper requeues the job, a real worker runs it.
+    wait_until(
+        "the lease to be reaped",
+        Duration::from_secs(10),
+        || async { counters(&app).await["lease_expiries"] == 1 },
+    )
+    .await;
+    let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
+    wait_until("the rescue", Duration::from_secs(10), || async {
+        progress(&app, id).await["state"] == "done"
+    })
+    .await;
+    let _ = stop.send(());
+    assert_eq!(handle.await.unwrap().unwrap().completed, 1);
+    let late = cut_off
+        .complete(
+            job.id,
+            &la3d_coordinator::model::CompleteBody {
+                token: job.lease_token.clone(),
+                outcome: "late".into(),
+                result: json!({"from": "cut-off"}),
+                stage_ms: BTreeMap::new(),
+            },
+        )
+        .await;
+    assert!(matches!(&late, Err(e) if e.is_lease_lost()), "{late:?}");
+    let rows = app
+        .store
+        .results_page(id, JobKind::Noop, 0, 10)
+        .await
+        .unwrap();
+    assert_eq!(rows.len(), 1);
+    assert_eq!(
+        (rows[0].outcome.as_str(), &rows[0].result),
+        ("ok", &Value::Null)
+    );
+    assert_eq!(counters(&app).await["stale_results"], 1);
+}
+
+async fn a_cancel_reaches_a_running_worker_through_its_heartbeat(backend: Backend) {
+    let Some(app) = spawn_app(backend, quick_leases(450)).await else {
+        return;
+    };
+    let id = noop_dataset(&app, &[json!({"sleep_ms": 2500}), json!({})]).await;
+    let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
+    wait_until("the job to run", Duration::from_secs(10), || async {
+        !app.store.running_by_worker().await.unwrap().is_empty()
+    })
+    .await;
+    let cancelled: Value = reqwest::Client::new()
+        .post(app.url(&format!("/v1/datasets/{id}/cancel")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(cancelled["jobs"], 2);
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let _ = stop.send(());
+    let tally = handle.await.unwrap().unwrap();
+    assert_eq!((tally.cancelled, tally.completed), (1, 0), "{tally:?}");
+    assert_eq!(progress(&app, id).await["state"], "cancelled");
+}
+
+async fn a_drained_worker_hands_back_what_it_could_not_finish(backend: Backend) {
+    let Some(app) = spawn_app(backend, quick_leases(5000)).await else {
+        return;
+    };
+    let id = noop_dataset(&app, &[json!({"sleep_ms": 1500})]).await;
+    let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_millis(100));
+    wait_until("the job to run", Duration::from_secs(10), || async {
+        !app.store.running_by_worker().await.unwrap().is_empty()
+    })
+    .await;
+    let _ = stop.send(());
+    let tally = handle.await.unwrap().unwrap();
+    assert_eq!(tally.released, 1, "{tally:?}");
+    // Back in the queue at once (after a short backoff), not after the 5 s lease.
+    let p = progress(&app, id).await;
+    assert_eq!(p["jobs"]["noop"]["available"], 1, "{p}");
+    let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
+    wait_until("the rerun", Duration::from_secs(10), || async {
+        progress(&app, id).await["state"] == "done"
+    })
+    .await;
+    let _ = stop.send(());
+    assert_eq!(handle.await.unwrap().unwrap().completed, 1);
+}
+
+async fn a_worker_reconnects_when_its_coordinator_comes_back(backend: Backend) {
+    let Some(app) = spawn_app(backend, Config::default()).await else {
+        return;
+    };
+    let id = noop_dataset(&app, &[json!({}), json!({})]).await;
+    let url = app.database_url.clone();
+    let port = app.base.rsplit(':').next().unwrap().to_string();
+    let base = app.base.clone();
+    app.stop().await;
+    // The worker starts while no coordinator listens.
+    let (stop, handle) = start_worker(&base, 1, &["noop"], Duration::from_secs(5));
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    let listener = tokio::net::TcpListener::bind(format!("127.0.0.1:{port}"))
+        .await
+        .unwrap();
+    let app = spawn_app_on(&url, Config::default(), listener).await;
+    wait_until(
+        "the jobs after reconnecting",
+        Duration::from_secs(20),
+        || async { progress(&app, id).await["state"] == "done" },
+    )
+    .await;
+    let _ = stop.send(());
+    assert_eq!(handle.await.unwrap().unwrap().completed, 2);
+}
+
+macro_rules! on_both_backends {
+    ($($case:ident),* $(,)?) => {
+        mod sqlite {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+                async fn $case() {
+                    super::$case(la3d_store::Backend::Sqlite).await;
+                }
+            )*
+        }
+        mod postgres {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+                async fn $case() {
+                    super::$case(la3d_store::Backend::Postgres).await;
+                }
+            )*
+        }
+    };
+}
+
+on_both_backends!(
+    workers_over_http_label_a_dataset_as_the_in_process_run_does,
+    heartbeats_carry_a_job_longer_than_its_lease,
+    a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_workers,
+    a_cancel_reaches_a_running_worker_through_its_heartbeat,
+    a_drained_worker_hands_back_what_it_could_not_finish,
+    a_worker_reconnects_when_its_coordinator_comes_back,
+);
