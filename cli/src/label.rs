@@ -1,66 +1,322 @@
-//! `la3d label`: 3D boxes for a COCO dataset from precomputed model outputs.
+//! `la3d label`: the embedded mode. A coordinator on loopback, a SQLite job store beside
+//! the output and N workers, all in this process, doing exactly what a cluster does. Run
+//! it again after a crash and it resumes where it stopped: the store remembers every
+//! finished job.
 
-use std::path::PathBuf;
+use std::io::{IsTerminal, Write};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
-use anyhow::{Context, Result};
-use la3d_formats::coco::parse_instances;
-use la3d_formats::selection::SelectionRules;
-use la3d_pipeline::run::label_dataset;
-use la3d_pipeline::PipelineConfig;
+use anyhow::{bail, Context, Result};
+use futures_util::StreamExt;
+use la3d_coordinator::model::{Progress, Submitted, UnlabelledList};
+use la3d_coordinator::Config;
+use la3d_store::{SqlStore, Store};
+use la3d_worker::WorkerConfig;
+use serde_json::json;
 
 #[derive(clap::Args)]
 pub struct Args {
     /// COCO instances JSON.
     #[arg(long)]
     coco: PathBuf,
+    /// The images folder (default: `images/` beside the COCO file).
+    #[arg(long)]
+    images: Option<PathBuf>,
     /// The artifacts folder (per image: cam_params.json, depth, objects/...).
     #[arg(long)]
-    artifacts: PathBuf,
+    artifacts: Option<PathBuf>,
     /// Where to write the COCO3D labels.
     #[arg(long)]
     out: PathBuf,
-    /// Also write the run report (every object without a box, with its reason).
+    /// Also write every object without a box, with its reason, as JSON.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Workers in this process.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// The job store (default: `sqlite://OUT.la3d.sqlite`, beside the output).
+    #[arg(long)]
+    db: Option<String>,
     /// Yaw from the minimum-area footprint instead of the reference's PCA.
     #[arg(long)]
     min_area_yaw: bool,
     /// Align depth with the reference's scikit-learn RANSAC instead of one-point RANSAC.
     #[arg(long)]
     reference_alignment: bool,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// FNV-1a: a hash that stays the same across builds, so a rerun finds its dataset.
+fn stable_hash(text: &str) -> u64 {
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+fn canonical(path: &Path, what: &str) -> Result<PathBuf> {
+    std::fs::canonicalize(path).with_context(|| format!("{what} {}", path.display()))
+}
+
+fn bar(p: &Progress, started: Instant) -> String {
+    let done = p.objects_done as f64;
+    let total = p.selected.max(1) as f64;
+    let width = 30;
+    let filled = ((done / total) * width as f64).round() as usize;
+    let failed: i64 = p.failed.values().sum();
+    let eta = p
+        .eta_seconds
+        .map_or_else(|| "-".to_string(), |s| format!("{s:.0}s"));
+    format!(
+        "[{}{}] {}/{} objects, {} boxes, {} failed jobs, {:.0}s, ETA {eta}",
+        "#".repeat(filled.min(width)),
+        " ".repeat(width - filled.min(width)),
+        p.objects_done,
+        p.selected,
+        p.boxes,
+        failed,
+        started.elapsed().as_secs_f64()
+    )
+}
+
+fn summary_table(p: &Progress, seconds: f64) -> String {
+    let mut rows: Vec<(String, String)> = vec![
+        ("images".into(), p.images.to_string()),
+        ("objects".into(), p.objects_total.to_string()),
+        ("selected".into(), p.selected.to_string()),
+        ("boxes".into(), p.boxes.to_string()),
+    ];
+    for (code, n) in &p.skipped {
+        rows.push((format!("skipped: {code}"), n.to_string()));
+    }
+    for (code, n) in &p.no_box {
+        rows.push((format!("no box: {code}"), n.to_string()));
+    }
+    for (code, n) in &p.failed {
+        rows.push((format!("failed jobs: {code}"), n.to_string()));
+    }
+    for (stage, s) in &p.stage_ms {
+        rows.push((
+            format!("{stage} ms p50/p90/max"),
+            format!("{:.1} / {:.1} / {:.1}", s.p50, s.p90, s.max),
+        ));
+    }
+    rows.push(("wall time".into(), format!("{seconds:.1} s")));
+    let width = rows.iter().map(|(k, _)| k.len()).max().unwrap_or(0);
+    rows.iter()
+        .map(|(k, v)| format!("  {k:<width$}  {v:>12}\n"))
+        .collect()
 }
 
 pub fn run(args: &Args) -> Result<()> {
-    let name = args.coco.display().to_string();
-    let bytes = std::fs::read(&args.coco).with_context(|| format!("reading {name}"))?;
-    let coco = parse_instances(&name, &bytes)?;
-    let config = PipelineConfig {
-        min_area_yaw: args.min_area_yaw,
-        reference_alignment: args.reference_alignment,
-        ..Default::default()
-    };
-    let (labels, report) =
-        label_dataset(&coco, &args.artifacts, &SelectionRules::default(), &config);
-    std::fs::write(&args.out, serde_json::to_vec(&labels)?)
-        .with_context(|| format!("writing {}", args.out.display()))?;
-    let mut by_code: std::collections::BTreeMap<&str, usize> = std::collections::BTreeMap::new();
-    for u in &report.unlabelled {
-        *by_code.entry(u.code.as_str()).or_default() += 1;
+    crate::init_logging("warn");
+    if args.workers == 0 {
+        bail!("--workers must be at least 1");
     }
+    let coco = canonical(&args.coco, "COCO file")?;
+    let images = match &args.images {
+        Some(i) => canonical(i, "images folder")?,
+        None => coco.parent().map(|p| p.join("images")).unwrap_or_default(),
+    };
+    let artifacts = args
+        .artifacts
+        .as_ref()
+        .map(|a| canonical(a, "artifacts folder"))
+        .transpose()?;
+    let db = args
+        .db
+        .clone()
+        .unwrap_or_else(|| format!("sqlite://{}.la3d.sqlite", args.out.display()));
+    let pipeline = json!({
+        "min_area_yaw": args.min_area_yaw,
+        "reference_alignment": args.reference_alignment,
+    });
+    let identity = format!(
+        "{}|{}|{}|{pipeline}",
+        coco.display(),
+        images.display(),
+        artifacts
+            .as_ref()
+            .map(|a| a.display().to_string())
+            .unwrap_or_default()
+    );
+    let name = format!(
+        "label {} #{:016x}",
+        coco.file_name()
+            .map(|f| f.to_string_lossy())
+            .unwrap_or_default(),
+        stable_hash(&identity)
+    );
+    let mut roots: Vec<PathBuf> = [Some(&coco), Some(&images), artifacts.as_ref()]
+        .into_iter()
+        .flatten()
+        .filter_map(|p| {
+            if p.is_dir() {
+                Some(p.clone())
+            } else {
+                p.parent().map(Path::to_path_buf)
+            }
+        })
+        .collect();
+    roots.dedup();
+    let started = Instant::now();
+    let runtime = tokio::runtime::Runtime::new()?;
+    let progress = runtime.block_on(async {
+        let store = Arc::new(
+            SqlStore::connect(&db)
+                .await
+                .with_context(|| format!("opening the job store {db}"))?,
+        );
+        // Only this process uses this store: whatever was running belonged to a run that
+        // stopped, so it runs again now rather than after its lease.
+        let released = store
+            .release_all_running(la3d_coordinator::now_ms())
+            .await?;
+        if released > 0 && !args.quiet {
+            eprintln!("resuming: {released} jobs were running when the last run stopped");
+        }
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let base = format!("http://{}", listener.local_addr()?);
+        let config = Config {
+            data_roots: roots,
+            lease_ms: 60_000,
+            ..Config::default()
+        };
+        let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
+        let server = tokio::spawn(la3d_coordinator::serve(
+            store.clone(),
+            config,
+            listener,
+            async {
+                let _ = server_stopped.await;
+            },
+        ));
+        let http = reqwest::Client::new();
+        let response = http
+            .post(format!("{base}/v1/datasets"))
+            .json(&json!({
+                "name": name,
+                "coco": coco,
+                "images": images,
+                "artifacts": artifacts,
+                "pipeline": pipeline,
+            }))
+            .send()
+            .await?;
+        if !response.status().is_success() {
+            bail!("{}", response.text().await?);
+        }
+        let submitted: Submitted = response.json().await?;
+        let id = submitted.id;
+        if !submitted.created && !args.quiet {
+            eprintln!(
+                "resuming dataset {id}: {} of {} objects already done",
+                submitted.progress.objects_done, submitted.progress.selected
+            );
+        }
+        let mut workers = Vec::new();
+        for _ in 0..args.workers {
+            let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+            let config = WorkerConfig {
+                slots: 1,
+                idle_poll: Duration::from_millis(50),
+                ..WorkerConfig::new(&base)
+            };
+            workers.push((
+                tx,
+                tokio::spawn(la3d_worker::run(config, async {
+                    let _ = rx.await;
+                })),
+            ));
+        }
+        let tty = std::io::stderr().is_terminal() && !args.quiet;
+        let progress = loop {
+            let p: Progress = http
+                .get(format!("{base}/v1/datasets/{id}"))
+                .send()
+                .await?
+                .json()
+                .await?;
+            if tty {
+                eprint!("\r{}", bar(&p, started));
+                let _ = std::io::stderr().flush();
+            }
+            if p.state == "done" || p.state == "cancelled" {
+                if tty {
+                    eprintln!();
+                }
+                break p;
+            }
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        };
+        for (tx, handle) in workers {
+            let _ = tx.send(());
+            handle.await??;
+        }
+        let mut body = http
+            .get(format!("{base}/v1/datasets/{id}/export"))
+            .send()
+            .await?
+            .error_for_status()?
+            .bytes_stream();
+        let tmp = args.out.with_extension("json.partial");
+        let mut file = std::io::BufWriter::new(
+            std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?,
+        );
+        while let Some(chunk) = body.next().await {
+            file.write_all(&chunk?)?;
+        }
+        file.flush()?;
+        drop(file);
+        std::fs::rename(&tmp, &args.out)
+            .with_context(|| format!("writing {}", args.out.display()))?;
+        if let Some(path) = &args.report {
+            let unlabelled: UnlabelledList = http
+                .get(format!("{base}/v1/datasets/{id}/unlabelled"))
+                .send()
+                .await?
+                .error_for_status()?
+                .json()
+                .await?;
+            let report = json!({
+                "images": progress.images,
+                "objects": progress.objects_total,
+                "selected": progress.selected,
+                "boxes": progress.boxes,
+                "unlabelled": unlabelled.objects,
+            });
+            std::fs::write(path, serde_json::to_vec_pretty(&report)?)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        let _ = stop_server.send(());
+        server.await??;
+        Ok::<_, anyhow::Error>(progress)
+    })?;
     println!(
-        "{} images, {} objects, {} selected, {} boxes written to {}",
-        report.images,
-        report.objects,
-        report.selected,
-        report.boxes,
+        "{} boxes for {} selected objects written to {}",
+        progress.boxes,
+        progress.selected,
         args.out.display()
     );
-    for (code, n) in &by_code {
-        println!("  no box: {code}: {n}");
-    }
-    if let Some(path) = &args.report {
-        std::fs::write(path, serde_json::to_vec_pretty(&report)?)
-            .with_context(|| format!("writing {}", path.display()))?;
-    }
+    print!(
+        "{}",
+        summary_table(&progress, started.elapsed().as_secs_f64())
+    );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::stable_hash;
+
+    #[test]
+    fn the_dataset_name_hash_is_fnv1a() {
+        // Published FNV-1a 64 test vectors.
+        assert_eq!(stable_hash(""), 0xcbf2_9ce4_8422_2325);
+        assert_eq!(stable_hash("a"), 0xaf63_dc4c_8601_ec8c);
+        assert_eq!(stable_hash("foobar"), 0x8594_4171_f739_67e8);
+    }
 }

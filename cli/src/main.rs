@@ -1,12 +1,15 @@
 //! `la3d`: one binary, one subcommand per job.
 
 mod bench;
+mod demo;
 mod eval;
 mod label;
 mod pnp_trials;
 mod quality;
 mod render;
+mod serve;
 mod synth;
+mod work;
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
@@ -26,8 +29,15 @@ struct Cli {
 enum Command {
     /// Measure the geometry core (IoU, PnP, rasteriser, scale fit) and compare with targets.
     Bench(bench::Args),
-    /// 3D boxes for a COCO dataset from precomputed model outputs (the artifacts layout).
+    /// 3D boxes for a COCO dataset, in one process (coordinator, store and workers
+    /// embedded); resumes after a crash.
     Label(label::Args),
+    /// The coordinator: HTTP API over a SQLite or PostgreSQL job store.
+    Serve(serve::Args),
+    /// A worker: pulls jobs from a coordinator, runs them, posts the results.
+    Work(work::Args),
+    /// Synthetic dataset, `la3d label`, `la3d eval` and the quality table, in one go.
+    Demo(demo::Args),
     /// Score 3D box predictions against COCO3D ground truth (AP3D, AR3D, relative layout).
     Eval(eval::Args),
     /// Write seeded PnP trials and la3d's answers as JSON, for comparison with other solvers.
@@ -40,8 +50,31 @@ enum Command {
     Quality(quality::Args),
 }
 
+/// Logs to stderr; `LA3D_LOG` (e.g. `debug`, `la3d_worker=debug`) overrides `default`.
+pub fn init_logging(default: &str) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("LA3D_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    // A second call (la3d demo runs several subcommands) keeps the first subscriber.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+/// Parses a command line and runs the subcommand.
+pub fn dispatch(args: impl IntoIterator<Item = String>) -> Result<()> {
+    run(Cli::try_parse_from(args)?)
+}
+
 fn main() -> Result<()> {
-    match Cli::parse().command {
+    run(Cli::parse())
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Serve(args) => serve::run(&args),
+        Command::Work(args) => work::run(&args),
+        Command::Demo(args) => demo::run(&args),
         Command::Bench(args) => bench::run(&args),
         Command::Eval(args) => eval::run(&args),
         Command::Label(args) => label::run(&args),

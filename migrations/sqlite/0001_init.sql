@@ -15,6 +15,7 @@ CREATE TABLE jobs (
     dataset_id BIGINT NOT NULL REFERENCES datasets (id),
     kind TEXT NOT NULL,
     image_key BIGINT NOT NULL,
+    image_id BIGINT NOT NULL,
     annotation_id BIGINT,
     payload TEXT NOT NULL,
     state TEXT NOT NULL,

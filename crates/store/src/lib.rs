@@ -81,6 +81,8 @@ pub struct NewJob {
     /// The image's position in the COCO file: object jobs wait for the scene job with the
     /// same key.
     pub image_key: i64,
+    /// The COCO image id (0 for jobs without an image).
+    pub image_id: i64,
     pub annotation_id: Option<i64>,
     pub payload: serde_json::Value,
 }
@@ -230,6 +232,7 @@ pub struct FailedJob {
     pub id: i64,
     pub kind: JobKind,
     pub image_key: i64,
+    pub image_id: i64,
     pub annotation_id: Option<i64>,
     pub code: String,
     pub message: String,
@@ -241,6 +244,7 @@ pub struct FailedJob {
 pub struct ResultRow {
     pub job_id: i64,
     pub image_key: i64,
+    pub image_id: i64,
     pub annotation_id: Option<i64>,
     pub outcome: String,
     pub result: serde_json::Value,

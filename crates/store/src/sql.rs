@@ -252,11 +252,11 @@ impl Store for SqlStore {
         .try_get(0)?;
         for chunk in new.jobs.chunks(INSERT_BATCH) {
             let rows: Vec<String> = (0..chunk.len())
-                .map(|i| format!("({})", placeholders(i * 8 + 1, 8)))
+                .map(|i| format!("({})", placeholders(i * 9 + 1, 9)))
                 .collect();
             let text = format!(
-                "INSERT INTO jobs (dataset_id, kind, image_key, annotation_id, payload, state, \
-                 max_attempts, run_at_ms) VALUES {}",
+                "INSERT INTO jobs (dataset_id, kind, image_key, image_id, annotation_id, payload, \
+                 state, max_attempts, run_at_ms) VALUES {}",
                 rows.join(", ")
             );
             let mut q = sqlx::query(sqlx::AssertSqlSafe(text));
@@ -270,6 +270,7 @@ impl Store for SqlStore {
                     .bind(id)
                     .bind(job.kind.as_str())
                     .bind(job.image_key)
+                    .bind(job.image_id)
                     .bind(job.annotation_id)
                     .bind(json_text(&job.payload))
                     .bind(state)
@@ -797,7 +798,7 @@ impl Store for SqlStore {
 
     async fn failures(&self, dataset: i64, limit: i64) -> Result<Vec<FailedJob>> {
         let rows = sqlx::query(
-            "SELECT id, kind, image_key, annotation_id, error_code, error_message FROM jobs \
+            "SELECT id, kind, image_key, image_id, annotation_id, error_code, error_message FROM jobs \
              WHERE dataset_id = $1 AND state = 'failed' ORDER BY id LIMIT $2",
         )
         .bind(dataset)
@@ -831,6 +832,7 @@ impl Store for SqlStore {
                 id,
                 kind: kind_of(r, "kind")?,
                 image_key: r.try_get("image_key")?,
+                image_id: r.try_get("image_id")?,
                 annotation_id: r.try_get("annotation_id")?,
                 code: r
                     .try_get::<Option<String>, _>("error_code")?
@@ -872,7 +874,7 @@ impl Store for SqlStore {
         limit: i64,
     ) -> Result<Vec<ResultRow>> {
         sqlx::query(
-            "SELECT id, image_key, annotation_id, outcome, result FROM jobs \
+            "SELECT id, image_key, image_id, annotation_id, outcome, result FROM jobs \
              WHERE dataset_id = $1 AND kind = $2 AND state = 'succeeded' AND id > $3 \
              ORDER BY id LIMIT $4",
         )
@@ -887,9 +889,10 @@ impl Store for SqlStore {
             Ok(ResultRow {
                 job_id: r.try_get(0)?,
                 image_key: r.try_get(1)?,
-                annotation_id: r.try_get(2)?,
-                outcome: r.try_get::<Option<String>, _>(3)?.unwrap_or_default(),
-                result: parse_json("job result", &r.try_get::<String, _>(4)?)?,
+                image_id: r.try_get(2)?,
+                annotation_id: r.try_get(3)?,
+                outcome: r.try_get::<Option<String>, _>(4)?.unwrap_or_default(),
+                result: parse_json("job result", &r.try_get::<String, _>(5)?)?,
             })
         })
         .collect()

@@ -24,6 +24,7 @@ fn dataset(name: &str, images: i64, per_image: i64) -> NewDataset {
         jobs.push(NewJob {
             kind: JobKind::Scene,
             image_key: image,
+            image_id: image + 1000,
             annotation_id: None,
             payload: json!({"image": image}),
         });
@@ -31,6 +32,7 @@ fn dataset(name: &str, images: i64, per_image: i64) -> NewDataset {
             jobs.push(NewJob {
                 kind: JobKind::Object,
                 image_key: image,
+                image_id: image + 1000,
                 annotation_id: Some(image * 100 + k),
                 payload: json!({"image": image, "annotation": image * 100 + k}),
             });
@@ -62,6 +64,7 @@ fn noops(name: &str, n: i64) -> NewDataset {
             .map(|i| NewJob {
                 kind: JobKind::Noop,
                 image_key: i,
+                image_id: 0,
                 annotation_id: None,
                 payload: json!(null),
             })
@@ -357,6 +360,7 @@ async fn failures_back_off_then_die_with_their_history(store: SqlStore) {
     let failures = store.failures(d, 10).await.unwrap();
     assert_eq!(failures.len(), 1);
     assert_eq!(failures[0].code, "model_timeout");
+    assert_eq!(failures[0].image_id, 0);
     let history: Vec<_> = failures[0]
         .attempts
         .iter()

@@ -56,6 +56,7 @@ pub fn routes() -> Router<SharedState> {
         .route("/v1/datasets/{id}", get(dataset))
         .route("/v1/datasets/{id}/failures", get(failures))
         .route("/v1/datasets/{id}/skipped", get(skipped))
+        .route("/v1/datasets/{id}/unlabelled", get(unlabelled))
         .route("/v1/datasets/{id}/retry-failed", post(retry_failed))
         .route("/v1/datasets/{id}/cancel", post(cancel))
         .route("/v1/datasets/{id}/export", get(crate::export::export))
@@ -185,7 +186,7 @@ pub async fn failures(
                 g.jobs.push(FailedJobView {
                     job: j.id,
                     kind: j.kind.as_str().to_string(),
-                    image_key: j.image_key,
+                    image_id: j.image_id,
                     annotation_id: j.annotation_id,
                     message: j.message,
                     attempts: j
@@ -223,6 +224,73 @@ pub async fn skipped(
     let id = parse_id("dataset", &id)?;
     state.store.dataset(id).await?;
     Ok(Json(state.store.skipped(id).await?).into_response())
+}
+
+/// Every object without a box so far, with its reason: skipped by the rules, no box from
+/// the pipeline, or a dead job.
+#[utoipa::path(get, path = "/v1/datasets/{id}/unlabelled", params(("id" = i64, Path)), responses(
+    (status = 200, body = UnlabelledList), (status = 404, body = ErrorBody)))]
+pub async fn unlabelled(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+) -> Result<Json<UnlabelledList>, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    state.store.dataset(id).await?;
+    let mut objects: Vec<UnlabelledObject> = state
+        .store
+        .skipped(id)
+        .await?
+        .into_iter()
+        .map(|s| UnlabelledObject {
+            image_id: s.image_id,
+            annotation_id: s.annotation_id,
+            stage: "selection".into(),
+            code: s.code,
+            detail: s.detail,
+        })
+        .collect();
+    let mut after = 0;
+    loop {
+        let page = state
+            .store
+            .results_page(id, JobKind::Object, after, 1000)
+            .await?;
+        let Some(last) = page.last() else { break };
+        after = last.job_id;
+        for row in page.into_iter().filter(|r| r.outcome != "box") {
+            let (stage, code, detail) = match serde_json::from_value(row.result) {
+                Ok(la3d_pipeline::jobs::ObjectOutcome::Unlabelled {
+                    stage,
+                    code,
+                    detail,
+                }) => (stage, code, detail),
+                _ => ("pipeline".to_string(), row.outcome, serde_json::Value::Null),
+            };
+            objects.push(UnlabelledObject {
+                image_id: row.image_id,
+                annotation_id: row.annotation_id.unwrap_or(-1),
+                stage,
+                code,
+                detail,
+            });
+        }
+    }
+    for job in state.store.failures(id, i64::MAX).await? {
+        if let Some(annotation_id) = job.annotation_id {
+            objects.push(UnlabelledObject {
+                image_id: job.image_id,
+                annotation_id,
+                stage: "job".into(),
+                code: job.code,
+                detail: serde_json::json!({"message": job.message, "job": job.id}),
+            });
+        }
+    }
+    objects.sort_by_key(|o| (o.image_id, o.annotation_id));
+    Ok(Json(UnlabelledList {
+        dataset: id,
+        objects,
+    }))
 }
 
 /// Dead jobs back to the queue with fresh attempts.

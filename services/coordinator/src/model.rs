@@ -101,8 +101,8 @@ pub struct AttemptView {
 pub struct FailedJobView {
     pub job: i64,
     pub kind: String,
-    /// The image's position in the COCO file.
-    pub image_key: i64,
+    /// The COCO image id.
+    pub image_id: i64,
     pub annotation_id: Option<i64>,
     pub message: String,
     pub attempts: Vec<AttemptView>,
@@ -121,6 +121,25 @@ pub struct Failures {
     pub dataset: i64,
     pub total: i64,
     pub groups: Vec<FailureGroup>,
+}
+
+/// An object without a box, and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct UnlabelledObject {
+    pub image_id: i64,
+    pub annotation_id: i64,
+    /// `selection` (skipped by the rules), `pipeline` (a stage found no box) or `job`
+    /// (the job died; see the failures).
+    pub stage: String,
+    pub code: String,
+    #[schema(value_type = Object)]
+    pub detail: serde_json::Value,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct UnlabelledList {
+    pub dataset: i64,
+    pub objects: Vec<UnlabelledObject>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -19,6 +19,7 @@ use crate::model::*;
         crate::api::dataset,
         crate::api::failures,
         crate::api::skipped,
+        crate::api::unlabelled,
         crate::api::retry_failed,
         crate::api::cancel,
         crate::export::export,

@@ -118,6 +118,7 @@ pub fn build_dataset(
         jobs.push(NewJob {
             kind: JobKind::Scene,
             image_key: key,
+            image_id: image.id as i64,
             annotation_id: None,
             payload: serde_json::to_value(ScenePayload {
                 position,
@@ -136,6 +137,7 @@ pub fn build_dataset(
                 Selection::Selected { .. } => jobs.push(NewJob {
                     kind: JobKind::Object,
                     image_key: key,
+                    image_id: image.id as i64,
                     annotation_id: Some(a.id as i64),
                     payload: serde_json::to_value(ObjectPayload {
                         position,

@@ -390,6 +390,7 @@ async fn the_openapi_document_covers_every_route_and_answers_match_it() {
         ("get", "/v1/datasets/{id}"),
         ("get", "/v1/datasets/{id}/failures"),
         ("get", "/v1/datasets/{id}/skipped"),
+        ("get", "/v1/datasets/{id}/unlabelled"),
         ("post", "/v1/datasets/{id}/retry-failed"),
         ("post", "/v1/datasets/{id}/cancel"),
         ("get", "/v1/datasets/{id}/export"),

@@ -112,6 +112,7 @@ async fn noop_dataset(app: &TestApp, jobs: &[Value]) -> i64 {
             .map(|(i, payload)| NewJob {
                 kind: JobKind::Noop,
                 image_key: i as i64,
+                image_id: 0,
                 annotation_id: None,
                 payload: payload.clone(),
             })
@@ -205,6 +206,21 @@ async fn workers_over_http_label_a_dataset_as_the_in_process_run_does(backend: B
         "every selected object has one box or one reason: {p}"
     );
     assert!(p["stage_ms"]["object"]["count"].as_u64().unwrap() > 0);
+    let unlabelled: Value = reqwest::get(app.url(&format!("/v1/datasets/{id}/unlabelled")))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let objects = unlabelled["objects"].as_array().unwrap();
+    assert_eq!(
+        objects.len() as i64 + p["boxes"].as_i64().unwrap(),
+        p["objects_total"].as_i64().unwrap(),
+        "every object has a box or a listed reason"
+    );
+    assert!(objects
+        .iter()
+        .all(|o| o["code"].is_string() && o["image_id"].as_i64() > Some(0)));
     assert!(p["stage_ms"]["scene"]["p50"].as_f64().unwrap() > 0.0);
 
     let exported: Value = reqwest::get(app.url(&format!("/v1/datasets/{id}/export")))

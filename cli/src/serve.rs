@@ -1,0 +1,116 @@
+//! `la3d serve`: the coordinator.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use la3d_coordinator::Config;
+use la3d_store::SqlStore;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The job store: `sqlite://FILE` (created if missing) or `postgres://...`.
+    #[arg(long, env = "LA3D_DB", default_value = "sqlite://la3d.sqlite")]
+    db: String,
+    /// Address to listen on; port 0 picks a free one (the address is printed).
+    #[arg(long, env = "LA3D_LISTEN", default_value = "127.0.0.1:8080")]
+    listen: SocketAddr,
+    /// Dataset paths must lie under one of these folders (repeatable; default: the
+    /// current folder).
+    #[arg(long = "data-root", env = "LA3D_DATA_ROOTS", value_delimiter = ',')]
+    data_roots: Vec<PathBuf>,
+    /// Bearer token of submitters and admins (required beyond loopback).
+    #[arg(long, env = "LA3D_ADMIN_TOKEN", hide_env_values = true)]
+    admin_token: Option<String>,
+    /// Bearer token of workers (required beyond loopback).
+    #[arg(long, env = "LA3D_WORKER_TOKEN", hide_env_values = true)]
+    worker_token: Option<String>,
+    /// Lease of a claimed job without heartbeats, seconds.
+    #[arg(long, env = "LA3D_LEASE_SECONDS", default_value_t = 30.0)]
+    lease_seconds: f64,
+    /// Attempts before a job is dead.
+    #[arg(long, env = "LA3D_MAX_ATTEMPTS", default_value_t = 5)]
+    max_attempts: i64,
+    /// First retry delay, milliseconds (doubling up to five minutes).
+    #[arg(long, env = "LA3D_RETRY_BASE_MS", default_value_t = 1000)]
+    retry_base_ms: i64,
+}
+
+pub fn config_from(args: &Args) -> Result<Config> {
+    let roots = if args.data_roots.is_empty() {
+        vec![std::env::current_dir()?]
+    } else {
+        args.data_roots.clone()
+    };
+    let data_roots = roots
+        .iter()
+        .map(|r| std::fs::canonicalize(r).with_context(|| format!("data root {}", r.display())))
+        .collect::<Result<Vec<_>>>()?;
+    if !args.lease_seconds.is_finite() || args.lease_seconds <= 0.0 {
+        bail!("--lease-seconds must be positive");
+    }
+    let lease_ms = (args.lease_seconds * 1e3) as i64;
+    let config = Config {
+        lease_ms,
+        max_attempts: args.max_attempts.max(1),
+        retry_base_ms: args.retry_base_ms.max(1),
+        data_roots,
+        admin_token: args.admin_token.clone().filter(|t| !t.is_empty()),
+        worker_token: args.worker_token.clone().filter(|t| !t.is_empty()),
+        reap_interval_ms: (lease_ms / 4).clamp(50, 5_000) as u64,
+        ..Config::default()
+    };
+    config
+        .check_exposure(&args.listen)
+        .map_err(anyhow::Error::msg)?;
+    Ok(config)
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+pub async fn termination() {
+    #[cfg(unix)]
+    {
+        let mut term =
+            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                Ok(s) => s,
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                    return;
+                }
+            };
+        tokio::select! {
+            _ = term.recv() => {}
+            _ = tokio::signal::ctrl_c() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+    }
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    crate::init_logging("info");
+    let config = config_from(args)?;
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async {
+        let store = SqlStore::connect(&args.db)
+            .await
+            .with_context(|| format!("opening the job store {}", args.db))?;
+        let listener = tokio::net::TcpListener::bind(args.listen)
+            .await
+            .with_context(|| format!("listening on {}", args.listen))?;
+        let addr = listener.local_addr()?;
+        // Tests and scripts read this line to find a port chosen by the system.
+        println!("listening on http://{addr}");
+        tracing::info!(
+            "coordinator on http://{addr}, store {:?}, roots {:?}",
+            store.backend(),
+            config.data_roots
+        );
+        la3d_coordinator::serve(Arc::new(store), config, listener, termination())
+            .await
+            .context("serving")
+    })
+}

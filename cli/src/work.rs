@@ -1,0 +1,53 @@
+//! `la3d work`: a worker.
+
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use la3d_worker::WorkerConfig;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The coordinator's base URL.
+    #[arg(long, env = "LA3D_COORDINATOR")]
+    coordinator: String,
+    /// The worker bearer token.
+    #[arg(long, env = "LA3D_WORKER_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+    /// Jobs run at once.
+    #[arg(long, env = "LA3D_SLOTS", default_value_t = 2)]
+    slots: usize,
+    /// Job kinds to take.
+    #[arg(
+        long,
+        env = "LA3D_KINDS",
+        value_delimiter = ',',
+        default_value = "scene,object"
+    )]
+    kinds: Vec<String>,
+    /// On SIGTERM, seconds running jobs get to finish before they are handed back.
+    #[arg(long, env = "LA3D_GRACE_SECONDS", default_value_t = 30.0)]
+    grace_seconds: f64,
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    crate::init_logging("info");
+    let config = WorkerConfig {
+        token: args.token.clone().filter(|t| !t.is_empty()),
+        slots: args.slots.max(1),
+        kinds: args.kinds.clone(),
+        grace: Duration::from_secs_f64(args.grace_seconds.max(0.0)),
+        ..WorkerConfig::new(&args.coordinator)
+    };
+    let id = config.id.clone();
+    // Tests read this line to know the worker's identity.
+    println!("worker {id}");
+    let runtime = tokio::runtime::Runtime::new()?;
+    let tally = runtime
+        .block_on(la3d_worker::run(config, crate::serve::termination()))
+        .with_context(|| format!("worker {id}"))?;
+    println!(
+        "worker {id}: {} completed, {} failed, {} lost, {} cancelled, {} handed back",
+        tally.completed, tally.failed, tally.lost, tally.cancelled, tally.released
+    );
+    Ok(())
+}
