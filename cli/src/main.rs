@@ -1,6 +1,7 @@
 //! `la3d`: one binary, one subcommand per job.
 
 mod bench;
+mod bench_queue;
 mod demo;
 mod eval;
 mod label;
@@ -29,6 +30,9 @@ struct Cli {
 enum Command {
     /// Measure the geometry core (IoU, PnP, rasteriser, scale fit) and compare with targets.
     Bench(bench::Args),
+    /// Measure the job queue: no-op job lifecycles per second over HTTP, and the
+    /// coordinator's peak memory.
+    BenchQueue(bench_queue::Args),
     /// 3D boxes for a COCO dataset, in one process (coordinator, store and workers
     /// embedded); resumes after a crash.
     Label(label::Args),
@@ -73,6 +77,7 @@ fn main() -> Result<()> {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Serve(args) => serve::run(&args),
+        Command::BenchQueue(args) => bench_queue::run(&args),
         Command::Work(args) => work::run(&args),
         Command::Demo(args) => demo::run(&args),
         Command::Bench(args) => bench::run(&args),

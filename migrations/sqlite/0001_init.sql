@@ -25,6 +25,7 @@ CREATE TABLE jobs (
     lease_token TEXT,
     lease_expires_ms BIGINT,
     worker TEXT,
+    started_ms BIGINT,
     result TEXT,
     outcome TEXT,
     error_code TEXT,
@@ -34,7 +35,15 @@ CREATE TABLE jobs (
 CREATE INDEX jobs_claim ON jobs (state, kind, run_at_ms, id);
 CREATE INDEX jobs_dataset ON jobs (dataset_id, state, kind);
 CREATE INDEX jobs_image ON jobs (dataset_id, image_key, kind);
-CREATE INDEX jobs_lease ON jobs (state, lease_expires_ms);
+
+-- Object jobs become runnable in the same statement that marks their scene succeeded.
+CREATE TRIGGER jobs_unblock AFTER UPDATE OF state ON jobs
+WHEN NEW.kind = 'scene' AND NEW.state = 'succeeded' AND OLD.state <> 'succeeded'
+BEGIN
+    UPDATE jobs SET state = 'available', run_at_ms = NEW.finished_ms
+    WHERE dataset_id = NEW.dataset_id AND image_key = NEW.image_key
+      AND kind = 'object' AND state = 'blocked';
+END;
 
 CREATE TABLE attempts (
     job_id BIGINT NOT NULL REFERENCES jobs (id),

@@ -36,9 +36,20 @@ const MIGRATIONS_POSTGRES: &[(i64, &str)] = &[(
 const INSERT_BATCH: usize = 200;
 
 pub struct SqlStore {
+    /// Every write goes through this pool (one connection on SQLite).
     pool: AnyPool,
+    /// Reads: on SQLite a separate pool, so reports and exports never queue behind the
+    /// writer; on PostgreSQL the same pool.
+    reads: AnyPool,
     backend: Backend,
+    /// Dataset specs never change once created, so claims need not read them again.
+    specs: std::sync::Mutex<BTreeMap<i64, serde_json::Value>>,
+    /// When this process last wrote each worker's `last_seen_ms`: claims refresh it at
+    /// most every [`WORKER_TOUCH_MS`], a write less on most claims.
+    touched: std::sync::Mutex<BTreeMap<String, i64>>,
 }
+
+const WORKER_TOUCH_MS: i64 = 2_000;
 
 type Tx = sqlx::Transaction<'static, sqlx::Any>;
 
@@ -87,8 +98,11 @@ impl SqlStore {
             return Err(StoreError::BadUrl(url.to_string()));
         };
         let options = AnyPoolOptions::new()
+            // SQLite has one writer at a time; several connections contending for it
+            // wait in SQLite's sleeping busy handler, one connection queues in the pool
+            // without sleeping (measured: 1,140 vs see README lifecycles/s).
             .max_connections(match backend {
-                Backend::Sqlite => 4,
+                Backend::Sqlite => 1,
                 Backend::Postgres => 16,
             })
             .after_connect(move |conn, _| {
@@ -105,8 +119,18 @@ impl SqlStore {
                     Ok(())
                 })
             });
-        let pool = options.connect(&url).await?;
-        let store = Self { pool, backend };
+        let pool = options.clone().connect(&url).await?;
+        let reads = match backend {
+            Backend::Sqlite => options.max_connections(4).connect(&url).await?,
+            Backend::Postgres => pool.clone(),
+        };
+        let store = Self {
+            pool,
+            reads,
+            backend,
+            specs: std::sync::Mutex::new(BTreeMap::new()),
+            touched: std::sync::Mutex::new(BTreeMap::new()),
+        };
         store.migrate().await?;
         Ok(store)
     }
@@ -156,6 +180,26 @@ impl SqlStore {
         Ok(())
     }
 
+    async fn spec(&self, dataset: i64) -> Result<serde_json::Value> {
+        if let Some(v) = self
+            .specs
+            .lock()
+            .ok()
+            .and_then(|m| m.get(&dataset).cloned())
+        {
+            return Ok(v);
+        }
+        let row = sqlx::query("SELECT spec FROM datasets WHERE id = $1")
+            .bind(dataset)
+            .fetch_one(&self.reads)
+            .await?;
+        let spec = parse_json("dataset spec", &row.try_get::<String, _>(0)?)?;
+        if let Ok(mut m) = self.specs.lock() {
+            m.insert(dataset, spec.clone());
+        }
+        Ok(spec)
+    }
+
     async fn bump_counter(&self, name: &str, by: i64) -> Result<()> {
         sqlx::query("UPDATE counters SET value = value + $1 WHERE name = $2")
             .bind(by)
@@ -201,25 +245,27 @@ async fn propagate_scene_death(
     Ok(())
 }
 
-async fn finish_attempt(
-    tx: &mut Tx,
+/// Records an attempt that did not succeed, from the job row while it still holds the
+/// attempt's worker and start time. (A succeeded attempt is the job row itself: one write
+/// less on the hot path.)
+async fn record_attempt<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
+    executor: E,
     job: i64,
-    attempt: i64,
     outcome: &str,
-    error: Option<(&str, &str)>,
+    error: (&str, &str),
     now_ms: i64,
 ) -> Result<()> {
     sqlx::query(
-        "UPDATE attempts SET finished_ms = $1, outcome = $2, error_code = $3, error_message = $4 \
-         WHERE job_id = $5 AND attempt = $6",
+        "INSERT INTO attempts (job_id, attempt, worker, started_ms, finished_ms, outcome, \
+         error_code, error_message) SELECT id, attempt, COALESCE(worker, ''), \
+         COALESCE(started_ms, $1), $1, $2, $3, $4 FROM jobs WHERE id = $5",
     )
     .bind(now_ms)
     .bind(outcome)
-    .bind(error.map(|e| e.0.to_string()))
-    .bind(error.map(|e| e.1.to_string()))
+    .bind(error.0)
+    .bind(error.1)
     .bind(job)
-    .bind(attempt)
-    .execute(&mut **tx)
+    .execute(executor)
     .await?;
     Ok(())
 }
@@ -306,7 +352,7 @@ impl Store for SqlStore {
         let text = format!("SELECT {DATASET_COLUMNS} FROM datasets WHERE id = $1");
         let row = sqlx::query(sqlx::AssertSqlSafe(text))
             .bind(id)
-            .fetch_optional(&self.pool)
+            .fetch_optional(&self.reads)
             .await?
             .ok_or(StoreError::NotFound {
                 what: "dataset",
@@ -318,7 +364,7 @@ impl Store for SqlStore {
     async fn datasets(&self) -> Result<Vec<DatasetRow>> {
         let text = format!("SELECT {DATASET_COLUMNS} FROM datasets ORDER BY id");
         sqlx::query(sqlx::AssertSqlSafe(text))
-            .fetch_all(&self.pool)
+            .fetch_all(&self.reads)
             .await?
             .iter()
             .map(dataset_row)
@@ -337,7 +383,7 @@ impl Store for SqlStore {
              GROUP BY kind, state ORDER BY kind, state",
         )
         .bind(id)
-        .fetch_all(&self.pool)
+        .fetch_all(&self.reads)
         .await?
         {
             counts
@@ -345,7 +391,7 @@ impl Store for SqlStore {
                 .push((kind_of(&r, "kind")?, r.try_get("state")?, r.try_get("n")?));
         }
         let grouped = |sql: &'static str| {
-            let pool = &self.pool;
+            let pool = &self.reads;
             async move {
                 sqlx::query(sql)
                     .bind(id)
@@ -376,7 +422,7 @@ impl Store for SqlStore {
         )
         .bind(id)
         .bind(since_ms)
-        .fetch_one(&self.pool)
+        .fetch_one(&self.reads)
         .await?
         .try_get(0)?;
         counts.stage_ms = sqlx::query(
@@ -384,7 +430,7 @@ impl Store for SqlStore {
         )
         .bind(id)
         .bind(stage_samples)
-        .fetch_all(&self.pool)
+        .fetch_all(&self.reads)
         .await?
         .iter()
         .map(|r| Ok((r.try_get::<String, _>(0)?, r.try_get::<f64, _>(1)?)))
@@ -402,15 +448,15 @@ impl Store for SqlStore {
             Backend::Postgres => " FOR UPDATE SKIP LOCKED",
             Backend::Sqlite => "",
         };
+        // One statement, atomic on its own: no transaction round trips.
         let text = format!(
             "UPDATE jobs SET state = 'running', attempt = attempt + 1, lease_token = $1, \
-             lease_expires_ms = $2, worker = $3 WHERE id IN (SELECT id FROM jobs \
+             lease_expires_ms = $2, worker = $3, started_ms = $4 WHERE id IN (SELECT id FROM jobs \
              WHERE state = 'available' AND run_at_ms <= $4 AND kind IN ({}) \
              ORDER BY run_at_ms, id LIMIT $5{lock}) \
              RETURNING id, dataset_id, kind, attempt, payload, image_key",
             placeholders(6, request.kinds.len())
         );
-        let mut tx = self.begin_write().await?;
         let mut q = sqlx::query(sqlx::AssertSqlSafe(text))
             .bind(token.clone())
             .bind(expires)
@@ -420,7 +466,18 @@ impl Store for SqlStore {
         for k in request.kinds {
             q = q.bind(k.as_str());
         }
-        let rows = q.fetch_all(&mut *tx).await?;
+        let rows = q.fetch_all(&self.pool).await?;
+        let stale = self.touched.lock().map_or(true, |mut m| {
+            let last = m.entry(request.worker.to_string()).or_insert(i64::MIN);
+            let stale = request.now_ms.saturating_sub(*last) >= WORKER_TOUCH_MS;
+            if stale {
+                *last = request.now_ms;
+            }
+            stale
+        });
+        if stale {
+            self.touch_worker(request.worker, request.now_ms).await?;
+        }
         let mut jobs = Vec::with_capacity(rows.len());
         let mut images: BTreeMap<i64, Vec<i64>> = BTreeMap::new();
         for r in &rows {
@@ -444,45 +501,13 @@ impl Store for SqlStore {
             }
             jobs.push((job, r.try_get::<i64, _>("image_key")?));
         }
-        if !jobs.is_empty() {
-            let rows: Vec<String> = (0..jobs.len())
-                .map(|i| format!("({})", placeholders(i * 4 + 1, 4)))
-                .collect();
-            let text = format!(
-                "INSERT INTO attempts (job_id, attempt, worker, started_ms) VALUES {}",
-                rows.join(", ")
-            );
-            let mut q = sqlx::query(sqlx::AssertSqlSafe(text));
-            for (j, _) in &jobs {
-                q = q
-                    .bind(j.id)
-                    .bind(j.attempt)
-                    .bind(request.worker)
-                    .bind(request.now_ms);
-            }
-            q.execute(&mut *tx).await?;
-        }
-        sqlx::query(
-            "INSERT INTO workers (id, started_ms, last_seen_ms) VALUES ($1, $2, $2) \
-             ON CONFLICT (id) DO UPDATE SET last_seen_ms = excluded.last_seen_ms",
-        )
-        .bind(request.worker)
-        .bind(request.now_ms)
-        .execute(&mut *tx)
-        .await?;
-        tx.commit().await?;
-
-        let datasets: BTreeSet<i64> = jobs.iter().map(|(j, _)| j.dataset_id).collect();
         let mut specs = BTreeMap::new();
-        for d in datasets {
-            let row = sqlx::query("SELECT spec FROM datasets WHERE id = $1")
-                .bind(d)
-                .fetch_one(&self.pool)
-                .await?;
-            specs.insert(
-                d,
-                parse_json("dataset spec", &row.try_get::<String, _>(0)?)?,
-            );
+        for d in jobs
+            .iter()
+            .map(|(j, _)| j.dataset_id)
+            .collect::<BTreeSet<_>>()
+        {
+            specs.insert(d, self.spec(d).await?);
         }
         let mut scenes: BTreeMap<(i64, i64), serde_json::Value> = BTreeMap::new();
         for (dataset, keys) in images {
@@ -495,7 +520,7 @@ impl Store for SqlStore {
             for k in &keys {
                 q = q.bind(*k);
             }
-            for r in q.fetch_all(&self.pool).await? {
+            for r in q.fetch_all(&self.reads).await? {
                 let result: Option<String> = r.try_get(1)?;
                 if let Some(text) = result {
                     scenes.insert((dataset, r.try_get(0)?), parse_json("scene result", &text)?);
@@ -531,11 +556,7 @@ impl Store for SqlStore {
         .bind(token)
         .fetch_optional(&self.pool)
         .await?;
-        if let Some(row) = extended {
-            let worker: Option<String> = row.try_get(0)?;
-            if let Some(w) = worker {
-                self.touch_worker(&w, now_ms).await?;
-            }
+        if extended.is_some() {
             return Ok(HeartbeatReply::Extended {
                 lease_expires_ms: expires,
             });
@@ -558,40 +579,25 @@ impl Store for SqlStore {
         success: &JobSuccess,
         now_ms: i64,
     ) -> Result<()> {
-        let mut tx = self.begin_write().await?;
+        // One guarded statement; when a scene job succeeds, the schema's `jobs_unblock`
+        // trigger makes its object jobs runnable in the same statement.
         let row = sqlx::query(
             "UPDATE jobs SET state = 'succeeded', result = $1, outcome = $2, finished_ms = $3, \
              lease_token = NULL, lease_expires_ms = NULL WHERE id = $4 AND lease_token = $5 \
-             AND state = 'running' RETURNING kind, dataset_id, image_key, attempt",
+             AND state = 'running' RETURNING dataset_id",
         )
         .bind(json_text(&success.result))
         .bind(&success.outcome)
         .bind(now_ms)
         .bind(job)
         .bind(token)
-        .fetch_optional(&mut *tx)
+        .fetch_optional(&self.pool)
         .await?;
         let Some(row) = row else {
-            tx.rollback().await?;
             self.bump_counter("stale_results", 1).await?;
             return Err(StoreError::LeaseLost { job });
         };
-        let kind = kind_of(&row, "kind")?;
-        let dataset: i64 = row.try_get("dataset_id")?;
-        let image_key: i64 = row.try_get("image_key")?;
-        let attempt: i64 = row.try_get("attempt")?;
-        finish_attempt(&mut tx, job, attempt, "succeeded", None, now_ms).await?;
-        if kind == JobKind::Scene {
-            sqlx::query(
-                "UPDATE jobs SET state = 'available', run_at_ms = $1 WHERE dataset_id = $2 \
-                 AND image_key = $3 AND kind = 'object' AND state = 'blocked'",
-            )
-            .bind(now_ms)
-            .bind(dataset)
-            .bind(image_key)
-            .execute(&mut *tx)
-            .await?;
-        }
+        let dataset: i64 = row.try_get(0)?;
         if !success.stage_ms.is_empty() {
             let rows: Vec<String> = (0..success.stage_ms.len())
                 .map(|i| format!("({})", placeholders(i * 3 + 1, 3)))
@@ -604,9 +610,8 @@ impl Store for SqlStore {
             for (stage, ms) in &success.stage_ms {
                 q = q.bind(dataset).bind(stage.clone()).bind(*ms);
             }
-            q.execute(&mut *tx).await?;
+            q.execute(&self.pool).await?;
         }
-        tx.commit().await?;
         Ok(())
     }
 
@@ -646,6 +651,14 @@ impl Store for SqlStore {
             FailOutcome::Retrying { run_at_ms } => ("available", run_at_ms, None),
             FailOutcome::Dead => ("failed", now_ms, Some(now_ms)),
         };
+        record_attempt(
+            &mut *tx,
+            job,
+            "failed",
+            (&failure.code, &failure.message),
+            now_ms,
+        )
+        .await?;
         sqlx::query(
             "UPDATE jobs SET state = $1, run_at_ms = $2, error_code = $3, error_message = $4, \
              finished_ms = $5, lease_token = NULL, lease_expires_ms = NULL \
@@ -659,15 +672,6 @@ impl Store for SqlStore {
         .bind(job)
         .bind(token)
         .execute(&mut *tx)
-        .await?;
-        finish_attempt(
-            &mut tx,
-            job,
-            attempt,
-            "failed",
-            Some((&failure.code, &failure.message)),
-            now_ms,
-        )
         .await?;
         if kind == JobKind::Scene && outcome == FailOutcome::Dead {
             let dataset: i64 = row.try_get("dataset_id")?;
@@ -698,6 +702,24 @@ impl Store for SqlStore {
                 ("failed", now_ms)
             };
             // Guarded again: a heartbeat may have extended the lease since the select.
+            let still_expired = sqlx::query(
+                "SELECT 1 FROM jobs WHERE id = $1 AND state = 'running' AND lease_expires_ms < $2",
+            )
+            .bind(id)
+            .bind(now_ms)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if still_expired.is_none() {
+                continue;
+            }
+            record_attempt(
+                &mut *tx,
+                id,
+                "lease_expired",
+                ("lease_expired", "the worker stopped heartbeating"),
+                now_ms,
+            )
+            .await?;
             let done = sqlx::query(
                 "UPDATE jobs SET state = $1, run_at_ms = $2, lease_token = NULL, \
                  lease_expires_ms = NULL, error_code = 'lease_expired', \
@@ -716,15 +738,6 @@ impl Store for SqlStore {
                 continue;
             }
             reaped += 1;
-            finish_attempt(
-                &mut tx,
-                id,
-                attempt,
-                "lease_expired",
-                Some(("lease_expired", "the worker stopped heartbeating")),
-                now_ms,
-            )
-            .await?;
             if !retry && kind_of(r, "kind")? == JobKind::Scene {
                 let dataset: i64 = r.try_get("dataset_id")?;
                 let image_key: i64 = r.try_get("image_key")?;
@@ -803,7 +816,7 @@ impl Store for SqlStore {
         )
         .bind(dataset)
         .bind(limit)
-        .fetch_all(&self.pool)
+        .fetch_all(&self.reads)
         .await?;
         let mut out = Vec::with_capacity(rows.len());
         for r in &rows {
@@ -813,7 +826,7 @@ impl Store for SqlStore {
                  error_message FROM attempts WHERE job_id = $1 ORDER BY attempt",
             )
             .bind(id)
-            .fetch_all(&self.pool)
+            .fetch_all(&self.reads)
             .await?
             .iter()
             .map(|a| {
@@ -852,7 +865,7 @@ impl Store for SqlStore {
              ORDER BY annotation_id",
         )
         .bind(dataset)
-        .fetch_all(&self.pool)
+        .fetch_all(&self.reads)
         .await?
         .iter()
         .map(|r| {
@@ -882,7 +895,7 @@ impl Store for SqlStore {
         .bind(kind.as_str())
         .bind(after)
         .bind(limit)
-        .fetch_all(&self.pool)
+        .fetch_all(&self.reads)
         .await?
         .iter()
         .map(|r| {
@@ -901,9 +914,10 @@ impl Store for SqlStore {
     async fn release_all_running(&self, now_ms: i64) -> Result<i64> {
         let mut tx = self.begin_write().await?;
         sqlx::query(
-            "UPDATE attempts SET finished_ms = $1, outcome = 'abandoned' WHERE finished_ms IS NULL \
-             AND EXISTS (SELECT 1 FROM jobs j WHERE j.id = attempts.job_id \
-             AND j.attempt = attempts.attempt AND j.state = 'running')",
+            "INSERT INTO attempts (job_id, attempt, worker, started_ms, finished_ms, outcome, \
+             error_code, error_message) SELECT id, attempt, COALESCE(worker, ''), \
+             COALESCE(started_ms, $1), $1, 'abandoned', 'abandoned', \
+             'the process that ran it stopped' FROM jobs WHERE state = 'running'",
         )
         .bind(now_ms)
         .execute(&mut *tx)
@@ -925,7 +939,7 @@ impl Store for SqlStore {
             "SELECT worker, COUNT(*) FROM jobs WHERE state = 'running' AND worker IS NOT NULL \
              GROUP BY worker ORDER BY worker",
         )
-        .fetch_all(&self.pool)
+        .fetch_all(&self.reads)
         .await?
         .iter()
         .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
@@ -946,7 +960,7 @@ impl Store for SqlStore {
 
     async fn workers(&self) -> Result<Vec<WorkerRow>> {
         sqlx::query("SELECT id, started_ms, last_seen_ms FROM workers ORDER BY id")
-            .fetch_all(&self.pool)
+            .fetch_all(&self.reads)
             .await?
             .iter()
             .map(|r| {
@@ -963,7 +977,7 @@ impl Store for SqlStore {
         sqlx::query(
             "SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state ORDER BY kind, state",
         )
-        .fetch_all(&self.pool)
+        .fetch_all(&self.reads)
         .await?
         .iter()
         .map(|r| Ok((kind_of(r, "kind")?, r.try_get(1)?, r.try_get(2)?)))
@@ -973,15 +987,16 @@ impl Store for SqlStore {
     async fn counters(&self) -> Result<Vec<(String, i64)>> {
         let mut out: Vec<(String, i64)> =
             sqlx::query("SELECT name, value FROM counters ORDER BY name")
-                .fetch_all(&self.pool)
+                .fetch_all(&self.reads)
                 .await?
                 .iter()
                 .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
                 .collect::<Result<_>>()?;
-        let attempts: i64 = sqlx::query("SELECT COUNT(*) FROM attempts")
-            .fetch_one(&self.pool)
-            .await?
-            .try_get(0)?;
+        let attempts: i64 =
+            sqlx::query("SELECT CAST(COALESCE(SUM(attempt), 0) AS BIGINT) FROM jobs")
+                .fetch_one(&self.reads)
+                .await?
+                .try_get(0)?;
         out.push(("attempts".to_string(), attempts));
         Ok(out)
     }
@@ -989,7 +1004,7 @@ impl Store for SqlStore {
     async fn recent_stage_ms(&self, limit: i64) -> Result<Vec<(String, f64)>> {
         sqlx::query("SELECT stage, ms FROM stage_times ORDER BY id DESC LIMIT $1")
             .bind(limit)
-            .fetch_all(&self.pool)
+            .fetch_all(&self.reads)
             .await?
             .iter()
             .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
@@ -997,6 +1012,7 @@ impl Store for SqlStore {
     }
 
     async fn ping(&self) -> Result<()> {
+        sqlx::query("SELECT 1").fetch_one(&self.reads).await?;
         sqlx::query("SELECT 1").fetch_one(&self.pool).await?;
         Ok(())
     }

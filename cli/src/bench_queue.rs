@@ -1,0 +1,174 @@
+//! `la3d bench-queue`: the job queue's throughput. No-op jobs go straight into the store;
+//! a real `la3d serve` process serves them; concurrent HTTP workers on loopback run each
+//! job's lifecycle (claim, heartbeat, complete). Prints lifecycles per second and the
+//! coordinator's peak resident memory.
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use la3d_coordinator::model::{ClaimBody, CompleteBody};
+use la3d_store::{JobKind, NewDataset, NewJob, SqlStore, Store};
+use la3d_worker::Client;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The job store the coordinator uses: `sqlite://FILE` or `postgres://...`.
+    #[arg(long)]
+    db: String,
+    /// No-op jobs to run.
+    #[arg(long, default_value_t = 100_000)]
+    jobs: usize,
+    /// Concurrent HTTP workers.
+    #[arg(long, default_value_t = 32)]
+    workers: usize,
+    /// Jobs per claim.
+    #[arg(long, default_value_t = 4)]
+    batch: usize,
+    /// Append the result as one JSON line to this file.
+    #[arg(long)]
+    json: Option<std::path::PathBuf>,
+}
+
+/// Peak resident set size of a process, KiB (Linux).
+fn peak_rss_kib(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    if args.workers == 0 || args.batch == 0 {
+        bail!("--workers and --batch must be at least 1");
+    }
+    let runtime = tokio::runtime::Runtime::new()?;
+    runtime.block_on(async {
+        let store = SqlStore::connect(&args.db)
+            .await
+            .with_context(|| format!("opening {}", args.db))?;
+        let loaded = Instant::now();
+        let new = NewDataset {
+            name: format!("bench-queue-{}", la3d_coordinator::now_ms()),
+            spec: serde_json::json!({}),
+            images_total: 0,
+            objects_total: 0,
+            jobs: (0..args.jobs)
+                .map(|i| NewJob {
+                    kind: JobKind::Noop,
+                    image_key: i as i64,
+                    image_id: 0,
+                    annotation_id: None,
+                    payload: serde_json::Value::Null,
+                })
+                .collect(),
+            skipped: Vec::new(),
+            max_attempts: 5,
+        };
+        let dataset = store.create_dataset(&new, la3d_coordinator::now_ms()).await?.id;
+        drop(new);
+        let load_s = loaded.elapsed().as_secs_f64();
+
+        let mut server = Command::new(std::env::current_exe()?)
+            .args(["serve", "--db", &args.db, "--listen", "127.0.0.1:0", "--lease-seconds", "60"])
+            .env("LA3D_LOG", "warn")
+            .stdout(Stdio::piped())
+            .spawn()
+            .context("starting la3d serve")?;
+        let mut line = String::new();
+        BufReader::new(server.stdout.take().context("server stdout")?).read_line(&mut line)?;
+        let base = line
+            .trim()
+            .strip_prefix("listening on ")
+            .with_context(|| format!("unexpected first line from la3d serve: {line:?}"))?
+            .to_string();
+        let rss_before = peak_rss_kib(server.id());
+        let done = Arc::new(AtomicU64::new(0));
+        let started = Instant::now();
+        let mut tasks = Vec::new();
+        for w in 0..args.workers {
+            let client = Client::new(&base, None)?;
+            let done = done.clone();
+            let batch = args.batch;
+            tasks.push(tokio::spawn(async move {
+                let claim = ClaimBody {
+                    worker: format!("bench-{w}"),
+                    kinds: vec!["noop".into()],
+                    max: batch,
+                };
+                loop {
+                    let claimed = client.claim(&claim).await?;
+                    if claimed.jobs.is_empty() {
+                        return Ok::<_, la3d_worker::ClientError>(());
+                    }
+                    for job in claimed.jobs {
+                        client.heartbeat(job.id, &job.lease_token).await?;
+                        client
+                            .complete(
+                                job.id,
+                                &CompleteBody {
+                                    token: job.lease_token,
+                                    outcome: "ok".into(),
+                                    result: serde_json::Value::Null,
+                                    stage_ms: Default::default(),
+                                },
+                            )
+                            .await?;
+                        done.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+            }));
+        }
+        for t in tasks {
+            t.await??;
+        }
+        let seconds = started.elapsed().as_secs_f64();
+        let peak = peak_rss_kib(server.id());
+        let _ = Command::new("kill")
+            .args(["-TERM", &server.id().to_string()])
+            .status();
+        let _ = server.wait();
+        let completed = done.load(Ordering::Relaxed);
+        let counts = store.dataset_counts(dataset, 0, 0).await?;
+        let succeeded: i64 = counts
+            .jobs
+            .iter()
+            .filter(|(_, s, _)| s == "succeeded")
+            .map(|(_, _, n)| n)
+            .sum();
+        if succeeded != args.jobs as i64 || completed != args.jobs as u64 {
+            bail!("{succeeded} jobs succeeded and {completed} were completed, of {}", args.jobs);
+        }
+        let rate = completed as f64 / seconds;
+        let backend = format!("{:?}", store.backend()).to_lowercase();
+        println!(
+            "{backend:<9} {:>8} jobs  {:>3} workers  batch {:>2}  {:>8.0} lifecycles/s  {:>6.1} s  coordinator peak RSS {:>7.1} MiB (at start {:.1} MiB)  load {:.1} s  (goal >= 2000/s)",
+            args.jobs,
+            args.workers,
+            args.batch,
+            rate,
+            seconds,
+            peak.unwrap_or(0) as f64 / 1024.0,
+            rss_before.unwrap_or(0) as f64 / 1024.0,
+            load_s,
+        );
+        if let Some(path) = &args.json {
+            use std::io::Write;
+            let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+            writeln!(
+                f,
+                "{}",
+                serde_json::json!({
+                    "backend": backend, "jobs": args.jobs, "workers": args.workers,
+                    "batch": args.batch, "lifecycles_per_s": rate, "seconds": seconds,
+                    "peak_rss_kib": peak, "start_rss_kib": rss_before,
+                })
+            )?;
+        }
+        Ok(())
+    })
+}
