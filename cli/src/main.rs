@@ -3,6 +3,8 @@
 mod bench;
 mod bench_queue;
 mod demo;
+#[cfg(test)]
+mod deploy_check;
 mod eval;
 mod label;
 mod pnp_trials;

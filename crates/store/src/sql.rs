@@ -99,8 +99,9 @@ impl SqlStore {
         };
         let options = AnyPoolOptions::new()
             // SQLite has one writer at a time; several connections contending for it
-            // wait in SQLite's sleeping busy handler, one connection queues in the pool
-            // without sleeping (measured: 1,140 vs see README lifecycles/s).
+            // wait in SQLite's sleeping busy handler, while one connection queues in the
+            // pool without sleeping (queue benchmark, same code otherwise: 4 connections
+            // 1,140 lifecycles/s, 1 connection 1,440).
             .max_connections(match backend {
                 Backend::Sqlite => 1,
                 Backend::Postgres => 16,

@@ -43,15 +43,22 @@ pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiEr
         );
     }
     let now = now_ms();
+    // Claims refresh `last_seen`; a worker deep in long jobs shows by its leases instead.
+    let holding: std::collections::BTreeSet<String> = store
+        .running_by_worker()
+        .await?
+        .into_iter()
+        .map(|(w, _)| w)
+        .collect();
     let active = store
         .workers()
         .await?
         .iter()
-        .filter(|w| now - w.last_seen_ms < ACTIVE_MS)
+        .filter(|w| now - w.last_seen_ms < ACTIVE_MS || holding.contains(&w.id))
         .count();
     let _ = writeln!(
         out,
-        "# HELP la3d_workers_active Workers seen in the last minute.\n# TYPE la3d_workers_active gauge\nla3d_workers_active {active}"
+        "# HELP la3d_workers_active Workers seen in the last minute or holding a lease.\n# TYPE la3d_workers_active gauge\nla3d_workers_active {active}"
     );
     let _ = writeln!(
         out,

@@ -1,0 +1,230 @@
+//! The deployment files are checked against the CLI, since no container engine runs where
+//! la3d is developed: every command they give must parse as a `la3d` command line, and
+//! every `LA3D_*` variable they set must be one that subcommand reads.
+
+use std::collections::BTreeMap;
+use std::ffi::OsStr;
+use std::path::Path;
+
+use clap::{CommandFactory, Parser};
+use serde::Deserialize;
+use serde_yaml_ng::Value;
+
+use crate::Cli;
+
+fn repo(path: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
+}
+
+fn strings(v: &Value) -> Vec<String> {
+    v.as_sequence()
+        .map(|s| {
+            s.iter()
+                .filter_map(|x| x.as_str().map(str::to_string))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Parses `argv` (without the program name) with the environment turned into the flags
+/// that read it. Returns the subcommand.
+fn check_command(
+    origin: &str,
+    argv: &[String],
+    env: &BTreeMap<String, String>,
+) -> Result<String, String> {
+    let cli = Cli::command();
+    let name = argv.first().ok_or(format!("{origin}: no command"))?;
+    let sub = cli
+        .find_subcommand(name)
+        .ok_or(format!("{origin}: `la3d {name}` is not a subcommand"))?;
+    let mut full = vec!["la3d".to_string()];
+    full.extend(argv.iter().cloned());
+    for (key, value) in env {
+        if !key.starts_with("LA3D_") || key == "LA3D_LOG" {
+            continue;
+        }
+        let flag = sub
+            .get_arguments()
+            .find(|a| a.get_env() == Some(OsStr::new(key)))
+            .and_then(|a| a.get_long())
+            .ok_or(format!("{origin}: `la3d {name}` does not read {key}"))?;
+        full.push(format!("--{flag}"));
+        full.push(value.clone());
+    }
+    Cli::try_parse_from(&full).map_err(|e| format!("{origin}: {full:?}: {e}"))?;
+    Ok(name.clone())
+}
+
+/// `${NAME:?message}` and `${NAME}` become a placeholder value.
+fn interpolate(text: &str) -> String {
+    let mut out = String::new();
+    let mut rest = text;
+    while let Some(start) = rest.find("${") {
+        out.push_str(&rest[..start]);
+        match rest[start..].find('}') {
+            Some(end) => {
+                out.push_str("placeholder");
+                rest = &rest[start + end + 1..];
+            }
+            None => {
+                out.push_str(&rest[start..]);
+                rest = "";
+            }
+        }
+    }
+    out.push_str(rest);
+    out
+}
+
+fn compose_env(service: &Value) -> BTreeMap<String, String> {
+    service["environment"]
+        .as_mapping()
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| {
+                    let value = match v {
+                        Value::String(s) => interpolate(s),
+                        Value::Number(n) => n.to_string(),
+                        _ => return None,
+                    };
+                    Some((k.as_str()?.to_string(), value))
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn k8s_env(container: &Value) -> BTreeMap<String, String> {
+    container["env"]
+        .as_sequence()
+        .map(|list| {
+            list.iter()
+                .filter_map(|e| {
+                    let name = e["name"].as_str()?.to_string();
+                    // Secrets stand in with a placeholder.
+                    let value = e["value"].as_str().unwrap_or("placeholder").to_string();
+                    Some((name, value))
+                })
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[test]
+fn docker_compose_runs_postgres_a_coordinator_and_three_workers_with_valid_commands() {
+    let text = std::fs::read_to_string(repo("docker-compose.yml")).unwrap();
+    let doc: Value = serde_yaml_ng::from_str(&text).unwrap();
+    let services = doc["services"].as_mapping().unwrap();
+    let mut subcommands = BTreeMap::new();
+    for (name, service) in services {
+        let name = name.as_str().unwrap();
+        let argv = strings(&service["command"]);
+        if service["image"]
+            .as_str()
+            .is_some_and(|i| i.starts_with("postgres"))
+        {
+            continue;
+        }
+        let sub = check_command(
+            &format!("docker-compose.yml: {name}"),
+            &argv,
+            &compose_env(service),
+        )
+        .unwrap_or_else(|e| panic!("{e}"));
+        subcommands.insert(name.to_string(), sub);
+    }
+    assert_eq!(subcommands["coordinator"], "serve");
+    assert_eq!(subcommands["worker"], "work");
+    assert_eq!(services["worker"]["deploy"]["replicas"].as_u64(), Some(3));
+    let dockerfile = services["coordinator"]["build"]["dockerfile"]
+        .as_str()
+        .unwrap();
+    assert!(repo(dockerfile).is_file(), "{dockerfile}");
+    assert_eq!(
+        services["worker"]["image"],
+        services["coordinator"]["image"]
+    );
+    // The database URL the coordinator gets names the compose file's own Postgres.
+    let env = compose_env(&services["coordinator"]);
+    let pg = &services["postgres"]["environment"];
+    let url = format!(
+        "postgres://{u}:{p}@postgres:5432/{d}",
+        u = pg["POSTGRES_USER"].as_str().unwrap(),
+        p = pg["POSTGRES_PASSWORD"].as_str().unwrap(),
+        d = pg["POSTGRES_DB"].as_str().unwrap()
+    );
+    assert_eq!(env["LA3D_DB"], url);
+    // The workers reach the coordinator at the port it listens on.
+    let listen = strings(&services["coordinator"]["command"]);
+    let port = listen[listen.iter().position(|a| a == "--listen").unwrap() + 1]
+        .rsplit(':')
+        .next()
+        .unwrap()
+        .to_string();
+    assert_eq!(
+        compose_env(&services["worker"])["LA3D_COORDINATOR"],
+        format!("http://coordinator:{port}")
+    );
+}
+
+#[test]
+fn the_dockerfile_builds_and_runs_the_la3d_binary() {
+    let text = std::fs::read_to_string(repo("deploy/Dockerfile")).unwrap();
+    let from: Vec<&str> = text.lines().filter(|l| l.starts_with("FROM ")).collect();
+    assert_eq!(from.len(), 2, "a build stage and a runtime stage");
+    assert!(text.contains("cargo build --release --locked -p la3d"));
+    assert!(text.contains("ENTRYPOINT [\"la3d\"]"));
+}
+
+#[test]
+fn kubernetes_manifests_match_the_cli_and_each_other() {
+    let mut deployments = BTreeMap::new();
+    let mut others = Vec::new();
+    for file in ["deploy/k8s/coordinator.yaml", "deploy/k8s/worker.yaml"] {
+        let text = std::fs::read_to_string(repo(file)).unwrap();
+        for doc in serde_yaml_ng::Deserializer::from_str(&text) {
+            let doc = Value::deserialize(doc).unwrap();
+            let kind = doc["kind"].as_str().unwrap().to_string();
+            let name = doc["metadata"]["name"].as_str().unwrap().to_string();
+            if kind == "Deployment" {
+                for c in doc["spec"]["template"]["spec"]["containers"]
+                    .as_sequence()
+                    .unwrap()
+                {
+                    let sub = check_command(
+                        &format!("{file}: {name}"),
+                        &strings(&c["args"]),
+                        &k8s_env(c),
+                    )
+                    .unwrap_or_else(|e| panic!("{e}"));
+                    deployments.insert(name.clone(), (sub, doc.clone(), c.clone()));
+                }
+            } else {
+                others.push((kind, name, doc));
+            }
+        }
+    }
+    assert_eq!(deployments["la3d-coordinator"].0, "serve");
+    assert_eq!(deployments["la3d-worker"].0, "work");
+    let service = others.iter().find(|(k, _, _)| k == "Service").unwrap();
+    let selected = &deployments["la3d-coordinator"].1["spec"]["selector"]["matchLabels"];
+    assert_eq!(&service.2["spec"]["selector"], selected);
+    let worker_env = k8s_env(&deployments["la3d-worker"].2);
+    assert_eq!(
+        worker_env["LA3D_COORDINATOR"],
+        format!("http://{}:8080", service.1),
+        "workers reach the coordinator's Service"
+    );
+    let scaler = others.iter().find(|(k, _, _)| k == "ScaledObject").unwrap();
+    assert_eq!(scaler.2["spec"]["scaleTargetRef"]["name"], "la3d-worker");
+    let query = scaler.2["spec"]["triggers"][0]["metadata"]["query"]
+        .as_str()
+        .unwrap();
+    assert!(query.contains("la3d_jobs{state=\"available\"}"));
+    let metrics = include_str!("../../services/coordinator/src/metrics.rs");
+    assert!(
+        metrics.contains("la3d_jobs{{kind=\\\"{}\\\",state=\\\"{s}\\\"}}"),
+        "the gauge the scaler reads"
+    );
+}
