@@ -396,6 +396,39 @@ async fn a_worker_reconnects_when_its_coordinator_comes_back(backend: Backend) {
     assert_eq!(handle.await.unwrap().unwrap().completed, 2);
 }
 
+async fn two_coordinators_on_one_database_share_the_work(backend: Backend) {
+    let Some(first) = spawn_app(backend, Config::default()).await else {
+        return;
+    };
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let second = spawn_app_on(&first.database_url, Config::default(), listener).await;
+    let jobs: Vec<Value> = (0..300).map(|_| json!({})).collect();
+    let id = noop_dataset(&first, &jobs).await;
+    let workers: Vec<_> = [&first.base, &second.base, &first.base, &second.base]
+        .into_iter()
+        .map(|base| start_worker(base, 3, &["noop"], Duration::from_secs(5)))
+        .collect();
+    wait_until("the jobs", Duration::from_secs(60), || async {
+        progress(&second, id).await["state"] == "done"
+    })
+    .await;
+    let mut per_worker = Vec::new();
+    for (stop, handle) in workers {
+        let _ = stop.send(());
+        per_worker.push(handle.await.unwrap().unwrap().completed);
+    }
+    assert_eq!(
+        per_worker.iter().sum::<u64>(),
+        300,
+        "each job once: {per_worker:?}"
+    );
+    assert!(
+        per_worker.iter().all(|&n| n > 0),
+        "both coordinators served: {per_worker:?}"
+    );
+    assert_eq!(counters(&first).await["stale_results"], 0);
+}
+
 macro_rules! on_both_backends {
     ($($case:ident),* $(,)?) => {
         mod sqlite {
@@ -424,4 +457,5 @@ on_both_backends!(
     a_cancel_reaches_a_running_worker_through_its_heartbeat,
     a_drained_worker_hands_back_what_it_could_not_finish,
     a_worker_reconnects_when_its_coordinator_comes_back,
+    two_coordinators_on_one_database_share_the_work,
 );
