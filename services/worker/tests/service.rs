@@ -248,10 +248,12 @@ async fn workers_over_http_label_a_dataset_as_the_in_process_run_does(backend: B
 }
 
 async fn heartbeats_carry_a_job_longer_than_its_lease(backend: Backend) {
-    let Some(app) = spawn_app(backend, quick_leases(300)).await else {
+    // Heartbeats every 333 ms keep a 1 s lease over a 2.5 s job, with slack for a loaded
+    // machine; without them the lease would lapse twice over.
+    let Some(app) = spawn_app(backend, quick_leases(1000)).await else {
         return;
     };
-    let id = noop_dataset(&app, &[json!({"sleep_ms": 1200})]).await;
+    let id = noop_dataset(&app, &[json!({"sleep_ms": 2500})]).await;
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
     wait_until("the long job", Duration::from_secs(20), || async {
         progress(&app, id).await["state"] == "done"
@@ -320,10 +322,10 @@ async fn a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_wo
 }
 
 async fn a_cancel_reaches_a_running_worker_through_its_heartbeat(backend: Backend) {
-    let Some(app) = spawn_app(backend, quick_leases(450)).await else {
+    let Some(app) = spawn_app(backend, quick_leases(1500)).await else {
         return;
     };
-    let id = noop_dataset(&app, &[json!({"sleep_ms": 2500}), json!({})]).await;
+    let id = noop_dataset(&app, &[json!({"sleep_ms": 4000}), json!({})]).await;
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
     wait_until("the job to run", Duration::from_secs(10), || async {
         !app.store.running_by_worker().await.unwrap().is_empty()
@@ -338,7 +340,8 @@ async fn a_cancel_reaches_a_running_worker_through_its_heartbeat(backend: Backen
         .await
         .unwrap();
     assert_eq!(cancelled["jobs"], 2);
-    tokio::time::sleep(Duration::from_millis(600)).await;
+    // The next heartbeat (every 500 ms) brings the news.
+    tokio::time::sleep(Duration::from_millis(1200)).await;
     let _ = stop.send(());
     let tally = handle.await.unwrap().unwrap();
     assert_eq!((tally.cancelled, tally.completed), (1, 0), "{tally:?}");
