@@ -115,6 +115,7 @@ pub fn run(args: &Args) -> Result<()> {
                                     outcome: "ok".into(),
                                     result: serde_json::Value::Null,
                                     stage_ms: Default::default(),
+                                    score: None,
                                 },
                             )
                             .await?;

@@ -9,6 +9,7 @@ use la3d_formats::npy::read_npy;
 use la3d_geometry::iou::iou_omni3d;
 use la3d_geometry::PinholeCamera;
 use la3d_render::canvas::Canvas;
+use la3d_render::overlay::{box_score, canvas_from_image, draw_box, png_from_canvas};
 use la3d_render::{draw_boxes, scene_ply, top_down, DrawBox, TopDown};
 
 #[derive(clap::Args)]
@@ -35,36 +36,6 @@ pub struct Args {
 
 fn read_file(path: &Path) -> Result<Vec<u8>> {
     std::fs::read(path).with_context(|| format!("reading {}", path.display()))
-}
-
-fn label(a: &Annotation) -> String {
-    let score = a.score.or_else(|| {
-        a.diagnostics
-            .as_ref()
-            .and_then(|d| d.get("score"))
-            .and_then(|s| s.as_f64())
-    });
-    match score {
-        Some(s) => format!("{} {s:.2}", a.category_name),
-        None => a.category_name.clone(),
-    }
-}
-
-fn draw_box(a: &Annotation) -> DrawBox {
-    DrawBox {
-        corners: corners_of(&a.bbox3D_cam),
-        category_id: a.category_id,
-        label: label(a),
-    }
-}
-
-fn box_score(a: &Annotation) -> Option<f64> {
-    a.score.or_else(|| {
-        a.diagnostics
-            .as_ref()
-            .and_then(|d| d.get("score"))
-            .and_then(|s| s.as_f64())
-    })
 }
 
 /// Lower is worse: the image's worst box.
@@ -139,8 +110,11 @@ pub fn run(args: &Args) -> Result<()> {
         let stem = rel
             .file_stem()
             .map_or_else(|| image.id.to_string(), |s| s.to_string_lossy().to_string());
-        let picture = match image::open(&path) {
-            Ok(p) => p.to_rgb8(),
+        let decoded = std::fs::read(&path)
+            .map_err(|e| e.to_string())
+            .and_then(|bytes| canvas_from_image(&bytes).map_err(|e| e.to_string()));
+        let mut canvas = match decoded {
+            Ok(c) => c,
             Err(e) => {
                 eprintln!(
                     "image {} ({}): cannot read {}: {e}",
@@ -152,17 +126,8 @@ pub fn run(args: &Args) -> Result<()> {
                 continue;
             }
         };
-        let camera = PinholeCamera::from_k(image.k, picture.width(), picture.height())
+        let camera = PinholeCamera::from_k(image.k, canvas.width, canvas.height)
             .with_context(|| format!("image {}: field `K`", image.id))?;
-        let pixels = picture
-            .as_raw()
-            .chunks_exact(3)
-            .map(|c| [c[0], c[1], c[2]])
-            .collect();
-        let Some(mut canvas) = Canvas::from_pixels(picture.width(), picture.height(), pixels)
-        else {
-            bail!("image {}: unexpected pixel buffer size", image.id);
-        };
         let photo = canvas.clone();
         let boxes: Vec<DrawBox> = labels
             .annotations
@@ -211,10 +176,6 @@ pub fn run(args: &Args) -> Result<()> {
 }
 
 fn save_png(c: &Canvas, path: &Path) -> Result<()> {
-    let flat: Vec<u8> = c.pixels.iter().flatten().copied().collect();
-    let Some(img) = image::RgbImage::from_raw(c.width, c.height, flat) else {
-        bail!("{}: bad canvas size", path.display());
-    };
-    img.save(path)
-        .with_context(|| format!("writing {}", path.display()))
+    let png = png_from_canvas(c).with_context(|| format!("{}", path.display()))?;
+    std::fs::write(path, png).with_context(|| format!("writing {}", path.display()))
 }

@@ -28,6 +28,7 @@ CREATE TABLE jobs (
     started_ms BIGINT,
     result TEXT,
     outcome TEXT,
+    score DOUBLE PRECISION,
     error_code TEXT,
     error_message TEXT,
     finished_ms BIGINT
@@ -35,6 +36,7 @@ CREATE TABLE jobs (
 CREATE INDEX jobs_claim ON jobs (state, kind, run_at_ms, id);
 CREATE INDEX jobs_dataset ON jobs (dataset_id, state, kind);
 CREATE INDEX jobs_image ON jobs (dataset_id, image_key, kind);
+CREATE INDEX jobs_image_id ON jobs (dataset_id, image_id);
 
 -- Object jobs become runnable in the same statement that marks their scene succeeded.
 CREATE FUNCTION la3d_unblock_objects() RETURNS trigger AS $$

@@ -1,8 +1,9 @@
 //! Pictures people can check: 3D boxes over the photo, a top-down view in metres, and the
 //! scene's point map with the boxes as a PLY file. Pure: canvases and bytes in, canvases and
-//! bytes out; the CLI reads images and writes PNGs.
+//! bytes out; the CLI and the coordinator read the images and write or serve the PNGs.
 
 pub mod canvas;
+pub mod overlay;
 
 use canvas::{category_color, Canvas, Rgb};
 use la3d_geometry::{PinholeCamera, Point3, Vector3};

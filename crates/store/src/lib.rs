@@ -181,6 +181,9 @@ pub struct JobSuccess {
     /// Stage durations to record (stage, milliseconds).
     #[serde(default)]
     pub stage_ms: Vec<(String, f64)>,
+    /// The box's quality score, for finding the worst boxes.
+    #[serde(default)]
+    pub score: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -243,10 +246,12 @@ pub struct FailedJob {
 #[derive(Debug, Clone, PartialEq)]
 pub struct ResultRow {
     pub job_id: i64,
+    pub kind: JobKind,
     pub image_key: i64,
     pub image_id: i64,
     pub annotation_id: Option<i64>,
     pub outcome: String,
+    pub score: Option<f64>,
     pub result: serde_json::Value,
 }
 
@@ -301,9 +306,17 @@ pub trait Store: Send + Sync {
     /// used up); returns how many.
     async fn reap_expired(&self, policy: &RetryPolicy, now_ms: i64) -> Result<i64>;
 
-    /// Dead jobs back to the queue (object jobs wait again if their scene has not
-    /// succeeded), each with `extra_attempts` more; returns how many.
-    async fn retry_failed(&self, dataset: i64, extra_attempts: i64, now_ms: i64) -> Result<i64>;
+    /// Dead jobs back to the queue, each with `extra_attempts` more; with `code`, only
+    /// those that died of it. Object jobs wait again until their scene succeeds, and the
+    /// dead scene job of a retried object job is retried with it (and the other way
+    /// round), so no retry leaves a job waiting for a dead one. Returns how many.
+    async fn retry_failed(
+        &self,
+        dataset: i64,
+        code: Option<&str>,
+        extra_attempts: i64,
+        now_ms: i64,
+    ) -> Result<i64>;
     /// Cancels every unfinished job of the dataset, running ones included (their workers
     /// learn of it in the heartbeat reply); returns how many.
     async fn cancel(&self, dataset: i64) -> Result<i64>;
@@ -323,6 +336,13 @@ pub trait Store: Send + Sync {
     /// for an embedded run restarting after a crash, when no other process can hold a
     /// lease. Returns how many.
     async fn release_all_running(&self, now_ms: i64) -> Result<i64>;
+
+    /// Succeeded jobs per minute since `since_ms`: (minute start, ms since the epoch; jobs).
+    async fn finished_per_minute(&self, dataset: i64, since_ms: i64) -> Result<Vec<(i64, i64)>>;
+    /// Succeeded object jobs with a box, lowest score first.
+    async fn lowest_scores(&self, dataset: i64, limit: i64) -> Result<Vec<ResultRow>>;
+    /// Succeeded jobs of one image (by COCO image id): its scene and its objects.
+    async fn image_results(&self, dataset: i64, image_id: i64) -> Result<Vec<ResultRow>>;
 
     async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()>;
     /// Running jobs per worker.

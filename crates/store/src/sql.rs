@@ -223,6 +223,23 @@ fn dataset_row(r: &AnyRow) -> Result<DatasetRow> {
     })
 }
 
+const RESULT_COLUMNS: &str = "id, kind, image_key, image_id, annotation_id, outcome, score, result";
+
+fn result_row(r: &AnyRow) -> Result<ResultRow> {
+    Ok(ResultRow {
+        job_id: r.try_get("id")?,
+        kind: kind_of(r, "kind")?,
+        image_key: r.try_get("image_key")?,
+        image_id: r.try_get("image_id")?,
+        annotation_id: r.try_get("annotation_id")?,
+        outcome: r
+            .try_get::<Option<String>, _>("outcome")?
+            .unwrap_or_default(),
+        score: r.try_get("score")?,
+        result: parse_json("job result", &r.try_get::<String, _>("result")?)?,
+    })
+}
+
 const DATASET_COLUMNS: &str = "id, name, spec, cancelled, images_total, objects_total, created_ms";
 
 /// Object jobs of a scene that died can never run: they end with the scene's failure as
@@ -584,14 +601,15 @@ impl Store for SqlStore {
         // trigger makes its object jobs runnable in the same statement.
         let row = sqlx::query(
             "UPDATE jobs SET state = 'succeeded', result = $1, outcome = $2, finished_ms = $3, \
-             lease_token = NULL, lease_expires_ms = NULL WHERE id = $4 AND lease_token = $5 \
-             AND state = 'running' RETURNING dataset_id",
+             lease_token = NULL, lease_expires_ms = NULL, score = $6 WHERE id = $4 \
+             AND lease_token = $5 AND state = 'running' RETURNING dataset_id",
         )
         .bind(json_text(&success.result))
         .bind(&success.outcome)
         .bind(now_ms)
         .bind(job)
         .bind(token)
+        .bind(success.score)
         .fetch_optional(&self.pool)
         .await?;
         let Some(row) = row else {
@@ -755,13 +773,38 @@ impl Store for SqlStore {
         Ok(reaped)
     }
 
-    async fn retry_failed(&self, dataset: i64, extra_attempts: i64, now_ms: i64) -> Result<i64> {
+    async fn retry_failed(
+        &self,
+        dataset: i64,
+        code: Option<&str>,
+        extra_attempts: i64,
+        now_ms: i64,
+    ) -> Result<i64> {
         let mut tx = self.begin_write().await?;
         let reset = "max_attempts = attempt + $1, run_at_ms = $2, error_code = NULL, \
                      error_message = NULL, finished_ms = NULL";
-        let others = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "UPDATE jobs SET state = 'available', {reset} \
-             WHERE dataset_id = $3 AND state = 'failed' AND kind <> 'object'"
+        // Object jobs wait for a scene that has not succeeded; the rest run.
+        let state = "CASE WHEN kind = 'object' AND NOT EXISTS (SELECT 1 FROM jobs s \
+                     WHERE s.dataset_id = jobs.dataset_id AND s.image_key = jobs.image_key \
+                     AND s.kind = 'scene' AND s.state = 'succeeded') THEN 'blocked' \
+                     ELSE 'available' END";
+        let chosen = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "UPDATE jobs SET state = {state}, {reset} WHERE dataset_id = $3 AND state = 'failed' \
+             AND (CAST($4 AS TEXT) IS NULL OR error_code = $4)"
+        )))
+        .bind(extra_attempts)
+        .bind(now_ms)
+        .bind(dataset)
+        .bind(code)
+        .execute(&mut *tx)
+        .await?
+        .rows_affected();
+        // A retried object job whose scene is dead brings the scene back with it ...
+        let scenes = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "UPDATE jobs SET state = 'available', {reset} WHERE dataset_id = $3 \
+             AND kind = 'scene' AND state = 'failed' AND EXISTS (SELECT 1 FROM jobs o \
+             WHERE o.dataset_id = jobs.dataset_id AND o.image_key = jobs.image_key \
+             AND o.kind = 'object' AND o.state = 'blocked')"
         )))
         .bind(extra_attempts)
         .bind(now_ms)
@@ -769,11 +812,13 @@ impl Store for SqlStore {
         .execute(&mut *tx)
         .await?
         .rows_affected();
+        // ... and a retried scene brings back the object jobs its death ended.
         let objects = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "UPDATE jobs SET state = CASE WHEN EXISTS (SELECT 1 FROM jobs s \
-             WHERE s.dataset_id = jobs.dataset_id AND s.image_key = jobs.image_key \
-             AND s.kind = 'scene' AND s.state = 'succeeded') THEN 'available' ELSE 'blocked' END, \
-             {reset} WHERE dataset_id = $3 AND state = 'failed' AND kind = 'object'"
+            "UPDATE jobs SET state = 'blocked', {reset} WHERE dataset_id = $3 \
+             AND kind = 'object' AND state = 'failed' AND error_code = 'scene_failed' \
+             AND EXISTS (SELECT 1 FROM jobs s WHERE s.dataset_id = jobs.dataset_id \
+             AND s.image_key = jobs.image_key AND s.kind = 'scene' \
+             AND s.state IN ('available', 'running'))"
         )))
         .bind(extra_attempts)
         .bind(now_ms)
@@ -782,7 +827,7 @@ impl Store for SqlStore {
         .await?
         .rows_affected();
         tx.commit().await?;
-        Ok((others + objects) as i64)
+        Ok((chosen + scenes + objects) as i64)
     }
 
     async fn cancel(&self, dataset: i64) -> Result<i64> {
@@ -887,29 +932,66 @@ impl Store for SqlStore {
         after: i64,
         limit: i64,
     ) -> Result<Vec<ResultRow>> {
+        let text = format!(
+            "SELECT {RESULT_COLUMNS} FROM jobs WHERE dataset_id = $1 AND kind = $2 \
+             AND state = 'succeeded' AND id > $3 ORDER BY id LIMIT $4"
+        );
+        sqlx::query(sqlx::AssertSqlSafe(text))
+            .bind(dataset)
+            .bind(kind.as_str())
+            .bind(after)
+            .bind(limit)
+            .fetch_all(&self.reads)
+            .await?
+            .iter()
+            .map(result_row)
+            .collect()
+    }
+
+    async fn finished_per_minute(&self, dataset: i64, since_ms: i64) -> Result<Vec<(i64, i64)>> {
         sqlx::query(
-            "SELECT id, image_key, image_id, annotation_id, outcome, result FROM jobs \
-             WHERE dataset_id = $1 AND kind = $2 AND state = 'succeeded' AND id > $3 \
-             ORDER BY id LIMIT $4",
+            "SELECT (finished_ms / 60000) * 60000 AS minute, COUNT(*) FROM jobs \
+             WHERE dataset_id = $1 AND state = 'succeeded' AND finished_ms >= $2 \
+             GROUP BY minute ORDER BY minute",
         )
         .bind(dataset)
-        .bind(kind.as_str())
-        .bind(after)
-        .bind(limit)
+        .bind(since_ms)
         .fetch_all(&self.reads)
         .await?
         .iter()
-        .map(|r| {
-            Ok(ResultRow {
-                job_id: r.try_get(0)?,
-                image_key: r.try_get(1)?,
-                image_id: r.try_get(2)?,
-                annotation_id: r.try_get(3)?,
-                outcome: r.try_get::<Option<String>, _>(4)?.unwrap_or_default(),
-                result: parse_json("job result", &r.try_get::<String, _>(5)?)?,
-            })
-        })
+        .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
         .collect()
+    }
+
+    async fn lowest_scores(&self, dataset: i64, limit: i64) -> Result<Vec<ResultRow>> {
+        let text = format!(
+            "SELECT {RESULT_COLUMNS} FROM jobs WHERE dataset_id = $1 AND kind = 'object' \
+             AND state = 'succeeded' AND outcome = 'box' AND score IS NOT NULL \
+             ORDER BY score, id LIMIT $2"
+        );
+        sqlx::query(sqlx::AssertSqlSafe(text))
+            .bind(dataset)
+            .bind(limit)
+            .fetch_all(&self.reads)
+            .await?
+            .iter()
+            .map(result_row)
+            .collect()
+    }
+
+    async fn image_results(&self, dataset: i64, image_id: i64) -> Result<Vec<ResultRow>> {
+        let text = format!(
+            "SELECT {RESULT_COLUMNS} FROM jobs WHERE dataset_id = $1 AND image_id = $2 \
+             AND state = 'succeeded' AND kind IN ('scene', 'object') ORDER BY id"
+        );
+        sqlx::query(sqlx::AssertSqlSafe(text))
+            .bind(dataset)
+            .bind(image_id)
+            .fetch_all(&self.reads)
+            .await?
+            .iter()
+            .map(result_row)
+            .collect()
     }
 
     async fn release_all_running(&self, now_ms: i64) -> Result<i64> {

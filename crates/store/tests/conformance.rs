@@ -89,6 +89,7 @@ fn ok(outcome: &str) -> JobSuccess {
         outcome: outcome.to_string(),
         result: json!({"outcome": outcome}),
         stage_ms: vec![("object".into(), 2.5)],
+        score: None,
     }
 }
 
@@ -170,6 +171,7 @@ async fn object_jobs_wait_for_their_scene_and_carry_its_result(store: SqlStore) 
                 outcome: "ok".into(),
                 result: json!({"alignment_scale": 2.0}),
                 stage_ms: vec![("scene".into(), 40.0)],
+                score: None,
             },
             3,
         )
@@ -381,7 +383,7 @@ async fn failures_back_off_then_die_with_their_history(store: SqlStore) {
         vec![("model_timeout".to_string(), 1)]
     );
     // Retry-failed gives it another round.
-    assert_eq!(store.retry_failed(d, 3, now).await.unwrap(), 1);
+    assert_eq!(store.retry_failed(d, None, 3, now).await.unwrap(), 1);
     let again = store
         .claim(&claim("w", &k, 1, now))
         .await
@@ -432,7 +434,7 @@ async fn a_dead_scene_ends_its_objects_and_retry_brings_them_back(store: SqlStor
             ("scene_failed".to_string(), 3)
         ]
     );
-    assert_eq!(store.retry_failed(d, 3, 2).await.unwrap(), 4);
+    assert_eq!(store.retry_failed(d, None, 3, 2).await.unwrap(), 4);
     assert_eq!(count(&store, d, JobKind::Object, "blocked").await, 3);
     let scene = store
         .claim(&claim("w", &all, 5, 3))
@@ -445,6 +447,116 @@ async fn a_dead_scene_ends_its_objects_and_retry_brings_them_back(store: SqlStor
         .await
         .unwrap();
     assert_eq!(store.claim(&claim("w", &all, 5, 5)).await.unwrap().len(), 3);
+}
+
+async fn retrying_one_reason_brings_back_what_it_depends_on(store: SqlStore) {
+    // Two images; each scene dies, ending its three objects with `scene_failed`.
+    let d = store
+        .create_dataset(&dataset("d", 2, 3), 0)
+        .await
+        .unwrap()
+        .id;
+    let all = [JobKind::Scene, JobKind::Object];
+    let codes = ["artifact_missing", "model_timeout"];
+    for (scene, code) in store
+        .claim(&claim("w", &all, 5, 0))
+        .await
+        .unwrap()
+        .iter()
+        .zip(codes)
+    {
+        let f = JobFailure {
+            code: code.into(),
+            message: "m".into(),
+            transient: false,
+        };
+        store
+            .fail(scene.id, &scene.lease_token, &f, &POLICY, 1)
+            .await
+            .unwrap();
+    }
+    // Retrying the first scene's reason brings its objects back, waiting for it.
+    assert_eq!(
+        store
+            .retry_failed(d, Some("artifact_missing"), 3, 2)
+            .await
+            .unwrap(),
+        4
+    );
+    assert_eq!(count(&store, d, JobKind::Object, "blocked").await, 3);
+    assert_eq!(count(&store, d, JobKind::Scene, "failed").await, 1);
+    // Retrying `scene_failed` brings the second image's dead scene back with its objects.
+    assert_eq!(
+        store
+            .retry_failed(d, Some("scene_failed"), 3, 3)
+            .await
+            .unwrap(),
+        4
+    );
+    assert_eq!(count(&store, d, JobKind::Object, "blocked").await, 6);
+    assert_eq!(count(&store, d, JobKind::Scene, "available").await, 2);
+    assert_eq!(
+        store.retry_failed(d, Some("nothing"), 3, 4).await.unwrap(),
+        0
+    );
+}
+
+async fn scores_minutes_and_images_are_queryable(store: SqlStore) {
+    let d = store
+        .create_dataset(&dataset("d", 2, 2), 0)
+        .await
+        .unwrap()
+        .id;
+    let all = [JobKind::Scene, JobKind::Object];
+    for s in store.claim(&claim("w", &all, 5, 0)).await.unwrap() {
+        store
+            .complete(s.id, &s.lease_token, &ok("ok"), 59_000)
+            .await
+            .unwrap();
+    }
+    for (i, o) in store
+        .claim(&claim("w", &all, 5, 60_000))
+        .await
+        .unwrap()
+        .iter()
+        .enumerate()
+    {
+        let success = JobSuccess {
+            score: Some([0.9, 0.2, 0.5, 0.7][i]),
+            ..ok("box")
+        };
+        store
+            .complete(
+                o.id,
+                &o.lease_token,
+                &success,
+                60_000 + 70_000 * (i as i64 % 2),
+            )
+            .await
+            .unwrap();
+    }
+    let worst = store.lowest_scores(d, 2).await.unwrap();
+    assert_eq!(
+        worst.iter().map(|r| r.score).collect::<Vec<_>>(),
+        vec![Some(0.2), Some(0.5)]
+    );
+    assert!(worst
+        .iter()
+        .all(|r| r.kind == JobKind::Object && r.outcome == "box"));
+    assert_eq!(
+        store.finished_per_minute(d, 0).await.unwrap(),
+        vec![(0, 2), (60_000, 2), (120_000, 2)]
+    );
+    assert_eq!(
+        store.finished_per_minute(d, 100_000).await.unwrap(),
+        vec![(120_000, 2)]
+    );
+    let image = store.image_results(d, 1000).await.unwrap();
+    let kinds: Vec<JobKind> = image.iter().map(|r| r.kind).collect();
+    assert_eq!(
+        kinds,
+        vec![JobKind::Scene, JobKind::Object, JobKind::Object]
+    );
 }
 
 async fn cancel_stops_queued_jobs_and_tells_running_workers(store: SqlStore) {
@@ -584,6 +696,8 @@ conformance!(
     cancel_stops_queued_jobs_and_tells_running_workers,
     results_page_in_id_order,
     an_embedded_restart_releases_every_lease_at_once,
+    retrying_one_reason_brings_back_what_it_depends_on,
+    scores_minutes_and_images_are_queryable,
 );
 
 #[test]

@@ -60,6 +60,13 @@ pub fn routes() -> Router<SharedState> {
         .route("/v1/datasets/{id}/retry-failed", post(retry_failed))
         .route("/v1/datasets/{id}/cancel", post(cancel))
         .route("/v1/datasets/{id}/export", get(crate::export::export))
+        .route("/v1/datasets/{id}/throughput", get(throughput))
+        .route("/v1/datasets/{id}/worst", get(worst))
+        .route(
+            "/v1/datasets/{id}/images/{image}/overlay.png",
+            get(crate::pictures::overlay),
+        )
+        .route("/", get(dashboard))
         .route("/v1/workers", get(workers))
         .route("/v1/jobs/claim", post(claim))
         .route("/v1/jobs/{id}/heartbeat", post(heartbeat))
@@ -80,6 +87,104 @@ pub async fn healthz() -> &'static str {
 pub async fn readyz(State(state): State<SharedState>) -> Result<&'static str, ApiError> {
     state.store.ping().await?;
     Ok("ready")
+}
+
+/// The dashboard: one static page that reads the JSON API.
+async fn dashboard() -> Response {
+    (
+        [(axum::http::header::CONTENT_TYPE, "text/html; charset=utf-8")],
+        include_str!("dashboard.html"),
+    )
+        .into_response()
+}
+
+/// A query parameter as an integer within bounds, or a JSON error naming it.
+fn query_int(
+    query: &BTreeMap<String, String>,
+    name: &str,
+    default: i64,
+    max: i64,
+) -> Result<i64, ApiError> {
+    match query.get(name) {
+        None => Ok(default),
+        Some(v) => v
+            .parse::<i64>()
+            .ok()
+            .filter(|n| (1..=max).contains(n))
+            .ok_or_else(|| {
+                ApiError::bad_request(format!(
+                    "query `{name}`: {v:?} is not an integer in 1..={max}"
+                ))
+            }),
+    }
+}
+
+/// Jobs finished per minute over the last `minutes` (default 60).
+#[utoipa::path(get, path = "/v1/datasets/{id}/throughput",
+    params(("id" = i64, Path), ("minutes" = Option<i64>, Query)), responses(
+    (status = 200, body = Throughput), (status = 404, body = ErrorBody)))]
+pub async fn throughput(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    axum::extract::Query(query): axum::extract::Query<BTreeMap<String, String>>,
+) -> Result<Json<Throughput>, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    let minutes = query_int(&query, "minutes", 60, 24 * 60)?;
+    state.store.dataset(id).await?;
+    let bucket = 60_000;
+    let now = now_ms();
+    let first = (now / bucket - minutes + 1) * bucket;
+    let counts: BTreeMap<i64, i64> = state
+        .store
+        .finished_per_minute(id, first)
+        .await?
+        .into_iter()
+        .collect();
+    let points = (0..minutes)
+        .map(|i| {
+            let t_ms = first + i * bucket;
+            ThroughputPoint {
+                t_ms,
+                jobs: counts.get(&t_ms).copied().unwrap_or(0),
+            }
+        })
+        .collect();
+    Ok(Json(Throughput {
+        dataset: id,
+        bucket_ms: bucket,
+        points,
+    }))
+}
+
+/// The lowest-scored boxes, each with the link to its image's overlay.
+#[utoipa::path(get, path = "/v1/datasets/{id}/worst",
+    params(("id" = i64, Path), ("limit" = Option<i64>, Query)), responses(
+    (status = 200, body = WorstBoxes), (status = 404, body = ErrorBody)))]
+pub async fn worst(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    axum::extract::Query(query): axum::extract::Query<BTreeMap<String, String>>,
+) -> Result<Json<WorstBoxes>, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    let limit = query_int(&query, "limit", 12, 500)?;
+    state.store.dataset(id).await?;
+    let boxes = state
+        .store
+        .lowest_scores(id, limit)
+        .await?
+        .into_iter()
+        .map(|r| WorstBox {
+            annotation_id: r.annotation_id.unwrap_or(-1),
+            image_id: r.image_id,
+            score: r.score.unwrap_or(f64::NAN),
+            category: r.result["annotation"]["category_name"]
+                .as_str()
+                .unwrap_or("")
+                .to_string(),
+            overlay: format!("/v1/datasets/{id}/images/{}/overlay.png", r.image_id),
+        })
+        .collect();
+    Ok(Json(WorstBoxes { dataset: id, boxes }))
 }
 
 async fn openapi_json() -> Response {
@@ -293,18 +398,30 @@ pub async fn unlabelled(
     }))
 }
 
-/// Dead jobs back to the queue with fresh attempts.
-#[utoipa::path(post, path = "/v1/datasets/{id}/retry-failed", params(("id" = i64, Path)), responses(
+/// Dead jobs back to the queue with fresh attempts: all of them, or one reason's.
+#[utoipa::path(post, path = "/v1/datasets/{id}/retry-failed", params(("id" = i64, Path)),
+    request_body(content = Option<RetryBody>, description = "optional: `{\"code\": ...}`"), responses(
     (status = 200, body = Changed), (status = 404, body = ErrorBody)))]
 pub async fn retry_failed(
     State(state): State<SharedState>,
     Path(id): Path<String>,
+    body: axum::body::Bytes,
 ) -> Result<Json<Changed>, ApiError> {
     let id = parse_id("dataset", &id)?;
+    let body: RetryBody = if body.iter().all(u8::is_ascii_whitespace) {
+        RetryBody::default()
+    } else {
+        serde_json::from_slice(&body).map_err(|e| ApiError::bad_request(format!("body: {e}")))?
+    };
     state.store.dataset(id).await?;
     let jobs = state
         .store
-        .retry_failed(id, state.config.max_attempts, now_ms())
+        .retry_failed(
+            id,
+            body.code.as_deref(),
+            state.config.max_attempts,
+            now_ms(),
+        )
         .await?;
     Ok(Json(Changed { jobs }))
 }
@@ -438,6 +555,7 @@ pub async fn complete(
         outcome: body.outcome,
         result: body.result,
         stage_ms: body.stage_ms.into_iter().collect(),
+        score: body.score.filter(|s| s.is_finite()),
     };
     state
         .store

@@ -8,6 +8,7 @@ pub mod export;
 pub mod metrics;
 pub mod model;
 pub mod openapi;
+pub mod pictures;
 pub mod progress;
 pub mod submit;
 #[cfg(feature = "testing")]

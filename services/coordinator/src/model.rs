@@ -142,6 +142,46 @@ pub struct UnlabelledList {
     pub objects: Vec<UnlabelledObject>,
 }
 
+/// `POST /v1/datasets/{id}/retry-failed` (the body is optional).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RetryBody {
+    /// Only the dead jobs of this reason (and what they depend on or what depends on them).
+    #[serde(default)]
+    pub code: Option<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ThroughputPoint {
+    /// Start of the minute, milliseconds since the epoch.
+    pub t_ms: i64,
+    pub jobs: i64,
+}
+
+/// Jobs finished per minute, oldest first, empty minutes included.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Throughput {
+    pub dataset: i64,
+    pub bucket_ms: i64,
+    pub points: Vec<ThroughputPoint>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct WorstBox {
+    pub annotation_id: i64,
+    pub image_id: i64,
+    pub score: f64,
+    pub category: String,
+    /// The image with its boxes drawn: a PNG.
+    pub overlay: String,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct WorstBoxes {
+    pub dataset: i64,
+    pub boxes: Vec<WorstBox>,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Changed {
     /// How many jobs changed state.
@@ -212,6 +252,9 @@ pub struct CompleteBody {
     /// Stage durations, milliseconds.
     #[serde(default)]
     pub stage_ms: BTreeMap<String, f64>,
+    /// Object jobs with a box: its score (the dashboard shows the worst).
+    #[serde(default)]
+    pub score: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -394,6 +394,9 @@ async fn the_openapi_document_covers_every_route_and_answers_match_it() {
         ("post", "/v1/datasets/{id}/retry-failed"),
         ("post", "/v1/datasets/{id}/cancel"),
         ("get", "/v1/datasets/{id}/export"),
+        ("get", "/v1/datasets/{id}/throughput"),
+        ("get", "/v1/datasets/{id}/worst"),
+        ("get", "/v1/datasets/{id}/images/{image}/overlay.png"),
         ("get", "/v1/workers"),
         ("post", "/v1/jobs/claim"),
         ("post", "/v1/jobs/{id}/heartbeat"),
@@ -414,7 +417,7 @@ async fn the_openapi_document_covers_every_route_and_answers_match_it() {
             "{method} {path} is not documented"
         );
         // Every documented route is served (no 404 or 405 from the router itself).
-        let url = app.url(&path.replace("{id}", "1"));
+        let url = app.url(&path.replace("{id}", "1").replace("{image}", "1"));
         let client = reqwest::Client::new();
         let resp = if method == "get" {
             client.get(url).send().await.unwrap()

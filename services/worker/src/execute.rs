@@ -17,6 +17,8 @@ pub struct Executed {
     pub outcome: String,
     pub result: serde_json::Value,
     pub stage_ms: BTreeMap<String, f64>,
+    /// Object jobs with a box: its score.
+    pub score: Option<f64>,
 }
 
 /// A failed attempt, ready to post.
@@ -76,6 +78,7 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
                 outcome: "ok".into(),
                 result: serde_json::Value::Null,
                 stage_ms: BTreeMap::new(),
+                score: None,
             })
         }
         "scene" => {
@@ -91,6 +94,7 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
             Ok(Executed {
                 outcome: "ok".into(),
                 result: encode(&result)?,
+                score: None,
                 stage_ms: BTreeMap::from([(
                     "scene".to_string(),
                     started.elapsed().as_secs_f64() * 1e3,
@@ -118,6 +122,10 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
             let outcome = run_object(&root, &scene, &task, &spec.selection, &spec.pipeline);
             let mut stage_ms =
                 BTreeMap::from([("object".to_string(), started.elapsed().as_secs_f64() * 1e3)]);
+            let score = match &outcome {
+                ObjectOutcome::Labelled { annotation } => annotation.score,
+                ObjectOutcome::Unlabelled { .. } => None,
+            };
             let code = match &outcome {
                 ObjectOutcome::Labelled { annotation } => {
                     let times = annotation
@@ -138,6 +146,7 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
                 outcome: code,
                 result: encode(&outcome)?,
                 stage_ms,
+                score,
             })
         }
         other => Err(permanent(

@@ -245,6 +245,7 @@ async fn run_job(
                             outcome: ok.outcome,
                             result: ok.result,
                             stage_ms: ok.stage_ms,
+                            score: ok.score,
                         };
                         post_until_answered(|| client.complete(id, &body)).await.map(|_| JobEnd::Completed)
                     }

@@ -242,6 +242,79 @@ async fn workers_over_http_label_a_dataset_as_the_in_process_run_does(backend: B
     );
     let direct = serde_json::to_value(&direct).unwrap();
     assert!(!direct["annotations"].as_array().unwrap().is_empty());
+
+    // The dashboard's endpoints: the worst boxes are the lowest scores of the export, each
+    // overlay is its image with boxes drawn, and the minutes add up to the jobs.
+    let worst: Value = reqwest::get(app.url(&format!("/v1/datasets/{id}/worst?limit=3")))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let mut scores: Vec<f64> = exported["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["score"].as_f64().unwrap())
+        .collect();
+    scores.sort_by(f64::total_cmp);
+    let got: Vec<f64> = worst["boxes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b["score"].as_f64().unwrap())
+        .collect();
+    assert_eq!(got, scores[..3].to_vec());
+    let first = &worst["boxes"][0];
+    let png = reqwest::get(app.url(first["overlay"].as_str().unwrap()))
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let drawn = image::load_from_memory(&png).unwrap().to_rgb8();
+    let image_record = exported["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|i| i["coco_image_id"] == first["image_id"])
+        .unwrap();
+    let photo = image::open(
+        dir.join("images")
+            .join(image_record["file_path"].as_str().unwrap()),
+    )
+    .unwrap()
+    .to_rgb8();
+    assert_eq!(drawn.dimensions(), photo.dimensions());
+    let changed = drawn
+        .pixels()
+        .zip(photo.pixels())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(
+        changed > 200,
+        "boxes drawn over the photo: {changed} pixels changed"
+    );
+    let minutes: Value = reqwest::get(app.url(&format!("/v1/datasets/{id}/throughput?minutes=10")))
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let finished: i64 = minutes["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["jobs"].as_i64().unwrap())
+        .sum();
+    assert_eq!(finished, total_jobs);
+    let page = reqwest::get(app.url("/"))
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains("/v1/datasets") && page.contains("retry-failed"));
     assert_eq!(without_timings(exported), without_timings(direct));
     app.stop().await;
     std::fs::remove_dir_all(&dir).unwrap();
@@ -304,6 +377,7 @@ async fn a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_wo
                 outcome: "late".into(),
                 result: json!({"from": "cut-off"}),
                 stage_ms: BTreeMap::new(),
+                score: None,
             },
         )
         .await;
