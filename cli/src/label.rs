@@ -48,6 +48,17 @@ pub struct Args {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// The labeler: LabelAny3D, the OVM3D-Det baseline, or their ensemble (the baseline
+    /// for objects whose estimated visibility is low).
+    #[arg(long, value_enum, default_value = "labelany3d")]
+    method: MethodArg,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum MethodArg {
+    Labelany3d,
+    Baseline,
+    Ensemble,
 }
 
 /// FNV-1a: a hash that stays the same across builds, so a rerun finds its dataset.
@@ -130,9 +141,15 @@ pub fn run(args: &Args) -> Result<()> {
         .db
         .clone()
         .unwrap_or_else(|| format!("sqlite://{}.la3d.sqlite", args.out.display()));
+    let method = match args.method {
+        MethodArg::Labelany3d => "labelany3d",
+        MethodArg::Baseline => "baseline",
+        MethodArg::Ensemble => "ensemble",
+    };
     let pipeline = json!({
         "min_area_yaw": args.min_area_yaw,
         "reference_alignment": args.reference_alignment,
+        "method": method,
     });
     let identity = format!(
         "{}|{}|{}|{pipeline}",

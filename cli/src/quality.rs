@@ -9,7 +9,7 @@ use la3d_formats::coco::parse_instances;
 use la3d_formats::coco3d::{parse_coco3d, Predictions};
 use la3d_formats::selection::SelectionRules;
 use la3d_pipeline::run::label_dataset;
-use la3d_pipeline::PipelineConfig;
+use la3d_pipeline::{Method, PipelineConfig};
 use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
 
 #[derive(clap::Args)]
@@ -63,6 +63,20 @@ pub fn run(args: &Args) -> Result<()> {
                 "matches + PnP, min-area yaw",
                 PipelineConfig {
                     min_area_yaw: true,
+                    ..Default::default()
+                },
+            ),
+            (
+                "baseline (OVM3D-Det)",
+                PipelineConfig {
+                    method: Method::Baseline,
+                    ..Default::default()
+                },
+            ),
+            (
+                "ensemble (visibility < 0.5)",
+                PipelineConfig {
+                    method: Method::Ensemble,
                     ..Default::default()
                 },
             ),

@@ -287,6 +287,49 @@ impl Mask {
         eroded.square_filter(k, false)
     }
 
+    /// Erosion by a 3-pixel line, vertical (3x1) or horizontal (1x3), `iterations` times,
+    /// with OpenCV's border rule (outside counts as set).
+    pub fn erode_line(&self, vertical: bool, iterations: u32) -> Mask {
+        let (h, w) = (self.height as i64, self.width as i64);
+        let mut bits = self.bits.clone();
+        for _ in 0..iterations {
+            let src = bits.clone();
+            let set =
+                |r: i64, c: i64| r < 0 || c < 0 || r >= h || c >= w || src[(r * w + c) as usize];
+            for r in 0..h {
+                for c in 0..w {
+                    let i = (r * w + c) as usize;
+                    if src[i] {
+                        bits[i] = if vertical {
+                            set(r - 1, c) && set(r + 1, c)
+                        } else {
+                            set(r, c - 1) && set(r, c + 1)
+                        };
+                    }
+                }
+            }
+        }
+        Mask {
+            height: self.height,
+            width: self.width,
+            bits,
+        }
+    }
+
+    /// Pixels set in both masks (of the same size).
+    pub fn and(&self, other: &Mask) -> Mask {
+        Mask {
+            height: self.height,
+            width: self.width,
+            bits: self
+                .bits
+                .iter()
+                .zip(&other.bits)
+                .map(|(a, b)| *a && *b)
+                .collect(),
+        }
+    }
+
     /// Separable min (erode) or max (dilate) over a k x k window, via running counts.
     fn square_filter(&self, k: u32, erode: bool) -> Mask {
         let (h, w) = (self.height as usize, self.width as usize);
@@ -438,6 +481,34 @@ mod tests {
             decode_segmentation(&short, 4, 4),
             Err(MaskError::BadPolygon { index: 0, len: 4 })
         ));
+    }
+
+    #[test]
+    fn line_erosion_shrinks_along_its_axis_only() {
+        // A 7-row x 5-column block in the middle of a 11 x 9 image.
+        let mut bits = vec![false; 11 * 9];
+        for r in 2..9 {
+            for c in 2..7 {
+                bits[r * 9 + c] = true;
+            }
+        }
+        let m = Mask::new(11, 9, bits).unwrap();
+        let v = m.erode_line(true, 2);
+        assert_eq!(
+            v.bounds()
+                .map(|b| (b.min_row, b.max_row, b.min_col, b.max_col)),
+            Some((4, 6, 2, 6))
+        );
+        let h = m.erode_line(false, 1);
+        assert_eq!(
+            h.bounds()
+                .map(|b| (b.min_row, b.max_row, b.min_col, b.max_col)),
+            Some((2, 8, 3, 5))
+        );
+        assert_eq!(v.and(&h).area(), 3 * 3);
+        // The image border erodes nothing.
+        let full = Mask::new(3, 3, vec![true; 9]).unwrap();
+        assert_eq!(full.erode_line(true, 5).area(), 9);
     }
 
     #[test]

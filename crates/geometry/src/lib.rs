@@ -19,6 +19,7 @@ pub mod depth_scale;
 pub mod frames;
 pub mod iou;
 pub mod mesh;
+pub mod plane;
 pub mod pnp;
 pub mod ransac;
 pub mod raster;

@@ -12,7 +12,9 @@ use la3d_geometry::{DepthMap, PinholeCamera};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{image_dir, read_camera, read_depth, read_matches, read_mesh};
-use crate::{object_stage_with_matches, scene_stage, Failure, PipelineConfig, SceneGeometry};
+use crate::{
+    object_stage_with_matches, scene_stage, Failure, Method, PipelineConfig, SceneGeometry,
+};
 
 /// Which artifact the scene's metric depth comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -168,6 +170,46 @@ pub struct ObjectTask<'a> {
     pub annotation: &'a coco::Annotation,
     /// The annotation's COCO category name.
     pub category_name: &'a str,
+    /// Visibility estimated from the image's masks ([`visibility_estimates`]), for the
+    /// ensemble.
+    pub visibility: Option<f64>,
+}
+
+/// Each annotation's visibility estimated from all the image's masks (annotation order)
+/// when the run's method uses it (the ensemble), `None` otherwise; annotations without a
+/// decodable mask get 0.
+pub fn visibility_estimates(
+    image: &coco::Image,
+    annotations: &[&coco::Annotation],
+    config: &PipelineConfig,
+) -> Vec<Option<f64>> {
+    if config.method != Method::Ensemble {
+        return vec![None; annotations.len()];
+    }
+    let masks: Vec<Option<la3d_formats::mask::Mask>> = annotations
+        .iter()
+        .map(|a| {
+            a.segmentation.as_ref().and_then(|s| {
+                la3d_formats::mask::decode_segmentation(s, image.height, image.width)
+                    .ok()
+                    .map(|r| r.to_mask())
+            })
+        })
+        .collect();
+    (0..masks.len())
+        .map(|i| {
+            let Some(target) = &masks[i] else {
+                return Some(0.0);
+            };
+            let others: Vec<&la3d_formats::mask::Mask> = masks
+                .iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .filter_map(|(_, m)| m.as_ref())
+                .collect();
+            Some(crate::baseline::estimate_visibility(target, &others))
+        })
+        .collect()
 }
 
 /// The object stage for one annotation.
@@ -183,6 +225,7 @@ pub fn run_object(
         coco3d_image,
         annotation,
         category_name,
+        visibility,
     } = *task;
     let mask = match select(annotation, image, rules) {
         Selection::Selected { mask } => mask.to_mask(),
@@ -201,6 +244,14 @@ pub fn run_object(
             serde_json::json!({"category_id": annotation.category_id, "name": category_name}),
         );
     };
+    let use_baseline = match config.method {
+        Method::Labelany3d => false,
+        Method::Baseline => true,
+        Method::Ensemble => visibility.unwrap_or(1.0) < config.ensemble_visibility,
+    };
+    if use_baseline {
+        return baseline_outcome(scene, &mask, task, category, config);
+    }
     let dir = image_dir(root, &image_stem(image));
     let result = read_mesh(&dir, annotation.id)
         .map_err(|message| Failure::NoMesh { message })
@@ -227,9 +278,68 @@ pub fn run_object(
         coco_bbox_xywh: annotation.bbox.as_slice().try_into().ok(),
         coco_annotation_id: Some(annotation.id),
         score: Some(r.diagnostics.score),
-        diagnostics: serde_json::to_value(&r.diagnostics).ok(),
+        diagnostics: serde_json::to_value(&r.diagnostics).ok().map(|mut d| {
+            if let (Some(map), Some(v)) = (d.as_object_mut(), visibility) {
+                map.insert("visibility_estimate".into(), v.into());
+            }
+            d
+        }),
     };
     match annotation_from_box(&src, &r.box_in_cam) {
+        Ok(a) => ObjectOutcome::Labelled {
+            annotation: Box::new(a),
+        },
+        Err(e) => ObjectOutcome::unlabelled(
+            "pipeline",
+            "bad_camera",
+            serde_json::json!({"message": e.to_string()}),
+        ),
+    }
+}
+
+fn baseline_outcome(
+    scene: &SceneGeometry,
+    mask: &la3d_formats::mask::Mask,
+    task: &ObjectTask,
+    category: &'static la3d_formats::categories::Category,
+    config: &PipelineConfig,
+) -> ObjectOutcome {
+    let Some(prior) = crate::priors::prior(task.category_name) else {
+        let f = Failure::NoPrior {
+            category: task.category_name.to_string(),
+        };
+        return ObjectOutcome::unlabelled(
+            "pipeline",
+            f.code(),
+            serde_json::to_value(&f).unwrap_or_default(),
+        );
+    };
+    let ground = crate::baseline::ground_plane(&scene.depth, &scene.camera, config.seed);
+    let (b, diagnostics) =
+        match crate::baseline::baseline_box(scene, ground.as_ref(), mask, prior, config.seed) {
+            Ok(r) => r,
+            Err(f) => {
+                return ObjectOutcome::unlabelled(
+                    "pipeline",
+                    f.code(),
+                    serde_json::to_value(&f).unwrap_or_default(),
+                )
+            }
+        };
+    let mut d = serde_json::to_value(&diagnostics).unwrap_or_default();
+    if let (Some(map), Some(v)) = (d.as_object_mut(), task.visibility) {
+        map.insert("visibility_estimate".into(), v.into());
+    }
+    let src = AnnotationSource {
+        id: categories::COCO3D_ANNOTATION_ID_START_VAL + task.annotation.id,
+        image: task.coco3d_image,
+        category,
+        coco_bbox_xywh: task.annotation.bbox.as_slice().try_into().ok(),
+        coco_annotation_id: Some(task.annotation.id),
+        score: Some(diagnostics.score),
+        diagnostics: Some(d),
+    };
+    match annotation_from_box(&src, &b) {
         Ok(a) => ObjectOutcome::Labelled {
             annotation: Box::new(a),
         },
@@ -267,6 +377,9 @@ pub struct ObjectPayload {
     pub image: coco::Image,
     pub annotation: coco::Annotation,
     pub category_name: String,
+    /// From all the image's masks, at submission (see [`visibility_estimates`]).
+    #[serde(default)]
+    pub visibility: Option<f64>,
 }
 
 /// A scene job's result: the summary its object jobs rebuild the scene from, and the

@@ -6,7 +6,9 @@
 //! README documents); model backends (ONNX, remote) plug in behind the same stages later.
 
 pub mod artifacts;
+pub mod baseline;
 pub mod jobs;
+pub mod priors;
 pub mod run;
 
 use la3d_formats::mask::Mask;
@@ -21,10 +23,27 @@ use la3d_geometry::sampling::sample_surface;
 use la3d_geometry::{Box3D, DepthMap, PinholeCamera, Point2, Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
+/// Which labeler makes the box.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// LabelAny3D: pose from 2D-3D matches, metric scale from depth ratios.
+    #[default]
+    Labelany3d,
+    /// OVM3D-Det: lifted mask points, ground plane, size priors.
+    Baseline,
+    /// The paper's ensemble: the baseline for objects whose estimated visibility is below
+    /// `ensemble_visibility`, LabelAny3D for the rest.
+    Ensemble,
+}
+
 /// Settings of a run; every number of the reference is here.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct PipelineConfig {
+    pub method: Method,
+    /// Estimated visibility below which the ensemble uses the baseline.
+    pub ensemble_visibility: f64,
     /// Metric depth above this is not used for alignment (the reference: 400 m).
     pub max_metric_depth_m: f64,
     /// Every n-th valid pixel (in both directions) enters the alignment fit.
@@ -48,6 +67,8 @@ pub struct PipelineConfig {
 impl Default for PipelineConfig {
     fn default() -> Self {
         Self {
+            method: Method::Labelany3d,
+            ensemble_visibility: 0.5,
             max_metric_depth_m: 400.0,
             alignment_stride: 2,
             reference_alignment: false,
@@ -66,12 +87,27 @@ impl Default for PipelineConfig {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 #[serde(tag = "reason", rename_all = "snake_case")]
 pub enum Failure {
-    NoMesh { message: String },
-    MeshInvalid { message: String },
+    NoMesh {
+        message: String,
+    },
+    MeshInvalid {
+        message: String,
+    },
     NoMatches,
-    PnpFailed { message: String },
+    PnpFailed {
+        message: String,
+    },
     NoMaskOverlap,
-    BoxFailed { message: String },
+    BoxFailed {
+        message: String,
+    },
+    /// The baseline's eroded mask kept too few points with depth.
+    MaskTooSmall {
+        pixels: usize,
+    },
+    NoPrior {
+        category: String,
+    },
 }
 
 impl Failure {
@@ -83,6 +119,8 @@ impl Failure {
             Failure::PnpFailed { .. } => "pnp_failed",
             Failure::NoMaskOverlap => "no_mask_overlap",
             Failure::BoxFailed { .. } => "box_failed",
+            Failure::MaskTooSmall { .. } => "mask_too_small",
+            Failure::NoPrior { .. } => "no_prior",
         }
     }
 }

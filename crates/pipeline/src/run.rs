@@ -12,7 +12,9 @@ use la3d_formats::coco3d::{Category, Coco3dFile, Info};
 use la3d_formats::selection::{select, Selection, SelectionRules};
 use serde::Serialize;
 
-use crate::jobs::{coco3d_image, run_object, run_scene, ObjectOutcome, ObjectTask};
+use crate::jobs::{
+    coco3d_image, run_object, run_scene, visibility_estimates, ObjectOutcome, ObjectTask,
+};
 use crate::PipelineConfig;
 
 /// An object without a box, and why.
@@ -123,12 +125,14 @@ pub fn label_dataset(
             }
         };
         let c3_image = coco3d_image(position, image, &scene.camera);
-        for a in anns {
+        let visibility = visibility_estimates(image, &anns, config);
+        for (a, v) in anns.into_iter().zip(visibility) {
             let task = ObjectTask {
                 image,
                 coco3d_image: &c3_image,
                 annotation: a,
                 category_name: coco_names.get(&a.category_id).copied().unwrap_or(""),
+                visibility: v,
             };
             match run_object(root, &scene, &task, rules, config) {
                 ObjectOutcome::Labelled { annotation } => {

@@ -240,3 +240,25 @@ fn a_scene_rebuilt_from_its_summary_is_the_scene_the_stage_computed() {
     assert!(err.contains("relative_depth.npy"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn the_baseline_labels_the_world_and_labelany3d_beats_it() {
+    let dir = std::env::temp_dir().join(format!("la3d-pipeline-baseline-{}", std::process::id()));
+    // The clean world: exact depth, so the gap is the methods' own.
+    synth(&dir, 40, 31, Profile::Clean);
+    let (ours, _) = own_ious(&dir, &PipelineConfig::default());
+    let (baseline, report) = own_ious(
+        &dir,
+        &PipelineConfig {
+            method: la3d_pipeline::Method::Baseline,
+            ..Default::default()
+        },
+    );
+    assert_eq!(report.boxes + report.unlabelled.len(), report.objects);
+    assert!(report.unlabelled.iter().all(|u| !u.code.is_empty()));
+    let (m_ours, m_base) = (median(ours), median(baseline));
+    eprintln!("clean: median 3D IoU LabelAny3D {m_ours:.3}, baseline {m_base:.3}");
+    assert!(m_base > 0.3, "the baseline finds the objects: {m_base}");
+    assert!(m_ours > m_base + 0.2, "{m_ours} vs {m_base}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -126,13 +126,15 @@ pub fn build_dataset(
             })
             .map_err(|e| ApiError::internal(e.to_string()))?,
         });
-        for &i in index
+        let anns: Vec<&la3d_formats::coco::Annotation> = index
             .annotations_by_image
             .get(&image.id)
             .into_iter()
             .flatten()
-        {
-            let a = &coco.annotations[i];
+            .map(|&i| &coco.annotations[i])
+            .collect();
+        let visibility = la3d_pipeline::jobs::visibility_estimates(image, &anns, &spec.pipeline);
+        for (a, v) in anns.into_iter().zip(visibility) {
             match select(a, image, &selection) {
                 Selection::Selected { .. } => jobs.push(NewJob {
                     kind: JobKind::Object,
@@ -148,6 +150,7 @@ pub fn build_dataset(
                             .copied()
                             .unwrap_or("")
                             .to_string(),
+                        visibility: v,
                     })
                     .map_err(|e| ApiError::internal(e.to_string()))?,
                 }),

@@ -118,6 +118,7 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
                 coco3d_image: &image,
                 annotation: &payload.annotation,
                 category_name: &payload.category_name,
+                visibility: payload.visibility,
             };
             let outcome = run_object(&root, &scene, &task, &spec.selection, &spec.pipeline);
             let mut stage_ms =
