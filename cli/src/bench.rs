@@ -316,7 +316,7 @@ pub fn run(args: &Args) -> Result<()> {
         .filter_map(|a| a.diagnostics.as_ref()?.get("stage_ms").cloned())
         .filter_map(|t| {
             let get = |k: &str| t.get(k).and_then(|v| v.as_f64());
-            let (p, s, b) = (get("pnp")?, get("scale")?, get("box_fit")?);
+            let (p, s, b) = (get("pose")?, get("scale")?, get("box_fit")?);
             Some([p, s, b, p + s + b])
         })
         .collect();

@@ -45,6 +45,9 @@ pub struct Args {
     /// Align depth with the reference's scikit-learn RANSAC instead of one-point RANSAC.
     #[arg(long)]
     reference_alignment: bool,
+    /// Search the pose over headings even where 2D-3D matches exist.
+    #[arg(long)]
+    model_free_pose: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -150,6 +153,7 @@ pub fn run(args: &Args) -> Result<()> {
         "min_area_yaw": args.min_area_yaw,
         "reference_alignment": args.reference_alignment,
         "method": method,
+        "model_free_pose": args.model_free_pose,
     });
     let identity = format!(
         "{}|{}|{}|{pipeline}",

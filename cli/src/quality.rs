@@ -67,6 +67,13 @@ pub fn run(args: &Args) -> Result<()> {
                 },
             ),
             (
+                "model-free pose search",
+                PipelineConfig {
+                    model_free_pose: true,
+                    ..Default::default()
+                },
+            ),
+            (
                 "baseline (OVM3D-Det)",
                 PipelineConfig {
                     method: Method::Baseline,

@@ -106,3 +106,25 @@ pub fn read_matches(dir: &Path, annotation_id: u64) -> Result<Option<Vec<[f64; 5
             .collect(),
     ))
 }
+
+/// `objects/<id>.elevation.json` (`{"elevation_deg": x}`), or `None` when absent.
+pub fn read_elevation(dir: &Path, annotation_id: u64) -> Result<Option<f64>, String> {
+    let path = dir
+        .join("objects")
+        .join(format!("{annotation_id}.elevation.json"));
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let v: serde_json::Value =
+        serde_json::from_slice(&read(&path)?).map_err(|e| format!("{}: {e}", path.display()))?;
+    v["elevation_deg"]
+        .as_f64()
+        .filter(|e| e.is_finite())
+        .map(Some)
+        .ok_or_else(|| {
+            format!(
+                "{}: field `elevation_deg` missing or not a number",
+                path.display()
+            )
+        })
+}

@@ -11,7 +11,9 @@ use la3d_formats::selection::{select, Selection, SelectionRules};
 use la3d_geometry::{DepthMap, PinholeCamera};
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{image_dir, read_camera, read_depth, read_matches, read_mesh};
+use crate::artifacts::{
+    image_dir, read_camera, read_depth, read_elevation, read_matches, read_mesh,
+};
 use crate::{
     object_stage_with_matches, scene_stage, Failure, Method, PipelineConfig, SceneGeometry,
 };
@@ -258,8 +260,26 @@ pub fn run_object(
         .and_then(|mesh| {
             let matches =
                 read_matches(&dir, annotation.id).map_err(|message| Failure::NoMesh { message })?;
-            let matches = matches.ok_or(Failure::NoMatches)?;
-            object_stage_with_matches(scene, &mesh, &matches, &mask, config)
+            match matches {
+                Some(m) if !config.model_free_pose => {
+                    object_stage_with_matches(scene, &mesh, &m, &mask, config)
+                }
+                // Neither a matcher nor matches: search the headings.
+                _ => {
+                    let elevation = read_elevation(&dir, annotation.id)
+                        .map_err(|message| Failure::NoMesh { message })?;
+                    let ground =
+                        crate::baseline::ground_plane(&scene.depth, &scene.camera, config.seed);
+                    crate::model_free::object_stage_model_free(
+                        scene,
+                        ground.as_ref(),
+                        elevation,
+                        &mesh,
+                        &mask,
+                        config,
+                    )
+                }
+            }
         });
     let r = match result {
         Ok(r) => r,

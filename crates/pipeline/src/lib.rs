@@ -8,6 +8,7 @@
 pub mod artifacts;
 pub mod baseline;
 pub mod jobs;
+pub mod model_free;
 pub mod priors;
 pub mod run;
 
@@ -44,6 +45,9 @@ pub struct PipelineConfig {
     pub method: Method,
     /// Estimated visibility below which the ensemble uses the baseline.
     pub ensemble_visibility: f64,
+    /// Search the pose over headings even when 2D-3D matches exist (without matches the
+    /// search is what runs anyway).
+    pub model_free_pose: bool,
     /// Metric depth above this is not used for alignment (the reference: 400 m).
     pub max_metric_depth_m: f64,
     /// Every n-th valid pixel (in both directions) enters the alignment fit.
@@ -69,6 +73,7 @@ impl Default for PipelineConfig {
         Self {
             method: Method::Labelany3d,
             ensemble_visibility: 0.5,
+            model_free_pose: false,
             max_metric_depth_m: 400.0,
             alignment_stride: 2,
             reference_alignment: false,
@@ -211,8 +216,8 @@ pub fn scene_stage(
 /// Wall-clock time of each part of the object stage's geometry, milliseconds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct StageTimes {
-    /// PnP with RANSAC and refinement.
-    pub pnp: f64,
+    /// The pose: PnP with RANSAC and refinement, or the heading search.
+    pub pose: f64,
     /// Rendering at unit scale, the depth ratio and the mask and depth checks.
     pub scale: f64,
     /// Surface sampling and the box fit.
@@ -221,13 +226,15 @@ pub struct StageTimes {
 
 impl StageTimes {
     pub fn total(&self) -> f64 {
-        self.pnp + self.scale + self.box_fit
+        self.pose + self.scale + self.box_fit
     }
 }
 
 /// Per-box quality measurements, stored with the box.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Diagnostics {
+    /// How the pose was found: `matches` (PnP) or `model_free` (heading search).
+    pub pose: &'static str,
     pub pnp_inliers: usize,
     pub pnp_inlier_ratio: f64,
     pub reprojection_rmse_px: f64,
@@ -251,7 +258,7 @@ pub struct ObjectResult {
     pub diagnostics: Diagnostics,
 }
 
-fn mask_iou(a: &[bool], b: &[bool]) -> f64 {
+pub(crate) fn mask_iou(a: &[bool], b: &[bool]) -> f64 {
     let (mut inter, mut union) = (0usize, 0usize);
     for (x, y) in a.iter().zip(b) {
         inter += usize::from(*x && *y);
@@ -355,7 +362,38 @@ pub fn object_stage_with_matches(
     .map_err(|e| Failure::BoxFailed {
         message: e.to_string(),
     })?;
-    let inlier_ratio = pnp.inlier_ratio(matches.len());
+    let (depth_term, score) = box_quality(&box_in_cam, mask_iou, config);
+    let box_ms = box_started.elapsed().as_secs_f64() * 1e3;
+    Ok(ObjectResult {
+        box_in_cam,
+        cam_from_mesh,
+        diagnostics: Diagnostics {
+            pose: "matches",
+            pnp_inliers: pnp.inliers.len(),
+            pnp_inlier_ratio: pnp.inlier_ratio(matches.len()),
+            reprojection_rmse_px: pnp.inlier_rmse_px,
+            mask_iou,
+            depth_residual,
+            metric_scale: scale,
+            depth_term,
+            score,
+            stage_ms: StageTimes {
+                pose: pnp_ms,
+                scale: scale_ms,
+                box_fit: box_ms,
+            },
+        },
+    })
+}
+
+/// The box's `(depth_term, score)`: `depth_term = L / (L + sigma d)`, the box's extent L
+/// along its viewing ray against the depth uncertainty at its distance d, cut down when
+/// the rendered mask agrees poorly with the observed one.
+pub(crate) fn box_quality(
+    box_in_cam: &Box3D,
+    mask_iou: f64,
+    config: &PipelineConfig,
+) -> (f64, f64) {
     // Measured on the realistic synthetic world (200 images): this ranks boxes by their
     // true IoU with Spearman 0.56, where inlier ratio, mask IoU and depth residual alone
     // rank them at -0.28 to 0.04 (the dominant errors, a global metric-depth scale and
@@ -369,24 +407,5 @@ pub fn object_stage_with_matches(
     let depth_term =
         extent / (extent + config.metric_depth_relative_error * distance).max(f64::MIN_POSITIVE);
     let score = (depth_term * (mask_iou / 0.5).min(1.0)).clamp(0.0, 1.0);
-    let box_ms = box_started.elapsed().as_secs_f64() * 1e3;
-    Ok(ObjectResult {
-        box_in_cam,
-        cam_from_mesh,
-        diagnostics: Diagnostics {
-            pnp_inliers: pnp.inliers.len(),
-            pnp_inlier_ratio: inlier_ratio,
-            reprojection_rmse_px: pnp.inlier_rmse_px,
-            mask_iou,
-            depth_residual,
-            metric_scale: scale,
-            depth_term,
-            score,
-            stage_ms: StageTimes {
-                pnp: pnp_ms,
-                scale: scale_ms,
-                box_fit: box_ms,
-            },
-        },
-    })
+    (depth_term, score)
 }

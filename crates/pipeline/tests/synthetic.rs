@@ -262,3 +262,51 @@ fn the_baseline_labels_the_world_and_labelany3d_beats_it() {
     assert!(m_ours > m_base + 0.2, "{m_ours} vs {m_base}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn without_matches_the_heading_search_finds_the_pose_and_beats_the_baseline() {
+    let dir = std::env::temp_dir().join(format!("la3d-pipeline-model-free-{}", std::process::id()));
+    synth(&dir, 30, 37, Profile::Clean);
+    // Take the matches away: the pipeline must fall back to the search on its own.
+    for entry in std::fs::read_dir(dir.join("artifacts")).unwrap() {
+        let objects = entry.unwrap().path().join("objects");
+        for f in std::fs::read_dir(&objects).into_iter().flatten() {
+            let p = f.unwrap().path();
+            if p.to_string_lossy().ends_with(".matches.npy") {
+                std::fs::remove_file(p).unwrap();
+            }
+        }
+    }
+    let (searched, report) = own_ious(&dir, &PipelineConfig::default());
+    assert_eq!(report.boxes + report.unlabelled.len(), report.objects);
+    assert!(report.boxes >= 25, "{report:?}");
+    let (baseline, _) = own_ious(
+        &dir,
+        &PipelineConfig {
+            method: la3d_pipeline::Method::Baseline,
+            ..Default::default()
+        },
+    );
+    let (m_search, m_base) = (median(searched), median(baseline));
+    eprintln!(
+        "clean, no matches: median 3D IoU heading search {m_search:.3}, baseline {m_base:.3}"
+    );
+    assert!(m_search > 0.75, "{m_search}");
+    assert!(m_search > m_base + 0.2, "{m_search} vs {m_base}");
+    let coco = parse_instances(
+        "instances.json",
+        &std::fs::read(dir.join("instances.json")).unwrap(),
+    )
+    .unwrap();
+    let (labels, _) = label_dataset(
+        &coco,
+        &dir.join("artifacts"),
+        &SelectionRules::default(),
+        &PipelineConfig::default(),
+    );
+    assert!(labels
+        .annotations
+        .iter()
+        .all(|a| a.diagnostics.as_ref().unwrap()["pose"] == "model_free"));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
