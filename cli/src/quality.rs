@@ -24,6 +24,9 @@ pub struct Args {
     /// Keep the generated datasets here (a temporary folder otherwise).
     #[arg(long)]
     work: Option<PathBuf>,
+    /// Also print relative AP3D per class and variant, per profile.
+    #[arg(long)]
+    per_class: bool,
 }
 
 pub fn run(args: &Args) -> Result<()> {
@@ -57,10 +60,12 @@ pub fn run(args: &Args) -> Result<()> {
         )?;
         let gt_path = dir.join("coco3d_gt.json");
         let gt = parse_coco3d(&gt_path.display().to_string(), &std::fs::read(&gt_path)?)?;
-        for (name, config) in [
-            ("matches + PnP, PCA yaw", PipelineConfig::default()),
+        let mut per_class: Vec<(&str, std::collections::BTreeMap<String, f64>)> = Vec::new();
+        for (name, short, config) in [
+            ("matches + PnP, PCA yaw", "PCA", PipelineConfig::default()),
             (
                 "matches + PnP, min-area yaw",
+                "min-area",
                 PipelineConfig {
                     min_area_yaw: true,
                     ..Default::default()
@@ -68,6 +73,7 @@ pub fn run(args: &Args) -> Result<()> {
             ),
             (
                 "model-free pose search",
+                "search",
                 PipelineConfig {
                     model_free_pose: true,
                     ..Default::default()
@@ -75,6 +81,7 @@ pub fn run(args: &Args) -> Result<()> {
             ),
             (
                 "baseline (OVM3D-Det)",
+                "baseline",
                 PipelineConfig {
                     method: Method::Baseline,
                     ..Default::default()
@@ -82,6 +89,7 @@ pub fn run(args: &Args) -> Result<()> {
             ),
             (
                 "ensemble (visibility < 0.5)",
+                "ensemble",
                 PipelineConfig {
                     method: Method::Ensemble,
                     ..Default::default()
@@ -104,6 +112,15 @@ pub fn run(args: &Args) -> Result<()> {
                     ..Default::default()
                 },
             );
+            per_class.push((
+                short,
+                relative
+                    .categories
+                    .iter()
+                    .filter(|c| c.ground_truth > 0)
+                    .map(|c| (c.name.clone(), c.ap3d))
+                    .collect(),
+            ));
             let s = &metric.summary;
             println!(
                 "{:<10} {:<28} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.2} {:>8.3}",
@@ -117,6 +134,26 @@ pub fn run(args: &Args) -> Result<()> {
                 relative.summary.AP,
                 relative.relative.as_ref().map_or(1.0, |r| r.mean_scale)
             );
+        }
+        if args.per_class {
+            println!("  {} relative AP3D per class:", profile.name());
+            let names: std::collections::BTreeSet<&String> =
+                per_class.iter().flat_map(|(_, m)| m.keys()).collect();
+            print!("  {:<14}", "class");
+            for (variant, _) in &per_class {
+                print!(" {variant:>10}");
+            }
+            println!();
+            for n in names {
+                print!("  {n:<14}");
+                for (_, m) in &per_class {
+                    match m.get(n) {
+                        Some(v) if *v >= 0.0 => print!(" {v:>10.1}"),
+                        _ => print!(" {:>10}", "-"),
+                    }
+                }
+                println!();
+            }
         }
     }
     if args.work.is_none() {
