@@ -6,7 +6,7 @@
 
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -17,19 +17,7 @@ fn la3d() -> Command {
     Command::new(env!("CARGO_BIN_EXE_la3d"))
 }
 
-fn temp_dir(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!(
-        "la3d-e2e-{tag}-{}-{}",
-        std::process::id(),
-        la3d_store::new_token().get(..8).unwrap_or("0")
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.canonicalize().unwrap()
-}
-
-fn cameras() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/coco3d_val_oracle2d.json")
-}
+use la3d_testkit::{cameras_file as cameras, temp_dir};
 
 fn synth(out: &Path, images: u32, seed: u64) {
     let status = la3d()

@@ -8,7 +8,7 @@ use la3d_formats::categories;
 use la3d_formats::coco;
 use la3d_formats::coco3d::{annotation_from_box, Annotation, AnnotationSource, Image};
 use la3d_formats::selection::{select, Selection, SelectionRules};
-use la3d_geometry::{DepthMap, PinholeCamera};
+use la3d_geometry::PinholeCamera;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{
@@ -101,21 +101,7 @@ pub fn load_scene(
     let depth = if summary.depth_source == DepthSource::DepthMap {
         read
     } else {
-        DepthMap {
-            width: read.width,
-            height: read.height,
-            values_m: read
-                .values_m
-                .iter()
-                .map(|v| {
-                    if DepthMap::is_valid_value(*v) {
-                        (f64::from(*v) * scale) as f32
-                    } else {
-                        DepthMap::INVALID
-                    }
-                })
-                .collect(),
-        }
+        crate::scaled_depth(&read, scale)
     };
     Ok(SceneGeometry {
         camera,
@@ -305,16 +291,7 @@ pub fn run_object(
             d
         }),
     };
-    match annotation_from_box(&src, &r.box_in_cam) {
-        Ok(a) => ObjectOutcome::Labelled {
-            annotation: Box::new(a),
-        },
-        Err(e) => ObjectOutcome::unlabelled(
-            "pipeline",
-            "bad_camera",
-            serde_json::json!({"message": e.to_string()}),
-        ),
-    }
+    labelled(&src, &r.box_in_cam)
 }
 
 fn baseline_outcome(
@@ -359,7 +336,12 @@ fn baseline_outcome(
         score: Some(diagnostics.score),
         diagnostics: Some(d),
     };
-    match annotation_from_box(&src, &b) {
+    labelled(&src, &b)
+}
+
+/// The COCO3D annotation of a box, or `bad_camera` when the image's camera cannot take it.
+fn labelled(src: &AnnotationSource, b: &la3d_geometry::Box3D) -> ObjectOutcome {
+    match annotation_from_box(src, b) {
         Ok(a) => ObjectOutcome::Labelled {
             annotation: Box::new(a),
         },

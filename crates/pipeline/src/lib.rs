@@ -191,21 +191,7 @@ pub fn scene_stage(
         },
     )
     .map_err(|e| format!("depth alignment: {e}"))?;
-    let depth = DepthMap {
-        width: rel.width,
-        height: rel.height,
-        values_m: rel
-            .values_m
-            .iter()
-            .map(|v| {
-                if DepthMap::is_valid_value(*v) {
-                    (f64::from(*v) * fit.scale) as f32
-                } else {
-                    DepthMap::INVALID
-                }
-            })
-            .collect(),
-    };
+    let depth = scaled_depth(rel, fit.scale);
     Ok(SceneGeometry {
         camera,
         depth,
@@ -344,24 +330,7 @@ pub fn object_stage_with_matches(
 
     let scale_ms = scale_started.elapsed().as_secs_f64() * 1e3;
     let box_started = std::time::Instant::now();
-    let samples = sample_surface(mesh, config.box_points.max(4), config.seed);
-    let points_in_cam: Vec<Point3<f64>> = samples.iter().map(|s| cam_from_mesh * s.point).collect();
-    let up = cam_from_mesh.isometry.rotation * Vector3::y();
-    let box_in_cam = fit_upright_box(
-        &points_in_cam,
-        &up,
-        &BoxFitOptions {
-            yaw: if config.min_area_yaw {
-                YawRule::MinAreaFootprint
-            } else {
-                YawRule::Pca
-            },
-            ..Default::default()
-        },
-    )
-    .map_err(|e| Failure::BoxFailed {
-        message: e.to_string(),
-    })?;
+    let box_in_cam = box_of_posed_mesh(mesh, &cam_from_mesh, config)?;
     let (depth_term, score) = box_quality(&box_in_cam, mask_iou, config);
     let box_ms = box_started.elapsed().as_secs_f64() * 1e3;
     Ok(ObjectResult {
@@ -408,4 +377,50 @@ pub(crate) fn box_quality(
         extent / (extent + config.metric_depth_relative_error * distance).max(f64::MIN_POSITIVE);
     let score = (depth_term * (mask_iou / 0.5).min(1.0)).clamp(0.0, 1.0);
     (depth_term, score)
+}
+
+/// The upright box of a posed mesh: surface samples in the camera frame, up along the
+/// mesh's +Y, yaw by the run's rule.
+pub(crate) fn box_of_posed_mesh(
+    mesh: &TriangleMesh,
+    cam_from_mesh: &Similarity3,
+    config: &PipelineConfig,
+) -> Result<Box3D, Failure> {
+    let samples = sample_surface(mesh, config.box_points.max(4), config.seed);
+    let points_in_cam: Vec<Point3<f64>> = samples.iter().map(|s| cam_from_mesh * s.point).collect();
+    let up = cam_from_mesh.isometry.rotation * Vector3::y();
+    fit_upright_box(
+        &points_in_cam,
+        &up,
+        &BoxFitOptions {
+            yaw: if config.min_area_yaw {
+                YawRule::MinAreaFootprint
+            } else {
+                YawRule::Pca
+            },
+            ..Default::default()
+        },
+    )
+    .map_err(|e| Failure::BoxFailed {
+        message: e.to_string(),
+    })
+}
+
+/// A depth map times a scale, invalid values kept invalid.
+pub(crate) fn scaled_depth(depth: &DepthMap, scale: f64) -> DepthMap {
+    DepthMap {
+        width: depth.width,
+        height: depth.height,
+        values_m: depth
+            .values_m
+            .iter()
+            .map(|v| {
+                if DepthMap::is_valid_value(*v) {
+                    (f64::from(*v) * scale) as f32
+                } else {
+                    DepthMap::INVALID
+                }
+            })
+            .collect(),
+    }
 }

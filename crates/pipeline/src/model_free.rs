@@ -6,19 +6,17 @@
 //! front/back ambiguity that silhouettes leave).
 
 use la3d_formats::mask::Mask;
-use la3d_geometry::boxfit::{fit_upright_box, BoxFitOptions, YawRule};
 use la3d_geometry::depth_scale::median_depth_ratio_masked;
 use la3d_geometry::frames::{opencv_from_yup, rotation_between, Similarity3};
 use la3d_geometry::mesh::TriangleMesh;
 use la3d_geometry::plane::Plane;
 use la3d_geometry::raster::{render_into, Render, RenderOptions};
-use la3d_geometry::sampling::sample_surface;
-use la3d_geometry::{DepthMap, PinholeCamera, Point2, Point3, Rotation3, Vector3};
+use la3d_geometry::{DepthMap, PinholeCamera, Point2, Rotation3, Vector3};
 use nalgebra::Translation3;
 
 use crate::{
-    box_quality, mask_iou, Diagnostics, Failure, ObjectResult, PipelineConfig, SceneGeometry,
-    StageTimes,
+    box_of_posed_mesh, box_quality, mask_iou, Diagnostics, Failure, ObjectResult, PipelineConfig,
+    SceneGeometry, StageTimes,
 };
 
 /// Headings tried, evenly over the full turn.
@@ -228,24 +226,7 @@ pub fn object_stage_model_free(
     let (depth_residual, iou, cam_from_mesh, metric_scale) = best.ok_or(Failure::NoMaskOverlap)?;
     let scale_ms = scale_started.elapsed().as_secs_f64() * 1e3;
     let box_started = std::time::Instant::now();
-    let samples = sample_surface(mesh, config.box_points.max(4), config.seed);
-    let points: Vec<Point3<f64>> = samples.iter().map(|s| cam_from_mesh * s.point).collect();
-    let up = cam_from_mesh.isometry.rotation * Vector3::y();
-    let box_in_cam = fit_upright_box(
-        &points,
-        &up,
-        &BoxFitOptions {
-            yaw: if config.min_area_yaw {
-                YawRule::MinAreaFootprint
-            } else {
-                YawRule::Pca
-            },
-            ..Default::default()
-        },
-    )
-    .map_err(|e| Failure::BoxFailed {
-        message: e.to_string(),
-    })?;
+    let box_in_cam = box_of_posed_mesh(mesh, &cam_from_mesh, config)?;
     let (depth_term, score) = box_quality(&box_in_cam, iou, config);
     Ok(ObjectResult {
         box_in_cam,

@@ -11,25 +11,10 @@ use la3d_geometry::{DepthMap, PinholeCamera};
 use la3d_pipeline::jobs::{image_stem, load_scene, run_scene, DepthSource};
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::{scene_stage, PipelineConfig};
-use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use la3d_synth::Profile;
 
 fn synth(dir: &Path, images: usize, seed: u64, profile: Profile) {
-    let path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/coco3d_val_oracle2d.json");
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let options = SynthOptions {
-        images,
-        seed,
-        profile,
-        cameras: cameras_from_oracle_json(&v),
-    };
-    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
-        let p = dir.join(name);
-        std::fs::create_dir_all(p.parent().unwrap()).map_err(|e| e.to_string())?;
-        std::fs::write(p, bytes).map_err(|e| e.to_string())
-    })
-    .unwrap();
+    la3d_testkit::synth_into(dir, images, seed, profile);
 }
 
 /// Per labelled object, its 3D IoU with its own ground truth (joined by COCO id) and its

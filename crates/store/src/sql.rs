@@ -64,6 +64,17 @@ fn parse_json(what: &'static str, text: &str) -> Result<serde_json::Value> {
     })
 }
 
+/// The first two columns of each row.
+fn pairs<A, B>(rows: &[AnyRow]) -> Result<Vec<(A, B)>>
+where
+    A: for<'r> sqlx::Decode<'r, sqlx::Any> + sqlx::Type<sqlx::Any>,
+    B: for<'r> sqlx::Decode<'r, sqlx::Any> + sqlx::Type<sqlx::Any>,
+{
+    rows.iter()
+        .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
+        .collect()
+}
+
 fn kind_of(row: &AnyRow, column: &str) -> Result<JobKind> {
     let text: String = row.try_get(column)?;
     JobKind::parse(&text).ok_or(StoreError::Corrupt {
@@ -414,10 +425,9 @@ impl Store for SqlStore {
                 sqlx::query(sql)
                     .bind(id)
                     .fetch_all(pool)
-                    .await?
-                    .iter()
-                    .map(|r| Ok((r.try_get::<String, _>(0)?, r.try_get::<i64, _>(1)?)))
-                    .collect::<Result<Vec<_>>>()
+                    .await
+                    .map_err(StoreError::from)
+                    .and_then(|rows| pairs(&rows))
             }
         };
         counts.skipped = grouped(
@@ -449,10 +459,9 @@ impl Store for SqlStore {
         .bind(id)
         .bind(stage_samples)
         .fetch_all(&self.reads)
-        .await?
-        .iter()
-        .map(|r| Ok((r.try_get::<String, _>(0)?, r.try_get::<f64, _>(1)?)))
-        .collect::<Result<_>>()?;
+        .await
+        .map_err(StoreError::from)
+        .and_then(|rows| pairs(&rows))?;
         Ok(counts)
     }
 
@@ -799,35 +808,36 @@ impl Store for SqlStore {
         .execute(&mut *tx)
         .await?
         .rows_affected();
-        // A retried object job whose scene is dead brings the scene back with it ...
-        let scenes = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "UPDATE jobs SET state = 'available', {reset} WHERE dataset_id = $3 \
-             AND kind = 'scene' AND state = 'failed' AND EXISTS (SELECT 1 FROM jobs o \
-             WHERE o.dataset_id = jobs.dataset_id AND o.image_key = jobs.image_key \
-             AND o.kind = 'object' AND o.state = 'blocked')"
-        )))
-        .bind(extra_attempts)
-        .bind(now_ms)
-        .bind(dataset)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
-        // ... and a retried scene brings back the object jobs its death ended.
-        let objects = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "UPDATE jobs SET state = 'blocked', {reset} WHERE dataset_id = $3 \
-             AND kind = 'object' AND state = 'failed' AND error_code = 'scene_failed' \
-             AND EXISTS (SELECT 1 FROM jobs s WHERE s.dataset_id = jobs.dataset_id \
-             AND s.image_key = jobs.image_key AND s.kind = 'scene' \
-             AND s.state IN ('available', 'running'))"
-        )))
-        .bind(extra_attempts)
-        .bind(now_ms)
-        .bind(dataset)
-        .execute(&mut *tx)
-        .await?
-        .rows_affected();
+        // A retried object job whose scene is dead brings the scene back with it, and a
+        // retried scene brings back the object jobs its death ended.
+        let mut follow = 0;
+        for (new_state, which) in [
+            (
+                "available",
+                "kind = 'scene' AND EXISTS (SELECT 1 FROM jobs o \
+                 WHERE o.dataset_id = jobs.dataset_id AND o.image_key = jobs.image_key \
+                 AND o.kind = 'object' AND o.state = 'blocked')",
+            ),
+            (
+                "blocked",
+                "kind = 'object' AND error_code = 'scene_failed' AND EXISTS (SELECT 1 FROM jobs s \
+                 WHERE s.dataset_id = jobs.dataset_id AND s.image_key = jobs.image_key \
+                 AND s.kind = 'scene' AND s.state IN ('available', 'running'))",
+            ),
+        ] {
+            follow += sqlx::query(sqlx::AssertSqlSafe(format!(
+                "UPDATE jobs SET state = '{new_state}', {reset} WHERE dataset_id = $3 \
+                 AND state = 'failed' AND {which}"
+            )))
+            .bind(extra_attempts)
+            .bind(now_ms)
+            .bind(dataset)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        }
         tx.commit().await?;
-        Ok((chosen + scenes + objects) as i64)
+        Ok((chosen + follow) as i64)
     }
 
     async fn cancel(&self, dataset: i64) -> Result<i64> {
@@ -957,10 +967,9 @@ impl Store for SqlStore {
         .bind(dataset)
         .bind(since_ms)
         .fetch_all(&self.reads)
-        .await?
-        .iter()
-        .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
-        .collect()
+        .await
+        .map_err(StoreError::from)
+        .and_then(|rows| pairs(&rows))
     }
 
     async fn lowest_scores(&self, dataset: i64, limit: i64) -> Result<Vec<ResultRow>> {
@@ -1023,10 +1032,9 @@ impl Store for SqlStore {
              GROUP BY worker ORDER BY worker",
         )
         .fetch_all(&self.reads)
-        .await?
-        .iter()
-        .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
-        .collect()
+        .await
+        .map_err(StoreError::from)
+        .and_then(|rows| pairs(&rows))
     }
 
     async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()> {
@@ -1088,10 +1096,9 @@ impl Store for SqlStore {
         sqlx::query("SELECT stage, ms FROM stage_times ORDER BY id DESC LIMIT $1")
             .bind(limit)
             .fetch_all(&self.reads)
-            .await?
-            .iter()
-            .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
-            .collect()
+            .await
+            .map_err(StoreError::from)
+            .and_then(|rows| pairs(&rows))
     }
 
     async fn ping(&self) -> Result<()> {

@@ -1,40 +1,18 @@
 //! The coordinator's HTTP API against a real server on a random port with a fresh
 //! database (SQLite here; the service tests in the worker crate run both backends).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use la3d_coordinator::testing::{spawn_app, TestApp};
 use la3d_coordinator::Config;
 use la3d_store::Backend;
-use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use la3d_synth::Profile;
 use serde_json::{json, Value};
 
-fn temp_dir(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!(
-        "la3d-coord-{tag}-{}-{}",
-        std::process::id(),
-        la3d_store::new_token().get(..8).unwrap_or("0")
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.canonicalize().unwrap()
-}
+use la3d_testkit::temp_dir;
 
 fn synth(dir: &Path, images: usize, seed: u64) {
-    let path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/coco3d_val_oracle2d.json");
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let options = SynthOptions {
-        images,
-        seed,
-        profile: Profile::Realistic,
-        cameras: cameras_from_oracle_json(&v),
-    };
-    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
-        let p = dir.join(name);
-        std::fs::create_dir_all(p.parent().unwrap()).map_err(|e| e.to_string())?;
-        std::fs::write(p, bytes).map_err(|e| e.to_string())
-    })
-    .unwrap();
+    la3d_testkit::synth_into(dir, images, seed, Profile::Realistic);
 }
 
 fn submission(dir: &Path, name: &str) -> Value {

@@ -3,7 +3,7 @@
 //! workers cut off, cancelled datasets, drains and a coordinator that goes away.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 use la3d_coordinator::testing::{spawn_app, spawn_app_on, TestApp};
@@ -13,37 +13,15 @@ use la3d_formats::selection::SelectionRules;
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::PipelineConfig;
 use la3d_store::{Backend, JobKind, NewDataset, NewJob, Store};
-use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use la3d_synth::Profile;
 use la3d_worker::{Client, ClientError, Tally, WorkerConfig};
 use serde_json::{json, Value};
 use tokio::sync::oneshot;
 
-fn temp_dir(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!(
-        "la3d-service-{tag}-{}-{}",
-        std::process::id(),
-        la3d_store::new_token().get(..8).unwrap_or("0")
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.canonicalize().unwrap()
-}
+use la3d_testkit::temp_dir;
 
 fn synth(dir: &Path, images: usize, seed: u64) {
-    let path =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/coco3d_val_oracle2d.json");
-    let v: Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    let options = SynthOptions {
-        images,
-        seed,
-        profile: Profile::Realistic,
-        cameras: cameras_from_oracle_json(&v),
-    };
-    generate(&options, &mut |name: &str, bytes: Vec<u8>| {
-        let p = dir.join(name);
-        std::fs::create_dir_all(p.parent().unwrap()).map_err(|e| e.to_string())?;
-        std::fs::write(p, bytes).map_err(|e| e.to_string())
-    })
-    .unwrap();
+    la3d_testkit::synth_into(dir, images, seed, Profile::Realistic);
 }
 
 /// A worker in this process; stop it with the returned sender.
