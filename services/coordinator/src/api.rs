@@ -181,7 +181,12 @@ pub async fn worst(
                 .as_str()
                 .unwrap_or("")
                 .to_string(),
-            overlay: format!("/v1/datasets/{id}/images/{}/overlay.png", r.image_id),
+            overlay: format!(
+                "/v1/datasets/{id}/images/{}/overlay.png?annotation={}",
+                r.image_id,
+                r.annotation_id.unwrap_or(-1)
+            ),
+            image_overlay: format!("/v1/datasets/{id}/images/{}/overlay.png", r.image_id),
         })
         .collect();
     Ok(Json(WorstBoxes { dataset: id, boxes }))

@@ -172,8 +172,10 @@ pub struct WorstBox {
     pub image_id: i64,
     pub score: f64,
     pub category: String,
-    /// The image with its boxes drawn: a PNG.
+    /// This box drawn over its image: a PNG.
     pub overlay: String,
+    /// The image with all its boxes: a PNG.
+    pub image_overlay: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -9,20 +9,27 @@ use la3d_store::JobKind;
 
 use crate::{ApiError, SharedState};
 
-/// The image with every box of it drawn over it (PNG).
+/// The image with its boxes drawn over it (PNG): all of them, or with `annotation` only
+/// that one (a COCO annotation id).
 #[utoipa::path(get, path = "/v1/datasets/{id}/images/{image}/overlay.png",
-    params(("id" = i64, Path), ("image" = i64, Path, description = "COCO image id")), responses(
+    params(("id" = i64, Path), ("image" = i64, Path, description = "COCO image id"),
+        ("annotation" = Option<i64>, Query, description = "draw only this annotation's box")), responses(
     (status = 200, description = "PNG", content_type = "image/png"),
     (status = 404, body = crate::model::ErrorBody)))]
 pub async fn overlay(
     State(state): State<SharedState>,
     Path((id, image)): Path<(String, String)>,
+    axum::extract::Query(query): axum::extract::Query<std::collections::BTreeMap<String, String>>,
 ) -> Result<Response, ApiError> {
     let parse = |what: &str, t: &str| {
         t.parse::<i64>()
             .map_err(|_| ApiError::bad_request(format!("{what} id {t:?} is not an integer")))
     };
     let (id, image_id) = (parse("dataset", &id)?, parse("image", &image)?);
+    let only = query
+        .get("annotation")
+        .map(|a| parse("annotation", a))
+        .transpose()?;
     let spec: DatasetSpec = serde_json::from_value(state.store.dataset(id).await?.spec)
         .map_err(|e| ApiError::internal(format!("dataset {id}: spec: {e}")))?;
     let rows = state.store.image_results(id, image_id).await?;
@@ -42,6 +49,7 @@ pub async fn overlay(
     let annotations: Vec<_> = rows
         .iter()
         .filter(|r| r.kind == JobKind::Object && r.outcome == "box")
+        .filter(|r| only.is_none() || r.annotation_id == only)
         .filter_map(|r| match serde_json::from_value(r.result.clone()) {
             Ok(ObjectOutcome::Labelled { annotation }) => Some(*annotation),
             _ => None,

@@ -271,8 +271,31 @@ async fn workers_over_http_label_a_dataset_as_the_in_process_run_does(backend: B
         .count();
     assert!(
         changed > 200,
-        "boxes drawn over the photo: {changed} pixels changed"
+        "the box drawn over the photo: {changed} pixels changed"
     );
+    // The whole image's overlay draws every box of it: at least as much as the one box.
+    let all = reqwest::get(app.url(first["image_overlay"].as_str().unwrap()))
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let all = image::load_from_memory(&all).unwrap().to_rgb8();
+    let changed_all = all
+        .pixels()
+        .zip(photo.pixels())
+        .filter(|(a, b)| a != b)
+        .count();
+    let boxes_in_image = exported["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|a| a["image_id"] == image_record["id"])
+        .count();
+    assert!(changed_all >= changed, "{changed_all} < {changed}");
+    if boxes_in_image > 1 {
+        assert!(changed_all > changed, "more boxes, more pixels");
+    }
     let minutes: Value = reqwest::get(app.url(&format!("/v1/datasets/{id}/throughput?minutes=10")))
         .await
         .unwrap()
