@@ -39,6 +39,9 @@ pub struct SceneSummary {
     pub height: u32,
     pub depth_source: DepthSource,
     pub alignment_scale: f64,
+    /// The ground plane, `[nx, ny, nz, offset_m]` (`n . p + offset = 0`, `n` up).
+    #[serde(default)]
+    pub ground: Option<[f64; 4]>,
 }
 
 /// The artifacts folder of an image: its file stem, or its id when the name has none.
@@ -78,6 +81,9 @@ pub fn run_scene(
         height: h,
         depth_source: source,
         alignment_scale: scene.alignment_scale,
+        ground: scene
+            .ground
+            .map(|g| [g.normal.x, g.normal.y, g.normal.z, g.offset_m]),
     };
     Ok((scene, summary))
 }
@@ -107,6 +113,12 @@ pub fn load_scene(
         camera,
         depth,
         alignment_scale: summary.alignment_scale,
+        ground: summary
+            .ground
+            .map(|[x, y, z, offset_m]| la3d_geometry::plane::Plane {
+                normal: la3d_geometry::Vector3::new(x, y, z),
+                offset_m,
+            }),
     })
 }
 
@@ -142,6 +154,15 @@ pub enum ObjectOutcome {
 }
 
 impl ObjectOutcome {
+    /// No box because a pipeline stage failed.
+    fn failed(f: &Failure) -> Self {
+        Self::unlabelled(
+            "pipeline",
+            f.code(),
+            serde_json::to_value(f).unwrap_or_default(),
+        )
+    }
+
     fn unlabelled(stage: &str, code: &str, detail: serde_json::Value) -> Self {
         ObjectOutcome::Unlabelled {
             stage: stage.to_string(),
@@ -254,11 +275,9 @@ pub fn run_object(
                 _ => {
                     let elevation = read_elevation(&dir, annotation.id)
                         .map_err(|message| Failure::NoMesh { message })?;
-                    let ground =
-                        crate::baseline::ground_plane(&scene.depth, &scene.camera, config.seed);
                     crate::model_free::object_stage_model_free(
                         scene,
-                        ground.as_ref(),
+                        scene.ground.as_ref(),
                         elevation,
                         &mesh,
                         &mask,
@@ -269,13 +288,7 @@ pub fn run_object(
         });
     let r = match result {
         Ok(r) => r,
-        Err(f) => {
-            return ObjectOutcome::unlabelled(
-                "pipeline",
-                f.code(),
-                serde_json::to_value(&f).unwrap_or_default(),
-            )
-        }
+        Err(f) => return ObjectOutcome::failed(&f),
     };
     let src = AnnotationSource {
         id: categories::COCO3D_ANNOTATION_ID_START_VAL + annotation.id,
@@ -305,23 +318,13 @@ fn baseline_outcome(
         let f = Failure::NoPrior {
             category: task.category_name.to_string(),
         };
-        return ObjectOutcome::unlabelled(
-            "pipeline",
-            f.code(),
-            serde_json::to_value(&f).unwrap_or_default(),
-        );
+        return ObjectOutcome::failed(&f);
     };
-    let ground = crate::baseline::ground_plane(&scene.depth, &scene.camera, config.seed);
     let (b, diagnostics) =
-        match crate::baseline::baseline_box(scene, ground.as_ref(), mask, prior, config.seed) {
+        match crate::baseline::baseline_box(scene, scene.ground.as_ref(), mask, prior, config.seed)
+        {
             Ok(r) => r,
-            Err(f) => {
-                return ObjectOutcome::unlabelled(
-                    "pipeline",
-                    f.code(),
-                    serde_json::to_value(&f).unwrap_or_default(),
-                )
-            }
+            Err(f) => return ObjectOutcome::failed(&f),
         };
     let mut d = serde_json::to_value(&diagnostics).unwrap_or_default();
     if let (Some(map), Some(v)) = (d.as_object_mut(), task.visibility) {

@@ -138,6 +138,8 @@ pub struct SceneGeometry {
     pub depth: DepthMap,
     /// Scale applied to the relative depth (1 when an aligned map was given).
     pub alignment_scale: f64,
+    /// The ground (for the baseline and the pose search), found once per image.
+    pub ground: Option<la3d_geometry::plane::Plane>,
 }
 
 /// Scene stage: an aligned depth map as given, or relative depth aligned to metric depth by
@@ -151,6 +153,7 @@ pub fn scene_stage(
 ) -> Result<SceneGeometry, String> {
     if let Some(depth) = aligned {
         return Ok(SceneGeometry {
+            ground: baseline::ground_plane(&depth, &camera, config.seed),
             camera,
             depth,
             alignment_scale: 1.0,
@@ -193,6 +196,7 @@ pub fn scene_stage(
     .map_err(|e| format!("depth alignment: {e}"))?;
     let depth = scaled_depth(rel, fit.scale);
     Ok(SceneGeometry {
+        ground: baseline::ground_plane(&depth, &camera, config.seed),
         camera,
         depth,
         alignment_scale: fit.scale,
@@ -317,16 +321,7 @@ pub fn object_stage_with_matches(
     // The metric pose renders the same mask with every depth times `scale`, so the unit
     // render serves for the checks too.
     let mask_iou = mask_iou(&rendered.mask, &observed.bits);
-    let mut residuals: Vec<f64> = rendered
-        .depth
-        .values_m
-        .iter()
-        .zip(&scene.depth.values_m)
-        .zip(&observed.bits)
-        .filter(|((r, d), m)| **m && DepthMap::is_valid_value(**r) && DepthMap::is_valid_value(**d))
-        .map(|((r, d), _)| ((f64::from(*d) - scale * f64::from(*r)) / f64::from(*d)).abs())
-        .collect();
-    let depth_residual = la3d_geometry::ransac::median(&mut residuals).unwrap_or(1.0);
+    let depth_residual = depth_residual(&rendered.depth, &scene.depth, &observed.bits, scale);
 
     let scale_ms = scale_started.elapsed().as_secs_f64() * 1e3;
     let box_started = std::time::Instant::now();
@@ -423,4 +418,23 @@ pub(crate) fn scaled_depth(depth: &DepthMap, scale: f64) -> DepthMap {
             })
             .collect(),
     }
+}
+
+/// Median of |observed - scale * rendered| / observed over the mask where both depths are
+/// valid (1 when there is no such pixel).
+pub(crate) fn depth_residual(
+    rendered: &DepthMap,
+    observed: &DepthMap,
+    mask: &[bool],
+    scale: f64,
+) -> f64 {
+    let mut residuals: Vec<f64> = rendered
+        .values_m
+        .iter()
+        .zip(&observed.values_m)
+        .zip(mask)
+        .filter(|((r, d), m)| **m && DepthMap::is_valid_value(**r) && DepthMap::is_valid_value(**d))
+        .map(|((r, d), _)| ((f64::from(*d) - scale * f64::from(*r)) / f64::from(*d)).abs())
+        .collect();
+    la3d_geometry::ransac::median(&mut residuals).unwrap_or(1.0)
 }

@@ -15,8 +15,8 @@ use la3d_geometry::{DepthMap, PinholeCamera, Point2, Rotation3, Vector3};
 use nalgebra::Translation3;
 
 use crate::{
-    box_of_posed_mesh, box_quality, mask_iou, Diagnostics, Failure, ObjectResult, PipelineConfig,
-    SceneGeometry, StageTimes,
+    box_of_posed_mesh, box_quality, depth_residual, mask_iou, Diagnostics, Failure, ObjectResult,
+    PipelineConfig, SceneGeometry, StageTimes,
 };
 
 /// Headings tried, evenly over the full turn.
@@ -204,18 +204,7 @@ pub fn object_stage_model_free(
         if used == 0 || !(ratio.is_finite() && ratio > 0.0) {
             continue;
         }
-        let mut residuals: Vec<f64> = buffer
-            .depth
-            .values_m
-            .iter()
-            .zip(&crop.depth.values_m)
-            .zip(&crop.mask)
-            .filter(|((r, d), m)| {
-                **m && DepthMap::is_valid_value(**r) && DepthMap::is_valid_value(**d)
-            })
-            .map(|((r, d), _)| ((f64::from(*d) - ratio * f64::from(*r)) / f64::from(*d)).abs())
-            .collect();
-        let residual = la3d_geometry::ransac::median(&mut residuals).unwrap_or(1.0);
+        let residual = depth_residual(&buffer.depth, &crop.depth, &crop.mask, ratio);
         // Scaling about the camera keeps the silhouette; the crop only moved the principal
         // point, so the pose holds in the full image too.
         let metric = Similarity3::from_scaling(ratio) * unit;

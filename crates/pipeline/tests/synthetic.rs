@@ -216,6 +216,7 @@ fn a_scene_rebuilt_from_its_summary_is_the_scene_the_stage_computed() {
             let bits = |d: &DepthMap| d.values_m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert!(bits(&back.depth) == bits(&scene.depth), "depth differs");
             assert_eq!(back.camera, scene.camera);
+            assert_eq!(back.ground, scene.ground);
         }
     }
     let gone = coco.images[0].clone();

@@ -576,14 +576,15 @@ impl Store for SqlStore {
         let expires = now_ms + lease_ms;
         let extended = sqlx::query(
             "UPDATE jobs SET lease_expires_ms = $1 WHERE id = $2 AND lease_token = $3 \
-             AND state = 'running' RETURNING worker",
+             AND state = 'running'",
         )
         .bind(expires)
         .bind(job)
         .bind(token)
-        .fetch_optional(&self.pool)
-        .await?;
-        if extended.is_some() {
+        .execute(&self.pool)
+        .await?
+        .rows_affected();
+        if extended > 0 {
             return Ok(HeartbeatReply::Extended {
                 lease_expires_ms: expires,
             });
