@@ -269,6 +269,8 @@ pub trait Store: Send + Sync {
     async fn create_dataset(&self, new: &NewDataset, now_ms: i64) -> Result<Created>;
     async fn dataset(&self, id: i64) -> Result<DatasetRow>;
     async fn datasets(&self) -> Result<Vec<DatasetRow>>;
+    /// The dataset of that name, if any (names are unique).
+    async fn dataset_named(&self, name: &str) -> Result<Option<DatasetRow>>;
     /// Counts for a progress report; `since_ms` bounds the throughput window and
     /// `stage_samples` the durations returned.
     async fn dataset_counts(

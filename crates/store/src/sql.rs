@@ -400,6 +400,17 @@ impl Store for SqlStore {
             .collect()
     }
 
+    async fn dataset_named(&self, name: &str) -> Result<Option<DatasetRow>> {
+        let text = format!("SELECT {DATASET_COLUMNS} FROM datasets WHERE name = $1");
+        sqlx::query(sqlx::AssertSqlSafe(text))
+            .bind(name)
+            .fetch_optional(&self.reads)
+            .await?
+            .as_ref()
+            .map(dataset_row)
+            .transpose()
+    }
+
     async fn dataset_counts(
         &self,
         id: i64,

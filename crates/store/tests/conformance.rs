@@ -138,6 +138,11 @@ async fn submission_is_idempotent_by_name(store: SqlStore) {
         json!({"area": 3})
     );
     assert_eq!(store.datasets().await.unwrap().len(), 1);
+    assert_eq!(
+        store.dataset_named("coco-val").await.unwrap().map(|d| d.id),
+        Some(a.id)
+    );
+    assert!(store.dataset_named("other").await.unwrap().is_none());
     assert!(matches!(
         store.dataset(a.id + 1).await,
         Err(StoreError::NotFound { .. })

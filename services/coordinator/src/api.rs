@@ -205,12 +205,7 @@ pub async fn submit(
     State(state): State<SharedState>,
     ApiJson(body): ApiJson<SubmitDataset>,
 ) -> Result<Response, ApiError> {
-    let existing = state
-        .store
-        .datasets()
-        .await?
-        .into_iter()
-        .find(|d| d.name == body.name);
+    let existing = state.store.dataset_named(&body.name).await?;
     let (id, created) = match existing {
         Some(d) => (d.id, false),
         None => {
