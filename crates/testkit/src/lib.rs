@@ -54,3 +54,55 @@ pub fn synth_into(dir: &Path, images: usize, seed: u64, profile: Profile) {
     })
     .unwrap_or_else(|e| panic!("synthetic dataset into {}: {e}", dir.display()));
 }
+
+/// Where the tests find ONNX Runtime and the Python packages that build their models.
+#[derive(Debug, Clone)]
+pub struct OnnxSetup {
+    /// ONNX Runtime's shared library.
+    pub library: PathBuf,
+    /// Tiny models built by `scripts/onnx_test_models.py` (see its list).
+    pub models: PathBuf,
+}
+
+/// ONNX Runtime for tests: `ORT_DYLIB_PATH`, else what `scripts/setup-onnx` installed under
+/// `.cache/onnx-python`; the tiny test models are built into a fresh folder. Without a
+/// runtime the test fails, saying how to get one, unless `LA3D_SKIP_ONNX=1` (then `None`).
+pub fn onnx_setup() -> Option<OnnxSetup> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let python = root.join(".cache/onnx-python");
+    let library = std::env::var_os("ORT_DYLIB_PATH")
+        .map(PathBuf::from)
+        .or_else(|| {
+            std::fs::read_dir(python.join("onnxruntime/capi"))
+                .ok()?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .find(|p| {
+                    p.file_name()
+                        .is_some_and(|n| n.to_string_lossy().starts_with("libonnxruntime.so."))
+                })
+        });
+    let Some(library) = library else {
+        if std::env::var("LA3D_SKIP_ONNX").as_deref() == Ok("1") {
+            eprintln!("LA3D_SKIP_ONNX=1: skipping an ONNX Runtime test");
+            return None;
+        }
+        panic!(
+            "no ONNX Runtime: run `export ORT_DYLIB_PATH=\"$(scripts/setup-onnx)\"` \
+             (scripts/test does), or set LA3D_SKIP_ONNX=1 to skip these tests"
+        );
+    };
+    let models = temp_dir("onnx-models");
+    let out = std::process::Command::new("python3")
+        .arg(root.join("scripts/onnx_test_models.py"))
+        .arg(&models)
+        .env("PYTHONPATH", &python)
+        .output()
+        .unwrap_or_else(|e| panic!("python3: {e}"));
+    assert!(
+        out.status.success(),
+        "scripts/onnx_test_models.py (PYTHONPATH {}): {}",
+        python.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    Some(OnnxSetup { library, models })
+}

@@ -1,0 +1,369 @@
+//! The models file (TOML): which backend serves each capability. A capability left out
+//! keeps its default: depth, elevation and meshes from the artifacts folder, Lanczos
+//! super-resolution, no amodal completion, no matcher.
+//!
+//! ```toml
+//! onnxruntime = "/opt/onnxruntime/libonnxruntime.so"   # optional; else ORT_DYLIB_PATH
+//!
+//! [relative_geometry]
+//! backend = "onnx"
+//! model = "moge.onnx"            # relative to this file
+//! input = "image"
+//! output = "points"
+//! output_kind = "point_map"      # depth | inverse_depth | point_map
+//! intrinsics_output = "intrinsics"
+//! size = [518, 518]
+//!
+//! [metric_depth]
+//! backend = "remote"
+//! url = "http://triton:8000"
+//! model = "depth_pro"
+//!
+//! [image_to_3d]
+//! backend = "remote"
+//! url = "http://trellis:8080"
+//! model = "trellis"
+//! ```
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::builtin::{LanczosUpscale, NoAmodalCompletion};
+use crate::onnx::{DenseConfig, OnnxDense, OnnxTiled, TiledConfig};
+use crate::remote::{RemoteConfig, RemoteModel};
+use crate::{
+    AmodalCompletionModel, ElevationModel, ImageTo3dModel, MatcherModel, MetricDepthModel,
+    ModelError, RelativeGeometryModel, SuperResolutionModel,
+};
+
+/// Relative geometry or metric depth.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "backend", rename_all = "snake_case")]
+pub enum DepthBackend {
+    #[default]
+    Artifacts,
+    Onnx(DenseConfig),
+    Remote(RemoteConfig),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "backend", rename_all = "snake_case")]
+pub enum SuperResolutionBackend {
+    /// Built in.
+    Lanczos {
+        #[serde(default = "four")]
+        factor: u32,
+    },
+    Onnx(TiledConfig),
+    Remote(RemoteConfig),
+}
+
+fn four() -> u32 {
+    4
+}
+
+impl Default for SuperResolutionBackend {
+    fn default() -> Self {
+        SuperResolutionBackend::Lanczos { factor: 4 }
+    }
+}
+
+/// Amodal completion or matching: absent, or a remote model.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "backend", rename_all = "snake_case")]
+pub enum OptionalBackend {
+    #[default]
+    None,
+    Remote(RemoteConfig),
+}
+
+/// Elevation or the mesh: the artifacts folder, or a remote model.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "backend", rename_all = "snake_case")]
+pub enum ArtifactOrRemote {
+    #[default]
+    Artifacts,
+    Remote(RemoteConfig),
+}
+
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ModelsConfig {
+    /// ONNX Runtime's shared library; absent: `ORT_DYLIB_PATH`.
+    pub onnxruntime: Option<PathBuf>,
+    pub relative_geometry: DepthBackend,
+    pub metric_depth: DepthBackend,
+    pub super_resolution: SuperResolutionBackend,
+    pub amodal_completion: OptionalBackend,
+    pub elevation: ArtifactOrRemote,
+    pub image_to_3d: ArtifactOrRemote,
+    pub matcher: OptionalBackend,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: {message}")]
+    Read { path: String, message: String },
+    #[error("{path}: {message}")]
+    Parse { path: String, message: String },
+}
+
+impl ModelsConfig {
+    /// Reads a models file; relative model paths are taken from the file's folder.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let shown = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read {
+            path: shown.clone(),
+            message: e.to_string(),
+        })?;
+        let mut config = Self::parse(&text).map_err(|message| ConfigError::Parse {
+            path: shown,
+            message,
+        })?;
+        config.resolve_paths(path.parent().unwrap_or(Path::new(".")));
+        Ok(config)
+    }
+
+    /// Parses TOML text; errors give the line and the key.
+    pub fn parse(text: &str) -> Result<Self, String> {
+        toml::from_str(text).map_err(|e| e.to_string())
+    }
+
+    fn resolve_paths(&mut self, base: &Path) {
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() {
+                *p = base.join(&*p);
+            }
+        };
+        if let Some(p) = &mut self.onnxruntime {
+            fix(p);
+        }
+        for d in [&mut self.relative_geometry, &mut self.metric_depth] {
+            if let DepthBackend::Onnx(c) = d {
+                fix(&mut c.model);
+            }
+        }
+        if let SuperResolutionBackend::Onnx(c) = &mut self.super_resolution {
+            fix(&mut c.model);
+        }
+    }
+
+    /// `true` when the scene stage reads its depth from the artifacts folder.
+    pub fn scene_from_artifacts(&self) -> bool {
+        self.relative_geometry == DepthBackend::Artifacts
+            && self.metric_depth == DepthBackend::Artifacts
+    }
+}
+
+/// The backends of a run, loaded. `None` means "read the artifacts folder" (depth,
+/// elevation, mesh) or "not available" (matcher).
+#[derive(Clone)]
+pub struct Models {
+    pub relative_geometry: Option<Arc<dyn RelativeGeometryModel>>,
+    pub metric_depth: Option<Arc<dyn MetricDepthModel>>,
+    pub super_resolution: Arc<dyn SuperResolutionModel>,
+    pub amodal_completion: Arc<dyn AmodalCompletionModel>,
+    pub elevation: Option<Arc<dyn ElevationModel>>,
+    pub image_to_3d: Option<Arc<dyn ImageTo3dModel>>,
+    pub matcher: Option<Arc<dyn MatcherModel>>,
+}
+
+impl Default for Models {
+    /// Everything from the artifacts folder, Lanczos super-resolution.
+    fn default() -> Self {
+        Self {
+            relative_geometry: None,
+            metric_depth: None,
+            super_resolution: Arc::new(LanczosUpscale::default()),
+            amodal_completion: Arc::new(NoAmodalCompletion),
+            elevation: None,
+            image_to_3d: None,
+            matcher: None,
+        }
+    }
+}
+
+impl std::fmt::Debug for Models {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Models")
+            .field("relative_geometry", &self.relative_geometry.is_some())
+            .field("metric_depth", &self.metric_depth.is_some())
+            .field("elevation", &self.elevation.is_some())
+            .field("image_to_3d", &self.image_to_3d.is_some())
+            .field("matcher", &self.matcher.is_some())
+            .finish()
+    }
+}
+
+impl Models {
+    /// Loads every configured backend (ONNX sessions are created here, once).
+    pub fn load(config: &ModelsConfig) -> Result<Self, ModelError> {
+        let lib = config.onnxruntime.as_deref();
+        let remote = |c: &RemoteConfig| RemoteModel::new(c.clone()).map(Arc::new);
+        let depth = |d: &DepthBackend| -> Result<Option<Arc<OnnxOrRemote>>, ModelError> {
+            Ok(match d {
+                DepthBackend::Artifacts => None,
+                DepthBackend::Onnx(c) => Some(Arc::new(OnnxOrRemote::Onnx(OnnxDense::load(
+                    c.clone(),
+                    lib,
+                )?))),
+                DepthBackend::Remote(c) => {
+                    Some(Arc::new(OnnxOrRemote::Remote(RemoteModel::new(c.clone())?)))
+                }
+            })
+        };
+        let relative_geometry = depth(&config.relative_geometry)?
+            .map(|m| m as Arc<dyn RelativeGeometryModel>);
+        let metric_depth =
+            depth(&config.metric_depth)?.map(|m| m as Arc<dyn MetricDepthModel>);
+        let super_resolution: Arc<dyn SuperResolutionModel> = match &config.super_resolution {
+            SuperResolutionBackend::Lanczos { factor } => {
+                Arc::new(LanczosUpscale { factor: *factor })
+            }
+            SuperResolutionBackend::Onnx(c) => Arc::new(OnnxTiled::load(c.clone(), lib)?),
+            SuperResolutionBackend::Remote(c) => remote(c)?,
+        };
+        let amodal_completion: Arc<dyn AmodalCompletionModel> = match &config.amodal_completion {
+            OptionalBackend::None => Arc::new(NoAmodalCompletion),
+            OptionalBackend::Remote(c) => remote(c)?,
+        };
+        let elevation = match &config.elevation {
+            ArtifactOrRemote::Artifacts => None,
+            ArtifactOrRemote::Remote(c) => Some(remote(c)? as Arc<dyn ElevationModel>),
+        };
+        let image_to_3d = match &config.image_to_3d {
+            ArtifactOrRemote::Artifacts => None,
+            ArtifactOrRemote::Remote(c) => Some(remote(c)? as Arc<dyn ImageTo3dModel>),
+        };
+        let matcher = match &config.matcher {
+            OptionalBackend::None => None,
+            OptionalBackend::Remote(c) => Some(remote(c)? as Arc<dyn MatcherModel>),
+        };
+        Ok(Self {
+            relative_geometry,
+            metric_depth,
+            super_resolution,
+            amodal_completion,
+            elevation,
+            image_to_3d,
+            matcher,
+        })
+    }
+}
+
+/// A depth backend, either kind, behind both depth capabilities.
+enum OnnxOrRemote {
+    Onnx(OnnxDense),
+    Remote(RemoteModel),
+}
+
+impl RelativeGeometryModel for OnnxOrRemote {
+    fn relative_geometry(
+        &self,
+        image: &crate::RgbImage,
+    ) -> Result<crate::RelativeGeometry, ModelError> {
+        match self {
+            OnnxOrRemote::Onnx(m) => m.relative_geometry(image),
+            OnnxOrRemote::Remote(m) => m.relative_geometry(image),
+        }
+    }
+}
+
+impl MetricDepthModel for OnnxOrRemote {
+    fn metric_depth(
+        &self,
+        image: &crate::RgbImage,
+        focal_px: Option<f64>,
+    ) -> Result<crate::MetricDepth, ModelError> {
+        match self {
+            OnnxOrRemote::Onnx(m) => m.metric_depth(image, focal_px),
+            OnnxOrRemote::Remote(m) => m.metric_depth(image, focal_px),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_empty_file_is_the_artifacts_default() {
+        let c = ModelsConfig::parse("").unwrap();
+        assert_eq!(c, ModelsConfig::default());
+        assert!(c.scene_from_artifacts());
+    }
+
+    #[test]
+    fn every_backend_kind_parses_and_paths_resolve_beside_the_file() {
+        let text = r#"
+            onnxruntime = "lib/libonnxruntime.so"
+            [relative_geometry]
+            backend = "onnx"
+            model = "moge.onnx"
+            input = "image"
+            output = "points"
+            output_kind = "point_map"
+            intrinsics_output = "intrinsics"
+            size = [518, 392]
+            mean = [0.485, 0.456, 0.406]
+            std = [0.229, 0.224, 0.225]
+            [metric_depth]
+            backend = "remote"
+            url = "http://triton:8000"
+            model = "depth_pro"
+            timeout_s = 30
+            [super_resolution]
+            backend = "onnx"
+            model = "/abs/sr.onnx"
+            input = "x"
+            output = "y"
+            tile = 64
+            overlap = 8
+            [amodal_completion]
+            backend = "remote"
+            url = "http://gen3dsr:8000"
+            model = "amodal"
+            [image_to_3d]
+            backend = "remote"
+            url = "http://trellis:8000"
+            model = "trellis"
+        "#;
+        let dir = std::env::temp_dir().join(format!("la3d-models-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("models.toml");
+        std::fs::write(&file, text).unwrap();
+        let c = ModelsConfig::load(&file).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        let DepthBackend::Onnx(rel) = &c.relative_geometry else {
+            panic!("{:?}", c.relative_geometry)
+        };
+        assert_eq!(rel.model, dir.join("moge.onnx"));
+        assert_eq!(rel.size, Some([518, 392]));
+        assert_eq!(c.onnxruntime, Some(dir.join("lib/libonnxruntime.so")));
+        let SuperResolutionBackend::Onnx(sr) = &c.super_resolution else {
+            panic!()
+        };
+        assert_eq!(sr.model, PathBuf::from("/abs/sr.onnx"));
+        assert_eq!((sr.factor, sr.tile, sr.overlap), (4, 64, 8));
+        let DepthBackend::Remote(m) = &c.metric_depth else {
+            panic!()
+        };
+        assert_eq!((m.timeout_s, m.retries), (30.0, 3));
+        assert_eq!(c.elevation, ArtifactOrRemote::Artifacts);
+        assert!(!c.scene_from_artifacts());
+    }
+
+    #[test]
+    fn mistakes_are_named_with_their_key() {
+        let unknown = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\nmodel = \"a.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"depth\"\nmeen = [0, 0, 0]\n").unwrap_err();
+        assert!(unknown.contains("meen"), "{unknown}");
+        let kind = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\nmodel = \"a.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"disparity\"\n").unwrap_err();
+        assert!(kind.contains("disparity"), "{kind}");
+        let backend = ModelsConfig::parse("[image_to_3d]\nbackend = \"onnx\"\n").unwrap_err();
+        assert!(backend.contains("onnx") && backend.contains("line 2"), "{backend}");
+        let section = ModelsConfig::parse("[depth]\nbackend = \"remote\"\n").unwrap_err();
+        assert!(section.contains("depth"), "{section}");
+    }
+}

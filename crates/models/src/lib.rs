@@ -1,0 +1,153 @@
+//! The models the LabelAny3D method calls, as capabilities (one trait each) with
+//! interchangeable backends:
+//!
+//! - [`onnx`]: in process through ONNX Runtime (`ort`, loaded at run time from a shared
+//!   library), for relative geometry, metric depth and tiled super-resolution;
+//! - [`remote`]: any server of the Open Inference Protocol (KServe v2 REST), for every
+//!   capability;
+//! - [`builtin`]: Lanczos x4 super-resolution and "no amodal completion", so a run works
+//!   with only depth and meshes;
+//! - precomputed artifacts, which the pipeline reads itself (they are keyed by image and
+//!   annotation, not computed from pixels).
+//!
+//! [`config`] reads the TOML file that says which backend serves which capability.
+//!
+//! Images are 8-bit sRGB (`image::RgbImage`, `image::RgbaImage` with the mask as alpha);
+//! depth is z in metres (or unitless for relative geometry) at the input image's
+//! resolution; pixels have their centres at integer coordinates.
+
+pub mod builtin;
+pub mod config;
+pub mod onnx;
+pub mod remote;
+mod resample;
+
+pub use config::{Models, ModelsConfig};
+pub use image::{RgbImage, RgbaImage};
+pub use la3d_geometry::DepthMap;
+
+/// What can go wrong in a model call. Each message names the model (its configured name,
+/// file or URL) and, for a bad answer, the output and field at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("{model}: configuration: {message}")]
+    Config { model: String, message: String },
+    #[error("{model}: {message}")]
+    Runtime { model: String, message: String },
+    #[error("{model}: no answer after {attempts} attempts: {message}")]
+    Unreachable {
+        model: String,
+        attempts: u32,
+        message: String,
+    },
+    #[error("{model}: server answered {status}: {message}")]
+    Server {
+        model: String,
+        status: u16,
+        message: String,
+    },
+    #[error("{model}: unexpected answer: {message}")]
+    BadResponse { model: String, message: String },
+}
+
+impl ModelError {
+    /// Worth trying again later (the server was away or overloaded), as opposed to an
+    /// answer that will be the same next time.
+    pub fn is_transient(&self) -> bool {
+        match self {
+            ModelError::Unreachable { .. } => true,
+            ModelError::Server { status, .. } => *status == 429 || *status >= 500,
+            _ => false,
+        }
+    }
+
+    pub(crate) fn runtime(model: &str, message: impl std::fmt::Display) -> Self {
+        ModelError::Runtime {
+            model: model.to_string(),
+            message: message.to_string(),
+        }
+    }
+
+    pub(crate) fn bad(model: &str, message: impl std::fmt::Display) -> Self {
+        ModelError::BadResponse {
+            model: model.to_string(),
+            message: message.to_string(),
+        }
+    }
+
+    pub(crate) fn config(model: &str, message: impl std::fmt::Display) -> Self {
+        ModelError::Config {
+            model: model.to_string(),
+            message: message.to_string(),
+        }
+    }
+}
+
+/// Relative (scale-invariant) geometry of an image, MoGe-like.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RelativeGeometry {
+    /// z-depth up to an unknown scale, at the image's resolution; invalid pixels NaN.
+    pub depth: DepthMap,
+    /// Intrinsics normalised by the image size (row 0 by the width, row 1 by the height,
+    /// origin at the top-left corner), when the model estimates them.
+    pub k_normalised: Option<[[f64; 3]; 3]>,
+}
+
+/// Metric depth of an image, Depth Pro-like.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MetricDepth {
+    /// z-depth in metres at the image's resolution; invalid pixels NaN.
+    pub depth: DepthMap,
+    /// The focal length the model used or estimated, image pixels.
+    pub focal_px: Option<f64>,
+}
+
+/// One correspondence between two images, pixels of each.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PixelMatch {
+    pub query_px: [f64; 2],
+    pub reference_px: [f64; 2],
+}
+
+pub trait RelativeGeometryModel: Send + Sync {
+    fn relative_geometry(&self, image: &RgbImage) -> Result<RelativeGeometry, ModelError>;
+}
+
+pub trait MetricDepthModel: Send + Sync {
+    /// `focal_px`: the focal length to assume (image pixels), e.g. the relative model's.
+    fn metric_depth(
+        &self,
+        image: &RgbImage,
+        focal_px: Option<f64>,
+    ) -> Result<MetricDepth, ModelError>;
+}
+
+pub trait SuperResolutionModel: Send + Sync {
+    /// How many times larger the output is along each side.
+    fn factor(&self) -> u32;
+    fn upscale(&self, image: &RgbImage) -> Result<RgbImage, ModelError>;
+}
+
+pub trait AmodalCompletionModel: Send + Sync {
+    /// Fills the occluded parts of the object in `crop` (its mask in the alpha channel);
+    /// `prompt` names the object's category.
+    fn complete(&self, crop: &RgbaImage, prompt: &str) -> Result<RgbaImage, ModelError>;
+}
+
+pub trait ElevationModel: Send + Sync {
+    /// The camera's elevation above the object's horizontal plane, degrees.
+    fn elevation_deg(&self, crop: &RgbaImage) -> Result<f64, ModelError>;
+}
+
+pub trait ImageTo3dModel: Send + Sync {
+    /// A mesh of the object in `crop` as GLB bytes, +Y up, any scale.
+    fn mesh_glb(&self, crop: &RgbaImage) -> Result<Vec<u8>, ModelError>;
+}
+
+pub trait MatcherModel: Send + Sync {
+    fn matches(
+        &self,
+        query: &RgbImage,
+        reference: &RgbImage,
+    ) -> Result<Vec<PixelMatch>, ModelError>;
+}

@@ -1,0 +1,543 @@
+//! Models run in process by ONNX Runtime (`ort` with `load-dynamic`): the runtime is a
+//! shared library found at run time (the PyPI `onnxruntime` wheel's, installed by
+//! `scripts/setup-onnx`), named by the configuration or `ORT_DYLIB_PATH`.
+//!
+//! What a model's tensors mean is configuration ([`DenseConfig`], [`TiledConfig`]), so MoGe,
+//! Depth Pro and super-resolution exports plug in without code: input and output names,
+//! input resolution, normalisation, and whether the output is depth, inverse depth or a
+//! point map.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, OnceLock};
+
+use ort::environment::Environment;
+use ort::session::Session;
+use ort::value::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::resample::{image_to_nchw, nchw_to_image, resample_depth, Normalisation};
+use crate::{
+    DepthMap, MetricDepth, MetricDepthModel, ModelError, RelativeGeometry,
+    RelativeGeometryModel, RgbImage, SuperResolutionModel,
+};
+
+static ENVIRONMENT: OnceLock<Result<Environment, String>> = OnceLock::new();
+
+/// The process's ONNX Runtime, loaded on first use from `library` (else `ORT_DYLIB_PATH`).
+/// One library per process: a later call with another path gets the first one.
+pub fn environment(library: Option<&Path>) -> Result<&'static Environment, ModelError> {
+    let env = ENVIRONMENT.get_or_init(|| {
+        let path = match library {
+            Some(p) => p.to_path_buf(),
+            None => std::env::var_os("ORT_DYLIB_PATH")
+                .map(PathBuf::from)
+                .ok_or_else(|| {
+                    "no ONNX Runtime library: set `onnxruntime` in the models file or \
+                     ORT_DYLIB_PATH (scripts/setup-onnx installs one)"
+                        .to_string()
+                })?,
+        };
+        let builder = ort::init_from(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        builder
+            .with_name("la3d")
+            .build()
+            .map_err(|e| format!("{}: {e}", path.display()))
+    });
+    env.as_ref()
+        .map_err(|message| ModelError::config("onnxruntime", message))
+}
+
+/// What a dense output holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DenseOutput {
+    /// z-depth.
+    Depth,
+    /// 1 / z (Depth Pro's and many relative models' native output).
+    InverseDepth,
+    /// x, y, z per pixel (MoGe): `[.., H, W, 3]` or `[.., 3, H, W]`; z is taken.
+    PointMap,
+}
+
+fn default_scale() -> f32 {
+    1.0 / 255.0
+}
+fn default_mean() -> [f32; 3] {
+    [0.0; 3]
+}
+fn default_std() -> [f32; 3] {
+    [1.0; 3]
+}
+fn default_threads() -> usize {
+    1
+}
+
+/// A model with an image in and a dense map (and optionally intrinsics) out.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DenseConfig {
+    /// The `.onnx` file (relative paths: to the models file's folder).
+    pub model: PathBuf,
+    /// The image input, `[1, 3, H, W]` float32.
+    pub input: String,
+    pub output: String,
+    pub output_kind: DenseOutput,
+    /// An output of normalised intrinsics (`[3, 3]`, leading 1s allowed), MoGe-style.
+    #[serde(default)]
+    pub intrinsics_output: Option<String>,
+    /// An input taking the focal length (`[1]` float32, pixels of the model's input).
+    #[serde(default)]
+    pub focal_input: Option<String>,
+    /// `[W, H]` the model takes; the image is resized to it and the output resized back.
+    /// Absent: the image's own size (models with dynamic axes).
+    #[serde(default)]
+    pub size: Option<[u32; 2]>,
+    /// Pixel normalisation: `(value * scale - mean[c]) / std[c]`.
+    #[serde(default = "default_scale")]
+    pub scale: f32,
+    #[serde(default = "default_mean")]
+    pub mean: [f32; 3],
+    #[serde(default = "default_std")]
+    pub std: [f32; 3],
+    #[serde(default = "default_threads")]
+    pub threads: usize,
+}
+
+fn load_session(
+    model: &Path,
+    threads: usize,
+    library: Option<&Path>,
+) -> Result<Session, ModelError> {
+    let name = model.display().to_string();
+    let env = environment(library)?;
+    let builder = Session::builder(env).map_err(|e| ModelError::runtime(&name, e))?;
+    let mut builder = builder
+        .with_intra_threads(threads.max(1))
+        .map_err(|e| ModelError::runtime(&name, e))?;
+    builder
+        .commit_from_file(model)
+        .map_err(|e| ModelError::runtime(&name, e))
+}
+
+fn check_names(
+    session: &Session,
+    model: &str,
+    inputs: &[&str],
+    outputs: &[&str],
+) -> Result<(), ModelError> {
+    let have_in: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
+    let have_out: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
+    for i in inputs {
+        if !have_in.contains(i) {
+            return Err(ModelError::config(
+                model,
+                format!("no input `{i}` (the model has {have_in:?})"),
+            ));
+        }
+    }
+    for o in outputs {
+        if !have_out.contains(o) {
+            return Err(ModelError::config(
+                model,
+                format!("no output `{o}` (the model has {have_out:?})"),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// A dense-output model (relative geometry or metric depth) in an ONNX Runtime session.
+pub struct OnnxDense {
+    name: String,
+    config: DenseConfig,
+    // `Session::run` takes `&mut`; one run at a time per loaded model.
+    session: Mutex<Session>,
+}
+
+impl OnnxDense {
+    pub fn load(config: DenseConfig, library: Option<&Path>) -> Result<Self, ModelError> {
+        let name = config.model.display().to_string();
+        let session = load_session(&config.model, config.threads, library)?;
+        let mut inputs = vec![config.input.as_str()];
+        inputs.extend(config.focal_input.as_deref());
+        let mut outputs = vec![config.output.as_str()];
+        outputs.extend(config.intrinsics_output.as_deref());
+        check_names(&session, &name, &inputs, &outputs)?;
+        Ok(Self {
+            name,
+            config,
+            session: Mutex::new(session),
+        })
+    }
+
+    /// Runs the model: the depth (or inverse depth turned into depth) at the image's size,
+    /// and the normalised intrinsics when configured.
+    fn infer(
+        &self,
+        image: &RgbImage,
+        focal_px: Option<f64>,
+    ) -> Result<(DepthMap, Option<[[f64; 3]; 3]>), ModelError> {
+        let c = &self.config;
+        let norm = Normalisation {
+            scale: c.scale,
+            mean: c.mean,
+            std: c.std,
+        };
+        let (data, w, h) = image_to_nchw(image, c.size.map(|[w, h]| (w, h)), &norm);
+        let err = |e: ort::Error| ModelError::runtime(&self.name, e);
+        let mut inputs = ort::inputs![
+            c.input.clone() => Tensor::from_array((vec![1i64, 3, i64::from(h), i64::from(w)], data)).map_err(err)?
+        ];
+        if let Some(focal_name) = &c.focal_input {
+            let focal = focal_px.ok_or_else(|| {
+                ModelError::config(&self.name, "the model takes a focal length; none was given")
+            })?;
+            // The model sees the resized image: its focal length is in the resized pixels.
+            let in_model_px = focal * f64::from(w) / f64::from(image.width());
+            inputs.push((
+                focal_name.clone().into(),
+                Tensor::from_array((vec![1i64], vec![in_model_px as f32]))
+                    .map_err(err)?
+                    .into(),
+            ));
+        }
+        let mut session = self
+            .session
+            .lock()
+            .map_err(|_| ModelError::runtime(&self.name, "an earlier run panicked"))?;
+        let outputs = session.run(inputs).map_err(err)?;
+        let (shape, values) = outputs[c.output.as_str()]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| ModelError::bad(&self.name, format!("output `{}`: {e}", c.output)))?;
+        let dims: Vec<i64> = shape.iter().copied().collect();
+        let (map, mw, mh) = dense_plane(&dims, values, c.output_kind)
+            .map_err(|m| ModelError::bad(&self.name, format!("output `{}`: {m}", c.output)))?;
+        let depth = resample_depth(&map, mw, mh, image.width(), image.height());
+        let k = match &c.intrinsics_output {
+            None => None,
+            Some(name) => {
+                let (_, v) = outputs[name.as_str()]
+                    .try_extract_tensor::<f32>()
+                    .map_err(|e| ModelError::bad(&self.name, format!("output `{name}`: {e}")))?;
+                if v.len() != 9 {
+                    return Err(ModelError::bad(
+                        &self.name,
+                        format!("output `{name}`: {} values, expected a 3 x 3 matrix", v.len()),
+                    ));
+                }
+                Some(std::array::from_fn(|r| {
+                    std::array::from_fn(|col| f64::from(v[r * 3 + col]))
+                }))
+            }
+        };
+        Ok((depth, k))
+    }
+}
+
+/// The z plane of a dense output, as depth with invalid pixels NaN, and its `(W, H)`.
+fn dense_plane(
+    dims: &[i64],
+    values: &[f32],
+    kind: DenseOutput,
+) -> Result<(Vec<f32>, u32, u32), String> {
+    // Leading axes of length 1 (batch, channel) carry nothing.
+    let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
+    let core: Vec<usize> = dims[first..].iter().map(|d| *d as usize).collect();
+    let to_depth = |v: f32| {
+        let z = if kind == DenseOutput::InverseDepth {
+            1.0 / v
+        } else {
+            v
+        };
+        if DepthMap::is_valid_value(z) {
+            z
+        } else {
+            DepthMap::INVALID
+        }
+    };
+    match (kind, core.as_slice()) {
+        (DenseOutput::PointMap, [3, h, w]) if *w != 3 => Ok((
+            values[2 * h * w..].iter().map(|v| to_depth(*v)).collect(),
+            *w as u32,
+            *h as u32,
+        )),
+        // MoGe's layout first; `[3, H, 3]` is read this way too.
+        (DenseOutput::PointMap, [h, w, 3]) => Ok((
+            values.chunks_exact(3).map(|p| to_depth(p[2])).collect(),
+            *w as u32,
+            *h as u32,
+        )),
+        (DenseOutput::PointMap, _) => Err(format!(
+            "shape {dims:?}: a point map is [.., H, W, 3] or [.., 3, H, W]"
+        )),
+        (_, [h, w]) => Ok((
+            values.iter().map(|v| to_depth(*v)).collect(),
+            *w as u32,
+            *h as u32,
+        )),
+        _ => Err(format!("shape {dims:?}: expected [.., H, W]")),
+    }
+}
+
+impl RelativeGeometryModel for OnnxDense {
+    fn relative_geometry(&self, image: &RgbImage) -> Result<RelativeGeometry, ModelError> {
+        let (depth, k_normalised) = self.infer(image, None)?;
+        Ok(RelativeGeometry {
+            depth,
+            k_normalised,
+        })
+    }
+}
+
+impl MetricDepthModel for OnnxDense {
+    fn metric_depth(
+        &self,
+        image: &RgbImage,
+        focal_px: Option<f64>,
+    ) -> Result<MetricDepth, ModelError> {
+        let (depth, _) = self.infer(image, focal_px)?;
+        Ok(MetricDepth {
+            depth,
+            focal_px: focal_px.filter(|_| self.config.focal_input.is_some()),
+        })
+    }
+}
+
+fn default_factor() -> u32 {
+    4
+}
+fn default_tile() -> u32 {
+    128
+}
+fn default_overlap() -> u32 {
+    16
+}
+
+/// A super-resolution model run tile by tile.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TiledConfig {
+    pub model: PathBuf,
+    /// `[1, 3, tile, tile]` float32 in.
+    pub input: String,
+    /// `[1, 3, tile * factor, tile * factor]` float32 out, same normalisation as the input.
+    pub output: String,
+    #[serde(default = "default_factor")]
+    pub factor: u32,
+    /// Tile side, input pixels. Images smaller than a tile are padded by repeating their
+    /// edge, so models with a fixed input size work.
+    #[serde(default = "default_tile")]
+    pub tile: u32,
+    /// Input pixels neighbouring tiles share; the seam is blended over it.
+    #[serde(default = "default_overlap")]
+    pub overlap: u32,
+    #[serde(default = "default_scale")]
+    pub scale: f32,
+    #[serde(default = "default_mean")]
+    pub mean: [f32; 3],
+    #[serde(default = "default_std")]
+    pub std: [f32; 3],
+    #[serde(default = "default_threads")]
+    pub threads: usize,
+}
+
+pub struct OnnxTiled {
+    name: String,
+    config: TiledConfig,
+    session: Mutex<Session>,
+}
+
+impl OnnxTiled {
+    pub fn load(config: TiledConfig, library: Option<&Path>) -> Result<Self, ModelError> {
+        let name = config.model.display().to_string();
+        if config.factor == 0 || config.tile == 0 || config.overlap * 2 >= config.tile {
+            return Err(ModelError::config(
+                &name,
+                format!(
+                    "factor {}, tile {}, overlap {}: need factor >= 1 and overlap < tile / 2",
+                    config.factor, config.tile, config.overlap
+                ),
+            ));
+        }
+        let session = load_session(&config.model, config.threads, library)?;
+        check_names(&session, &name, &[&config.input], &[&config.output])?;
+        Ok(Self {
+            name,
+            config,
+            session: Mutex::new(session),
+        })
+    }
+
+    fn run_tile(&self, tile: Vec<f32>) -> Result<Vec<f32>, ModelError> {
+        let c = &self.config;
+        let t = i64::from(c.tile);
+        let err = |e: ort::Error| ModelError::runtime(&self.name, e);
+        let inputs = ort::inputs![
+            c.input.clone() => Tensor::from_array((vec![1i64, 3, t, t], tile)).map_err(err)?
+        ];
+        let mut session = self
+            .session
+            .lock()
+            .map_err(|_| ModelError::runtime(&self.name, "an earlier run panicked"))?;
+        let outputs = session.run(inputs).map_err(err)?;
+        let (shape, values) = outputs[c.output.as_str()]
+            .try_extract_tensor::<f32>()
+            .map_err(|e| ModelError::bad(&self.name, format!("output `{}`: {e}", c.output)))?;
+        let ot = t * i64::from(c.factor);
+        let dims: Vec<i64> = shape.iter().copied().collect();
+        if dims != [1, 3, ot, ot] {
+            return Err(ModelError::bad(
+                &self.name,
+                format!(
+                    "output `{}`: shape {dims:?}, expected [1, 3, {ot}, {ot}] (tile {t} x factor {})",
+                    c.output, c.factor
+                ),
+            ));
+        }
+        Ok(values.to_vec())
+    }
+}
+
+/// Tile origins along one axis of `len` pixels: stride `tile - overlap`, the last tile
+/// flush with the end.
+pub fn tile_starts(len: u32, tile: u32, overlap: u32) -> Vec<u32> {
+    if len <= tile {
+        return vec![0];
+    }
+    let stride = tile - overlap;
+    let mut starts: Vec<u32> = (0..).map(|i| i * stride).take_while(|s| s + tile < len).collect();
+    starts.push(len - tile);
+    starts
+}
+
+/// Blend weight at `u` of `span` output pixels: rising over `ramp` pixels at an edge that
+/// meets another tile, 1 elsewhere. The rise is a smoothstep, so the few pixels next to a
+/// tile's edge, which a model with spatial context sees least of, weigh almost nothing.
+fn feather(u: u32, span: u32, ramp: u32, before: bool, after: bool) -> f32 {
+    let ramp = ramp.max(1) as f32;
+    let smooth = |t: f32| {
+        let t = t.clamp(0.0, 1.0);
+        t * t * (3.0 - 2.0 * t)
+    };
+    let mut w = 1.0f32;
+    if before {
+        w = w.min(smooth((u as f32 + 0.5) / ramp));
+    }
+    if after {
+        w = w.min(smooth((span as f32 - u as f32 - 0.5) / ramp));
+    }
+    w
+}
+
+impl SuperResolutionModel for OnnxTiled {
+    fn factor(&self) -> u32 {
+        self.config.factor
+    }
+
+    fn upscale(&self, image: &RgbImage) -> Result<RgbImage, ModelError> {
+        let c = &self.config;
+        let norm = Normalisation {
+            scale: c.scale,
+            mean: c.mean,
+            std: c.std,
+        };
+        let (w, h) = image.dimensions();
+        let (f, t) = (c.factor, c.tile);
+        let (ow, oh) = (w * f, h * f);
+        let mut sum = vec![0.0f32; 3 * ow as usize * oh as usize];
+        let mut weight = vec![0.0f32; ow as usize * oh as usize];
+        let xs = tile_starts(w, t, c.overlap);
+        let ys = tile_starts(h, t, c.overlap);
+        let tile_plane = (t * t) as usize;
+        let out_t = t * f;
+        let out_plane = (out_t * out_t) as usize;
+        for (yi, &y0) in ys.iter().enumerate() {
+            for (xi, &x0) in xs.iter().enumerate() {
+                let mut tile = vec![0.0f32; 3 * tile_plane];
+                for ty in 0..t {
+                    for tx in 0..t {
+                        // Past the image (a tile larger than it): repeat the edge.
+                        let p = image.get_pixel((x0 + tx).min(w - 1), (y0 + ty).min(h - 1));
+                        for ch in 0..3 {
+                            tile[ch * tile_plane + (ty * t + tx) as usize] = norm.apply(p.0[ch], ch);
+                        }
+                    }
+                }
+                let out = self.run_tile(tile)?;
+                let ramp = c.overlap * f;
+                for uy in 0..out_t {
+                    let gy = y0 * f + uy;
+                    if gy >= oh {
+                        break;
+                    }
+                    let wy = feather(uy, out_t, ramp, yi > 0, yi + 1 < ys.len());
+                    for ux in 0..out_t {
+                        let gx = x0 * f + ux;
+                        if gx >= ow {
+                            break;
+                        }
+                        let wx = feather(ux, out_t, ramp, xi > 0, xi + 1 < xs.len());
+                        let wgt = wx * wy;
+                        let g = (gy * ow + gx) as usize;
+                        let u = (uy * out_t + ux) as usize;
+                        weight[g] += wgt;
+                        for ch in 0..3 {
+                            sum[ch * (ow * oh) as usize + g] += wgt * out[ch * out_plane + u];
+                        }
+                    }
+                }
+            }
+        }
+        let plane = (ow * oh) as usize;
+        for (i, wgt) in weight.iter().enumerate() {
+            // Every output pixel lies inside some tile away from its feathered edge, so its
+            // weight is positive.
+            for ch in 0..3 {
+                sum[ch * plane + i] /= wgt.max(f32::MIN_POSITIVE);
+            }
+        }
+        Ok(nchw_to_image(&sum, ow, oh, &norm))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tiles_cover_every_pixel_with_the_overlap_asked() {
+        for (len, tile, overlap) in [(10, 16, 4), (16, 16, 4), (17, 16, 4), (100, 32, 8), (257, 64, 16)] {
+            let s = tile_starts(len, tile, overlap);
+            assert_eq!(s[0], 0);
+            assert!(s.last().copied().unwrap_or(0) + tile >= len);
+            for pair in s.windows(2) {
+                assert!(pair[1] > pair[0], "{s:?}");
+                assert!(pair[0] + tile >= pair[1] + overlap, "overlap {s:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn dense_outputs_of_each_kind_and_layout() {
+        // 2 x 3 map, z = 1..6.
+        let z: Vec<f32> = (1..=6).map(|v| v as f32).collect();
+        let (d, w, h) = dense_plane(&[1, 1, 2, 3], &z, DenseOutput::Depth).unwrap();
+        assert_eq!((d.clone(), w, h), (z.clone(), 3, 2));
+        let inv: Vec<f32> = z.iter().map(|v| 1.0 / v).collect();
+        let (d2, ..) = dense_plane(&[1, 2, 3], &inv, DenseOutput::InverseDepth).unwrap();
+        for (a, b) in d2.iter().zip(&z) {
+            assert!((a - b).abs() < 1e-5);
+        }
+        let hwc: Vec<f32> = z.iter().flat_map(|v| [0.0, 0.0, *v]).collect();
+        assert_eq!(dense_plane(&[1, 2, 3, 3], &hwc, DenseOutput::PointMap).unwrap().0, z);
+        let z8: Vec<f32> = (1..=8).map(|v| v as f32).collect();
+        let mut chw = vec![0.0; 16];
+        chw.extend(&z8);
+        let (d3, w3, h3) = dense_plane(&[1, 3, 2, 4], &chw, DenseOutput::PointMap).unwrap();
+        assert_eq!((d3, w3, h3), (z8, 4, 2));
+        let bad = dense_plane(&[1, 2, 3, 4], &[0.0; 24], DenseOutput::PointMap).unwrap_err();
+        assert!(bad.contains("[1, 2, 3, 4]"), "{bad}");
+        let neg = dense_plane(&[2, 1], &[-1.0, 0.0], DenseOutput::Depth).unwrap().0;
+        assert!(neg.iter().all(|v| v.is_nan()));
+    }
+}

@@ -1,0 +1,466 @@
+//! Models behind any server of the Open Inference Protocol (KServe v2 REST:
+//! `POST {url}/v2/models/{model}[/versions/{version}]/infer` with JSON tensors), so models
+//! served by Triton, KServe, MLServer or TorchServe plug in without glue.
+//!
+//! Each capability has fixed tensor names (the README's table):
+//!
+//! | capability        | inputs                                   | outputs                                    |
+//! |-------------------|------------------------------------------|--------------------------------------------|
+//! | relative geometry | `image`                                  | `depth` FP32 [H, W]; `intrinsics` FP32 [3, 3] normalised, optional |
+//! | metric depth      | `image`, `focal_px` FP32 [1] when known  | `depth` FP32 [H, W], metres                |
+//! | super-resolution  | `image`                                  | `image`                                    |
+//! | amodal completion | `image` (RGBA), `prompt` (text)          | `image` (RGBA)                             |
+//! | elevation         | `image` (RGBA)                           | `elevation_deg` FP32 [1]                   |
+//! | image to 3D       | `image` (RGBA)                           | `mesh` BYTES [1], GLB                      |
+//! | matcher           | `query`, `reference`                     | `matches` FP32 [N, 4]: query u, v, reference u, v |
+//!
+//! Images travel as BYTES tensors of shape [1] holding a PNG, base64-encoded in the JSON
+//! (marked `"content_type": "base64"` in the tensor's parameters, MLServer's convention);
+//! text travels as a plain string. Transport failures, timeouts, 429 and 5xx answers are
+//! retried with capped exponential backoff; other answers are final.
+
+use std::collections::HashMap;
+use std::io::Cursor;
+use std::time::Duration;
+
+use base64::engine::general_purpose::STANDARD as BASE64;
+use base64::Engine;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+
+use crate::{
+    AmodalCompletionModel, DepthMap, ElevationModel, ImageTo3dModel, MatcherModel, MetricDepth,
+    MetricDepthModel, ModelError, PixelMatch, RelativeGeometry, RelativeGeometryModel,
+    RgbImage, RgbaImage, SuperResolutionModel,
+};
+
+fn default_timeout_s() -> f64 {
+    120.0
+}
+fn default_retries() -> u32 {
+    3
+}
+fn default_backoff_ms() -> u64 {
+    500
+}
+fn default_factor() -> u32 {
+    4
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RemoteConfig {
+    /// The server's base address, e.g. `http://triton:8000`.
+    pub url: String,
+    pub model: String,
+    #[serde(default)]
+    pub version: Option<String>,
+    /// Per request, seconds.
+    #[serde(default = "default_timeout_s")]
+    pub timeout_s: f64,
+    /// Further attempts after the first.
+    #[serde(default = "default_retries")]
+    pub retries: u32,
+    /// Wait before the first retry; doubled each time, at most 30 s.
+    #[serde(default = "default_backoff_ms")]
+    pub backoff_ms: u64,
+    /// Super-resolution only: the factor the model upscales by (checked on each answer).
+    #[serde(default = "default_factor")]
+    pub factor: u32,
+}
+
+/// A decoded output tensor.
+#[derive(Debug, Clone)]
+struct OutputTensor {
+    shape: Vec<usize>,
+    datatype: String,
+    data: Vec<Value>,
+    base64: bool,
+}
+
+/// One model on a server of the protocol; serves whichever capability it is configured
+/// for.
+pub struct RemoteModel {
+    config: RemoteConfig,
+    name: String,
+    agent: ureq::Agent,
+}
+
+/// A request input.
+pub enum Input<'a> {
+    Png(&'a [u8]),
+    Text(&'a str),
+    Fp32 { shape: Vec<usize>, data: Vec<f32> },
+}
+
+impl RemoteModel {
+    pub fn new(config: RemoteConfig) -> Result<Self, ModelError> {
+        let name = format!("{} at {}", config.model, config.url);
+        if !(config.timeout_s.is_finite() && config.timeout_s > 0.0) {
+            return Err(ModelError::config(&name, "timeout_s must be positive"));
+        }
+        let agent = ureq::Agent::config_builder()
+            .timeout_global(Some(Duration::from_secs_f64(config.timeout_s)))
+            .http_status_as_error(false)
+            .build()
+            .into();
+        Ok(Self {
+            config,
+            name,
+            agent,
+        })
+    }
+
+    fn endpoint(&self) -> String {
+        let base = self.config.url.trim_end_matches('/');
+        match &self.config.version {
+            Some(v) => format!("{base}/v2/models/{}/versions/{v}/infer", self.config.model),
+            None => format!("{base}/v2/models/{}/infer", self.config.model),
+        }
+    }
+
+    /// One inference: inputs by name; every output back (the request names none, so
+    /// optional outputs arrive too), after checking the `required` ones are there.
+    fn infer(
+        &self,
+        inputs: &[(&str, Input)],
+        required: &[&str],
+    ) -> Result<HashMap<String, OutputTensor>, ModelError> {
+        let body = json!({
+            "inputs": inputs.iter().map(|(name, input)| match input {
+                Input::Png(bytes) => json!({
+                    "name": name, "shape": [1], "datatype": "BYTES",
+                    "parameters": {"content_type": "base64"},
+                    "data": [BASE64.encode(bytes)],
+                }),
+                Input::Text(text) => json!({
+                    "name": name, "shape": [1], "datatype": "BYTES",
+                    "parameters": {"content_type": "str"},
+                    "data": [text],
+                }),
+                Input::Fp32 { shape, data } => json!({
+                    "name": name, "shape": shape, "datatype": "FP32", "data": data,
+                }),
+            }).collect::<Vec<_>>(),
+        });
+        let answer = self.post_with_retries(&body)?;
+        let v: Value = serde_json::from_slice(&answer)
+            .map_err(|e| ModelError::bad(&self.name, format!("not JSON: {e}")))?;
+        let list = v
+            .get("outputs")
+            .and_then(Value::as_array)
+            .ok_or_else(|| ModelError::bad(&self.name, "no `outputs` array"))?;
+        let mut found = HashMap::new();
+        for (i, o) in list.iter().enumerate() {
+            let field = |f: &str| ModelError::bad(&self.name, format!("outputs[{i}]: no `{f}`"));
+            let name = o.get("name").and_then(Value::as_str).ok_or_else(|| field("name"))?;
+            let shape = o
+                .get("shape")
+                .and_then(Value::as_array)
+                .ok_or_else(|| field("shape"))?
+                .iter()
+                .map(|d| d.as_u64().map(|d| d as usize))
+                .collect::<Option<Vec<usize>>>()
+                .ok_or_else(|| {
+                    ModelError::bad(&self.name, format!("output `{name}`: `shape` is not a list of sizes"))
+                })?;
+            let datatype = o
+                .get("datatype")
+                .and_then(Value::as_str)
+                .ok_or_else(|| field("datatype"))?;
+            let mut data = Vec::new();
+            flatten(o.get("data").ok_or_else(|| field("data"))?, &mut data);
+            let expected: usize = shape.iter().product();
+            if data.len() != expected {
+                return Err(ModelError::bad(
+                    &self.name,
+                    format!("output `{name}`: {} values for shape {shape:?}", data.len()),
+                ));
+            }
+            let base64 = o
+                .pointer("/parameters/content_type")
+                .and_then(Value::as_str)
+                .is_none_or(|t| t == "base64");
+            found.insert(
+                name.to_string(),
+                OutputTensor {
+                    shape,
+                    datatype: datatype.to_string(),
+                    data,
+                    base64,
+                },
+            );
+        }
+        for o in required {
+            if !found.contains_key(*o) {
+                let have: Vec<&String> = found.keys().collect();
+                return Err(ModelError::bad(
+                    &self.name,
+                    format!("no output `{o}` (the answer has {have:?})"),
+                ));
+            }
+        }
+        Ok(found)
+    }
+
+    fn post_with_retries(&self, body: &Value) -> Result<Vec<u8>, ModelError> {
+        let url = self.endpoint();
+        let attempts = self.config.retries + 1;
+        let mut wait = Duration::from_millis(self.config.backoff_ms);
+        let mut last = String::new();
+        for attempt in 1..=attempts {
+            match self.agent.post(&url).send_json(body) {
+                Ok(mut response) => {
+                    let status = response.status().as_u16();
+                    let bytes = response
+                        .body_mut()
+                        .with_config()
+                        .limit(1 << 30)
+                        .read_to_vec();
+                    match (status, bytes) {
+                        (200, Ok(b)) => return Ok(b),
+                        (200, Err(e)) => last = format!("reading the answer: {e}"),
+                        (status, bytes) => {
+                            let message = bytes
+                                .ok()
+                                .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
+                                .and_then(|v| v.get("error").and_then(Value::as_str).map(String::from))
+                                .unwrap_or_else(|| "no error message".into());
+                            let err = ModelError::Server {
+                                model: self.name.clone(),
+                                status,
+                                message,
+                            };
+                            if !err.is_transient() || attempt == attempts {
+                                return Err(err);
+                            }
+                            last = err.to_string();
+                        }
+                    }
+                }
+                Err(e) => last = e.to_string(),
+            }
+            if attempt < attempts {
+                std::thread::sleep(wait);
+                wait = (wait * 2).min(Duration::from_secs(30));
+            }
+        }
+        Err(ModelError::Unreachable {
+            model: self.name.clone(),
+            attempts,
+            message: last,
+        })
+    }
+
+    fn fp32(&self, outputs: &HashMap<String, OutputTensor>, name: &str) -> Result<(Vec<usize>, Vec<f32>), ModelError> {
+        // `infer` checked that every requested output is present.
+        let Some(t) = outputs.get(name) else {
+            return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
+        };
+        if t.datatype != "FP32" && t.datatype != "FP64" {
+            return Err(ModelError::bad(
+                &self.name,
+                format!("output `{name}`: datatype {}, expected FP32", t.datatype),
+            ));
+        }
+        let values = t
+            .data
+            .iter()
+            .map(|v| match v {
+                Value::Number(n) => n.as_f64().map(|f| f as f32),
+                // JSON has no NaN; servers write invalid pixels as null.
+                Value::Null => Some(f32::NAN),
+                _ => None,
+            })
+            .collect::<Option<Vec<f32>>>()
+            .ok_or_else(|| ModelError::bad(&self.name, format!("output `{name}`: a value is not a number")))?;
+        Ok((t.shape.clone(), values))
+    }
+
+    fn bytes(&self, outputs: &HashMap<String, OutputTensor>, name: &str) -> Result<Vec<u8>, ModelError> {
+        let Some(t) = outputs.get(name) else {
+            return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
+        };
+        if t.datatype != "BYTES" || t.data.len() != 1 {
+            return Err(ModelError::bad(
+                &self.name,
+                format!(
+                    "output `{name}`: {} with {} elements, expected one BYTES element",
+                    t.datatype,
+                    t.data.len()
+                ),
+            ));
+        }
+        let Some(text) = t.data[0].as_str() else {
+            return Err(ModelError::bad(&self.name, format!("output `{name}`: element is not a string")));
+        };
+        if !t.base64 {
+            return Ok(text.as_bytes().to_vec());
+        }
+        BASE64
+            .decode(text)
+            .map_err(|e| ModelError::bad(&self.name, format!("output `{name}`: not base64: {e}")))
+    }
+
+    fn depth(&self, outputs: &HashMap<String, OutputTensor>, width: u32, height: u32) -> Result<DepthMap, ModelError> {
+        let (shape, values) = self.fp32(outputs, "depth")?;
+        let core: Vec<usize> = shape.iter().copied().skip_while(|d| *d == 1).collect();
+        if core != [height as usize, width as usize] {
+            return Err(ModelError::bad(
+                &self.name,
+                format!("output `depth`: shape {shape:?}, expected [{height}, {width}] (the image's)"),
+            ));
+        }
+        let values = values
+            .into_iter()
+            .map(|v| if DepthMap::is_valid_value(v) { v } else { DepthMap::INVALID })
+            .collect();
+        Ok(DepthMap {
+            width,
+            height,
+            values_m: values,
+        })
+    }
+
+    fn decode_image(&self, png: &[u8], output: &str) -> Result<image::DynamicImage, ModelError> {
+        image::load_from_memory(png)
+            .map_err(|e| ModelError::bad(&self.name, format!("output `{output}`: not an image: {e}")))
+    }
+}
+
+fn flatten(v: &Value, out: &mut Vec<Value>) {
+    match v {
+        Value::Array(items) => items.iter().for_each(|i| flatten(i, out)),
+        other => out.push(other.clone()),
+    }
+}
+
+/// PNG bytes of an image.
+pub fn png<P: image::PixelWithColorType>(
+    image: &image::ImageBuffer<P, Vec<P::Subpixel>>,
+) -> Vec<u8>
+where
+    [P::Subpixel]: image::EncodableLayout,
+{
+    let mut out = Cursor::new(Vec::new());
+    // Writing a PNG into memory fails only for an unsupported pixel type, which the bound
+    // excludes.
+    let _ = image.write_to(&mut out, image::ImageFormat::Png);
+    out.into_inner()
+}
+
+impl RelativeGeometryModel for RemoteModel {
+    fn relative_geometry(&self, image: &RgbImage) -> Result<RelativeGeometry, ModelError> {
+        let bytes = png(image);
+        let out = self.infer(&[("image", Input::Png(&bytes))], &["depth"])?;
+        let depth = self.depth(&out, image.width(), image.height())?;
+        let k_normalised = match out.get("intrinsics") {
+            None => None,
+            Some(_) => {
+                let (_, v) = self.fp32(&out, "intrinsics")?;
+                if v.len() != 9 {
+                    return Err(ModelError::bad(&self.name, "output `intrinsics`: expected 9 values"));
+                }
+                Some(std::array::from_fn(|r| std::array::from_fn(|c| f64::from(v[r * 3 + c]))))
+            }
+        };
+        Ok(RelativeGeometry { depth, k_normalised })
+    }
+}
+
+impl MetricDepthModel for RemoteModel {
+    fn metric_depth(&self, image: &RgbImage, focal_px: Option<f64>) -> Result<MetricDepth, ModelError> {
+        let bytes = png(image);
+        let mut inputs = vec![("image", Input::Png(&bytes))];
+        if let Some(f) = focal_px {
+            inputs.push(("focal_px", Input::Fp32 { shape: vec![1], data: vec![f as f32] }));
+        }
+        let out = self.infer(&inputs, &["depth"])?;
+        Ok(MetricDepth {
+            depth: self.depth(&out, image.width(), image.height())?,
+            focal_px,
+        })
+    }
+}
+
+impl SuperResolutionModel for RemoteModel {
+    fn factor(&self) -> u32 {
+        self.config.factor
+    }
+
+    fn upscale(&self, image: &RgbImage) -> Result<RgbImage, ModelError> {
+        let bytes = png(image);
+        let out = self.infer(&[("image", Input::Png(&bytes))], &["image"])?;
+        let up = self.decode_image(&self.bytes(&out, "image")?, "image")?.to_rgb8();
+        let f = self.config.factor;
+        if up.dimensions() != (image.width() * f, image.height() * f) {
+            return Err(ModelError::bad(
+                &self.name,
+                format!(
+                    "output `image`: {}x{}, expected {}x{} (factor {f})",
+                    up.width(),
+                    up.height(),
+                    image.width() * f,
+                    image.height() * f
+                ),
+            ));
+        }
+        Ok(up)
+    }
+}
+
+impl AmodalCompletionModel for RemoteModel {
+    fn complete(&self, crop: &RgbaImage, prompt: &str) -> Result<RgbaImage, ModelError> {
+        let bytes = png(crop);
+        let out = self.infer(
+            &[("image", Input::Png(&bytes)), ("prompt", Input::Text(prompt))],
+            &["image"],
+        )?;
+        let done = self.decode_image(&self.bytes(&out, "image")?, "image")?.to_rgba8();
+        if done.dimensions() != crop.dimensions() {
+            return Err(ModelError::bad(
+                &self.name,
+                format!("output `image`: {:?}, expected the crop's {:?}", done.dimensions(), crop.dimensions()),
+            ));
+        }
+        Ok(done)
+    }
+}
+
+impl ElevationModel for RemoteModel {
+    fn elevation_deg(&self, crop: &RgbaImage) -> Result<f64, ModelError> {
+        let bytes = png(crop);
+        let out = self.infer(&[("image", Input::Png(&bytes))], &["elevation_deg"])?;
+        let (_, v) = self.fp32(&out, "elevation_deg")?;
+        match v.as_slice() {
+            [e] if e.is_finite() => Ok(f64::from(*e)),
+            _ => Err(ModelError::bad(&self.name, "output `elevation_deg`: expected one finite number")),
+        }
+    }
+}
+
+impl ImageTo3dModel for RemoteModel {
+    fn mesh_glb(&self, crop: &RgbaImage) -> Result<Vec<u8>, ModelError> {
+        let bytes = png(crop);
+        let out = self.infer(&[("image", Input::Png(&bytes))], &["mesh"])?;
+        self.bytes(&out, "mesh")
+    }
+}
+
+impl MatcherModel for RemoteModel {
+    fn matches(&self, query: &RgbImage, reference: &RgbImage) -> Result<Vec<PixelMatch>, ModelError> {
+        let (q, r) = (png(query), png(reference));
+        let out = self.infer(&[("query", Input::Png(&q)), ("reference", Input::Png(&r))], &["matches"])?;
+        let (shape, v) = self.fp32(&out, "matches")?;
+        if !(shape.len() == 2 && shape[1] == 4) && !v.is_empty() {
+            return Err(ModelError::bad(&self.name, format!("output `matches`: shape {shape:?}, expected [N, 4]")));
+        }
+        Ok(v
+            .chunks_exact(4)
+            .map(|m| PixelMatch {
+                query_px: [f64::from(m[0]), f64::from(m[1])],
+                reference_px: [f64::from(m[2]), f64::from(m[3])],
+            })
+            .collect())
+    }
+}
