@@ -214,10 +214,9 @@ impl Models {
                 }
             })
         };
-        let relative_geometry = depth(&config.relative_geometry)?
-            .map(|m| m as Arc<dyn RelativeGeometryModel>);
-        let metric_depth =
-            depth(&config.metric_depth)?.map(|m| m as Arc<dyn MetricDepthModel>);
+        let relative_geometry =
+            depth(&config.relative_geometry)?.map(|m| m as Arc<dyn RelativeGeometryModel>);
+        let metric_depth = depth(&config.metric_depth)?.map(|m| m as Arc<dyn MetricDepthModel>);
         let super_resolution: Arc<dyn SuperResolutionModel> = match &config.super_resolution {
             SuperResolutionBackend::Lanczos { factor } => {
                 Arc::new(LanczosUpscale { factor: *factor })
@@ -362,7 +361,10 @@ mod tests {
         let kind = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\nmodel = \"a.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"disparity\"\n").unwrap_err();
         assert!(kind.contains("disparity"), "{kind}");
         let backend = ModelsConfig::parse("[image_to_3d]\nbackend = \"onnx\"\n").unwrap_err();
-        assert!(backend.contains("onnx") && backend.contains("line 2"), "{backend}");
+        assert!(
+            backend.contains("onnx") && backend.contains("line 2"),
+            "{backend}"
+        );
         let section = ModelsConfig::parse("[depth]\nbackend = \"remote\"\n").unwrap_err();
         assert!(section.contains("depth"), "{section}");
     }

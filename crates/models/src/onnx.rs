@@ -17,8 +17,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::resample::{image_to_nchw, nchw_to_image, resample_depth, Normalisation};
 use crate::{
-    DepthMap, MetricDepth, MetricDepthModel, ModelError, RelativeGeometry,
-    RelativeGeometryModel, RgbImage, SuperResolutionModel,
+    DepthMap, MetricDepth, MetricDepthModel, ModelError, RelativeGeometry, RelativeGeometryModel,
+    RgbImage, SuperResolutionModel,
 };
 
 static ENVIRONMENT: OnceLock<Result<Environment, String>> = OnceLock::new();
@@ -171,12 +171,12 @@ impl OnnxDense {
     }
 
     /// Runs the model: the depth (or inverse depth turned into depth) at the image's size,
-    /// and the normalised intrinsics when configured.
+    /// and the normalised intrinsics when configured (for metric depth they are unused).
     fn infer(
         &self,
         image: &RgbImage,
         focal_px: Option<f64>,
-    ) -> Result<(DepthMap, Option<[[f64; 3]; 3]>), ModelError> {
+    ) -> Result<RelativeGeometry, ModelError> {
         let c = &self.config;
         let norm = Normalisation {
             scale: c.scale,
@@ -222,7 +222,10 @@ impl OnnxDense {
                 if v.len() != 9 {
                     return Err(ModelError::bad(
                         &self.name,
-                        format!("output `{name}`: {} values, expected a 3 x 3 matrix", v.len()),
+                        format!(
+                            "output `{name}`: {} values, expected a 3 x 3 matrix",
+                            v.len()
+                        ),
                     ));
                 }
                 Some(std::array::from_fn(|r| {
@@ -230,7 +233,10 @@ impl OnnxDense {
                 }))
             }
         };
-        Ok((depth, k))
+        Ok(RelativeGeometry {
+            depth,
+            k_normalised: k,
+        })
     }
 }
 
@@ -281,11 +287,7 @@ fn dense_plane(
 
 impl RelativeGeometryModel for OnnxDense {
     fn relative_geometry(&self, image: &RgbImage) -> Result<RelativeGeometry, ModelError> {
-        let (depth, k_normalised) = self.infer(image, None)?;
-        Ok(RelativeGeometry {
-            depth,
-            k_normalised,
-        })
+        self.infer(image, None)
     }
 }
 
@@ -295,9 +297,8 @@ impl MetricDepthModel for OnnxDense {
         image: &RgbImage,
         focal_px: Option<f64>,
     ) -> Result<MetricDepth, ModelError> {
-        let (depth, _) = self.infer(image, focal_px)?;
         Ok(MetricDepth {
-            depth,
+            depth: self.infer(image, focal_px)?.depth,
             focal_px: focal_px.filter(|_| self.config.focal_input.is_some()),
         })
     }
@@ -405,7 +406,10 @@ pub fn tile_starts(len: u32, tile: u32, overlap: u32) -> Vec<u32> {
         return vec![0];
     }
     let stride = tile - overlap;
-    let mut starts: Vec<u32> = (0..).map(|i| i * stride).take_while(|s| s + tile < len).collect();
+    let mut starts: Vec<u32> = (0..)
+        .map(|i| i * stride)
+        .take_while(|s| s + tile < len)
+        .collect();
     starts.push(len - tile);
     starts
 }
@@ -459,7 +463,8 @@ impl SuperResolutionModel for OnnxTiled {
                         // Past the image (a tile larger than it): repeat the edge.
                         let p = image.get_pixel((x0 + tx).min(w - 1), (y0 + ty).min(h - 1));
                         for ch in 0..3 {
-                            tile[ch * tile_plane + (ty * t + tx) as usize] = norm.apply(p.0[ch], ch);
+                            tile[ch * tile_plane + (ty * t + tx) as usize] =
+                                norm.apply(p.0[ch], ch);
                         }
                     }
                 }
@@ -506,7 +511,13 @@ mod tests {
 
     #[test]
     fn tiles_cover_every_pixel_with_the_overlap_asked() {
-        for (len, tile, overlap) in [(10, 16, 4), (16, 16, 4), (17, 16, 4), (100, 32, 8), (257, 64, 16)] {
+        for (len, tile, overlap) in [
+            (10, 16, 4),
+            (16, 16, 4),
+            (17, 16, 4),
+            (100, 32, 8),
+            (257, 64, 16),
+        ] {
             let s = tile_starts(len, tile, overlap);
             assert_eq!(s[0], 0);
             assert!(s.last().copied().unwrap_or(0) + tile >= len);
@@ -529,7 +540,12 @@ mod tests {
             assert!((a - b).abs() < 1e-5);
         }
         let hwc: Vec<f32> = z.iter().flat_map(|v| [0.0, 0.0, *v]).collect();
-        assert_eq!(dense_plane(&[1, 2, 3, 3], &hwc, DenseOutput::PointMap).unwrap().0, z);
+        assert_eq!(
+            dense_plane(&[1, 2, 3, 3], &hwc, DenseOutput::PointMap)
+                .unwrap()
+                .0,
+            z
+        );
         let z8: Vec<f32> = (1..=8).map(|v| v as f32).collect();
         let mut chw = vec![0.0; 16];
         chw.extend(&z8);
@@ -537,7 +553,9 @@ mod tests {
         assert_eq!((d3, w3, h3), (z8, 4, 2));
         let bad = dense_plane(&[1, 2, 3, 4], &[0.0; 24], DenseOutput::PointMap).unwrap_err();
         assert!(bad.contains("[1, 2, 3, 4]"), "{bad}");
-        let neg = dense_plane(&[2, 1], &[-1.0, 0.0], DenseOutput::Depth).unwrap().0;
+        let neg = dense_plane(&[2, 1], &[-1.0, 0.0], DenseOutput::Depth)
+            .unwrap()
+            .0;
         assert!(neg.iter().all(|v| v.is_nan()));
     }
 }

@@ -30,8 +30,8 @@ use serde_json::{json, Value};
 
 use crate::{
     AmodalCompletionModel, DepthMap, ElevationModel, ImageTo3dModel, MatcherModel, MetricDepth,
-    MetricDepthModel, ModelError, PixelMatch, RelativeGeometry, RelativeGeometryModel,
-    RgbImage, RgbaImage, SuperResolutionModel,
+    MetricDepthModel, ModelError, PixelMatch, RelativeGeometry, RelativeGeometryModel, RgbImage,
+    RgbaImage, SuperResolutionModel,
 };
 
 fn default_timeout_s() -> f64 {
@@ -153,7 +153,10 @@ impl RemoteModel {
         let mut found = HashMap::new();
         for (i, o) in list.iter().enumerate() {
             let field = |f: &str| ModelError::bad(&self.name, format!("outputs[{i}]: no `{f}`"));
-            let name = o.get("name").and_then(Value::as_str).ok_or_else(|| field("name"))?;
+            let name = o
+                .get("name")
+                .and_then(Value::as_str)
+                .ok_or_else(|| field("name"))?;
             let shape = o
                 .get("shape")
                 .and_then(Value::as_array)
@@ -162,7 +165,10 @@ impl RemoteModel {
                 .map(|d| d.as_u64().map(|d| d as usize))
                 .collect::<Option<Vec<usize>>>()
                 .ok_or_else(|| {
-                    ModelError::bad(&self.name, format!("output `{name}`: `shape` is not a list of sizes"))
+                    ModelError::bad(
+                        &self.name,
+                        format!("output `{name}`: `shape` is not a list of sizes"),
+                    )
                 })?;
             let datatype = o
                 .get("datatype")
@@ -224,7 +230,9 @@ impl RemoteModel {
                             let message = bytes
                                 .ok()
                                 .and_then(|b| serde_json::from_slice::<Value>(&b).ok())
-                                .and_then(|v| v.get("error").and_then(Value::as_str).map(String::from))
+                                .and_then(|v| {
+                                    v.get("error").and_then(Value::as_str).map(String::from)
+                                })
                                 .unwrap_or_else(|| "no error message".into());
                             let err = ModelError::Server {
                                 model: self.name.clone(),
@@ -252,7 +260,11 @@ impl RemoteModel {
         })
     }
 
-    fn fp32(&self, outputs: &HashMap<String, OutputTensor>, name: &str) -> Result<(Vec<usize>, Vec<f32>), ModelError> {
+    fn fp32(
+        &self,
+        outputs: &HashMap<String, OutputTensor>,
+        name: &str,
+    ) -> Result<(Vec<usize>, Vec<f32>), ModelError> {
         // `infer` checked that every requested output is present.
         let Some(t) = outputs.get(name) else {
             return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
@@ -273,11 +285,20 @@ impl RemoteModel {
                 _ => None,
             })
             .collect::<Option<Vec<f32>>>()
-            .ok_or_else(|| ModelError::bad(&self.name, format!("output `{name}`: a value is not a number")))?;
+            .ok_or_else(|| {
+                ModelError::bad(
+                    &self.name,
+                    format!("output `{name}`: a value is not a number"),
+                )
+            })?;
         Ok((t.shape.clone(), values))
     }
 
-    fn bytes(&self, outputs: &HashMap<String, OutputTensor>, name: &str) -> Result<Vec<u8>, ModelError> {
+    fn bytes(
+        &self,
+        outputs: &HashMap<String, OutputTensor>,
+        name: &str,
+    ) -> Result<Vec<u8>, ModelError> {
         let Some(t) = outputs.get(name) else {
             return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
         };
@@ -292,7 +313,10 @@ impl RemoteModel {
             ));
         }
         let Some(text) = t.data[0].as_str() else {
-            return Err(ModelError::bad(&self.name, format!("output `{name}`: element is not a string")));
+            return Err(ModelError::bad(
+                &self.name,
+                format!("output `{name}`: element is not a string"),
+            ));
         };
         if !t.base64 {
             return Ok(text.as_bytes().to_vec());
@@ -302,18 +326,31 @@ impl RemoteModel {
             .map_err(|e| ModelError::bad(&self.name, format!("output `{name}`: not base64: {e}")))
     }
 
-    fn depth(&self, outputs: &HashMap<String, OutputTensor>, width: u32, height: u32) -> Result<DepthMap, ModelError> {
+    fn depth(
+        &self,
+        outputs: &HashMap<String, OutputTensor>,
+        width: u32,
+        height: u32,
+    ) -> Result<DepthMap, ModelError> {
         let (shape, values) = self.fp32(outputs, "depth")?;
         let core: Vec<usize> = shape.iter().copied().skip_while(|d| *d == 1).collect();
         if core != [height as usize, width as usize] {
             return Err(ModelError::bad(
                 &self.name,
-                format!("output `depth`: shape {shape:?}, expected [{height}, {width}] (the image's)"),
+                format!(
+                    "output `depth`: shape {shape:?}, expected [{height}, {width}] (the image's)"
+                ),
             ));
         }
         let values = values
             .into_iter()
-            .map(|v| if DepthMap::is_valid_value(v) { v } else { DepthMap::INVALID })
+            .map(|v| {
+                if DepthMap::is_valid_value(v) {
+                    v
+                } else {
+                    DepthMap::INVALID
+                }
+            })
             .collect();
         Ok(DepthMap {
             width,
@@ -323,8 +360,9 @@ impl RemoteModel {
     }
 
     fn decode_image(&self, png: &[u8], output: &str) -> Result<image::DynamicImage, ModelError> {
-        image::load_from_memory(png)
-            .map_err(|e| ModelError::bad(&self.name, format!("output `{output}`: not an image: {e}")))
+        image::load_from_memory(png).map_err(|e| {
+            ModelError::bad(&self.name, format!("output `{output}`: not an image: {e}"))
+        })
     }
 }
 
@@ -336,9 +374,7 @@ fn flatten(v: &Value, out: &mut Vec<Value>) {
 }
 
 /// PNG bytes of an image.
-pub fn png<P: image::PixelWithColorType>(
-    image: &image::ImageBuffer<P, Vec<P::Subpixel>>,
-) -> Vec<u8>
+pub fn png<P: image::PixelWithColorType>(image: &image::ImageBuffer<P, Vec<P::Subpixel>>) -> Vec<u8>
 where
     [P::Subpixel]: image::EncodableLayout,
 {
@@ -359,21 +395,39 @@ impl RelativeGeometryModel for RemoteModel {
             Some(_) => {
                 let (_, v) = self.fp32(&out, "intrinsics")?;
                 if v.len() != 9 {
-                    return Err(ModelError::bad(&self.name, "output `intrinsics`: expected 9 values"));
+                    return Err(ModelError::bad(
+                        &self.name,
+                        "output `intrinsics`: expected 9 values",
+                    ));
                 }
-                Some(std::array::from_fn(|r| std::array::from_fn(|c| f64::from(v[r * 3 + c]))))
+                Some(std::array::from_fn(|r| {
+                    std::array::from_fn(|c| f64::from(v[r * 3 + c]))
+                }))
             }
         };
-        Ok(RelativeGeometry { depth, k_normalised })
+        Ok(RelativeGeometry {
+            depth,
+            k_normalised,
+        })
     }
 }
 
 impl MetricDepthModel for RemoteModel {
-    fn metric_depth(&self, image: &RgbImage, focal_px: Option<f64>) -> Result<MetricDepth, ModelError> {
+    fn metric_depth(
+        &self,
+        image: &RgbImage,
+        focal_px: Option<f64>,
+    ) -> Result<MetricDepth, ModelError> {
         let bytes = png(image);
         let mut inputs = vec![("image", Input::Png(&bytes))];
         if let Some(f) = focal_px {
-            inputs.push(("focal_px", Input::Fp32 { shape: vec![1], data: vec![f as f32] }));
+            inputs.push((
+                "focal_px",
+                Input::Fp32 {
+                    shape: vec![1],
+                    data: vec![f as f32],
+                },
+            ));
         }
         let out = self.infer(&inputs, &["depth"])?;
         Ok(MetricDepth {
@@ -391,7 +445,9 @@ impl SuperResolutionModel for RemoteModel {
     fn upscale(&self, image: &RgbImage) -> Result<RgbImage, ModelError> {
         let bytes = png(image);
         let out = self.infer(&[("image", Input::Png(&bytes))], &["image"])?;
-        let up = self.decode_image(&self.bytes(&out, "image")?, "image")?.to_rgb8();
+        let up = self
+            .decode_image(&self.bytes(&out, "image")?, "image")?
+            .to_rgb8();
         let f = self.config.factor;
         if up.dimensions() != (image.width() * f, image.height() * f) {
             return Err(ModelError::bad(
@@ -413,14 +469,23 @@ impl AmodalCompletionModel for RemoteModel {
     fn complete(&self, crop: &RgbaImage, prompt: &str) -> Result<RgbaImage, ModelError> {
         let bytes = png(crop);
         let out = self.infer(
-            &[("image", Input::Png(&bytes)), ("prompt", Input::Text(prompt))],
+            &[
+                ("image", Input::Png(&bytes)),
+                ("prompt", Input::Text(prompt)),
+            ],
             &["image"],
         )?;
-        let done = self.decode_image(&self.bytes(&out, "image")?, "image")?.to_rgba8();
+        let done = self
+            .decode_image(&self.bytes(&out, "image")?, "image")?
+            .to_rgba8();
         if done.dimensions() != crop.dimensions() {
             return Err(ModelError::bad(
                 &self.name,
-                format!("output `image`: {:?}, expected the crop's {:?}", done.dimensions(), crop.dimensions()),
+                format!(
+                    "output `image`: {:?}, expected the crop's {:?}",
+                    done.dimensions(),
+                    crop.dimensions()
+                ),
             ));
         }
         Ok(done)
@@ -434,7 +499,10 @@ impl ElevationModel for RemoteModel {
         let (_, v) = self.fp32(&out, "elevation_deg")?;
         match v.as_slice() {
             [e] if e.is_finite() => Ok(f64::from(*e)),
-            _ => Err(ModelError::bad(&self.name, "output `elevation_deg`: expected one finite number")),
+            _ => Err(ModelError::bad(
+                &self.name,
+                "output `elevation_deg`: expected one finite number",
+            )),
         }
     }
 }
@@ -448,15 +516,25 @@ impl ImageTo3dModel for RemoteModel {
 }
 
 impl MatcherModel for RemoteModel {
-    fn matches(&self, query: &RgbImage, reference: &RgbImage) -> Result<Vec<PixelMatch>, ModelError> {
+    fn matches(
+        &self,
+        query: &RgbImage,
+        reference: &RgbImage,
+    ) -> Result<Vec<PixelMatch>, ModelError> {
         let (q, r) = (png(query), png(reference));
-        let out = self.infer(&[("query", Input::Png(&q)), ("reference", Input::Png(&r))], &["matches"])?;
+        let out = self.infer(
+            &[("query", Input::Png(&q)), ("reference", Input::Png(&r))],
+            &["matches"],
+        )?;
         let (shape, v) = self.fp32(&out, "matches")?;
-        if !(shape.len() == 2 && shape[1] == 4) && !v.is_empty() {
-            return Err(ModelError::bad(&self.name, format!("output `matches`: shape {shape:?}, expected [N, 4]")));
+        let well_formed = v.is_empty() || (shape.len() == 2 && shape[1] == 4);
+        if !well_formed {
+            return Err(ModelError::bad(
+                &self.name,
+                format!("output `matches`: shape {shape:?}, expected [N, 4]"),
+            ));
         }
-        Ok(v
-            .chunks_exact(4)
+        Ok(v.chunks_exact(4)
             .map(|m| PixelMatch {
                 query_px: [f64::from(m[0]), f64::from(m[1])],
                 reference_px: [f64::from(m[2]), f64::from(m[3])],

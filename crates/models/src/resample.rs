@@ -128,7 +128,10 @@ mod tests {
         for x in 1..7u32 {
             let src_x = (x as f64 + 0.5) / 2.0 - 0.5;
             let expected = 1.0 + src_x / 4.0;
-            assert!((d.values_m[x as usize] as f64 - expected).abs() < 1e-6, "x {x}");
+            assert!(
+                (d.values_m[x as usize] as f64 - expected).abs() < 1e-6,
+                "x {x}"
+            );
         }
         let mut holes = values.clone();
         holes[1] = f32::NAN;

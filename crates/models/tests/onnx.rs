@@ -10,10 +10,14 @@ use la3d_testkit::{onnx_setup, OnnxSetup};
 
 /// A seeded pseudo-random image (a small LCG, so the test needs no RNG crate).
 fn noise_image(w: u32, h: u32, seed: u64) -> RgbImage {
-    let mut state = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    let mut state = seed
+        .wrapping_mul(6364136223846793005)
+        .wrapping_add(1442695040888963407);
     RgbImage::from_fn(w, h, |_, _| {
         image::Rgb([0, 1, 2].map(|_| {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             (state >> 56) as u8
         }))
     })
@@ -46,10 +50,18 @@ fn depth_inverse_depth_and_point_maps_give_the_models_depth_per_pixel() {
     eprintln!("seed {seed}");
     let img = noise_image(23, 17, seed);
     let lib = Some(setup.library.as_path());
-    let depth = OnnxDense::load(dense(&setup, "depth.onnx", "depth", DenseOutput::Depth), lib)
-        .unwrap();
+    let depth = OnnxDense::load(
+        dense(&setup, "depth.onnx", "depth", DenseOutput::Depth),
+        lib,
+    )
+    .unwrap();
     let inverse = OnnxDense::load(
-        dense(&setup, "inverse_depth.onnx", "inverse", DenseOutput::InverseDepth),
+        dense(
+            &setup,
+            "inverse_depth.onnx",
+            "inverse",
+            DenseOutput::InverseDepth,
+        ),
         lib,
     )
     .unwrap();
@@ -61,10 +73,18 @@ fn depth_inverse_depth_and_point_maps_give_the_models_depth_per_pixel() {
         assert_eq!((out.depth.width, out.depth.height), (23, 17));
         for (i, p) in img.pixels().enumerate() {
             let got = out.depth.values_m[i];
-            assert!((got - formula(p)).abs() < 1e-5, "pixel {i}: {got} vs {}", formula(p));
+            assert!(
+                (got - formula(p)).abs() < 1e-5,
+                "pixel {i}: {got} vs {}",
+                formula(p)
+            );
         }
     }
-    let k = points.relative_geometry(&img).unwrap().k_normalised.unwrap();
+    let k = points
+        .relative_geometry(&img)
+        .unwrap()
+        .k_normalised
+        .unwrap();
     let expected = [[0.9, 0.0, 0.5], [0.0, 1.2, 0.5], [0.0, 0.0, 1.0]];
     for r in 0..3 {
         for c in 0..3 {
@@ -156,8 +176,8 @@ fn errors(up: &RgbImage, expected: &[[f32; 3]]) -> (f32, f32) {
     let mut max = 0.0f32;
     let mut sum = 0.0f32;
     for (p, e) in up.pixels().zip(expected) {
-        for c in 0..3 {
-            let d = (f32::from(p.0[c]) - e[c]).abs();
+        for (got, want) in p.0.iter().zip(e) {
+            let d = (f32::from(*got) - want).abs();
             max = max.max(d);
             sum += d;
         }
@@ -171,8 +191,8 @@ fn overlap_blending_hides_the_seams_of_a_model_that_looks_at_neighbours() {
     let img = noise_image(61, 45, 5);
     let expected = blur_x4(&img);
     let run = |overlap| {
-        let sr = OnnxTiled::load(tiled(&setup, "sr_blur.onnx", overlap), Some(&setup.library))
-            .unwrap();
+        let sr =
+            OnnxTiled::load(tiled(&setup, "sr_blur.onnx", overlap), Some(&setup.library)).unwrap();
         errors(&sr.upscale(&img).unwrap(), &expected)
     };
     let (max_blend, mean_blend) = run(6);
@@ -193,11 +213,17 @@ fn a_model_that_answers_the_wrong_shape_or_lacks_a_name_is_a_clear_error() {
     let err = x2.upscale(&noise_image(20, 20, 1)).unwrap_err();
     let text = err.to_string();
     assert!(matches!(err, ModelError::BadResponse { .. }), "{text}");
-    assert!(text.contains("sr_x2.onnx") && text.contains("`hr`") && text.contains("[1, 3, 64, 64]"), "{text}");
+    assert!(
+        text.contains("sr_x2.onnx") && text.contains("`hr`") && text.contains("[1, 3, 64, 64]"),
+        "{text}"
+    );
     let mut wrong = dense(&setup, "depth.onnx", "depth", DenseOutput::Depth);
     wrong.input = "img".into();
     let err = OnnxDense::load(wrong, lib).err().unwrap().to_string();
-    assert!(err.contains("no input `img`") && err.contains("\"image\""), "{err}");
+    assert!(
+        err.contains("no input `img`") && err.contains("\"image\""),
+        "{err}"
+    );
     let mut wrong = dense(&setup, "depth.onnx", "depth", DenseOutput::Depth);
     wrong.model = setup.models.join("absent.onnx");
     let err = OnnxDense::load(wrong, lib).err().unwrap().to_string();
@@ -231,10 +257,18 @@ fn a_models_file_wires_onnx_depth_and_tiled_super_resolution() {
     std::fs::write(&file, text).unwrap();
     let models = Models::load(&ModelsConfig::load(&file).unwrap()).unwrap();
     let img = noise_image(30, 20, 9);
-    let rel = models.relative_geometry.as_ref().unwrap().relative_geometry(&img).unwrap();
+    let rel = models
+        .relative_geometry
+        .as_ref()
+        .unwrap()
+        .relative_geometry(&img)
+        .unwrap();
     assert!((rel.depth.values_m[0] - formula(img.get_pixel(0, 0))).abs() < 1e-5);
     assert!(rel.k_normalised.is_some());
-    assert!(models.metric_depth.is_none(), "metric depth stays with the artifacts");
+    assert!(
+        models.metric_depth.is_none(),
+        "metric depth stays with the artifacts"
+    );
     let up = models.super_resolution.upscale(&img).unwrap();
     assert_eq!(up.get_pixel(5, 5).0, img.get_pixel(1, 1).0.map(|v| 255 - v));
 }
