@@ -335,7 +335,7 @@ async fn label_resumes_after_being_killed() {
     .unwrap();
     let (direct, _) = la3d_pipeline::run::label_dataset(
         &coco,
-        &data.join("artifacts"),
+        &la3d_pipeline::jobs::Sources::artifacts(&data.join("artifacts")),
         &la3d_formats::selection::SelectionRules::default(),
         &la3d_pipeline::PipelineConfig::default(),
     );

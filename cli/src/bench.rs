@@ -305,7 +305,7 @@ pub fn run(args: &Args) -> Result<()> {
     )?;
     let (labels, _) = la3d_pipeline::run::label_dataset(
         &coco,
-        &dir.join("artifacts"),
+        &la3d_pipeline::jobs::Sources::artifacts(&dir.join("artifacts")),
         &la3d_formats::selection::SelectionRules::default(),
         &la3d_pipeline::PipelineConfig::default(),
     );

@@ -30,6 +30,14 @@ pub struct Args {
     /// Where to write the COCO3D labels.
     #[arg(long)]
     out: PathBuf,
+    /// The models file (TOML): which backend serves each model (ONNX, remote, built in;
+    /// the README's table). Without one, everything comes from the artifacts folder.
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Where depth computed by models is kept for the object jobs (default: `OUT.scenes/`
+    /// beside the output).
+    #[arg(long)]
+    scene_cache: Option<PathBuf>,
     /// Also write every object without a box, with its reason, as JSON.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -140,6 +148,21 @@ pub fn run(args: &Args) -> Result<()> {
         .as_ref()
         .map(|a| canonical(a, "artifacts folder"))
         .transpose()?;
+    let models = match &args.models {
+        Some(file) => la3d_models::ModelsConfig::load(file)?,
+        None => la3d_models::ModelsConfig::default(),
+    };
+    let scene_cache = if models.scene_from_artifacts() && args.scene_cache.is_none() {
+        None
+    } else {
+        let dir = args
+            .scene_cache
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("{}.scenes", args.out.display())));
+        std::fs::create_dir_all(&dir).with_context(|| format!("scene cache {}", dir.display()))?;
+        Some(canonical(&dir, "scene cache")?)
+    };
+    let models_json = serde_json::to_value(&models)?;
     let db = args
         .db
         .clone()
@@ -156,7 +179,7 @@ pub fn run(args: &Args) -> Result<()> {
         "model_free_pose": args.model_free_pose,
     });
     let identity = format!(
-        "{}|{}|{}|{pipeline}",
+        "{}|{}|{}|{pipeline}|{models_json}",
         coco.display(),
         images.display(),
         artifacts
@@ -171,17 +194,22 @@ pub fn run(args: &Args) -> Result<()> {
             .unwrap_or_default(),
         stable_hash(&identity)
     );
-    let mut roots: Vec<PathBuf> = [Some(&coco), Some(&images), artifacts.as_ref()]
-        .into_iter()
-        .flatten()
-        .filter_map(|p| {
-            if p.is_dir() {
-                Some(p.clone())
-            } else {
-                p.parent().map(Path::to_path_buf)
-            }
-        })
-        .collect();
+    let mut roots: Vec<PathBuf> = [
+        Some(&coco),
+        Some(&images),
+        artifacts.as_ref(),
+        scene_cache.as_ref(),
+    ]
+    .into_iter()
+    .flatten()
+    .filter_map(|p| {
+        if p.is_dir() {
+            Some(p.clone())
+        } else {
+            p.parent().map(Path::to_path_buf)
+        }
+    })
+    .collect();
     roots.dedup();
     let started = Instant::now();
     let runtime = tokio::runtime::Runtime::new()?;
@@ -223,6 +251,8 @@ pub fn run(args: &Args) -> Result<()> {
                 "coco": coco,
                 "images": images,
                 "artifacts": artifacts,
+                "scene_cache": scene_cache,
+                "models": models_json,
                 "pipeline": pipeline,
             }))
             .send()

@@ -98,7 +98,7 @@ pub fn run(args: &Args) -> Result<()> {
         ] {
             let (labels, report) = label_dataset(
                 &coco,
-                &dir.join("artifacts"),
+                &la3d_pipeline::jobs::Sources::artifacts(&dir.join("artifacts")),
                 &SelectionRules::default(),
                 &config,
             );

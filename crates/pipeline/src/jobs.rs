@@ -2,23 +2,26 @@
 //! selected annotation. `run::label_dataset` and the service's workers both call these, so
 //! a labelled dataset is the same whichever way it ran.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use la3d_formats::categories;
 use la3d_formats::coco;
 use la3d_formats::coco3d::{annotation_from_box, Annotation, AnnotationSource, Image};
+use la3d_formats::npy::write_npy_f32;
 use la3d_formats::selection::{select, Selection, SelectionRules};
 use la3d_geometry::PinholeCamera;
+use la3d_models::{ModelError, Models, ModelsConfig, RgbImage};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{
     image_dir, read_camera, read_depth, read_elevation, read_matches, read_mesh,
 };
+use crate::crop::{object_crop, paste_visible};
 use crate::{
     object_stage_with_matches, scene_stage, Failure, Method, PipelineConfig, SceneGeometry,
 };
 
-/// Which artifact the scene's metric depth comes from.
+/// Where the scene's metric depth comes from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DepthSource {
@@ -26,11 +29,17 @@ pub enum DepthSource {
     DepthMap,
     /// `relative_depth.npy` times `alignment_scale`.
     RelativeDepth,
+    /// Computed by models and stored by the scene stage in the scene cache
+    /// (`<scene cache>/<image stem>/scene_depth.npy`, aligned metric depth).
+    SceneCache,
 }
 
+/// The file the scene stage stores model-computed depth in, under the scene cache.
+pub const SCENE_DEPTH_FILE: &str = "scene_depth.npy";
+
 /// What the scene stage hands to the image's object jobs. It is small enough to live in a
-/// job row: the depth itself is re-read from the artifacts and scaled, which gives the
-/// same map bit for bit as the stage computed.
+/// job row: the depth itself is re-read from the artifacts (and scaled) or from the scene
+/// cache, which gives the same map bit for bit as the stage computed.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SceneSummary {
     /// Pixels.
@@ -44,6 +53,123 @@ pub struct SceneSummary {
     pub ground: Option<[f64; 4]>,
 }
 
+/// Where a run reads its inputs and what computes the rest.
+#[derive(Debug, Clone, Default)]
+pub struct Sources {
+    /// Precomputed model outputs (`<root>/<image stem>/...`), when there are any.
+    pub artifacts: Option<PathBuf>,
+    /// The images; COCO `file_name`s are relative to it. Needed when a model reads pixels.
+    pub images: Option<PathBuf>,
+    /// Where the scene stage stores depth it computed with models, for the image's object
+    /// jobs; absent: the artifacts folder.
+    pub scene_cache: Option<PathBuf>,
+    pub models: Models,
+}
+
+impl Sources {
+    /// Everything from an artifacts folder (built-in super-resolution, no amodal stage).
+    pub fn artifacts(root: &Path) -> Self {
+        Self {
+            artifacts: Some(root.to_path_buf()),
+            ..Default::default()
+        }
+    }
+
+    fn artifact_dir(&self, image: &coco::Image, what: &str) -> Result<PathBuf, StageError> {
+        self.artifacts
+            .as_deref()
+            .map(|root| image_dir(root, &image_stem(image)))
+            .ok_or_else(|| {
+                StageError::artifact(format!(
+                    "image {}: {what} comes from the artifacts folder, and the run has none",
+                    image.id
+                ))
+            })
+    }
+
+    fn scene_cache_dir(&self, image: &coco::Image) -> Result<PathBuf, StageError> {
+        self.scene_cache
+            .as_deref()
+            .or(self.artifacts.as_deref())
+            .map(|root| root.join(image_stem(image)))
+            .ok_or_else(|| {
+                StageError::artifact(format!(
+                    "image {}: depth computed by models needs a scene cache folder (or an \
+                     artifacts folder) to be kept in",
+                    image.id
+                ))
+            })
+    }
+
+    /// The image's pixels, checked against its COCO record's size.
+    fn load_image(&self, image: &coco::Image) -> Result<RgbImage, StageError> {
+        let root = self.images.as_deref().ok_or_else(|| {
+            StageError::image(format!(
+                "image {}: a model needs its pixels and the run names no images folder",
+                image.id
+            ))
+        })?;
+        let path = root.join(&image.file_name);
+        let img = image::open(&path)
+            .map_err(|e| StageError::image(format!("{}: {e}", path.display())))?
+            .to_rgb8();
+        if img.dimensions() != (image.width, image.height) {
+            return Err(StageError::image(format!(
+                "{}: {}x{} pixels, but its COCO record (image {}) says {}x{}",
+                path.display(),
+                img.width(),
+                img.height(),
+                image.id,
+                image.width,
+                image.height
+            )));
+        }
+        Ok(img)
+    }
+}
+
+/// Why a stage could not run at all (as opposed to an object that got no box).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StageError {
+    /// `artifact_error`, `image_error` or `model_error`.
+    pub code: &'static str,
+    pub message: String,
+    /// Worth running again later (a model server was away).
+    pub transient: bool,
+}
+
+impl StageError {
+    fn artifact(message: String) -> Self {
+        Self {
+            code: "artifact_error",
+            message,
+            transient: false,
+        }
+    }
+
+    fn image(message: String) -> Self {
+        Self {
+            code: "image_error",
+            message,
+            transient: false,
+        }
+    }
+
+    fn model(e: &ModelError) -> Self {
+        Self {
+            code: "model_error",
+            message: e.to_string(),
+            transient: e.is_transient(),
+        }
+    }
+}
+
+impl std::fmt::Display for StageError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.code, self.message)
+    }
+}
+
 /// The artifacts folder of an image: its file stem, or its id when the name has none.
 pub fn image_stem(image: &coco::Image) -> String {
     Path::new(&image.file_name)
@@ -51,63 +177,159 @@ pub fn image_stem(image: &coco::Image) -> String {
         .map_or_else(|| image.id.to_string(), |s| s.to_string_lossy().to_string())
 }
 
-/// The scene stage on an image's artifacts. Errors name the file at fault.
+/// The scene stage: intrinsics, relative and metric depth from the models or artifacts
+/// the run names, aligned. Depth computed by models is stored in the scene cache for the
+/// object jobs. Errors name the file or model at fault.
 pub fn run_scene(
-    root: &Path,
+    sources: &Sources,
     image: &coco::Image,
     config: &PipelineConfig,
-) -> Result<(SceneGeometry, SceneSummary), String> {
-    let dir = image_dir(root, &image_stem(image));
-    let camera = read_camera(&dir)?;
-    let (w, h) = (camera.width, camera.height);
-    let aligned = read_depth(&dir.join("depth_map.npy"), w, h)?;
-    let source = if aligned.is_some() {
-        DepthSource::DepthMap
-    } else {
-        DepthSource::RelativeDepth
+) -> Result<(SceneGeometry, SceneSummary), StageError> {
+    let models = &sources.models;
+    if models.relative_geometry.is_none() && models.metric_depth.is_none() {
+        return scene_from_artifacts(sources, image, config);
+    }
+    let pixels = sources.load_image(image)?;
+    let relative = match &models.relative_geometry {
+        Some(m) => Some(
+            m.relative_geometry(&pixels)
+                .map_err(|e| StageError::model(&e))?,
+        ),
+        None => None,
     };
-    let relative = match aligned {
-        Some(_) => None,
-        None => read_depth(&dir.join("relative_depth.npy"), w, h)?,
+    let (w, h) = (image.width, image.height);
+    let camera = match relative.as_ref().and_then(|r| r.k_normalised) {
+        Some(k) => PinholeCamera::from_normalized(k, w, h).map_err(|e| {
+            StageError::model(&ModelError::BadResponse {
+                model: "relative geometry".into(),
+                message: format!("intrinsics: {e}"),
+            })
+        })?,
+        None => read_camera(&sources.artifact_dir(image, "the camera")?)
+            .map_err(StageError::artifact)?,
     };
-    let metric = match aligned {
-        Some(_) => None,
-        None => read_depth(&dir.join("metric_depth.npy"), w, h)?,
+    let relative_depth = match relative {
+        Some(r) => r.depth,
+        None => {
+            let dir = sources.artifact_dir(image, "relative depth")?;
+            let path = dir.join("relative_depth.npy");
+            read_depth(&path, w, h)
+                .map_err(StageError::artifact)?
+                .ok_or_else(|| StageError::artifact(format!("{}: missing", path.display())))?
+        }
     };
-    let scene = scene_stage(camera, aligned, relative.as_ref(), metric.as_ref(), config)?;
-    let summary = SceneSummary {
+    let metric_depth = match &models.metric_depth {
+        Some(m) => {
+            m.metric_depth(&pixels, Some(camera.fx))
+                .map_err(|e| StageError::model(&e))?
+                .depth
+        }
+        None => {
+            let dir = sources.artifact_dir(image, "metric depth")?;
+            let path = dir.join("metric_depth.npy");
+            read_depth(&path, w, h)
+                .map_err(StageError::artifact)?
+                .ok_or_else(|| StageError::artifact(format!("{}: missing", path.display())))?
+        }
+    };
+    let scene = scene_stage(
+        camera,
+        None,
+        Some(&relative_depth),
+        Some(&metric_depth),
+        config,
+    )
+    .map_err(|m| {
+        StageError::model(&ModelError::BadResponse {
+            model: "depth".into(),
+            message: format!("image {}: {m}", image.id),
+        })
+    })?;
+    let dir = sources.scene_cache_dir(image)?;
+    let path = dir.join(SCENE_DEPTH_FILE);
+    std::fs::create_dir_all(&dir)
+        .and_then(|()| {
+            std::fs::write(
+                &path,
+                write_npy_f32(&[h as usize, w as usize], &scene.depth.values_m),
+            )
+        })
+        .map_err(|e| StageError::artifact(format!("{}: {e}", path.display())))?;
+    let summary = summary_of(&scene, DepthSource::SceneCache);
+    Ok((scene, summary))
+}
+
+fn summary_of(scene: &SceneGeometry, source: DepthSource) -> SceneSummary {
+    SceneSummary {
         k: scene.camera.k_rows(),
-        width: w,
-        height: h,
+        width: scene.camera.width,
+        height: scene.camera.height,
         depth_source: source,
         alignment_scale: scene.alignment_scale,
         ground: scene
             .ground
             .map(|g| [g.normal.x, g.normal.y, g.normal.z, g.offset_m]),
+    }
+}
+
+fn scene_from_artifacts(
+    sources: &Sources,
+    image: &coco::Image,
+    config: &PipelineConfig,
+) -> Result<(SceneGeometry, SceneSummary), StageError> {
+    let dir = sources.artifact_dir(image, "the scene")?;
+    let camera = read_camera(&dir).map_err(StageError::artifact)?;
+    let (w, h) = (camera.width, camera.height);
+    let read = |file: &str| read_depth(&dir.join(file), w, h).map_err(StageError::artifact);
+    let aligned = read("depth_map.npy")?;
+    let source = if aligned.is_some() {
+        DepthSource::DepthMap
+    } else {
+        DepthSource::RelativeDepth
     };
+    let (relative, metric) = match aligned {
+        Some(_) => (None, None),
+        None => (read("relative_depth.npy")?, read("metric_depth.npy")?),
+    };
+    let scene = scene_stage(camera, aligned, relative.as_ref(), metric.as_ref(), config)
+        .map_err(|m| StageError::artifact(format!("{}: {m}", dir.display())))?;
+    let summary = summary_of(&scene, source);
     Ok((scene, summary))
 }
 
 /// Rebuilds the scene stage's output from its summary, without fitting again.
 pub fn load_scene(
-    root: &Path,
+    sources: &Sources,
     image: &coco::Image,
     summary: &SceneSummary,
-) -> Result<SceneGeometry, String> {
-    let dir = image_dir(root, &image_stem(image));
+) -> Result<SceneGeometry, StageError> {
     let camera = PinholeCamera::from_k(summary.k, summary.width, summary.height)
-        .map_err(|e| format!("scene summary of image {}: {e}", image.id))?;
-    let (file, scale) = match summary.depth_source {
-        DepthSource::DepthMap => ("depth_map.npy", 1.0),
-        DepthSource::RelativeDepth => ("relative_depth.npy", summary.alignment_scale),
+        .map_err(|e| StageError::artifact(format!("scene summary of image {}: {e}", image.id)))?;
+    let (path, scale) = match summary.depth_source {
+        DepthSource::DepthMap => (
+            sources.artifact_dir(image, "depth")?.join("depth_map.npy"),
+            1.0,
+        ),
+        DepthSource::RelativeDepth => (
+            sources
+                .artifact_dir(image, "depth")?
+                .join("relative_depth.npy"),
+            summary.alignment_scale,
+        ),
+        DepthSource::SceneCache => (sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE), 1.0),
     };
-    let path = dir.join(file);
-    let read = read_depth(&path, summary.width, summary.height)?
-        .ok_or_else(|| format!("{}: missing (the scene stage read it)", path.display()))?;
-    let depth = if summary.depth_source == DepthSource::DepthMap {
-        read
-    } else {
+    let read = read_depth(&path, summary.width, summary.height)
+        .map_err(StageError::artifact)?
+        .ok_or_else(|| {
+            StageError::artifact(format!(
+                "{}: missing (the scene stage wrote or read it)",
+                path.display()
+            ))
+        })?;
+    let depth = if summary.depth_source == DepthSource::RelativeDepth {
         crate::scaled_depth(&read, scale)
+    } else {
+        read
     };
     Ok(SceneGeometry {
         camera,
@@ -221,14 +443,43 @@ pub fn visibility_estimates(
         .collect()
 }
 
-/// The object stage for one annotation.
+/// The crop the image-to-3D stages see: side, pixels, and the share of it the object's
+/// longer side fills (the reference's 512 and 70 %).
+pub const CROP_SIDE_PX: u32 = 512;
+pub const CROP_FILL: f64 = 0.7;
+
+/// Why an object's pose could not be found: a recorded reason, or a stage that could not
+/// run.
+enum ObjectError {
+    Failure(Failure),
+    Stage(StageError),
+}
+
+impl From<Failure> for ObjectError {
+    fn from(f: Failure) -> Self {
+        ObjectError::Failure(f)
+    }
+}
+
+impl From<StageError> for ObjectError {
+    fn from(e: StageError) -> Self {
+        ObjectError::Stage(e)
+    }
+}
+
+fn model_err(e: ModelError) -> ObjectError {
+    ObjectError::Stage(StageError::model(&e))
+}
+
+/// The object stage for one annotation: a box, or the reason it got none. `Err` only for
+/// a model that was away or overloaded: the job is worth running again later.
 pub fn run_object(
-    root: &Path,
+    sources: &Sources,
     scene: &SceneGeometry,
     task: &ObjectTask,
     rules: &SelectionRules,
     config: &PipelineConfig,
-) -> ObjectOutcome {
+) -> Result<ObjectOutcome, StageError> {
     let ObjectTask {
         image,
         coco3d_image,
@@ -239,19 +490,19 @@ pub fn run_object(
     let mask = match select(annotation, image, rules) {
         Selection::Selected { mask } => mask.to_mask(),
         Selection::Skipped(reason) => {
-            return ObjectOutcome::unlabelled(
+            return Ok(ObjectOutcome::unlabelled(
                 "selection",
                 reason.code(),
                 serde_json::to_value(&reason).unwrap_or_default(),
-            )
+            ))
         }
     };
     let Some(category) = categories::by_name(category_name) else {
-        return ObjectOutcome::unlabelled(
+        return Ok(ObjectOutcome::unlabelled(
             "pipeline",
             "unknown_category",
             serde_json::json!({"category_id": annotation.category_id, "name": category_name}),
-        );
+        ));
     };
     let use_baseline = match config.method {
         Method::Labelany3d => false,
@@ -259,36 +510,23 @@ pub fn run_object(
         Method::Ensemble => visibility.unwrap_or(1.0) < config.ensemble_visibility,
     };
     if use_baseline {
-        return baseline_outcome(scene, &mask, task, category, config);
+        return Ok(baseline_outcome(scene, &mask, task, category, config));
     }
-    let dir = image_dir(root, &image_stem(image));
-    let result = read_mesh(&dir, annotation.id)
-        .map_err(|message| Failure::NoMesh { message })
-        .and_then(|mesh| {
-            let matches =
-                read_matches(&dir, annotation.id).map_err(|message| Failure::NoMesh { message })?;
-            match matches {
-                Some(m) if !config.model_free_pose => {
-                    object_stage_with_matches(scene, &mesh, &m, &mask, config)
-                }
-                // Neither a matcher nor matches: search the headings.
-                _ => {
-                    let elevation = read_elevation(&dir, annotation.id)
-                        .map_err(|message| Failure::NoMesh { message })?;
-                    crate::model_free::object_stage_model_free(
-                        scene,
-                        scene.ground.as_ref(),
-                        elevation,
-                        &mesh,
-                        &mask,
-                        config,
-                    )
-                }
-            }
-        });
-    let r = match result {
+    let result = match &sources.models.image_to_3d {
+        Some(model) => pose_from_models(sources, model.as_ref(), scene, task, &mask, config),
+        None => pose_from_artifacts(sources, scene, task, &mask, config),
+    };
+    let (r, model_ms) = match result {
         Ok(r) => r,
-        Err(f) => return ObjectOutcome::failed(&f),
+        Err(ObjectError::Failure(f)) => return Ok(ObjectOutcome::failed(&f)),
+        Err(ObjectError::Stage(e)) if e.transient => return Err(e),
+        Err(ObjectError::Stage(e)) => {
+            return Ok(ObjectOutcome::unlabelled(
+                "pipeline",
+                e.code,
+                serde_json::json!({"message": e.message}),
+            ))
+        }
     };
     let src = AnnotationSource {
         id: categories::COCO3D_ANNOTATION_ID_START_VAL + annotation.id,
@@ -298,13 +536,125 @@ pub fn run_object(
         coco_annotation_id: Some(annotation.id),
         score: Some(r.diagnostics.score),
         diagnostics: serde_json::to_value(&r.diagnostics).ok().map(|mut d| {
-            if let (Some(map), Some(v)) = (d.as_object_mut(), visibility) {
-                map.insert("visibility_estimate".into(), v.into());
+            if let Some(map) = d.as_object_mut() {
+                if let Some(v) = visibility {
+                    map.insert("visibility_estimate".into(), v.into());
+                }
+                if let Some(ms) = model_ms {
+                    map.insert("model_ms".into(), ms.into());
+                }
             }
             d
         }),
     };
-    labelled(&src, &r.box_in_cam)
+    Ok(labelled(&src, &r.box_in_cam))
+}
+
+/// The pose from the artifacts folder's mesh: by its matches, or by the heading search.
+fn pose_from_artifacts(
+    sources: &Sources,
+    scene: &SceneGeometry,
+    task: &ObjectTask,
+    mask: &la3d_formats::mask::Mask,
+    config: &PipelineConfig,
+) -> Result<(crate::ObjectResult, Option<f64>), ObjectError> {
+    let id = task.annotation.id;
+    let dir = sources.artifact_dir(task.image, "the mesh")?;
+    let no_mesh = |message| Failure::NoMesh { message };
+    let mesh = read_mesh(&dir, id).map_err(no_mesh)?;
+    let r = match read_matches(&dir, id).map_err(no_mesh)? {
+        Some(m) if !config.model_free_pose => {
+            object_stage_with_matches(scene, &mesh, &m, mask, config)?
+        }
+        // Neither a matcher nor matches: search the headings.
+        _ => {
+            let elevation = read_elevation(&dir, id).map_err(no_mesh)?;
+            crate::model_free::object_stage_model_free(
+                scene,
+                scene.ground.as_ref(),
+                elevation,
+                &mesh,
+                mask,
+                config,
+            )?
+        }
+    };
+    Ok((r, None))
+}
+
+/// The reference's object stages on models: super-resolved crop, amodal completion,
+/// elevation, image to 3D; then the pose by the matcher's two passes when the run has
+/// a matcher, else by the heading search. Returns the time spent in model calls too.
+fn pose_from_models(
+    sources: &Sources,
+    image_to_3d: &dyn la3d_models::ImageTo3dModel,
+    scene: &SceneGeometry,
+    task: &ObjectTask,
+    mask: &la3d_formats::mask::Mask,
+    config: &PipelineConfig,
+) -> Result<(crate::ObjectResult, Option<f64>), ObjectError> {
+    let models = &sources.models;
+    let started = std::time::Instant::now();
+    let pixels = sources.load_image(task.image)?;
+    let crop = object_crop(
+        &pixels,
+        mask,
+        models.super_resolution.as_ref(),
+        CROP_SIDE_PX,
+        CROP_FILL,
+    )
+    .map_err(model_err)?
+    .ok_or(Failure::NoMaskOverlap)?;
+    let completed = models
+        .amodal_completion
+        .complete(&crop.image, task.category_name)
+        .map_err(model_err)?;
+    let completed = paste_visible(&crop.image, &completed);
+    let elevation = match (&models.elevation, &sources.artifacts) {
+        (Some(m), _) => Some(m.elevation_deg(&completed).map_err(model_err)?),
+        (None, Some(root)) => read_elevation(
+            &image_dir(root, &image_stem(task.image)),
+            task.annotation.id,
+        )
+        .map_err(|message| Failure::NoMesh { message })?,
+        (None, None) => None,
+    };
+    let glb = image_to_3d.mesh_glb(&completed).map_err(model_err)?;
+    let mesh =
+        la3d_geometry::mesh::mesh_from_gltf(&glb, &la3d_geometry::mesh::no_external_resources)
+            .map_err(|e| Failure::MeshInvalid {
+                message: format!("the image-to-3D model's GLB: {e}"),
+            })?;
+    let mut model_ms = started.elapsed().as_secs_f64() * 1e3;
+    let r = match &models.matcher {
+        Some(matcher) => {
+            let (r, matcher_ms) = crate::matcher::object_stage_with_matcher(
+                scene,
+                &mesh,
+                &crop,
+                &completed,
+                elevation,
+                matcher.as_ref(),
+                mask,
+                config,
+            )
+            .map_err(|e| match e {
+                crate::matcher::MatcherError::Model(e) => model_err(e),
+                crate::matcher::MatcherError::Failure(f) => ObjectError::Failure(f),
+            })?;
+            model_ms += matcher_ms;
+            r
+        }
+        None => crate::model_free::object_stage_model_free(
+            scene,
+            scene.ground.as_ref(),
+            elevation,
+            &mesh,
+            mask,
+            config,
+        )?,
+    };
+    Ok((r, Some(model_ms)))
 }
 
 fn baseline_outcome(
@@ -363,6 +713,13 @@ pub struct DatasetSpec {
     pub coco: String,
     pub images: String,
     pub artifacts: Option<String>,
+    /// Where model-computed scene depth is kept for the object jobs (absent: the
+    /// artifacts folder); on a cluster, storage every worker sees.
+    #[serde(default)]
+    pub scene_cache: Option<String>,
+    /// Which backend serves each model capability (default: the artifacts folder).
+    #[serde(default)]
+    pub models: ModelsConfig,
     pub pipeline: PipelineConfig,
     pub selection: SelectionRules,
 }

@@ -2,12 +2,15 @@
 //! intrinsics per image) and the object stage (pose by 2D-3D matches and PnP, metric scale
 //! by depth ratios, an upright box), each ending in a box or a recorded reason.
 //!
-//! This first part runs on precomputed artifacts (the layout `la3d synth` writes and the
-//! README documents); model backends (ONNX, remote) plug in behind the same stages later.
+//! Model outputs come from precomputed artifacts (the layout `la3d synth` writes and the
+//! README documents) or from model backends (`la3d-models`: ONNX, remote, built in), per
+//! capability, as the run's models file says.
 
 pub mod artifacts;
 pub mod baseline;
+pub mod crop;
 pub mod jobs;
+pub mod matcher;
 pub mod model_free;
 pub mod priors;
 pub mod run;
@@ -113,6 +116,10 @@ pub enum Failure {
     NoPrior {
         category: String,
     },
+    /// A model backend gave up or answered wrongly (see the message).
+    ModelError {
+        message: String,
+    },
 }
 
 impl Failure {
@@ -126,6 +133,7 @@ impl Failure {
             Failure::BoxFailed { .. } => "box_failed",
             Failure::MaskTooSmall { .. } => "mask_too_small",
             Failure::NoPrior { .. } => "no_prior",
+            Failure::ModelError { .. } => "model_error",
         }
     }
 }

@@ -1,10 +1,9 @@
-//! A whole dataset through the stages in one process, on precomputed artifacts: the
+//! A whole dataset through the stages in one process: the
 //! reference the service's output is checked against. Selection, the scene stage per
 //! image, the object stage per selected object, and the COCO3D labels with every object
 //! that got no box listed with its reason.
 
 use std::collections::{BTreeSet, HashMap};
-use std::path::Path;
 
 use la3d_formats::categories;
 use la3d_formats::coco::{Dataset, DatasetIndex};
@@ -13,7 +12,7 @@ use la3d_formats::selection::{select, Selection, SelectionRules};
 use serde::Serialize;
 
 use crate::jobs::{
-    coco3d_image, run_object, run_scene, visibility_estimates, ObjectOutcome, ObjectTask,
+    coco3d_image, run_object, run_scene, visibility_estimates, ObjectOutcome, ObjectTask, Sources,
 };
 use crate::PipelineConfig;
 
@@ -62,12 +61,12 @@ pub fn used_categories(omni3d_ids: &BTreeSet<u32>) -> Vec<Category> {
         .collect()
 }
 
-/// Labels `coco` with the artifacts under `root`. COCO3D image ids follow COCO3D's
+/// Labels `coco` with the models and artifacts of `sources`. COCO3D image ids follow COCO3D's
 /// numbering (val: 1,000,000 + the image's position in the COCO file), annotation ids
 /// 100,000,000 + the COCO annotation id; the COCO ids are kept beside them.
 pub fn label_dataset(
     coco: &Dataset,
-    root: &Path,
+    sources: &Sources,
     rules: &SelectionRules,
     config: &PipelineConfig,
 ) -> (Coco3dFile, RunReport) {
@@ -106,9 +105,9 @@ pub fn label_dataset(
                 detail,
             })
         };
-        let scene = match run_scene(root, image, config) {
+        let scene = match run_scene(sources, image, config) {
             Ok((scene, _)) => scene,
-            Err(message) => {
+            Err(e) => {
                 for a in &anns {
                     if let Selection::Skipped(reason) = select(a, image, rules) {
                         record(a, "selection", reason.code(), serde_json::json!(reason));
@@ -117,7 +116,7 @@ pub fn label_dataset(
                             a,
                             "pipeline",
                             "scene_failed",
-                            serde_json::json!({"message": message}),
+                            serde_json::json!({"code": e.code, "message": e.message}),
                         );
                     }
                 }
@@ -134,7 +133,16 @@ pub fn label_dataset(
                 category_name: coco_names.get(&a.category_id).copied().unwrap_or(""),
                 visibility: v,
             };
-            match run_object(root, &scene, &task, rules, config) {
+            // In one process there is no queue to retry a model that was away later: the
+            // object is listed with the model's error instead.
+            let outcome = run_object(sources, &scene, &task, rules, config).unwrap_or_else(|e| {
+                ObjectOutcome::Unlabelled {
+                    stage: "pipeline".into(),
+                    code: e.code.into(),
+                    detail: serde_json::json!({"message": e.message, "transient": true}),
+                }
+            });
+            match outcome {
                 ObjectOutcome::Labelled { annotation } => {
                     report.selected += 1;
                     report.boxes += 1;

@@ -30,7 +30,7 @@ fn own_ious_and_scores(
     .unwrap();
     let (labels, report) = label_dataset(
         &coco,
-        &dir.join("artifacts"),
+        &la3d_pipeline::jobs::Sources::artifacts(&dir.join("artifacts")),
         &SelectionRules::default(),
         config,
     );
@@ -196,6 +196,7 @@ fn a_scene_rebuilt_from_its_summary_is_the_scene_the_stage_computed() {
     )
     .unwrap();
     let root = dir.join("artifacts");
+    let sources = la3d_pipeline::jobs::Sources::artifacts(&root);
     let config = PipelineConfig::default();
     for image in &coco.images {
         for drop_aligned in [false, true] {
@@ -204,7 +205,7 @@ fn a_scene_rebuilt_from_its_summary_is_the_scene_the_stage_computed() {
                 std::fs::remove_file(stem_dir.join("depth_map.npy")).unwrap();
             }
             assert!(stem_dir.join("relative_depth.npy").is_file());
-            let (scene, summary) = run_scene(&root, image, &config).unwrap();
+            let (scene, summary) = run_scene(&sources, image, &config).unwrap();
             let expected = if drop_aligned {
                 DepthSource::RelativeDepth
             } else {
@@ -212,7 +213,7 @@ fn a_scene_rebuilt_from_its_summary_is_the_scene_the_stage_computed() {
             };
             assert_eq!(summary.depth_source, expected);
             let json = serde_json::to_string(&summary).unwrap();
-            let back = load_scene(&root, image, &serde_json::from_str(&json).unwrap()).unwrap();
+            let back = load_scene(&sources, image, &serde_json::from_str(&json).unwrap()).unwrap();
             let bits = |d: &DepthMap| d.values_m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
             assert!(bits(&back.depth) == bits(&scene.depth), "depth differs");
             assert_eq!(back.camera, scene.camera);
@@ -221,9 +222,9 @@ fn a_scene_rebuilt_from_its_summary_is_the_scene_the_stage_computed() {
     }
     let gone = coco.images[0].clone();
     std::fs::remove_file(root.join(image_stem(&gone)).join("relative_depth.npy")).unwrap();
-    let summary = run_scene(&root, &coco.images[1], &config).unwrap().1;
-    let err = load_scene(&root, &gone, &summary).unwrap_err();
-    assert!(err.contains("relative_depth.npy"), "{err}");
+    let summary = run_scene(&sources, &coco.images[1], &config).unwrap().1;
+    let err = load_scene(&sources, &gone, &summary).unwrap_err();
+    assert!(err.message.contains("relative_depth.npy"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -286,7 +287,7 @@ fn without_matches_the_heading_search_finds_the_pose_and_beats_the_baseline() {
     .unwrap();
     let (labels, _) = label_dataset(
         &coco,
-        &dir.join("artifacts"),
+        &la3d_pipeline::jobs::Sources::artifacts(&dir.join("artifacts")),
         &SelectionRules::default(),
         &PipelineConfig::default(),
     );

@@ -2,6 +2,9 @@
 //! library crates need not): unique temporary folders, the shared reference data, and
 //! synthetic datasets written to disk.
 
+pub mod cuboid;
+pub mod kserve;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 

@@ -20,6 +20,15 @@ pub struct SubmitDataset {
     /// Precomputed model outputs (see the README's layout).
     #[serde(default)]
     pub artifacts: Option<String>,
+    /// Where depth computed by models is kept for the object jobs (default: the artifacts
+    /// folder); a folder under a data root that every worker sees.
+    #[serde(default)]
+    pub scene_cache: Option<String>,
+    /// Which backend serves each model capability: the models file's content as JSON
+    /// (the README's table; default: everything from the artifacts folder).
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub models: Option<serde_json::Value>,
     /// Overrides of the pipeline's settings (`PipelineConfig` fields).
     #[serde(default)]
     #[schema(value_type = Option<Object>)]

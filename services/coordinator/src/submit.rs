@@ -6,6 +6,7 @@ use std::path::{Component, Path, PathBuf};
 
 use la3d_formats::coco::{parse_instances, DatasetIndex};
 use la3d_formats::selection::{select, Selection, SelectionRules};
+use la3d_models::ModelsConfig;
 use la3d_pipeline::jobs::{DatasetSpec, ObjectPayload, ScenePayload};
 use la3d_pipeline::PipelineConfig;
 use la3d_store::{JobKind, NewDataset, NewJob, SkippedObject};
@@ -81,6 +82,13 @@ pub fn build_dataset(
         .as_deref()
         .map(|a| resolve_under_roots("artifacts", a, roots))
         .transpose()?;
+    let scene_cache = body
+        .scene_cache
+        .as_deref()
+        // It must exist already: only an existing folder can be checked against the roots.
+        .map(|c| resolve_under_roots("scene_cache", c, roots))
+        .transpose()?;
+    let models: ModelsConfig = overrides("models", &body.models)?;
     let pipeline: PipelineConfig = overrides("pipeline", &body.pipeline)?;
     let selection: SelectionRules = overrides("selection", &body.selection)?;
     let bytes = std::fs::read(&coco_path).map_err(|e| {
@@ -102,6 +110,8 @@ pub fn build_dataset(
         coco: name,
         images: images.display().to_string(),
         artifacts: artifacts.map(|a| a.display().to_string()),
+        scene_cache: scene_cache.map(|c| c.display().to_string()),
+        models,
         pipeline,
         selection,
     };

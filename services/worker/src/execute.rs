@@ -1,14 +1,15 @@
 //! One leased job, run to its result: the pipeline's scene or object stage on the
-//! dataset's artifacts, or nothing at all for the queue benchmark's no-op jobs.
+//! dataset's models and artifacts, or nothing at all for the queue benchmark's no-op jobs.
 
-use std::collections::BTreeMap;
-use std::path::Path;
+use std::collections::{BTreeMap, HashMap};
+use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 use la3d_coordinator::model::LeasedJob;
+use la3d_models::Models;
 use la3d_pipeline::jobs::{
     coco3d_image, load_scene, run_object, run_scene, DatasetSpec, ObjectOutcome, ObjectPayload,
-    ObjectTask, ScenePayload, SceneResult,
+    ObjectTask, ScenePayload, SceneResult, Sources, StageError,
 };
 
 /// A finished job, ready to post.
@@ -50,19 +51,43 @@ fn encode<T: serde::Serialize>(v: &T) -> Result<serde_json::Value, Failed> {
     serde_json::to_value(v).map_err(|e| permanent("internal", e.to_string()))
 }
 
-fn artifacts_root(job: &LeasedJob, spec: &DatasetSpec) -> Result<std::path::PathBuf, Failed> {
-    // Without precomputed artifacts the stages need model backends, which this worker
-    // does not have yet: say so rather than guess.
-    spec.artifacts.as_deref().map(Into::into).ok_or_else(|| {
-        permanent(
-            "no_model_backend",
-            format!(
-                "job {}: the dataset has no artifacts folder and this worker has no model \
-                 backends configured",
-                job.id
-            ),
-        )
+/// Where the dataset's inputs are and what serves its models. Loaded backends (ONNX
+/// sessions, HTTP clients) are kept per models configuration for the process's life, so
+/// a model file is read once, not once per job.
+fn sources(job: &LeasedJob, spec: &DatasetSpec) -> Result<Sources, Failed> {
+    static LOADED: OnceLock<Mutex<HashMap<String, Models>>> = OnceLock::new();
+    let key =
+        serde_json::to_string(&spec.models).map_err(|e| permanent("internal", e.to_string()))?;
+    let cache = LOADED.get_or_init(Default::default);
+    let cached = cache.lock().ok().and_then(|c| c.get(&key).cloned());
+    let models = match cached {
+        Some(m) => m,
+        None => {
+            let m = Models::load(&spec.models).map_err(|e| Failed {
+                code: "model_error".into(),
+                message: format!("job {}: loading the models: {e}", job.id),
+                transient: e.is_transient(),
+            })?;
+            if let Ok(mut c) = cache.lock() {
+                c.insert(key, m.clone());
+            }
+            m
+        }
+    };
+    Ok(Sources {
+        artifacts: spec.artifacts.as_deref().map(Into::into),
+        images: Some(spec.images.clone().into()),
+        scene_cache: spec.scene_cache.as_deref().map(Into::into),
+        models,
     })
+}
+
+fn stage_failed(e: StageError) -> Failed {
+    Failed {
+        code: e.code.to_string(),
+        message: e.message,
+        transient: e.transient,
+    }
 }
 
 pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
@@ -84,9 +109,9 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
         "scene" => {
             let spec: DatasetSpec = decode(job, "dataset spec", &job.dataset_spec)?;
             let payload: ScenePayload = decode(job, "payload", &job.payload)?;
-            let root = artifacts_root(job, &spec)?;
-            let (scene, summary) = run_scene(&root, &payload.image, &spec.pipeline)
-                .map_err(|m| permanent("artifact_error", m))?;
+            let sources = sources(job, &spec)?;
+            let (scene, summary) =
+                run_scene(&sources, &payload.image, &spec.pipeline).map_err(stage_failed)?;
             let result = SceneResult {
                 image: coco3d_image(payload.position, &payload.image, &scene.camera),
                 summary,
@@ -109,9 +134,9 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
                 "scene result",
                 job.scene.as_ref().unwrap_or(&serde_json::Value::Null),
             )?;
-            let root = artifacts_root(job, &spec)?;
-            let scene = load_scene(Path::new(&root), &payload.image, &scene_result.summary)
-                .map_err(|m| permanent("artifact_error", m))?;
+            let sources = sources(job, &spec)?;
+            let scene = load_scene(&sources, &payload.image, &scene_result.summary)
+                .map_err(stage_failed)?;
             let image = coco3d_image(payload.position, &payload.image, &scene.camera);
             let task = ObjectTask {
                 image: &payload.image,
@@ -120,7 +145,8 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
                 category_name: &payload.category_name,
                 visibility: payload.visibility,
             };
-            let outcome = run_object(&root, &scene, &task, &spec.selection, &spec.pipeline);
+            let outcome = run_object(&sources, &scene, &task, &spec.selection, &spec.pipeline)
+                .map_err(stage_failed)?;
             let mut stage_ms =
                 BTreeMap::from([("object".to_string(), started.elapsed().as_secs_f64() * 1e3)]);
             let score = match &outcome {

@@ -214,7 +214,7 @@ async fn workers_over_http_label_a_dataset_as_the_in_process_run_does(backend: B
     .unwrap();
     let (direct, _) = label_dataset(
         &coco,
-        &dir.join("artifacts"),
+        &la3d_pipeline::jobs::Sources::artifacts(&dir.join("artifacts")),
         &SelectionRules::default(),
         &PipelineConfig::default(),
     );
