@@ -8,6 +8,7 @@ Each model computes something simple that a test can predict exactly:
   points.onnx         image -> points [1,H,W,3] = (R, G, 0.5 + 2 R + G), intrinsics [1,3,3] constant
   metric_focal.onnx   image [1,3,32,32] (fixed), f_px [1] -> depth [1,32,32] = (0.5 + 2 R + G) * f_px / 100
   sr_invert.onnx      lr [1,3,16,16] -> hr [1,3,64,64] = nearest x4 of (1 - lr)
+  sr_nearest.onnx     lr [1,3,32,32] -> hr [1,3,128,128] = nearest x4 of lr
   sr_blur.onnx        lr [1,3,16,16] -> hr [1,3,64,64] = nearest x4 of a 3x3 box blur (zero padding)
   sr_x2.onnx          lr [1,3,16,16] -> hr [1,3,32,32] (a wrong factor, for the error test)
 """
@@ -110,6 +111,10 @@ def invert_body():
     return [helper.make_node("Sub", ["one", "lr"], ["body"])], [one]
 
 
+def identity_body():
+    return [helper.make_node("Identity", ["lr"], ["body"])], []
+
+
 def blur_body():
     w = np.zeros((3, 3, 3, 3), np.float32)
     for c in range(3):
@@ -128,6 +133,7 @@ def main():
     sr(out_dir, "sr_invert", invert_body)
     sr(out_dir, "sr_blur", blur_body)
     sr(out_dir, "sr_x2", invert_body, factor=2)
+    sr(out_dir, "sr_nearest", identity_body, tile=32)
 
 
 if __name__ == "__main__":

@@ -415,12 +415,16 @@ fn shade(
     setups: &mut Vec<Option<RayBary>>,
     out: &mut Vec<[u8; 3]>,
 ) {
-    let mut lut = [0.0f32; 256];
-    for (i, v) in lut.iter_mut().enumerate() {
-        *v = srgb_to_linear(i as u8);
-    }
+    // Both tables cost more to build than shading a small object: built once per process.
+    static TABLES: std::sync::OnceLock<([f32; 256], SrgbEncoder)> = std::sync::OnceLock::new();
+    let (lut, encoder) = TABLES.get_or_init(|| {
+        let mut lut = [0.0f32; 256];
+        for (i, v) in lut.iter_mut().enumerate() {
+            *v = srgb_to_linear(i as u8);
+        }
+        (lut, SrgbEncoder::new())
+    });
     let default_material = crate::mesh::Material::default();
-    let encoder = SrgbEncoder::new();
     // Constants are built for visible triangles only.
     setups.clear();
     setups.resize(mesh.triangles.len(), None);
@@ -463,7 +467,7 @@ fn shade(
                 let [t0, t1, t2] = tri.map(|i| uvs[i as usize]);
                 let u = bary[0] * t0[0] + bary[1] * t1[0] + bary[2] * t2[0];
                 let v = bary[0] * t0[1] + bary[1] * t1[1] + bary[2] * t2[1];
-                let s = sample_texture(tex, &lut, u, v);
+                let s = sample_texture(tex, lut, u, v);
                 for k in 0..3 {
                     c[k] *= s[k];
                 }

@@ -62,8 +62,10 @@ fn answer(memory: &Memory, model: &str, body: &Value) -> Answer {
         "int_depth" => {
             let img = image_input(body, "image").to_rgb8();
             let (w, h) = img.dimensions();
-            one(json!({"name": "depth", "shape": [h, w], "datatype": "INT32",
-                       "data": vec![1; (w * h) as usize]}))
+            one(
+                json!({"name": "depth", "shape": [h, w], "datatype": "INT32",
+                       "data": vec![1; (w * h) as usize]}),
+            )
         }
         "short_depth" => one(fp32_output("depth", &[2, 2], &[1.0; 4])),
         "lying_shape" => one(json!({"name": "depth", "shape": [4, 4], "datatype": "FP32",
@@ -78,7 +80,10 @@ fn answer(memory: &Memory, model: &str, body: &Value) -> Answer {
         }
         "sr_x2" => {
             let img = image_input(body, "image").to_rgb8();
-            one(bytes_output("image", &png(&RgbImage::new(img.width() * 2, img.height() * 2))))
+            one(bytes_output(
+                "image",
+                &png(&RgbImage::new(img.width() * 2, img.height() * 2)),
+            ))
         }
         "amodal" => {
             let prompt = input(body, "prompt")
@@ -96,7 +101,16 @@ fn answer(memory: &Memory, model: &str, body: &Value) -> Answer {
         }
         "matcher" => {
             let (q, r) = (image_input(body, "query"), image_input(body, "reference"));
-            let data = [0.0, 0.0, 0.0, 0.0, q.width() as f32, q.height() as f32, r.width() as f32, r.height() as f32];
+            let data = [
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                q.width() as f32,
+                q.height() as f32,
+                r.width() as f32,
+                r.height() as f32,
+            ];
             one(fp32_output("matches", &[2, 4], &data))
         }
         other => Answer::Status(404, format!("unknown model {other}")),
@@ -106,7 +120,9 @@ fn answer(memory: &Memory, model: &str, body: &Value) -> Answer {
 fn spawn_server() -> (KserveServer, Arc<Memory>) {
     let memory = Arc::new(Memory::default());
     let m = memory.clone();
-    let server = spawn_kserve(Arc::new(move |model: &str, body: &Value| answer(&m, model, body)));
+    let server = spawn_kserve(Arc::new(move |model: &str, body: &Value| {
+        answer(&m, model, body)
+    }));
     (server, memory)
 }
 
@@ -215,11 +231,7 @@ fn an_overloaded_server_is_retried_with_backoff_and_a_dead_one_is_reported_as_tr
         err.is_transient() && err.to_string().contains("overloaded"),
         "{err}"
     );
-    assert_eq!(
-        server.calls("down"),
-        4,
-        "the first attempt and 3 retries"
-    );
+    assert_eq!(server.calls("down"), 4, "the first attempt and 3 retries");
 
     // A 404 is the same next time: no retry, not transient.
     let err = model(&url, "nonexistent")

@@ -17,7 +17,7 @@ use la3d_formats::mask::Mask;
 use la3d_geometry::frames::{opencv_from_yup, Similarity3};
 use la3d_geometry::mesh::TriangleMesh;
 use la3d_geometry::pnp::{solve_pnp_ransac, PnpRansacConfig};
-use la3d_geometry::raster::{point_at, render, Render, RenderOptions};
+use la3d_geometry::raster::{point_at, render_into, Render, RenderOptions};
 use la3d_geometry::{PinholeCamera, Point2, Point3, Rotation3, Vector3};
 use la3d_models::{MatcherModel, ModelError, PixelMatch, RgbImage, RgbaImage};
 use nalgebra::Translation3;
@@ -67,11 +67,15 @@ pub fn view_pose(azimuth_rad: f64, elevation_deg: f64) -> Similarity3 {
 }
 
 fn rgb_of(render: &Render) -> RgbImage {
-    let rgb = render.rgb.as_deref().unwrap_or_default();
-    RgbImage::from_fn(render.width, render.height, |x, y| {
-        let i = (y * render.width + x) as usize;
-        image::Rgb(rgb.get(i).copied().unwrap_or([0, 0, 0]))
-    })
+    let bytes = render
+        .rgb
+        .as_deref()
+        .unwrap_or_default()
+        .as_flattened()
+        .to_vec();
+    // A shaded render has one colour per pixel; an unshaded one gives a black image.
+    RgbImage::from_raw(render.width, render.height, bytes)
+        .unwrap_or_else(|| RgbImage::new(render.width, render.height))
 }
 
 /// The crop's colour with everything outside the (completed) object black, as the
@@ -149,6 +153,7 @@ pub fn object_stage_with_matcher(
     observed: &Mask,
     config: &PipelineConfig,
 ) -> Result<(ObjectResult, f64), MatcherError> {
+    let started = std::time::Instant::now();
     mesh.validate().map_err(|e| Failure::MeshInvalid {
         message: e.to_string(),
     })?;
@@ -188,12 +193,13 @@ pub fn object_stage_with_matcher(
         m
     };
     let elevation = elevation_deg.unwrap_or(0.0);
+    let mut view = Render::empty();
     let mut best: Option<(usize, Similarity3)> = None;
     let mut last_error = String::from("no view gave 6 usable matches");
     for k in 0..AZIMUTHS {
         let azimuth = k as f64 * std::f64::consts::TAU / AZIMUTHS as f64;
         let pose = view_pose(azimuth, elevation);
-        let view = render(&mesh, &render_cam, &pose, &options);
+        render_into(&mut view, &mesh, &render_cam, &pose, &options);
         let matches = timed_match(&query, &rgb_of(&view))?;
         let (points, pixels) = lift(&matches, (side, side), &view, &render_cam, &pose);
         if points.len() < 6 {
@@ -215,7 +221,7 @@ pub fn object_stage_with_matcher(
     })?;
     // Second pass: what the crop would show at the first pose, matched again; the query's
     // pixels go back to the original image for PnP with the scene's camera.
-    let view = render(&mesh, &crop_cam, &first_pose, &options);
+    render_into(&mut view, &mesh, &crop_cam, &first_pose, &options);
     let matches = timed_match(&query, &rgb_of(&view))?;
     let (points, pixels) = lift(&matches, (side, side), &view, &crop_cam, &first_pose);
     let rows: Vec<[f64; 5]> = points
@@ -228,5 +234,10 @@ pub fn object_stage_with_matcher(
         .collect();
     let mut result = object_stage_with_matches(scene, &mesh, &rows, observed, config)?;
     result.diagnostics.pose = "matcher";
+    // The pose's geometry: both passes' renders, lifting and PnP, without the matcher's
+    // own time (a model's, reported apart).
+    let times = &mut result.diagnostics.stage_ms;
+    let elapsed_ms = started.elapsed().as_secs_f64() * 1e3;
+    times.pose = (elapsed_ms - matcher_ms - times.scale - times.box_fit).max(times.pose);
     Ok((result, matcher_ms))
 }

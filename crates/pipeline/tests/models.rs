@@ -17,9 +17,11 @@ use la3d_models::{
     AmodalCompletionModel, ElevationModel, ImageTo3dModel, MatcherModel, ModelError, Models,
     PixelMatch, RgbImage, RgbaImage,
 };
-use la3d_pipeline::jobs::{coco3d_image, run_object, run_scene, ObjectOutcome, ObjectTask, Sources};
+use la3d_pipeline::jobs::{
+    coco3d_image, run_object, run_scene, ObjectOutcome, ObjectTask, Sources,
+};
 use la3d_pipeline::PipelineConfig;
-use la3d_testkit::cuboid::{coloured_cuboid, colour_matches, cuboid_pose, write_cuboid_scene};
+use la3d_testkit::cuboid::{colour_matches, coloured_cuboid, cuboid_pose, write_cuboid_scene};
 
 const ELEVATION_DEG: f64 = 15.0;
 
@@ -178,15 +180,23 @@ fn metric_server() -> la3d_testkit::kserve::KserveServer {
             return Answer::Status(503, "overloaded".into());
         }
         let img = image_input(body, "image").to_rgb8();
-        let focal = input(body, "focal_px").and_then(|f| f["data"][0].as_f64()).unwrap_or(0.0) as f32;
+        let focal = input(body, "focal_px")
+            .and_then(|f| f["data"][0].as_f64())
+            .unwrap_or(0.0) as f32;
         let depth: Vec<f32> = img.pixels().map(|p| formula(p) * focal / 100.0).collect();
-        Answer::Outputs(vec![fp32_output("depth", &[img.height() as usize, img.width() as usize], &depth)])
+        Answer::Outputs(vec![fp32_output(
+            "depth",
+            &[img.height() as usize, img.width() as usize],
+            &depth,
+        )])
     }))
 }
 
 #[test]
 fn the_scene_stage_runs_onnx_relative_geometry_and_remote_metric_depth_and_keeps_the_result() {
-    let Some(onnx) = la3d_testkit::onnx_setup() else { return };
+    let Some(onnx) = la3d_testkit::onnx_setup() else {
+        return;
+    };
     let server = metric_server();
     let dir = la3d_testkit::temp_dir("models-scene");
     let (w, h) = (64u32, 48u32);
@@ -233,20 +243,40 @@ fn the_scene_stage_runs_onnx_relative_geometry_and_remote_metric_depth_and_keeps
         h,
     )
     .unwrap();
-    assert!((scene.camera.fx - expected.fx).abs() < 1e-4 && (scene.camera.cy - expected.cy).abs() < 1e-4);
+    assert!(
+        (scene.camera.fx - expected.fx).abs() < 1e-4
+            && (scene.camera.cy - expected.cy).abs() < 1e-4
+    );
     // The remote model got that focal length; alignment scales the relative depth onto
     // its answer: formula * fx / 100 at every pixel.
     let scale = scene.camera.fx / 100.0;
-    assert!((scene.alignment_scale - scale).abs() < 1e-4 * scale, "{}", scene.alignment_scale);
+    assert!(
+        (scene.alignment_scale - scale).abs() < 1e-4 * scale,
+        "{}",
+        scene.alignment_scale
+    );
     for (i, p) in img.pixels().enumerate() {
         let want = f64::from(formula(p)) * scale;
-        assert!((f64::from(scene.depth.values_m[i]) - want).abs() < 1e-4 * want, "pixel {i}");
+        assert!(
+            (f64::from(scene.depth.values_m[i]) - want).abs() < 1e-4 * want,
+            "pixel {i}"
+        );
     }
-    assert_eq!(summary.depth_source, la3d_pipeline::jobs::DepthSource::SceneCache);
-    assert!(dir.join("cache/a").join(la3d_pipeline::jobs::SCENE_DEPTH_FILE).is_file());
+    assert_eq!(
+        summary.depth_source,
+        la3d_pipeline::jobs::DepthSource::SceneCache
+    );
+    assert!(dir
+        .join("cache/a")
+        .join(la3d_pipeline::jobs::SCENE_DEPTH_FILE)
+        .is_file());
     let back = la3d_pipeline::jobs::load_scene(&sources, &image, &summary).unwrap();
-    let bits = |d: &la3d_geometry::DepthMap| d.values_m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
-    assert!(bits(&back.depth) == bits(&scene.depth), "the object jobs see the scene's depth");
+    let bits =
+        |d: &la3d_geometry::DepthMap| d.values_m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    assert!(
+        bits(&back.depth) == bits(&scene.depth),
+        "the object jobs see the scene's depth"
+    );
 
     // A metric server that is down: a transient error for the queue to retry.
     let down = la3d_models::ModelsConfig::parse(&text.replace("\"metric\"", "\"down\"")).unwrap();
@@ -255,13 +285,41 @@ fn the_scene_stage_runs_onnx_relative_geometry_and_remote_metric_depth_and_keeps
         r.retries = 1;
         r.backoff_ms = 5;
     }
-    let err = run_scene(&Sources { models: Models::load(&cfg).unwrap(), ..sources.clone() }, &image, &PipelineConfig::default()).unwrap_err();
-    assert!(err.transient && err.code == "model_error" && err.message.contains("overloaded"), "{err}");
+    let err = run_scene(
+        &Sources {
+            models: Models::load(&cfg).unwrap(),
+            ..sources.clone()
+        },
+        &image,
+        &PipelineConfig::default(),
+    )
+    .unwrap_err();
+    assert!(
+        err.transient && err.code == "model_error" && err.message.contains("overloaded"),
+        "{err}"
+    );
     // An image whose size disagrees with its record, and a run without an images folder.
-    let wrong = la3d_formats::coco::Image { width: w + 1, ..image.clone() };
+    let wrong = la3d_formats::coco::Image {
+        width: w + 1,
+        ..image.clone()
+    };
     let err = run_scene(&sources, &wrong, &PipelineConfig::default()).unwrap_err();
-    assert!(err.code == "image_error" && err.message.contains("a.png") && err.message.contains("65x48"), "{err}");
-    let err = run_scene(&Sources { images: None, ..sources.clone() }, &image, &PipelineConfig::default()).unwrap_err();
-    assert!(err.code == "image_error" && err.message.contains("images folder"), "{err}");
+    assert!(
+        err.code == "image_error" && err.message.contains("a.png") && err.message.contains("65x48"),
+        "{err}"
+    );
+    let err = run_scene(
+        &Sources {
+            images: None,
+            ..sources.clone()
+        },
+        &image,
+        &PipelineConfig::default(),
+    )
+    .unwrap_err();
+    assert!(
+        err.code == "image_error" && err.message.contains("images folder"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

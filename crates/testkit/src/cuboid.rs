@@ -77,7 +77,9 @@ pub fn write_cuboid_scene(dir: &Path, pose: &Similarity3) -> (Dataset, CuboidSce
     write("images/scene.png", png.get_ref());
     write(
         "artifacts/scene/cam_params.json",
-        serde_json::json!({"K": camera.k_rows(), "W": 640, "H": 480}).to_string().as_bytes(),
+        serde_json::json!({"K": camera.k_rows(), "W": 640, "H": 480})
+            .to_string()
+            .as_bytes(),
     );
     write(
         "artifacts/scene/depth_map.npy",

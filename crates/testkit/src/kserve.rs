@@ -51,7 +51,9 @@ impl KserveServer {
     }
 }
 
-fn respond(answer: Answer) -> std::pin::Pin<Box<dyn std::future::Future<Output = Response> + Send>> {
+fn respond(
+    answer: Answer,
+) -> std::pin::Pin<Box<dyn std::future::Future<Output = Response> + Send>> {
     Box::pin(async move {
         match answer {
             Answer::Outputs(outputs) => {
@@ -103,9 +105,9 @@ pub fn spawn_kserve(handler: Arc<Handler>) -> KserveServer {
                 .route(
                     "/v2/models/{model}/infer",
                     post(
-                        |State(s): State<Arc<Shared>>, Path(model): Path<String>, Json(body): Json<Value>| {
-                            infer(s, model, body)
-                        },
+                        |State(s): State<Arc<Shared>>,
+                         Path(model): Path<String>,
+                         Json(body): Json<Value>| { infer(s, model, body) },
                     ),
                 )
                 .route(
@@ -129,7 +131,10 @@ pub fn spawn_kserve(handler: Arc<Handler>) -> KserveServer {
 
 /// The request's input tensor `name`.
 pub fn input<'a>(body: &'a Value, name: &str) -> Option<&'a Value> {
-    body["inputs"].as_array()?.iter().find(|i| i["name"] == name)
+    body["inputs"]
+        .as_array()?
+        .iter()
+        .find(|i| i["name"] == name)
 }
 
 /// The image in the request's BYTES input `name` (base64 PNG).

@@ -1,0 +1,103 @@
+//! The matcher path's geometry per object (renders at 8 azimuths and the re-render, lifting,
+//! both PnP passes, metric scale, the box), without the matcher's own time, on the test
+//! kit's cuboid at 12 poses. Prints a table:
+//!
+//!     cargo bench -p la3d-pipeline --bench matcher_path
+
+use std::sync::Arc;
+
+use la3d_formats::selection::SelectionRules;
+use la3d_geometry::mesh::mesh_to_glb;
+use la3d_geometry::{Point3, Vector3};
+use la3d_models::{
+    ElevationModel, ImageTo3dModel, MatcherModel, ModelError, Models, PixelMatch, RgbImage,
+    RgbaImage,
+};
+use la3d_pipeline::jobs::{
+    coco3d_image, run_object, run_scene, ObjectOutcome, ObjectTask, Sources,
+};
+use la3d_pipeline::PipelineConfig;
+use la3d_testkit::cuboid::{colour_matches, coloured_cuboid, cuboid_pose, write_cuboid_scene};
+
+struct Mesh;
+impl ImageTo3dModel for Mesh {
+    fn mesh_glb(&self, _: &RgbaImage) -> Result<Vec<u8>, ModelError> {
+        Ok(mesh_to_glb(
+            &coloured_cuboid().map_positions(|p| Point3::from(p.coords / 2.0)),
+        ))
+    }
+}
+struct Elevation;
+impl ElevationModel for Elevation {
+    fn elevation_deg(&self, _: &RgbaImage) -> Result<f64, ModelError> {
+        Ok(15.0)
+    }
+}
+struct Colours;
+impl MatcherModel for Colours {
+    fn matches(&self, q: &RgbImage, r: &RgbImage) -> Result<Vec<PixelMatch>, ModelError> {
+        Ok(colour_matches(q, r))
+    }
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+fn main() {
+    let dir = la3d_testkit::temp_dir("bench-matcher");
+    let sources = Sources {
+        artifacts: Some(dir.join("artifacts")),
+        images: Some(dir.join("images")),
+        scene_cache: None,
+        models: Models {
+            elevation: Some(Arc::new(Elevation)),
+            image_to_3d: Some(Arc::new(Mesh)),
+            matcher: Some(Arc::new(Colours)),
+            ..Models::default()
+        },
+    };
+    let config = PipelineConfig::default();
+    let (mut pose, mut scale, mut fit, mut total, mut models) =
+        (vec![], vec![], vec![], vec![], vec![]);
+    for k in 0..12 {
+        let yaw = 17.0 + 30.0 * k as f64;
+        let center = Vector3::new(-0.5 + 0.1 * k as f64, 0.3, 4.5 + 0.25 * k as f64);
+        let (coco, _) = write_cuboid_scene(&dir, &cuboid_pose(yaw, 15.0, center));
+        let (scene, _) = run_scene(&sources, &coco.images[0], &config).expect("scene");
+        let c3 = coco3d_image(0, &coco.images[0], &scene.camera);
+        let task = ObjectTask {
+            image: &coco.images[0],
+            coco3d_image: &c3,
+            annotation: &coco.annotations[0],
+            category_name: "chair",
+            visibility: None,
+        };
+        let outcome = run_object(&sources, &scene, &task, &SelectionRules::default(), &config)
+            .expect("object");
+        let ObjectOutcome::Labelled { annotation } = outcome else {
+            panic!("yaw {yaw}: {outcome:?}")
+        };
+        let d = annotation.diagnostics.unwrap_or_default();
+        let t = |k: &str| d["stage_ms"][k].as_f64().unwrap_or(f64::NAN);
+        pose.push(t("pose"));
+        scale.push(t("scale"));
+        fit.push(t("box_fit"));
+        total.push(t("pose") + t("scale") + t("box_fit"));
+        models.push(d["model_ms"].as_f64().unwrap_or(f64::NAN));
+    }
+    println!("matcher path, 12 objects, one thread (ms)");
+    println!("{:<34} {:>8} {:>8} {:>8}", "stage", "p50", "p90", "max");
+    for (name, v) in [
+        ("pose (9 renders, lifting, 2x PnP)", &mut pose),
+        ("metric scale", &mut scale),
+        ("box fit", &mut fit),
+        ("geometry total", &mut total),
+        ("model calls (crop, SR, matcher)", &mut models),
+    ] {
+        let (a, b, c) = (percentile(v, 0.5), percentile(v, 0.9), percentile(v, 1.0));
+        println!("{name:<34} {a:>8.1} {b:>8.1} {c:>8.1}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,201 @@
+//! `la3d label --models FILE` end to end on real backends: super-resolution by an ONNX
+//! model in ONNX Runtime, every other capability by a server of the Open Inference
+//! Protocol started here, the jobs through the embedded coordinator and its workers. The
+//! scene is the test kit's cuboid, whose truth the labeler never sees.
+
+use std::process::Command;
+use std::sync::Arc;
+
+use la3d_geometry::iou::iou_omni3d;
+use la3d_geometry::mesh::mesh_to_glb;
+use la3d_geometry::{Point3, Vector3};
+use la3d_testkit::cuboid::{colour_matches, coloured_cuboid, cuboid_pose, write_cuboid_scene};
+use la3d_testkit::kserve::{
+    bytes_output, fp32_output, image_input, input, png_bytes, spawn_kserve, Answer,
+};
+use serde_json::Value;
+
+const ELEVATION_DEG: f64 = 15.0;
+
+#[test]
+fn label_with_a_models_file_runs_every_stage_on_onnx_and_remote_models() {
+    let Some(onnx) = la3d_testkit::onnx_setup() else {
+        return;
+    };
+    let dir = la3d_testkit::temp_dir("cli-models");
+    let pose = cuboid_pose(30.0, ELEVATION_DEG, Vector3::new(0.3, 0.4, 5.0));
+    let (_, scene) = write_cuboid_scene(&dir, &pose);
+    let (w, h) = (scene.camera.width, scene.camera.height);
+    let k_normalised = [
+        [
+            scene.camera.fx / f64::from(w),
+            0.0,
+            (scene.camera.cx + 0.5) / f64::from(w),
+        ],
+        [
+            0.0,
+            scene.camera.fy / f64::from(h),
+            (scene.camera.cy + 0.5) / f64::from(h),
+        ],
+        [0.0, 0.0, 1.0],
+    ];
+    let depth = scene.depth.values_m.clone();
+    let fx = scene.camera.fx;
+    // A server of perfect models for this scene: depth up to scale and metric, the
+    // elevation, the cuboid's mesh in its own frame, a matcher.
+    let server = spawn_kserve(Arc::new(move |model: &str, body: &Value| {
+        let hw = [h as usize, w as usize];
+        match model {
+            "moge" => {
+                let relative: Vec<f32> = depth.iter().map(|d| d / 3.0).collect();
+                let k: Vec<f32> = k_normalised.concat().iter().map(|v| *v as f32).collect();
+                Answer::Outputs(vec![
+                    fp32_output("depth", &hw, &relative),
+                    fp32_output("intrinsics", &[3, 3], &k),
+                ])
+            }
+            "depth_pro" => {
+                let focal = input(body, "focal_px")
+                    .and_then(|f| f["data"][0].as_f64())
+                    .unwrap_or(0.0);
+                if (focal - fx).abs() > 1e-2 {
+                    return Answer::Status(
+                        400,
+                        format!("focal_px {focal}, expected the relative model's {fx}"),
+                    );
+                }
+                Answer::Outputs(vec![fp32_output("depth", &hw, &depth)])
+            }
+            "amodal" => {
+                let prompt = input(body, "prompt")
+                    .and_then(|p| p["data"][0].as_str())
+                    .unwrap_or_default();
+                if prompt != "chair" {
+                    return Answer::Status(400, format!("prompt {prompt:?}"));
+                }
+                let crop = image_input(body, "image").to_rgba8();
+                let filled = image::RgbaImage::from_fn(crop.width(), crop.height(), |x, y| {
+                    let p = crop.get_pixel(x, y);
+                    if p.0[3] == 255 {
+                        *p
+                    } else {
+                        image::Rgba([255, 255, 255, 255])
+                    }
+                });
+                Answer::Outputs(vec![bytes_output("image", &png_bytes(&filled.into()))])
+            }
+            "elevation" => Answer::Outputs(vec![fp32_output(
+                "elevation_deg",
+                &[1],
+                &[ELEVATION_DEG as f32],
+            )]),
+            "trellis" => {
+                let mesh = coloured_cuboid().map_positions(|p| Point3::from(p.coords / 3.0));
+                Answer::Outputs(vec![bytes_output("mesh", &mesh_to_glb(&mesh))])
+            }
+            "mast3r" => {
+                let q = image_input(body, "query").to_rgb8();
+                let r = image_input(body, "reference").to_rgb8();
+                let m = colour_matches(&q, &r);
+                let flat: Vec<f32> = m
+                    .iter()
+                    .flat_map(|m| {
+                        [
+                            m.query_px[0],
+                            m.query_px[1],
+                            m.reference_px[0],
+                            m.reference_px[1],
+                        ]
+                    })
+                    .map(|v| v as f32)
+                    .collect();
+                Answer::Outputs(vec![fp32_output("matches", &[m.len(), 4], &flat)])
+            }
+            other => Answer::Status(404, format!("unknown model {other}")),
+        }
+    }));
+    let url = &server.url;
+    let models = format!(
+        r#"
+        onnxruntime = "{lib}"
+        [relative_geometry]
+        backend = "remote"
+        url = "{url}"
+        model = "moge"
+        [metric_depth]
+        backend = "remote"
+        url = "{url}"
+        model = "depth_pro"
+        [super_resolution]
+        backend = "onnx"
+        model = "{models}/sr_nearest.onnx"
+        input = "lr"
+        output = "hr"
+        tile = 32
+        overlap = 4
+        [amodal_completion]
+        backend = "remote"
+        url = "{url}"
+        model = "amodal"
+        [elevation]
+        backend = "remote"
+        url = "{url}"
+        model = "elevation"
+        [image_to_3d]
+        backend = "remote"
+        url = "{url}"
+        model = "trellis"
+        [matcher]
+        backend = "remote"
+        url = "{url}"
+        model = "mast3r"
+        "#,
+        lib = onnx.library.display(),
+        models = onnx.models.display(),
+    );
+    std::fs::write(dir.join("models.toml"), models).unwrap();
+    let out = dir.join("labels.json");
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["label", "--quiet", "--workers", "2", "--coco"])
+        .arg(dir.join("instances.json"))
+        .arg("--images")
+        .arg(dir.join("images"))
+        .arg("--models")
+        .arg(dir.join("models.toml"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let labels: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    let anns = labels["annotations"].as_array().unwrap();
+    assert_eq!(anns.len(), 1, "{labels}");
+    let a = &anns[0];
+    assert_eq!(a["diagnostics"]["pose"], "matcher", "{a}");
+    let corners: [[f64; 3]; 8] = serde_json::from_value(a["bbox3D_cam"].clone()).unwrap();
+    let iou = iou_omni3d(
+        &la3d_formats::coco3d::corners_of(&corners),
+        &scene.truth.corners(),
+    );
+    eprintln!("3D IoU {iou:.3}; diagnostics {}", a["diagnostics"]);
+    assert!(iou > 0.85, "IoU {iou}");
+    // The scene stage kept its depth beside the output for the object job.
+    assert!(dir
+        .join("labels.json.scenes/scene/scene_depth.npy")
+        .is_file());
+    for (model, calls) in [
+        ("moge", 1),
+        ("depth_pro", 1),
+        ("amodal", 1),
+        ("elevation", 1),
+        ("trellis", 1),
+        ("mast3r", 9),
+    ] {
+        assert_eq!(server.calls(model), calls, "{model}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
