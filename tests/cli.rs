@@ -328,6 +328,44 @@ fn label_then_eval_on_a_synthetic_dataset() {
     let e: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
     assert!(e["summary"]["AP15"].as_f64().unwrap() > 0.0);
+
+    // --keep-truncated labels the objects the reference's selection skips at the border.
+    let truncated = unlabelled
+        .iter()
+        .filter(|u| u["code"] == "truncated")
+        .count();
+    assert!(
+        truncated > 0,
+        "the dataset has border-cut objects: {unlabelled:?}"
+    );
+    run_ok(
+        la3d()
+            .arg("label")
+            .arg("--keep-truncated")
+            .arg("--coco")
+            .arg(data.join("instances.json"))
+            .arg("--artifacts")
+            .arg(data.join("artifacts"))
+            .arg("--out")
+            .arg(dir.join("labels-all.json"))
+            .arg("--report")
+            .arg(dir.join("report-all.json")),
+    );
+    let all: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("report-all.json")).unwrap())
+            .unwrap();
+    let skipped_again = all["unlabelled"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|u| u["code"] == "truncated")
+        .count();
+    assert_eq!(skipped_again, 0);
+    assert!(
+        all["boxes"].as_u64().unwrap() > boxes,
+        "{} vs {boxes}",
+        all["boxes"]
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -342,7 +380,7 @@ fn quality_prints_a_row_per_profile_and_variant() {
     for profile in ["clean", "realistic", "hard"] {
         assert_eq!(
             text.lines().filter(|l| l.starts_with(profile)).count(),
-            5,
+            7,
             "{text}"
         );
     }

@@ -56,6 +56,11 @@ pub struct Args {
     /// Search the pose over headings even where 2D-3D matches exist.
     #[arg(long)]
     model_free_pose: bool,
+    /// Label objects cut by the image border too (the reference's selection skips masks
+    /// with 10 or more pixels in the 10-pixel border bands; Omni3D's evaluation counts
+    /// objects up to a third truncated).
+    #[arg(long)]
+    keep_truncated: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -178,8 +183,13 @@ pub fn run(args: &Args) -> Result<()> {
         "method": method,
         "model_free_pose": args.model_free_pose,
     });
+    let selection = if args.keep_truncated {
+        json!({"max_border_pixels": u64::MAX})
+    } else {
+        json!({})
+    };
     let identity = format!(
-        "{}|{}|{}|{pipeline}|{models_json}",
+        "{}|{}|{}|{pipeline}|{selection}|{models_json}",
         coco.display(),
         images.display(),
         artifacts
@@ -254,6 +264,7 @@ pub fn run(args: &Args) -> Result<()> {
                 "scene_cache": scene_cache,
                 "models": models_json,
                 "pipeline": pipeline,
+                "selection": selection,
             }))
             .send()
             .await?;

@@ -61,8 +61,26 @@ pub fn run(args: &Args) -> Result<()> {
         let gt_path = dir.join("coco3d_gt.json");
         let gt = parse_coco3d(&gt_path.display().to_string(), &std::fs::read(&gt_path)?)?;
         let mut per_class: Vec<(&str, std::collections::BTreeMap<String, f64>)> = Vec::new();
-        for (name, short, config) in [
-            ("matches + PnP, PCA yaw", "PCA", PipelineConfig::default()),
+        let reference = SelectionRules::default();
+        // Omni3D's evaluation counts objects cut by the image border (up to a third
+        // truncated) that the reference's selection skips; this variant labels them too.
+        let keep_truncated = SelectionRules {
+            max_border_pixels: u64::MAX,
+            ..SelectionRules::default()
+        };
+        for (name, short, config, rules) in [
+            (
+                "matches + PnP, PCA yaw",
+                "PCA",
+                PipelineConfig::default(),
+                &reference,
+            ),
+            (
+                "(a) with truncated kept",
+                "truncated",
+                PipelineConfig::default(),
+                &keep_truncated,
+            ),
             (
                 "matches + PnP, min-area yaw",
                 "min-area",
@@ -70,6 +88,7 @@ pub fn run(args: &Args) -> Result<()> {
                     min_area_yaw: true,
                     ..Default::default()
                 },
+                &reference,
             ),
             (
                 "model-free pose search",
@@ -78,6 +97,7 @@ pub fn run(args: &Args) -> Result<()> {
                     model_free_pose: true,
                     ..Default::default()
                 },
+                &reference,
             ),
             (
                 "baseline (OVM3D-Det)",
@@ -86,6 +106,7 @@ pub fn run(args: &Args) -> Result<()> {
                     method: Method::Baseline,
                     ..Default::default()
                 },
+                &reference,
             ),
             (
                 "ensemble (visibility < 0.5)",
@@ -94,12 +115,22 @@ pub fn run(args: &Args) -> Result<()> {
                     method: Method::Ensemble,
                     ..Default::default()
                 },
+                &reference,
+            ),
+            (
+                "(c) with truncated kept",
+                "base trunc",
+                PipelineConfig {
+                    method: Method::Baseline,
+                    ..Default::default()
+                },
+                &keep_truncated,
             ),
         ] {
             let (labels, report) = label_dataset(
                 &coco,
                 &la3d_pipeline::jobs::Sources::artifacts(&dir.join("artifacts")),
-                &SelectionRules::default(),
+                rules,
                 &config,
             );
             let pred = Predictions::Coco3d(labels);

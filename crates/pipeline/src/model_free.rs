@@ -154,7 +154,6 @@ pub fn object_stage_model_free(
         // Start about the right size at the observed distance, centred on the mask.
         let mut scale = target_h * distance / crop.camera.fy / mesh_size;
         let mut center = crop.camera.unproject(&Point2::new(tcx, tcy), distance);
-        let mut iou = 0.0;
         for _ in 0..FIT_ROUNDS {
             render_into(
                 &mut buffer,
@@ -166,7 +165,6 @@ pub fn object_stage_model_free(
             let Some(got) = pixel_box(&buffer.mask, cw) else {
                 break;
             };
-            iou = mask_iou(&buffer.mask, &crop.mask);
             let got_h = (got.3 - got.1).max(got.2 - got.0).max(1.0);
             scale *= target_h / got_h;
             let (gcx, gcy) = ((got.0 + got.2) / 2.0, (got.1 + got.3) / 2.0);
@@ -186,7 +184,9 @@ pub fn object_stage_model_free(
             &pose(&rotation, scale, &center.coords),
             &options,
         );
-        iou = iou.max(mask_iou(&buffer.mask, &crop.mask));
+        // The IoU of the pose kept (after the last size and centre update), which is the
+        // one the candidates are ranked by and the box is reported with.
+        let iou = mask_iou(&buffer.mask, &crop.mask);
         candidates.push((iou, rotation, scale, center, heading));
     }
     candidates.sort_by(|a, b| b.0.total_cmp(&a.0));

@@ -68,7 +68,8 @@ pub struct OnnxSetup {
 }
 
 /// ONNX Runtime for tests: `ORT_DYLIB_PATH`, else what `scripts/setup-onnx` installed under
-/// `.cache/onnx-python`; the tiny test models are built into a fresh folder. Without a
+/// `.cache/onnx-python`; the tiny test models are built once per version of their script,
+/// under `target/onnx-test-models/`. Without a
 /// runtime the test fails, saying how to get one, unless `LA3D_SKIP_ONNX=1` (then `None`).
 pub fn onnx_setup() -> Option<OnnxSetup> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
@@ -94,11 +95,35 @@ pub fn onnx_setup() -> Option<OnnxSetup> {
              (scripts/test does), or set LA3D_SKIP_ONNX=1 to skip these tests"
         );
     };
-    let models = temp_dir("onnx-models");
+    let models = onnx_test_models(&root, &python);
+    Some(OnnxSetup { library, models })
+}
+
+/// Builds the test models into `target/onnx-test-models/<hash of the script>/` unless they
+/// are there: into a scratch folder first, renamed into place, so concurrent test
+/// processes never see half a folder.
+fn onnx_test_models(root: &Path, python: &Path) -> PathBuf {
+    let script = root.join("scripts/onnx_test_models.py");
+    let text = std::fs::read(&script).unwrap_or_else(|e| panic!("{}: {e}", script.display()));
+    let hash = text.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3)
+    });
+    let base = root.join("target/onnx-test-models");
+    let models = base.join(format!("{hash:016x}"));
+    if models.join("sr_invert.onnx").is_file() {
+        return models;
+    }
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let scratch = base.join(format!(
+        ".building-{}-{}",
+        std::process::id(),
+        NEXT.fetch_add(1, Ordering::Relaxed)
+    ));
+    std::fs::create_dir_all(&scratch).unwrap_or_else(|e| panic!("{}: {e}", scratch.display()));
     let out = std::process::Command::new("python3")
-        .arg(root.join("scripts/onnx_test_models.py"))
-        .arg(&models)
-        .env("PYTHONPATH", &python)
+        .arg(&script)
+        .arg(&scratch)
+        .env("PYTHONPATH", python)
         .output()
         .unwrap_or_else(|e| panic!("python3: {e}"));
     assert!(
@@ -107,5 +132,9 @@ pub fn onnx_setup() -> Option<OnnxSetup> {
         python.display(),
         String::from_utf8_lossy(&out.stderr)
     );
-    Some(OnnxSetup { library, models })
+    // Another process may have finished first; its folder is as good as ours.
+    if std::fs::rename(&scratch, &models).is_err() {
+        std::fs::remove_dir_all(&scratch).ok();
+    }
+    models
 }

@@ -507,6 +507,117 @@ async fn two_coordinators_on_one_database_share_the_work(backend: Backend) {
     assert_eq!(counters(&first).await["stale_results"], 0);
 }
 
+/// A model server that is away: each object attempt fails as transient, the queue runs
+/// it again after its backoff, and once the server answers the object gets its box; a
+/// server that never answers ends the job dead with the model's error, not silently.
+async fn a_model_server_that_is_away_delays_objects_and_never_loses_them(backend: Backend) {
+    use la3d_testkit::cuboid::{coloured_cuboid, cuboid_pose, write_cuboid_scene};
+    use la3d_testkit::kserve::{bytes_output, fp32_output, spawn_kserve, Answer};
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Arc;
+
+    let dir = temp_dir("models-away");
+    let pose = cuboid_pose(30.0, 15.0, la3d_geometry::Vector3::new(0.3, 0.4, 5.0));
+    write_cuboid_scene(&dir, &pose);
+    let failures_left = Arc::new(AtomicUsize::new(2));
+    let left = failures_left.clone();
+    let server = spawn_kserve(Arc::new(move |model: &str, _body: &Value| match model {
+        "elevation" => {
+            if left.load(Ordering::SeqCst) > 0 {
+                left.fetch_sub(1, Ordering::SeqCst);
+                return Answer::Status(503, "loading weights".into());
+            }
+            Answer::Outputs(vec![fp32_output("elevation_deg", &[1], &[15.0])])
+        }
+        "never" => Answer::Status(503, "down for maintenance".into()),
+        "mesh" => Answer::Outputs(vec![bytes_output(
+            "mesh",
+            &la3d_geometry::mesh::mesh_to_glb(&coloured_cuboid()),
+        )]),
+        other => Answer::Status(404, format!("no model {other}")),
+    }));
+    let Some(app) = spawn_app(
+        backend,
+        Config {
+            data_roots: vec![dir.clone()],
+            max_attempts: 4,
+            ..quick_leases(30_000)
+        },
+    )
+    .await
+    else {
+        return;
+    };
+    let remote =
+        |model: &str| json!({"backend": "remote", "url": server.url, "model": model, "retries": 0});
+    let submit = |name: &str, elevation: &str| {
+        json!({
+            "name": name,
+            "coco": dir.join("instances.json"),
+            "images": dir.join("images"),
+            "artifacts": dir.join("artifacts"),
+            "models": {"elevation": remote(elevation), "image_to_3d": remote("mesh")},
+        })
+    };
+    let http = reqwest::Client::new();
+    let (stop, worker) = start_worker(&app.base, 1, &["scene", "object"], Duration::from_secs(5));
+    let first: Value = http
+        .post(app.url("/v1/datasets"))
+        .json(&submit("flaky", "elevation"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = first["id"].as_i64().unwrap();
+    wait_until("the flaky dataset", Duration::from_secs(60), || async {
+        progress(&app, id).await["state"] == "done"
+    })
+    .await;
+    let p = progress(&app, id).await;
+    assert_eq!(p["boxes"], 1, "{p}");
+    assert_eq!(failures_left.load(Ordering::SeqCst), 0);
+    // One scene attempt, three object attempts (two refused by the server).
+    assert_eq!(counters(&app).await["attempts"], 4);
+
+    let second: Value = http
+        .post(app.url("/v1/datasets"))
+        .json(&submit("down", "never"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let id = second["id"].as_i64().unwrap();
+    wait_until(
+        "the dataset whose model is down",
+        Duration::from_secs(60),
+        || async { progress(&app, id).await["state"] == "done" },
+    )
+    .await;
+    let p = progress(&app, id).await;
+    assert_eq!(p["boxes"], 0, "{p}");
+    assert_eq!(p["failed"]["model_error"], 1, "{p}");
+    let failures: Value = http
+        .get(app.url(&format!("/v1/datasets/{id}/failures")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let text = failures.to_string();
+    assert!(
+        text.contains("down for maintenance") && text.contains("never at"),
+        "{text}"
+    );
+    stop.send(()).ok();
+    worker.await.unwrap().unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 macro_rules! on_both_backends {
     ($($case:ident),* $(,)?) => {
         mod sqlite {
@@ -536,4 +647,5 @@ on_both_backends!(
     a_drained_worker_hands_back_what_it_could_not_finish,
     a_worker_reconnects_when_its_coordinator_comes_back,
     two_coordinators_on_one_database_share_the_work,
+    a_model_server_that_is_away_delays_objects_and_never_loses_them,
 );
