@@ -7,38 +7,15 @@
 use std::sync::Arc;
 
 use la3d_formats::selection::SelectionRules;
-use la3d_geometry::mesh::mesh_to_glb;
-use la3d_geometry::{Point3, Vector3};
-use la3d_models::{
-    ElevationModel, ImageTo3dModel, MatcherModel, ModelError, Models, PixelMatch, RgbImage,
-    RgbaImage,
-};
+use la3d_geometry::Vector3;
+use la3d_models::Models;
 use la3d_pipeline::jobs::{
     coco3d_image, run_object, run_scene, ObjectOutcome, ObjectTask, Sources,
 };
 use la3d_pipeline::PipelineConfig;
-use la3d_testkit::cuboid::{colour_matches, coloured_cuboid, cuboid_pose, write_cuboid_scene};
-
-struct Mesh;
-impl ImageTo3dModel for Mesh {
-    fn mesh_glb(&self, _: &RgbaImage) -> Result<Vec<u8>, ModelError> {
-        Ok(mesh_to_glb(
-            &coloured_cuboid().map_positions(|p| Point3::from(p.coords / 2.0)),
-        ))
-    }
-}
-struct Elevation;
-impl ElevationModel for Elevation {
-    fn elevation_deg(&self, _: &RgbaImage) -> Result<f64, ModelError> {
-        Ok(15.0)
-    }
-}
-struct Colours;
-impl MatcherModel for Colours {
-    fn matches(&self, q: &RgbImage, r: &RgbImage) -> Result<Vec<PixelMatch>, ModelError> {
-        Ok(colour_matches(q, r))
-    }
-}
+use la3d_testkit::cuboid::{
+    cuboid_pose, write_cuboid_scene, ColourMatcher, CuboidMesh, FixedElevation,
+};
 
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -52,9 +29,9 @@ fn main() {
         images: Some(dir.join("images")),
         scene_cache: None,
         models: Models {
-            elevation: Some(Arc::new(Elevation)),
-            image_to_3d: Some(Arc::new(Mesh)),
-            matcher: Some(Arc::new(Colours)),
+            elevation: Some(Arc::new(FixedElevation(15.0))),
+            image_to_3d: Some(Arc::new(CuboidMesh::new(0.5, Vector3::zeros()))),
+            matcher: Some(Arc::new(ColourMatcher::default())),
             ..Models::default()
         },
     };

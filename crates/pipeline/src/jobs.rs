@@ -87,6 +87,20 @@ impl Sources {
             })
     }
 
+    /// A depth file of the artifacts folder that must be there.
+    fn required_depth(
+        &self,
+        image: &coco::Image,
+        file: &str,
+        width: u32,
+        height: u32,
+    ) -> Result<la3d_geometry::DepthMap, StageError> {
+        let path = self.artifact_dir(image, file)?.join(file);
+        read_depth(&path, width, height)
+            .map_err(StageError::artifact)?
+            .ok_or_else(|| StageError::artifact(format!("{}: missing", path.display())))
+    }
+
     fn scene_cache_dir(&self, image: &coco::Image) -> Result<PathBuf, StageError> {
         self.scene_cache
             .as_deref()
@@ -210,13 +224,7 @@ pub fn run_scene(
     };
     let relative_depth = match relative {
         Some(r) => r.depth,
-        None => {
-            let dir = sources.artifact_dir(image, "relative depth")?;
-            let path = dir.join("relative_depth.npy");
-            read_depth(&path, w, h)
-                .map_err(StageError::artifact)?
-                .ok_or_else(|| StageError::artifact(format!("{}: missing", path.display())))?
-        }
+        None => sources.required_depth(image, "relative_depth.npy", w, h)?,
     };
     let metric_depth = match &models.metric_depth {
         Some(m) => {
@@ -224,13 +232,7 @@ pub fn run_scene(
                 .map_err(|e| StageError::model(&e))?
                 .depth
         }
-        None => {
-            let dir = sources.artifact_dir(image, "metric depth")?;
-            let path = dir.join("metric_depth.npy");
-            read_depth(&path, w, h)
-                .map_err(StageError::artifact)?
-                .ok_or_else(|| StageError::artifact(format!("{}: missing", path.display())))?
-        }
+        None => sources.required_depth(image, "metric_depth.npy", w, h)?,
     };
     let scene = scene_stage(
         camera,

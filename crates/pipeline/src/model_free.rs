@@ -25,6 +25,9 @@ const HEADINGS: usize = 24;
 const FIT_ROUNDS: usize = 3;
 /// Headings kept for the depth check.
 const KEEP: usize = 4;
+/// The silhouette search renders at most this many pixels along the crop's longer side:
+/// mask IoU needs no more, and a large object's full crop made the search 3x slower.
+const SEARCH_SIDE_PX: f64 = 160.0;
 
 struct Crop {
     camera: PinholeCamera,
@@ -74,6 +77,49 @@ fn crop(scene: &SceneGeometry, observed: &Mask) -> Option<Crop> {
     })
 }
 
+impl Crop {
+    /// The same view at most `side` pixels along its longer side (nearest sampling of the
+    /// mask; the depth is not carried, the search does not read it).
+    fn downscaled(&self, side: f64) -> Option<Crop> {
+        let (w, h) = (self.camera.width, self.camera.height);
+        let s = (side / f64::from(w.max(h))).min(1.0);
+        if s >= 1.0 {
+            return Some(Crop {
+                camera: self.camera,
+                mask: self.mask.clone(),
+                depth: DepthMap::invalid(w, h),
+            });
+        }
+        let (sw, sh) = (
+            ((f64::from(w) * s).ceil() as u32).max(1),
+            ((f64::from(h) * s).ceil() as u32).max(1),
+        );
+        let c = &self.camera;
+        let camera = PinholeCamera::new(
+            c.fx * s,
+            c.fy * s,
+            (c.cx + 0.5) * s - 0.5,
+            (c.cy + 0.5) * s - 0.5,
+            sw,
+            sh,
+        )
+        .ok()?;
+        let mut mask = Vec::with_capacity(sw as usize * sh as usize);
+        for y in 0..sh {
+            let sy = (((f64::from(y) + 0.5) / s) as u32).min(h - 1);
+            for x in 0..sw {
+                let sx = (((f64::from(x) + 0.5) / s) as u32).min(w - 1);
+                mask.push(self.mask[(sy * w + sx) as usize]);
+            }
+        }
+        Some(Crop {
+            camera,
+            mask,
+            depth: DepthMap::invalid(sw, sh),
+        })
+    }
+}
+
 /// Box of set pixels: (min col, min row, max col, max row).
 fn pixel_box(bits: &[bool], width: usize) -> Option<(f64, f64, f64, f64)> {
     let mut b: Option<(usize, usize, usize, usize)> = None;
@@ -102,8 +148,11 @@ pub fn object_stage_model_free(
     })?;
     let started = std::time::Instant::now();
     let crop = crop(scene, observed).ok_or(Failure::NoMaskOverlap)?;
-    let (cw, _) = (crop.camera.width as usize, crop.camera.height as usize);
-    let target = pixel_box(&crop.mask, cw).ok_or(Failure::NoMaskOverlap)?;
+    let search = crop
+        .downscaled(SEARCH_SIDE_PX)
+        .ok_or(Failure::NoMaskOverlap)?;
+    let cw = search.camera.width as usize;
+    let target = pixel_box(&search.mask, cw).ok_or(Failure::NoMaskOverlap)?;
     let mut observed_depths: Vec<f64> = crop
         .mask
         .iter()
@@ -152,13 +201,13 @@ pub fn object_stage_model_free(
             * Rotation3::from_axis_angle(&Vector3::y_axis(), heading)
             * opencv_from_yup();
         // Start about the right size at the observed distance, centred on the mask.
-        let mut scale = target_h * distance / crop.camera.fy / mesh_size;
-        let mut center = crop.camera.unproject(&Point2::new(tcx, tcy), distance);
+        let mut scale = target_h * distance / search.camera.fy / mesh_size;
+        let mut center = search.camera.unproject(&Point2::new(tcx, tcy), distance);
         for _ in 0..FIT_ROUNDS {
             render_into(
                 &mut buffer,
                 mesh,
-                &crop.camera,
+                &search.camera,
                 &pose(&rotation, scale, &center.coords),
                 &options,
             );
@@ -170,8 +219,8 @@ pub fn object_stage_model_free(
             let (gcx, gcy) = ((got.0 + got.2) / 2.0, (got.1 + got.3) / 2.0);
             // Move the centre along its depth so the silhouette's centre lands on the mask's.
             let z = center.z;
-            let shifted = crop.camera.unproject(
-                &(crop.camera.project_unchecked(&center)
+            let shifted = search.camera.unproject(
+                &(search.camera.project_unchecked(&center)
                     + nalgebra::Vector2::new(tcx - gcx, tcy - gcy)),
                 z,
             );
@@ -180,22 +229,24 @@ pub fn object_stage_model_free(
         render_into(
             &mut buffer,
             mesh,
-            &crop.camera,
+            &search.camera,
             &pose(&rotation, scale, &center.coords),
             &options,
         );
         // The IoU of the pose kept (after the last size and centre update), which is the
         // one the candidates are ranked by and the box is reported with.
-        let iou = mask_iou(&buffer.mask, &crop.mask);
+        let iou = mask_iou(&buffer.mask, &search.mask);
         candidates.push((iou, rotation, scale, center, heading));
     }
     candidates.sort_by(|a, b| b.0.total_cmp(&a.0));
     let search_ms = started.elapsed().as_secs_f64() * 1e3;
     let scale_started = std::time::Instant::now();
     let mut best: Option<(f64, f64, Similarity3, f64)> = None;
-    for (iou, rotation, scale, center, _) in candidates.into_iter().take(KEEP) {
+    for (_, rotation, scale, center, _) in candidates.into_iter().take(KEEP) {
         let unit = pose(&rotation, scale, &center.coords);
         render_into(&mut buffer, mesh, &crop.camera, &unit, &options);
+        // Reported at the crop's full resolution, not the search's.
+        let iou = mask_iou(&buffer.mask, &crop.mask);
         let Ok((ratio, used)) =
             median_depth_ratio_masked(&crop.depth, &buffer.depth, &crop.mask, &buffer.mask)
         else {

@@ -6,46 +6,22 @@
 //! the cuboid in its own frame at another scale; the matcher pairs pixels of equal colour
 //! (`la3d_testkit::cuboid`).
 
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 
 use la3d_formats::selection::SelectionRules;
 use la3d_geometry::iou::iou_omni3d;
-use la3d_geometry::mesh::mesh_to_glb;
-use la3d_geometry::{Point3, Vector3};
-use la3d_models::{
-    AmodalCompletionModel, ElevationModel, ImageTo3dModel, MatcherModel, ModelError, Models,
-    PixelMatch, RgbImage, RgbaImage,
-};
+use la3d_geometry::Vector3;
+use la3d_models::{AmodalCompletionModel, ModelError, Models, RgbImage, RgbaImage};
 use la3d_pipeline::jobs::{
     coco3d_image, run_object, run_scene, ObjectOutcome, ObjectTask, Sources,
 };
 use la3d_pipeline::PipelineConfig;
-use la3d_testkit::cuboid::{colour_matches, coloured_cuboid, cuboid_pose, write_cuboid_scene};
+use la3d_testkit::cuboid::{
+    cuboid_pose, write_cuboid_scene, ColourMatcher, CuboidMesh, FixedElevation,
+};
 
 const ELEVATION_DEG: f64 = 15.0;
-
-/// The cuboid in its own frame at a third of its size, shifted: image-to-3D meshes come
-/// normalised, not metric.
-struct CuboidModel {
-    crops: Mutex<Vec<RgbaImage>>,
-}
-
-impl ImageTo3dModel for CuboidModel {
-    fn mesh_glb(&self, crop: &RgbaImage) -> Result<Vec<u8>, ModelError> {
-        self.crops.lock().unwrap().push(crop.clone());
-        let m = coloured_cuboid()
-            .map_positions(|p| Point3::from(p.coords / 3.0 + Vector3::new(0.2, -0.1, 0.05)));
-        Ok(mesh_to_glb(&m))
-    }
-}
-
-struct FixedElevation;
-impl ElevationModel for FixedElevation {
-    fn elevation_deg(&self, _: &RgbaImage) -> Result<f64, ModelError> {
-        Ok(ELEVATION_DEG)
-    }
-}
 
 struct RecordingAmodal {
     prompts: Mutex<Vec<String>>,
@@ -62,22 +38,6 @@ impl AmodalCompletionModel for RecordingAmodal {
     }
 }
 
-/// [`colour_matches`], counted.
-struct ColourMatcher {
-    calls: AtomicUsize,
-}
-
-impl MatcherModel for ColourMatcher {
-    fn matches(
-        &self,
-        query: &RgbImage,
-        reference: &RgbImage,
-    ) -> Result<Vec<PixelMatch>, ModelError> {
-        self.calls.fetch_add(1, Ordering::SeqCst);
-        Ok(colour_matches(query, reference))
-    }
-}
-
 #[test]
 fn the_matcher_path_recovers_a_known_cuboid_through_every_model_stage() {
     let dir = la3d_testkit::temp_dir("models-matcher");
@@ -89,22 +49,18 @@ fn the_matcher_path_recovers_a_known_cuboid_through_every_model_stage() {
     ] {
         let pose = cuboid_pose(yaw, ELEVATION_DEG, center);
         let (coco, truth) = write_cuboid_scene(&dir, &pose);
-        let image_to_3d = Arc::new(CuboidModel {
-            crops: Mutex::new(Vec::new()),
-        });
+        let image_to_3d = Arc::new(CuboidMesh::new(1.0 / 3.0, Vector3::new(0.2, -0.1, 0.05)));
         let amodal = Arc::new(RecordingAmodal {
             prompts: Mutex::new(Vec::new()),
         });
-        let matcher = Arc::new(ColourMatcher {
-            calls: AtomicUsize::new(0),
-        });
+        let matcher = Arc::new(ColourMatcher::default());
         let sources = Sources {
             artifacts: Some(dir.join("artifacts")),
             images: Some(dir.join("images")),
             scene_cache: None,
             models: Models {
                 amodal_completion: amodal.clone(),
-                elevation: Some(Arc::new(FixedElevation)),
+                elevation: Some(Arc::new(FixedElevation(ELEVATION_DEG))),
                 image_to_3d: Some(image_to_3d.clone()),
                 matcher: Some(matcher.clone()),
                 ..Models::default()

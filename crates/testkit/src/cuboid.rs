@@ -157,3 +157,58 @@ pub fn colour_matches(query: &RgbImage, reference: &RgbImage) -> Vec<PixelMatch>
     }
     out
 }
+
+/// The image-to-3D double: the cuboid in its own frame, `scale` times its size and moved
+/// by `offset` (image-to-3D meshes come normalised, not metric); keeps every crop shown.
+pub struct CuboidMesh {
+    pub scale: f64,
+    pub offset: Vector3<f64>,
+    pub crops: std::sync::Mutex<Vec<la3d_models::RgbaImage>>,
+}
+
+impl CuboidMesh {
+    pub fn new(scale: f64, offset: Vector3<f64>) -> Self {
+        Self {
+            scale,
+            offset,
+            crops: std::sync::Mutex::new(Vec::new()),
+        }
+    }
+}
+
+impl la3d_models::ImageTo3dModel for CuboidMesh {
+    fn mesh_glb(&self, crop: &la3d_models::RgbaImage) -> Result<Vec<u8>, la3d_models::ModelError> {
+        if let Ok(mut crops) = self.crops.lock() {
+            crops.push(crop.clone());
+        }
+        let mesh =
+            coloured_cuboid().map_positions(|p| Point3::from(p.coords * self.scale + self.offset));
+        Ok(la3d_geometry::mesh::mesh_to_glb(&mesh))
+    }
+}
+
+/// The elevation double: always the same angle, degrees.
+pub struct FixedElevation(pub f64);
+
+impl la3d_models::ElevationModel for FixedElevation {
+    fn elevation_deg(&self, _: &la3d_models::RgbaImage) -> Result<f64, la3d_models::ModelError> {
+        Ok(self.0)
+    }
+}
+
+/// [`colour_matches`] as a matcher model, counting its calls.
+#[derive(Default)]
+pub struct ColourMatcher {
+    pub calls: std::sync::atomic::AtomicUsize,
+}
+
+impl la3d_models::MatcherModel for ColourMatcher {
+    fn matches(
+        &self,
+        query: &RgbImage,
+        reference: &RgbImage,
+    ) -> Result<Vec<PixelMatch>, la3d_models::ModelError> {
+        self.calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Ok(colour_matches(query, reference))
+    }
+}

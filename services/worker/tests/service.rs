@@ -105,6 +105,20 @@ async fn noop_dataset(app: &TestApp, jobs: &[Value]) -> i64 {
         .id
 }
 
+/// Submits a dataset and returns its id.
+async fn submit_dataset(app: &TestApp, body: &Value) -> i64 {
+    let answer: Value = reqwest::Client::new()
+        .post(app.url("/v1/datasets"))
+        .json(body)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    answer["id"].as_i64().unwrap_or_else(|| panic!("{answer}"))
+}
+
 async fn counters(app: &TestApp) -> BTreeMap<String, i64> {
     app.store.counters().await.unwrap().into_iter().collect()
 }
@@ -561,16 +575,7 @@ async fn a_model_server_that_is_away_delays_objects_and_never_loses_them(backend
     };
     let http = reqwest::Client::new();
     let (stop, worker) = start_worker(&app.base, 1, &["scene", "object"], Duration::from_secs(5));
-    let first: Value = http
-        .post(app.url("/v1/datasets"))
-        .json(&submit("flaky", "elevation"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = first["id"].as_i64().unwrap();
+    let id = submit_dataset(&app, &submit("flaky", "elevation")).await;
     wait_until("the flaky dataset", Duration::from_secs(60), || async {
         progress(&app, id).await["state"] == "done"
     })
@@ -581,16 +586,7 @@ async fn a_model_server_that_is_away_delays_objects_and_never_loses_them(backend
     // One scene attempt, three object attempts (two refused by the server).
     assert_eq!(counters(&app).await["attempts"], 4);
 
-    let second: Value = http
-        .post(app.url("/v1/datasets"))
-        .json(&submit("down", "never"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = second["id"].as_i64().unwrap();
+    let id = submit_dataset(&app, &submit("down", "never")).await;
     wait_until(
         "the dataset whose model is down",
         Duration::from_secs(60),
