@@ -380,7 +380,7 @@ fn quality_prints_a_row_per_profile_and_variant() {
     for profile in ["clean", "realistic", "hard"] {
         assert_eq!(
             text.lines().filter(|l| l.starts_with(profile)).count(),
-            7,
+            8,
             "{text}"
         );
     }

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result};
 use la3d_eval::omni3d::{evaluate_3d, Options};
 use la3d_formats::coco::parse_instances;
-use la3d_formats::coco3d::{parse_coco3d, Predictions};
+use la3d_formats::coco3d::{parse_coco3d, Coco3dFile, Predictions};
 use la3d_formats::selection::SelectionRules;
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::{Method, PipelineConfig};
@@ -133,39 +133,16 @@ pub fn run(args: &Args) -> Result<()> {
                 rules,
                 &config,
             );
-            let pred = Predictions::Coco3d(labels);
-            let (metric, _) = evaluate_3d(&gt, &pred, &Options::default());
-            let (relative, _) = evaluate_3d(
-                &gt,
-                &pred,
-                &Options {
-                    relative: true,
-                    ..Default::default()
-                },
-            );
-            per_class.push((
-                short,
-                relative
-                    .categories
-                    .iter()
-                    .filter(|c| c.ground_truth > 0)
-                    .map(|c| (c.name.clone(), c.ap3d))
-                    .collect(),
-            ));
-            let s = &metric.summary;
-            println!(
-                "{:<10} {:<28} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.2} {:>8.3}",
-                profile.name(),
-                name,
-                report.boxes,
-                s.AP,
-                s.AP25,
-                s.AP50,
-                s.AR3D,
-                relative.summary.AP,
-                relative.relative.as_ref().map_or(1.0, |r| r.mean_scale)
-            );
+            per_class.push((short, print_row(profile, name, report.boxes, &gt, labels)));
         }
+        // What perfect boxes score when the only error is each image's metric-depth scale
+        // (the world's truth, scaled): the ceiling the metric leaves any labeler here.
+        let bound = truth_at_metric_scale(&gt, &dir.join("synth_truth.json"))?;
+        let n = bound.annotations.len();
+        per_class.push((
+            "truth x s",
+            print_row(profile, "truth x metric-depth error", n, &gt, bound),
+        ));
         if args.per_class {
             println!("  {} relative AP3D per class:", profile.name());
             let names: std::collections::BTreeSet<&String> =
@@ -191,4 +168,79 @@ pub fn run(args: &Args) -> Result<()> {
         let _ = std::fs::remove_dir_all(&work);
     }
     Ok(())
+}
+
+/// Scores one variant's labels, prints its row, returns relative AP3D per class.
+fn print_row(
+    profile: Profile,
+    name: &str,
+    boxes: usize,
+    gt: &Coco3dFile,
+    labels: Coco3dFile,
+) -> std::collections::BTreeMap<String, f64> {
+    let pred = Predictions::Coco3d(labels);
+    let (metric, _) = evaluate_3d(gt, &pred, &Options::default());
+    let (relative, _) = evaluate_3d(
+        gt,
+        &pred,
+        &Options {
+            relative: true,
+            ..Default::default()
+        },
+    );
+    let s = &metric.summary;
+    println!(
+        "{:<10} {:<28} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.2} {:>8.3}",
+        profile.name(),
+        name,
+        boxes,
+        s.AP,
+        s.AP25,
+        s.AP50,
+        s.AR3D,
+        relative.summary.AP,
+        relative.relative.as_ref().map_or(1.0, |r| r.mean_scale)
+    );
+    relative
+        .categories
+        .iter()
+        .filter(|c| c.ground_truth > 0)
+        .map(|c| (c.name.clone(), c.ap3d))
+        .collect()
+}
+
+/// The ground truth with every box scaled about the camera by its image's metric-depth
+/// scale error (`synth_truth.json`'s `metric_depth_scale`), scored 1.
+fn truth_at_metric_scale(gt: &Coco3dFile, truth_path: &std::path::Path) -> Result<Coco3dFile> {
+    let text = std::fs::read(truth_path).with_context(|| truth_path.display().to_string())?;
+    let truth: serde_json::Value = serde_json::from_slice(&text)?;
+    let mut scale_of_coco_image = std::collections::HashMap::new();
+    for (i, image) in truth["images"].as_array().into_iter().flatten().enumerate() {
+        let (Some(id), Some(s)) = (
+            image["image_id"].as_u64(),
+            image["metric_depth_scale"].as_f64(),
+        ) else {
+            anyhow::bail!(
+                "{}: images[{i}]: no image_id or metric_depth_scale",
+                truth_path.display()
+            );
+        };
+        scale_of_coco_image.insert(id, s);
+    }
+    let scale_of: std::collections::HashMap<u64, f64> = gt
+        .images
+        .iter()
+        .filter_map(|im| Some((im.id, *scale_of_coco_image.get(&im.coco_image_id?)?)))
+        .collect();
+    let mut out = gt.clone();
+    for a in &mut out.annotations {
+        let s = scale_of.get(&a.image_id).copied().unwrap_or(1.0);
+        for c in &mut a.bbox3D_cam {
+            *c = c.map(|v| v * s);
+        }
+        a.center_cam = a.center_cam.map(|c| c.map(|v| v * s));
+        a.dimensions = a.dimensions.map(|d| d.map(|v| v * s));
+        a.score = Some(1.0);
+    }
+    Ok(out)
 }
