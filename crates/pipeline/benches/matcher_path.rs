@@ -6,15 +6,12 @@
 
 use std::sync::Arc;
 
-use la3d_formats::selection::SelectionRules;
 use la3d_geometry::Vector3;
 use la3d_models::Models;
-use la3d_pipeline::jobs::{
-    coco3d_image, run_object, run_scene, ObjectOutcome, ObjectTask, Sources,
-};
+use la3d_pipeline::jobs::{ObjectOutcome, Sources};
 use la3d_pipeline::PipelineConfig;
 use la3d_testkit::cuboid::{
-    cuboid_pose, write_cuboid_scene, ColourMatcher, CuboidMesh, FixedElevation,
+    cuboid_pose, label_cuboid, write_cuboid_scene, ColourMatcher, CuboidMesh, FixedElevation,
 };
 
 fn percentile(v: &mut [f64], p: f64) -> f64 {
@@ -42,17 +39,7 @@ fn main() {
         let yaw = 17.0 + 30.0 * k as f64;
         let center = Vector3::new(-0.5 + 0.1 * k as f64, 0.3, 4.5 + 0.25 * k as f64);
         let (coco, _) = write_cuboid_scene(&dir, &cuboid_pose(yaw, 15.0, center));
-        let (scene, _) = run_scene(&sources, &coco.images[0], &config).expect("scene");
-        let c3 = coco3d_image(0, &coco.images[0], &scene.camera);
-        let task = ObjectTask {
-            image: &coco.images[0],
-            coco3d_image: &c3,
-            annotation: &coco.annotations[0],
-            category_name: "chair",
-            visibility: None,
-        };
-        let outcome = run_object(&sources, &scene, &task, &SelectionRules::default(), &config)
-            .expect("object");
+        let outcome = label_cuboid(&sources, &coco, &config);
         let ObjectOutcome::Labelled { annotation } = outcome else {
             panic!("yaw {yaw}: {outcome:?}")
         };

@@ -569,17 +569,13 @@ fn pose_from_artifacts(
             object_stage_with_matches(scene, &mesh, &m, mask, config)?
         }
         // Neither a matcher nor matches: search the headings.
-        _ => {
-            let elevation = read_elevation(&dir, id).map_err(no_mesh)?;
-            crate::model_free::object_stage_model_free(
-                scene,
-                scene.ground.as_ref(),
-                elevation,
-                &mesh,
-                mask,
-                config,
-            )?
-        }
+        _ => heading_search(
+            scene,
+            read_elevation(&dir, id).map_err(no_mesh)?,
+            &mesh,
+            mask,
+            config,
+        )?,
     };
     Ok((r, None))
 }
@@ -647,16 +643,27 @@ fn pose_from_models(
             model_ms += matcher_ms;
             r
         }
-        None => crate::model_free::object_stage_model_free(
-            scene,
-            scene.ground.as_ref(),
-            elevation,
-            &mesh,
-            mask,
-            config,
-        )?,
+        None => heading_search(scene, elevation, &mesh, mask, config)?,
     };
     Ok((r, Some(model_ms)))
+}
+
+/// The pose without a matcher or matches, on the scene's ground.
+fn heading_search(
+    scene: &SceneGeometry,
+    elevation_deg: Option<f64>,
+    mesh: &la3d_geometry::mesh::TriangleMesh,
+    mask: &la3d_formats::mask::Mask,
+    config: &PipelineConfig,
+) -> Result<crate::ObjectResult, Failure> {
+    crate::model_free::object_stage_model_free(
+        scene,
+        scene.ground.as_ref(),
+        elevation_deg,
+        mesh,
+        mask,
+        config,
+    )
 }
 
 fn baseline_outcome(

@@ -94,16 +94,7 @@ impl Crop {
             ((f64::from(w) * s).ceil() as u32).max(1),
             ((f64::from(h) * s).ceil() as u32).max(1),
         );
-        let c = &self.camera;
-        let camera = PinholeCamera::new(
-            c.fx * s,
-            c.fy * s,
-            (c.cx + 0.5) * s - 0.5,
-            (c.cy + 0.5) * s - 0.5,
-            sw,
-            sh,
-        )
-        .ok()?;
+        let camera = self.camera.scaled(s, s, sw, sh).ok()?;
         let mut mask = Vec::with_capacity(sw as usize * sh as usize);
         for y in 0..sh {
             let sy = (((f64::from(y) + 0.5) / s) as u32).min(h - 1);

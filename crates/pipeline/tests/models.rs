@@ -9,16 +9,13 @@
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 
-use la3d_formats::selection::SelectionRules;
 use la3d_geometry::iou::iou_omni3d;
 use la3d_geometry::Vector3;
 use la3d_models::{AmodalCompletionModel, ModelError, Models, RgbImage, RgbaImage};
-use la3d_pipeline::jobs::{
-    coco3d_image, run_object, run_scene, ObjectOutcome, ObjectTask, Sources,
-};
+use la3d_pipeline::jobs::{run_scene, ObjectOutcome, Sources};
 use la3d_pipeline::PipelineConfig;
 use la3d_testkit::cuboid::{
-    cuboid_pose, write_cuboid_scene, ColourMatcher, CuboidMesh, FixedElevation,
+    cuboid_pose, label_cuboid, write_cuboid_scene, ColourMatcher, CuboidMesh, FixedElevation,
 };
 
 const ELEVATION_DEG: f64 = 15.0;
@@ -70,17 +67,7 @@ fn the_matcher_path_recovers_a_known_cuboid_through_every_model_stage() {
             seed,
             ..Default::default()
         };
-        let (scene, _) = run_scene(&sources, &coco.images[0], &config).unwrap();
-        let c3 = coco3d_image(0, &coco.images[0], &scene.camera);
-        let task = ObjectTask {
-            image: &coco.images[0],
-            coco3d_image: &c3,
-            annotation: &coco.annotations[0],
-            category_name: "chair",
-            visibility: None,
-        };
-        let outcome =
-            run_object(&sources, &scene, &task, &SelectionRules::default(), &config).unwrap();
+        let outcome = label_cuboid(&sources, &coco, &config);
         let ObjectOutcome::Labelled { annotation } = outcome else {
             panic!("yaw {yaw}: {outcome:?}")
         };

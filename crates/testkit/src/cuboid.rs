@@ -212,3 +212,30 @@ impl la3d_models::MatcherModel for ColourMatcher {
         Ok(colour_matches(query, reference))
     }
 }
+
+/// The scene and object stages on the cuboid scene's one object (`chair`, annotation 7).
+pub fn label_cuboid(
+    sources: &la3d_pipeline::jobs::Sources,
+    coco: &Dataset,
+    config: &la3d_pipeline::PipelineConfig,
+) -> la3d_pipeline::jobs::ObjectOutcome {
+    use la3d_pipeline::jobs::{coco3d_image, run_object, run_scene, ObjectTask};
+    let image = &coco.images[0];
+    let (scene, _) = run_scene(sources, image, config).unwrap_or_else(|e| panic!("scene: {e}"));
+    let c3 = coco3d_image(0, image, &scene.camera);
+    let task = ObjectTask {
+        image,
+        coco3d_image: &c3,
+        annotation: &coco.annotations[0],
+        category_name: "chair",
+        visibility: None,
+    };
+    run_object(
+        sources,
+        &scene,
+        &task,
+        &la3d_formats::selection::SelectionRules::default(),
+        config,
+    )
+    .unwrap_or_else(|e| panic!("object: {e}"))
+}
