@@ -6,12 +6,20 @@ WORKDIR /src
 COPY . .
 RUN cargo build --release --locked -p la3d
 
+# ONNX Runtime for the in-process ONNX backend: the PyPI wheel's shared library (the
+# version scripts/setup-onnx pins), loaded by `ort` at run time.
+FROM python:3.11-slim-bookworm AS onnxruntime
+RUN pip install --no-cache-dir --target /opt/ort onnxruntime==1.31.1 \
+    && cp /opt/ort/onnxruntime/capi/libonnxruntime.so.1.31.1 /libonnxruntime.so.1.31.1
+
 FROM debian:bookworm-slim
 RUN apt-get update \
     && apt-get install -y --no-install-recommends ca-certificates \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --system --uid 10001 la3d
 COPY --from=build /src/target/release/la3d /usr/local/bin/la3d
+COPY --from=onnxruntime /libonnxruntime.so.1.31.1 /usr/local/lib/libonnxruntime.so.1.31.1
+ENV ORT_DYLIB_PATH=/usr/local/lib/libonnxruntime.so.1.31.1
 USER la3d
 WORKDIR /data
 ENTRYPOINT ["la3d"]

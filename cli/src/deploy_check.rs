@@ -172,9 +172,30 @@ fn docker_compose_runs_postgres_a_coordinator_and_three_workers_with_valid_comma
 fn the_dockerfile_builds_and_runs_the_la3d_binary() {
     let text = std::fs::read_to_string(repo("deploy/Dockerfile")).unwrap();
     let from: Vec<&str> = text.lines().filter(|l| l.starts_with("FROM ")).collect();
-    assert_eq!(from.len(), 2, "a build stage and a runtime stage");
+    assert_eq!(
+        from.len(),
+        3,
+        "a build stage, ONNX Runtime's wheel and the runtime stage"
+    );
     assert!(text.contains("cargo build --release --locked -p la3d"));
     assert!(text.contains("ENTRYPOINT [\"la3d\"]"));
+    // The image's ONNX Runtime is the version the tests run (scripts/setup-onnx pins it),
+    // and the path `ort` loads is the one the image copies it to.
+    let setup = std::fs::read_to_string(repo("scripts/setup-onnx")).unwrap();
+    let pin = setup
+        .split_whitespace()
+        .find(|w| w.starts_with("onnxruntime=="))
+        .expect("scripts/setup-onnx pins onnxruntime");
+    assert!(text.contains(pin), "the Dockerfile installs {pin}");
+    let version = pin.trim_start_matches("onnxruntime==");
+    let lib = format!("/usr/local/lib/libonnxruntime.so.{version}");
+    assert!(
+        text.contains(&format!("ENV ORT_DYLIB_PATH={lib}")),
+        "ORT_DYLIB_PATH={lib}"
+    );
+    assert!(text.contains(&format!(
+        "COPY --from=onnxruntime /libonnxruntime.so.{version} {lib}"
+    )));
 }
 
 #[test]
