@@ -83,6 +83,12 @@ impl ModelError {
     }
 }
 
+/// A 3 x 3 matrix from 9 row-major values; `None` for any other count.
+pub(crate) fn k_from_row_major(values: &[f32]) -> Option<[[f64; 3]; 3]> {
+    (values.len() == 9)
+        .then(|| std::array::from_fn(|r| std::array::from_fn(|c| f64::from(values[r * 3 + c]))))
+}
+
 /// Relative (scale-invariant) geometry of an image, MoGe-like.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RelativeGeometry {

@@ -103,71 +103,128 @@ pub struct DenseConfig {
     pub threads: usize,
 }
 
-fn load_session(
-    model: &Path,
-    threads: usize,
-    library: Option<&Path>,
-) -> Result<Session, ModelError> {
-    let name = model.display().to_string();
-    let env = environment(library)?;
-    let builder = Session::builder(env).map_err(|e| ModelError::runtime(&name, e))?;
-    let mut builder = builder
-        .with_intra_threads(threads.max(1))
-        .map_err(|e| ModelError::runtime(&name, e))?;
-    builder
-        .commit_from_file(model)
-        .map_err(|e| ModelError::runtime(&name, e))
-}
-
-fn check_names(
-    session: &Session,
-    model: &str,
-    inputs: &[&str],
-    outputs: &[&str],
-) -> Result<(), ModelError> {
-    let have_in: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
-    let have_out: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-    for i in inputs {
-        if !have_in.contains(i) {
-            return Err(ModelError::config(
-                model,
-                format!("no input `{i}` (the model has {have_in:?})"),
-            ));
-        }
-    }
-    for o in outputs {
-        if !have_out.contains(o) {
-            return Err(ModelError::config(
-                model,
-                format!("no output `{o}` (the model has {have_out:?})"),
-            ));
-        }
-    }
-    Ok(())
-}
-
-/// A dense-output model (relative geometry or metric depth) in an ONNX Runtime session.
-pub struct OnnxDense {
+/// An ONNX Runtime session whose input and output names were checked at load.
+struct LoadedModel {
+    /// The model file, for messages.
     name: String,
-    config: DenseConfig,
     // `Session::run` takes `&mut`; one run at a time per loaded model.
     session: Mutex<Session>,
 }
 
-impl OnnxDense {
-    pub fn load(config: DenseConfig, library: Option<&Path>) -> Result<Self, ModelError> {
-        let name = config.model.display().to_string();
-        let session = load_session(&config.model, config.threads, library)?;
-        let mut inputs = vec![config.input.as_str()];
-        inputs.extend(config.focal_input.as_deref());
-        let mut outputs = vec![config.output.as_str()];
-        outputs.extend(config.intrinsics_output.as_deref());
-        check_names(&session, &name, &inputs, &outputs)?;
+/// One output tensor, copied out of the session: its shape and float32 values.
+struct Output {
+    dims: Vec<i64>,
+    values: Vec<f32>,
+}
+
+impl LoadedModel {
+    fn load(
+        model: &Path,
+        threads: usize,
+        library: Option<&Path>,
+        inputs: &[&str],
+        outputs: &[&str],
+    ) -> Result<Self, ModelError> {
+        let name = model.display().to_string();
+        let env = environment(library)?;
+        let builder = Session::builder(env).map_err(|e| ModelError::runtime(&name, e))?;
+        let mut builder = builder
+            .with_intra_threads(threads.max(1))
+            .map_err(|e| ModelError::runtime(&name, e))?;
+        let session = builder
+            .commit_from_file(model)
+            .map_err(|e| ModelError::runtime(&name, e))?;
+        let have_in: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
+        let have_out: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
+        for i in inputs {
+            if !have_in.contains(i) {
+                return Err(ModelError::config(
+                    &name,
+                    format!("no input `{i}` (the model has {have_in:?})"),
+                ));
+            }
+        }
+        for o in outputs {
+            if !have_out.contains(o) {
+                return Err(ModelError::config(
+                    &name,
+                    format!("no output `{o}` (the model has {have_out:?})"),
+                ));
+            }
+        }
         Ok(Self {
             name,
-            config,
             session: Mutex::new(session),
         })
+    }
+
+    /// A float32 tensor input.
+    fn tensor(
+        &self,
+        name: &str,
+        shape: Vec<i64>,
+        data: Vec<f32>,
+    ) -> Result<
+        (
+            std::borrow::Cow<'static, str>,
+            ort::session::SessionInputValue<'static>,
+        ),
+        ModelError,
+    > {
+        let t =
+            Tensor::from_array((shape, data)).map_err(|e| ModelError::runtime(&self.name, e))?;
+        Ok((name.to_string().into(), t.into()))
+    }
+
+    /// Runs the model and copies out the named float32 outputs, in order.
+    fn run(
+        &self,
+        inputs: Vec<(
+            std::borrow::Cow<'static, str>,
+            ort::session::SessionInputValue<'static>,
+        )>,
+        outputs: &[&str],
+    ) -> Result<Vec<Output>, ModelError> {
+        let mut session = self
+            .session
+            .lock()
+            .map_err(|_| ModelError::runtime(&self.name, "an earlier run panicked"))?;
+        let answer = session
+            .run(inputs)
+            .map_err(|e| ModelError::runtime(&self.name, e))?;
+        outputs
+            .iter()
+            .map(|o| {
+                let (shape, values) = answer[*o]
+                    .try_extract_tensor::<f32>()
+                    .map_err(|e| ModelError::bad(&self.name, format!("output `{o}`: {e}")))?;
+                Ok(Output {
+                    dims: shape.iter().copied().collect(),
+                    values: values.to_vec(),
+                })
+            })
+            .collect()
+    }
+}
+
+/// A dense-output model (relative geometry or metric depth) in an ONNX Runtime session.
+pub struct OnnxDense {
+    config: DenseConfig,
+    model: LoadedModel,
+}
+
+impl OnnxDense {
+    pub fn load(config: DenseConfig, library: Option<&Path>) -> Result<Self, ModelError> {
+        let mut inputs = vec![config.input.as_str()];
+        inputs.extend(config.focal_input.as_deref());
+        let model = LoadedModel::load(
+            &config.model,
+            config.threads,
+            library,
+            &inputs,
+            &config.output_names(),
+        )?;
+        Ok(Self { config, model })
     }
 
     /// Runs the model: the depth (or inverse depth turned into depth) at the image's size,
@@ -178,64 +235,44 @@ impl OnnxDense {
         focal_px: Option<f64>,
     ) -> Result<RelativeGeometry, ModelError> {
         let c = &self.config;
-        let norm = Normalisation {
-            scale: c.scale,
-            mean: c.mean,
-            std: c.std,
-        };
-        let (data, w, h) = image_to_nchw(image, c.size.map(|[w, h]| (w, h)), &norm);
-        let err = |e: ort::Error| ModelError::runtime(&self.name, e);
-        let mut inputs = ort::inputs![
-            c.input.clone() => Tensor::from_array((vec![1i64, 3, i64::from(h), i64::from(w)], data)).map_err(err)?
-        ];
+        let name = &self.model.name;
+        let (data, w, h) = image_to_nchw(image, c.size.map(|[w, h]| (w, h)), &c.normalisation());
+        let mut inputs =
+            vec![self
+                .model
+                .tensor(&c.input, vec![1, 3, i64::from(h), i64::from(w)], data)?];
         if let Some(focal_name) = &c.focal_input {
             let focal = focal_px.ok_or_else(|| {
-                ModelError::config(&self.name, "the model takes a focal length; none was given")
+                ModelError::config(name, "the model takes a focal length; none was given")
             })?;
             // The model sees the resized image: its focal length is in the resized pixels.
             let in_model_px = focal * f64::from(w) / f64::from(image.width());
-            inputs.push((
-                focal_name.clone().into(),
-                Tensor::from_array((vec![1i64], vec![in_model_px as f32]))
-                    .map_err(err)?
-                    .into(),
-            ));
+            inputs.push(
+                self.model
+                    .tensor(focal_name, vec![1], vec![in_model_px as f32])?,
+            );
         }
-        let mut session = self
-            .session
-            .lock()
-            .map_err(|_| ModelError::runtime(&self.name, "an earlier run panicked"))?;
-        let outputs = session.run(inputs).map_err(err)?;
-        let (shape, values) = outputs[c.output.as_str()]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| ModelError::bad(&self.name, format!("output `{}`: {e}", c.output)))?;
-        let dims: Vec<i64> = shape.iter().copied().collect();
-        let (map, mw, mh) = dense_plane(&dims, values, c.output_kind)
-            .map_err(|m| ModelError::bad(&self.name, format!("output `{}`: {m}", c.output)))?;
+        let outputs = self.model.run(inputs, &c.output_names())?;
+        let (map, mw, mh) = dense_plane(&outputs[0].dims, &outputs[0].values, c.output_kind)
+            .map_err(|m| ModelError::bad(name, format!("output `{}`: {m}", c.output)))?;
         let depth = resample_depth(&map, mw, mh, image.width(), image.height());
-        let k = match &c.intrinsics_output {
-            None => None,
-            Some(name) => {
-                let (_, v) = outputs[name.as_str()]
-                    .try_extract_tensor::<f32>()
-                    .map_err(|e| ModelError::bad(&self.name, format!("output `{name}`: {e}")))?;
-                if v.len() != 9 {
-                    return Err(ModelError::bad(
-                        &self.name,
+        let k_normalised = match (&c.intrinsics_output, outputs.get(1)) {
+            (Some(k_name), Some(k)) => {
+                Some(crate::k_from_row_major(&k.values).ok_or_else(|| {
+                    ModelError::bad(
+                        name,
                         format!(
-                            "output `{name}`: {} values, expected a 3 x 3 matrix",
-                            v.len()
+                            "output `{k_name}`: {} values, expected a 3 x 3 matrix",
+                            k.values.len()
                         ),
-                    ));
-                }
-                Some(std::array::from_fn(|r| {
-                    std::array::from_fn(|col| f64::from(v[r * 3 + col]))
-                }))
+                    )
+                })?)
             }
+            _ => None,
         };
         Ok(RelativeGeometry {
             depth,
-            k_normalised: k,
+            k_normalised,
         })
     }
 }
@@ -304,6 +341,23 @@ impl MetricDepthModel for OnnxDense {
     }
 }
 
+impl DenseConfig {
+    /// The outputs read: the dense map, then the intrinsics when configured.
+    fn output_names(&self) -> Vec<&str> {
+        let mut names = vec![self.output.as_str()];
+        names.extend(self.intrinsics_output.as_deref());
+        names
+    }
+
+    fn normalisation(&self) -> Normalisation {
+        Normalisation {
+            scale: self.scale,
+            mean: self.mean,
+            std: self.std,
+        }
+    }
+}
+
 fn default_factor() -> u32 {
     4
 }
@@ -342,10 +396,19 @@ pub struct TiledConfig {
     pub threads: usize,
 }
 
+impl TiledConfig {
+    fn normalisation(&self) -> Normalisation {
+        Normalisation {
+            scale: self.scale,
+            mean: self.mean,
+            std: self.std,
+        }
+    }
+}
+
 pub struct OnnxTiled {
-    name: String,
     config: TiledConfig,
-    session: Mutex<Session>,
+    model: LoadedModel,
 }
 
 impl OnnxTiled {
@@ -360,42 +423,33 @@ impl OnnxTiled {
                 ),
             ));
         }
-        let session = load_session(&config.model, config.threads, library)?;
-        check_names(&session, &name, &[&config.input], &[&config.output])?;
-        Ok(Self {
-            name,
-            config,
-            session: Mutex::new(session),
-        })
+        let model = LoadedModel::load(
+            &config.model,
+            config.threads,
+            library,
+            &[&config.input],
+            &[&config.output],
+        )?;
+        Ok(Self { config, model })
     }
 
     fn run_tile(&self, tile: Vec<f32>) -> Result<Vec<f32>, ModelError> {
         let c = &self.config;
         let t = i64::from(c.tile);
-        let err = |e: ort::Error| ModelError::runtime(&self.name, e);
-        let inputs = ort::inputs![
-            c.input.clone() => Tensor::from_array((vec![1i64, 3, t, t], tile)).map_err(err)?
-        ];
-        let mut session = self
-            .session
-            .lock()
-            .map_err(|_| ModelError::runtime(&self.name, "an earlier run panicked"))?;
-        let outputs = session.run(inputs).map_err(err)?;
-        let (shape, values) = outputs[c.output.as_str()]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| ModelError::bad(&self.name, format!("output `{}`: {e}", c.output)))?;
+        let input = self.model.tensor(&c.input, vec![1, 3, t, t], tile)?;
+        let mut outputs = self.model.run(vec![input], &[&c.output])?;
+        let Output { dims, values } = outputs.swap_remove(0);
         let ot = t * i64::from(c.factor);
-        let dims: Vec<i64> = shape.iter().copied().collect();
         if dims != [1, 3, ot, ot] {
             return Err(ModelError::bad(
-                &self.name,
+                &self.model.name,
                 format!(
                     "output `{}`: shape {dims:?}, expected [1, 3, {ot}, {ot}] (tile {t} x factor {})",
                     c.output, c.factor
                 ),
             ));
         }
-        Ok(values.to_vec())
+        Ok(values)
     }
 }
 
@@ -440,11 +494,7 @@ impl SuperResolutionModel for OnnxTiled {
 
     fn upscale(&self, image: &RgbImage) -> Result<RgbImage, ModelError> {
         let c = &self.config;
-        let norm = Normalisation {
-            scale: c.scale,
-            mean: c.mean,
-            std: c.std,
-        };
+        let norm = c.normalisation();
         let (w, h) = image.dimensions();
         let (f, t) = (c.factor, c.tile);
         let (ow, oh) = (w * f, h * f);
@@ -470,6 +520,9 @@ impl SuperResolutionModel for OnnxTiled {
                 }
                 let out = self.run_tile(tile)?;
                 let ramp = c.overlap * f;
+                let wxs: Vec<f32> = (0..out_t)
+                    .map(|ux| feather(ux, out_t, ramp, xi > 0, xi + 1 < xs.len()))
+                    .collect();
                 for uy in 0..out_t {
                     let gy = y0 * f + uy;
                     if gy >= oh {
@@ -481,8 +534,7 @@ impl SuperResolutionModel for OnnxTiled {
                         if gx >= ow {
                             break;
                         }
-                        let wx = feather(ux, out_t, ramp, xi > 0, xi + 1 < xs.len());
-                        let wgt = wx * wy;
+                        let wgt = wxs[ux as usize] * wy;
                         let g = (gy * ow + gx) as usize;
                         let u = (uy * out_t + ux) as usize;
                         weight[g] += wgt;

@@ -394,15 +394,9 @@ impl RelativeGeometryModel for RemoteModel {
             None => None,
             Some(_) => {
                 let (_, v) = self.fp32(&out, "intrinsics")?;
-                if v.len() != 9 {
-                    return Err(ModelError::bad(
-                        &self.name,
-                        "output `intrinsics`: expected 9 values",
-                    ));
-                }
-                Some(std::array::from_fn(|r| {
-                    std::array::from_fn(|c| f64::from(v[r * 3 + c]))
-                }))
+                Some(crate::k_from_row_major(&v).ok_or_else(|| {
+                    ModelError::bad(&self.name, "output `intrinsics`: expected 9 values")
+                })?)
             }
         };
         Ok(RelativeGeometry {

@@ -71,12 +71,12 @@ pub fn object_crop(
     };
     let rgb = resize(&detailed, side_px, side_px, FilterType::Lanczos3);
     let scale = side as f64 / f64::from(side_px);
-    let crop = ObjectCrop {
-        image: RgbaImage::new(side_px, side_px),
+    let mut crop = ObjectCrop {
+        image: RgbaImage::default(),
         origin_px: [left as f64 - 0.5, top as f64 - 0.5],
         original_px_per_crop_px: scale,
     };
-    let image = RgbaImage::from_fn(side_px, side_px, |u, v| {
+    crop.image = RgbaImage::from_fn(side_px, side_px, |u, v| {
         let [ox, oy] = crop.to_original([f64::from(u), f64::from(v)]);
         let (ox, oy) = (ox.round() as i64, oy.round() as i64);
         let inside = ox >= 0
@@ -87,7 +87,7 @@ pub fn object_crop(
         let p = rgb.get_pixel(u, v).0;
         image::Rgba([p[0], p[1], p[2], if inside { 255 } else { 0 }])
     });
-    Ok(Some(ObjectCrop { image, ..crop }))
+    Ok(Some(crop))
 }
 
 /// Amodal completion's answer with the observed object's pixels put back: the model may

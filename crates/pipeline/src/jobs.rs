@@ -105,7 +105,7 @@ impl Sources {
         self.scene_cache
             .as_deref()
             .or(self.artifacts.as_deref())
-            .map(|root| root.join(image_stem(image)))
+            .map(|root| image_dir(root, &image_stem(image)))
             .ok_or_else(|| {
                 StageError::artifact(format!(
                     "image {}: depth computed by models needs a scene cache folder (or an \
@@ -307,18 +307,12 @@ pub fn load_scene(
 ) -> Result<SceneGeometry, StageError> {
     let camera = PinholeCamera::from_k(summary.k, summary.width, summary.height)
         .map_err(|e| StageError::artifact(format!("scene summary of image {}: {e}", image.id)))?;
-    let (path, scale) = match summary.depth_source {
-        DepthSource::DepthMap => (
-            sources.artifact_dir(image, "depth")?.join("depth_map.npy"),
-            1.0,
-        ),
-        DepthSource::RelativeDepth => (
-            sources
-                .artifact_dir(image, "depth")?
-                .join("relative_depth.npy"),
-            summary.alignment_scale,
-        ),
-        DepthSource::SceneCache => (sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE), 1.0),
+    let path = match summary.depth_source {
+        DepthSource::DepthMap => sources.artifact_dir(image, "depth")?.join("depth_map.npy"),
+        DepthSource::RelativeDepth => sources
+            .artifact_dir(image, "depth")?
+            .join("relative_depth.npy"),
+        DepthSource::SceneCache => sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE),
     };
     let read = read_depth(&path, summary.width, summary.height)
         .map_err(StageError::artifact)?
@@ -329,7 +323,7 @@ pub fn load_scene(
             ))
         })?;
     let depth = if summary.depth_source == DepthSource::RelativeDepth {
-        crate::scaled_depth(&read, scale)
+        crate::scaled_depth(&read, summary.alignment_scale)
     } else {
         read
     };
@@ -469,6 +463,15 @@ impl From<StageError> for ObjectError {
     }
 }
 
+impl From<crate::matcher::MatcherError> for ObjectError {
+    fn from(e: crate::matcher::MatcherError) -> Self {
+        match e {
+            crate::matcher::MatcherError::Model(e) => model_err(e),
+            crate::matcher::MatcherError::Failure(f) => ObjectError::Failure(f),
+        }
+    }
+}
+
 fn model_err(e: ModelError) -> ObjectError {
     ObjectError::Stage(StageError::model(&e))
 }
@@ -484,10 +487,10 @@ pub fn run_object(
 ) -> Result<ObjectOutcome, StageError> {
     let ObjectTask {
         image,
-        coco3d_image,
         annotation,
         category_name,
         visibility,
+        ..
     } = *task;
     let mask = match select(annotation, image, rules) {
         Selection::Selected { mask } => mask.to_mask(),
@@ -530,26 +533,17 @@ pub fn run_object(
             ))
         }
     };
-    let src = AnnotationSource {
-        id: categories::COCO3D_ANNOTATION_ID_START_VAL + annotation.id,
-        image: coco3d_image,
+    let mut diagnostics = serde_json::to_value(&r.diagnostics).unwrap_or_default();
+    if let (Some(map), Some(ms)) = (diagnostics.as_object_mut(), model_ms) {
+        map.insert("model_ms".into(), ms.into());
+    }
+    Ok(box_outcome(
+        task,
         category,
-        coco_bbox_xywh: annotation.bbox.as_slice().try_into().ok(),
-        coco_annotation_id: Some(annotation.id),
-        score: Some(r.diagnostics.score),
-        diagnostics: serde_json::to_value(&r.diagnostics).ok().map(|mut d| {
-            if let Some(map) = d.as_object_mut() {
-                if let Some(v) = visibility {
-                    map.insert("visibility_estimate".into(), v.into());
-                }
-                if let Some(ms) = model_ms {
-                    map.insert("model_ms".into(), ms.into());
-                }
-            }
-            d
-        }),
-    };
-    Ok(labelled(&src, &r.box_in_cam))
+        r.diagnostics.score,
+        diagnostics,
+        &r.box_in_cam,
+    ))
 }
 
 /// The pose from the artifacts folder's mesh: by its matches, or by the heading search.
@@ -610,8 +604,8 @@ fn pose_from_models(
     let completed = paste_visible(&crop.image, &completed);
     let elevation = match (&models.elevation, &sources.artifacts) {
         (Some(m), _) => Some(m.elevation_deg(&completed).map_err(model_err)?),
-        (None, Some(root)) => read_elevation(
-            &image_dir(root, &image_stem(task.image)),
+        (None, Some(_)) => read_elevation(
+            &sources.artifact_dir(task.image, "the elevation")?,
             task.annotation.id,
         )
         .map_err(|message| Failure::NoMesh { message })?,
@@ -635,11 +629,7 @@ fn pose_from_models(
                 matcher.as_ref(),
                 mask,
                 config,
-            )
-            .map_err(|e| match e {
-                crate::matcher::MatcherError::Model(e) => model_err(e),
-                crate::matcher::MatcherError::Failure(f) => ObjectError::Failure(f),
-            })?;
+            )?;
             model_ms += matcher_ms;
             r
         }
@@ -685,8 +675,20 @@ fn baseline_outcome(
             Ok(r) => r,
             Err(f) => return ObjectOutcome::failed(&f),
         };
-    let mut d = serde_json::to_value(&diagnostics).unwrap_or_default();
-    if let (Some(map), Some(v)) = (d.as_object_mut(), task.visibility) {
+    let d = serde_json::to_value(&diagnostics).unwrap_or_default();
+    box_outcome(task, category, diagnostics.score, d, &b)
+}
+
+/// The COCO3D annotation of an object's box, its score and diagnostics (with the
+/// visibility estimate added when there is one).
+fn box_outcome(
+    task: &ObjectTask,
+    category: &'static la3d_formats::categories::Category,
+    score: f64,
+    mut diagnostics: serde_json::Value,
+    b: &la3d_geometry::Box3D,
+) -> ObjectOutcome {
+    if let (Some(map), Some(v)) = (diagnostics.as_object_mut(), task.visibility) {
         map.insert("visibility_estimate".into(), v.into());
     }
     let src = AnnotationSource {
@@ -695,10 +697,10 @@ fn baseline_outcome(
         category,
         coco_bbox_xywh: task.annotation.bbox.as_slice().try_into().ok(),
         coco_annotation_id: Some(task.annotation.id),
-        score: Some(diagnostics.score),
-        diagnostics: Some(d),
+        score: Some(score),
+        diagnostics: Some(diagnostics),
     };
-    labelled(&src, &b)
+    labelled(&src, b)
 }
 
 /// The COCO3D annotation of a box, or `bad_camera` when the image's camera cannot take it.
