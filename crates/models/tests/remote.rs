@@ -195,22 +195,23 @@ fn every_capability_round_trips_through_the_protocol() {
     );
 
     let versioned = RemoteConfig {
+        url: url.clone(),
+        model: "relative".into(),
         version: Some("3".into()),
+        timeout_s: 5.0,
         retries: 0,
-        ..RemoteConfig {
-            url: url.clone(),
-            model: "relative".into(),
-            version: None,
-            timeout_s: 5.0,
-            retries: 0,
-            backoff_ms: 1,
-            factor: 4,
-        }
+        backoff_ms: 1,
+        factor: 4,
     };
     assert!(RemoteModel::new(versioned)
         .unwrap()
         .relative_geometry(&img)
         .is_ok());
+    assert_eq!(
+        server.calls("relative/versions/3"),
+        1,
+        "the versioned route"
+    );
 }
 
 #[test]

@@ -22,9 +22,11 @@ impl ObjectCrop {
     /// The original-image pixel (centre convention: integers are pixel centres) of a crop
     /// pixel.
     pub fn to_original(&self, crop_px: [f64; 2]) -> [f64; 2] {
+        // `origin_px` is already in centre-convention coordinates (the corner of original
+        // pixel `left` is at `left - 0.5`); a crop pixel's centre lies half a crop pixel in.
         [
-            self.origin_px[0] + (crop_px[0] + 0.5) * self.original_px_per_crop_px - 0.5,
-            self.origin_px[1] + (crop_px[1] + 0.5) * self.original_px_per_crop_px - 0.5,
+            self.origin_px[0] + (crop_px[0] + 0.5) * self.original_px_per_crop_px,
+            self.origin_px[1] + (crop_px[1] + 0.5) * self.original_px_per_crop_px,
         ]
     }
 }
@@ -162,6 +164,23 @@ mod tests {
         )
         .unwrap()
         .is_none());
+    }
+
+    #[test]
+    fn crop_pixel_centres_map_to_the_original_pixels_they_cover() {
+        // The crop's corner is the corner of original pixel (10, 20).
+        let at = |s: f64| ObjectCrop {
+            image: RgbaImage::default(),
+            origin_px: [9.5, 19.5],
+            original_px_per_crop_px: s,
+        };
+        // One original pixel per crop pixel: crop pixel 0 is original pixel 10, exactly.
+        assert_eq!(at(1.0).to_original([0.0, 0.0]), [10.0, 20.0]);
+        assert_eq!(at(1.0).to_original([3.0, 1.0]), [13.0, 21.0]);
+        // Two per crop pixel: crop pixel 0 covers original pixels 10 and 11, centre 10.5.
+        assert_eq!(at(2.0).to_original([0.0, 0.0]), [10.5, 20.5]);
+        // A quarter: four crop pixels per original pixel 10, centres 9.625 ... 10.375.
+        assert_eq!(at(0.25).to_original([0.0, 0.0]), [9.625, 19.625]);
     }
 
     #[test]

@@ -127,14 +127,14 @@ fn lift(
 }
 
 /// The scene's camera seen through the crop: crop pixel `u` is original pixel
-/// `origin + (u + 0.5) s - 0.5`.
+/// `origin + (u + 0.5) s` ([`ObjectCrop::to_original`]), so `u = (x - origin) / s - 0.5`.
 fn crop_camera(scene: &PinholeCamera, crop: &ObjectCrop, side: u32) -> Option<PinholeCamera> {
     let s = crop.original_px_per_crop_px;
     PinholeCamera::new(
         scene.fx / s,
         scene.fy / s,
-        (scene.cx + 0.5 - crop.origin_px[0]) / s - 0.5,
-        (scene.cy + 0.5 - crop.origin_px[1]) / s - 0.5,
+        (scene.cx - crop.origin_px[0]) / s - 0.5,
+        (scene.cy - crop.origin_px[1]) / s - 0.5,
         side,
         side,
     )

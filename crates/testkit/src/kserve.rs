@@ -41,7 +41,7 @@ pub struct KserveServer {
 }
 
 impl KserveServer {
-    /// Requests so far for `model`.
+    /// Requests so far for `model` (or `model/versions/V` for one version's route).
     pub fn calls(&self, model: &str) -> usize {
         self.shared
             .calls
@@ -73,9 +73,18 @@ fn respond(
     })
 }
 
-async fn infer(shared: Arc<Shared>, model: String, body: Value) -> Response {
+/// Counts the call under `model`, and a versioned one under `model/versions/V` too.
+async fn infer(
+    shared: Arc<Shared>,
+    model: String,
+    version: Option<String>,
+    body: Value,
+) -> Response {
     if let Ok(mut c) = shared.calls.lock() {
         *c.entry(model.clone()).or_default() += 1;
+        if let Some(v) = version {
+            *c.entry(format!("{model}/versions/{v}")).or_default() += 1;
+        }
     }
     let answer = (shared.handler)(&model, &body);
     respond(answer).await
@@ -107,15 +116,19 @@ pub fn spawn_kserve(handler: Arc<Handler>) -> KserveServer {
                     post(
                         |State(s): State<Arc<Shared>>,
                          Path(model): Path<String>,
-                         Json(body): Json<Value>| { infer(s, model, body) },
+                         Json(body): Json<Value>| {
+                            infer(s, model, None, body)
+                        },
                     ),
                 )
                 .route(
                     "/v2/models/{model}/versions/{version}/infer",
                     post(
                         |State(s): State<Arc<Shared>>,
-                         Path((model, _)): Path<(String, String)>,
-                         Json(body): Json<Value>| infer(s, model, body),
+                         Path((model, version)): Path<(String, String)>,
+                         Json(body): Json<Value>| {
+                            infer(s, model, Some(version), body)
+                        },
                     ),
                 )
                 .with_state(state);
