@@ -378,10 +378,23 @@ fn quality_prints_a_row_per_profile_and_variant() {
     );
     let text = String::from_utf8(out.stdout).unwrap();
     for profile in ["clean", "realistic", "hard"] {
-        assert_eq!(
-            text.lines().filter(|l| l.starts_with(profile)).count(),
-            8,
-            "{text}"
-        );
+        let rows: Vec<&str> = text.lines().filter(|l| l.starts_with(profile)).collect();
+        assert_eq!(rows.len(), 10, "{text}");
+        // (relative AP3D, relative AR3D) of a row: the third and second columns from the end.
+        let relative_of = |row: &str| -> (f64, f64) {
+            let v: Vec<&str> = row.split_whitespace().rev().collect();
+            (v[2].parse().unwrap(), v[1].parse().unwrap())
+        };
+        for row in &rows {
+            let (ap, ar) = relative_of(row);
+            // AP averages precision over 101 recall points and is 0 past the last recall.
+            assert!(ap <= ar + 1.0, "{row}");
+        }
+        let relative =
+            |variant: &str| relative_of(rows.iter().find(|r| r.contains(variant)).unwrap());
+        let (tied, bound) = relative("truth x s, scores tied");
+        let (ranked, ranked_bound) = relative("truth x s, ranked by IoU");
+        assert!(ranked >= tied, "{text}");
+        assert_eq!(bound, ranked_bound, "a ranking changed recall: {text}");
     }
 }

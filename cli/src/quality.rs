@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use la3d_eval::omni3d::{evaluate_3d, Options};
+use la3d_eval::omni3d::{evaluate_3d, Options, PerObject};
 use la3d_formats::coco::parse_instances;
 use la3d_formats::coco3d::{parse_coco3d, Coco3dFile, Predictions};
 use la3d_formats::selection::SelectionRules;
@@ -41,8 +41,17 @@ pub fn run(args: &Args) -> Result<()> {
         args.images, args.seed
     );
     println!(
-        "{:<10} {:<28} {:>6} {:>7} {:>7} {:>7} {:>7} {:>9} {:>8}",
-        "profile", "variant", "boxes", "AP3D", "AP25", "AP50", "AR3D", "rel AP3D", "rel s"
+        "{:<10} {:<28} {:>6} {:>7} {:>7} {:>7} {:>7} {:>9} {:>9} {:>8}",
+        "profile",
+        "variant",
+        "boxes",
+        "AP3D",
+        "AP25",
+        "AP50",
+        "AR3D",
+        "rel AP3D",
+        "rel AR3D",
+        "rel s"
     );
     for profile in [Profile::Clean, Profile::Realistic, Profile::Hard] {
         let dir = work.join(profile.name());
@@ -133,16 +142,31 @@ pub fn run(args: &Args) -> Result<()> {
                 rules,
                 &config,
             );
-            per_class.push((short, print_row(profile, name, report.boxes, &gt, labels)));
+            let scored = print_row(profile, name, report.boxes, &gt, labels);
+            if short == "truncated" {
+                // How much of (a)'s relative AP3D its score's ranking costs: the same boxes
+                // ranked by their own relative 3D IoU, which no labeler knows.
+                let oracle = ranked_by_own_iou(scored.labels.clone(), &scored.per_object);
+                print_row(
+                    profile,
+                    "(a) trunc., ranked by IoU",
+                    report.boxes,
+                    &gt,
+                    oracle,
+                );
+            }
+            per_class.push((short, scored.per_class));
         }
-        // What perfect boxes score when the only error is each image's metric-depth scale
-        // (the world's truth, scaled): the ceiling the metric leaves any labeler here.
+        // Perfect boxes whose only error is each image's metric-depth scale (the world's
+        // truth, scaled). With tied scores AP3D is an arbitrary order's; ranked by their
+        // own IoU it is the best any ranking reaches. Relative AR3D, which no ranking
+        // changes, bounds relative AP3D from above.
         let bound = truth_at_metric_scale(&gt, &dir.join("synth_truth.json"))?;
         let n = bound.annotations.len();
-        per_class.push((
-            "truth x s",
-            print_row(profile, "truth x metric-depth error", n, &gt, bound),
-        ));
+        let tied = print_row(profile, "truth x s, scores tied", n, &gt, bound);
+        let ranked = ranked_by_own_iou(tied.labels, &tied.per_object);
+        print_row(profile, "truth x s, ranked by IoU", n, &gt, ranked);
+        per_class.push(("truth x s", tied.per_class));
         if args.per_class {
             println!("  {} relative AP3D per class:", profile.name());
             let names: std::collections::BTreeSet<&String> =
@@ -170,17 +194,26 @@ pub fn run(args: &Args) -> Result<()> {
     Ok(())
 }
 
-/// Scores one variant's labels, prints its row, returns relative AP3D per class.
+/// One variant's labels with what scoring them found.
+struct Scored {
+    labels: Coco3dFile,
+    /// Relative AP3D per class.
+    per_class: std::collections::BTreeMap<String, f64>,
+    /// Per ground-truth box, its best prediction under the relative metric.
+    per_object: Vec<PerObject>,
+}
+
+/// Scores one variant's labels and prints its row.
 fn print_row(
     profile: Profile,
     name: &str,
     boxes: usize,
     gt: &Coco3dFile,
     labels: Coco3dFile,
-) -> std::collections::BTreeMap<String, f64> {
-    let pred = Predictions::Coco3d(labels);
+) -> Scored {
+    let pred = Predictions::Coco3d(labels.clone());
     let (metric, _) = evaluate_3d(gt, &pred, &Options::default());
-    let (relative, _) = evaluate_3d(
+    let (relative, per_object) = evaluate_3d(
         gt,
         &pred,
         &Options {
@@ -190,7 +223,7 @@ fn print_row(
     );
     let s = &metric.summary;
     println!(
-        "{:<10} {:<28} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.2} {:>8.3}",
+        "{:<10} {:<28} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.2} {:>9.2} {:>8.3}",
         profile.name(),
         name,
         boxes,
@@ -199,14 +232,32 @@ fn print_row(
         s.AP50,
         s.AR3D,
         relative.summary.AP,
+        relative.summary.AR3D,
         relative.relative.as_ref().map_or(1.0, |r| r.mean_scale)
     );
-    relative
-        .categories
+    Scored {
+        labels,
+        per_class: relative
+            .categories
+            .iter()
+            .filter(|c| c.ground_truth > 0)
+            .map(|c| (c.name.clone(), c.ap3d))
+            .collect(),
+        per_object,
+    }
+}
+
+/// The labels with each box's score replaced by its own relative 3D IoU with the ground
+/// truth it best matches (0 where it matches none): the ranking an oracle would give.
+fn ranked_by_own_iou(mut labels: Coco3dFile, per_object: &[PerObject]) -> Coco3dFile {
+    let iou_of: std::collections::HashMap<u64, f64> = per_object
         .iter()
-        .filter(|c| c.ground_truth > 0)
-        .map(|c| (c.name.clone(), c.ap3d))
-        .collect()
+        .filter_map(|o| Some((o.best_prediction_id?, o.iou3d)))
+        .collect();
+    for a in &mut labels.annotations {
+        a.score = Some(iou_of.get(&a.id).copied().unwrap_or(0.0));
+    }
+    labels
 }
 
 /// The ground truth with every box scaled about the camera by its image's metric-depth
@@ -243,4 +294,37 @@ fn truth_at_metric_scale(gt: &Coco3dFile, truth_path: &std::path::Path) -> Resul
         a.score = Some(1.0);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_oracle_ranking_scores_each_box_by_its_own_iou_and_unmatched_boxes_zero() {
+        let corners = [[0.0, 0.0, 5.0]; 8];
+        let labels: Coco3dFile = serde_json::from_value(serde_json::json!({
+            "images": [], "categories": [],
+            "annotations": [
+                {"id": 7, "image_id": 1, "category_id": 3, "bbox3D_cam": corners, "score": 0.1},
+                {"id": 8, "image_id": 1, "category_id": 3, "bbox3D_cam": corners, "score": 0.9},
+            ]
+        }))
+        .unwrap();
+        let matched = |gt: u64, pred: Option<u64>, iou3d: f64| PerObject {
+            image_id: 1,
+            annotation_id: gt,
+            category: "chair".into(),
+            ignored: false,
+            best_prediction_id: pred,
+            iou3d,
+            iou2d: None,
+        };
+        let ranked = ranked_by_own_iou(
+            labels,
+            &[matched(100, Some(7), 0.7), matched(101, None, 0.0)],
+        );
+        let scores: Vec<Option<f64>> = ranked.annotations.iter().map(|a| a.score).collect();
+        assert_eq!(scores, [Some(0.7), Some(0.0)]);
+    }
 }
