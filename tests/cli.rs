@@ -173,6 +173,22 @@ fn eval_names_the_file_record_and_field_of_bad_input() {
         err.contains("pred.json: prediction entry 0: field `bbox3D`"),
         "{err}"
     );
+    // A scan step of 0 would never end; it is refused with the range.
+    let out = la3d()
+        .arg("eval")
+        .arg("--gt")
+        .arg(dir.join("gt.json"))
+        .arg("--pred")
+        .arg(dir.join("gt.json"))
+        .args(["--relative", "--relative-scale-step", "0"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--relative-scale-step") && err.contains("not between 0.001 and 1"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -379,7 +395,7 @@ fn quality_prints_a_row_per_profile_and_variant() {
     let text = String::from_utf8(out.stdout).unwrap();
     for profile in ["clean", "realistic", "hard"] {
         let rows: Vec<&str> = text.lines().filter(|l| l.starts_with(profile)).collect();
-        assert_eq!(rows.len(), 10, "{text}");
+        assert_eq!(rows.len(), 13, "{text}");
         // (relative AP3D, relative AR3D) of a row: the third and second columns from the end.
         let relative_of = |row: &str| -> (f64, f64) {
             let v: Vec<&str> = row.split_whitespace().rev().collect();

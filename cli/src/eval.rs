@@ -24,6 +24,10 @@ pub struct Args {
     /// Also score the layout up to one global scale per image (LabelAny3D's relative AP).
     #[arg(long)]
     relative: bool,
+    /// The relative metric's scale scan steps by this (the authors' code: 0.1), from the
+    /// step to 3.5; between 0.001 and 1.
+    #[arg(long, default_value_t = 0.1, value_parser = scale_step)]
+    relative_scale_step: f64,
     /// `coco3d`: the 70 categories of COCO3D's evaluation.
     #[arg(long, value_enum, default_value = "all")]
     categories: Categories,
@@ -33,6 +37,14 @@ pub struct Args {
     /// Write one JSON line per ground-truth box with its best prediction.
     #[arg(long)]
     per_object: Option<PathBuf>,
+}
+
+fn scale_step(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(step) if (0.001..=1.0).contains(&step) => Ok(step),
+        Ok(step) => Err(format!("{step} is not between 0.001 and 1")),
+        Err(e) => Err(e.to_string()),
+    }
 }
 
 fn read(path: &PathBuf) -> Result<Vec<u8>> {
@@ -72,6 +84,7 @@ pub fn run(args: &Args) -> Result<()> {
             Categories::Coco3d => CategorySet::Coco3d,
         },
         relative: args.relative,
+        relative_scale_step: args.relative_scale_step,
         ..Default::default()
     };
     let (report, per_object) = evaluate_3d(&gt, &pred, &options);

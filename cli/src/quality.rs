@@ -142,18 +142,24 @@ pub fn run(args: &Args) -> Result<()> {
                 rules,
                 &config,
             );
-            let scored = print_row(profile, name, report.boxes, &gt, labels);
+            let n = report.boxes;
+            let scored = print_row(profile, name, n, &gt, labels, AUTHORS_STEP);
             if short == "truncated" {
                 // How much of (a)'s relative AP3D its score's ranking costs: the same boxes
                 // ranked by their own relative 3D IoU, which no labeler knows.
                 let oracle = ranked_by_own_iou(scored.labels.clone(), &scored.per_object);
-                print_row(
-                    profile,
-                    "(a) trunc., ranked by IoU",
-                    report.boxes,
-                    &gt,
-                    oracle,
-                );
+                let name = "(a) trunc., ranked by IoU";
+                print_row(profile, name, n, &gt, oracle, AUTHORS_STEP);
+            }
+            // The relative metric with a scan fine enough to absorb each image's scale.
+            let fine_name = match short {
+                "truncated" => Some("(a) trunc., scale step 0.01"),
+                "base trunc" => Some("(c) trunc., scale step 0.01"),
+                _ => None,
+            };
+            if let Some(fine_name) = fine_name {
+                let same = scored.labels.clone();
+                print_row(profile, fine_name, n, &gt, same, FINE_STEP);
             }
             per_class.push((short, scored.per_class));
         }
@@ -163,9 +169,32 @@ pub fn run(args: &Args) -> Result<()> {
         // changes, bounds relative AP3D from above.
         let bound = truth_at_metric_scale(&gt, &dir.join("synth_truth.json"))?;
         let n = bound.annotations.len();
-        let tied = print_row(profile, "truth x s, scores tied", n, &gt, bound);
-        let ranked = ranked_by_own_iou(tied.labels, &tied.per_object);
-        print_row(profile, "truth x s, ranked by IoU", n, &gt, ranked);
+        let tied = print_row(
+            profile,
+            "truth x s, scores tied",
+            n,
+            &gt,
+            bound,
+            AUTHORS_STEP,
+        );
+        let ranked = ranked_by_own_iou(tied.labels.clone(), &tied.per_object);
+        print_row(
+            profile,
+            "truth x s, ranked by IoU",
+            n,
+            &gt,
+            ranked,
+            AUTHORS_STEP,
+        );
+        let same = tied.labels;
+        print_row(
+            profile,
+            "truth x s, scale step 0.01",
+            n,
+            &gt,
+            same,
+            FINE_STEP,
+        );
         per_class.push(("truth x s", tied.per_class));
         if args.per_class {
             println!("  {} relative AP3D per class:", profile.name());
@@ -203,13 +232,20 @@ struct Scored {
     per_object: Vec<PerObject>,
 }
 
-/// Scores one variant's labels and prints its row.
+/// The relative metric's scale scan as the authors' code steps it.
+const AUTHORS_STEP: f64 = 0.1;
+/// A scan fine enough to leave at most 0.5 % of an image's scale error.
+const FINE_STEP: f64 = 0.01;
+
+/// Scores one variant's labels (the relative metric's scan stepping by `scale_step`) and
+/// prints its row.
 fn print_row(
     profile: Profile,
     name: &str,
     boxes: usize,
     gt: &Coco3dFile,
     labels: Coco3dFile,
+    scale_step: f64,
 ) -> Scored {
     let pred = Predictions::Coco3d(labels.clone());
     let (metric, _) = evaluate_3d(gt, &pred, &Options::default());
@@ -218,6 +254,7 @@ fn print_row(
         &pred,
         &Options {
             relative: true,
+            relative_scale_step: scale_step,
             ..Default::default()
         },
     );

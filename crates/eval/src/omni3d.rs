@@ -282,9 +282,10 @@ fn summarize(acc: &Accumulated) -> Summary {
     }
 }
 
-/// Per image, the scale in 0.1..3.5 (from 1, strict improvements) maximising the mean 3D
-/// IoU of predictions paired by 2D IoU > 0.75 with the ground truth (any category).
-fn relative_scales(gt: &[GtBox], pred: &[PredBox]) -> (HashMap<u64, f64>, Relative) {
+/// Per image, the scale of the scan `step, 2 step, ..., 3.5` (from 1, strict
+/// improvements) maximising the mean 3D IoU of predictions paired by 2D IoU > 0.75 with
+/// the ground truth (any category).
+fn relative_scales(gt: &[GtBox], pred: &[PredBox], step: f64) -> (HashMap<u64, f64>, Relative) {
     let mut gt_by_image: HashMap<u64, Vec<usize>> = HashMap::new();
     for (i, g) in gt.iter().enumerate() {
         gt_by_image.entry(g.image_id).or_default().push(i);
@@ -335,8 +336,16 @@ fn relative_scales(gt: &[GtBox], pred: &[PredBox]) -> (HashMap<u64, f64>, Relati
                 / pairs.len() as f64
         };
         let (mut best_s, mut best) = (1.0, mean_iou(1.0));
-        for k in 1..=35 {
-            let s = f64::from(k) / 10.0;
+        // k / (1 / step) rather than k * step: the default scan then hits 0.1, 0.2, ...
+        // exactly, as the authors' code does (3 * 0.1 is not 0.3).
+        let per_unit = 1.0 / step;
+        let steps = if per_unit.is_finite() && per_unit > 0.0 {
+            (RELATIVE_SCALE_MAX * per_unit + 1e-9).floor() as u32
+        } else {
+            0
+        };
+        for k in 1..=steps {
+            let s = f64::from(k) / per_unit;
             let v = mean_iou(s);
             if v > best {
                 best = v;
@@ -364,14 +373,24 @@ fn relative_scales(gt: &[GtBox], pred: &[PredBox]) -> (HashMap<u64, f64>, Relati
 pub struct Options {
     pub categories: CategorySet,
     pub relative: bool,
+    /// Step of the relative metric's scale scan, which covers `step, 2 step, ...` up to
+    /// [`RELATIVE_SCALE_MAX`]. The authors' code steps by 0.1 (the default); the paper
+    /// says only "a grid search within a bounded interval". A step that is not positive
+    /// scans nothing (every scale stays 1); the caller bounds it from below, as the scan
+    /// costs `3.5 / step` IoUs per pair.
+    pub relative_scale_step: f64,
     pub rules: IgnoreRules,
 }
+
+/// The largest scale the relative metric's scan tries (the authors' code).
+pub const RELATIVE_SCALE_MAX: f64 = 3.5;
 
 impl Default for Options {
     fn default() -> Self {
         Self {
             categories: CategorySet::All,
             relative: false,
+            relative_scale_step: 0.1,
             rules: IgnoreRules::default(),
         }
     }
@@ -401,7 +420,7 @@ pub fn evaluate_3d(
     image_ids.sort_unstable();
 
     let relative = if options.relative {
-        let (scales, summary) = relative_scales(&gt, &pred);
+        let (scales, summary) = relative_scales(&gt, &pred, options.relative_scale_step);
         for p in &mut pred {
             let s = scales.get(&p.image_id).copied().unwrap_or(1.0);
             p.corners = p.corners.map(|c| Point3::from(c.coords * s));

@@ -165,3 +165,39 @@ fn relative_mode_recovers_a_global_scale_per_image() {
     assert_eq!(relative.summary.AP15, 100.0);
     assert_eq!(relative.summary.AR100, 100.0);
 }
+
+#[test]
+fn the_relative_scale_scan_steps_by_its_setting() {
+    let gt = scenarios::ground_truth(10, 3, 5, 8);
+    // The right layout, 4 % too small: the default scan (0.1, 0.2, ...) keeps s = 1 and a
+    // 4 % error, a scan by 0.01 finds s = 1.04.
+    let mut small = perfect(&gt);
+    for p in &mut small {
+        p.bbox3D = p.bbox3D.map(|c| c.map(|v| v / 1.04));
+    }
+    let pred = Predictions::List(small);
+    let scored = |step: f64| {
+        evaluate_3d(
+            &gt,
+            &pred,
+            &Options {
+                relative: true,
+                relative_scale_step: step,
+                ..Default::default()
+            },
+        )
+        .0
+    };
+    let coarse = scored(0.1);
+    let fine = scored(0.01);
+    assert_eq!(coarse.relative.as_ref().unwrap().mean_scale, 1.0);
+    let fine_scale = fine.relative.as_ref().unwrap().mean_scale;
+    assert!((fine_scale - 1.04).abs() < 1e-9, "{fine_scale}");
+    assert_eq!(fine.summary.AP15, 100.0);
+    assert!(
+        coarse.summary.AP50 < fine.summary.AP50,
+        "{} vs {}",
+        coarse.summary.AP50,
+        fine.summary.AP50
+    );
+}
