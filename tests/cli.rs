@@ -159,32 +159,27 @@ fn eval_names_the_file_record_and_field_of_bad_input() {
     std::fs::write(dir.join("gt.json"), serde_json::to_vec(&gt).unwrap()).unwrap();
     let bad = r#"[{"image_id": 1000000, "category_id": 7, "score": 0.5, "bbox3D": [[0, 0, 1]]}]"#;
     std::fs::write(dir.join("pred.json"), bad).unwrap();
-    let out = la3d()
-        .arg("eval")
-        .arg("--gt")
-        .arg(dir.join("gt.json"))
-        .arg("--pred")
-        .arg(dir.join("pred.json"))
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    // `la3d eval` on the ground truth and `pred`, which must fail; its standard error.
+    let failing_eval = |pred: &str, extra: &[&str]| {
+        let out = la3d()
+            .arg("eval")
+            .arg("--gt")
+            .arg(dir.join("gt.json"))
+            .arg("--pred")
+            .arg(dir.join(pred))
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let err = failing_eval("pred.json", &[]);
     assert!(
         err.contains("pred.json: prediction entry 0: field `bbox3D`"),
         "{err}"
     );
     // A scan step of 0 would never end; it is refused with the range.
-    let out = la3d()
-        .arg("eval")
-        .arg("--gt")
-        .arg(dir.join("gt.json"))
-        .arg("--pred")
-        .arg(dir.join("gt.json"))
-        .args(["--relative", "--relative-scale-step", "0"])
-        .output()
-        .unwrap();
-    assert!(!out.status.success());
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = failing_eval("gt.json", &["--relative", "--relative-scale-step", "0"]);
     assert!(
         err.contains("--relative-scale-step") && err.contains("not between 0.001 and 1"),
         "{err}"
