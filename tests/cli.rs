@@ -382,12 +382,31 @@ fn label_then_eval_on_a_synthetic_dataset() {
 
 #[test]
 fn quality_prints_a_row_per_profile_and_variant() {
+    let dir = temp_dir("quality");
+    let json_path = dir.join("quality.json");
     let out = run_ok(
         la3d()
             .args(["quality", "--images", "3", "--seed", "2", "--cameras"])
-            .arg(cameras()),
+            .arg(cameras())
+            .arg("--json")
+            .arg(&json_path),
     );
     let text = String::from_utf8(out.stdout).unwrap();
+    // The JSON holds every printed row, with both reports per category.
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&json_path).unwrap()).unwrap();
+    let json_rows = json.as_array().unwrap();
+    assert_eq!(json_rows.len(), 3 * 13);
+    for row in json_rows {
+        for report in ["metric", "relative"] {
+            let categories = row[report]["categories"].as_array().unwrap();
+            assert!(!categories.is_empty(), "{row}");
+            for key in ["ap3d", "ap25", "ap50", "ar3d"] {
+                assert!(categories[0][key].is_number(), "{key}: {row}");
+            }
+        }
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
     for profile in ["clean", "realistic", "hard"] {
         let rows: Vec<&str> = text.lines().filter(|l| l.starts_with(profile)).collect();
         assert_eq!(rows.len(), 13, "{text}");

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::{Context, Result};
-use la3d_eval::omni3d::{evaluate_3d, Options, PerObject};
+use la3d_eval::omni3d::{evaluate_3d, Options, PerObject, Report};
 use la3d_formats::coco::parse_instances;
 use la3d_formats::coco3d::{parse_coco3d, Coco3dFile, Predictions};
 use la3d_formats::selection::SelectionRules;
@@ -27,6 +27,10 @@ pub struct Args {
     /// Also print relative AP3D per class and variant, per profile.
     #[arg(long)]
     per_class: bool,
+    /// Write every row with both reports in full (summary and per-category AP3D, AP25,
+    /// AP50, AR3D, metric and relative) as JSON.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 pub fn run(args: &Args) -> Result<()> {
@@ -53,6 +57,7 @@ pub fn run(args: &Args) -> Result<()> {
         "rel AR3D",
         "rel s"
     );
+    let mut rows = Vec::new();
     for profile in [Profile::Clean, Profile::Realistic, Profile::Hard] {
         let dir = work.join(profile.name());
         let options = SynthOptions {
@@ -70,6 +75,11 @@ pub fn run(args: &Args) -> Result<()> {
         let gt_path = dir.join("coco3d_gt.json");
         let gt = parse_coco3d(&gt_path.display().to_string(), &std::fs::read(&gt_path)?)?;
         let mut per_class: Vec<(&str, std::collections::BTreeMap<String, f64>)> = Vec::new();
+        let mut table = Table {
+            profile,
+            gt: &gt,
+            rows: &mut rows,
+        };
         let reference = SelectionRules::default();
         // Omni3D's evaluation counts objects cut by the image border (up to a third
         // truncated) that the reference's selection skips; this variant labels them too.
@@ -143,13 +153,13 @@ pub fn run(args: &Args) -> Result<()> {
                 &config,
             );
             let n = report.boxes;
-            let scored = print_row(profile, name, n, &gt, labels, AUTHORS_STEP);
+            let scored = table.row(name, n, labels, AUTHORS_STEP);
             if short == "truncated" {
                 // How much of (a)'s relative AP3D its score's ranking costs: the same boxes
                 // ranked by their own relative 3D IoU, which no labeler knows.
                 let oracle = ranked_by_own_iou(scored.labels.clone(), &scored.per_object);
                 let name = "(a) trunc., ranked by IoU";
-                print_row(profile, name, n, &gt, oracle, AUTHORS_STEP);
+                table.row(name, n, oracle, AUTHORS_STEP);
             }
             // The relative metric with a scan fine enough to absorb each image's scale.
             let fine_name = match short {
@@ -159,7 +169,7 @@ pub fn run(args: &Args) -> Result<()> {
             };
             if let Some(fine_name) = fine_name {
                 let same = scored.labels.clone();
-                print_row(profile, fine_name, n, &gt, same, FINE_STEP);
+                table.row(fine_name, n, same, FINE_STEP);
             }
             per_class.push((short, scored.per_class));
         }
@@ -169,32 +179,11 @@ pub fn run(args: &Args) -> Result<()> {
         // changes, bounds relative AP3D from above.
         let bound = truth_at_metric_scale(&gt, &dir.join("synth_truth.json"))?;
         let n = bound.annotations.len();
-        let tied = print_row(
-            profile,
-            "truth x s, scores tied",
-            n,
-            &gt,
-            bound,
-            AUTHORS_STEP,
-        );
+        let tied = table.row("truth x s, scores tied", n, bound, AUTHORS_STEP);
         let ranked = ranked_by_own_iou(tied.labels.clone(), &tied.per_object);
-        print_row(
-            profile,
-            "truth x s, ranked by IoU",
-            n,
-            &gt,
-            ranked,
-            AUTHORS_STEP,
-        );
+        table.row("truth x s, ranked by IoU", n, ranked, AUTHORS_STEP);
         let same = tied.labels;
-        print_row(
-            profile,
-            "truth x s, scale step 0.01",
-            n,
-            &gt,
-            same,
-            FINE_STEP,
-        );
+        table.row("truth x s, scale step 0.01", n, same, FINE_STEP);
         per_class.push(("truth x s", tied.per_class));
         if args.per_class {
             println!("  {} relative AP3D per class:", profile.name());
@@ -217,6 +206,10 @@ pub fn run(args: &Args) -> Result<()> {
             }
         }
     }
+    if let Some(path) = &args.json {
+        std::fs::write(path, serde_json::to_vec_pretty(&rows)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     if args.work.is_none() {
         let _ = std::fs::remove_dir_all(&work);
     }
@@ -237,50 +230,72 @@ const AUTHORS_STEP: f64 = 0.1;
 /// A scan fine enough to leave at most 0.5 % of an image's scale error.
 const FINE_STEP: f64 = 0.01;
 
-/// Scores one variant's labels (the relative metric's scan stepping by `scale_step`) and
-/// prints its row.
-fn print_row(
-    profile: Profile,
-    name: &str,
+/// One row of the table as `--json` writes it: both reports in full, per category too.
+#[derive(serde::Serialize)]
+struct Row {
+    profile: &'static str,
+    variant: String,
     boxes: usize,
-    gt: &Coco3dFile,
-    labels: Coco3dFile,
-    scale_step: f64,
-) -> Scored {
-    let pred = Predictions::Coco3d(labels.clone());
-    let (metric, _) = evaluate_3d(gt, &pred, &Options::default());
-    let (relative, per_object) = evaluate_3d(
-        gt,
-        &pred,
-        &Options {
-            relative: true,
-            relative_scale_step: scale_step,
-            ..Default::default()
-        },
-    );
-    let s = &metric.summary;
-    println!(
-        "{:<10} {:<28} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.2} {:>9.2} {:>8.3}",
-        profile.name(),
-        name,
-        boxes,
-        s.AP,
-        s.AP25,
-        s.AP50,
-        s.AR3D,
-        relative.summary.AP,
-        relative.summary.AR3D,
-        relative.relative.as_ref().map_or(1.0, |r| r.mean_scale)
-    );
-    Scored {
-        labels,
-        per_class: relative
+    relative_scale_step: f64,
+    metric: Report,
+    relative: Report,
+}
+
+/// One profile's part of the table: prints each row and keeps it for `--json`.
+struct Table<'a> {
+    profile: Profile,
+    gt: &'a Coco3dFile,
+    rows: &'a mut Vec<Row>,
+}
+
+impl Table<'_> {
+    /// Scores one variant's labels (the relative metric's scan stepping by `scale_step`)
+    /// and prints its row.
+    fn row(&mut self, name: &str, boxes: usize, labels: Coco3dFile, scale_step: f64) -> Scored {
+        let pred = Predictions::Coco3d(labels.clone());
+        let (metric, _) = evaluate_3d(self.gt, &pred, &Options::default());
+        let (relative, per_object) = evaluate_3d(
+            self.gt,
+            &pred,
+            &Options {
+                relative: true,
+                relative_scale_step: scale_step,
+                ..Default::default()
+            },
+        );
+        let s = &metric.summary;
+        println!(
+            "{:<10} {:<28} {:>6} {:>7.2} {:>7.2} {:>7.2} {:>7.2} {:>9.2} {:>9.2} {:>8.3}",
+            self.profile.name(),
+            name,
+            boxes,
+            s.AP,
+            s.AP25,
+            s.AP50,
+            s.AR3D,
+            relative.summary.AP,
+            relative.summary.AR3D,
+            relative.relative.as_ref().map_or(1.0, |r| r.mean_scale)
+        );
+        let per_class = relative
             .categories
             .iter()
             .filter(|c| c.ground_truth > 0)
             .map(|c| (c.name.clone(), c.ap3d))
-            .collect(),
-        per_object,
+            .collect();
+        self.rows.push(Row {
+            profile: self.profile.name(),
+            variant: name.to_string(),
+            boxes,
+            relative_scale_step: scale_step,
+            metric,
+            relative,
+        });
+        Scored {
+            labels,
+            per_class,
+            per_object,
+        }
     }
 }
 

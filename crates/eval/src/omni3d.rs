@@ -216,6 +216,9 @@ pub struct CategoryRow {
     pub ground_truth: usize,
     pub predictions: usize,
     pub ap3d: f64,
+    /// AP at the single IoU thresholds 0.25 and 0.5 (x100, -1 without ground truth).
+    pub ap25: f64,
+    pub ap50: f64,
     pub ar3d: f64,
     /// Mean over the category's ground truth of the 3D IoU with its best same-category
     /// prediction in the image (0 when there is none).
@@ -482,6 +485,8 @@ pub fn evaluate_3d(
                 ground_truth: objects.len(),
                 predictions: pred.iter().filter(|p| p.category_id == id).count(),
                 ap3d: to_pct(acc.summarize(true, None, "all", 100, Some(&[k]))),
+                ap25: to_pct(acc.summarize(true, Some(0.25), "all", 100, Some(&[k]))),
+                ap50: to_pct(acc.summarize(true, Some(0.5), "all", 100, Some(&[k]))),
                 ar3d: to_pct(acc.summarize(false, None, "all", 100, Some(&[k]))),
                 mean_best_iou3d: if objects.is_empty() {
                     0.0
@@ -547,8 +552,8 @@ pub fn format_table(report: &Report) -> String {
         .unwrap_or(8)
         .max(8);
     let mut out = format!(
-        "{:<width$}  {:>6}  {:>6}  {:>7}  {:>7}  {:>9}\n",
-        "category", "gt", "pred", "AP3D", "AR3D", "mean IoU"
+        "{:<width$}  {:>6}  {:>6}  {:>7}  {:>7}  {:>7}  {:>7}  {:>9}\n",
+        "category", "gt", "pred", "AP3D", "AP25", "AP50", "AR3D", "mean IoU"
     );
     let cell = |v: f64| {
         if v < 0.0 {
@@ -559,11 +564,13 @@ pub fn format_table(report: &Report) -> String {
     };
     for c in &report.categories {
         out.push_str(&format!(
-            "{:<width$}  {:>6}  {:>6}  {:>7}  {:>7}  {:>9.3}\n",
+            "{:<width$}  {:>6}  {:>6}  {:>7}  {:>7}  {:>7}  {:>7}  {:>9.3}\n",
             c.name,
             c.ground_truth,
             c.predictions,
             cell(c.ap3d),
+            cell(c.ap25),
+            cell(c.ap50),
             cell(c.ar3d),
             c.mean_best_iou3d
         ));

@@ -201,3 +201,30 @@ fn the_relative_scale_scan_steps_by_its_setting() {
         fine.summary.AP50
     );
 }
+
+#[test]
+fn per_category_rows_carry_ap_at_25_and_50() {
+    let gt = scenarios::ground_truth(20, 4, 5, 9);
+    // Each box moved by half its width along its own width axis (local z, formats.md):
+    // IoU (1 - 1/2) / (1 + 1/2) = 1/3, a hit at 0.25 and a miss at 0.5.
+    let mut shifted = perfect(&gt);
+    for (p, a) in shifted.iter_mut().zip(&gt.annotations) {
+        let (r, d) = (a.R_cam.unwrap(), a.dimensions.unwrap());
+        let shift = [0, 1, 2].map(|i| 0.5 * d[0] * r[i][2]);
+        p.bbox3D = p.bbox3D.map(|c| [0, 1, 2].map(|i| c[i] + shift[i]));
+        p.center_cam = p.center_cam.map(|c| [0, 1, 2].map(|i| c[i] + shift[i]));
+    }
+    let (report, per_object) = evaluate_3d(&gt, &Predictions::List(shifted), &Options::default());
+    for o in &per_object {
+        assert!((o.iou3d - 1.0 / 3.0).abs() < 1e-6, "{o:?}");
+    }
+    let scored: Vec<_> = report
+        .categories
+        .iter()
+        .filter(|c| c.ground_truth > 0)
+        .collect();
+    assert!(!scored.is_empty());
+    for c in scored {
+        assert_eq!((c.ap25, c.ap50), (100.0, 0.0), "{}", c.name);
+    }
+}
