@@ -168,8 +168,7 @@ pub fn run(args: &Args) -> Result<()> {
                 _ => None,
             };
             if let Some(fine_name) = fine_name {
-                let same = scored.labels.clone();
-                table.row(fine_name, n, same, FINE_STEP);
+                table.row(fine_name, n, scored.labels, FINE_STEP);
             }
             per_class.push((short, scored.per_class));
         }

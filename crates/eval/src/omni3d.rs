@@ -297,6 +297,15 @@ fn relative_scales(gt: &[GtBox], pred: &[PredBox], step: f64) -> (HashMap<u64, f
     for (i, p) in pred.iter().enumerate() {
         pred_by_image.entry(p.image_id).or_default().push(i);
     }
+    // k / (1 / step) rather than k * step: the default scan then hits 0.1, 0.2, ...
+    // exactly, as the authors' code does (3 * 0.1 is not 0.3).
+    let per_unit = 1.0 / step;
+    let steps = if per_unit.is_finite() && per_unit > 0.0 {
+        (RELATIVE_SCALE_MAX * per_unit + 1e-9).floor() as u32
+    } else {
+        0
+    };
+    let scan: Vec<f64> = (1..=steps).map(|k| f64::from(k) / per_unit).collect();
     let mut scales = HashMap::new();
     let (mut sum, mut images, mut n_pairs) = (0.0, 0usize, 0usize);
     let mut image_ids: Vec<u64> = pred_by_image.keys().copied().collect();
@@ -339,16 +348,7 @@ fn relative_scales(gt: &[GtBox], pred: &[PredBox], step: f64) -> (HashMap<u64, f
                 / pairs.len() as f64
         };
         let (mut best_s, mut best) = (1.0, mean_iou(1.0));
-        // k / (1 / step) rather than k * step: the default scan then hits 0.1, 0.2, ...
-        // exactly, as the authors' code does (3 * 0.1 is not 0.3).
-        let per_unit = 1.0 / step;
-        let steps = if per_unit.is_finite() && per_unit > 0.0 {
-            (RELATIVE_SCALE_MAX * per_unit + 1e-9).floor() as u32
-        } else {
-            0
-        };
-        for k in 1..=steps {
-            let s = f64::from(k) / per_unit;
+        for &s in &scan {
             let v = mean_iou(s);
             if v > best {
                 best = v;

@@ -48,13 +48,26 @@ fn start_worker(
     (tx, handle)
 }
 
-async fn progress(app: &TestApp, id: i64) -> Value {
-    reqwest::get(app.url(&format!("/v1/datasets/{id}")))
+async fn get_json(app: &TestApp, path: &str) -> Value {
+    reqwest::get(app.url(path))
         .await
         .unwrap()
         .json()
         .await
         .unwrap()
+}
+
+async fn progress(app: &TestApp, id: i64) -> Value {
+    get_json(app, &format!("/v1/datasets/{id}")).await
+}
+
+/// Waits until dataset `id` is done; its progress then.
+async fn wait_done(app: &TestApp, id: i64, what: &str, timeout: Duration) -> Value {
+    wait_until(what, timeout, || async {
+        progress(app, id).await["state"] == "done"
+    })
+    .await;
+    progress(app, id).await
 }
 
 async fn wait_until<F, Fut>(what: &str, timeout: Duration, mut ready: F)
@@ -146,30 +159,20 @@ async fn workers_over_http_label_a_dataset_as_the_in_process_run_does(backend: B
     else {
         return;
     };
-    let submitted: Value = reqwest::Client::new()
-        .post(app.url("/v1/datasets"))
-        .json(&json!({
+    let id = submit_dataset(
+        &app,
+        &json!({
             "name": "synthetic",
             "coco": dir.join("instances.json"),
             "images": dir.join("images"),
             "artifacts": dir.join("artifacts"),
-        }))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = submitted["id"].as_i64().unwrap();
+        }),
+    )
+    .await;
     let workers: Vec<_> = (0..3)
         .map(|_| start_worker(&app.base, 2, &["scene", "object"], Duration::from_secs(5)))
         .collect();
-    wait_until(
-        "the dataset to finish",
-        Duration::from_secs(120),
-        || async { progress(&app, id).await["state"] == "done" },
-    )
-    .await;
+    wait_done(&app, id, "the dataset to finish", Duration::from_secs(120)).await;
     let mut completed = 0;
     for (stop, handle) in workers {
         let _ = stop.send(());
@@ -343,10 +346,7 @@ async fn heartbeats_carry_a_job_longer_than_its_lease(backend: Backend) {
     };
     let id = noop_dataset(&app, &[json!({"sleep_ms": 2500})]).await;
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
-    wait_until("the long job", Duration::from_secs(20), || async {
-        progress(&app, id).await["state"] == "done"
-    })
-    .await;
+    wait_done(&app, id, "the long job", Duration::from_secs(20)).await;
     let _ = stop.send(());
     assert_eq!(handle.await.unwrap().unwrap().completed, 1);
     let c = counters(&app).await;
@@ -378,10 +378,7 @@ async fn a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_wo
     )
     .await;
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
-    wait_until("the rescue", Duration::from_secs(10), || async {
-        progress(&app, id).await["state"] == "done"
-    })
-    .await;
+    wait_done(&app, id, "the rescue", Duration::from_secs(10)).await;
     let _ = stop.send(());
     assert_eq!(handle.await.unwrap().unwrap().completed, 1);
     let late = cut_off
@@ -454,10 +451,7 @@ async fn a_drained_worker_hands_back_what_it_could_not_finish(backend: Backend) 
     let p = progress(&app, id).await;
     assert_eq!(p["jobs"]["noop"]["available"], 1, "{p}");
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
-    wait_until("the rerun", Duration::from_secs(10), || async {
-        progress(&app, id).await["state"] == "done"
-    })
-    .await;
+    wait_done(&app, id, "the rerun", Duration::from_secs(10)).await;
     let _ = stop.send(());
     assert_eq!(handle.await.unwrap().unwrap().completed, 1);
 }
@@ -478,10 +472,11 @@ async fn a_worker_reconnects_when_its_coordinator_comes_back(backend: Backend) {
         .await
         .unwrap();
     let app = spawn_app_on(&url, Config::default(), listener).await;
-    wait_until(
+    wait_done(
+        &app,
+        id,
         "the jobs after reconnecting",
         Duration::from_secs(20),
-        || async { progress(&app, id).await["state"] == "done" },
     )
     .await;
     let _ = stop.send(());
@@ -500,10 +495,7 @@ async fn two_coordinators_on_one_database_share_the_work(backend: Backend) {
         .into_iter()
         .map(|base| start_worker(base, 3, &["noop"], Duration::from_secs(5)))
         .collect();
-    wait_until("the jobs", Duration::from_secs(60), || async {
-        progress(&second, id).await["state"] == "done"
-    })
-    .await;
+    wait_done(&second, id, "the jobs", Duration::from_secs(60)).await;
     let mut per_worker = Vec::new();
     for (stop, handle) in workers {
         let _ = stop.send(());
@@ -573,38 +565,27 @@ async fn a_model_server_that_is_away_delays_objects_and_never_loses_them(backend
             "models": {"elevation": remote(elevation), "image_to_3d": remote("mesh")},
         })
     };
-    let http = reqwest::Client::new();
     let (stop, worker) = start_worker(&app.base, 1, &["scene", "object"], Duration::from_secs(5));
     let id = submit_dataset(&app, &submit("flaky", "elevation")).await;
-    wait_until("the flaky dataset", Duration::from_secs(60), || async {
-        progress(&app, id).await["state"] == "done"
-    })
-    .await;
-    let p = progress(&app, id).await;
+    let p = wait_done(&app, id, "the flaky dataset", Duration::from_secs(60)).await;
     assert_eq!(p["boxes"], 1, "{p}");
     assert_eq!(failures_left.load(Ordering::SeqCst), 0);
     // One scene attempt, three object attempts (two refused by the server).
     assert_eq!(counters(&app).await["attempts"], 4);
 
     let id = submit_dataset(&app, &submit("down", "never")).await;
-    wait_until(
+    let p = wait_done(
+        &app,
+        id,
         "the dataset whose model is down",
         Duration::from_secs(60),
-        || async { progress(&app, id).await["state"] == "done" },
     )
     .await;
-    let p = progress(&app, id).await;
     assert_eq!(p["boxes"], 0, "{p}");
     assert_eq!(p["failed"]["model_error"], 1, "{p}");
-    let failures: Value = http
-        .get(app.url(&format!("/v1/datasets/{id}/failures")))
-        .send()
+    let text = get_json(&app, &format!("/v1/datasets/{id}/failures"))
         .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let text = failures.to_string();
+        .to_string();
     assert!(
         text.contains("down for maintenance") && text.contains("never at"),
         "{text}"
