@@ -187,11 +187,7 @@ fn eval_names_the_file_record_and_field_of_bad_input() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// COCO3D val's cameras, for `la3d synth`.
-fn cameras() -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../shared/data/coco3d_val_oracle2d.json")
-}
+use la3d_testkit::cameras_file as cameras;
 
 /// Runs `la3d synth` into `out`, asserting success.
 fn synth_into(out: &std::path::Path, images: u32, seed: u64, profile: &str) {
@@ -427,4 +423,75 @@ fn quality_prints_a_row_per_profile_and_variant() {
         assert!(ranked >= tied, "{text}");
         assert_eq!(bound, ranked_bound, "a ranking changed recall: {text}");
     }
+}
+
+/// The main job from a fresh clone: `la3d demo` run in a folder outside the repository,
+/// with no shared data reachable, still generates, labels, scores and prints the quality
+/// table, and its world is the one drawn from COCO3D val's camera file.
+#[test]
+fn the_demo_runs_from_a_folder_with_nothing_beside_it() {
+    let dir = temp_dir("demo-elsewhere");
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .canonicalize()
+        .unwrap();
+    assert!(
+        !dir.canonicalize().unwrap().starts_with(&repo),
+        "the test folder must be outside the repository"
+    );
+    let out = run_ok(
+        la3d()
+            .current_dir(&dir)
+            .env_remove("LA3D_SHARED_DATA")
+            .args([
+                "demo",
+                "--images",
+                "3",
+                "--seed",
+                "4",
+                "--quality-images",
+                "1",
+            ]),
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    assert!(!text.contains("--cameras"), "{text}");
+    for expected in [
+        "$ la3d synth",
+        "$ la3d label",
+        "$ la3d eval",
+        "$ la3d quality",
+        "AP3D",
+    ] {
+        assert!(text.contains(expected), "no {expected:?} in:\n{text}");
+    }
+    let eval: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("la3d-demo/eval.json")).unwrap()).unwrap();
+    assert!(eval.is_object(), "{eval}");
+    // The embedded cameras draw the same world as the file they were derived from.
+    let from_file = dir.join("from-file");
+    run_ok(
+        la3d()
+            .args([
+                "synth",
+                "--images",
+                "3",
+                "--seed",
+                "4",
+                "--profile",
+                "realistic",
+            ])
+            .arg("--out")
+            .arg(&from_file)
+            .arg("--cameras")
+            .arg(cameras()),
+    );
+    for file in ["instances.json", "coco3d_gt.json", "synth_truth.json"] {
+        assert_eq!(
+            std::fs::read(dir.join("la3d-demo/data").join(file)).unwrap(),
+            std::fs::read(from_file.join(file)).unwrap(),
+            "{file} differs between the embedded cameras and the camera file"
+        );
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
 }

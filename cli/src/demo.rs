@@ -22,15 +22,21 @@ pub struct Args {
     /// Images per profile of the quality table (0 skips it).
     #[arg(long, default_value_t = 40)]
     quality_images: usize,
-    /// Image sizes and intrinsics to draw from: COCO3D's coco3d_val_oracle2d.json.
-    #[arg(long, default_value = "../shared/data/coco3d_val_oracle2d.json")]
-    cameras: PathBuf,
+    /// Image sizes and intrinsics to draw from (as `la3d synth --cameras`); COCO3D val's
+    /// embedded cameras when not given.
+    #[arg(long)]
+    cameras: Option<PathBuf>,
 }
 
 pub fn run(args: &Args) -> Result<()> {
     let data = args.out.join("data");
     let labels = args.out.join("labels.json");
     let path = |p: &PathBuf| p.display().to_string();
+    let cameras: Vec<String> = args
+        .cameras
+        .iter()
+        .flat_map(|file| ["--cameras".to_string(), path(file)])
+        .collect();
     let steps: Vec<Vec<String>> = vec![
         vec![
             "synth".into(),
@@ -40,11 +46,12 @@ pub fn run(args: &Args) -> Result<()> {
             args.seed.to_string(),
             "--profile".into(),
             args.profile.clone(),
-            "--cameras".into(),
-            path(&args.cameras),
             "--out".into(),
             path(&data),
-        ],
+        ]
+        .into_iter()
+        .chain(cameras.iter().cloned())
+        .collect(),
         vec![
             "label".into(),
             "--coco".into(),
@@ -73,15 +80,18 @@ pub fn run(args: &Args) -> Result<()> {
     ];
     let mut all = steps;
     if args.quality_images > 0 {
-        all.push(vec![
-            "quality".into(),
-            "--images".into(),
-            args.quality_images.to_string(),
-            "--seed".into(),
-            args.seed.to_string(),
-            "--cameras".into(),
-            path(&args.cameras),
-        ]);
+        all.push(
+            vec![
+                "quality".into(),
+                "--images".into(),
+                args.quality_images.to_string(),
+                "--seed".into(),
+                args.seed.to_string(),
+            ]
+            .into_iter()
+            .chain(cameras)
+            .collect(),
+        );
     }
     for step in all {
         println!("\n$ la3d {}", step.join(" "));

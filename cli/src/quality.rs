@@ -10,7 +10,7 @@ use la3d_formats::coco3d::{parse_coco3d, Coco3dFile, Predictions};
 use la3d_formats::selection::SelectionRules;
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::{Method, PipelineConfig};
-use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use la3d_synth::{generate, Profile, SynthOptions};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -18,9 +18,10 @@ pub struct Args {
     images: usize,
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Image sizes and intrinsics to draw from: COCO3D's coco3d_val_oracle2d.json.
-    #[arg(long, default_value = "../shared/data/coco3d_val_oracle2d.json")]
-    cameras: PathBuf,
+    /// Image sizes and intrinsics to draw from (as `la3d synth --cameras`); COCO3D val's
+    /// embedded cameras when not given.
+    #[arg(long)]
+    cameras: Option<PathBuf>,
     /// Keep the generated datasets here (a temporary folder otherwise).
     #[arg(long)]
     work: Option<PathBuf>,
@@ -34,9 +35,7 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> Result<()> {
-    let text = std::fs::read(&args.cameras)
-        .with_context(|| format!("reading {} (pass --cameras)", args.cameras.display()))?;
-    let cameras = cameras_from_oracle_json(&serde_json::from_slice(&text)?);
+    let cameras = crate::synth::load_cameras(args.cameras.as_deref())?;
     let work = args.work.clone().unwrap_or_else(|| {
         std::env::temp_dir().join(format!("la3d-quality-{}", std::process::id()))
     });

@@ -1,9 +1,10 @@
 //! `la3d synth`: a synthetic COCO-style dataset with known 3D truth.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result};
-use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
+use anyhow::{bail, Context, Result};
+use la3d_synth::scene::CameraModel;
+use la3d_synth::{cameras_from_oracle_json, coco3d_val_cameras, generate, Profile, SynthOptions};
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum ProfileArg {
@@ -23,9 +24,11 @@ pub struct Args {
     /// Output folder (created).
     #[arg(long)]
     out: PathBuf,
-    /// Image sizes and intrinsics to draw from: COCO3D's coco3d_val_oracle2d.json.
-    #[arg(long, default_value = "../shared/data/coco3d_val_oracle2d.json")]
-    cameras: PathBuf,
+    /// Image sizes and intrinsics to draw from, a file shaped like COCO3D's
+    /// coco3d_val_oracle2d.json (a list of {width, height, K}); COCO3D val's own 2,010
+    /// cameras, embedded, when not given.
+    #[arg(long)]
+    cameras: Option<PathBuf>,
 }
 
 /// A sink for generated files that writes them under `dir`, creating folders.
@@ -53,16 +56,27 @@ pub fn bench_options(images: usize, seed: u64, profile: Profile) -> SynthOptions
     }
 }
 
-pub fn run(args: &Args) -> Result<()> {
-    let text = std::fs::read(&args.cameras).with_context(|| {
-        format!(
-            "reading the camera distribution {} (pass --cameras)",
-            args.cameras.display()
-        )
-    })?;
-    let value: serde_json::Value = serde_json::from_slice(&text)
-        .with_context(|| format!("{} is not JSON", args.cameras.display()))?;
+/// The cameras of `--cameras FILE`, or COCO3D val's embedded table.
+pub fn load_cameras(file: Option<&Path>) -> Result<Vec<CameraModel>> {
+    let Some(file) = file else {
+        return Ok(coco3d_val_cameras());
+    };
+    let text = std::fs::read(file)
+        .with_context(|| format!("reading the camera distribution {}", file.display()))?;
+    let value: serde_json::Value =
+        serde_json::from_slice(&text).with_context(|| format!("{} is not JSON", file.display()))?;
     let cameras = cameras_from_oracle_json(&value);
+    if cameras.is_empty() {
+        bail!(
+            "{}: no camera in it (expected a list of {{width, height, K}} with positive sizes and focal length)",
+            file.display()
+        );
+    }
+    Ok(cameras)
+}
+
+pub fn run(args: &Args) -> Result<()> {
+    let cameras = load_cameras(args.cameras.as_deref())?;
     let options = SynthOptions {
         images: args.images,
         seed: args.seed,

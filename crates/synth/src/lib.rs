@@ -74,6 +74,35 @@ pub fn cameras_from_oracle_json(value: &serde_json::Value) -> Vec<CameraModel> {
         .unwrap_or_default()
 }
 
+/// COCO3D val's 2,010 cameras (image size and `K[0][0]`, in the file's order), embedded
+/// so that the world needs nothing beside the repository; the table is derived from
+/// `coco3d_val_oracle2d.json` by `scripts/fixtures/camera_table.py`, and a test checks
+/// that it equals [`cameras_from_oracle_json`] of that file.
+pub fn coco3d_val_cameras() -> Vec<CameraModel> {
+    parse_camera_table(include_str!("../data/coco3d_val_cameras.csv"))
+}
+
+/// `width,height,focal_px` lines; `#` starts a comment line; malformed lines are skipped
+/// (the embedded table has none, which its test checks by count).
+fn parse_camera_table(text: &str) -> Vec<CameraModel> {
+    text.lines()
+        .filter(|line| !line.starts_with('#') && !line.trim().is_empty())
+        .filter_map(|line| {
+            let mut fields = line.split(',').map(str::trim);
+            let camera = CameraModel {
+                width: fields.next()?.parse().ok()?,
+                height: fields.next()?.parse().ok()?,
+                focal_px: fields.next()?.parse().ok()?,
+            };
+            (fields.next().is_none()
+                && camera.width > 0
+                && camera.height > 0
+                && camera.focal_px > 0.0)
+                .then_some(camera)
+        })
+        .collect()
+}
+
 /// Receives each generated file: its path relative to the output folder, and its bytes.
 pub type FileSink<'a> = dyn FnMut(&str, Vec<u8>) -> Result<(), String> + 'a;
 

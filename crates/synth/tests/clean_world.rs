@@ -27,6 +27,13 @@ fn iou_xyxy(a: &[f64; 4], b: &[f64; 4]) -> f64 {
     i / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - i)
 }
 
+/// The embedded table is the shared file's numbers, exactly and in order, so the world
+/// drawn without `--cameras` is the one drawn from the file.
+#[test]
+fn the_embedded_camera_table_is_the_reference_file() {
+    assert_eq!(la3d_synth::coco3d_val_cameras(), cameras());
+}
+
 #[test]
 fn same_seed_same_bytes() {
     let a = run(4, 9);

@@ -10,9 +10,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
 
-/// `../shared/data` beside the repository.
+/// The shared reference data: `LA3D_SHARED_DATA`, else `../shared/data` beside the
+/// repository.
 pub fn shared_data() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data")
+    std::env::var_os("LA3D_SHARED_DATA").map_or_else(
+        || Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
+        PathBuf::from,
+    )
 }
 
 /// COCO3D val's cameras, the synthetic world's image sizes and intrinsics.
