@@ -168,6 +168,12 @@ pub fn run(args: &Args) -> Result<()> {
         Some(canonical(&dir, "scene cache")?)
     };
     let models_json = serde_json::to_value(&models)?;
+    // This process is the deployment: its models file is the one configuration offered.
+    let mut catalogue = la3d_models::ModelCatalogue::default();
+    let models_name = args.models.as_ref().map(|_| "run");
+    if let Some(name) = models_name {
+        catalogue.insert(name, models.clone())?;
+    }
     let db = args
         .db
         .clone()
@@ -242,6 +248,7 @@ pub fn run(args: &Args) -> Result<()> {
         let config = Config {
             data_roots: roots,
             lease_ms: 60_000,
+            models: catalogue.clone(),
             ..Config::default()
         };
         let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
@@ -262,7 +269,7 @@ pub fn run(args: &Args) -> Result<()> {
                 "images": images,
                 "artifacts": artifacts,
                 "scene_cache": scene_cache,
-                "models": models_json,
+                "models": models_name,
                 "pipeline": pipeline,
                 "selection": selection,
             }))
@@ -285,6 +292,7 @@ pub fn run(args: &Args) -> Result<()> {
             let config = WorkerConfig {
                 slots: 1,
                 idle_poll: Duration::from_millis(50),
+                models: Arc::new(catalogue.clone()),
                 ..WorkerConfig::new(&base)
             };
             workers.push((

@@ -35,6 +35,10 @@ pub struct Args {
     /// First retry delay, milliseconds (doubling up to five minutes).
     #[arg(long, env = "LA3D_RETRY_BASE_MS", default_value_t = 1000)]
     retry_base_ms: i64,
+    /// A models configuration submissions may name, NAME=FILE (a models file; repeatable).
+    /// Give the workers the same names. Submissions name one and cannot say more.
+    #[arg(long = "models", env = "LA3D_MODELS", value_delimiter = ',')]
+    models: Vec<String>,
 }
 
 pub fn config_from(args: &Args) -> Result<Config> {
@@ -59,6 +63,7 @@ pub fn config_from(args: &Args) -> Result<Config> {
         admin_token: args.admin_token.clone().filter(|t| !t.is_empty()),
         worker_token: args.worker_token.clone().filter(|t| !t.is_empty()),
         reap_interval_ms: (lease_ms / 4).clamp(50, 5_000) as u64,
+        models: la3d_models::ModelCatalogue::from_entries(&args.models)?,
         ..Config::default()
     };
     config

@@ -27,6 +27,10 @@ pub struct Args {
     /// On SIGTERM, seconds running jobs get to finish before they are handed back.
     #[arg(long, env = "LA3D_GRACE_SECONDS", default_value_t = 30.0)]
     grace_seconds: f64,
+    /// A models configuration this worker runs, NAME=FILE (a models file; repeatable),
+    /// under the name the coordinator's --models gives it.
+    #[arg(long = "models", env = "LA3D_MODELS", value_delimiter = ',')]
+    models: Vec<String>,
 }
 
 pub fn run(args: &Args) -> Result<()> {
@@ -36,6 +40,7 @@ pub fn run(args: &Args) -> Result<()> {
         slots: args.slots.max(1),
         kinds: args.kinds.clone(),
         grace: Duration::from_secs_f64(args.grace_seconds.max(0.0)),
+        models: std::sync::Arc::new(la3d_models::ModelCatalogue::from_entries(&args.models)?),
         ..WorkerConfig::new(&args.coordinator)
     };
     let id = config.id.clone();

@@ -108,6 +108,10 @@ pub enum ConfigError {
     Read { path: String, message: String },
     #[error("{path}: {message}")]
     Parse { path: String, message: String },
+    #[error("models entry {entry:?}: {message}")]
+    Entry { entry: String, message: String },
+    #[error("no models configuration named {name:?} ({known})")]
+    Unknown { name: String, known: String },
 }
 
 impl ModelsConfig {
@@ -154,6 +158,84 @@ impl ModelsConfig {
     pub fn scene_from_artifacts(&self) -> bool {
         self.relative_geometry == DepthBackend::Artifacts
             && self.metric_depth == DepthBackend::Artifacts
+    }
+}
+
+/// The models configurations a deployment offers, by name. Submissions pick one by its
+/// name and can say nothing else about models: which files are loaded, which library is
+/// linked and which servers receive images are the deployment's choice (`la3d serve
+/// --models` and `la3d work --models`), never a submitter's.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct ModelCatalogue {
+    entries: std::collections::BTreeMap<String, ModelsConfig>,
+}
+
+impl ModelCatalogue {
+    /// Reads `NAME=FILE` entries (`la3d serve` / `la3d work --models`), each file with
+    /// [`ModelsConfig::load`].
+    pub fn from_entries<S: AsRef<str>>(entries: &[S]) -> Result<Self, ConfigError> {
+        let mut catalogue = Self::default();
+        for entry in entries {
+            let entry = entry.as_ref();
+            let Some((name, file)) = entry.split_once('=') else {
+                return Err(ConfigError::Entry {
+                    entry: entry.to_string(),
+                    message: "expected NAME=FILE".into(),
+                });
+            };
+            let config = ModelsConfig::load(Path::new(file))?;
+            catalogue.insert(name, config)?;
+        }
+        Ok(catalogue)
+    }
+
+    /// Adds a configuration; names are 1 to 64 of `A-Z a-z 0-9 _ - .` and unique.
+    pub fn insert(&mut self, name: &str, config: ModelsConfig) -> Result<(), ConfigError> {
+        let valid = !name.is_empty()
+            && name.len() <= 64
+            && name
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.'));
+        if !valid {
+            return Err(ConfigError::Entry {
+                entry: name.to_string(),
+                message: "a models name is 1 to 64 of A-Z a-z 0-9 _ - .".into(),
+            });
+        }
+        if self.entries.insert(name.to_string(), config).is_some() {
+            return Err(ConfigError::Entry {
+                entry: name.to_string(),
+                message: "named twice".into(),
+            });
+        }
+        Ok(())
+    }
+
+    pub fn get(&self, name: &str) -> Option<&ModelsConfig> {
+        self.entries.get(name)
+    }
+
+    /// The configuration a dataset names (`None`: everything from the artifacts folder).
+    pub fn resolve(&self, name: Option<&str>) -> Result<ModelsConfig, ConfigError> {
+        match name {
+            None => Ok(ModelsConfig::default()),
+            Some(name) => self.get(name).cloned().ok_or_else(|| ConfigError::Unknown {
+                name: name.to_string(),
+                known: self.names_text(),
+            }),
+        }
+    }
+
+    pub fn names(&self) -> impl Iterator<Item = &str> {
+        self.entries.keys().map(String::as_str)
+    }
+
+    fn names_text(&self) -> String {
+        if self.entries.is_empty() {
+            "none is configured".into()
+        } else {
+            format!("known: {}", self.names().collect::<Vec<_>>().join(", "))
+        }
     }
 }
 
@@ -352,6 +434,38 @@ mod tests {
         assert_eq!((m.timeout_s, m.retries), (30.0, 3));
         assert_eq!(c.elevation, ArtifactOrRemote::Artifacts);
         assert!(!c.scene_from_artifacts());
+    }
+
+    #[test]
+    fn a_catalogue_names_its_configurations_and_refuses_others() {
+        let dir = std::env::temp_dir().join(format!("la3d-catalogue-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("remote.toml");
+        std::fs::write(
+            &file,
+            "[elevation]\nbackend = \"remote\"\nurl = \"http://e:8000\"\nmodel = \"e\"\n",
+        )
+        .unwrap();
+        let entry = format!("gpu={}", file.display());
+        let c = ModelCatalogue::from_entries(&[entry.as_str()]).unwrap();
+        assert_eq!(c.names().collect::<Vec<_>>(), ["gpu"]);
+        assert!(matches!(
+            c.resolve(Some("gpu")).unwrap().elevation,
+            ArtifactOrRemote::Remote(_)
+        ));
+        assert_eq!(c.resolve(None).unwrap(), ModelsConfig::default());
+        let unknown = c.resolve(Some("other")).unwrap_err().to_string();
+        assert!(
+            unknown.contains("\"other\"") && unknown.contains("known: gpu"),
+            "{unknown}"
+        );
+        let twice = ModelCatalogue::from_entries(&[entry.as_str(), entry.as_str()]).unwrap_err();
+        assert!(twice.to_string().contains("named twice"), "{twice}");
+        let bare = ModelCatalogue::from_entries(&[file.display().to_string()]).unwrap_err();
+        assert!(bare.to_string().contains("NAME=FILE"), "{bare}");
+        let bad_name = ModelCatalogue::from_entries(&[format!("a/b={}", file.display())]);
+        assert!(bad_name.is_err());
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

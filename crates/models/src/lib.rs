@@ -22,7 +22,7 @@ pub mod onnx;
 pub mod remote;
 mod resample;
 
-pub use config::{Models, ModelsConfig};
+pub use config::{ModelCatalogue, Models, ModelsConfig};
 pub use image::{RgbImage, RgbaImage};
 pub use la3d_geometry::DepthMap;
 

@@ -18,8 +18,49 @@ use la3d_geometry::camera::REFERENCE_INVALID_DEPTH;
 use la3d_geometry::mesh::{mesh_from_gltf, mesh_from_obj, TriangleMesh};
 use la3d_geometry::{DepthMap, PinholeCamera};
 
-fn read(path: &Path) -> Result<Vec<u8>, String> {
+/// Reads a regular file whole. Anything else (a FIFO, a device, a folder) is refused
+/// before it is opened: opening a FIFO blocks until a writer comes, which is never.
+pub fn read(path: &Path) -> Result<Vec<u8>, String> {
+    let meta = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    if !meta.is_file() {
+        return Err(format!("{}: not a regular file", path.display()));
+    }
     std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// `relative` (a file name from input: a COCO `file_name`, a glTF buffer or image `uri`,
+/// an OBJ's `mtllib`) resolved under `folder`, refusing anything that would leave it:
+/// absolute paths, `..`, URI schemes, and symbolic links pointing outside.
+pub fn file_under(folder: &Path, relative: &str) -> Result<PathBuf, String> {
+    use std::path::Component;
+    let given = Path::new(relative);
+    let inside = !relative.is_empty()
+        && !relative.contains("://")
+        && given
+            .components()
+            .all(|c| matches!(c, Component::Normal(_) | Component::CurDir));
+    if !inside {
+        return Err(format!(
+            "{relative:?}: only a file name under {} is allowed",
+            folder.display()
+        ));
+    }
+    let joined = folder.join(given);
+    let real = joined
+        .canonicalize()
+        .map_err(|e| format!("{}: {e}", joined.display()))?;
+    let root = folder
+        .canonicalize()
+        .map_err(|e| format!("{}: {e}", folder.display()))?;
+    if !real.starts_with(&root) {
+        return Err(format!(
+            "{}: resolves to {}, outside {}",
+            joined.display(),
+            real.display(),
+            root.display()
+        ));
+    }
+    Ok(real)
 }
 
 pub fn image_dir(root: &Path, stem: &str) -> PathBuf {
@@ -69,7 +110,8 @@ pub fn read_mesh(dir: &Path, annotation_id: u64) -> Result<TriangleMesh, String>
             continue;
         }
         let bytes = read(&path)?;
-        let resolver = |uri: &str| read(&objects.join(uri));
+        // A mesh's external files live beside it; nothing it names is read from elsewhere.
+        let resolver = |uri: &str| read(&file_under(&objects, uri)?);
         let mesh = if ext == "obj" {
             mesh_from_obj(&bytes, &resolver)
         } else {

@@ -10,7 +10,7 @@ use la3d_formats::coco3d::{annotation_from_box, Annotation, AnnotationSource, Im
 use la3d_formats::npy::write_npy_f32;
 use la3d_formats::selection::{select, Selection, SelectionRules};
 use la3d_geometry::PinholeCamera;
-use la3d_models::{ModelError, Models, ModelsConfig, RgbImage};
+use la3d_models::{ModelError, Models, RgbImage};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{
@@ -123,8 +123,11 @@ impl Sources {
                 image.id
             ))
         })?;
-        let path = root.join(&image.file_name);
-        let img = image::open(&path)
+        let path = crate::artifacts::file_under(root, &image.file_name).map_err(|e| {
+            StageError::image(format!("image {}: field `file_name`: {e}", image.id))
+        })?;
+        let bytes = crate::artifacts::read(&path).map_err(StageError::image)?;
+        let img = image::load_from_memory(&bytes)
             .map_err(|e| StageError::image(format!("{}: {e}", path.display())))?
             .to_rgb8();
         if img.dimensions() != (image.width, image.height) {
@@ -728,9 +731,11 @@ pub struct DatasetSpec {
     /// artifacts folder); on a cluster, storage every worker sees.
     #[serde(default)]
     pub scene_cache: Option<String>,
-    /// Which backend serves each model capability (default: the artifacts folder).
+    /// The name of the deployment's models configuration that serves the dataset's model
+    /// capabilities (absent: everything from the artifacts folder). Only a name travels:
+    /// each worker resolves it in its own catalogue.
     #[serde(default)]
-    pub models: ModelsConfig,
+    pub models: Option<String>,
     pub pipeline: PipelineConfig,
     pub selection: SelectionRules,
 }

@@ -251,6 +251,25 @@ fn the_scene_stage_runs_onnx_relative_geometry_and_remote_metric_depth_and_keeps
         err.code == "image_error" && err.message.contains("a.png") && err.message.contains("65x48"),
         "{err}"
     );
+    // A COCO record whose file name leaves the images folder is refused, naming the
+    // record and the field, before anything outside is opened.
+    img.save(dir.join("outside.png")).unwrap();
+    for file_name in [
+        "../outside.png",
+        &dir.join("outside.png").display().to_string(),
+    ] {
+        let escaping = la3d_formats::coco::Image {
+            file_name: file_name.to_string(),
+            ..image.clone()
+        };
+        let err = run_scene(&sources, &escaping, &PipelineConfig::default()).unwrap_err();
+        assert!(
+            err.code == "image_error"
+                && err.message.contains("image 5: field `file_name`")
+                && err.message.contains("only a file name under"),
+            "{file_name}: {err}"
+        );
+    }
     let err = run_scene(
         &Sources {
             images: None,

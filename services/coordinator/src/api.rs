@@ -209,11 +209,10 @@ pub async fn submit(
     let (id, created) = match existing {
         Some(d) => (d.id, false),
         None => {
-            let roots = state.config.data_roots.clone();
-            let max_attempts = state.config.max_attempts;
+            let config = state.config.clone();
             let request = body.clone();
             let new = tokio::task::spawn_blocking(move || {
-                crate::submit::build_dataset(&request, &roots, max_attempts)
+                crate::submit::build_dataset(&request, &config)
             })
             .await
             .map_err(|e| ApiError::internal(format!("submission task: {e}")))??;

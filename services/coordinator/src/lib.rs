@@ -47,6 +47,8 @@ pub struct Config {
     pub body_limit: usize,
     /// How often this coordinator reaps expired leases.
     pub reap_interval_ms: u64,
+    /// The models configurations submissions may name (the workers hold the same names).
+    pub models: la3d_models::ModelCatalogue,
 }
 
 impl Default for Config {
@@ -61,6 +63,7 @@ impl Default for Config {
             worker_token: None,
             body_limit: 16 << 20,
             reap_interval_ms: 1_000,
+            models: la3d_models::ModelCatalogue::default(),
         }
     }
 }

@@ -24,11 +24,12 @@ pub struct SubmitDataset {
     /// folder); a folder under a data root that every worker sees.
     #[serde(default)]
     pub scene_cache: Option<String>,
-    /// Which backend serves each model capability: the models file's content as JSON
-    /// (the README's table; default: everything from the artifacts folder).
+    /// The name of one of the deployment's models configurations (`la3d serve --models
+    /// NAME=FILE`; default: every model output from the artifacts folder). Model files,
+    /// the ONNX Runtime library and model servers are chosen by the deployment, never by a
+    /// submission.
     #[serde(default)]
-    #[schema(value_type = Option<Object>)]
-    pub models: Option<serde_json::Value>,
+    pub models: Option<String>,
     /// Overrides of the pipeline's settings (`PipelineConfig` fields).
     #[serde(default)]
     #[schema(value_type = Option<Object>)]

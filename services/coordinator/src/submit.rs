@@ -6,13 +6,12 @@ use std::path::{Component, Path, PathBuf};
 
 use la3d_formats::coco::{parse_instances, DatasetIndex};
 use la3d_formats::selection::{select, Selection, SelectionRules};
-use la3d_models::ModelsConfig;
 use la3d_pipeline::jobs::{DatasetSpec, ObjectPayload, ScenePayload};
 use la3d_pipeline::PipelineConfig;
 use la3d_store::{JobKind, NewDataset, NewJob, SkippedObject};
 
 use crate::model::SubmitDataset;
-use crate::ApiError;
+use crate::{ApiError, Config};
 
 /// Resolves a submitted path (or `file://` URI) and checks that it lies under one of the
 /// roots. Other URI schemes are refused: the workers could not read them.
@@ -65,11 +64,9 @@ fn overrides<T: serde::de::DeserializeOwned>(
 }
 
 /// Builds the dataset (CPU and file work: run it off the async threads).
-pub fn build_dataset(
-    body: &SubmitDataset,
-    roots: &[PathBuf],
-    max_attempts: i64,
-) -> Result<NewDataset, ApiError> {
+pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset, ApiError> {
+    let roots = &config.data_roots[..];
+    let max_attempts = config.max_attempts;
     if body.name.trim().is_empty() {
         return Err(ApiError::bad_request(
             "field `name`: must not be empty".into(),
@@ -88,7 +85,21 @@ pub fn build_dataset(
         // It must exist already: only an existing folder can be checked against the roots.
         .map(|c| resolve_under_roots("scene_cache", c, roots))
         .transpose()?;
-    let models: ModelsConfig = overrides("models", &body.models)?;
+    // Only a name: what it loads, links and calls is the deployment's configuration.
+    let models = config.models.resolve(body.models.as_deref()).map_err(|e| {
+        ApiError::new(
+            axum::http::StatusCode::BAD_REQUEST,
+            "unknown_models",
+            format!("field `models`: {e}"),
+        )
+    })?;
+    if !models.scene_from_artifacts() && scene_cache.is_none() && artifacts.is_none() {
+        return Err(ApiError::bad_request(format!(
+            "field `scene_cache`: models configuration {:?} computes depth, which the object \
+             jobs read back from a scene cache (or the artifacts folder): give one",
+            body.models.as_deref().unwrap_or_default()
+        )));
+    }
     let pipeline: PipelineConfig = overrides("pipeline", &body.pipeline)?;
     let selection: SelectionRules = overrides("selection", &body.selection)?;
     let bytes = std::fs::read(&coco_path).map_err(|e| {
@@ -111,7 +122,7 @@ pub fn build_dataset(
         images: images.display().to_string(),
         artifacts: artifacts.map(|a| a.display().to_string()),
         scene_cache: scene_cache.map(|c| c.display().to_string()),
-        models,
+        models: body.models.clone(),
         pipeline,
         selection,
     };

@@ -207,6 +207,74 @@ async fn bad_submissions_get_json_errors_with_stable_codes() {
     std::fs::remove_dir_all(&outside).unwrap();
 }
 
+/// A submission may name one of the deployment's models configurations and nothing
+/// else: a library to link, a model file to read or a server to send images to, given in
+/// the body, is refused, and what the workers lease carries only the name.
+#[tokio::test]
+async fn submissions_name_models_and_cannot_choose_libraries_files_or_servers() {
+    let dir = temp_dir("models-by-name");
+    synth(&dir, 1, 5);
+    let mut models = la3d_models::ModelCatalogue::default();
+    let deployment =
+        json!({"elevation": {"backend": "remote", "url": "http://127.0.0.1:9/", "model": "elev"}});
+    models
+        .insert("cpu", serde_json::from_value(deployment).unwrap())
+        .unwrap();
+    let app = app_with(Config {
+        models,
+        ..rooted(&dir)
+    })
+    .await;
+    let with_models = |models: Value| {
+        let mut body = submission(&dir, "m");
+        body["models"] = models;
+        body
+    };
+    let hostile = [
+        json!({"onnxruntime": "/tmp/libevil.so"}),
+        json!({"metric_depth": {"backend": "onnx", "model": "/etc/passwd", "input": "i", "output": "o", "output_kind": "depth"}}),
+        json!({"elevation": {"backend": "remote", "url": "http://attacker.example:80", "model": "x"}}),
+    ];
+    for models in hostile {
+        let (status, answer) = post(&app, "/v1/datasets", &with_models(models.clone()), None).await;
+        assert_eq!(
+            (status, answer["error"]["code"].as_str()),
+            (400, Some("bad_request")),
+            "{models} -> {answer}"
+        );
+        let message = answer["error"]["message"].as_str().unwrap();
+        assert!(message.contains("models"), "{message}");
+    }
+    let (status, answer) = post(&app, "/v1/datasets", &with_models(json!("gpu")), None).await;
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (400, Some("unknown_models")),
+        "{answer}"
+    );
+    let message = answer["error"]["message"].as_str().unwrap();
+    assert!(
+        message.contains("\"gpu\"") && message.contains("known: cpu"),
+        "{message}"
+    );
+    let (_, list) = get(&app, "/v1/datasets", None).await;
+    assert_eq!(list["datasets"].as_array().unwrap().len(), 0, "{list}");
+
+    let (status, answer) = post(&app, "/v1/datasets", &with_models(json!("cpu")), None).await;
+    assert_eq!(status, 201, "{answer}");
+    let (status, claimed) = post(
+        &app,
+        "/v1/jobs/claim",
+        &json!({"worker": "w", "kinds": ["scene"], "max": 1}),
+        None,
+    )
+    .await;
+    assert_eq!(status, 200, "{claimed}");
+    let spec = &claimed["jobs"][0]["dataset_spec"];
+    assert_eq!(spec["models"], "cpu", "{spec}");
+    assert!(!spec.to_string().contains("127.0.0.1:9"), "{spec}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[tokio::test]
 async fn tokens_separate_submitters_from_workers_and_bodies_are_limited() {
     let dir = temp_dir("auth");

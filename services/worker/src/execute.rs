@@ -6,7 +6,7 @@ use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 use la3d_coordinator::model::LeasedJob;
-use la3d_models::Models;
+use la3d_models::{ModelCatalogue, Models};
 use la3d_pipeline::jobs::{
     coco3d_image, load_scene, run_object, run_scene, DatasetSpec, ObjectOutcome, ObjectPayload,
     ObjectTask, ScenePayload, SceneResult, Sources, StageError,
@@ -51,19 +51,29 @@ fn encode<T: serde::Serialize>(v: &T) -> Result<serde_json::Value, Failed> {
     serde_json::to_value(v).map_err(|e| permanent("internal", e.to_string()))
 }
 
-/// Where the dataset's inputs are and what serves its models. Loaded backends (ONNX
-/// sessions, HTTP clients) are kept per models configuration for the process's life, so
-/// a model file is read once, not once per job.
-fn sources(job: &LeasedJob, spec: &DatasetSpec) -> Result<Sources, Failed> {
+/// Where the dataset's inputs are and what serves its models: the configuration the
+/// dataset names, from this worker's own catalogue. Loaded backends (ONNX sessions, HTTP
+/// clients) are kept per models configuration for the process's life, so a model file is
+/// read once, not once per job.
+fn sources(
+    job: &LeasedJob,
+    spec: &DatasetSpec,
+    catalogue: &ModelCatalogue,
+) -> Result<Sources, Failed> {
     static LOADED: OnceLock<Mutex<HashMap<String, Models>>> = OnceLock::new();
-    let key =
-        serde_json::to_string(&spec.models).map_err(|e| permanent("internal", e.to_string()))?;
+    let config = catalogue.resolve(spec.models.as_deref()).map_err(|e| {
+        permanent(
+            "unknown_models",
+            format!("job {}: this worker's --models: {e}", job.id),
+        )
+    })?;
+    let key = serde_json::to_string(&config).map_err(|e| permanent("internal", e.to_string()))?;
     let cache = LOADED.get_or_init(Default::default);
     let cached = cache.lock().ok().and_then(|c| c.get(&key).cloned());
     let models = match cached {
         Some(m) => m,
         None => {
-            let m = Models::load(&spec.models).map_err(|e| Failed {
+            let m = Models::load(&config).map_err(|e| Failed {
                 code: "model_error".into(),
                 message: format!("job {}: loading the models: {e}", job.id),
                 transient: e.is_transient(),
@@ -90,7 +100,7 @@ fn stage_failed(e: StageError) -> Failed {
     }
 }
 
-pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
+pub fn execute(job: &LeasedJob, catalogue: &ModelCatalogue) -> Result<Executed, Failed> {
     let started = Instant::now();
     match job.kind.as_str() {
         "noop" => {
@@ -109,7 +119,7 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
         "scene" => {
             let spec: DatasetSpec = decode(job, "dataset spec", &job.dataset_spec)?;
             let payload: ScenePayload = decode(job, "payload", &job.payload)?;
-            let sources = sources(job, &spec)?;
+            let sources = sources(job, &spec, catalogue)?;
             let (scene, summary) =
                 run_scene(&sources, &payload.image, &spec.pipeline).map_err(stage_failed)?;
             let result = SceneResult {
@@ -134,7 +144,7 @@ pub fn execute(job: &LeasedJob) -> Result<Executed, Failed> {
                 "scene result",
                 job.scene.as_ref().unwrap_or(&serde_json::Value::Null),
             )?;
-            let sources = sources(job, &spec)?;
+            let sources = sources(job, &spec, catalogue)?;
             let scene = load_scene(&sources, &payload.image, &scene_result.summary)
                 .map_err(stage_failed)?;
             let image = coco3d_image(payload.position, &payload.image, &scene.camera);

@@ -33,6 +33,8 @@ pub struct WorkerConfig {
     pub grace: Duration,
     /// Pause between claims when the queue is empty.
     pub idle_poll: Duration,
+    /// The models configurations this worker runs, by the names datasets give.
+    pub models: std::sync::Arc<la3d_models::ModelCatalogue>,
 }
 
 impl WorkerConfig {
@@ -45,6 +47,7 @@ impl WorkerConfig {
             id: unique_worker_id(),
             grace: Duration::from_secs(30),
             idle_poll: Duration::from_millis(250),
+            models: Default::default(),
         }
     }
 }
@@ -223,12 +226,13 @@ where
 async fn run_job(
     client: Client,
     job: LeasedJob,
+    models: std::sync::Arc<la3d_models::ModelCatalogue>,
     heartbeat_every: Duration,
     mut release: watch::Receiver<bool>,
 ) -> JobEnd {
     let id = job.id;
     let token = job.lease_token.clone();
-    let mut work = tokio::task::spawn_blocking(move || execute(&job));
+    let mut work = tokio::task::spawn_blocking(move || execute(&job, &models));
     let mut beat = tokio::time::interval(heartbeat_every);
     beat.tick().await;
     loop {
@@ -334,7 +338,13 @@ pub async fn run(
                     }
                     let every = Duration::from_millis(claimed.heartbeat_ms.max(1) as u64);
                     for job in claimed.jobs {
-                        running.spawn(run_job(client.clone(), job, every, release_rx.clone()));
+                        running.spawn(run_job(
+                            client.clone(),
+                            job,
+                            config.models.clone(),
+                            every,
+                            release_rx.clone(),
+                        ));
                     }
                 }
                 Err(ClientError::Api {

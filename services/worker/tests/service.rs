@@ -10,6 +10,7 @@ use la3d_coordinator::testing::{spawn_app, spawn_app_on, TestApp};
 use la3d_coordinator::Config;
 use la3d_formats::coco::parse_instances;
 use la3d_formats::selection::SelectionRules;
+use la3d_models::ModelCatalogue;
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::PipelineConfig;
 use la3d_store::{Backend, JobKind, NewDataset, NewJob, Store};
@@ -24,22 +25,31 @@ fn synth(dir: &Path, images: usize, seed: u64) {
     la3d_testkit::synth_into(dir, images, seed, Profile::Realistic);
 }
 
+type WorkerHandle = (
+    oneshot::Sender<()>,
+    tokio::task::JoinHandle<Result<Tally, ClientError>>,
+);
+
 /// A worker in this process; stop it with the returned sender.
-fn start_worker(
+fn start_worker(base: &str, slots: usize, kinds: &[&str], grace: Duration) -> WorkerHandle {
+    start_worker_with(base, slots, kinds, grace, ModelCatalogue::default())
+}
+
+/// A worker in this process running the models configurations of `models`.
+fn start_worker_with(
     base: &str,
     slots: usize,
     kinds: &[&str],
     grace: Duration,
-) -> (
-    oneshot::Sender<()>,
-    tokio::task::JoinHandle<Result<Tally, ClientError>>,
-) {
+    models: ModelCatalogue,
+) -> WorkerHandle {
     let (tx, rx) = oneshot::channel::<()>();
     let config = WorkerConfig {
         slots,
         kinds: kinds.iter().map(|k| k.to_string()).collect(),
         grace,
         idle_poll: Duration::from_millis(20),
+        models: std::sync::Arc::new(models),
         ..WorkerConfig::new(base)
     };
     let handle = tokio::spawn(la3d_worker::run(config, async {
@@ -542,11 +552,22 @@ async fn a_model_server_that_is_away_delays_objects_and_never_loses_them(backend
         )]),
         other => Answer::Status(404, format!("no model {other}")),
     }));
+    // The deployment's two configurations, the same on the coordinator and the worker.
+    let remote =
+        |model: &str| json!({"backend": "remote", "url": server.url, "model": model, "retries": 0});
+    let mut models = ModelCatalogue::default();
+    for (name, elevation) in [("flaky", "elevation"), ("down", "never")] {
+        let config = json!({"elevation": remote(elevation), "image_to_3d": remote("mesh")});
+        models
+            .insert(name, serde_json::from_value(config).unwrap())
+            .unwrap();
+    }
     let Some(app) = spawn_app(
         backend,
         Config {
             data_roots: vec![dir.clone()],
             max_attempts: 4,
+            models: models.clone(),
             ..quick_leases(30_000)
         },
     )
@@ -554,26 +575,30 @@ async fn a_model_server_that_is_away_delays_objects_and_never_loses_them(backend
     else {
         return;
     };
-    let remote =
-        |model: &str| json!({"backend": "remote", "url": server.url, "model": model, "retries": 0});
-    let submit = |name: &str, elevation: &str| {
+    let submit = |name: &str| {
         json!({
             "name": name,
             "coco": dir.join("instances.json"),
             "images": dir.join("images"),
             "artifacts": dir.join("artifacts"),
-            "models": {"elevation": remote(elevation), "image_to_3d": remote("mesh")},
+            "models": name,
         })
     };
-    let (stop, worker) = start_worker(&app.base, 1, &["scene", "object"], Duration::from_secs(5));
-    let id = submit_dataset(&app, &submit("flaky", "elevation")).await;
+    let (stop, worker) = start_worker_with(
+        &app.base,
+        1,
+        &["scene", "object"],
+        Duration::from_secs(5),
+        models,
+    );
+    let id = submit_dataset(&app, &submit("flaky")).await;
     let p = wait_done(&app, id, "the flaky dataset", Duration::from_secs(60)).await;
     assert_eq!(p["boxes"], 1, "{p}");
     assert_eq!(failures_left.load(Ordering::SeqCst), 0);
     // One scene attempt, three object attempts (two refused by the server).
     assert_eq!(counters(&app).await["attempts"], 4);
 
-    let id = submit_dataset(&app, &submit("down", "never")).await;
+    let id = submit_dataset(&app, &submit("down")).await;
     let p = wait_done(
         &app,
         id,
@@ -588,6 +613,59 @@ async fn a_model_server_that_is_away_delays_objects_and_never_loses_them(backend
         .to_string();
     assert!(
         text.contains("down for maintenance") && text.contains("never at"),
+        "{text}"
+    );
+    stop.send(()).ok();
+    worker.await.unwrap().unwrap();
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A worker runs only what its own catalogue holds: a dataset naming a configuration the
+/// worker was not given ends with `unknown_models`, naming what the worker has.
+async fn a_worker_runs_only_the_models_configurations_it_was_given(backend: Backend) {
+    use la3d_testkit::cuboid::{cuboid_pose, write_cuboid_scene};
+    let dir = temp_dir("models-unknown-to-worker");
+    write_cuboid_scene(
+        &dir,
+        &cuboid_pose(30.0, 15.0, la3d_geometry::Vector3::new(0.3, 0.4, 5.0)),
+    );
+    let mut models = ModelCatalogue::default();
+    let remote =
+        json!({"elevation": {"backend": "remote", "url": "http://127.0.0.1:9", "model": "e"}});
+    models
+        .insert("gpu", serde_json::from_value(remote).unwrap())
+        .unwrap();
+    let Some(app) = spawn_app(
+        backend,
+        Config {
+            data_roots: vec![dir.clone()],
+            models,
+            ..quick_leases(30_000)
+        },
+    )
+    .await
+    else {
+        return;
+    };
+    let id = submit_dataset(
+        &app,
+        &json!({
+            "name": "gpu only",
+            "coco": dir.join("instances.json"),
+            "images": dir.join("images"),
+            "artifacts": dir.join("artifacts"),
+            "models": "gpu",
+        }),
+    )
+    .await;
+    let (stop, worker) = start_worker(&app.base, 1, &["scene", "object"], Duration::from_secs(5));
+    let p = wait_done(&app, id, "the dataset", Duration::from_secs(60)).await;
+    assert_eq!(p["boxes"], 0, "{p}");
+    let text = get_json(&app, &format!("/v1/datasets/{id}/failures"))
+        .await
+        .to_string();
+    assert!(
+        text.contains("unknown_models") && text.contains("none is configured"),
         "{text}"
     );
     stop.send(()).ok();
@@ -625,4 +703,5 @@ on_both_backends!(
     a_worker_reconnects_when_its_coordinator_comes_back,
     two_coordinators_on_one_database_share_the_work,
     a_model_server_that_is_away_delays_objects_and_never_loses_them,
+    a_worker_runs_only_the_models_configurations_it_was_given,
 );
