@@ -12,6 +12,7 @@
 //! - Angles are radians unless a name says `_deg`.
 //! - Image-shaped data (depth maps, masks) is row-major, `index = row * width + col`.
 
+pub mod affine_points;
 pub mod box3d;
 pub mod boxfit;
 pub mod camera;

@@ -356,3 +356,154 @@ mod tests {
         ));
     }
 }
+
+/// A robust `y = s x + t`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AffineFit {
+    pub scale: f64,
+    pub shift: f64,
+    pub inlier_count: usize,
+    pub trials: usize,
+}
+
+/// Least-squares `(s, t)` of `y = s x + t` over the given indices; `None` when the x are
+/// all equal (or fewer than two).
+fn fit_line(x: &[f64], y: &[f64], idx: impl Iterator<Item = usize> + Clone) -> Option<(f64, f64)> {
+    let (mut n, mut sx, mut sy) = (0.0, 0.0, 0.0);
+    for i in idx.clone() {
+        n += 1.0;
+        sx += x[i];
+        sy += y[i];
+    }
+    if n < 2.0 {
+        return None;
+    }
+    let (mx, my) = (sx / n, sy / n);
+    let (mut sxx, mut sxy) = (0.0, 0.0);
+    for i in idx {
+        sxx += (x[i] - mx) * (x[i] - mx);
+        sxy += (x[i] - mx) * (y[i] - my);
+    }
+    (sxx > 0.0).then(|| {
+        let s = sxy / sxx;
+        (s, my - s * mx)
+    })
+}
+
+/// Fits `y = s x + t` robustly, for relative maps that are right up to a scale and a
+/// shift (affine-invariant depth, or disparity fitted against 1 / metric depth): two-point
+/// hypotheses scored by relative residual `|s x + t - y| / |y|` with MSAC (truncated
+/// squared cost), the best one's inliers refitted by least squares and re-selected until
+/// stable. Seeded; non-finite pairs are refused.
+pub fn fit_affine_ransac(
+    x: &[f64],
+    y: &[f64],
+    max_trials: usize,
+    relative_threshold: f64,
+    seed: u64,
+) -> Result<AffineFit, ScaleFitError> {
+    if x.len() != y.len() {
+        return Err(ScaleFitError::LengthMismatch {
+            x: x.len(),
+            y: y.len(),
+        });
+    }
+    let n = x.len();
+    let finite = x
+        .iter()
+        .zip(y)
+        .filter(|(a, b)| a.is_finite() && b.is_finite())
+        .count();
+    if finite != n || n < 2 {
+        return Err(ScaleFitError::TooFewPoints {
+            needed: 2,
+            got: finite,
+        });
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let cost_of = |s: f64, t: f64| -> f64 {
+        let t2 = relative_threshold * relative_threshold;
+        (0..n)
+            .map(|i| {
+                let r = (s * x[i] + t - y[i]) / y[i].abs().max(f64::MIN_POSITIVE);
+                (r * r).min(t2)
+            })
+            .sum()
+    };
+    let mut best: Option<(f64, f64, f64)> = None;
+    let mut trials = 0;
+    for _ in 0..max_trials.max(1) {
+        trials += 1;
+        let a = rng.gen_range(0..n);
+        let b = rng.gen_range(0..n);
+        if a == b || x[a] == x[b] {
+            continue;
+        }
+        let s = (y[b] - y[a]) / (x[b] - x[a]);
+        let t = y[a] - s * x[a];
+        let c = cost_of(s, t);
+        if best.is_none_or(|(_, _, bc)| c < bc) {
+            best = Some((s, t, c));
+        }
+    }
+    let (mut s, mut t, _) = best.ok_or(ScaleFitError::NoValidModel)?;
+    let inliers = |s: f64, t: f64| -> Vec<usize> {
+        (0..n)
+            .filter(|&i| (s * x[i] + t - y[i]).abs() <= relative_threshold * y[i].abs())
+            .collect()
+    };
+    let mut chosen = inliers(s, t);
+    for _ in 0..20 {
+        let Some((ns, nt)) = fit_line(x, y, chosen.iter().copied()) else {
+            break;
+        };
+        let next = inliers(ns, nt);
+        (s, t) = (ns, nt);
+        if next == chosen {
+            break;
+        }
+        chosen = next;
+    }
+    Ok(AffineFit {
+        scale: s,
+        shift: t,
+        inlier_count: chosen.len(),
+        trials,
+    })
+}
+
+#[cfg(test)]
+mod affine_tests {
+    use super::*;
+    use rand_distr::{Distribution, Normal};
+
+    /// Disparity-like data: y = 0.8 x + 0.05 with 1 % noise and 30 % gross outliers; the
+    /// fit finds the line within the noise, seeded.
+    #[test]
+    fn an_affine_fit_ignores_outliers_and_finds_scale_and_shift() {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let noise = Normal::new(0.0, 0.01).unwrap_or_else(|_| unreachable!());
+        let (mut x, mut y) = (Vec::new(), Vec::new());
+        for i in 0..2000 {
+            let xi: f64 = rng.gen_range(0.1..2.0);
+            let clean = 0.8 * xi + 0.05;
+            let yi = if i % 10 < 3 {
+                clean * rng.gen_range(1.5..4.0)
+            } else {
+                clean * (1.0 + noise.sample(&mut rng))
+            };
+            x.push(xi);
+            y.push(yi);
+        }
+        let fit = fit_affine_ransac(&x, &y, 200, 0.05, 3).unwrap();
+        assert!((fit.scale - 0.8).abs() < 0.01, "{fit:?}");
+        assert!((fit.shift - 0.05).abs() < 0.01, "{fit:?}");
+        assert!(
+            fit.inlier_count > 1300 && fit.inlier_count < 1500,
+            "{fit:?}"
+        );
+        assert_eq!(fit, fit_affine_ransac(&x, &y, 200, 0.05, 3).unwrap());
+        assert!(fit_affine_ransac(&[1.0], &[1.0], 10, 0.05, 0).is_err());
+        assert!(fit_affine_ransac(&[1.0, f64::NAN], &[1.0, 2.0], 10, 0.05, 0).is_err());
+    }
+}

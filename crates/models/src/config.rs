@@ -296,6 +296,25 @@ impl Models {
                 }
             })
         };
+        if let DepthBackend::Onnx(c) = &config.metric_depth {
+            use crate::onnx::DenseOutput;
+            let metric = match c.output_kind {
+                DenseOutput::AffinePointMap => c.metric_scale_output.is_some(),
+                DenseOutput::AffineDisparity | DenseOutput::AffineDepth => false,
+                DenseOutput::Depth | DenseOutput::InverseDepth | DenseOutput::PointMap => true,
+            };
+            if !metric {
+                return Err(ModelError::config(
+                    &c.model.display().to_string(),
+                    format!(
+                        "[metric_depth]: output_kind {:?} is not metric (a scale is unknown; an \
+                         affine point map needs `metric_scale_output`); serve it as \
+                         [relative_geometry]",
+                        c.output_kind
+                    ),
+                ));
+            }
+        }
         let relative_geometry =
             depth(&config.relative_geometry)?.map(|m| m as Arc<dyn RelativeGeometryModel>);
         let metric_depth = depth(&config.metric_depth)?.map(|m| m as Arc<dyn MetricDepthModel>);

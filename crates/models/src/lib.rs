@@ -89,11 +89,25 @@ pub(crate) fn k_from_row_major(values: &[f32]) -> Option<[[f64; 3]; 3]> {
         .then(|| std::array::from_fn(|r| std::array::from_fn(|c| f64::from(values[r * 3 + c]))))
 }
 
-/// Relative (scale-invariant) geometry of an image, MoGe-like.
+/// What a relative map is right up to, and so how the scene stage aligns it to metric depth.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RelativeKind {
+    /// z-depth up to a scale (MoGe after its shift recovery): `metric = s * relative`.
+    #[default]
+    Depth,
+    /// z-depth up to a scale and a shift: `metric = s * relative + t`.
+    AffineDepth,
+    /// Disparity up to a scale and a shift (Depth Anything): `1 / metric = s * relative + t`.
+    AffineDisparity,
+}
+
+/// Relative geometry of an image, MoGe-like.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RelativeGeometry {
-    /// z-depth up to an unknown scale, at the image's resolution; invalid pixels NaN.
+    /// The relative map at the image's resolution (what it holds: `kind`); invalid pixels
+    /// NaN.
     pub depth: DepthMap,
+    pub kind: RelativeKind,
     /// Intrinsics normalised by the image size (row 0 by the width, row 1 by the height,
     /// origin at the top-left corner), when the model estimates them.
     pub k_normalised: Option<[[f64; 3]; 3]>,

@@ -7,6 +7,7 @@
 //! input resolution, normalisation, and whether the output is depth, inverse depth or a
 //! point map.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 
@@ -18,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::resample::{image_to_nchw, nchw_to_image, resample_depth, Normalisation};
 use crate::{
     DepthMap, MetricDepth, MetricDepthModel, ModelError, RelativeGeometry, RelativeGeometryModel,
-    RgbImage, SuperResolutionModel,
+    RelativeKind, RgbImage, SuperResolutionModel,
 };
 
 static ENVIRONMENT: OnceLock<Result<Environment, String>> = OnceLock::new();
@@ -55,9 +56,78 @@ pub enum DenseOutput {
     Depth,
     /// 1 / z (Depth Pro's and many relative models' native output).
     InverseDepth,
-    /// x, y, z per pixel (MoGe): `[.., H, W, 3]` or `[.., 3, H, W]`; z is taken.
+    /// x, y, z per pixel in camera space: `[.., H, W, 3]` or `[.., 3, H, W]`; z is taken.
     PointMap,
+    /// MoGe's network output: a point map right up to a scale and a z shift, with the
+    /// focal unknown. The shift and focal are recovered as MoGe's `infer()` does
+    /// (`la3d_geometry::affine_points`), giving depth and normalised intrinsics.
+    AffinePointMap,
+    /// Disparity up to a scale and a shift (Depth Anything); aligned by the scene stage.
+    AffineDisparity,
+    /// Depth up to a scale and a shift; aligned by the scene stage.
+    AffineDepth,
 }
+
+/// A constant input fed on every run (MoGe's `num_tokens`): an integer is a scalar int64
+/// tensor, a number with a fraction a scalar float32.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Constant {
+    Int(i64),
+    Float(f64),
+}
+
+/// Named settings of real exports, so a models file for one is a few lines. Every field
+/// given beside a preset overrides it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Preset {
+    /// MoGe (v1): `image` [1, 3, H, W] in [0, 1] at any size and `num_tokens`; `points`
+    /// (affine) and `mask`.
+    #[serde(rename = "moge-1")]
+    Moge1,
+    /// MoGe-2 as its docs/onnx.md exports it: MoGe-1's plus `metric_scale`, so its depth
+    /// is metric (usable as `metric_depth` as well as `relative_geometry`).
+    #[serde(rename = "moge-2")]
+    Moge2,
+    /// Depth Anything V2: `image` [1, 3, 518, 518] with ImageNet normalisation,
+    /// `depth` [1, H, W] holding affine-invariant disparity.
+    #[serde(rename = "depth-anything-v2")]
+    DepthAnythingV2,
+}
+
+impl Preset {
+    fn spec(self) -> DenseSpec {
+        let names = |input: &str, output: &str, kind| DenseSpec {
+            input: Some(input.into()),
+            output: Some(output.into()),
+            output_kind: Some(kind),
+            ..DenseSpec::default()
+        };
+        match self {
+            // `infer()`'s default resolution level 9 means the most tokens of the range.
+            Preset::Moge1 => DenseSpec {
+                mask_output: Some("mask".into()),
+                constants: Some(BTreeMap::from([("num_tokens".into(), Constant::Int(2500))])),
+                ..names("image", "points", DenseOutput::AffinePointMap)
+            },
+            Preset::Moge2 => DenseSpec {
+                mask_output: Some("mask".into()),
+                metric_scale_output: Some("metric_scale".into()),
+                constants: Some(BTreeMap::from([("num_tokens".into(), Constant::Int(3600))])),
+                ..names("image", "points", DenseOutput::AffinePointMap)
+            },
+            Preset::DepthAnythingV2 => DenseSpec {
+                size: Some([518, 518]),
+                mean: Some(IMAGENET_MEAN),
+                std: Some(IMAGENET_STD),
+                ..names("image", "depth", DenseOutput::AffineDisparity)
+            },
+        }
+    }
+}
+
+const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
 fn default_scale() -> f32 {
     1.0 / 255.0
@@ -74,7 +144,7 @@ fn default_threads() -> usize {
 
 /// A model with an image in and a dense map (and optionally intrinsics) out.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "DenseSpec")]
 pub struct DenseConfig {
     /// The `.onnx` file (relative paths: to the models file's folder).
     pub model: PathBuf,
@@ -83,24 +153,98 @@ pub struct DenseConfig {
     pub output: String,
     pub output_kind: DenseOutput,
     /// An output of normalised intrinsics (`[3, 3]`, leading 1s allowed), MoGe-style.
-    #[serde(default)]
     pub intrinsics_output: Option<String>,
     /// An input taking the focal length (`[1]` float32, pixels of the model's input).
-    #[serde(default)]
     pub focal_input: Option<String>,
+    /// A validity output (`[.., H, W]`, probabilities): pixels at or below
+    /// `mask_threshold` are invalid, as MoGe's `mask > 0.5`.
+    pub mask_output: Option<String>,
+    pub mask_threshold: f32,
+    /// A scalar output multiplying the depth (MoGe-2's `metric_scale`).
+    pub metric_scale_output: Option<String>,
+    /// Inputs fed the same value on every run.
+    pub constants: BTreeMap<String, Constant>,
     /// `[W, H]` the model takes; the image is resized to it and the output resized back.
     /// Absent: the image's own size (models with dynamic axes).
-    #[serde(default)]
     pub size: Option<[u32; 2]>,
     /// Pixel normalisation: `(value * scale - mean[c]) / std[c]`.
-    #[serde(default = "default_scale")]
     pub scale: f32,
-    #[serde(default = "default_mean")]
     pub mean: [f32; 3],
-    #[serde(default = "default_std")]
     pub std: [f32; 3],
-    #[serde(default = "default_threads")]
     pub threads: usize,
+    /// The preset the settings came from (for messages; its values are already in).
+    pub preset: Option<Preset>,
+}
+
+/// The models file's form of [`DenseConfig`]: every setting optional, a preset filling
+/// what is left out.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DenseSpec {
+    preset: Option<Preset>,
+    model: Option<PathBuf>,
+    input: Option<String>,
+    output: Option<String>,
+    output_kind: Option<DenseOutput>,
+    intrinsics_output: Option<String>,
+    focal_input: Option<String>,
+    mask_output: Option<String>,
+    mask_threshold: Option<f32>,
+    metric_scale_output: Option<String>,
+    constants: Option<BTreeMap<String, Constant>>,
+    size: Option<[u32; 2]>,
+    scale: Option<f32>,
+    mean: Option<[f32; 3]>,
+    std: Option<[f32; 3]>,
+    threads: Option<usize>,
+}
+
+impl TryFrom<DenseSpec> for DenseConfig {
+    type Error = String;
+
+    fn try_from(given: DenseSpec) -> Result<Self, String> {
+        let base = given.preset.map(Preset::spec).unwrap_or_default();
+        let hint = if given.preset.is_some() {
+            ""
+        } else {
+            " (or name a `preset`: moge-1, moge-2, depth-anything-v2)"
+        };
+        let required = |field: &str, v: Option<String>| {
+            v.ok_or_else(|| format!("missing field `{field}`{hint}"))
+        };
+        let config = DenseConfig {
+            model: given.model.ok_or("missing field `model`")?,
+            input: required("input", given.input.or(base.input))?,
+            output: required("output", given.output.or(base.output))?,
+            output_kind: given
+                .output_kind
+                .or(base.output_kind)
+                .ok_or_else(|| format!("missing field `output_kind`{hint}"))?,
+            intrinsics_output: given.intrinsics_output.or(base.intrinsics_output),
+            focal_input: given.focal_input.or(base.focal_input),
+            mask_output: given.mask_output.or(base.mask_output),
+            mask_threshold: given.mask_threshold.unwrap_or(0.5),
+            metric_scale_output: given.metric_scale_output.or(base.metric_scale_output),
+            constants: given.constants.or(base.constants).unwrap_or_default(),
+            size: given.size.or(base.size),
+            scale: given.scale.or(base.scale).unwrap_or_else(default_scale),
+            mean: given.mean.or(base.mean).unwrap_or_else(default_mean),
+            std: given.std.or(base.std).unwrap_or_else(default_std),
+            threads: given
+                .threads
+                .or(base.threads)
+                .unwrap_or_else(default_threads),
+            preset: given.preset,
+        };
+        if config.output_kind == DenseOutput::AffinePointMap && config.intrinsics_output.is_some() {
+            return Err(
+                "`intrinsics_output` with `affine_point_map`: the intrinsics are recovered from \
+                 the point map"
+                    .into(),
+            );
+        }
+        Ok(config)
+    }
 }
 
 /// An ONNX Runtime session whose input and output names were checked at load.
@@ -144,6 +288,15 @@ impl LoadedModel {
                 ));
             }
         }
+        if let Some(unfed) = have_in.iter().find(|i| !inputs.contains(i)) {
+            return Err(ModelError::config(
+                &name,
+                format!(
+                    "the model's input `{unfed}` is not fed (an input the configuration does not \
+                     name; give a constant one under `constants`)"
+                ),
+            ));
+        }
         for o in outputs {
             if !have_out.contains(o) {
                 return Err(ModelError::config(
@@ -176,7 +329,31 @@ impl LoadedModel {
         Ok((name.to_string().into(), t.into()))
     }
 
-    /// Runs the model and copies out the named float32 outputs, in order.
+    /// A scalar constant input: int64 for an integer, float32 otherwise.
+    fn constant(
+        &self,
+        name: &str,
+        value: Constant,
+    ) -> Result<
+        (
+            std::borrow::Cow<'static, str>,
+            ort::session::SessionInputValue<'static>,
+        ),
+        ModelError,
+    > {
+        let shape: Vec<i64> = Vec::new();
+        let t: ort::session::SessionInputValue<'static> = match value {
+            Constant::Int(v) => Tensor::from_array((shape, vec![v]))
+                .map_err(|e| ModelError::runtime(&self.name, e))?
+                .into(),
+            Constant::Float(v) => Tensor::from_array((shape, vec![v as f32]))
+                .map_err(|e| ModelError::runtime(&self.name, e))?
+                .into(),
+        };
+        Ok((name.to_string().into(), t))
+    }
+
+    /// Runs the model and copies out the named outputs (float32 or float16), in order.
     fn run(
         &self,
         inputs: Vec<(
@@ -195,7 +372,15 @@ impl LoadedModel {
         outputs
             .iter()
             .map(|o| {
-                let (shape, values) = answer[*o]
+                let value = &answer[*o];
+                // Half-precision exports answer in float16; widened here, exactly.
+                if let Ok((shape, values)) = value.try_extract_tensor::<half::f16>() {
+                    return Ok(Output {
+                        dims: shape.iter().copied().collect(),
+                        values: values.iter().map(|v| v.to_f32()).collect(),
+                    });
+                }
+                let (shape, values) = value
                     .try_extract_tensor::<f32>()
                     .map_err(|e| ModelError::bad(&self.name, format!("output `{o}`: {e}")))?;
                 Ok(Output {
@@ -217,18 +402,24 @@ impl OnnxDense {
     pub fn load(config: DenseConfig, library: Option<&Path>) -> Result<Self, ModelError> {
         let mut inputs = vec![config.input.as_str()];
         inputs.extend(config.focal_input.as_deref());
+        inputs.extend(config.constants.keys().map(String::as_str));
         let model = LoadedModel::load(
             &config.model,
             config.threads,
             library,
             &inputs,
-            &config.output_names(),
+            &config
+                .output_names()
+                .iter()
+                .map(String::as_str)
+                .collect::<Vec<_>>(),
         )?;
         Ok(Self { config, model })
     }
 
-    /// Runs the model: the depth (or inverse depth turned into depth) at the image's size,
-    /// and the normalised intrinsics when configured (for metric depth they are unused).
+    /// Runs the model: the depth (or inverse depth turned into depth, or the relative map
+    /// of an affine output) at the image's size, and the normalised intrinsics when the
+    /// model gives them (an output, or MoGe's recovery); for metric depth they are unused.
     fn infer(
         &self,
         image: &RgbImage,
@@ -252,28 +443,193 @@ impl OnnxDense {
                     .tensor(focal_name, vec![1], vec![in_model_px as f32])?,
             );
         }
-        let outputs = self.model.run(inputs, &c.output_names())?;
-        let (map, mw, mh) = dense_plane(&outputs[0].dims, &outputs[0].values, c.output_kind)
-            .map_err(|m| ModelError::bad(name, format!("output `{}`: {m}", c.output)))?;
-        let depth = resample_depth(&map, mw, mh, image.width(), image.height());
-        let k_normalised = match (&c.intrinsics_output, outputs.get(1)) {
-            (Some(k_name), Some(k)) => {
-                Some(crate::k_from_row_major(&k.values).ok_or_else(|| {
-                    ModelError::bad(
-                        name,
+        for (input, value) in &c.constants {
+            inputs.push(self.model.constant(input, *value)?);
+        }
+        let names = c.output_names();
+        let wanted: Vec<&str> = names.iter().map(String::as_str).collect();
+        let outputs = self.model.run(inputs, &wanted)?;
+        let output = |wanted: &Option<String>| {
+            wanted
+                .as_ref()
+                .and_then(|n| names.iter().position(|m| m == n))
+                .and_then(|i| outputs.get(i))
+        };
+        let bad = |field: &str, m: String| ModelError::bad(name, format!("output `{field}`: {m}"));
+        let mut map = dense_map(&outputs[0].dims, &outputs[0].values, c.output_kind)
+            .map_err(|m| bad(&c.output, m))?;
+        let (mw, mh) = (map.width, map.height);
+        let count = mw as usize * mh as usize;
+        let mask = match (&c.mask_output, output(&c.mask_output)) {
+            (Some(field), Some(m)) => {
+                if m.values.len() != count {
+                    return Err(bad(
+                        field,
                         format!(
-                            "output `{k_name}`: {} values, expected a 3 x 3 matrix",
-                            k.values.len()
+                            "{} values (shape {:?}) for a {mw} x {mh} map",
+                            m.values.len(),
+                            m.dims
                         ),
-                    )
-                })?)
+                    ));
+                }
+                Some(
+                    m.values
+                        .iter()
+                        .map(|p| *p > c.mask_threshold)
+                        .collect::<Vec<bool>>(),
+                )
             }
             _ => None,
         };
+        let mut k_normalised = None;
+        if let Some(points) = &map.points {
+            let found = la3d_geometry::affine_points::recover_focal_shift(
+                points,
+                mask.as_deref(),
+                mw as usize,
+                mh as usize,
+                None,
+            )
+            .ok_or_else(|| bad(&c.output, "the point map's size does not match".into()))?;
+            // As MoGe: z + shift in float32, and no depth at or behind the camera.
+            let shift = found.shift as f32;
+            for (d, p) in map.values.iter_mut().zip(points) {
+                *d = p[2] + shift;
+            }
+            k_normalised = Some(found.normalised_k(mw as usize, mh as usize));
+        }
+        if let Some(scale_output) = output(&c.metric_scale_output) {
+            let field = c.metric_scale_output.as_deref().unwrap_or_default();
+            let &[scale] = scale_output.values.as_slice() else {
+                return Err(bad(
+                    field,
+                    format!("shape {:?}: expected one value", scale_output.dims),
+                ));
+            };
+            if !(scale.is_finite() && scale > 0.0) {
+                return Err(bad(field, format!("{scale} is not a positive scale")));
+            }
+            for d in &mut map.values {
+                *d *= scale;
+            }
+        }
+        let affine = matches!(
+            c.output_kind,
+            DenseOutput::AffineDisparity | DenseOutput::AffineDepth
+        );
+        for (i, d) in map.values.iter_mut().enumerate() {
+            let masked_out = mask.as_ref().is_some_and(|m| !m[i]);
+            let valid = if affine {
+                d.is_finite()
+            } else {
+                DepthMap::is_valid_value(*d)
+            };
+            if masked_out || !valid {
+                *d = DepthMap::INVALID;
+            }
+        }
+        let depth = resample_depth(&map.values, mw, mh, image.width(), image.height());
+        if let (Some(k_name), Some(k)) = (&c.intrinsics_output, output(&c.intrinsics_output)) {
+            k_normalised = Some(crate::k_from_row_major(&k.values).ok_or_else(|| {
+                bad(
+                    k_name,
+                    format!("{} values, expected a 3 x 3 matrix", k.values.len()),
+                )
+            })?);
+        }
         Ok(RelativeGeometry {
             depth,
+            kind: match c.output_kind {
+                DenseOutput::AffineDisparity => RelativeKind::AffineDisparity,
+                DenseOutput::AffineDepth => RelativeKind::AffineDepth,
+                _ => RelativeKind::Depth,
+            },
             k_normalised,
         })
+    }
+}
+
+/// A dense output read: per pixel its value (depth, inverse depth turned into depth, or
+/// the raw affine value), and for an affine point map the points themselves.
+struct DenseMap {
+    values: Vec<f32>,
+    points: Option<Vec<[f32; 3]>>,
+    width: u32,
+    height: u32,
+}
+
+/// Reads a dense output of `kind` with leading axes of length 1 (batch, channel).
+fn dense_map(dims: &[i64], values: &[f32], kind: DenseOutput) -> Result<DenseMap, String> {
+    let plain = |(values, width, height): (Vec<f32>, u32, u32)| DenseMap {
+        values,
+        points: None,
+        width,
+        height,
+    };
+    match kind {
+        DenseOutput::AffinePointMap => {
+            let (points, width, height) = point_triples(dims, values)?;
+            Ok(DenseMap {
+                values: points.iter().map(|p| p[2]).collect(),
+                points: Some(points),
+                width,
+                height,
+            })
+        }
+        DenseOutput::AffineDisparity | DenseOutput::AffineDepth => {
+            let (w, h) = plane_size(dims)?;
+            Ok(plain((values.to_vec(), w, h)))
+        }
+        _ => dense_plane(dims, values, kind).map(plain),
+    }
+}
+
+/// `(W, H)` of a `[.., H, W]` output whose leading axes are 1, checked against its values.
+fn plane_size(dims: &[i64]) -> Result<(u32, u32), String> {
+    let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
+    match dims[first..] {
+        [h, w] => Ok((
+            u32::try_from(w).map_err(|_| format!("shape {dims:?}"))?,
+            u32::try_from(h).map_err(|_| format!("shape {dims:?}"))?,
+        )),
+        _ => Err(format!("shape {dims:?}: expected [.., H, W]")),
+    }
+}
+
+/// The points of a `[.., H, W, 3]` (MoGe's layout) or `[.., 3, H, W]` output.
+fn point_triples(dims: &[i64], values: &[f32]) -> Result<(Vec<[f32; 3]>, u32, u32), String> {
+    let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
+    let size = |h: i64, w: i64| -> Result<(usize, usize), String> {
+        let (h, w) = (usize::try_from(h), usize::try_from(w));
+        match (h, w) {
+            (Ok(h), Ok(w))
+                if h.checked_mul(w).and_then(|n| n.checked_mul(3)) == Some(values.len()) =>
+            {
+                Ok((h, w))
+            }
+            _ => Err(format!(
+                "shape {dims:?} does not hold {} values",
+                values.len()
+            )),
+        }
+    };
+    match dims[first..] {
+        [h, w, 3] => {
+            let (h, w) = size(h, w)?;
+            let points = values.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
+            Ok((points, w as u32, h as u32))
+        }
+        [3, h, w] => {
+            let (h, w) = size(h, w)?;
+            let n = h * w;
+            let points = (0..n)
+                .map(|i| [values[i], values[n + i], values[2 * n + i]])
+                .collect();
+            Ok((points, w as u32, h as u32))
+        }
+        _ => Err(format!(
+            "shape {dims:?}: a point map is [.., H, W, 3] or [.., 3, H, W]"
+        )),
     }
 }
 
@@ -342,10 +698,13 @@ impl MetricDepthModel for OnnxDense {
 }
 
 impl DenseConfig {
-    /// The outputs read: the dense map, then the intrinsics when configured.
-    fn output_names(&self) -> Vec<&str> {
-        let mut names = vec![self.output.as_str()];
-        names.extend(self.intrinsics_output.as_deref());
+    /// The outputs read: the dense map, then the intrinsics, mask and metric scale when
+    /// configured.
+    fn output_names(&self) -> Vec<String> {
+        let mut names = vec![self.output.clone()];
+        names.extend(self.intrinsics_output.clone());
+        names.extend(self.mask_output.clone());
+        names.extend(self.metric_scale_output.clone());
         names
     }
 

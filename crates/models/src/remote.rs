@@ -400,6 +400,7 @@ impl RelativeGeometryModel for RemoteModel {
             }
         };
         Ok(RelativeGeometry {
+            kind: crate::RelativeKind::Depth,
             depth,
             k_normalised,
         })

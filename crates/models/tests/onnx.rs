@@ -31,11 +31,16 @@ fn dense(setup: &OnnxSetup, file: &str, output: &str, kind: DenseOutput) -> Dens
         output_kind: kind,
         intrinsics_output: None,
         focal_input: None,
+        mask_output: None,
+        mask_threshold: 0.5,
+        metric_scale_output: None,
+        constants: Default::default(),
         size: None,
         scale: 1.0 / 255.0,
         mean: [0.0; 3],
         std: [1.0; 3],
         threads: 1,
+        preset: None,
     }
 }
 

@@ -1,0 +1,268 @@
+//! The ONNX backend on exports of the real architectures, against what the models' own code
+//! gives on the same images. `scripts/fixtures/real_models.py` builds the networks from their
+//! PyPI packages with random weights (reduced in depth and width), exports them and runs the
+//! packages' `infer()`; its outputs are in `tests/fixtures/real/`.
+//!
+//! Tolerances, from what was measured on these fixtures: MoGe's shift and focal recovered
+//! from PyTorch's own network outputs agree with `infer()`'s to 1e-5 relative (float32);
+//! through ONNX Runtime the depth agrees to 5.1e-6 relative at worst (held to 5e-5), the
+//! points to 3.0e-5 of z (2e-4), the intrinsics to 5e-5, and the mask is the same pixels;
+//! float16 outputs give a median depth error of 0.85 % (held to 2 %).
+
+use std::path::{Path, PathBuf};
+
+use la3d_formats::npy::read_npy;
+use la3d_geometry::affine_points::recover_focal_shift;
+use la3d_geometry::PinholeCamera;
+use la3d_models::{Models, ModelsConfig, RelativeKind};
+use la3d_testkit::onnx_setup;
+use serde_json::Value;
+
+fn fixtures() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/real")
+}
+
+fn reference() -> Value {
+    serde_json::from_slice(&std::fs::read(fixtures().join("reference.json")).unwrap()).unwrap()
+}
+
+/// An `.npy` fixture: its shape and values.
+fn npy(name: &str) -> (Vec<usize>, Vec<f64>) {
+    let path = fixtures().join(name);
+    let a = read_npy(&std::fs::read(&path).unwrap()).unwrap_or_else(|e| panic!("{name}: {e}"));
+    (a.shape, a.data)
+}
+
+fn image(name: &str) -> la3d_models::RgbImage {
+    image::open(fixtures().join(name)).unwrap().to_rgb8()
+}
+
+fn moge2(library: &Path, model: &str, section: &str, num_tokens: u64) -> Models {
+    let text = format!(
+        "onnxruntime = \"{}\"\n[{section}]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"{}\"\nconstants = {{ num_tokens = {num_tokens} }}\n",
+        library.display(),
+        fixtures().join(model).display()
+    );
+    Models::load(&ModelsConfig::parse(&text).unwrap()).unwrap()
+}
+
+/// MoGe's recovery in Rust on the network outputs PyTorch gave: the same shift and focal
+/// as `infer()` (the same MINPACK iteration, early stop included).
+#[test]
+fn moge_focal_and_shift_recovery_matches_infer_on_the_same_network_outputs() {
+    let reference = reference();
+    for (i, r) in reference["moge2"].as_array().unwrap().iter().enumerate() {
+        let (shape, points) = npy(&format!("moge2_{i}_raw_points.npy"));
+        let (_, mask) = npy(&format!("moge2_{i}_raw_mask.npy"));
+        let (h, w) = (shape[0], shape[1]);
+        let points: Vec<[f32; 3]> = points
+            .chunks_exact(3)
+            .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+            .collect();
+        let mask: Vec<bool> = mask.iter().map(|p| *p > 0.5).collect();
+        let found = recover_focal_shift(&points, Some(&mask), w, h, None).unwrap();
+        let shift = r["shift_infer"].as_f64().unwrap();
+        let focal = r["focal_infer"].as_f64().unwrap();
+        // MoGe keeps the shift in float32; 1e-5 relative is a few float32 steps.
+        assert!(
+            (found.shift - shift).abs() <= 1e-5 * shift.abs().max(1.0),
+            "image {i}: shift {} against infer()'s {shift}",
+            found.shift
+        );
+        assert!(
+            (found.focal - focal).abs() <= 1e-5 * focal.abs(),
+            "image {i}: focal {} against infer()'s {focal}",
+            found.focal
+        );
+        // The converged optimum is elsewhere (random weights): matching the early stop is
+        // what makes la3d's depth MoGe's.
+        let converged = r["shift_converged"].as_f64().unwrap();
+        assert!(
+            (converged - shift).abs() > 1.0,
+            "image {i}: {converged} {shift}"
+        );
+    }
+}
+
+/// The whole MoGe-2 export through la3d's ONNX backend (`preset = "moge-2"`): the mask,
+/// depth, intrinsics and points `infer()` gives.
+#[test]
+fn a_moge2_export_gives_the_depth_intrinsics_mask_and_points_of_infer() {
+    let Some(onnx) = onnx_setup() else {
+        return;
+    };
+    let reference = reference();
+    for section in ["relative_geometry", "metric_depth"] {
+        for (i, r) in reference["moge2"].as_array().unwrap().iter().enumerate() {
+            let models = moge2(
+                &onnx.library,
+                "moge2.onnx",
+                section,
+                r["num_tokens"].as_u64().unwrap(),
+            );
+            let img = image(r["image"].as_str().unwrap());
+            let (w, h) = (img.width(), img.height());
+            let (depth, k) = if section == "relative_geometry" {
+                let g = models
+                    .relative_geometry
+                    .as_ref()
+                    .unwrap()
+                    .relative_geometry(&img)
+                    .unwrap();
+                assert_eq!(g.kind, RelativeKind::Depth);
+                (g.depth, g.k_normalised)
+            } else {
+                let m = models
+                    .metric_depth
+                    .as_ref()
+                    .unwrap()
+                    .metric_depth(&img, None)
+                    .unwrap();
+                (m.depth, None)
+            };
+            assert_eq!((depth.width, depth.height), (w, h));
+            let (_, want_depth) = npy(&format!("moge2_{i}_depth.npy"));
+            let (_, want_mask) = npy(&format!("moge2_{i}_mask.npy"));
+            let (_, want_points) = npy(&format!("moge2_{i}_points.npy"));
+            // The mask: the same pixels, but for probabilities within float noise of 0.5.
+            let disagree = (0..want_mask.len())
+                .filter(|&p| (want_mask[p] > 0.5) != depth.values_m[p].is_finite())
+                .count();
+            assert!(
+                disagree * 1000 <= want_mask.len(),
+                "image {i} ({section}): {disagree} of {} pixels' validity differ",
+                want_mask.len()
+            );
+            let mut worst = 0.0f64;
+            for p in 0..want_depth.len() {
+                let (ours, theirs) = (f64::from(depth.values_m[p]), want_depth[p]);
+                if ours.is_finite() && theirs.is_finite() {
+                    worst = worst.max((ours - theirs).abs() / theirs.abs());
+                }
+            }
+            // ONNX Runtime against PyTorch on the network, then the same recovery.
+            eprintln!("image {i} ({section}): depth {worst:e} relative, {disagree} pixels' validity differ");
+            assert!(
+                worst < 5e-5,
+                "image {i} ({section}): depth off by {worst:e} relative"
+            );
+            if let Some(k) = k {
+                let want = r["intrinsics"].as_array().unwrap();
+                for (row, want_row) in want.iter().enumerate() {
+                    for (col, v) in want_row.as_array().unwrap().iter().enumerate() {
+                        let v = v.as_f64().unwrap();
+                        assert!(
+                            (k[row][col] - v).abs() <= 5e-5 * v.abs().max(1e-3),
+                            "image {i}: K[{row}][{col}] {} against {v}",
+                            k[row][col]
+                        );
+                    }
+                }
+                // Points from la3d's depth and camera: MoGe's own (force_projection).
+                let camera = PinholeCamera::from_normalized(k, w, h).unwrap();
+                let scale = r["metric_scale"].as_f64().unwrap();
+                let mut worst_point = 0.0f64;
+                for row in 0..h {
+                    for col in 0..w {
+                        let p = (row * w + col) as usize;
+                        let z = f64::from(depth.values_m[p]);
+                        if !(z.is_finite() && want_depth[p].is_finite()) {
+                            continue;
+                        }
+                        let ours = camera.unproject(
+                            &la3d_geometry::Point2::new(f64::from(col), f64::from(row)),
+                            z,
+                        );
+                        let theirs = &want_points[3 * p..3 * p + 3];
+                        let dist = ((ours.x - theirs[0]).powi(2)
+                            + (ours.y - theirs[1]).powi(2)
+                            + (ours.z - theirs[2]).powi(2))
+                        .sqrt();
+                        worst_point = worst_point.max(dist / theirs[2].abs());
+                    }
+                }
+                eprintln!("image {i}: points {worst_point:e} of z");
+                assert!(
+                    worst_point < 2e-4,
+                    "image {i}: points off by {worst_point:e} of z"
+                );
+                assert!(scale > 0.0);
+            }
+        }
+    }
+}
+
+/// A half-precision deployment: the same export with float16 outputs is read (widened
+/// exactly) and gives MoGe's depth to float16's precision.
+#[test]
+fn a_moge2_export_with_float16_outputs_is_read() {
+    let Some(onnx) = onnx_setup() else {
+        return;
+    };
+    let r = &reference()["moge2"][0];
+    let models = moge2(
+        &onnx.library,
+        "moge2_fp16_outputs.onnx",
+        "relative_geometry",
+        300,
+    );
+    let g = models
+        .relative_geometry
+        .as_ref()
+        .unwrap()
+        .relative_geometry(&image(r["image"].as_str().unwrap()))
+        .unwrap();
+    let (_, want) = npy("moge2_0_depth.npy");
+    let mut errors: Vec<f64> = (0..want.len())
+        .filter(|&p| want[p].is_finite() && g.depth.values_m[p].is_finite())
+        .map(|p| (f64::from(g.depth.values_m[p]) - want[p]).abs() / want[p])
+        .collect();
+    let valid = r["valid_pixels"].as_u64().unwrap() as usize;
+    assert!(
+        errors.len() * 100 >= valid * 98,
+        "{} pixels valid in both, infer() has {valid}",
+        errors.len()
+    );
+    errors.sort_by(f64::total_cmp);
+    let median = errors[errors.len() / 2];
+    eprintln!("float16 outputs: median relative depth error {median:e}");
+    assert!(median < 2e-2, "median relative depth error {median:e}");
+}
+
+/// A models file for a real export names what it lacks: a constant input left out, an
+/// output the model does not have, an affine model offered as metric depth.
+#[test]
+fn a_wrong_models_file_for_a_real_export_is_named_at_load() {
+    let Some(onnx) = onnx_setup() else {
+        return;
+    };
+    let model = fixtures().join("moge2.onnx");
+    let load = |body: &str| {
+        let text = format!(
+            "onnxruntime = \"{}\"\n{body}\nmodel = \"{}\"\n",
+            onnx.library.display(),
+            model.display()
+        );
+        ModelsConfig::parse(&text).and_then(|c| Models::load(&c).map_err(|e| e.to_string()))
+    };
+    let Err(err) = load("[relative_geometry]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmetric_scale_output = \"scale\"") else {
+        panic!("a missing output was accepted");
+    };
+    assert!(
+        err.contains("no output `scale`") && err.contains("metric_scale"),
+        "{err}"
+    );
+    let Err(err) =
+        load("[relative_geometry]\nbackend = \"onnx\"\ninput = \"image\"\noutput = \"points\"")
+    else {
+        panic!("a missing kind was accepted");
+    };
+    assert!(
+        err.contains("output_kind") && err.contains("preset"),
+        "{err}"
+    );
+    let Err(err) = load("[metric_depth]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmetric_scale_output = \"mask\"\nmask_output = \"metric_scale\"\noutput_kind = \"affine_disparity\"") else {
+        panic!("affine disparity was accepted as metric depth");
+    };
+    assert!(err.contains("not metric"), "{err}");
+}
