@@ -48,6 +48,9 @@ pub struct SceneSummary {
     pub height: u32,
     pub depth_source: DepthSource,
     pub alignment_scale: f64,
+    /// See [`crate::SceneGeometry::alignment_shift`].
+    #[serde(default)]
+    pub alignment_shift: f64,
     /// The ground plane, `[nx, ny, nz, offset_m]` (`n . p + offset = 0`, `n` up).
     #[serde(default)]
     pub ground: Option<[f64; 4]>,
@@ -225,9 +228,12 @@ pub fn run_scene(
         None => read_camera(&sources.artifact_dir(image, "the camera")?)
             .map_err(StageError::artifact)?,
     };
-    let relative_depth = match relative {
-        Some(r) => r.depth,
-        None => sources.required_depth(image, "relative_depth.npy", w, h)?,
+    let (relative_depth, relative_kind) = match relative {
+        Some(r) => (r.depth, r.kind),
+        None => (
+            sources.required_depth(image, "relative_depth.npy", w, h)?,
+            la3d_models::RelativeKind::Depth,
+        ),
     };
     let metric_depth = match &models.metric_depth {
         Some(m) => {
@@ -242,6 +248,7 @@ pub fn run_scene(
         None,
         Some(&relative_depth),
         Some(&metric_depth),
+        relative_kind,
         config,
     )
     .map_err(|m| {
@@ -271,6 +278,7 @@ fn summary_of(scene: &SceneGeometry, source: DepthSource) -> SceneSummary {
         height: scene.camera.height,
         depth_source: source,
         alignment_scale: scene.alignment_scale,
+        alignment_shift: scene.alignment_shift,
         ground: scene
             .ground
             .map(|g| [g.normal.x, g.normal.y, g.normal.z, g.offset_m]),
@@ -296,8 +304,15 @@ fn scene_from_artifacts(
         Some(_) => (None, None),
         None => (read("relative_depth.npy")?, read("metric_depth.npy")?),
     };
-    let scene = scene_stage(camera, aligned, relative.as_ref(), metric.as_ref(), config)
-        .map_err(|m| StageError::artifact(format!("{}: {m}", dir.display())))?;
+    let scene = scene_stage(
+        camera,
+        aligned,
+        relative.as_ref(),
+        metric.as_ref(),
+        la3d_models::RelativeKind::Depth,
+        config,
+    )
+    .map_err(|m| StageError::artifact(format!("{}: {m}", dir.display())))?;
     let summary = summary_of(&scene, source);
     Ok((scene, summary))
 }
@@ -334,6 +349,7 @@ pub fn load_scene(
         camera,
         depth,
         alignment_scale: summary.alignment_scale,
+        alignment_shift: summary.alignment_shift,
         ground: summary
             .ground
             .map(|[x, y, z, offset_m]| la3d_geometry::plane::Plane {

@@ -144,19 +144,24 @@ pub struct SceneGeometry {
     pub camera: PinholeCamera,
     /// Metric z-depth aligned to the image, metres.
     pub depth: DepthMap,
-    /// Scale applied to the relative depth (1 when an aligned map was given).
+    /// Scale applied to the relative map (1 when an aligned map was given).
     pub alignment_scale: f64,
+    /// Shift added after the scale, for relative maps right up to a scale and a shift (in
+    /// depth, or in disparity for affine disparity); 0 otherwise.
+    pub alignment_shift: f64,
     /// The ground (for the baseline and the pose search), found once per image.
     pub ground: Option<la3d_geometry::plane::Plane>,
 }
 
-/// Scene stage: an aligned depth map as given, or relative depth aligned to metric depth by
-/// a scale-only robust fit.
+/// Scene stage: an aligned depth map as given, or the relative map aligned to metric depth
+/// by a robust fit: scale only for relative depth (the method's), scale and shift for maps
+/// right up to both (`kind`: affine depth, or affine disparity fitted against 1 / metric).
 pub fn scene_stage(
     camera: PinholeCamera,
     aligned: Option<DepthMap>,
     relative: Option<&DepthMap>,
     metric: Option<&DepthMap>,
+    kind: la3d_models::RelativeKind,
     config: &PipelineConfig,
 ) -> Result<SceneGeometry, String> {
     if let Some(depth) = aligned {
@@ -165,11 +170,15 @@ pub fn scene_stage(
             camera,
             depth,
             alignment_scale: 1.0,
+            alignment_shift: 0.0,
         });
     }
     let (Some(rel), Some(met)) = (relative, metric) else {
         return Err("neither an aligned depth map nor relative and metric depth".into());
     };
+    if kind != la3d_models::RelativeKind::Depth {
+        return affine_scene(camera, rel, met, kind, config);
+    }
     let (w, h) = (rel.width as usize, rel.height as usize);
     let (mut x, mut y) = (Vec::new(), Vec::new());
     let stride = config.alignment_stride.max(1);
@@ -208,6 +217,68 @@ pub fn scene_stage(
         camera,
         depth,
         alignment_scale: fit.scale,
+        alignment_shift: 0.0,
+    })
+}
+
+/// A relative map right up to a scale and a shift, aligned to metric depth: `metric = s r +
+/// t` (affine depth) or `1 / metric = s r + t` (affine disparity), fitted robustly on the
+/// pixels both maps hold (every `alignment_stride`-th), then applied to every pixel; a
+/// pixel whose aligned depth is not positive is invalid.
+fn affine_scene(
+    camera: PinholeCamera,
+    rel: &DepthMap,
+    met: &DepthMap,
+    kind: la3d_models::RelativeKind,
+    config: &PipelineConfig,
+) -> Result<SceneGeometry, String> {
+    let disparity = kind == la3d_models::RelativeKind::AffineDisparity;
+    let (w, h) = (rel.width as usize, rel.height as usize);
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    let stride = config.alignment_stride.max(1);
+    for row in (0..h).step_by(stride) {
+        for col in (0..w).step_by(stride) {
+            let i = row * w + col;
+            let (r, m) = (rel.values_m[i], met.values_m[i]);
+            if r.is_finite()
+                && DepthMap::is_valid_value(m)
+                && f64::from(m) < config.max_metric_depth_m
+            {
+                x.push(f64::from(r));
+                y.push(if disparity {
+                    1.0 / f64::from(m)
+                } else {
+                    f64::from(m)
+                });
+            }
+        }
+    }
+    let fit = la3d_geometry::ransac::fit_affine_ransac(&x, &y, 200, 0.1, config.seed)
+        .map_err(|e| format!("depth alignment (scale and shift): {e}"))?;
+    let values_m = rel
+        .values_m
+        .iter()
+        .map(|r| {
+            let v = fit.scale * f64::from(*r) + fit.shift;
+            let z = if disparity { 1.0 / v } else { v };
+            if r.is_finite() && z.is_finite() && z > 0.0 {
+                z as f32
+            } else {
+                DepthMap::INVALID
+            }
+        })
+        .collect();
+    let depth = DepthMap {
+        width: rel.width,
+        height: rel.height,
+        values_m,
+    };
+    Ok(SceneGeometry {
+        ground: baseline::ground_plane(&depth, &camera, config.seed),
+        camera,
+        depth,
+        alignment_scale: fit.scale,
+        alignment_shift: fit.shift,
     })
 }
 

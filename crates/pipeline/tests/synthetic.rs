@@ -8,6 +8,7 @@ use la3d_formats::coco3d::{corners_of, parse_coco3d};
 use la3d_formats::selection::SelectionRules;
 use la3d_geometry::iou::iou_omni3d;
 use la3d_geometry::{DepthMap, PinholeCamera};
+use la3d_models::RelativeKind;
 use la3d_pipeline::jobs::{image_stem, load_scene, run_scene, DepthSource};
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::{scene_stage, PipelineConfig};
@@ -166,6 +167,7 @@ fn relative_depth_is_aligned_to_metric_depth() {
         None,
         Some(&relative),
         Some(&metric),
+        RelativeKind::Depth,
         &PipelineConfig::default(),
     )
     .unwrap();
@@ -180,9 +182,85 @@ fn relative_depth_is_aligned_to_metric_depth() {
         None,
         Some(&relative),
         None,
+        RelativeKind::Depth,
         &PipelineConfig::default()
     )
     .is_err());
+}
+
+/// Maps right up to a scale and a shift: affine disparity (Depth Anything) and affine
+/// depth, with a third of the metric pixels grossly wrong, align to the metric depth they
+/// were made from; a scale-only fit cannot (the test shows it is off).
+#[test]
+fn affine_relative_maps_are_aligned_by_scale_and_shift() {
+    let camera = PinholeCamera::new(100.0, 100.0, 49.5, 49.5, 100, 100).unwrap();
+    let truth: Vec<f32> = (0..10_000).map(|i| 2.0 + (i % 97) as f32 * 0.1).collect();
+    let mut metric_values = truth.clone();
+    for v in metric_values.iter_mut().step_by(3) {
+        *v *= 3.0;
+    }
+    let metric = DepthMap::new(100, 100, metric_values).unwrap();
+    // disparity = 0.7 / z + 0.2 ; affine depth = 0.4 z - 0.5 (negative near the camera).
+    let disparity: Vec<f32> = truth.iter().map(|z| 0.7 / z + 0.2).collect();
+    let affine_depth: Vec<f32> = truth.iter().map(|z| 0.4 * z - 0.5).collect();
+    let map = |values: Vec<f32>| DepthMap {
+        width: 100,
+        height: 100,
+        values_m: values,
+    };
+    for (kind, values, scale, shift) in [
+        (
+            RelativeKind::AffineDisparity,
+            disparity,
+            1.0 / 0.7,
+            -0.2 / 0.7,
+        ),
+        (
+            RelativeKind::AffineDepth,
+            affine_depth,
+            1.0 / 0.4,
+            0.5 / 0.4,
+        ),
+    ] {
+        let rel = map(values);
+        let s = scene_stage(
+            camera,
+            None,
+            Some(&rel),
+            Some(&metric),
+            kind,
+            &PipelineConfig::default(),
+        )
+        .unwrap();
+        assert!(
+            (s.alignment_scale - scale).abs() < 1e-3 * scale.abs()
+                && (s.alignment_shift - shift).abs() < 1e-3 * shift.abs(),
+            "{kind:?}: {} {}",
+            s.alignment_scale,
+            s.alignment_shift
+        );
+        for i in [0usize, 5, 96, 9_999] {
+            let want = f64::from(truth[i]);
+            assert!(
+                (f64::from(s.depth.values_m[i]) - want).abs() < 1e-3 * want,
+                "{kind:?} pixel {i}: {} against {want}",
+                s.depth.values_m[i]
+            );
+        }
+        if kind == RelativeKind::AffineDepth {
+            let scale_only = scene_stage(
+                camera,
+                None,
+                Some(&rel),
+                Some(&metric),
+                RelativeKind::Depth,
+                &PipelineConfig::default(),
+            )
+            .unwrap();
+            let (got, want) = (scale_only.depth.values_m[0], truth[0]);
+            assert!((got - want).abs() > 0.05 * want, "{got} {want}");
+        }
+    }
 }
 
 #[test]
