@@ -16,7 +16,10 @@ use ort::session::Session;
 use ort::value::Tensor;
 use serde::{Deserialize, Serialize};
 
-use crate::resample::{image_to_nchw, nchw_to_image, resample_depth, Normalisation};
+use crate::resample::{
+    image_to_nchw, image_to_nchw_cubic, keep_aspect_lower_bound, nchw_to_image, resample_map,
+    Normalisation,
+};
 use crate::{
     DepthMap, MetricDepth, MetricDepthModel, ModelError, RelativeGeometry, RelativeGeometryModel,
     RelativeKind, RgbImage, SuperResolutionModel,
@@ -66,6 +69,40 @@ pub enum DenseOutput {
     AffineDisparity,
     /// Depth up to a scale and a shift; aligned by the scene stage.
     AffineDepth,
+}
+
+/// How the image is brought to the model's `size`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResizeRule {
+    /// Exactly `size`.
+    #[default]
+    Stretch,
+    /// The aspect kept, both sides at least `size`'s, each a multiple of `multiple_of`
+    /// (Depth Anything's `Resize(keep_aspect_ratio=True, resize_method='lower_bound')`).
+    KeepAspectLowerBound,
+}
+
+/// The filter the image is resized with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputFilter {
+    /// Bilinear on 8-bit pixels.
+    #[default]
+    Triangle,
+    /// OpenCV's `INTER_CUBIC` on the normalised float image (Depth Anything's).
+    Cubic,
+}
+
+/// How the output is resampled to the image's size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputResize {
+    /// Bilinear with pixel centres aligned (`align_corners=False`).
+    #[default]
+    HalfPixel,
+    /// Bilinear with corner pixels aligned (`align_corners=True`, Depth Anything's).
+    AlignCorners,
 }
 
 /// A constant input fed on every run (MoGe's `num_tokens`): an integer is a scalar int64
@@ -118,6 +155,10 @@ impl Preset {
             },
             Preset::DepthAnythingV2 => DenseSpec {
                 size: Some([518, 518]),
+                resize: Some(ResizeRule::KeepAspectLowerBound),
+                multiple_of: Some(14),
+                input_filter: Some(InputFilter::Cubic),
+                output_resize: Some(OutputResize::AlignCorners),
                 mean: Some(IMAGENET_MEAN),
                 std: Some(IMAGENET_STD),
                 ..names("image", "depth", DenseOutput::AffineDisparity)
@@ -167,6 +208,10 @@ pub struct DenseConfig {
     /// `[W, H]` the model takes; the image is resized to it and the output resized back.
     /// Absent: the image's own size (models with dynamic axes).
     pub size: Option<[u32; 2]>,
+    pub resize: ResizeRule,
+    pub multiple_of: u32,
+    pub input_filter: InputFilter,
+    pub output_resize: OutputResize,
     /// Pixel normalisation: `(value * scale - mean[c]) / std[c]`.
     pub scale: f32,
     pub mean: [f32; 3],
@@ -193,6 +238,10 @@ pub struct DenseSpec {
     metric_scale_output: Option<String>,
     constants: Option<BTreeMap<String, Constant>>,
     size: Option<[u32; 2]>,
+    resize: Option<ResizeRule>,
+    multiple_of: Option<u32>,
+    input_filter: Option<InputFilter>,
+    output_resize: Option<OutputResize>,
     scale: Option<f32>,
     mean: Option<[f32; 3]>,
     std: Option<[f32; 3]>,
@@ -227,6 +276,13 @@ impl TryFrom<DenseSpec> for DenseConfig {
             metric_scale_output: given.metric_scale_output.or(base.metric_scale_output),
             constants: given.constants.or(base.constants).unwrap_or_default(),
             size: given.size.or(base.size),
+            resize: given.resize.or(base.resize).unwrap_or_default(),
+            multiple_of: given.multiple_of.or(base.multiple_of).unwrap_or(1).max(1),
+            input_filter: given.input_filter.or(base.input_filter).unwrap_or_default(),
+            output_resize: given
+                .output_resize
+                .or(base.output_resize)
+                .unwrap_or_default(),
             scale: given.scale.or(base.scale).unwrap_or_else(default_scale),
             mean: given.mean.or(base.mean).unwrap_or_else(default_mean),
             std: given.std.or(base.std).unwrap_or_else(default_std),
@@ -427,7 +483,18 @@ impl OnnxDense {
     ) -> Result<RelativeGeometry, ModelError> {
         let c = &self.config;
         let name = &self.model.name;
-        let (data, w, h) = image_to_nchw(image, c.size.map(|[w, h]| (w, h)), &c.normalisation());
+        let target = c.size.map(|[w, h]| match c.resize {
+            ResizeRule::Stretch => (w, h),
+            ResizeRule::KeepAspectLowerBound => {
+                keep_aspect_lower_bound(image.width(), image.height(), (w, h), c.multiple_of)
+            }
+        });
+        let (data, w, h) = match (c.input_filter, target) {
+            (InputFilter::Cubic, Some(size)) => {
+                image_to_nchw_cubic(image, size, &c.normalisation())
+            }
+            (_, target) => image_to_nchw(image, target, &c.normalisation()),
+        };
         let mut inputs =
             vec![self
                 .model
@@ -528,7 +595,17 @@ impl OnnxDense {
                 *d = DepthMap::INVALID;
             }
         }
-        let depth = resample_depth(&map.values, mw, mh, image.width(), image.height());
+        let depth = resample_map(
+            &map.values,
+            (mw, mh),
+            (image.width(), image.height()),
+            c.output_resize == OutputResize::AlignCorners,
+            if affine {
+                f32::is_finite
+            } else {
+                DepthMap::is_valid_value
+            },
+        );
         if let (Some(k_name), Some(k)) = (&c.intrinsics_output, output(&c.intrinsics_output)) {
             k_normalised = Some(crate::k_from_row_major(&k.values).ok_or_else(|| {
                 bad(

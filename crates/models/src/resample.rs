@@ -51,6 +51,100 @@ pub fn image_to_nchw(
     (out, w, h)
 }
 
+/// The image as a `[1, 3, H, W]` tensor resized in float, as Python pipelines do it:
+/// normalised at full resolution, then each plane resized by OpenCV's `INTER_CUBIC`
+/// (`cv2.resize` on a float image; normalising first is the same, the weights summing to 1).
+pub fn image_to_nchw_cubic(
+    image: &RgbImage,
+    size: (u32, u32),
+    norm: &Normalisation,
+) -> (Vec<f32>, u32, u32) {
+    let (iw, ih) = (image.width() as usize, image.height() as usize);
+    let (ow, oh) = (size.0 as usize, size.1 as usize);
+    let mut out = Vec::with_capacity(3 * ow * oh);
+    for c in 0..3 {
+        let plane: Vec<f64> = image
+            .pixels()
+            .map(|p| f64::from(norm.apply(p.0[c], c)))
+            .collect();
+        out.extend(
+            resize_cubic(&plane, iw, ih, ow, oh)
+                .into_iter()
+                .map(|v| v as f32),
+        );
+    }
+    (out, size.0, size.1)
+}
+
+/// OpenCV's cubic weights (`interpolateCubic`, A = -0.75), in float32 as OpenCV computes them.
+fn cubic_weights(x: f32) -> [f64; 4] {
+    const A: f32 = -0.75;
+    let c0 = ((A * (x + 1.0) - 5.0 * A) * (x + 1.0) + 8.0 * A) * (x + 1.0) - 4.0 * A;
+    let c1 = ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let c2 = ((A + 2.0) * (1.0 - x) - (A + 3.0)) * (1.0 - x) * (1.0 - x) + 1.0;
+    let c3 = 1.0 - c0 - c1 - c2;
+    [c0, c1, c2, c3].map(f64::from)
+}
+
+/// Source taps and weights of each output index along one axis (`cv2.resize` with
+/// `INTER_CUBIC`: centres aligned, `fx = (dx + 0.5) * scale - 0.5` in float32, the edge
+/// replicated).
+fn cubic_taps(input: usize, output: usize) -> Vec<([usize; 4], [f64; 4])> {
+    let scale = input as f64 / output as f64;
+    let last = input.saturating_sub(1) as i64;
+    (0..output)
+        .map(|d| {
+            let f = ((d as f64 + 0.5) * scale - 0.5) as f32;
+            let s = f.floor();
+            let taps = [-1i64, 0, 1, 2].map(|k| (s as i64 + k).clamp(0, last) as usize);
+            (taps, cubic_weights(f - s))
+        })
+        .collect()
+}
+
+/// A `w x h` plane resized to `ow x oh` by OpenCV's cubic filter (rows, then columns).
+pub fn resize_cubic(plane: &[f64], w: usize, h: usize, ow: usize, oh: usize) -> Vec<f64> {
+    if (w, h) == (ow, oh) {
+        return plane.to_vec();
+    }
+    let (xs, ys) = (cubic_taps(w, ow), cubic_taps(h, oh));
+    let rows: Vec<Vec<f64>> = (0..h)
+        .map(|y| {
+            let row = &plane[y * w..(y + 1) * w];
+            xs.iter()
+                .map(|(t, k)| (0..4).map(|j| row[t[j]] * k[j]).sum())
+                .collect()
+        })
+        .collect();
+    let mut out = Vec::with_capacity(ow * oh);
+    for (t, k) in &ys {
+        let taps = [&rows[t[0]], &rows[t[1]], &rows[t[2]], &rows[t[3]]];
+        out.extend((0..ow).map(|x| (0..4).map(|j| taps[j][x] * k[j]).sum::<f64>()));
+    }
+    out
+}
+
+/// Depth Anything's input size for a `w x h` image (its `Resize` with
+/// `keep_aspect_ratio=True, resize_method='lower_bound'`): the aspect kept, both sides at
+/// least the target's, each a multiple of `multiple` (rounded half to even, as NumPy).
+pub fn keep_aspect_lower_bound(w: u32, h: u32, target: (u32, u32), multiple: u32) -> (u32, u32) {
+    let (tw, th) = (f64::from(target.0), f64::from(target.1));
+    let scale = (tw / f64::from(w)).max(th / f64::from(h));
+    let m = f64::from(multiple.max(1));
+    let constrain = |x: f64, min: f64| {
+        let y = (x / m).round_ties_even() * m;
+        if y < min {
+            (x / m).ceil() * m
+        } else {
+            y
+        }
+    };
+    (
+        constrain(scale * f64::from(w), tw) as u32,
+        constrain(scale * f64::from(h), th) as u32,
+    )
+}
+
 /// A `[1, 3, H, W]` tensor back to an image.
 pub fn nchw_to_image(values: &[f32], width: u32, height: u32, norm: &Normalisation) -> RgbImage {
     let plane = width as usize * height as usize;
@@ -60,10 +154,17 @@ pub fn nchw_to_image(values: &[f32], width: u32, height: u32, norm: &Normalisati
     })
 }
 
-/// Resamples a dense map (row-major, `w x h`) to `out_w x out_h`, pixel centres aligned.
-/// Bilinear where all four neighbours are valid depths, nearest otherwise, so invalid
-/// pixels never bleed into valid ones.
-pub fn resample_depth(values: &[f32], w: u32, h: u32, out_w: u32, out_h: u32) -> DepthMap {
+/// Resamples a dense map (row-major, `w x h`) to `out_w x out_h`: bilinear where all four
+/// neighbours are `valid`, nearest otherwise, so invalid pixels never bleed into valid
+/// ones. Pixel centres are aligned (`align_corners=False`), or with `align_corners` the
+/// corner pixels (PyTorch's `align_corners=True`).
+pub fn resample_map(
+    values: &[f32],
+    (w, h): (u32, u32),
+    (out_w, out_h): (u32, u32),
+    align_corners: bool,
+    valid: fn(f32) -> bool,
+) -> DepthMap {
     if (w, h) == (out_w, out_h) {
         return DepthMap {
             width: w,
@@ -71,19 +172,29 @@ pub fn resample_depth(values: &[f32], w: u32, h: u32, out_w: u32, out_h: u32) ->
             values_m: values.to_vec(),
         };
     }
-    let (sx, sy) = (w as f64 / out_w as f64, h as f64 / out_h as f64);
+    let source = |o: u32, input: u32, output: u32| -> f64 {
+        if align_corners {
+            if output > 1 {
+                o as f64 * (input as f64 - 1.0) / (output as f64 - 1.0)
+            } else {
+                0.0
+            }
+        } else {
+            ((o as f64 + 0.5) * input as f64 / output as f64 - 0.5).clamp(0.0, (input - 1) as f64)
+        }
+    };
     let at = |x: usize, y: usize| values[y * w as usize + x];
     let mut out = Vec::with_capacity(out_w as usize * out_h as usize);
     for oy in 0..out_h {
-        let fy = ((oy as f64 + 0.5) * sy - 0.5).clamp(0.0, (h - 1) as f64);
+        let fy = source(oy, h, out_h);
         let (y0, ty) = (fy.floor() as usize, fy - fy.floor());
         let y1 = (y0 + 1).min(h as usize - 1);
         for ox in 0..out_w {
-            let fx = ((ox as f64 + 0.5) * sx - 0.5).clamp(0.0, (w - 1) as f64);
+            let fx = source(ox, w, out_w);
             let (x0, tx) = (fx.floor() as usize, fx - fx.floor());
             let x1 = (x0 + 1).min(w as usize - 1);
             let q = [at(x0, y0), at(x1, y0), at(x0, y1), at(x1, y1)];
-            let v = if q.iter().all(|v| DepthMap::is_valid_value(*v)) {
+            let v = if q.iter().all(|v| valid(*v)) {
                 let top = q[0] as f64 * (1.0 - tx) + q[1] as f64 * tx;
                 let bottom = q[2] as f64 * (1.0 - tx) + q[3] as f64 * tx;
                 (top * (1.0 - ty) + bottom * ty) as f32
@@ -106,6 +217,91 @@ pub fn resample_depth(values: &[f32], w: u32, h: u32, out_w: u32, out_h: u32) ->
 mod tests {
     use super::*;
 
+    /// Depth Anything's own sizes for these images (its `image2tensor`, recorded by
+    /// `scripts/fixtures/real_models.py`).
+    #[test]
+    fn the_keep_aspect_rule_gives_depth_anythings_input_sizes() {
+        for (w, h, want) in [
+            (140, 105, (686, 518)),
+            (96, 128, (518, 686)),
+            (154, 98, (812, 518)),
+            (640, 480, (686, 518)),
+            (480, 640, (518, 686)),
+            (1000, 750, (686, 518)),
+            (333, 517, (518, 798)),
+            (112, 112, (518, 518)),
+        ] {
+            assert_eq!(
+                keep_aspect_lower_bound(w, h, (518, 518), 14),
+                want,
+                "{w} x {h}"
+            );
+        }
+    }
+
+    /// OpenCV's cubic filter: the values `cv2.resize(a, size, interpolation=INTER_CUBIC)`
+    /// gives for a float64 array (opencv-python-headless 4.x), up and down.
+    #[test]
+    fn the_cubic_filter_gives_opencvs_values() {
+        let a = [0.1, 0.9, 0.3, 0.7, 0.5, 0.2, 0.8, 0.4, 0.6, 0.0, 1.0, 0.25];
+        let up = resize_cubic(&a, 4, 3, 7, 5);
+        let want_up = [
+            -0.028250317102746433,
+            0.41416049918595166,
+            0.9484219209004423,
+            0.6498000402003526,
+            0.2462439545847644,
+            0.5223502044076441,
+            0.7761065277230955,
+            0.208829468881169,
+            0.39256191226601767,
+            0.6277496776531457,
+            0.5874499986879527,
+            0.47862988475556933,
+            0.5452461937855293,
+            0.6057900393242676,
+            0.5297648489475251,
+            0.36087819933891296,
+            0.18944969177246093,
+            0.509375,
+            0.8048287630081177,
+            0.5731961250305175,
+            0.36031341552734375,
+            0.6458390287968061,
+            0.34096270151128716,
+            0.016387057059080935,
+            0.5030187173746526,
+            0.9629764167612751,
+            0.5727783111350877,
+            0.21994622785965703,
+            0.6719871177013559,
+            0.33148107865697934,
+            -0.031188205184602677,
+            0.514512499794364,
+            1.0223312435114345,
+            0.5664659932446184,
+            0.15785398912180426,
+        ];
+        let down = resize_cubic(&a, 4, 3, 3, 2);
+        let want_down = [
+            0.27361113610677423,
+            0.608306884765625,
+            0.5982033040374517,
+            0.4929795792791993,
+            0.50849609375,
+            0.390252460539341,
+        ];
+        for (got, want) in [(up, &want_up[..]), (down, &want_down[..])] {
+            assert_eq!(got.len(), want.len());
+            for (i, (g, w)) in got.iter().zip(want).enumerate() {
+                assert!((g - w).abs() < 1e-6, "{i}: {g} against OpenCV's {w}");
+            }
+        }
+        assert!(resize_cubic(&[0.25; 12], 4, 3, 9, 7)
+            .iter()
+            .all(|v| (v - 0.25).abs() < 1e-6));
+    }
+
     #[test]
     fn normalisation_round_trips_every_value() {
         let n = Normalisation {
@@ -124,7 +320,7 @@ mod tests {
     fn resampling_a_linear_ramp_stays_linear_and_invalid_pixels_do_not_spread() {
         // z = 1 + x_centre / 4 on a 4 x 2 map, upsampled x2: interior samples lie on the line.
         let values: Vec<f32> = (0..8).map(|i| 1.0 + (i % 4) as f32 / 4.0).collect();
-        let d = resample_depth(&values, 4, 2, 8, 4);
+        let d = resample_map(&values, (4, 2), (8, 4), false, DepthMap::is_valid_value);
         for x in 1..7u32 {
             let src_x = (x as f64 + 0.5) / 2.0 - 0.5;
             let expected = 1.0 + src_x / 4.0;
@@ -135,7 +331,7 @@ mod tests {
         }
         let mut holes = values.clone();
         holes[1] = f32::NAN;
-        let d = resample_depth(&holes, 4, 2, 8, 4);
+        let d = resample_map(&holes, (4, 2), (8, 4), false, DepthMap::is_valid_value);
         let nan = d.values_m.iter().filter(|v| v.is_nan()).count();
         // Only the pixels nearest to the hole are invalid: a 2 x 2 block of the 8 x 4 map.
         assert_eq!(nan, 4);
