@@ -199,3 +199,78 @@ fn label_with_a_models_file_runs_every_stage_on_onnx_and_remote_models() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A wrong models file stops `la3d label` before the first job, naming the file, the
+/// section, the model and what is wrong; no job store is created.
+#[test]
+fn label_checks_every_model_before_the_first_job() {
+    let Some(onnx) = la3d_testkit::onnx_setup() else {
+        return;
+    };
+    let dir = la3d_testkit::temp_dir("cli-models-bad");
+    write_cuboid_scene(&dir, &cuboid_pose(30.0, 15.0, Vector3::new(0.3, 0.4, 5.0)));
+    let models = format!(
+        "onnxruntime = \"{}\"\n[super_resolution]\nbackend = \"onnx\"\nmodel = \"{}/sr_nearest.onnx\"\ninput = \"lr\"\noutput = \"upscaled\"\ntile = 32\noverlap = 4\n",
+        onnx.library.display(),
+        onnx.models.display()
+    );
+    std::fs::write(dir.join("models.toml"), models).unwrap();
+    let out = dir.join("labels.json");
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["label", "--quiet", "--coco"])
+        .arg(dir.join("instances.json"))
+        .arg("--models")
+        .arg(dir.join("models.toml"))
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!run.status.success());
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        err.contains("models.toml")
+            && err.contains("[super_resolution]")
+            && err.contains("sr_nearest.onnx")
+            && err.contains("no output `upscaled`"),
+        "{err}"
+    );
+    assert!(!dir.join("labels.json.la3d.sqlite").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A run in which every object failed on its models exits non-zero with the models' error,
+/// instead of writing zero boxes and succeeding.
+#[test]
+fn label_fails_when_every_object_failed_on_the_models() {
+    let dir = la3d_testkit::temp_dir("cli-models-all-failed");
+    write_cuboid_scene(&dir, &cuboid_pose(30.0, 15.0, Vector3::new(0.3, 0.4, 5.0)));
+    // A server that has no such model: an answer, not an outage, so nothing is retried.
+    let server = spawn_kserve(Arc::new(|model: &str, _: &Value| {
+        Answer::Status(404, format!("no model named {model}"))
+    }));
+    let models = format!(
+        "[image_to_3d]\nbackend = \"remote\"\nurl = \"{}\"\nmodel = \"trellis\"\n",
+        server.url
+    );
+    std::fs::write(dir.join("models.toml"), models).unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["label", "--quiet", "--coco"])
+        .arg(dir.join("instances.json"))
+        .arg("--images")
+        .arg(dir.join("images"))
+        .arg("--artifacts")
+        .arg(dir.join("artifacts"))
+        .arg("--models")
+        .arg(dir.join("models.toml"))
+        .arg("--out")
+        .arg(dir.join("labels.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "{err}");
+    assert!(
+        err.contains("every one failed on the models") && err.contains("no model named trellis"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use futures_util::StreamExt;
-use la3d_coordinator::model::{Progress, Submitted, UnlabelledList};
+use la3d_coordinator::model::{Failures, Progress, Submitted, UnlabelledList};
 use la3d_coordinator::Config;
 use la3d_store::{SqlStore, Store};
 use la3d_worker::WorkerConfig;
@@ -173,6 +173,12 @@ pub fn run(args: &Args) -> Result<()> {
     let models_name = args.models.as_ref().map(|_| "run");
     if let Some(name) = models_name {
         catalogue.insert(name, models.clone())?;
+    }
+    // Every model is loaded and checked before the first job, not found wrong by each.
+    if let Some(file) = &args.models {
+        la3d_worker::execute::preload(&catalogue)
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("models file {}", file.display()))?;
     }
     let db = args
         .db
@@ -343,14 +349,26 @@ pub fn run(args: &Args) -> Result<()> {
         drop(file);
         std::fs::rename(&tmp, &args.out)
             .with_context(|| format!("writing {}", args.out.display()))?;
-        if let Some(path) = &args.report {
-            let unlabelled: UnlabelledList = http
-                .get(format!("{base}/v1/datasets/{id}/unlabelled"))
-                .send()
-                .await?
-                .error_for_status()?
-                .json()
-                .await?;
+        let failures: Failures = http
+            .get(format!("{base}/v1/datasets/{id}/failures"))
+            .send()
+            .await?
+            .error_for_status()?
+            .json()
+            .await?;
+        let unlabelled: Option<UnlabelledList> = if args.report.is_some() || progress.boxes == 0 {
+            Some(
+                http.get(format!("{base}/v1/datasets/{id}/unlabelled"))
+                    .send()
+                    .await?
+                    .error_for_status()?
+                    .json()
+                    .await?,
+            )
+        } else {
+            None
+        };
+        if let (Some(path), Some(unlabelled)) = (&args.report, &unlabelled) {
             let report = json!({
                 "images": progress.images,
                 "objects": progress.objects_total,
@@ -363,8 +381,15 @@ pub fn run(args: &Args) -> Result<()> {
         }
         let _ = stop_server.send(());
         server.await??;
-        Ok::<_, anyhow::Error>(progress)
+        Ok::<_, anyhow::Error>((progress, failures, unlabelled))
     })?;
+    let (progress, failures, unlabelled) = progress;
+    if let Some(message) = all_failed_on_models(&progress, &failures, unlabelled.as_ref()) {
+        bail!(
+            "no object got a box: every one failed on the models ({} selected); the first error: {message}",
+            progress.selected
+        );
+    }
     println!(
         "{} boxes for {} selected objects written to {}",
         progress.boxes,
@@ -376,6 +401,53 @@ pub fn run(args: &Args) -> Result<()> {
         summary_table(&progress, started.elapsed().as_secs_f64())
     );
     Ok(())
+}
+
+/// When a run gave no box and every selected object ended on a models problem (a dead
+/// scene or object job with `model_error` or `unknown_models`, or objects that ended
+/// `model_error` or `scene_failed` for it), the first such error.
+fn all_failed_on_models(
+    progress: &Progress,
+    failures: &Failures,
+    unlabelled: Option<&UnlabelledList>,
+) -> Option<String> {
+    let models_codes = ["model_error", "unknown_models"];
+    let dead_on_models = progress
+        .failed
+        .keys()
+        .all(|c| models_codes.contains(&c.as_str()));
+    let no_box_on_models = progress
+        .no_box
+        .keys()
+        .all(|c| c == "model_error" || c == "scene_failed");
+    if progress.boxes > 0 || progress.selected == 0 || !dead_on_models || !no_box_on_models {
+        return None;
+    }
+    let first = failures
+        .groups
+        .iter()
+        .filter(|g| models_codes.contains(&g.code.as_str()))
+        .flat_map(|g| g.jobs.first())
+        .map(|j| j.message.clone())
+        .next();
+    let object = || {
+        unlabelled?
+            .objects
+            .iter()
+            .find(|o| o.code == "model_error")
+            .map(|o| {
+                o.detail
+                    .get("message")
+                    .and_then(|m| m.as_str())
+                    .map_or_else(|| o.detail.to_string(), str::to_string)
+            })
+    };
+    first.or_else(object).or_else(|| {
+        progress
+            .no_box
+            .contains_key("model_error")
+            .then(|| "each object's is in the --report file".into())
+    })
 }
 
 #[cfg(test)]

@@ -43,6 +43,9 @@ pub fn run(args: &Args) -> Result<()> {
         models: std::sync::Arc::new(la3d_models::ModelCatalogue::from_entries(&args.models)?),
         ..WorkerConfig::new(&args.coordinator)
     };
+    la3d_worker::execute::preload(&config.models)
+        .map_err(anyhow::Error::msg)
+        .context("loading this worker's --models")?;
     let id = config.id.clone();
     // Tests read this line to know the worker's identity.
     println!("worker {id}");

@@ -315,31 +315,43 @@ impl Models {
                 ));
             }
         }
-        let relative_geometry =
-            depth(&config.relative_geometry)?.map(|m| m as Arc<dyn RelativeGeometryModel>);
-        let metric_depth = depth(&config.metric_depth)?.map(|m| m as Arc<dyn MetricDepthModel>);
+        let section = |name: &'static str| move |e: ModelError| e.in_section(name);
+        let relative_geometry = depth(&config.relative_geometry)
+            .map_err(section("relative_geometry"))?
+            .map(|m| m as Arc<dyn RelativeGeometryModel>);
+        let metric_depth = depth(&config.metric_depth)
+            .map_err(section("metric_depth"))?
+            .map(|m| m as Arc<dyn MetricDepthModel>);
         let super_resolution: Arc<dyn SuperResolutionModel> = match &config.super_resolution {
             SuperResolutionBackend::Lanczos { factor } => {
                 Arc::new(LanczosUpscale { factor: *factor })
             }
-            SuperResolutionBackend::Onnx(c) => Arc::new(OnnxTiled::load(c.clone(), lib)?),
-            SuperResolutionBackend::Remote(c) => remote(c)?,
+            SuperResolutionBackend::Onnx(c) => {
+                Arc::new(OnnxTiled::load(c.clone(), lib).map_err(section("super_resolution"))?)
+            }
+            SuperResolutionBackend::Remote(c) => remote(c).map_err(section("super_resolution"))?,
         };
         let amodal_completion: Arc<dyn AmodalCompletionModel> = match &config.amodal_completion {
             OptionalBackend::None => Arc::new(NoAmodalCompletion),
-            OptionalBackend::Remote(c) => remote(c)?,
+            OptionalBackend::Remote(c) => remote(c).map_err(section("amodal_completion"))?,
         };
         let elevation = match &config.elevation {
             ArtifactOrRemote::Artifacts => None,
-            ArtifactOrRemote::Remote(c) => Some(remote(c)? as Arc<dyn ElevationModel>),
+            ArtifactOrRemote::Remote(c) => {
+                Some(remote(c).map_err(section("elevation"))? as Arc<dyn ElevationModel>)
+            }
         };
         let image_to_3d = match &config.image_to_3d {
             ArtifactOrRemote::Artifacts => None,
-            ArtifactOrRemote::Remote(c) => Some(remote(c)? as Arc<dyn ImageTo3dModel>),
+            ArtifactOrRemote::Remote(c) => {
+                Some(remote(c).map_err(section("image_to_3d"))? as Arc<dyn ImageTo3dModel>)
+            }
         };
         let matcher = match &config.matcher {
             OptionalBackend::None => None,
-            OptionalBackend::Remote(c) => Some(remote(c)? as Arc<dyn MatcherModel>),
+            OptionalBackend::Remote(c) => {
+                Some(remote(c).map_err(section("matcher"))? as Arc<dyn MatcherModel>)
+            }
         };
         Ok(Self {
             relative_geometry,

@@ -51,13 +51,31 @@ pub enum ModelError {
 }
 
 impl ModelError {
-    /// Worth trying again later (the server was away or overloaded), as opposed to an
-    /// answer that will be the same next time.
+    /// Worth trying again later (the server was away or overloaded: no connection, a time
+    /// out, 429, 502, 503, 504), as opposed to an answer that will be the same next time
+    /// (400, 404, and 500 or 501 from a model server: a bug or an unsupported request).
     pub fn is_transient(&self) -> bool {
         match self {
             ModelError::Unreachable { .. } => true,
-            ModelError::Server { status, .. } => *status == 429 || *status >= 500,
+            ModelError::Server { status, .. } => matches!(*status, 429 | 502 | 503 | 504),
             _ => false,
+        }
+    }
+
+    /// The same error, its model named with the models file's section (`[metric_depth]
+    /// depth_pro.onnx`), for errors found while loading a configuration.
+    pub fn in_section(self, section: &str) -> Self {
+        let name = |model: String| format!("[{section}] {model}");
+        match self {
+            ModelError::Config { model, message } => ModelError::Config {
+                model: name(model),
+                message,
+            },
+            ModelError::Runtime { model, message } => ModelError::Runtime {
+                model: name(model),
+                message,
+            },
+            other => other,
         }
     }
 

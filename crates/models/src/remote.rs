@@ -16,7 +16,7 @@
 //!
 //! Images travel as BYTES tensors of shape [1] holding a PNG, base64-encoded in the JSON
 //! (marked `"content_type": "base64"` in the tensor's parameters, MLServer's convention);
-//! text travels as a plain string. Transport failures, timeouts, 429 and 5xx answers are
+//! text travels as a plain string. Transport failures, timeouts, 429, 502, 503 and 504 are
 //! retried with capped exponential backoff; other answers are final.
 
 use std::collections::HashMap;

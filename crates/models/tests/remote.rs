@@ -58,6 +58,9 @@ fn answer(memory: &Memory, model: &str, body: &Value) -> Answer {
             depth_answer(body, 1.0)
         }
         "down" => Answer::Status(503, "overloaded".into()),
+        "gateway" => Answer::Status(502, "bad gateway".into()),
+        "broken" => Answer::Status(500, "model raised ValueError".into()),
+        "versioned" => Answer::Status(501, "Model versioning not supported yet".into()),
         "slow" => Answer::After(Duration::from_secs(3), Box::new(depth_answer(body, 1.0))),
         "int_depth" => {
             let img = image_input(body, "image").to_rgb8();
@@ -243,6 +246,20 @@ fn an_overloaded_server_is_retried_with_backoff_and_a_dead_one_is_reported_as_tr
         "{err}"
     );
     assert_eq!(server.calls("nonexistent"), 1);
+    // A gateway between is an outage (retried); 500 and 501 are the model's answer (a bug,
+    // an unsupported feature), asked once and not transient.
+    let err = model(&url, "gateway").relative_geometry(&img).unwrap_err();
+    assert!(err.is_transient(), "{err}");
+    assert_eq!(server.calls("gateway"), 4);
+    for (name, status) in [("broken", 500), ("versioned", 501)] {
+        let err = model(&url, name).relative_geometry(&img).unwrap_err();
+        assert!(
+            matches!(err, ModelError::Server { status: s, .. } if s == status)
+                && !err.is_transient(),
+            "{err}"
+        );
+        assert_eq!(server.calls(name), 1, "{name}");
+    }
 
     // Nobody listening.
     let closed = {

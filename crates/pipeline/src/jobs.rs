@@ -581,31 +581,30 @@ fn pose_from_artifacts(
         Some(m) if !config.model_free_pose => {
             object_stage_with_matches(scene, &mesh, &m, mask, config)?
         }
-        // Neither a matcher nor matches: search the headings.
-        _ => heading_search(
-            scene,
-            read_elevation(&dir, id).map_err(no_mesh)?,
-            &mesh,
-            mask,
-            config,
-        )?,
+        // Neither a matcher nor matches: search the headings, at the elevation model's
+        // angle when the run has one (on the crop the reference shows it), else the file's.
+        _ => {
+            let elevation = match &sources.models.elevation {
+                Some(model) => {
+                    let (_, completed) = completed_crop(sources, task, mask)?;
+                    Some(model.elevation_deg(&completed).map_err(model_err)?)
+                }
+                None => read_elevation(&dir, id).map_err(no_mesh)?,
+            };
+            heading_search(scene, elevation, &mesh, mask, config)?
+        }
     };
     Ok((r, None))
 }
 
-/// The reference's object stages on models: super-resolved crop, amodal completion,
-/// elevation, image to 3D; then the pose by the matcher's two passes when the run has
-/// a matcher, else by the heading search. Returns the time spent in model calls too.
-fn pose_from_models(
+/// The reference's crop of the object (super-resolved, 70 % fill, mask as alpha), and the
+/// same after amodal completion with the visible pixels pasted back.
+fn completed_crop(
     sources: &Sources,
-    image_to_3d: &dyn la3d_models::ImageTo3dModel,
-    scene: &SceneGeometry,
     task: &ObjectTask,
     mask: &la3d_formats::mask::Mask,
-    config: &PipelineConfig,
-) -> Result<(crate::ObjectResult, Option<f64>), ObjectError> {
+) -> Result<(crate::crop::ObjectCrop, la3d_models::RgbaImage), ObjectError> {
     let models = &sources.models;
-    let started = std::time::Instant::now();
     let pixels = sources.load_image(task.image)?;
     let crop = object_crop(
         &pixels,
@@ -621,6 +620,23 @@ fn pose_from_models(
         .complete(&crop.image, task.category_name)
         .map_err(model_err)?;
     let completed = paste_visible(&crop.image, &completed);
+    Ok((crop, completed))
+}
+
+/// The reference's object stages on models: super-resolved crop, amodal completion,
+/// elevation, image to 3D; then the pose by the matcher's two passes when the run has
+/// a matcher, else by the heading search. Returns the time spent in model calls too.
+fn pose_from_models(
+    sources: &Sources,
+    image_to_3d: &dyn la3d_models::ImageTo3dModel,
+    scene: &SceneGeometry,
+    task: &ObjectTask,
+    mask: &la3d_formats::mask::Mask,
+    config: &PipelineConfig,
+) -> Result<(crate::ObjectResult, Option<f64>), ObjectError> {
+    let models = &sources.models;
+    let started = std::time::Instant::now();
+    let (crop, completed) = completed_crop(sources, task, mask)?;
     let elevation = match (&models.elevation, &sources.artifacts) {
         (Some(m), _) => Some(m.elevation_deg(&completed).map_err(model_err)?),
         (None, Some(_)) => read_elevation(

@@ -285,3 +285,67 @@ fn the_scene_stage_runs_onnx_relative_geometry_and_remote_metric_depth_and_keeps
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The elevation double of [`FixedElevation`], counting its calls and keeping the crops.
+struct CountingElevation {
+    calls: std::sync::atomic::AtomicUsize,
+    crop_sizes: Mutex<Vec<(u32, u32)>>,
+}
+
+impl la3d_models::ElevationModel for CountingElevation {
+    fn elevation_deg(&self, crop: &RgbaImage) -> Result<f64, ModelError> {
+        self.calls.fetch_add(1, Ordering::SeqCst);
+        self.crop_sizes.lock().unwrap().push(crop.dimensions());
+        Ok(ELEVATION_DEG)
+    }
+}
+
+/// An elevation model the run configures is used whenever the pose needs an elevation,
+/// also when the mesh comes from the artifacts folder (it was called only beside an
+/// image-to-3D model), on the reference's 512 x 512 crop.
+#[test]
+fn a_configured_elevation_model_is_called_with_an_artifacts_mesh() {
+    let dir = la3d_testkit::temp_dir("models-elevation");
+    let pose = cuboid_pose(30.0, ELEVATION_DEG, Vector3::new(0.3, 0.4, 5.0));
+    let (coco, truth) = write_cuboid_scene(&dir, &pose);
+    let objects = dir.join("artifacts/scene/objects");
+    std::fs::create_dir_all(&objects).unwrap();
+    std::fs::write(
+        objects.join(format!("{}.glb", coco.annotations[0].id)),
+        la3d_geometry::mesh::mesh_to_glb(&la3d_testkit::cuboid::coloured_cuboid()),
+    )
+    .unwrap();
+    let elevation = Arc::new(CountingElevation {
+        calls: Default::default(),
+        crop_sizes: Mutex::new(Vec::new()),
+    });
+    let sources = Sources {
+        artifacts: Some(dir.join("artifacts")),
+        images: Some(dir.join("images")),
+        scene_cache: None,
+        models: Models {
+            elevation: Some(elevation.clone()),
+            ..Models::default()
+        },
+    };
+    let config = PipelineConfig {
+        model_free_pose: true,
+        ..Default::default()
+    };
+    let outcome = label_cuboid(&sources, &coco, &config);
+    let ObjectOutcome::Labelled { annotation } = outcome else {
+        panic!("{outcome:?}")
+    };
+    assert_eq!(
+        annotation.diagnostics.as_ref().unwrap()["pose"],
+        "model_free"
+    );
+    assert_eq!(elevation.calls.load(Ordering::SeqCst), 1);
+    assert_eq!(*elevation.crop_sizes.lock().unwrap(), vec![(512, 512)]);
+    let iou = iou_omni3d(
+        &la3d_formats::coco3d::corners_of(&annotation.bbox3D_cam),
+        &truth.truth.corners(),
+    );
+    assert!(iou > 0.5, "IoU {iou}");
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -6,7 +6,7 @@ use std::sync::{Mutex, OnceLock};
 use std::time::Instant;
 
 use la3d_coordinator::model::LeasedJob;
-use la3d_models::{ModelCatalogue, Models};
+use la3d_models::{ModelCatalogue, Models, ModelsConfig};
 use la3d_pipeline::jobs::{
     coco3d_image, load_scene, run_object, run_scene, DatasetSpec, ObjectOutcome, ObjectPayload,
     ObjectTask, ScenePayload, SceneResult, Sources, StageError,
@@ -51,39 +51,55 @@ fn encode<T: serde::Serialize>(v: &T) -> Result<serde_json::Value, Failed> {
     serde_json::to_value(v).map_err(|e| permanent("internal", e.to_string()))
 }
 
+/// A models configuration's loaded backends (ONNX sessions, HTTP clients), kept for the
+/// process's life so that a model file is read once, not once per job.
+fn loaded(config: &ModelsConfig) -> Result<Models, la3d_models::ModelError> {
+    static LOADED: OnceLock<Mutex<HashMap<String, Models>>> = OnceLock::new();
+    let key = serde_json::to_string(config).map_err(|e| la3d_models::ModelError::Config {
+        model: "models".into(),
+        message: e.to_string(),
+    })?;
+    let cache = LOADED.get_or_init(Default::default);
+    if let Some(m) = cache.lock().ok().and_then(|c| c.get(&key).cloned()) {
+        return Ok(m);
+    }
+    let m = Models::load(config)?;
+    if let Ok(mut c) = cache.lock() {
+        c.insert(key, m.clone());
+    }
+    Ok(m)
+}
+
+/// Loads and checks every configuration of the catalogue (each model's file, inputs,
+/// outputs and servers' addresses) before any job runs, so that a wrong models file stops
+/// a worker at start, naming the configuration, the section and the model, instead of
+/// failing every job.
+pub fn preload(catalogue: &ModelCatalogue) -> Result<(), String> {
+    for name in catalogue.names() {
+        let config = catalogue.resolve(Some(name)).map_err(|e| e.to_string())?;
+        loaded(&config).map_err(|e| format!("models configuration {name:?}: {e}"))?;
+    }
+    Ok(())
+}
+
 /// Where the dataset's inputs are and what serves its models: the configuration the
-/// dataset names, from this worker's own catalogue. Loaded backends (ONNX sessions, HTTP
-/// clients) are kept per models configuration for the process's life, so a model file is
-/// read once, not once per job.
+/// dataset names, from this worker's own catalogue.
 fn sources(
     job: &LeasedJob,
     spec: &DatasetSpec,
     catalogue: &ModelCatalogue,
 ) -> Result<Sources, Failed> {
-    static LOADED: OnceLock<Mutex<HashMap<String, Models>>> = OnceLock::new();
     let config = catalogue.resolve(spec.models.as_deref()).map_err(|e| {
         permanent(
             "unknown_models",
             format!("job {}: this worker's --models: {e}", job.id),
         )
     })?;
-    let key = serde_json::to_string(&config).map_err(|e| permanent("internal", e.to_string()))?;
-    let cache = LOADED.get_or_init(Default::default);
-    let cached = cache.lock().ok().and_then(|c| c.get(&key).cloned());
-    let models = match cached {
-        Some(m) => m,
-        None => {
-            let m = Models::load(&config).map_err(|e| Failed {
-                code: "model_error".into(),
-                message: format!("job {}: loading the models: {e}", job.id),
-                transient: e.is_transient(),
-            })?;
-            if let Ok(mut c) = cache.lock() {
-                c.insert(key, m.clone());
-            }
-            m
-        }
-    };
+    let models = loaded(&config).map_err(|e| Failed {
+        code: "model_error".into(),
+        message: format!("job {}: loading the models: {e}", job.id),
+        transient: e.is_transient(),
+    })?;
     Ok(Sources {
         artifacts: spec.artifacts.as_deref().map(Into::into),
         images: Some(spec.images.clone().into()),
