@@ -88,6 +88,15 @@ pub enum ArtifactOrRemote {
     Remote(RemoteConfig),
 }
 
+/// Box-prompted segmentation: absent, or SAM in ONNX Runtime.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(tag = "backend", rename_all = "snake_case")]
+pub enum SegmentationBackend {
+    #[default]
+    None,
+    Onnx(crate::onnx::SamConfig),
+}
+
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ModelsConfig {
@@ -100,6 +109,8 @@ pub struct ModelsConfig {
     pub elevation: ArtifactOrRemote,
     pub image_to_3d: ArtifactOrRemote,
     pub matcher: OptionalBackend,
+    /// Masks from 2D boxes, for datasets that have boxes but no masks.
+    pub segmentation: SegmentationBackend,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -151,6 +162,10 @@ impl ModelsConfig {
         }
         if let SuperResolutionBackend::Onnx(c) = &mut self.super_resolution {
             fix(&mut c.model);
+        }
+        if let SegmentationBackend::Onnx(c) = &mut self.segmentation {
+            fix(&mut c.encoder);
+            fix(&mut c.decoder);
         }
     }
 
@@ -250,6 +265,7 @@ pub struct Models {
     pub elevation: Option<Arc<dyn ElevationModel>>,
     pub image_to_3d: Option<Arc<dyn ImageTo3dModel>>,
     pub matcher: Option<Arc<dyn MatcherModel>>,
+    pub segmentation: Option<Arc<dyn crate::SegmentationModel>>,
 }
 
 impl Default for Models {
@@ -263,6 +279,7 @@ impl Default for Models {
             elevation: None,
             image_to_3d: None,
             matcher: None,
+            segmentation: None,
         }
     }
 }
@@ -275,6 +292,7 @@ impl std::fmt::Debug for Models {
             .field("elevation", &self.elevation.is_some())
             .field("image_to_3d", &self.image_to_3d.is_some())
             .field("matcher", &self.matcher.is_some())
+            .field("segmentation", &self.segmentation.is_some())
             .finish()
     }
 }
@@ -353,6 +371,13 @@ impl Models {
                 Some(remote(c).map_err(section("matcher"))? as Arc<dyn MatcherModel>)
             }
         };
+        let segmentation = match &config.segmentation {
+            SegmentationBackend::None => None,
+            SegmentationBackend::Onnx(c) => Some(Arc::new(
+                crate::onnx::OnnxSam::load(c.clone(), lib).map_err(section("segmentation"))?,
+            )
+                as Arc<dyn crate::SegmentationModel>),
+        };
         Ok(Self {
             relative_geometry,
             metric_depth,
@@ -361,6 +386,7 @@ impl Models {
             elevation,
             image_to_3d,
             matcher,
+            segmentation,
         })
     }
 }

@@ -182,6 +182,26 @@ pub trait ImageTo3dModel: Send + Sync {
     fn mesh_glb(&self, crop: &RgbaImage) -> Result<Vec<u8>, ModelError>;
 }
 
+/// A mask found from a box prompt (SAM-like), at the image's resolution.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoxMask {
+    pub width: u32,
+    pub height: u32,
+    /// Row-major, `true` inside the object.
+    pub inside: Vec<bool>,
+    /// The model's own estimate of the mask's quality (SAM's predicted IoU).
+    pub score: f32,
+}
+
+pub trait SegmentationModel: Send + Sync {
+    /// One mask per box (`[x0, y0, x1, y1]`, pixels), the image encoded once.
+    fn segment_boxes(
+        &self,
+        image: &RgbImage,
+        boxes: &[[f64; 4]],
+    ) -> Result<Vec<BoxMask>, ModelError>;
+}
+
 pub trait MatcherModel: Send + Sync {
     fn matches(
         &self,

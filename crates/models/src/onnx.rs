@@ -1047,3 +1047,175 @@ mod tests {
         assert!(neg.iter().all(|v| v.is_nan()));
     }
 }
+
+fn sam_side() -> u32 {
+    1024
+}
+fn sam_mean() -> [f32; 3] {
+    [123.675, 116.28, 103.53]
+}
+fn sam_std() -> [f32; 3] {
+    [58.395, 57.12, 57.375]
+}
+
+/// SAM exported as its repository's `scripts/export_onnx_model.py` does: the image encoder
+/// alone (`image` [1, 3, side, side], normalised in 0-255 units and zero-padded as
+/// `Sam.preprocess` does, in; `image_embeddings` out) and the prompt decoder
+/// (`SamOnnxModel`: `image_embeddings, point_coords, point_labels, mask_input,
+/// has_mask_input, orig_im_size` in; `masks, iou_predictions, ..` out, logits at the
+/// original size).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SamConfig {
+    pub encoder: PathBuf,
+    pub decoder: PathBuf,
+    /// The encoder's square input (SAM's `ResizeLongestSide` target).
+    #[serde(default = "sam_side")]
+    pub side: u32,
+    #[serde(default = "sam_mean")]
+    pub pixel_mean: [f32; 3],
+    #[serde(default = "sam_std")]
+    pub pixel_std: [f32; 3],
+    /// Logits above this are inside (SAM's `mask_threshold`, 0).
+    #[serde(default)]
+    pub mask_threshold: f32,
+    #[serde(default = "default_threads")]
+    pub threads: usize,
+}
+
+const SAM_DECODER_INPUTS: [&str; 6] = [
+    "image_embeddings",
+    "point_coords",
+    "point_labels",
+    "mask_input",
+    "has_mask_input",
+    "orig_im_size",
+];
+
+/// SAM's two ONNX sessions.
+pub struct OnnxSam {
+    config: SamConfig,
+    encoder: LoadedModel,
+    decoder: LoadedModel,
+}
+
+impl OnnxSam {
+    pub fn load(config: SamConfig, library: Option<&Path>) -> Result<Self, ModelError> {
+        let encoder = LoadedModel::load(
+            &config.encoder,
+            config.threads,
+            library,
+            &["image"],
+            &["image_embeddings"],
+        )?;
+        let decoder = LoadedModel::load(
+            &config.decoder,
+            config.threads,
+            library,
+            &SAM_DECODER_INPUTS,
+            &["masks", "iou_predictions"],
+        )?;
+        Ok(Self {
+            config,
+            encoder,
+            decoder,
+        })
+    }
+
+    /// `ResizeLongestSide.get_preprocess_shape`: the longer side to `side`, rounded.
+    fn resized(&self, w: u32, h: u32) -> (u32, u32) {
+        let scale = f64::from(self.config.side) / f64::from(w.max(h));
+        let round = |v: u32| (f64::from(v) * scale + 0.5) as u32;
+        (round(w).max(1), round(h).max(1))
+    }
+}
+
+impl crate::SegmentationModel for OnnxSam {
+    fn segment_boxes(
+        &self,
+        image: &RgbImage,
+        boxes: &[[f64; 4]],
+    ) -> Result<Vec<crate::BoxMask>, ModelError> {
+        let c = &self.config;
+        let (w, h) = image.dimensions();
+        let (rw, rh) = self.resized(w, h);
+        let norm = Normalisation {
+            scale: 1.0,
+            mean: c.pixel_mean,
+            std: c.pixel_std,
+        };
+        let (resized, _, _) = image_to_nchw(image, Some((rw, rh)), &norm);
+        // Zero-padded at the bottom and right to side x side, after normalising.
+        let side = c.side as usize;
+        let mut input = vec![0.0f32; 3 * side * side];
+        let (rw, rh) = (rw as usize, rh as usize);
+        for ch in 0..3 {
+            for y in 0..rh.min(side) {
+                let from = ch * rw * rh + y * rw;
+                let to = ch * side * side + y * side;
+                let n = rw.min(side);
+                input[to..to + n].copy_from_slice(&resized[from..from + n]);
+            }
+        }
+        let s = i64::from(c.side);
+        let encoded = self.encoder.run(
+            vec![self.encoder.tensor("image", vec![1, 3, s, s], input)?],
+            &["image_embeddings"],
+        )?;
+        let Some(embeddings) = encoded.into_iter().next() else {
+            return Err(ModelError::bad(&self.encoder.name, "no `image_embeddings`"));
+        };
+        let (sx, sy) = (rw as f64 / f64::from(w), rh as f64 / f64::from(h));
+        let low = embeddings.dims.get(2).copied().unwrap_or(64) * 4;
+        let plane = w as usize * h as usize;
+        boxes
+            .iter()
+            .map(|b| {
+                let coords = vec![
+                    (b[0] * sx) as f32,
+                    (b[1] * sy) as f32,
+                    (b[2] * sx) as f32,
+                    (b[3] * sy) as f32,
+                ];
+                let d = &self.decoder;
+                let inputs = vec![
+                    d.tensor(
+                        "image_embeddings",
+                        embeddings.dims.clone(),
+                        embeddings.values.clone(),
+                    )?,
+                    d.tensor("point_coords", vec![1, 2, 2], coords)?,
+                    d.tensor("point_labels", vec![1, 2], vec![2.0, 3.0])?,
+                    d.tensor(
+                        "mask_input",
+                        vec![1, 1, low, low],
+                        vec![0.0; (low * low) as usize],
+                    )?,
+                    d.tensor("has_mask_input", vec![1], vec![0.0])?,
+                    d.tensor("orig_im_size", vec![2], vec![h as f32, w as f32])?,
+                ];
+                let out = d.run(inputs, &["masks", "iou_predictions"])?;
+                let (masks, scores) = (&out[0], &out[1]);
+                // The single-mask answer (SAM's `multimask_output=False`) is the first.
+                if masks.values.len() < plane || scores.values.is_empty() {
+                    return Err(ModelError::bad(
+                        &d.name,
+                        format!(
+                            "output `masks`: shape {:?}, expected [1, N, {h}, {w}]",
+                            masks.dims
+                        ),
+                    ));
+                }
+                Ok(crate::BoxMask {
+                    width: w,
+                    height: h,
+                    inside: masks.values[..plane]
+                        .iter()
+                        .map(|v| *v > c.mask_threshold)
+                        .collect(),
+                    score: scores.values[0],
+                })
+            })
+            .collect()
+    }
+}
