@@ -101,6 +101,11 @@ impl ModelError {
     }
 }
 
+/// A 3 x 3 matrix from 9 row-major values at full precision; `None` for any other count.
+pub(crate) fn k_from_row_major_f64(values: &[f64]) -> Option<[[f64; 3]; 3]> {
+    (values.len() == 9).then(|| std::array::from_fn(|r| std::array::from_fn(|c| values[r * 3 + c])))
+}
+
 /// A 3 x 3 matrix from 9 row-major values; `None` for any other count.
 pub(crate) fn k_from_row_major(values: &[f32]) -> Option<[[f64; 3]; 3]> {
     (values.len() == 9)

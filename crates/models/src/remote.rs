@@ -67,15 +67,34 @@ pub struct RemoteConfig {
     /// Super-resolution only: the factor the model upscales by (checked on each answer).
     #[serde(default = "default_factor")]
     pub factor: u32,
+    /// Ask for outputs in the binary tensor data extension (Triton's and KServe's
+    /// `binary_data_output`): raw little-endian tensors after the JSON header instead of
+    /// numbers in JSON. A server that does not speak it answers in JSON, which is read.
+    #[serde(default = "default_binary")]
+    pub binary_data: bool,
 }
 
-/// A decoded output tensor.
+fn default_binary() -> bool {
+    true
+}
+
+/// A decoded output tensor: its values as JSON, or its raw bytes from the binary
+/// extension.
 #[derive(Debug, Clone)]
 struct OutputTensor {
     shape: Vec<usize>,
     datatype: String,
     data: Vec<Value>,
+    raw: Option<Vec<u8>>,
     base64: bool,
+}
+
+/// Bytes and answers a remote model has received, for benchmarks.
+#[derive(Debug, Default)]
+pub struct Traffic {
+    pub requests: std::sync::atomic::AtomicU64,
+    pub request_bytes: std::sync::atomic::AtomicU64,
+    pub response_bytes: std::sync::atomic::AtomicU64,
 }
 
 /// One model on a server of the protocol; serves whichever capability it is configured
@@ -84,6 +103,7 @@ pub struct RemoteModel {
     config: RemoteConfig,
     name: String,
     agent: ureq::Agent,
+    pub traffic: Traffic,
 }
 
 /// A request input.
@@ -108,6 +128,7 @@ impl RemoteModel {
             config,
             name,
             agent,
+            traffic: Traffic::default(),
         })
     }
 
@@ -126,7 +147,7 @@ impl RemoteModel {
         inputs: &[(&str, Input)],
         required: &[&str],
     ) -> Result<HashMap<String, OutputTensor>, ModelError> {
-        let body = json!({
+        let mut body = json!({
             "inputs": inputs.iter().map(|(name, input)| match input {
                 Input::Png(bytes) => json!({
                     "name": name, "shape": [1], "datatype": "BYTES",
@@ -143,8 +164,31 @@ impl RemoteModel {
                 }),
             }).collect::<Vec<_>>(),
         });
-        let answer = self.post_with_retries(&body)?;
-        let v: Value = serde_json::from_slice(&answer)
+        if self.config.binary_data {
+            body["parameters"] = json!({"binary_data_output": true});
+        }
+        // The protocol makes the id optional, but KServe models commonly answer with
+        // `response_id=payload.id` and KServe then refuses a missing one (500).
+        static NEXT_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        let id = NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        body["id"] = json!(format!("la3d-{}-{id}", std::process::id()));
+        let (answer, json_length) = self.post_with_retries(&body)?;
+        // With the binary extension the JSON part comes first, its length in a header, and
+        // the tensors' bytes follow in the order of the outputs that have them.
+        let (head, mut tail) = match json_length {
+            Some(n) if n <= answer.len() => answer.split_at(n),
+            Some(n) => {
+                return Err(ModelError::bad(
+                    &self.name,
+                    format!(
+                        "Inference-Header-Content-Length {n} is past the {} bytes answered",
+                        answer.len()
+                    ),
+                ))
+            }
+            None => (answer.as_slice(), &[][..]),
+        };
+        let v: Value = serde_json::from_slice(head)
             .map_err(|e| ModelError::bad(&self.name, format!("not JSON: {e}")))?;
         let list = v
             .get("outputs")
@@ -174,14 +218,45 @@ impl RemoteModel {
                 .get("datatype")
                 .and_then(Value::as_str)
                 .ok_or_else(|| field("datatype"))?;
+            let expected = shape
+                .iter()
+                .try_fold(1usize, |n, d| n.checked_mul(*d))
+                .ok_or_else(|| {
+                    ModelError::bad(
+                        &self.name,
+                        format!("output `{name}`: shape {shape:?} overflows"),
+                    )
+                })?;
+            let binary_size = o
+                .pointer("/parameters/binary_data_size")
+                .and_then(Value::as_u64);
             let mut data = Vec::new();
-            flatten(o.get("data").ok_or_else(|| field("data"))?, &mut data);
-            let expected: usize = shape.iter().product();
-            if data.len() != expected {
-                return Err(ModelError::bad(
-                    &self.name,
-                    format!("output `{name}`: {} values for shape {shape:?}", data.len()),
-                ));
+            let mut raw = None;
+            match binary_size {
+                Some(size) => {
+                    let size = usize::try_from(size).unwrap_or(usize::MAX);
+                    if size > tail.len() {
+                        return Err(ModelError::bad(
+                            &self.name,
+                            format!(
+                                "output `{name}`: binary_data_size {size}, but {} bytes follow",
+                                tail.len()
+                            ),
+                        ));
+                    }
+                    let (mine, rest) = tail.split_at(size);
+                    raw = Some(mine.to_vec());
+                    tail = rest;
+                }
+                None => {
+                    flatten(o.get("data").ok_or_else(|| field("data"))?, &mut data);
+                    if data.len() != expected {
+                        return Err(ModelError::bad(
+                            &self.name,
+                            format!("output `{name}`: {} values for shape {shape:?}", data.len()),
+                        ));
+                    }
+                }
             }
             let base64 = o
                 .pointer("/parameters/content_type")
@@ -193,6 +268,7 @@ impl RemoteModel {
                     shape,
                     datatype: datatype.to_string(),
                     data,
+                    raw,
                     base64,
                 },
             );
@@ -209,22 +285,45 @@ impl RemoteModel {
         Ok(found)
     }
 
-    fn post_with_retries(&self, body: &Value) -> Result<Vec<u8>, ModelError> {
+    /// The answer's bytes and, for a binary-extension answer, the length of its JSON part.
+    fn post_with_retries(&self, body: &Value) -> Result<(Vec<u8>, Option<usize>), ModelError> {
+        use std::sync::atomic::Ordering::Relaxed;
         let url = self.endpoint();
+        let request = serde_json::to_vec(body)
+            .map_err(|e| ModelError::bad(&self.name, format!("encoding the request: {e}")))?;
         let attempts = self.config.retries + 1;
         let mut wait = Duration::from_millis(self.config.backoff_ms);
         let mut last = String::new();
         for attempt in 1..=attempts {
-            match self.agent.post(&url).send_json(body) {
+            let sent = self
+                .agent
+                .post(&url)
+                .header("Content-Type", "application/json")
+                .send(&request[..]);
+            self.traffic.requests.fetch_add(1, Relaxed);
+            self.traffic
+                .request_bytes
+                .fetch_add(request.len() as u64, Relaxed);
+            match sent {
                 Ok(mut response) => {
                     let status = response.status().as_u16();
+                    let json_length = response
+                        .headers()
+                        .get("inference-header-content-length")
+                        .and_then(|v| v.to_str().ok())
+                        .and_then(|v| v.trim().parse::<usize>().ok());
                     let bytes = response
                         .body_mut()
                         .with_config()
                         .limit(1 << 30)
                         .read_to_vec();
+                    if let Ok(b) = &bytes {
+                        self.traffic
+                            .response_bytes
+                            .fetch_add(b.len() as u64, Relaxed);
+                    }
                     match (status, bytes) {
-                        (200, Ok(b)) => return Ok(b),
+                        (200, Ok(b)) => return Ok((b, json_length)),
                         (200, Err(e)) => last = format!("reading the answer: {e}"),
                         (status, bytes) => {
                             let message = bytes
@@ -265,6 +364,16 @@ impl RemoteModel {
         outputs: &HashMap<String, OutputTensor>,
         name: &str,
     ) -> Result<(Vec<usize>, Vec<f32>), ModelError> {
+        let (shape, values) = self.floats(outputs, name)?;
+        Ok((shape, values.into_iter().map(|v| v as f32).collect()))
+    }
+
+    /// An FP32 or FP64 output at its own precision (intrinsics must not lose digits).
+    fn floats(
+        &self,
+        outputs: &HashMap<String, OutputTensor>,
+        name: &str,
+    ) -> Result<(Vec<usize>, Vec<f64>), ModelError> {
         // `infer` checked that every requested output is present.
         let Some(t) = outputs.get(name) else {
             return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
@@ -275,16 +384,43 @@ impl RemoteModel {
                 format!("output `{name}`: datatype {}, expected FP32", t.datatype),
             ));
         }
+        if let Some(raw) = &t.raw {
+            let width = if t.datatype == "FP32" { 4 } else { 8 };
+            let count: usize = t.shape.iter().product();
+            if count.checked_mul(width) != Some(raw.len()) {
+                return Err(ModelError::bad(
+                    &self.name,
+                    format!(
+                        "output `{name}`: {} binary bytes for {} {} values",
+                        raw.len(),
+                        count,
+                        t.datatype
+                    ),
+                ));
+            }
+            let values = raw
+                .chunks_exact(width)
+                .map(|c| match c {
+                    [a, b, c, d] => f64::from(f32::from_le_bytes([*a, *b, *c, *d])),
+                    _ => {
+                        let mut eight = [0u8; 8];
+                        eight.copy_from_slice(c);
+                        f64::from_le_bytes(eight)
+                    }
+                })
+                .collect();
+            return Ok((t.shape.clone(), values));
+        }
         let values = t
             .data
             .iter()
             .map(|v| match v {
-                Value::Number(n) => n.as_f64().map(|f| f as f32),
+                Value::Number(n) => n.as_f64(),
                 // JSON has no NaN; servers write invalid pixels as null.
-                Value::Null => Some(f32::NAN),
+                Value::Null => Some(f64::NAN),
                 _ => None,
             })
-            .collect::<Option<Vec<f32>>>()
+            .collect::<Option<Vec<f64>>>()
             .ok_or_else(|| {
                 ModelError::bad(
                     &self.name,
@@ -302,6 +438,20 @@ impl RemoteModel {
         let Some(t) = outputs.get(name) else {
             return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
         };
+        if let (Some(raw), "BYTES") = (&t.raw, t.datatype.as_str()) {
+            // One element: its length (4 bytes, little-endian), then its bytes.
+            let element = raw
+                .split_first_chunk::<4>()
+                .map(|(len, rest)| (u32::from_le_bytes(*len) as usize, rest))
+                .filter(|(len, rest)| *len == rest.len() && t.shape.iter().product::<usize>() == 1);
+            return match element {
+                Some((_, bytes)) => Ok(bytes.to_vec()),
+                None => Err(ModelError::bad(
+                    &self.name,
+                    format!("output `{name}`: expected one binary BYTES element"),
+                )),
+            };
+        }
         if t.datatype != "BYTES" || t.data.len() != 1 {
             return Err(ModelError::bad(
                 &self.name,
@@ -393,8 +543,8 @@ impl RelativeGeometryModel for RemoteModel {
         let k_normalised = match out.get("intrinsics") {
             None => None,
             Some(_) => {
-                let (_, v) = self.fp32(&out, "intrinsics")?;
-                Some(crate::k_from_row_major(&v).ok_or_else(|| {
+                let (_, v) = self.floats(&out, "intrinsics")?;
+                Some(crate::k_from_row_major_f64(&v).ok_or_else(|| {
                     ModelError::bad(&self.name, "output `intrinsics`: expected 9 values")
                 })?)
             }

@@ -138,6 +138,7 @@ fn model(url: &str, name: &str) -> RemoteModel {
         retries: 3,
         backoff_ms: 20,
         factor: 4,
+        binary_data: true,
     })
     .unwrap()
 }
@@ -205,6 +206,7 @@ fn every_capability_round_trips_through_the_protocol() {
         retries: 0,
         backoff_ms: 1,
         factor: 4,
+        binary_data: true,
     };
     assert!(RemoteModel::new(versioned)
         .unwrap()
@@ -287,6 +289,7 @@ fn a_slow_server_times_out() {
         retries: 1,
         backoff_ms: 10,
         factor: 4,
+        binary_data: true,
     })
     .unwrap();
     let started = std::time::Instant::now();

@@ -1,0 +1,235 @@
+//! The remote backend against a real KServe server (PyPI `kserve` 0.21, `ModelServer`),
+//! serving relative geometry and metric depth from a dataset's artifacts
+//! (`scripts/kserve_artifacts.py`): `la3d label` with those remote models gives the boxes
+//! the artifacts run gives, with the binary tensor extension and with JSON.
+//!
+//! The server needs a Python with `kserve`: `LA3D_KSERVE_PYTHON`, else the venv
+//! `scripts/test` makes at `.cache/venv-kserve`. Without one the test fails saying so,
+//! unless `LA3D_SKIP_KSERVE=1`.
+
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use la3d_models::remote::{RemoteConfig, RemoteModel};
+use la3d_models::RelativeGeometryModel;
+use serde_json::Value;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn kserve_python() -> Option<PathBuf> {
+    let python = std::env::var_os("LA3D_KSERVE_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join(".cache/venv-kserve/bin/python"));
+    if python.is_file() {
+        return Some(python);
+    }
+    if std::env::var("LA3D_SKIP_KSERVE").as_deref() == Ok("1") {
+        eprintln!("LA3D_SKIP_KSERVE=1: skipping the real KServe test");
+        return None;
+    }
+    panic!(
+        "no Python with kserve at {} (scripts/test installs one; set LA3D_KSERVE_PYTHON, or \
+         LA3D_SKIP_KSERVE=1 to skip)",
+        python.display()
+    );
+}
+
+/// The server process, killed when the test ends however it ends.
+struct Server(Child);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn get_status(port: u16, path: &str) -> Option<u16> {
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    text.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// The synthetic dataset with its images as PNG (lossless: the server's decoder and la3d's
+/// see the same pixels, which is how the server finds the image a request is about).
+fn png_dataset(dir: &Path) {
+    la3d_testkit::synth_into(dir, 3, 5, la3d_synth::Profile::Realistic);
+    let path = dir.join("instances.json");
+    let mut coco: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    for image in coco["images"].as_array_mut().unwrap() {
+        let name = image["file_name"].as_str().unwrap().to_string();
+        let png = Path::new(&name).with_extension("png");
+        let jpg = dir.join("images").join(&name);
+        image::open(&jpg)
+            .unwrap()
+            .save(dir.join("images").join(&png))
+            .unwrap();
+        std::fs::remove_file(jpg).unwrap();
+        image["file_name"] = Value::String(png.display().to_string());
+    }
+    std::fs::write(path, serde_json::to_vec(&coco).unwrap()).unwrap();
+}
+
+fn label(dir: &Path, out: &str, models: Option<&Path>) -> Value {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_la3d"));
+    cmd.args(["label", "--quiet", "--coco"])
+        .arg(dir.join("instances.json"))
+        .arg("--images")
+        .arg(dir.join("images"))
+        .arg("--artifacts")
+        .arg(dir.join("artifacts"))
+        .arg("--out")
+        .arg(dir.join(out));
+    if let Some(m) = models {
+        cmd.arg("--models").arg(m);
+    }
+    let run = cmd.output().unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    serde_json::from_slice(&std::fs::read(dir.join(out)).unwrap()).unwrap()
+}
+
+fn corners_by_id(labels: &Value) -> Vec<(u64, Vec<f64>)> {
+    let mut v: Vec<(u64, Vec<f64>)> = labels["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| {
+            let c: Vec<f64> = a["bbox3D_cam"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|p| p.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()))
+                .collect();
+            (a["id"].as_u64().unwrap(), c)
+        })
+        .collect();
+    v.sort_by_key(|(id, _)| *id);
+    v
+}
+
+#[test]
+fn label_with_models_behind_a_real_kserve_server_gives_the_artifacts_boxes() {
+    let Some(python) = kserve_python() else {
+        return;
+    };
+    let dir = la3d_testkit::temp_dir("kserve");
+    png_dataset(&dir);
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let log = std::fs::File::create(dir.join("server.log")).unwrap();
+    let _server = Server(
+        Command::new(python)
+            .arg(repo().join("scripts/kserve_artifacts.py"))
+            .arg("--images")
+            .arg(dir.join("images"))
+            .arg("--artifacts")
+            .arg(dir.join("artifacts"))
+            .args(["--port", &port.to_string()])
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .unwrap(),
+    );
+    let started = Instant::now();
+    while get_status(port, "/v2/health/ready") != Some(200) {
+        assert!(
+            started.elapsed() < Duration::from_secs(120),
+            "KServe did not come up: {}",
+            std::fs::read_to_string(dir.join("server.log")).unwrap_or_default()
+        );
+        std::thread::sleep(Duration::from_millis(250));
+    }
+    let reference = corners_by_id(&label(&dir, "artifacts.json", None));
+    assert!(reference.len() >= 3, "{reference:?}");
+    for binary in [true, false] {
+        let models = dir.join(format!("models-{binary}.toml"));
+        let section = |name: &str, model: &str| {
+            format!(
+                "[{name}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \"{model}\"\nretries = 0\nbinary_data = {binary}\n"
+            )
+        };
+        std::fs::write(
+            &models,
+            section("relative_geometry", "relative") + &section("metric_depth", "metric"),
+        )
+        .unwrap();
+        let remote = corners_by_id(&label(
+            &dir,
+            &format!("remote-{binary}.json"),
+            Some(&models),
+        ));
+        assert_eq!(
+            remote.iter().map(|r| r.0).collect::<Vec<_>>(),
+            reference.iter().map(|r| r.0).collect::<Vec<_>>()
+        );
+        for ((id, ours), (_, theirs)) in remote.iter().zip(&reference) {
+            // K travels normalised (FP64) and comes back through la3d's conversion: a
+            // last-digit change, which the pose solve carries to 3.6e-6 m at worst (measured).
+            let worst = ours
+                .iter()
+                .zip(theirs)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            eprintln!("binary {binary}, annotation {id}: corners within {worst:e} m");
+            assert!(
+                worst < 1e-5,
+                "binary {binary}, annotation {id}: corners off by {worst} m"
+            );
+        }
+    }
+    // What one depth map costs on the wire, both ways (deterministic byte counts).
+    let image = image::open(dir.join("images/000001.png"))
+        .unwrap()
+        .to_rgb8();
+    let mut received = Vec::new();
+    for binary in [true, false] {
+        let model = RemoteModel::new(RemoteConfig {
+            url: format!("http://127.0.0.1:{port}"),
+            model: "relative".into(),
+            version: None,
+            timeout_s: 60.0,
+            retries: 0,
+            backoff_ms: 10,
+            factor: 4,
+            binary_data: binary,
+        })
+        .unwrap();
+        let answer = model.relative_geometry(&image).unwrap();
+        assert_eq!(answer.depth.width, image.width());
+        received.push(
+            model
+                .traffic
+                .response_bytes
+                .load(std::sync::atomic::Ordering::Relaxed),
+        );
+    }
+    eprintln!(
+        "a {} x {} depth map from KServe: {} bytes binary, {} bytes JSON",
+        image.width(),
+        image.height(),
+        received[0],
+        received[1]
+    );
+    let plane = u64::from(image.width() * image.height()) * 4;
+    assert!(received[0] < plane + 4096, "{received:?}");
+    assert!(received[1] > 2 * received[0], "{received:?}");
+    std::fs::remove_dir_all(&dir).ok();
+}
