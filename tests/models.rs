@@ -274,3 +274,65 @@ fn label_fails_when_every_object_failed_on_the_models() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `la3d bench-models` measures every configured model on real images and the scene stage
+/// end to end: here the MoGe-2 and SAM exports of the model fixtures.
+#[test]
+fn bench_models_prints_each_models_latency_and_the_scene_stage() {
+    let Some(onnx) = la3d_testkit::onnx_setup() else {
+        return;
+    };
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../crates/models/tests/fixtures/real");
+    let dir = la3d_testkit::temp_dir("bench-models");
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    for i in 0..2 {
+        let name = format!("image_{i}.png");
+        std::fs::copy(fixtures.join(&name), dir.join("images").join(&name)).unwrap();
+    }
+    let moge = |section: &str| {
+        format!(
+            "[{section}]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"{}\"\nconstants = {{ num_tokens = 300 }}\n",
+            fixtures.join("moge2.onnx").display()
+        )
+    };
+    let text = format!(
+        "onnxruntime = \"{}\"\n{}{}[segmentation]\nbackend = \"onnx\"\nencoder = \"{}\"\ndecoder = \"{}\"\n",
+        onnx.library.display(),
+        moge("relative_geometry"),
+        moge("metric_depth"),
+        fixtures.join("sam_encoder.onnx").display(),
+        fixtures.join("sam_decoder.onnx").display()
+    );
+    std::fs::write(dir.join("models.toml"), text).unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["bench-models", "--repeat", "2", "--models"])
+        .arg(dir.join("models.toml"))
+        .arg("--images")
+        .arg(dir.join("images"))
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    for (row, calls) in [
+        ("relative_geometry", 4),
+        ("metric_depth", 4),
+        ("segmentation (1 box)", 4),
+        ("super_resolution (128 px crop)", 4),
+        ("scene stage", 2),
+    ] {
+        let line = out
+            .lines()
+            .find(|l| l.starts_with(row))
+            .unwrap_or_else(|| panic!("no {row} row in:\n{out}"));
+        let fields: Vec<&str> = line[row.len()..].split_whitespace().collect();
+        assert_eq!(fields[0], calls.to_string(), "{line}");
+        let p50: f64 = fields[1].parse().unwrap();
+        assert!(p50 > 0.0, "{line}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,6 +1,7 @@
 //! `la3d`: one binary, one subcommand per job.
 
 mod bench;
+mod bench_models;
 mod bench_queue;
 mod demo;
 #[cfg(test)]
@@ -35,6 +36,9 @@ enum Command {
     /// Measure the job queue: no-op job lifecycles per second over HTTP, and the
     /// coordinator's peak memory.
     BenchQueue(bench_queue::Args),
+    /// Measure each configured model's latency and throughput on real images, and the
+    /// scene and object stages end to end.
+    BenchModels(bench_models::Args),
     /// 3D boxes for a COCO dataset, in one process (coordinator, store and workers
     /// embedded); resumes after a crash.
     Label(label::Args),
@@ -80,6 +84,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Serve(args) => serve::run(&args),
         Command::BenchQueue(args) => bench_queue::run(&args),
+        Command::BenchModels(args) => bench_models::run(&args),
         Command::Work(args) => work::run(&args),
         Command::Demo(args) => demo::run(&args),
         Command::Bench(args) => bench::run(&args),

@@ -114,6 +114,29 @@ pub enum Constant {
     Float(f64),
 }
 
+/// An ONNX Runtime execution provider, in the order a model's `execution_providers` list
+/// tries them. Absent: ONNX Runtime's default (CPU). A listed provider the library was not
+/// built with, or one that fails to start (no GPU, no CUDA libraries), is an error at load:
+/// a run asked for a GPU never silently runs on the CPU.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Provider {
+    Cpu,
+    /// The `onnxruntime-gpu` wheel's library has it.
+    Cuda,
+    Tensorrt,
+}
+
+impl Provider {
+    fn name(self) -> &'static str {
+        match self {
+            Provider::Cpu => "cpu",
+            Provider::Cuda => "cuda",
+            Provider::Tensorrt => "tensorrt",
+        }
+    }
+}
+
 /// Named settings of real exports, so a models file for one is a few lines. Every field
 /// given beside a preset overrides it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -217,6 +240,8 @@ pub struct DenseConfig {
     pub mean: [f32; 3],
     pub std: [f32; 3],
     pub threads: usize,
+    /// Execution providers to run on, in order (absent: ONNX Runtime's default, CPU).
+    pub execution_providers: Vec<Provider>,
     /// The preset the settings came from (for messages; its values are already in).
     pub preset: Option<Preset>,
 }
@@ -246,6 +271,7 @@ pub struct DenseSpec {
     mean: Option<[f32; 3]>,
     std: Option<[f32; 3]>,
     threads: Option<usize>,
+    execution_providers: Option<Vec<Provider>>,
 }
 
 impl TryFrom<DenseSpec> for DenseConfig {
@@ -290,6 +316,7 @@ impl TryFrom<DenseSpec> for DenseConfig {
                 .threads
                 .or(base.threads)
                 .unwrap_or_else(default_threads),
+            execution_providers: given.execution_providers.unwrap_or_default(),
             preset: given.preset,
         };
         if config.output_kind == DenseOutput::AffinePointMap && config.intrinsics_output.is_some() {
@@ -321,16 +348,43 @@ impl LoadedModel {
     fn load(
         model: &Path,
         threads: usize,
+        providers: &[Provider],
         library: Option<&Path>,
         inputs: &[&str],
         outputs: &[&str],
     ) -> Result<Self, ModelError> {
+        use ort::ep::{ExecutionProvider, TensorRT, CPU, CUDA};
         let name = model.display().to_string();
         let env = environment(library)?;
         let builder = Session::builder(env).map_err(|e| ModelError::runtime(&name, e))?;
         let mut builder = builder
             .with_intra_threads(threads.max(1))
             .map_err(|e| ModelError::runtime(&name, e))?;
+        if !providers.is_empty() {
+            let mut dispatch = Vec::new();
+            for p in providers {
+                let (available, ep) = match p {
+                    Provider::Cpu => (CPU::is_available(), CPU::default().build()),
+                    Provider::Cuda => (CUDA::is_available(), CUDA::default().build()),
+                    Provider::Tensorrt => (TensorRT::is_available(), TensorRT::default().build()),
+                };
+                if !available.map_err(|e| ModelError::runtime(&name, e))? {
+                    return Err(ModelError::config(
+                        &name,
+                        format!(
+                            "execution provider `{}`: the ONNX Runtime library has no such \
+                             provider (the onnxruntime-gpu wheel's library has cuda and \
+                             tensorrt)",
+                            p.name()
+                        ),
+                    ));
+                }
+                dispatch.push(ep.error_on_failure());
+            }
+            builder = builder.with_execution_providers(dispatch).map_err(|e| {
+                ModelError::config(&name, format!("execution providers {providers:?}: {e}"))
+            })?;
+        }
         let session = builder
             .commit_from_file(model)
             .map_err(|e| ModelError::runtime(&name, e))?;
@@ -462,6 +516,7 @@ impl OnnxDense {
         let model = LoadedModel::load(
             &config.model,
             config.threads,
+            &config.execution_providers,
             library,
             &inputs,
             &config
@@ -830,6 +885,8 @@ pub struct TiledConfig {
     pub std: [f32; 3],
     #[serde(default = "default_threads")]
     pub threads: usize,
+    #[serde(default)]
+    pub execution_providers: Vec<Provider>,
 }
 
 impl TiledConfig {
@@ -862,6 +919,7 @@ impl OnnxTiled {
         let model = LoadedModel::load(
             &config.model,
             config.threads,
+            &config.execution_providers,
             library,
             &[&config.input],
             &[&config.output],
@@ -1081,6 +1139,8 @@ pub struct SamConfig {
     pub mask_threshold: f32,
     #[serde(default = "default_threads")]
     pub threads: usize,
+    #[serde(default)]
+    pub execution_providers: Vec<Provider>,
 }
 
 const SAM_DECODER_INPUTS: [&str; 6] = [
@@ -1104,6 +1164,7 @@ impl OnnxSam {
         let encoder = LoadedModel::load(
             &config.encoder,
             config.threads,
+            &config.execution_providers,
             library,
             &["image"],
             &["image_embeddings"],
@@ -1111,6 +1172,7 @@ impl OnnxSam {
         let decoder = LoadedModel::load(
             &config.decoder,
             config.threads,
+            &config.execution_providers,
             library,
             &SAM_DECODER_INPUTS,
             &["masks", "iou_predictions"],

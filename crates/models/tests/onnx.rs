@@ -44,6 +44,7 @@ fn dense(setup: &OnnxSetup, file: &str, output: &str, kind: DenseOutput) -> Dens
         mean: [0.0; 3],
         std: [1.0; 3],
         threads: 1,
+        execution_providers: Vec::new(),
         preset: None,
     }
 }
@@ -135,6 +136,7 @@ fn tiled(setup: &OnnxSetup, file: &str, overlap: u32) -> TiledConfig {
         mean: [0.0; 3],
         std: [1.0; 3],
         threads: 1,
+        execution_providers: Vec::new(),
     }
 }
 

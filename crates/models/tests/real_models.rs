@@ -367,3 +367,55 @@ fn a_sam_export_gives_the_masks_of_sam_predictor_for_box_prompts() {
         }
     }
 }
+
+/// Execution providers are asked for by name: the CPU provider runs the export as the
+/// default does; CUDA and TensorRT on a library without them (the CPU wheel's, which CI
+/// has) are refused at load, naming the model and the provider, never run on the CPU
+/// instead. (Whether they run is for a machine with a GPU and the onnxruntime-gpu wheel.)
+#[test]
+fn execution_providers_are_checked_against_the_runtime_library() {
+    let Some(onnx) = onnx_setup() else {
+        return;
+    };
+    let load = |providers: &str| {
+        let text = format!(
+            "onnxruntime = \"{}\"\n[relative_geometry]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"{}\"\nconstants = {{ num_tokens = 300 }}\nexecution_providers = {providers}\n",
+            onnx.library.display(),
+            fixtures().join("moge2.onnx").display()
+        );
+        Models::load(&ModelsConfig::parse(&text).unwrap())
+    };
+    let r = &reference()["moge2"][0];
+    let img = image(r["image"].as_str().unwrap());
+    let cpu = load("[\"cpu\"]").unwrap();
+    let (_, want) = npy("moge2_0_depth.npy");
+    let depth = cpu
+        .relative_geometry
+        .as_ref()
+        .unwrap()
+        .relative_geometry(&img)
+        .unwrap()
+        .depth;
+    let agree = depth
+        .values_m
+        .iter()
+        .zip(&want)
+        .filter(|(a, b)| b.is_finite() && (f64::from(**a) - **b).abs() < 5e-5 * b.abs())
+        .count();
+    assert_eq!(agree, r["valid_pixels"].as_u64().unwrap() as usize);
+    for (providers, name) in [
+        ("[\"cuda\", \"cpu\"]", "cuda"),
+        ("[\"tensorrt\"]", "tensorrt"),
+    ] {
+        let Err(err) = load(providers) else {
+            panic!("{providers} loaded on a CPU-only library");
+        };
+        let err = err.to_string();
+        assert!(
+            err.contains("moge2.onnx")
+                && err.contains(&format!("execution provider `{name}`"))
+                && err.contains("onnxruntime-gpu"),
+            "{err}"
+        );
+    }
+}

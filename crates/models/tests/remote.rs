@@ -162,7 +162,8 @@ fn every_capability_round_trips_through_the_protocol() {
     for (i, p) in img.pixels().enumerate() {
         assert!((rel.depth.values_m[i] - formula(p)).abs() < 1e-5);
     }
-    assert_eq!(rel.k_normalised.unwrap()[1][1], 1.2f32 as f64);
+    // Intrinsics keep every digit the answer carries (not rounded to float32).
+    assert_eq!(rel.k_normalised.unwrap()[1][1], 1.2);
     let met = model(&url, "metric")
         .metric_depth(&img, Some(250.0))
         .unwrap();
