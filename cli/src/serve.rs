@@ -69,6 +69,23 @@ pub fn config_from(args: &Args) -> Result<Config> {
     config
         .check_exposure(&args.listen)
         .map_err(anyhow::Error::msg)?;
+    // Half a configuration is legal on loopback, but what it leaves open is said loudly.
+    match (&config.admin_token, &config.worker_token) {
+        (None, Some(_)) => eprintln!(
+            "WARNING: no --admin-token: submitting, reading, cancelling and retrying datasets \
+             is open to anyone who reaches {}; only the workers' routes need a token",
+            args.listen
+        ),
+        (Some(_), None) => eprintln!(
+            "note: no --worker-token: workers must present the admin token on {}",
+            args.listen
+        ),
+        (None, None) => eprintln!(
+            "note: no tokens: every route is open on {} (loopback only)",
+            args.listen
+        ),
+        (Some(_), Some(_)) => {}
+    }
     Ok(config)
 }
 

@@ -90,13 +90,22 @@ pub fn read_npy(bytes: &[u8]) -> Result<NpyArray, NpyError> {
                 .map_err(|_| NpyError::Header(format!("bad dimension '{s}'")))
         })
         .collect::<Result<_, _>>()?;
-    let count: usize = shape.iter().product();
+    // The sizes come from the file: a product that does not fit is an error, not a wrap.
+    let Some((count, expected)) = shape
+        .iter()
+        .try_fold(1usize, |n, d| n.checked_mul(*d))
+        .and_then(|n| Some((n, n.checked_mul(item)?)))
+    else {
+        return Err(NpyError::Header(format!(
+            "shape {shape:?} holds more elements than can be addressed"
+        )));
+    };
     let data = &bytes[start + header_len..];
-    if data.len() != count * item {
+    if data.len() != expected {
         return Err(NpyError::Size {
             shape,
             item,
-            expected: count * item,
+            expected,
             got: data.len(),
         });
     }
@@ -178,6 +187,20 @@ pub fn write_npy_f64(shape: &[usize], data: &[f64]) -> Vec<u8> {
 
 #[cfg(test)]
 mod tests {
+    /// A shape whose product wraps around (2^63 + 1 rows of 2 is 2 modulo 2^64) with the
+    /// bytes of the wrapped size, in Fortran order: an error, where it indexed out of
+    /// bounds and panicked.
+    #[test]
+    fn a_shape_that_overflows_is_an_error_not_a_panic() {
+        let header = "{'descr': '<f4', 'fortran_order': True, 'shape': (9223372036854775809, 2), }";
+        let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+        bytes.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        bytes.extend_from_slice(header.as_bytes());
+        bytes.extend_from_slice(&[0u8; 8]);
+        let err = super::read_npy(&bytes).unwrap_err().to_string();
+        assert!(err.contains("more elements than can be addressed"), "{err}");
+    }
+
     use super::*;
 
     /// Replaces a same-length byte string inside the header.

@@ -187,17 +187,29 @@ async fn authenticate(
     } else {
         None
     };
-    let (Some(needed), Some(admin)) = (needed, state.config.admin_token.as_deref()) else {
+    let Some(needed) = needed else {
         return next.run(request).await;
     };
+    let (admin, worker) = (
+        state.config.admin_token.as_deref(),
+        state.config.worker_token.as_deref(),
+    );
+    // Each role is enforced on its own: a route is open only when its role has no token.
+    let open = match needed {
+        Role::Admin => admin.is_none(),
+        Role::Worker => worker.is_none() && admin.is_none(),
+    };
+    if open {
+        return next.run(request).await;
+    }
     let given = request
         .headers()
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "));
     let role = match given {
-        Some(t) if t == admin => Some(Role::Admin),
-        Some(t) if Some(t) == state.config.worker_token.as_deref() => Some(Role::Worker),
+        Some(t) if admin.is_some_and(|a| same_token(t, a)) => Some(Role::Admin),
+        Some(t) if worker.is_some_and(|w| same_token(t, w)) => Some(Role::Worker),
         _ => None,
     };
     match role {
@@ -215,6 +227,13 @@ async fn authenticate(
         .into_response(),
         Some(_) => next.run(request).await,
     }
+}
+
+/// Token equality in time independent of where the strings differ (the length is not
+/// secret), so a client cannot find a token byte by byte from response times.
+fn same_token(given: &str, expected: &str) -> bool {
+    use subtle::ConstantTimeEq;
+    bool::from(given.as_bytes().ct_eq(expected.as_bytes()))
 }
 
 /// The whole application, ready to serve.

@@ -275,6 +275,32 @@ async fn submissions_name_models_and_cannot_choose_libraries_files_or_servers() 
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Each role's token is enforced on its own: a coordinator given only a worker token
+/// still refuses the workers' routes without it (they were all open), and a token that
+/// differs only in its last byte is refused.
+#[tokio::test]
+async fn a_worker_token_alone_still_guards_the_workers_routes() {
+    let dir = temp_dir("auth-worker-only");
+    synth(&dir, 1, 5);
+    let app = app_with(Config {
+        worker_token: Some("worker-secret".into()),
+        ..rooted(&dir)
+    })
+    .await;
+    let claim = json!({"worker": "w", "kinds": ["scene"], "max": 1});
+    let (status, answer) = post(&app, "/v1/jobs/claim", &claim, None).await;
+    assert_eq!(
+        (status, answer["error"]["code"].as_str()),
+        (401, Some("unauthorized")),
+        "{answer}"
+    );
+    let (status, _) = post(&app, "/v1/jobs/claim", &claim, Some("worker-secreT")).await;
+    assert_eq!(status, 401);
+    let (status, _) = post(&app, "/v1/jobs/claim", &claim, Some("worker-secret")).await;
+    assert_eq!(status, 200);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[tokio::test]
 async fn tokens_separate_submitters_from_workers_and_bodies_are_limited() {
     let dir = temp_dir("auth");
