@@ -495,3 +495,20 @@ fn the_demo_runs_from_a_folder_with_nothing_beside_it() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A database URL's password never reaches an error message.
+#[test]
+fn a_database_password_is_not_printed() {
+    for url in ["mysql://root:hunter2@db/x", "postgresx://root:hunter2@db/x"] {
+        let out = la3d()
+            .args(["serve", "--listen", "127.0.0.1:0", "--db", url])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !err.contains("hunter2") && err.contains("root:***@"),
+            "{err}"
+        );
+    }
+}

@@ -50,7 +50,7 @@ pub fn run(args: &Args) -> Result<()> {
     runtime.block_on(async {
         let store = SqlStore::connect(&args.db)
             .await
-            .with_context(|| format!("opening {}", args.db))?;
+            .with_context(|| format!("opening {}", la3d_store::redact_url(&args.db)))?;
         let loaded = Instant::now();
         let new = NewDataset {
             name: format!("bench-queue-{}", la3d_coordinator::now_ms()),

@@ -236,11 +236,10 @@ pub fn run(args: &Args) -> Result<()> {
     let started = Instant::now();
     let runtime = tokio::runtime::Runtime::new()?;
     let progress = runtime.block_on(async {
-        let store = Arc::new(
-            SqlStore::connect(&db)
-                .await
-                .with_context(|| format!("opening the job store {db}"))?,
-        );
+        let store =
+            Arc::new(SqlStore::connect(&db).await.with_context(|| {
+                format!("opening the job store {}", la3d_store::redact_url(&db))
+            })?);
         // Only this process uses this store: whatever was running belonged to a run that
         // stopped, so it runs again now rather than after its lease.
         let released = store

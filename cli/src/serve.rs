@@ -117,9 +117,9 @@ pub fn run(args: &Args) -> Result<()> {
     let config = config_from(args)?;
     let runtime = tokio::runtime::Runtime::new()?;
     runtime.block_on(async {
-        let store = SqlStore::connect(&args.db)
-            .await
-            .with_context(|| format!("opening the job store {}", args.db))?;
+        let store = SqlStore::connect(&args.db).await.with_context(|| {
+            format!("opening the job store {}", la3d_store::redact_url(&args.db))
+        })?;
         let listener = tokio::net::TcpListener::bind(args.listen)
             .await
             .with_context(|| format!("listening on {}", args.listen))?;

@@ -31,11 +31,39 @@ pub enum StoreError {
     NotFound { what: &'static str, id: i64 },
     #[error("stored {what} is not valid JSON: {message}")]
     Corrupt { what: &'static str, message: String },
+    /// The URL is kept redacted ([`redact_url`]).
     #[error("unsupported database URL {0:?}: expected sqlite://FILE or postgres://...")]
     BadUrl(String),
 }
 
 pub type Result<T> = std::result::Result<T, StoreError>;
+
+/// A database URL fit to print or log: the password of `scheme://user:password@host/...`
+/// (and any `password=` query parameter) replaced by `***`.
+pub fn redact_url(url: &str) -> String {
+    let mut out = match url.split_once("://") {
+        Some((scheme, rest)) => {
+            let (authority, tail) = match rest.find(['/', '?']) {
+                Some(i) => rest.split_at(i),
+                None => (rest, ""),
+            };
+            match authority.rsplit_once('@') {
+                Some((userinfo, host)) => {
+                    let user = userinfo.split_once(':').map_or(userinfo, |(u, _)| u);
+                    let hidden = if userinfo.contains(':') { ":***" } else { "" };
+                    format!("{scheme}://{user}{hidden}@{host}{tail}")
+                }
+                None => url.to_string(),
+            }
+        }
+        None => url.to_string(),
+    };
+    if let Some(at) = out.find("password=") {
+        let end = out[at..].find('&').map_or(out.len(), |e| at + e);
+        out.replace_range(at + "password=".len()..end, "***");
+    }
+    out
+}
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
 #[serde(rename_all = "snake_case")]
@@ -364,4 +392,33 @@ pub trait Store: Send + Sync {
 pub fn new_token() -> String {
     let v: u128 = rand::random();
     format!("{v:032x}")
+}
+
+#[cfg(test)]
+mod redaction_tests {
+    use super::redact_url;
+
+    #[test]
+    fn passwords_never_reach_a_printed_url() {
+        for (url, want) in [
+            (
+                "postgres://la3d:s3cret@db:5432/la3d",
+                "postgres://la3d:***@db:5432/la3d",
+            ),
+            (
+                "postgres://la3d:p@ss@word@db/la3d?sslmode=require",
+                "postgres://la3d:***@db/la3d?sslmode=require",
+            ),
+            ("postgres://la3d@db/la3d", "postgres://la3d@db/la3d"),
+            (
+                "postgres://db/la3d?user=u&password=s3cret&sslmode=disable",
+                "postgres://db/la3d?user=u&password=***&sslmode=disable",
+            ),
+            ("sqlite://la3d.sqlite", "sqlite://la3d.sqlite"),
+        ] {
+            assert_eq!(redact_url(url), want);
+        }
+        let err = super::StoreError::BadUrl(redact_url("mysql://root:hunter2@db/x")).to_string();
+        assert!(!err.contains("hunter2"), "{err}");
+    }
 }

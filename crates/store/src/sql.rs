@@ -106,7 +106,7 @@ impl SqlStore {
         } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
             (Backend::Postgres, url.to_string())
         } else {
-            return Err(StoreError::BadUrl(url.to_string()));
+            return Err(StoreError::BadUrl(crate::redact_url(url)));
         };
         let options = AnyPoolOptions::new()
             // SQLite has one writer at a time; several connections contending for it
