@@ -34,7 +34,10 @@ services:
       postgres:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "la3d", "--version"]
+      # Ready only while the store answers (`--version` could never fail).
+      test: ["CMD", "la3d", "probe", "http://127.0.0.1:8080/readyz"]
+      interval: 5s
+      retries: 6
 
   worker:
     image: la3d:latest

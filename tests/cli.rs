@@ -512,3 +512,42 @@ fn a_database_password_is_not_printed() {
         );
     }
 }
+
+/// `la3d probe` (the compose file's healthcheck) succeeds on a ready coordinator and fails
+/// on any other answer or none.
+#[test]
+fn probe_checks_a_coordinators_readiness() {
+    use std::io::BufRead;
+    let dir = temp_dir("probe");
+    let mut serve = la3d()
+        .args(["serve", "--listen", "127.0.0.1:0", "--db"])
+        .arg(format!("sqlite://{}", dir.join("store.sqlite").display()))
+        .arg("--data-root")
+        .arg(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = serve.stdout.take().unwrap();
+    let line = std::io::BufReader::new(stdout)
+        .lines()
+        .map_while(Result::ok)
+        .find(|l| l.starts_with("listening on "))
+        .unwrap();
+    let base = line.trim_start_matches("listening on ").to_string();
+    let probe = |url: &str| la3d().args(["probe", url]).output().unwrap();
+    let ready = probe(&format!("{base}/readyz"));
+    let missing = probe(&format!("{base}/nothing-here"));
+    serve.kill().ok();
+    serve.wait().ok();
+    assert!(
+        ready.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ready.stderr)
+    );
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("404"));
+    let closed = probe(&format!("{base}/readyz"));
+    assert!(!closed.status.success());
+    std::fs::remove_dir_all(&dir).ok();
+}

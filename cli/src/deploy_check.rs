@@ -136,6 +136,31 @@ fn docker_compose_runs_postgres_a_coordinator_and_three_workers_with_valid_comma
     }
     assert_eq!(subcommands["coordinator"], "serve");
     assert_eq!(subcommands["worker"], "work");
+    // The coordinator's healthcheck asks its readiness, at the port it listens on, with a
+    // command the CLI has.
+    let check = strings(&services["coordinator"]["healthcheck"]["test"]);
+    assert_eq!(
+        check[..2],
+        ["CMD".to_string(), "la3d".to_string()],
+        "{check:?}"
+    );
+    check_command(
+        "docker-compose.yml: coordinator healthcheck",
+        &check[2..],
+        &BTreeMap::new(),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let listen = strings(&services["coordinator"]["command"]);
+    let port = &listen[listen.iter().position(|a| a == "--listen").unwrap() + 1];
+    let port = port.rsplit(':').next().unwrap();
+    assert_eq!(
+        check[2..],
+        [
+            "probe".to_string(),
+            format!("http://127.0.0.1:{port}/readyz")
+        ],
+        "{check:?}"
+    );
     assert_eq!(services["worker"]["deploy"]["replicas"].as_u64(), Some(3));
     let dockerfile = services["coordinator"]["build"]["dockerfile"]
         .as_str()

@@ -9,6 +9,7 @@ mod deploy_check;
 mod eval;
 mod label;
 mod pnp_trials;
+mod probe;
 mod quality;
 mod render;
 mod serve;
@@ -58,6 +59,8 @@ enum Command {
     Render(render::Args),
     /// The label-quality table of the pipeline on the synthetic world.
     Quality(quality::Args),
+    /// Exit 0 when a URL answers 200 (container healthchecks: the coordinator's /readyz).
+    Probe(probe::Args),
 }
 
 /// Logs to stderr; `LA3D_LOG` (e.g. `debug`, `la3d_worker=debug`) overrides `default`.
@@ -94,5 +97,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Synth(args) => synth::run(&args),
         Command::Render(args) => render::run(&args),
         Command::Quality(args) => quality::run(&args),
+        Command::Probe(args) => probe::run(&args),
     }
 }
