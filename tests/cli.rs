@@ -551,3 +551,52 @@ fn probe_checks_a_coordinators_readiness() {
     assert!(!closed.status.success());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A cancelled `la3d label` says so and exits non-zero (it printed its boxes and exited
+/// 0); an output folder that does not exist is named before any work.
+#[test]
+fn a_cancelled_label_run_fails_and_a_missing_output_folder_is_named() {
+    use la3d_store::{SqlStore, Store};
+    let dir = temp_dir("label-cancelled");
+    let data = dir.join("data");
+    synth_into(&data, 2, 8, "clean");
+    let label = || {
+        la3d()
+            .args(["label", "--quiet", "--coco"])
+            .arg(data.join("instances.json"))
+            .arg("--artifacts")
+            .arg(data.join("artifacts"))
+            .arg("--out")
+            .arg(dir.join("labels.json"))
+            .output()
+            .unwrap()
+    };
+    assert!(label().status.success());
+    // Cancel the run's dataset in its store, as a cancel during the run leaves it.
+    let url = format!("sqlite://{}", dir.join("labels.json.la3d.sqlite").display());
+    tokio::runtime::Runtime::new().unwrap().block_on(async {
+        let store = SqlStore::connect(&url).await.unwrap();
+        let datasets = store.datasets().await.unwrap();
+        store.cancel(datasets[0].id).await.unwrap();
+    });
+    let again = label();
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(!again.status.success(), "{err}");
+    assert!(err.contains("the run was cancelled"), "{err}");
+
+    let missing = la3d()
+        .args(["label", "--coco"])
+        .arg(data.join("instances.json"))
+        .arg("--out")
+        .arg(dir.join("no-such-folder/labels.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&missing.stderr);
+    assert!(!missing.status.success());
+    assert!(
+        err.contains("no-such-folder") && err.contains("does not exist"),
+        "{err}"
+    );
+    assert!(!dir.join("no-such-folder").exists());
+    std::fs::remove_dir_all(&dir).ok();
+}

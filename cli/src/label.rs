@@ -143,6 +143,16 @@ pub fn run(args: &Args) -> Result<()> {
     if args.workers == 0 {
         bail!("--workers must be at least 1");
     }
+    // Before any work: an output folder that is not there would fail only at the end.
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        if !parent.is_dir() {
+            bail!(
+                "--out {}: the folder {} does not exist",
+                args.out.display(),
+                parent.display()
+            );
+        }
+    }
     let coco = canonical(&args.coco, "COCO file")?;
     let images = match &args.images {
         Some(i) => canonical(i, "images folder")?,
@@ -383,6 +393,16 @@ pub fn run(args: &Args) -> Result<()> {
         Ok::<_, anyhow::Error>((progress, failures, unlabelled))
     })?;
     let (progress, failures, unlabelled) = progress;
+    if progress.state == "cancelled" {
+        bail!(
+            "the run was cancelled (dataset {:?}): {} of {} objects were done, {} boxes written to {}",
+            progress.name,
+            progress.objects_done,
+            progress.selected,
+            progress.boxes,
+            args.out.display()
+        );
+    }
     if let Some(message) = all_failed_on_models(&progress, &failures, unlabelled.as_ref()) {
         bail!(
             "no object got a box: every one failed on the models ({} selected); the first error: {message}",
