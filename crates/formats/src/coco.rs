@@ -203,7 +203,16 @@ fn validate(file: &str, d: &Dataset) -> Result<(), RecordError> {
             ));
         }
     }
-    let categories: std::collections::HashSet<u64> = d.categories.iter().map(|c| c.id).collect();
+    let mut categories = std::collections::HashSet::with_capacity(d.categories.len());
+    for c in &d.categories {
+        if !categories.insert(c.id) {
+            return Err(err(
+                format!("category {}", c.id),
+                "id",
+                format!("duplicate category id (\"{}\")", c.name),
+            ));
+        }
+    }
     let mut seen = std::collections::HashSet::with_capacity(d.annotations.len());
     for a in &d.annotations {
         let record = || format!("annotation {}", a.id);
@@ -388,5 +397,18 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.starts_with("trunc.json: not valid JSON"), "{e}");
+        // Two categories with one id: which name an annotation has would be a guess.
+        let bad = GOOD.replace(
+            r#""categories": [{"id": 18, "name": "dog", "supercategory": "animal"}]"#,
+            r#""categories": [{"id": 18, "name": "dog"}, {"id": 18, "name": "cat"}]"#,
+        );
+        assert_ne!(bad, GOOD);
+        let e = parse_instances("dup.json", bad.as_bytes())
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "dup.json: category 18: field `id`: duplicate category id (\"cat\")"
+        );
     }
 }

@@ -117,6 +117,13 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
             e.to_string(),
         )
     })?;
+    if coco.annotations.is_empty() {
+        return Err(ApiError::new(
+            axum::http::StatusCode::BAD_REQUEST,
+            "bad_dataset",
+            format!("{name}: field `annotations`: missing or empty, so there is nothing to label"),
+        ));
+    }
     let spec = DatasetSpec {
         coco: name,
         images: images.display().to_string(),

@@ -182,6 +182,37 @@ async fn bad_submissions_get_json_errors_with_stable_codes() {
             && message.contains("bbox"),
         "{message}"
     );
+    // A file with no annotations (the key left out, or empty) has nothing to label: a
+    // named error, where it made a dataset of zero objects that was done at once.
+    for (file, text) in [
+        (
+            "no-annotations.json",
+            r#"{"images": [{"id": 1, "file_name": "a.jpg", "width": 4, "height": 3}], "categories": [{"id": 1, "name": "chair"}]}"#,
+        ),
+        (
+            "empty-annotations.json",
+            r#"{"images": [{"id": 1, "file_name": "a.jpg", "width": 4, "height": 3}], "categories": [{"id": 1, "name": "chair"}], "annotations": []}"#,
+        ),
+    ] {
+        std::fs::write(dir.join(file), text).unwrap();
+        let (status, answer) = post(
+            &app,
+            "/v1/datasets",
+            &json!({"name": file, "coco": dir.join(file), "images": dir.join("images")}),
+            None,
+        )
+        .await;
+        assert_eq!(
+            (status, answer["error"]["code"].as_str()),
+            (400, Some("bad_dataset")),
+            "{answer}"
+        );
+        let message = answer["error"]["message"].as_str().unwrap();
+        assert!(
+            message.contains(file) && message.contains("field `annotations`"),
+            "{message}"
+        );
+    }
     let (status, answer) = get(&app, "/v1/datasets/77", None).await;
     assert_eq!(
         (status, answer["error"]["code"].as_str()),
