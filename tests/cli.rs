@@ -600,3 +600,78 @@ fn a_cancelled_label_run_fails_and_a_missing_output_folder_is_named() {
     assert!(!dir.join("no-such-folder").exists());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Predictions numbered differently from the truth are counted aloud, not silently scored
+/// as misses, and `--match-images coco-image-id` / `--match-categories name` join them.
+#[test]
+fn eval_names_predictions_that_match_no_image_and_joins_them_on_request() {
+    let dir = temp_dir("eval-join");
+    let data = dir.join("data");
+    synth_into(&data, 4, 9, "clean");
+    run_ok(
+        la3d()
+            .args(["label", "--quiet", "--coco"])
+            .arg(data.join("instances.json"))
+            .arg("--artifacts")
+            .arg(data.join("artifacts"))
+            .arg("--out")
+            .arg(dir.join("labels.json")),
+    );
+    // The truth renumbered as the authors' files are: images from 1,000,000, categories
+    // shifted, the COCO image ids kept.
+    let mut gt: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("coco3d_gt.json")).unwrap()).unwrap();
+    for image in gt["images"].as_array_mut().unwrap() {
+        image["id"] = (image["id"].as_u64().unwrap() + 1_000_000).into();
+    }
+    for c in gt["categories"].as_array_mut().unwrap() {
+        c["id"] = (c["id"].as_u64().unwrap() + 500).into();
+    }
+    for a in gt["annotations"].as_array_mut().unwrap() {
+        a["image_id"] = (a["image_id"].as_u64().unwrap() + 1_000_000).into();
+        a["category_id"] = (a["category_id"].as_u64().unwrap() + 500).into();
+    }
+    std::fs::write(dir.join("gt.json"), serde_json::to_vec(&gt).unwrap()).unwrap();
+    let eval = |extra: &[&str]| {
+        let json = dir.join("eval.json");
+        let out = run_ok(
+            la3d()
+                .arg("eval")
+                .arg("--gt")
+                .arg(dir.join("gt.json"))
+                .arg("--pred")
+                .arg(dir.join("labels.json"))
+                .arg("--json")
+                .arg(&json)
+                .args(extra),
+        );
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+        (String::from_utf8_lossy(&out.stderr).into_owned(), report)
+    };
+    let (warning, report) = eval(&[]);
+    let n = report["unmatched_predictions"]["predictions"]
+        .as_u64()
+        .unwrap();
+    assert!(n > 0);
+    assert_eq!(report["unmatched_predictions"]["no_image"], n, "{report}");
+    assert!(
+        warning.contains("--match-images coco-image-id"),
+        "{warning}"
+    );
+    let (warning, report) = eval(&[
+        "--match-images",
+        "coco-image-id",
+        "--match-categories",
+        "name",
+    ]);
+    assert!(!warning.contains("can match nothing"), "{warning}");
+    assert_eq!(report["unmatched_predictions"]["no_image"], 0);
+    assert_eq!(report["unmatched_predictions"]["no_category"], 0);
+    assert!(
+        report["summary"]["AP"].as_f64().unwrap() > 50.0,
+        "{}",
+        report["summary"]
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

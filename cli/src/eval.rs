@@ -3,9 +3,11 @@
 use std::io::Write;
 use std::path::PathBuf;
 
-use anyhow::{Context, Result};
+use std::collections::{HashMap, HashSet};
+
+use anyhow::{bail, Context, Result};
 use la3d_eval::omni3d::{evaluate_3d, format_table, CategorySet, Options};
-use la3d_formats::coco3d::{parse_coco3d, parse_predictions, read_box};
+use la3d_formats::coco3d::{parse_coco3d, parse_predictions, read_box, Coco3dFile, Predictions};
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum Categories {
@@ -37,6 +39,101 @@ pub struct Args {
     /// Write one JSON line per ground-truth box with its best prediction.
     #[arg(long)]
     per_object: Option<PathBuf>,
+    /// Join prediction images to ground-truth images by `id` (default) or by the
+    /// `coco_image_id` both files' images carry (la3d's output against a COCO-numbered
+    /// truth, or the other way round).
+    #[arg(long, value_enum, default_value = "id")]
+    match_images: MatchImages,
+    /// Join categories by `id` (default) or by `name` (a COCO3D prediction file whose
+    /// category ids are another numbering).
+    #[arg(long, value_enum, default_value = "id")]
+    match_categories: MatchCategories,
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum MatchImages {
+    Id,
+    CocoImageId,
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum MatchCategories {
+    Id,
+    Name,
+}
+
+/// Renumbers a COCO3D prediction file's image and category ids into the ground truth's,
+/// as `--match-images` and `--match-categories` ask.
+fn rejoin(gt: &Coco3dFile, pred: &mut Predictions, args: &Args) -> Result<()> {
+    if args.match_images == MatchImages::Id && args.match_categories == MatchCategories::Id {
+        return Ok(());
+    }
+    let Predictions::Coco3d(file) = pred else {
+        bail!(
+            "{}: --match-images coco-image-id and --match-categories name need a COCO3D \
+             prediction file (with its images and categories), not a prediction list",
+            args.pred.display()
+        );
+    };
+    if args.match_images == MatchImages::CocoImageId {
+        let by_coco: HashMap<u64, u64> = gt
+            .images
+            .iter()
+            .filter_map(|i| Some((i.coco_image_id?, i.id)))
+            .collect();
+        if by_coco.is_empty() {
+            bail!(
+                "{}: no image has `coco_image_id`, so --match-images coco-image-id cannot join",
+                args.gt.display()
+            );
+        }
+        let to_gt: HashMap<u64, u64> = file
+            .images
+            .iter()
+            .filter_map(|i| Some((i.id, *by_coco.get(&i.coco_image_id?)?)))
+            .collect();
+        for a in &mut file.annotations {
+            // Unjoinable images keep an id no ground-truth image has, and are counted.
+            a.image_id = to_gt.get(&a.image_id).copied().unwrap_or(u64::MAX);
+        }
+    }
+    if args.match_categories == MatchCategories::Name {
+        let by_name: HashMap<&str, u64> = gt
+            .categories
+            .iter()
+            .map(|c| (c.name.as_str(), c.id))
+            .collect();
+        let to_gt: HashMap<u64, u64> = file
+            .categories
+            .iter()
+            .filter_map(|c| Some((c.id, *by_name.get(c.name.as_str())?)))
+            .collect();
+        for a in &mut file.annotations {
+            a.category_id = to_gt.get(&a.category_id).copied().unwrap_or(u64::MAX);
+        }
+    }
+    Ok(())
+}
+
+/// Predictions whose image or category the ground truth does not have: scored as misses
+/// by the protocol, so they are counted aloud.
+fn unmatched(gt: &Coco3dFile, pred: &Predictions) -> (usize, usize, usize) {
+    let images: HashSet<u64> = gt.images.iter().map(|i| i.id).collect();
+    let categories: HashSet<u64> = gt.categories.iter().map(|c| c.id).collect();
+    let pairs: Vec<(u64, u64)> = match pred {
+        Predictions::List(list) => list.iter().map(|p| (p.image_id, p.category_id)).collect(),
+        Predictions::Coco3d(file) => file
+            .annotations
+            .iter()
+            .map(|a| (a.image_id, a.category_id))
+            .collect(),
+    };
+    let no_image = pairs.iter().filter(|(i, _)| !images.contains(i)).count();
+    let no_category = pairs
+        .iter()
+        .filter(|(_, c)| !categories.contains(c))
+        .count();
+    (pairs.len(), no_image, no_category)
 }
 
 fn scale_step(text: &str) -> Result<f64, String> {
@@ -54,7 +151,18 @@ fn read(path: &PathBuf) -> Result<Vec<u8>> {
 pub fn run(args: &Args) -> Result<()> {
     let gt_name = args.gt.display().to_string();
     let gt = parse_coco3d(&gt_name, &read(&args.gt)?)?;
-    let pred = parse_predictions(&args.pred.display().to_string(), &read(&args.pred)?)?;
+    let mut pred = parse_predictions(&args.pred.display().to_string(), &read(&args.pred)?)?;
+    rejoin(&gt, &mut pred, args)?;
+    let (total, no_image, no_category) = unmatched(&gt, &pred);
+    if no_image > 0 || no_category > 0 {
+        eprintln!(
+            "warning: {}: of {total} predictions, {no_image} name an image and {no_category} a \
+             category that {gt_name} does not have; they can match nothing (join by \
+             --match-images coco-image-id or --match-categories name when the files number \
+             them differently)",
+            args.pred.display()
+        );
+    }
 
     let mut disagreements = Vec::new();
     for a in &gt.annotations {
@@ -96,6 +204,9 @@ pub fn run(args: &Args) -> Result<()> {
     if let Some(path) = &args.json {
         let mut value = serde_json::to_value(&report)?;
         value["disagreements"] = serde_json::to_value(&disagreements)?;
+        value["unmatched_predictions"] = serde_json::json!({
+            "predictions": total, "no_image": no_image, "no_category": no_category,
+        });
         std::fs::write(path, serde_json::to_string_pretty(&value)?)
             .with_context(|| format!("writing {}", path.display()))?;
     }
