@@ -336,3 +336,130 @@ fn bench_models_prints_each_models_latency_and_the_scene_stage() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// An Omni3D-style input (images with K and 2D boxes, no masks) through `la3d label
+/// --omni3d`: each box's mask comes from the SAM export of the model fixtures (checked
+/// against SamPredictor in crates/models), the file's K wins over the artifacts' camera,
+/// and every annotation ends with a box or a reason.
+#[test]
+fn label_an_omni3d_style_box_file_with_sam_masks_and_the_files_k() {
+    let Some(onnx) = la3d_testkit::onnx_setup() else {
+        return;
+    };
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../crates/models/tests/fixtures/real");
+    let dir = la3d_testkit::temp_dir("omni3d-input");
+    let data = dir.join("data");
+    la3d_testkit::synth_into(&data, 2, 6, la3d_synth::Profile::Clean);
+    let coco: Value =
+        serde_json::from_slice(&std::fs::read(data.join("instances.json")).unwrap()).unwrap();
+    // K 2 % longer in focal than the artifacts' cam_params.json: which one is used shows.
+    let mut images = Vec::new();
+    for im in coco["images"].as_array().unwrap() {
+        let stem = std::path::Path::new(im["file_name"].as_str().unwrap())
+            .file_stem()
+            .unwrap()
+            .to_string_lossy()
+            .into_owned();
+        let cam: Value = serde_json::from_slice(
+            &std::fs::read(data.join("artifacts").join(&stem).join("cam_params.json")).unwrap(),
+        )
+        .unwrap();
+        let mut k: [[f64; 3]; 3] = serde_json::from_value(cam["K"].clone()).unwrap();
+        k[0][0] *= 1.02;
+        k[1][1] *= 1.02;
+        images.push(
+            serde_json::json!({"id": im["id"], "file_path": im["file_name"],
+            "width": im["width"], "height": im["height"], "K": k}),
+        );
+    }
+    let annotations: Vec<Value> = coco["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| {
+            let b: Vec<f64> = serde_json::from_value(a["bbox"].clone()).unwrap();
+            serde_json::json!({"id": a["id"], "image_id": a["image_id"], "category_id": a["category_id"],
+                "bbox2D_tight": [b[0], b[1], b[0] + b[2], b[1] + b[3]]})
+        })
+        .collect();
+    let boxes = serde_json::json!({"images": images, "categories": coco["categories"], "annotations": annotations});
+    std::fs::write(dir.join("boxes.json"), serde_json::to_vec(&boxes).unwrap()).unwrap();
+    let models = format!(
+        "onnxruntime = \"{}\"\n[segmentation]\nbackend = \"onnx\"\nencoder = \"{}\"\ndecoder = \"{}\"\n",
+        onnx.library.display(),
+        fixtures.join("sam_encoder.onnx").display(),
+        fixtures.join("sam_decoder.onnx").display()
+    );
+    std::fs::write(dir.join("sam.toml"), &models).unwrap();
+    let out = dir.join("labels.json");
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["label", "--quiet", "--omni3d"])
+        .arg(dir.join("boxes.json"))
+        .arg("--images")
+        .arg(data.join("images"))
+        .arg("--artifacts")
+        .arg(data.join("artifacts"))
+        .arg("--models")
+        .arg(dir.join("sam.toml"))
+        .arg("--out")
+        .arg(&out)
+        .arg("--report")
+        .arg(dir.join("report.json"))
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let labels: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    for (written, given) in labels["images"].as_array().unwrap().iter().zip(&images) {
+        assert_eq!(written["K"], given["K"], "the file's K wins");
+    }
+    let report: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        report["boxes"].as_u64().unwrap() + report["unlabelled"].as_array().unwrap().len() as u64,
+        annotations.len() as u64,
+        "{report}"
+    );
+    // The masks labelled are SAM's for those boxes, bit for bit.
+    let derived = dir.join("labels.json.coco.json");
+    let parsed =
+        la3d_formats::coco::parse_instances("derived", &std::fs::read(&derived).unwrap()).unwrap();
+    assert_eq!(parsed.annotations.len(), annotations.len());
+    let sam = la3d_models::Models::load(&la3d_models::ModelsConfig::parse(&models).unwrap())
+        .unwrap()
+        .segmentation
+        .unwrap();
+    let first = &parsed.images[0];
+    let pixels = image::open(data.join("images").join(&first.file_name))
+        .unwrap()
+        .to_rgb8();
+    let mine: Vec<&la3d_formats::coco::Annotation> = parsed
+        .annotations
+        .iter()
+        .filter(|a| a.image_id == first.id)
+        .collect();
+    let prompts: Vec<[f64; 4]> = mine
+        .iter()
+        .map(|a| {
+            let given = annotations.iter().find(|g| g["id"] == a.id).unwrap();
+            serde_json::from_value(given["bbox2D_tight"].clone()).unwrap()
+        })
+        .collect();
+    let direct = sam.segment_boxes(&pixels, &prompts).unwrap();
+    for (a, m) in mine.iter().zip(direct) {
+        let decoded = la3d_formats::mask::decode_segmentation(
+            a.segmentation.as_ref().unwrap(),
+            first.height,
+            first.width,
+        )
+        .unwrap()
+        .to_mask();
+        let want = la3d_formats::mask::Mask::new(m.height, m.width, m.inside).unwrap();
+        assert!(decoded == want, "annotation {}", a.id);
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}

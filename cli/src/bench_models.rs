@@ -95,6 +95,7 @@ fn images_in(args: &Args) -> Result<Vec<(Image, RgbImage)>> {
                     file_name,
                     width: 0,
                     height: 0,
+                    k: None,
                 })
                 .collect()
         }

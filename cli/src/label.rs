@@ -18,10 +18,15 @@ use serde_json::json;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// COCO instances JSON.
+    /// COCO instances JSON (masks from its segmentations).
+    #[arg(long, required_unless_present = "omni3d", conflicts_with = "omni3d")]
+    coco: Option<PathBuf>,
+    /// An Omni3D-style file instead: images with K and 2D boxes, no masks. Each box's mask
+    /// comes from the models file's `[segmentation]` model, and each image's K wins over
+    /// estimated intrinsics; the COCO file made from them is kept as OUT.coco.json.
     #[arg(long)]
-    coco: PathBuf,
-    /// The images folder (default: `images/` beside the COCO file).
+    omni3d: Option<PathBuf>,
+    /// The images folder (default: `images/` beside the COCO or Omni3D file).
     #[arg(long)]
     images: Option<PathBuf>,
     /// The artifacts folder (per image: cam_params.json, depth, objects/...).
@@ -153,10 +158,14 @@ pub fn run(args: &Args) -> Result<()> {
             );
         }
     }
-    let coco = canonical(&args.coco, "COCO file")?;
+    let input = match (&args.coco, &args.omni3d) {
+        (Some(file), _) => canonical(file, "COCO file")?,
+        (None, Some(file)) => canonical(file, "Omni3D file")?,
+        (None, None) => bail!("give --coco or --omni3d"),
+    };
     let images = match &args.images {
         Some(i) => canonical(i, "images folder")?,
-        None => coco.parent().map(|p| p.join("images")).unwrap_or_default(),
+        None => input.parent().map(|p| p.join("images")).unwrap_or_default(),
     };
     let artifacts = args
         .artifacts
@@ -190,6 +199,14 @@ pub fn run(args: &Args) -> Result<()> {
             .map_err(anyhow::Error::msg)
             .with_context(|| format!("models file {}", file.display()))?;
     }
+    let coco = match &args.omni3d {
+        None => input,
+        Some(_) => {
+            let derived = PathBuf::from(format!("{}.coco.json", args.out.display()));
+            masks_from_boxes(&input, &images, &models, &derived, args.quiet)?;
+            canonical(&derived, "COCO file")?
+        }
+    };
     let db = args
         .db
         .clone()
@@ -419,6 +436,83 @@ pub fn run(args: &Args) -> Result<()> {
         "{}",
         summary_table(&progress, started.elapsed().as_secs_f64())
     );
+    Ok(())
+}
+
+/// Segments every box of an Omni3D-style file with the run's segmentation model, an image
+/// at a time (encoded once for all its boxes), and writes the COCO file of those masks and
+/// the images' K to `out`.
+fn masks_from_boxes(
+    file: &Path,
+    images: &Path,
+    config: &la3d_models::ModelsConfig,
+    out: &Path,
+    quiet: bool,
+) -> Result<()> {
+    let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+    let dataset = la3d_formats::boxes::parse_box_dataset(&file.display().to_string(), &bytes)?;
+    let models = la3d_worker::execute::models_for(config)?;
+    let Some(segmentation) = &models.segmentation else {
+        bail!(
+            "{}: boxes without masks need a [segmentation] model in the models file (--models)",
+            file.display()
+        );
+    };
+    let mut masks = std::collections::HashMap::new();
+    for image in &dataset.images {
+        let boxes: Vec<&la3d_formats::boxes::BoxAnnotation> = dataset
+            .annotations
+            .iter()
+            .filter(|a| a.image_id == image.id)
+            .collect();
+        if boxes.is_empty() {
+            continue;
+        }
+        let path = la3d_pipeline::artifacts::file_under(images, &image.file_path).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: image {}: field `file_path`: {e}",
+                file.display(),
+                image.id
+            )
+        })?;
+        let pixels = image::open(&path)
+            .with_context(|| path.display().to_string())?
+            .to_rgb8();
+        if pixels.dimensions() != (image.width, image.height) {
+            bail!(
+                "{}: {}x{} pixels, but image {} of {} says {}x{}",
+                path.display(),
+                pixels.width(),
+                pixels.height(),
+                image.id,
+                file.display(),
+                image.width,
+                image.height
+            );
+        }
+        let prompts: Vec<[f64; 4]> = boxes.iter().filter_map(|a| a.xyxy()).collect();
+        let found = segmentation
+            .segment_boxes(&pixels, &prompts)
+            .with_context(|| format!("segmenting image {}", image.id))?;
+        for (a, m) in boxes.iter().zip(found) {
+            let mask = la3d_formats::mask::Mask::new(m.height, m.width, m.inside).map_err(|e| {
+                anyhow::anyhow!("annotation {}: the segmentation's mask: {e}", a.id)
+            })?;
+            masks.insert(a.id, mask);
+        }
+    }
+    let (coco, missing) = la3d_formats::boxes::coco_with_masks(&dataset, &masks);
+    std::fs::write(out, serde_json::to_vec(&coco)?)
+        .with_context(|| format!("writing {}", out.display()))?;
+    if !quiet {
+        eprintln!(
+            "{} boxes of {} images segmented into {} ({} without an image)",
+            masks.len(),
+            dataset.images.len(),
+            out.display(),
+            missing.len()
+        );
+    }
     Ok(())
 }
 

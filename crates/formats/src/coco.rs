@@ -21,6 +21,10 @@ pub struct Image {
     pub file_name: String,
     pub width: u32,
     pub height: u32,
+    /// Intrinsics in pixels, when the dataset knows them (Omni3D-style inputs); they win
+    /// over estimated ones.
+    #[serde(default, rename = "K", skip_serializing_if = "Option::is_none")]
+    pub k: Option<[[f64; 3]; 3]>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

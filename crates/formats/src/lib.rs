@@ -4,6 +4,7 @@
 //! Everything here works on bytes and values; reading files is the caller's job, so that
 //! errors name the file the caller read and nothing here touches the disk.
 
+pub mod boxes;
 pub mod categories;
 pub mod coco;
 pub mod coco3d;

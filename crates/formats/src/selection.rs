@@ -182,6 +182,7 @@ mod tests {
             file_name: "a.jpg".into(),
             width: 200,
             height: 160,
+            k: None,
         }
     }
 

@@ -218,14 +218,18 @@ pub fn run_scene(
         None => None,
     };
     let (w, h) = (image.width, image.height);
-    let camera = match relative.as_ref().and_then(|r| r.k_normalised) {
-        Some(k) => PinholeCamera::from_normalized(k, w, h).map_err(|e| {
+    let camera = match (
+        known_camera(image)?,
+        relative.as_ref().and_then(|r| r.k_normalised),
+    ) {
+        (Some(camera), _) => camera,
+        (None, Some(k)) => PinholeCamera::from_normalized(k, w, h).map_err(|e| {
             StageError::model(&ModelError::BadResponse {
                 model: "relative geometry".into(),
                 message: format!("intrinsics: {e}"),
             })
         })?,
-        None => read_camera(&sources.artifact_dir(image, "the camera")?)
+        (None, None) => read_camera(&sources.artifact_dir(image, "the camera")?)
             .map_err(StageError::artifact)?,
     };
     let (relative_depth, relative_kind) = match relative {
@@ -271,6 +275,18 @@ pub fn run_scene(
     Ok((scene, summary))
 }
 
+/// The camera the dataset gives for the image (Omni3D-style inputs carry K): it wins
+/// over the relative-geometry model's and the artifacts folder's estimates.
+fn known_camera(image: &coco::Image) -> Result<Option<PinholeCamera>, StageError> {
+    image
+        .k
+        .map(|k| {
+            PinholeCamera::from_k(k, image.width, image.height)
+                .map_err(|e| StageError::image(format!("image {}: field `K`: {e}", image.id)))
+        })
+        .transpose()
+}
+
 fn summary_of(scene: &SceneGeometry, source: DepthSource) -> SceneSummary {
     SceneSummary {
         k: scene.camera.k_rows(),
@@ -291,7 +307,10 @@ fn scene_from_artifacts(
     config: &PipelineConfig,
 ) -> Result<(SceneGeometry, SceneSummary), StageError> {
     let dir = sources.artifact_dir(image, "the scene")?;
-    let camera = read_camera(&dir).map_err(StageError::artifact)?;
+    let camera = match known_camera(image)? {
+        Some(camera) => camera,
+        None => read_camera(&dir).map_err(StageError::artifact)?,
+    };
     let (w, h) = (camera.width, camera.height);
     let read = |file: &str| read_depth(&dir.join(file), w, h).map_err(StageError::artifact);
     let aligned = read("depth_map.npy")?;

@@ -177,6 +177,7 @@ fn the_scene_stage_runs_onnx_relative_geometry_and_remote_metric_depth_and_keeps
         file_name: "a.png".into(),
         width: w,
         height: h,
+        k: None,
     };
     let (scene, summary) = run_scene(&sources, &image, &PipelineConfig::default()).unwrap();
     // The camera is the ONNX model's normalised intrinsics at the image's size.

@@ -70,6 +70,11 @@ fn loaded(config: &ModelsConfig) -> Result<Models, la3d_models::ModelError> {
     Ok(m)
 }
 
+/// The loaded backends of a models configuration (shared with this process's jobs).
+pub fn models_for(config: &ModelsConfig) -> Result<Models, la3d_models::ModelError> {
+    loaded(config)
+}
+
 /// Loads and checks every configuration of the catalogue (each model's file, inputs,
 /// outputs and servers' addresses) before any job runs, so that a wrong models file stops
 /// a worker at start, naming the configuration, the section and the model, instead of

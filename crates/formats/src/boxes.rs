@@ -1,0 +1,264 @@
+//! Omni3D-style inputs: images with their intrinsics and 2D boxes, no masks (SUN RGB-D,
+//! nuScenes, Objectron and the other Omni3D sources). la3d labels them by asking a
+//! box-prompted segmentation model for each box's mask and writing a COCO file with those
+//! masks and the images' K, which the rest of the pipeline reads as any COCO input.
+//!
+//! ```json
+//! {"images": [{"id": 7, "file_path": "a.jpg", "width": 640, "height": 480,
+//!              "K": [[500, 0, 320], [0, 500, 240], [0, 0, 1]]}],
+//!  "categories": [{"id": 3, "name": "chair"}],
+//!  "annotations": [{"id": 1, "image_id": 7, "category_id": 3,
+//!                   "bbox2D_tight": [10, 20, 110, 220]}]}
+//! ```
+//!
+//! `file_name` is accepted for `file_path`, and a COCO `bbox` (`[x, y, w, h]`) for
+//! `bbox2D_tight` (`[x0, y0, x1, y1]`).
+
+use std::collections::{HashMap, HashSet};
+
+use serde::Deserialize;
+use serde_json::{json, Value};
+
+use crate::coco::Category;
+use crate::located::{parse_located, FileError, RecordError};
+use crate::mask::Mask;
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct BoxImage {
+    pub id: u64,
+    #[serde(alias = "file_name")]
+    pub file_path: String,
+    pub width: u32,
+    pub height: u32,
+    #[serde(rename = "K")]
+    pub k: [[f64; 3]; 3],
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct BoxAnnotation {
+    pub id: u64,
+    pub image_id: u64,
+    pub category_id: u64,
+    #[serde(default, rename = "bbox2D_tight")]
+    pub bbox2d_tight: Option<[f64; 4]>,
+    /// COCO's `[x, y, w, h]`, when `bbox2D_tight` is absent.
+    #[serde(default)]
+    pub bbox: Option<[f64; 4]>,
+}
+
+impl BoxAnnotation {
+    /// `[x0, y0, x1, y1]`, pixels.
+    pub fn xyxy(&self) -> Option<[f64; 4]> {
+        self.bbox2d_tight
+            .or_else(|| self.bbox.map(|[x, y, w, h]| [x, y, x + w, y + h]))
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+pub struct BoxDataset {
+    pub images: Vec<BoxImage>,
+    pub categories: Vec<Category>,
+    pub annotations: Vec<BoxAnnotation>,
+}
+
+/// Parses and checks an Omni3D-style box file; errors name the file, the record and the
+/// field.
+pub fn parse_box_dataset(file: &str, bytes: &[u8]) -> Result<BoxDataset, FileError> {
+    let dataset: BoxDataset = parse_located(file, bytes, crate::located::describe_member)?;
+    let err = |record: String, field: &str, message: String| {
+        FileError::Record(RecordError {
+            file: file.to_string(),
+            record,
+            field: field.to_string(),
+            message,
+        })
+    };
+    let mut images = HashMap::new();
+    for im in &dataset.images {
+        let valid_k = im.k.iter().flatten().all(|v| v.is_finite()) && im.k[0][0] > 0.0;
+        if im.width == 0 || im.height == 0 || !valid_k {
+            return Err(err(
+                format!("image {}", im.id),
+                if valid_k { "width" } else { "K" },
+                "an empty size or a K without a positive focal length".into(),
+            ));
+        }
+        if images.insert(im.id, im).is_some() {
+            return Err(err(
+                format!("image {}", im.id),
+                "id",
+                "duplicate image id".into(),
+            ));
+        }
+    }
+    let mut categories = HashSet::new();
+    for c in &dataset.categories {
+        if !categories.insert(c.id) {
+            return Err(err(
+                format!("category {}", c.id),
+                "id",
+                "duplicate category id".into(),
+            ));
+        }
+    }
+    if dataset.annotations.is_empty() {
+        return Err(err(
+            "the file".into(),
+            "annotations",
+            "empty, so there is nothing to label".into(),
+        ));
+    }
+    let mut seen = HashSet::new();
+    for a in &dataset.annotations {
+        let record = || format!("annotation {}", a.id);
+        if !seen.insert(a.id) {
+            return Err(err(record(), "id", "duplicate annotation id".into()));
+        }
+        let Some(im) = images.get(&a.image_id) else {
+            return Err(err(
+                record(),
+                "image_id",
+                format!("no image has id {}", a.image_id),
+            ));
+        };
+        if !categories.contains(&a.category_id) {
+            return Err(err(
+                record(),
+                "category_id",
+                format!("no category has id {}", a.category_id),
+            ));
+        }
+        let Some([x0, y0, x1, y1]) = a.xyxy() else {
+            return Err(err(
+                record(),
+                "bbox2D_tight",
+                "missing (and no `bbox`)".into(),
+            ));
+        };
+        let inside = x0.is_finite()
+            && y0.is_finite()
+            && x1.is_finite()
+            && y1.is_finite()
+            && x1 > x0
+            && y1 > y0
+            && x1 > 0.0
+            && y1 > 0.0
+            && x0 < f64::from(im.width)
+            && y0 < f64::from(im.height);
+        if !inside {
+            return Err(err(
+                record(),
+                "bbox2D_tight",
+                format!(
+                    "[{x0}, {y0}, {x1}, {y1}] is not a box on the {}x{} image",
+                    im.width, im.height
+                ),
+            ));
+        }
+    }
+    Ok(dataset)
+}
+
+/// The COCO instances file of a box dataset whose masks a segmentation model found:
+/// `masks[annotation id]` as compressed RLE, the images' K kept, a box without a mask left
+/// out (its id in the second value).
+pub fn coco_with_masks(dataset: &BoxDataset, masks: &HashMap<u64, Mask>) -> (Value, Vec<u64>) {
+    let mut missing = Vec::new();
+    let annotations: Vec<Value> = dataset
+        .annotations
+        .iter()
+        .filter_map(|a| {
+            let Some(mask) = masks.get(&a.id) else {
+                missing.push(a.id);
+                return None;
+            };
+            let rle = mask.to_run_length();
+            Some(json!({
+                "id": a.id,
+                "image_id": a.image_id,
+                "category_id": a.category_id,
+                "bbox": rle.bbox_xywh(),
+                "area": rle.area(),
+                "iscrowd": 0,
+                "segmentation": {
+                    "size": [rle.height, rle.width],
+                    "counts": rle.to_compressed_string(),
+                },
+            }))
+        })
+        .collect();
+    let images: Vec<Value> = dataset
+        .images
+        .iter()
+        .map(|im| {
+            json!({"id": im.id, "file_name": im.file_path, "width": im.width,
+                   "height": im.height, "K": im.k})
+        })
+        .collect();
+    (
+        json!({"images": images, "categories": dataset.categories, "annotations": annotations}),
+        missing,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mask::decode_segmentation;
+
+    const FILE: &str = r#"{
+      "images": [{"id": 7, "file_path": "a.jpg", "width": 8, "height": 6,
+                  "K": [[5, 0, 4], [0, 5, 3], [0, 0, 1]]}],
+      "categories": [{"id": 3, "name": "chair"}],
+      "annotations": [{"id": 1, "image_id": 7, "category_id": 3, "bbox2D_tight": [1, 1, 4, 5]},
+                      {"id": 2, "image_id": 7, "category_id": 3, "bbox": [2, 0, 3, 2]}]
+    }"#;
+
+    /// The masks go out as COCO RLE that la3d's own COCO reader decodes back to the same
+    /// pixels, with the image's K.
+    #[test]
+    fn a_box_file_becomes_a_coco_file_with_the_masks_and_k() {
+        let d = parse_box_dataset("boxes.json", FILE.as_bytes()).unwrap();
+        assert_eq!(d.annotations[1].xyxy(), Some([2.0, 0.0, 5.0, 2.0]));
+        let bits: Vec<bool> = (0..48)
+            .map(|i| (i % 8) >= 1 && (i % 8) < 4 && i / 8 >= 1)
+            .collect();
+        let mask = Mask::new(6, 8, bits).unwrap();
+        let (coco, missing) = coco_with_masks(&d, &HashMap::from([(1, mask.clone())]));
+        assert_eq!(missing, vec![2]);
+        let text = serde_json::to_vec(&coco).unwrap();
+        let back = crate::coco::parse_instances("derived.json", &text).unwrap();
+        assert_eq!(
+            back.images[0].k,
+            Some([[5.0, 0.0, 4.0], [0.0, 5.0, 3.0], [0.0, 0.0, 1.0]])
+        );
+        let seg = back.annotations[0].segmentation.as_ref().unwrap();
+        let decoded = decode_segmentation(seg, 6, 8).unwrap().to_mask();
+        assert_eq!(decoded, mask);
+    }
+
+    #[test]
+    fn bad_boxes_are_named() {
+        let bad = FILE.replace("[1, 1, 4, 5]", "[4, 1, 1, 5]");
+        let e = parse_box_dataset("boxes.json", bad.as_bytes())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("annotation 1") && e.contains("bbox2D_tight"),
+            "{e}"
+        );
+        let bad = FILE.replace(
+            r#""image_id": 7, "category_id": 3, "bbox": [2, 0, 3, 2]"#,
+            r#""image_id": 7, "category_id": 3"#,
+        );
+        let e = parse_box_dataset("boxes.json", bad.as_bytes())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("annotation 2") && e.contains("missing"), "{e}");
+        let bad = FILE.replace("[[5, 0, 4]", "[[0, 0, 4]");
+        let e = parse_box_dataset("boxes.json", bad.as_bytes())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("image 7") && e.contains("`K`"), "{e}");
+    }
+}
