@@ -121,6 +121,20 @@ fn dynamic_max_trials(
     (nom.ln() / denom.ln()).ceil().abs()
 }
 
+/// How many `(x, y)` pairs are finite; `x` and `y` must be as long as each other.
+fn finite_pairs(x: &[f64], y: &[f64]) -> Result<usize, ScaleFitError> {
+    if x.len() != y.len() {
+        return Err(ScaleFitError::LengthMismatch {
+            x: x.len(),
+            y: y.len(),
+        });
+    }
+    Ok(x.iter()
+        .zip(y)
+        .filter(|(a, b)| a.is_finite() && b.is_finite())
+        .count())
+}
+
 /// R² of `y ≈ s x` over the inliers (scikit-learn's `score`).
 fn r2(x: &[f64], y: &[f64], mask: &[bool], s: f64) -> f64 {
     let (mut n, mut sum) = (0usize, 0.0);
@@ -157,18 +171,8 @@ pub fn fit_scale_ransac(
     y: &[f64],
     config: &ScaleRansacConfig,
 ) -> Result<ScaleFit, ScaleFitError> {
-    if x.len() != y.len() {
-        return Err(ScaleFitError::LengthMismatch {
-            x: x.len(),
-            y: y.len(),
-        });
-    }
+    let finite = finite_pairs(x, y)?;
     let n = x.len();
-    let finite = x
-        .iter()
-        .zip(y)
-        .filter(|(a, b)| a.is_finite() && b.is_finite())
-        .count();
     let min_samples = match config.method {
         ScaleFitMethod::Reference => {
             ((config.min_samples_fraction * n as f64).ceil() as usize).max(1)
@@ -402,18 +406,8 @@ pub fn fit_affine_ransac(
     relative_threshold: f64,
     seed: u64,
 ) -> Result<AffineFit, ScaleFitError> {
-    if x.len() != y.len() {
-        return Err(ScaleFitError::LengthMismatch {
-            x: x.len(),
-            y: y.len(),
-        });
-    }
+    let finite = finite_pairs(x, y)?;
     let n = x.len();
-    let finite = x
-        .iter()
-        .zip(y)
-        .filter(|(a, b)| a.is_finite() && b.is_finite())
-        .count();
     if finite != n || n < 2 {
         return Err(ScaleFitError::TooFewPoints {
             needed: 2,

@@ -179,22 +179,7 @@ pub fn scene_stage(
     if kind != la3d_models::RelativeKind::Depth {
         return affine_scene(camera, rel, met, kind, config);
     }
-    let (w, h) = (rel.width as usize, rel.height as usize);
-    let (mut x, mut y) = (Vec::new(), Vec::new());
-    let stride = config.alignment_stride.max(1);
-    for row in (0..h).step_by(stride) {
-        for col in (0..w).step_by(stride) {
-            let i = row * w + col;
-            let (r, m) = (rel.values_m[i], met.values_m[i]);
-            if DepthMap::is_valid_value(r)
-                && DepthMap::is_valid_value(m)
-                && f64::from(m) < config.max_metric_depth_m
-            {
-                x.push(f64::from(r));
-                y.push(f64::from(m));
-            }
-        }
-    }
+    let (x, y) = alignment_pairs(rel, met, config, DepthMap::is_valid_value, |m| m);
     let fit = fit_scale_ransac(
         &x,
         &y,
@@ -221,6 +206,33 @@ pub fn scene_stage(
     })
 }
 
+/// The pixels (every `alignment_stride`-th) where the relative value passes `usable` and
+/// the metric depth is valid and nearer than `max_metric_depth_m`: the relative values and
+/// `target` of the metric ones.
+fn alignment_pairs(
+    rel: &DepthMap,
+    met: &DepthMap,
+    config: &PipelineConfig,
+    usable: fn(f32) -> bool,
+    target: impl Fn(f64) -> f64,
+) -> (Vec<f64>, Vec<f64>) {
+    let (w, h) = (rel.width as usize, rel.height as usize);
+    let (mut x, mut y) = (Vec::new(), Vec::new());
+    let stride = config.alignment_stride.max(1);
+    for row in (0..h).step_by(stride) {
+        for col in (0..w).step_by(stride) {
+            let i = row * w + col;
+            let (r, m) = (rel.values_m[i], met.values_m[i]);
+            if usable(r) && DepthMap::is_valid_value(m) && f64::from(m) < config.max_metric_depth_m
+            {
+                x.push(f64::from(r));
+                y.push(target(f64::from(m)));
+            }
+        }
+    }
+    (x, y)
+}
+
 /// A relative map right up to a scale and a shift, aligned to metric depth: `metric = s r +
 /// t` (affine depth) or `1 / metric = s r + t` (affine disparity), fitted robustly on the
 /// pixels both maps hold (every `alignment_stride`-th), then applied to every pixel; a
@@ -233,26 +245,8 @@ fn affine_scene(
     config: &PipelineConfig,
 ) -> Result<SceneGeometry, String> {
     let disparity = kind == la3d_models::RelativeKind::AffineDisparity;
-    let (w, h) = (rel.width as usize, rel.height as usize);
-    let (mut x, mut y) = (Vec::new(), Vec::new());
-    let stride = config.alignment_stride.max(1);
-    for row in (0..h).step_by(stride) {
-        for col in (0..w).step_by(stride) {
-            let i = row * w + col;
-            let (r, m) = (rel.values_m[i], met.values_m[i]);
-            if r.is_finite()
-                && DepthMap::is_valid_value(m)
-                && f64::from(m) < config.max_metric_depth_m
-            {
-                x.push(f64::from(r));
-                y.push(if disparity {
-                    1.0 / f64::from(m)
-                } else {
-                    f64::from(m)
-                });
-            }
-        }
-    }
+    let target = |m: f64| if disparity { 1.0 / m } else { m };
+    let (x, y) = alignment_pairs(rel, met, config, f32::is_finite, target);
     let fit = la3d_geometry::ransac::fit_affine_ransac(&x, &y, 200, 0.1, config.seed)
         .map_err(|e| format!("depth alignment (scale and shift): {e}"))?;
     let values_m = rel
@@ -260,7 +254,7 @@ fn affine_scene(
         .iter()
         .map(|r| {
             let v = fit.scale * f64::from(*r) + fit.shift;
-            let z = if disparity { 1.0 / v } else { v };
+            let z = target(v);
             if r.is_finite() && z.is_finite() && z > 0.0 {
                 z as f32
             } else {
