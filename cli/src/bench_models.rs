@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use la3d_formats::coco::{parse_instances, Image};
+use la3d_formats::coco::{parse_instances, Dataset, Image};
 use la3d_models::{Models, ModelsConfig, RgbImage};
 use la3d_pipeline::jobs::{coco3d_image, run_object, run_scene, ObjectTask, Sources};
 use la3d_pipeline::PipelineConfig;
@@ -69,12 +69,10 @@ impl Timings {
     }
 }
 
-fn images_in(args: &Args) -> Result<Vec<(Image, RgbImage)>> {
-    let listed: Vec<Image> = match &args.coco {
-        Some(file) => {
-            let bytes = std::fs::read(file).with_context(|| file.display().to_string())?;
-            parse_instances(&file.display().to_string(), &bytes)?.images
-        }
+/// The images with their pixels: those of `coco`, else every PNG or JPEG in the folder.
+fn images_in(args: &Args, coco: Option<&Dataset>) -> Result<Vec<(Image, RgbImage)>> {
+    let listed: Vec<Image> = match coco {
+        Some(coco) => coco.images.clone(),
         None => {
             let mut names: Vec<String> = std::fs::read_dir(&args.images)
                 .with_context(|| args.images.display().to_string())?
@@ -126,7 +124,14 @@ pub fn run(args: &Args) -> Result<()> {
         started.elapsed().as_secs_f64() * 1e3,
         args.repeat
     );
-    let images = images_in(args)?;
+    let coco = match &args.coco {
+        Some(file) => {
+            let bytes = std::fs::read(file).with_context(|| file.display().to_string())?;
+            Some(parse_instances(&file.display().to_string(), &bytes)?)
+        }
+        None => None,
+    };
+    let images = images_in(args, coco.as_ref())?;
     let mut t = Timings { rows: Vec::new() };
     for (_, pixels) in &images {
         let (w, h) = pixels.dimensions();
@@ -179,9 +184,7 @@ pub fn run(args: &Args) -> Result<()> {
             scenes.push(scene);
         }
     }
-    if let (Some(file), false) = (&args.coco, scenes.is_empty()) {
-        let bytes = std::fs::read(file)?;
-        let coco = parse_instances(&file.display().to_string(), &bytes)?;
+    if let (Some(coco), false) = (&coco, scenes.is_empty()) {
         let names: std::collections::HashMap<u64, &str> = coco
             .categories
             .iter()

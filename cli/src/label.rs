@@ -375,13 +375,19 @@ pub fn run(args: &Args) -> Result<()> {
         drop(file);
         std::fs::rename(&tmp, &args.out)
             .with_context(|| format!("writing {}", args.out.display()))?;
-        let failures: Failures = http
-            .get(format!("{base}/v1/datasets/{id}/failures"))
-            .send()
-            .await?
-            .error_for_status()?
-            .json()
-            .await?;
+        // What a run without a box failed on: asked only then.
+        let failures: Option<Failures> = if progress.boxes == 0 {
+            Some(
+                http.get(format!("{base}/v1/datasets/{id}/failures"))
+                    .send()
+                    .await?
+                    .error_for_status()?
+                    .json()
+                    .await?,
+            )
+        } else {
+            None
+        };
         let unlabelled: Option<UnlabelledList> = if args.report.is_some() || progress.boxes == 0 {
             Some(
                 http.get(format!("{base}/v1/datasets/{id}/unlabelled"))
@@ -420,7 +426,7 @@ pub fn run(args: &Args) -> Result<()> {
             args.out.display()
         );
     }
-    if let Some(message) = all_failed_on_models(&progress, &failures, unlabelled.as_ref()) {
+    if let Some(message) = all_failed_on_models(&progress, failures.as_ref(), unlabelled.as_ref()) {
         bail!(
             "no object got a box: every one failed on the models ({} selected); the first error: {message}",
             progress.selected
@@ -521,7 +527,7 @@ fn masks_from_boxes(
 /// `model_error` or `scene_failed` for it), the first such error.
 fn all_failed_on_models(
     progress: &Progress,
-    failures: &Failures,
+    failures: Option<&Failures>,
     unlabelled: Option<&UnlabelledList>,
 ) -> Option<String> {
     let models_codes = ["model_error", "unknown_models"];
@@ -537,8 +543,8 @@ fn all_failed_on_models(
         return None;
     }
     let first = failures
-        .groups
-        .iter()
+        .into_iter()
+        .flat_map(|f| &f.groups)
         .filter(|g| models_codes.contains(&g.code.as_str()))
         .flat_map(|g| g.jobs.first())
         .map(|j| j.message.clone())
@@ -555,12 +561,7 @@ fn all_failed_on_models(
                     .map_or_else(|| o.detail.to_string(), str::to_string)
             })
     };
-    first.or_else(object).or_else(|| {
-        progress
-            .no_box
-            .contains_key("model_error")
-            .then(|| "each object's is in the --report file".into())
-    })
+    first.or_else(object)
 }
 
 #[cfg(test)]

@@ -91,16 +91,7 @@ pub fn parse_box_dataset(file: &str, bytes: &[u8]) -> Result<BoxDataset, FileErr
             ));
         }
     }
-    let mut categories = HashSet::new();
-    for c in &dataset.categories {
-        if !categories.insert(c.id) {
-            return Err(err(
-                format!("category {}", c.id),
-                "id",
-                "duplicate category id".into(),
-            ));
-        }
-    }
+    let categories = crate::coco::category_ids(file, &dataset.categories)?;
     if dataset.annotations.is_empty() {
         return Err(err(
             "the file".into(),
@@ -111,23 +102,15 @@ pub fn parse_box_dataset(file: &str, bytes: &[u8]) -> Result<BoxDataset, FileErr
     let mut seen = HashSet::new();
     for a in &dataset.annotations {
         let record = || format!("annotation {}", a.id);
-        if !seen.insert(a.id) {
-            return Err(err(record(), "id", "duplicate annotation id".into()));
-        }
-        let Some(im) = images.get(&a.image_id) else {
-            return Err(err(
-                record(),
-                "image_id",
-                format!("no image has id {}", a.image_id),
-            ));
+        let refs = crate::coco::AnnotationRefs {
+            id: a.id,
+            image_id: a.image_id,
+            category_id: a.category_id,
         };
-        if !categories.contains(&a.category_id) {
-            return Err(err(
-                record(),
-                "category_id",
-                format!("no category has id {}", a.category_id),
-            ));
-        }
+        refs.check(file, &mut seen, |i| images.contains_key(&i), &categories)?;
+        let Some(im) = images.get(&a.image_id) else {
+            continue;
+        };
         let Some([x0, y0, x1, y1]) = a.xyxy() else {
             return Err(err(
                 record(),

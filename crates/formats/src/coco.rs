@@ -183,6 +183,66 @@ pub fn parse_instances(file: &str, bytes: &[u8]) -> Result<Dataset, FileError> {
     Ok(dataset)
 }
 
+/// The categories' ids, each once.
+pub(crate) fn category_ids(
+    file: &str,
+    categories: &[Category],
+) -> Result<std::collections::HashSet<u64>, RecordError> {
+    let mut ids = std::collections::HashSet::with_capacity(categories.len());
+    for c in categories {
+        if !ids.insert(c.id) {
+            return Err(RecordError {
+                file: file.to_string(),
+                record: format!("category {}", c.id),
+                field: "id".into(),
+                message: format!("duplicate category id (\"{}\")", c.name),
+            });
+        }
+    }
+    Ok(ids)
+}
+
+/// What every annotation record refers to, checked the same way in COCO and box inputs:
+/// its id once, an image and a category that exist.
+pub(crate) struct AnnotationRefs {
+    pub id: u64,
+    pub image_id: u64,
+    pub category_id: u64,
+}
+
+impl AnnotationRefs {
+    pub(crate) fn check(
+        &self,
+        file: &str,
+        seen: &mut std::collections::HashSet<u64>,
+        image_exists: impl Fn(u64) -> bool,
+        categories: &std::collections::HashSet<u64>,
+    ) -> Result<(), RecordError> {
+        let err = |field: &str, message: String| RecordError {
+            file: file.to_string(),
+            record: format!("annotation {}", self.id),
+            field: field.to_string(),
+            message,
+        };
+        if !seen.insert(self.id) {
+            return Err(err("id", "duplicate annotation id".into()));
+        }
+        if !image_exists(self.image_id) {
+            return Err(err(
+                "image_id",
+                format!("no image has id {}", self.image_id),
+            ));
+        }
+        if !categories.contains(&self.category_id) {
+            return Err(err(
+                "category_id",
+                format!("no category has id {}", self.category_id),
+            ));
+        }
+        Ok(())
+    }
+}
+
 fn validate(file: &str, d: &Dataset) -> Result<(), RecordError> {
     let err = |record: String, field: &str, message: String| RecordError {
         file: file.to_string(),
@@ -207,36 +267,19 @@ fn validate(file: &str, d: &Dataset) -> Result<(), RecordError> {
             ));
         }
     }
-    let mut categories = std::collections::HashSet::with_capacity(d.categories.len());
-    for c in &d.categories {
-        if !categories.insert(c.id) {
-            return Err(err(
-                format!("category {}", c.id),
-                "id",
-                format!("duplicate category id (\"{}\")", c.name),
-            ));
-        }
-    }
+    let categories = category_ids(file, &d.categories)?;
     let mut seen = std::collections::HashSet::with_capacity(d.annotations.len());
     for a in &d.annotations {
         let record = || format!("annotation {}", a.id);
-        if !seen.insert(a.id) {
-            return Err(err(record(), "id", "duplicate annotation id".into()));
-        }
-        let Some(im) = images.get(&a.image_id) else {
-            return Err(err(
-                record(),
-                "image_id",
-                format!("no image has id {}", a.image_id),
-            ));
+        let refs = AnnotationRefs {
+            id: a.id,
+            image_id: a.image_id,
+            category_id: a.category_id,
         };
-        if !categories.contains(&a.category_id) {
-            return Err(err(
-                record(),
-                "category_id",
-                format!("no category has id {}", a.category_id),
-            ));
-        }
+        refs.check(file, &mut seen, |i| images.contains_key(&i), &categories)?;
+        let Some(im) = images.get(&a.image_id) else {
+            continue;
+        };
         if a.bbox.len() != 4 || a.bbox.iter().any(|v| !v.is_finite()) {
             return Err(err(
                 record(),

@@ -40,13 +40,20 @@ fn image(name: &str) -> la3d_models::RgbImage {
     image::open(fixtures().join(name)).unwrap().to_rgb8()
 }
 
-fn moge2(library: &Path, model: &str, section: &str, num_tokens: u64) -> Models {
-    let text = format!(
-        "onnxruntime = \"{}\"\n[{section}]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"{}\"\nconstants = {{ num_tokens = {num_tokens} }}\n",
-        library.display(),
-        fixtures().join(model).display()
-    );
+/// The models of a models file made of `sections`, on the runtime `library`.
+fn load_models(library: &Path, sections: &str) -> Models {
+    let text = format!("onnxruntime = \"{}\"\n{sections}", library.display());
     Models::load(&ModelsConfig::parse(&text).unwrap()).unwrap()
+}
+
+fn moge2(library: &Path, model: &str, section: &str, num_tokens: u64) -> Models {
+    load_models(
+        library,
+        &format!(
+            "[{section}]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"{}\"\nconstants = {{ num_tokens = {num_tokens} }}\n",
+            fixtures().join(model).display()
+        ),
+    )
 }
 
 /// MoGe's recovery in Rust on the network outputs PyTorch gave: the same shift and focal
@@ -279,12 +286,13 @@ fn a_depth_anything_v2_export_gives_the_disparity_of_infer_image() {
     let Some(onnx) = onnx_setup() else {
         return;
     };
-    let text = format!(
-        "onnxruntime = \"{}\"\n[relative_geometry]\nbackend = \"onnx\"\npreset = \"depth-anything-v2\"\nmodel = \"{}\"\n",
-        onnx.library.display(),
-        fixtures().join("depth_anything_v2.onnx").display()
+    let models = load_models(
+        &onnx.library,
+        &format!(
+            "[relative_geometry]\nbackend = \"onnx\"\npreset = \"depth-anything-v2\"\nmodel = \"{}\"\n",
+            fixtures().join("depth_anything_v2.onnx").display()
+        ),
     );
-    let models = Models::load(&ModelsConfig::parse(&text).unwrap()).unwrap();
     let reference = reference();
     for (i, r) in reference["depth_anything_v2"]["images"]
         .as_array()
@@ -323,13 +331,14 @@ fn a_sam_export_gives_the_masks_of_sam_predictor_for_box_prompts() {
     let Some(onnx) = onnx_setup() else {
         return;
     };
-    let text = format!(
-        "onnxruntime = \"{}\"\n[segmentation]\nbackend = \"onnx\"\nencoder = \"{}\"\ndecoder = \"{}\"\n",
-        onnx.library.display(),
-        fixtures().join("sam_encoder.onnx").display(),
-        fixtures().join("sam_decoder.onnx").display()
+    let models = load_models(
+        &onnx.library,
+        &format!(
+            "[segmentation]\nbackend = \"onnx\"\nencoder = \"{}\"\ndecoder = \"{}\"\n",
+            fixtures().join("sam_encoder.onnx").display(),
+            fixtures().join("sam_decoder.onnx").display()
+        ),
     );
-    let models = Models::load(&ModelsConfig::parse(&text).unwrap()).unwrap();
     let sam = models.segmentation.as_ref().unwrap();
     let reference = reference();
     let cases = reference["sam"].as_array().unwrap();
