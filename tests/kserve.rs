@@ -1,7 +1,8 @@
 //! The remote backend against a real KServe server (PyPI `kserve` 0.21, `ModelServer`),
-//! serving relative geometry and metric depth from a dataset's artifacts
-//! (`scripts/kserve_artifacts.py`): `la3d label` with those remote models gives the boxes
-//! the artifacts run gives, with the binary tensor extension and with JSON.
+//! serving every capability from a dataset's artifacts (`scripts/kserve_artifacts.py`):
+//! `la3d label` with those remote models gives the boxes the artifacts run gives, with the
+//! binary tensor extension and with JSON; the same for box-prompted masks of an
+//! Omni3D-style input; the matcher's answer is read as the server wrote it.
 //!
 //! The server needs a Python with `kserve`: `LA3D_KSERVE_PYTHON`, else the venv
 //! `scripts/test` makes at `.cache/venv-kserve`. Without one the test fails saying so,
@@ -81,14 +82,29 @@ fn png_dataset(dir: &Path) {
     std::fs::write(path, serde_json::to_vec(&coco).unwrap()).unwrap();
 }
 
+/// `la3d label` on the dataset's COCO file with its artifacts, and `args` besides.
 fn label(dir: &Path, out: &str, models: Option<&Path>) -> Value {
+    let artifacts = dir.join("artifacts");
+    let coco = dir.join("instances.json");
+    label_with(
+        dir,
+        out,
+        models,
+        &[
+            "--coco".as_ref(),
+            coco.as_os_str(),
+            "--artifacts".as_ref(),
+            artifacts.as_os_str(),
+        ],
+    )
+}
+
+fn label_with(dir: &Path, out: &str, models: Option<&Path>, args: &[&std::ffi::OsStr]) -> Value {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_la3d"));
-    cmd.args(["label", "--quiet", "--coco"])
-        .arg(dir.join("instances.json"))
+    cmd.args(["label", "--quiet"])
+        .args(args)
         .arg("--images")
         .arg(dir.join("images"))
-        .arg("--artifacts")
-        .arg(dir.join("artifacts"))
         .arg("--out")
         .arg(dir.join(out));
     if let Some(m) = models {
@@ -142,6 +158,8 @@ fn label_with_models_behind_a_real_kserve_server_gives_the_artifacts_boxes() {
             .arg(dir.join("images"))
             .arg("--artifacts")
             .arg(dir.join("artifacts"))
+            .arg("--coco")
+            .arg(dir.join("instances.json"))
             .args(["--port", &port.to_string()])
             .stdout(Stdio::null())
             .stderr(log)
@@ -159,59 +177,117 @@ fn label_with_models_behind_a_real_kserve_server_gives_the_artifacts_boxes() {
     }
     let reference = corners_by_id(&label(&dir, "artifacts.json", None));
     assert!(reference.len() >= 3, "{reference:?}");
-    for binary in [true, false] {
-        let models = dir.join(format!("models-{binary}.toml"));
-        let section = |name: &str, model: &str| {
-            format!(
-                "[{name}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \"{model}\"\nretries = 0\nbinary_data = {binary}\n"
-            )
-        };
-        std::fs::write(
-            &models,
-            section("relative_geometry", "relative") + &section("metric_depth", "metric"),
+    let section = |name: &str, model: &str, binary: bool| {
+        format!(
+            "[{name}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \"{model}\"\nretries = 0\nbinary_data = {binary}\n"
         )
-        .unwrap();
+    };
+    let depth_sections = |binary| {
+        section("relative_geometry", "relative", binary)
+            + &section("metric_depth", "metric", binary)
+    };
+    for binary in [true, false] {
+        // Depth from the server, the meshes and matches from the artifacts folder.
+        let models = dir.join(format!("models-{binary}.toml"));
+        std::fs::write(&models, depth_sections(binary)).unwrap();
         let remote = corners_by_id(&label(
             &dir,
             &format!("remote-{binary}.json"),
             Some(&models),
         ));
-        assert_eq!(
-            remote.iter().map(|r| r.0).collect::<Vec<_>>(),
-            reference.iter().map(|r| r.0).collect::<Vec<_>>()
+        assert_same_boxes(&remote, &reference, &format!("depth, binary {binary}"));
+    }
+
+    // Every capability from the server and no artifacts folder at all: super-resolution,
+    // amodal completion, elevation and the mesh on each object's crop. Without a matcher the
+    // pose comes from the heading search, so the reference runs that way too.
+    let coco = dir.join("instances.json");
+    let heading_reference = corners_by_id(&label_with(
+        &dir,
+        "artifacts-headings.json",
+        None,
+        &[
+            "--coco".as_ref(),
+            coco.as_os_str(),
+            "--artifacts".as_ref(),
+            dir.join("artifacts").as_os_str(),
+            "--model-free-pose".as_ref(),
+        ],
+    ));
+    assert_eq!(heading_reference.len(), reference.len());
+    for binary in [true, false] {
+        let models = dir.join(format!("all-{binary}.toml"));
+        let all = depth_sections(binary)
+            + &section("super_resolution", "super_resolution", binary)
+            + &section("amodal_completion", "amodal", binary)
+            + &section("elevation", "elevation", binary)
+            + &section("image_to_3d", "image_to_3d", binary);
+        std::fs::write(&models, all).unwrap();
+        let remote = corners_by_id(&label_with(
+            &dir,
+            &format!("all-{binary}.json"),
+            Some(&models),
+            &[
+                "--coco".as_ref(),
+                coco.as_os_str(),
+                "--model-free-pose".as_ref(),
+            ],
+        ));
+        assert_same_boxes(
+            &remote,
+            &heading_reference,
+            &format!("every capability, binary {binary}"),
         );
-        for ((id, ours), (_, theirs)) in remote.iter().zip(&reference) {
-            // K travels normalised (FP64) and comes back through la3d's conversion: a
-            // last-digit change, which the pose solve carries to 3.6e-6 m at worst (measured).
-            let worst = ours
-                .iter()
-                .zip(theirs)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f64::max);
-            eprintln!("binary {binary}, annotation {id}: corners within {worst:e} m");
-            assert!(
-                worst < 1e-5,
-                "binary {binary}, annotation {id}: corners off by {worst} m"
+    }
+
+    // An Omni3D-style input: each box's mask from the server's segmentation model (BOOL
+    // masks), the file's K; the boxes are the COCO run's.
+    let boxes = omni3d_boxes(&dir);
+    let models = dir.join("segmentation.toml");
+    std::fs::write(&models, section("segmentation", "segmentation", true)).unwrap();
+    let remote = corners_by_id(&label_with(
+        &dir,
+        "omni3d.json",
+        Some(&models),
+        &[
+            "--omni3d".as_ref(),
+            boxes.as_os_str(),
+            "--artifacts".as_ref(),
+            dir.join("artifacts").as_os_str(),
+        ],
+    ));
+    assert_same_boxes(&remote, &reference, "segmentation");
+
+    // The matcher's answer, both ways: the server's fixed 4 x 4 grid of size fractions.
+    let query = image::RgbImage::from_pixel(40, 30, image::Rgb([200, 10, 10]));
+    let reference_image = image::RgbImage::from_pixel(64, 48, image::Rgb([10, 200, 10]));
+    for binary in [true, false] {
+        let matcher = remote_model(port, "matcher", binary);
+        let matches =
+            la3d_models::MatcherModel::matches(&matcher, &query, &reference_image).unwrap();
+        assert_eq!(matches.len(), 16, "binary {binary}");
+        for (i, m) in matches.iter().enumerate() {
+            let (u, v) = ((i % 4) as f64 + 0.5, (i / 4) as f64 + 0.5);
+            assert_eq!(
+                m.query_px,
+                [u * 10.0, v * 7.5],
+                "binary {binary}, match {i}"
+            );
+            assert_eq!(
+                m.reference_px,
+                [u * 16.0, v * 12.0],
+                "binary {binary}, match {i}"
             );
         }
     }
+
     // What one depth map costs on the wire, both ways (deterministic byte counts).
     let image = image::open(dir.join("images/000001.png"))
         .unwrap()
         .to_rgb8();
     let mut received = Vec::new();
     for binary in [true, false] {
-        let model = RemoteModel::new(RemoteConfig {
-            url: format!("http://127.0.0.1:{port}"),
-            model: "relative".into(),
-            version: None,
-            timeout_s: 60.0,
-            retries: 0,
-            backoff_ms: 10,
-            factor: 4,
-            binary_data: binary,
-        })
-        .unwrap();
+        let model = remote_model(port, "relative", binary);
         let answer = model.relative_geometry(&image).unwrap();
         assert_eq!(answer.depth.width, image.width());
         received.push(
@@ -232,4 +308,76 @@ fn label_with_models_behind_a_real_kserve_server_gives_the_artifacts_boxes() {
     assert!(received[0] < plane + 4096, "{received:?}");
     assert!(received[1] > 2 * received[0], "{received:?}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+fn remote_model(port: u16, model: &str, binary: bool) -> RemoteModel {
+    RemoteModel::new(RemoteConfig {
+        url: format!("http://127.0.0.1:{port}"),
+        model: model.into(),
+        version: None,
+        timeout_s: 60.0,
+        retries: 0,
+        backoff_ms: 10,
+        factor: 4,
+        binary_data: binary,
+    })
+    .unwrap()
+}
+
+fn assert_same_boxes(remote: &[(u64, Vec<f64>)], reference: &[(u64, Vec<f64>)], what: &str) {
+    assert_eq!(
+        remote.iter().map(|r| r.0).collect::<Vec<_>>(),
+        reference.iter().map(|r| r.0).collect::<Vec<_>>(),
+        "{what}"
+    );
+    for ((id, ours), (_, theirs)) in remote.iter().zip(reference) {
+        // K travels normalised (FP64) and comes back through la3d's conversion: a
+        // last-digit change, which the pose solve carries to 5.2e-6 m at worst (measured).
+        let worst = ours
+            .iter()
+            .zip(theirs)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        eprintln!("{what}, annotation {id}: corners within {worst:e} m");
+        assert!(
+            worst < 1e-5,
+            "{what}, annotation {id}: corners off by {worst} m"
+        );
+    }
+}
+
+/// The dataset as an Omni3D-style file: each image's K from its cam_params.json, each
+/// annotation's COCO box, no masks.
+fn omni3d_boxes(dir: &Path) -> PathBuf {
+    let coco: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("instances.json")).unwrap()).unwrap();
+    let images: Vec<Value> = coco["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|im| {
+            let name = im["file_name"].as_str().unwrap();
+            let stem = Path::new(name).file_stem().unwrap().to_string_lossy();
+            let cam: Value = serde_json::from_slice(
+                &std::fs::read(dir.join("artifacts").join(&*stem).join("cam_params.json")).unwrap(),
+            )
+            .unwrap();
+            serde_json::json!({"id": im["id"], "file_path": name, "width": im["width"],
+                "height": im["height"], "K": cam["K"]})
+        })
+        .collect();
+    let annotations: Vec<Value> = coco["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| {
+            serde_json::json!({"id": a["id"], "image_id": a["image_id"],
+                "category_id": a["category_id"], "bbox": a["bbox"]})
+        })
+        .collect();
+    let path = dir.join("boxes.json");
+    let boxes = serde_json::json!({"images": images, "categories": coco["categories"],
+        "annotations": annotations});
+    std::fs::write(&path, serde_json::to_vec(&boxes).unwrap()).unwrap();
+    path
 }

@@ -1,23 +1,19 @@
 //! The models file (TOML): which backend serves each capability. A capability left out
 //! keeps its default: depth, elevation and meshes from the artifacts folder, Lanczos
-//! super-resolution, no amodal completion, no matcher.
+//! super-resolution, no amodal completion, no matcher, no segmentation.
 //!
 //! ```toml
 //! onnxruntime = "/opt/onnxruntime/libonnxruntime.so"   # optional; else ORT_DYLIB_PATH
 //!
 //! [relative_geometry]
 //! backend = "onnx"
-//! model = "moge.onnx"            # relative to this file
-//! input = "image"
-//! output = "points"
-//! output_kind = "point_map"      # depth | inverse_depth | point_map
-//! intrinsics_output = "intrinsics"
-//! size = [518, 518]
+//! model = "moge-2-vits.onnx"     # relative to this file
+//! preset = "moge-2"              # the export's inputs, outputs and post-processing
 //!
 //! [metric_depth]
 //! backend = "remote"
 //! url = "http://triton:8000"
-//! model = "depth_pro"
+//! model = "metric3d"
 //!
 //! [image_to_3d]
 //! backend = "remote"
@@ -88,13 +84,14 @@ pub enum ArtifactOrRemote {
     Remote(RemoteConfig),
 }
 
-/// Box-prompted segmentation: absent, or SAM in ONNX Runtime.
+/// Box-prompted segmentation: absent, SAM in ONNX Runtime, or a remote model.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(tag = "backend", rename_all = "snake_case")]
 pub enum SegmentationBackend {
     #[default]
     None,
     Onnx(crate::onnx::SamConfig),
+    Remote(RemoteConfig),
 }
 
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
@@ -371,13 +368,16 @@ impl Models {
                 Some(remote(c).map_err(section("matcher"))? as Arc<dyn MatcherModel>)
             }
         };
-        let segmentation = match &config.segmentation {
-            SegmentationBackend::None => None,
-            SegmentationBackend::Onnx(c) => Some(Arc::new(
-                crate::onnx::OnnxSam::load(c.clone(), lib).map_err(section("segmentation"))?,
-            )
-                as Arc<dyn crate::SegmentationModel>),
-        };
+        let segmentation =
+            match &config.segmentation {
+                SegmentationBackend::None => None,
+                SegmentationBackend::Onnx(c) => Some(Arc::new(
+                    crate::onnx::OnnxSam::load(c.clone(), lib).map_err(section("segmentation"))?,
+                )
+                    as Arc<dyn crate::SegmentationModel>),
+                SegmentationBackend::Remote(c) => Some(remote(c).map_err(section("segmentation"))?
+                    as Arc<dyn crate::SegmentationModel>),
+            };
         Ok(Self {
             relative_geometry,
             metric_depth,

@@ -13,6 +13,7 @@
 //! | elevation         | `image` (RGBA)                           | `elevation_deg` FP32 [1]                   |
 //! | image to 3D       | `image` (RGBA)                           | `mesh` BYTES [1], GLB                      |
 //! | matcher           | `query`, `reference`                     | `matches` FP32 [N, 4]: query u, v, reference u, v |
+//! | segmentation      | `image`, `boxes` FP32 [N, 4] (x0, y0, x1, y1) | `masks` BOOL, UINT8 or FP32 [N, H, W] (FP32: logits, inside above 0); `scores` FP32 [N], optional |
 //!
 //! Images travel as BYTES tensors of shape [1] holding a PNG, base64-encoded in the JSON
 //! (marked `"content_type": "base64"` in the tensor's parameters, MLServer's convention);
@@ -29,9 +30,9 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::{
-    AmodalCompletionModel, DepthMap, ElevationModel, ImageTo3dModel, MatcherModel, MetricDepth,
-    MetricDepthModel, ModelError, PixelMatch, RelativeGeometry, RelativeGeometryModel, RgbImage,
-    RgbaImage, SuperResolutionModel,
+    AmodalCompletionModel, BoxMask, DepthMap, ElevationModel, ImageTo3dModel, MatcherModel,
+    MetricDepth, MetricDepthModel, ModelError, PixelMatch, RelativeGeometry, RelativeGeometryModel,
+    RgbImage, RgbaImage, SegmentationModel, SuperResolutionModel,
 };
 
 fn default_timeout_s() -> f64 {
@@ -509,6 +510,65 @@ impl RemoteModel {
         })
     }
 
+    /// A BOOL, UINT8 or FP32 output as inside / outside (FP32 are logits, as SAM's
+    /// `mask_threshold` of 0 reads them).
+    fn inside(
+        &self,
+        outputs: &HashMap<String, OutputTensor>,
+        name: &str,
+    ) -> Result<(Vec<usize>, Vec<bool>), ModelError> {
+        let Some(t) = outputs.get(name) else {
+            return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
+        };
+        match t.datatype.as_str() {
+            "FP32" | "FP64" => {
+                let (shape, v) = self.floats(outputs, name)?;
+                return Ok((shape, v.into_iter().map(|x| x > 0.0).collect()));
+            }
+            "BOOL" | "UINT8" => {}
+            other => {
+                return Err(ModelError::bad(
+                    &self.name,
+                    format!("output `{name}`: datatype {other}, expected BOOL, UINT8 or FP32"),
+                ))
+            }
+        }
+        let count = t
+            .shape
+            .iter()
+            .try_fold(1usize, |n, d| n.checked_mul(*d))
+            .unwrap_or(usize::MAX);
+        let values = match &t.raw {
+            Some(raw) if raw.len() == count => raw.iter().map(|b| *b != 0).collect(),
+            Some(raw) => {
+                return Err(ModelError::bad(
+                    &self.name,
+                    format!(
+                        "output `{name}`: {} binary bytes for {count} {} values",
+                        raw.len(),
+                        t.datatype
+                    ),
+                ))
+            }
+            None => t
+                .data
+                .iter()
+                .map(|v| match v {
+                    Value::Bool(b) => Some(*b),
+                    Value::Number(n) => n.as_f64().map(|x| x != 0.0),
+                    _ => None,
+                })
+                .collect::<Option<Vec<bool>>>()
+                .ok_or_else(|| {
+                    ModelError::bad(
+                        &self.name,
+                        format!("output `{name}`: a value is not a boolean or a number"),
+                    )
+                })?,
+        };
+        Ok((t.shape.clone(), values))
+    }
+
     fn decode_image(&self, png: &[u8], output: &str) -> Result<image::DynamicImage, ModelError> {
         image::load_from_memory(png).map_err(|e| {
             ModelError::bad(&self.name, format!("output `{output}`: not an image: {e}"))
@@ -683,6 +743,78 @@ impl MatcherModel for RemoteModel {
             .map(|m| PixelMatch {
                 query_px: [f64::from(m[0]), f64::from(m[1])],
                 reference_px: [f64::from(m[2]), f64::from(m[3])],
+            })
+            .collect())
+    }
+}
+
+impl SegmentationModel for RemoteModel {
+    fn segment_boxes(
+        &self,
+        image: &RgbImage,
+        boxes: &[[f64; 4]],
+    ) -> Result<Vec<BoxMask>, ModelError> {
+        if boxes.is_empty() {
+            return Ok(Vec::new());
+        }
+        let bytes = png(image);
+        let data = boxes.iter().flatten().map(|v| *v as f32).collect();
+        let out = self.infer(
+            &[
+                ("image", Input::Png(&bytes)),
+                (
+                    "boxes",
+                    Input::Fp32 {
+                        shape: vec![boxes.len(), 4],
+                        data,
+                    },
+                ),
+            ],
+            &["masks"],
+        )?;
+        let (shape, inside) = self.inside(&out, "masks")?;
+        let (w, h) = (image.width() as usize, image.height() as usize);
+        // [N, H, W], or SAM's [N, 1, H, W].
+        let core: Vec<usize> = match shape.split_first() {
+            Some((n, rest)) => std::iter::once(*n)
+                .chain(rest.iter().copied().skip_while(|d| *d == 1))
+                .collect(),
+            None => Vec::new(),
+        };
+        if core != [boxes.len(), h, w] {
+            return Err(ModelError::bad(
+                &self.name,
+                format!(
+                    "output `masks`: shape {shape:?}, expected [{}, {h}, {w}] (one mask per box at the image's size)",
+                    boxes.len()
+                ),
+            ));
+        }
+        let scores = match out.get("scores") {
+            None => vec![1.0; boxes.len()],
+            Some(_) => {
+                let (_, s) = self.fp32(&out, "scores")?;
+                if s.len() != boxes.len() {
+                    return Err(ModelError::bad(
+                        &self.name,
+                        format!(
+                            "output `scores`: {} values for {} boxes",
+                            s.len(),
+                            boxes.len()
+                        ),
+                    ));
+                }
+                s
+            }
+        };
+        Ok(inside
+            .chunks_exact(w * h)
+            .zip(scores)
+            .map(|(m, score)| BoxMask {
+                width: image.width(),
+                height: image.height(),
+                inside: m.to_vec(),
+                score,
             })
             .collect())
     }

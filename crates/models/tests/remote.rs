@@ -10,7 +10,8 @@ use la3d_geometry::mesh::{box_mesh, mesh_from_gltf, mesh_to_glb, no_external_res
 use la3d_models::remote::{png, RemoteConfig, RemoteModel};
 use la3d_models::{
     AmodalCompletionModel, ElevationModel, ImageTo3dModel, MatcherModel, MetricDepthModel,
-    ModelError, RelativeGeometryModel, RgbImage, RgbaImage, SuperResolutionModel,
+    ModelError, RelativeGeometryModel, RgbImage, RgbaImage, SegmentationModel,
+    SuperResolutionModel,
 };
 use la3d_testkit::kserve::{
     bytes_output, fp32_output, image_input, input, spawn_kserve, Answer, KserveServer,
@@ -115,6 +116,53 @@ fn answer(memory: &Memory, model: &str, body: &Value) -> Answer {
                 r.height() as f32,
             ];
             one(fp32_output("matches", &[2, 4], &data))
+        }
+        "segment_bool" | "segment_logits" | "segment_short" => {
+            let img = image_input(body, "image").to_rgb8();
+            let (w, h) = (img.width() as usize, img.height() as usize);
+            let boxes: Vec<f64> = input(body, "boxes")
+                .and_then(|b| b["data"].as_array())
+                .map(|d| d.iter().filter_map(Value::as_f64).collect())
+                .unwrap_or_default();
+            // Inside: the pixel centres within the box.
+            let inside = |b: &[f64], x: usize, y: usize| {
+                let (x, y) = (x as f64, y as f64);
+                x >= b[0] && x <= b[2] && y >= b[1] && y <= b[3]
+            };
+            let n = boxes.len() / 4;
+            let cells = |b: &[f64]| -> Vec<bool> {
+                (0..h)
+                    .flat_map(|y| (0..w).map(move |x| (x, y)))
+                    .map(|(x, y)| inside(b, x, y))
+                    .collect()
+            };
+            match model {
+                "segment_bool" => one(
+                    json!({"name": "masks", "shape": [n, h, w], "datatype": "BOOL",
+                    "data": boxes.chunks(4).flat_map(cells).collect::<Vec<bool>>()}),
+                ),
+                "segment_logits" => Answer::Outputs(vec![
+                    fp32_output(
+                        "masks",
+                        &[n, 1, h, w],
+                        &boxes
+                            .chunks(4)
+                            .flat_map(cells)
+                            .map(|i| if i { 3.5 } else { -2.0 })
+                            .collect::<Vec<f32>>(),
+                    ),
+                    fp32_output(
+                        "scores",
+                        &[n],
+                        &(0..n).map(|i| 0.5 + i as f32 / 10.0).collect::<Vec<f32>>(),
+                    ),
+                ]),
+                _ => one(fp32_output(
+                    "masks",
+                    &[n, h, w - 1],
+                    &vec![0.0; n * h * (w - 1)],
+                )),
+            }
         }
         other => Answer::Status(404, format!("unknown model {other}")),
     }
@@ -307,6 +355,53 @@ fn a_slow_server_times_out() {
         started.elapsed() < Duration::from_secs(2),
         "{:?}",
         started.elapsed()
+    );
+}
+
+/// Box-prompted segmentation: the boxes travel as FP32 [N, 4], masks come back as BOOL or
+/// as FP32 logits (SAM's [N, 1, H, W]) with optional scores.
+#[test]
+fn box_prompted_masks_come_back_as_booleans_or_logits() {
+    let (server, _) = spawn_server();
+    let url = server.url.clone();
+    let img = noise_image(12, 7);
+    let boxes = [[1.0, 2.0, 4.0, 5.0], [6.0, 0.0, 11.0, 3.0]];
+    let want = |b: &[f64; 4]| -> Vec<bool> {
+        (0..7)
+            .flat_map(|y| (0..12).map(move |x| (x, y)))
+            .map(|(x, y)| {
+                let (x, y) = (f64::from(x), f64::from(y));
+                x >= b[0] && x <= b[2] && y >= b[1] && y <= b[3]
+            })
+            .collect()
+    };
+    for name in ["segment_bool", "segment_logits"] {
+        let masks = model(&url, name).segment_boxes(&img, &boxes).unwrap();
+        assert_eq!(masks.len(), 2, "{name}");
+        for ((m, b), area) in masks.iter().zip(&boxes).zip([16, 24]) {
+            assert_eq!((m.width, m.height), (12, 7), "{name}");
+            assert_eq!(m.inside, want(b), "{name}");
+            assert_eq!(m.inside.iter().filter(|i| **i).count(), area, "{name}");
+        }
+        let scores: Vec<f32> = masks.iter().map(|m| m.score).collect();
+        let expected = if name == "segment_bool" {
+            vec![1.0, 1.0]
+        } else {
+            vec![0.5, 0.6]
+        };
+        assert_eq!(scores, expected, "{name}");
+    }
+    assert!(model(&url, "segment_bool")
+        .segment_boxes(&img, &[])
+        .unwrap()
+        .is_empty());
+    let err = model(&url, "segment_short")
+        .segment_boxes(&img, &boxes)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("output `masks`") && err.contains("expected [2, 7, 12]"),
+        "{err}"
     );
 }
 
