@@ -316,7 +316,10 @@ impl Models {
             let metric = match c.output_kind {
                 DenseOutput::AffinePointMap => c.metric_scale_output.is_some(),
                 DenseOutput::AffineDisparity | DenseOutput::AffineDepth => false,
-                DenseOutput::Depth | DenseOutput::InverseDepth | DenseOutput::PointMap => true,
+                DenseOutput::Depth
+                | DenseOutput::InverseDepth
+                | DenseOutput::PointMap
+                | DenseOutput::CanonicalInverseDepth => true,
             };
             if !metric {
                 return Err(ModelError::config(

@@ -17,8 +17,8 @@ use ort::value::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::resample::{
-    image_to_nchw, image_to_nchw_cubic, keep_aspect_lower_bound, nchw_to_image, resample_map,
-    Normalisation,
+    image_to_nchw, image_to_nchw_bilinear, image_to_nchw_cubic, keep_aspect_lower_bound,
+    nchw_to_image, resample_map, Normalisation,
 };
 use crate::{
     DepthMap, MetricDepth, MetricDepthModel, ModelError, RelativeGeometry, RelativeGeometryModel,
@@ -69,6 +69,12 @@ pub enum DenseOutput {
     AffineDisparity,
     /// Depth up to a scale and a shift; aligned by the scene stage.
     AffineDepth,
+    /// Depth Pro's network output: inverse depth for a canonical focal length, made metric
+    /// with the focal length (the one given, else the `fov_output`'s field of view, degrees,
+    /// as `0.5 W / tan(fov / 2)`): `W / f` times it is inverse depth, resized to the image
+    /// and inverted after clamping to [1e-4, 1e4], as Depth Pro's `infer()` and
+    /// transformers' `post_process_depth_estimation` do.
+    CanonicalInverseDepth,
 }
 
 /// How the image is brought to the model's `size`.
@@ -92,6 +98,9 @@ pub enum InputFilter {
     Triangle,
     /// OpenCV's `INTER_CUBIC` on the normalised float image (Depth Anything's).
     Cubic,
+    /// PyTorch's `interpolate(mode="bilinear", align_corners=False)` on the normalised float
+    /// image, without antialiasing (Depth Pro's image processor).
+    Bilinear,
 }
 
 /// How the output is resampled to the image's size.
@@ -153,6 +162,12 @@ pub enum Preset {
     /// `depth` [1, H, W] holding affine-invariant disparity.
     #[serde(rename = "depth-anything-v2")]
     DepthAnythingV2,
+    /// Depth Pro as transformers' `DepthProForDepthEstimation` exports:
+    /// `pixel_values` [1, 3, 1536, 1536] normalised to [-1, 1] after a bilinear resize;
+    /// `predicted_depth` (canonical inverse depth) and `field_of_view` (degrees). Metric,
+    /// with its own focal length when none is given.
+    #[serde(rename = "depth-pro")]
+    DepthPro,
 }
 
 impl Preset {
@@ -185,6 +200,18 @@ impl Preset {
                 mean: Some(IMAGENET_MEAN),
                 std: Some(IMAGENET_STD),
                 ..names("image", "depth", DenseOutput::AffineDisparity)
+            },
+            Preset::DepthPro => DenseSpec {
+                size: Some([1536, 1536]),
+                input_filter: Some(InputFilter::Bilinear),
+                mean: Some([0.5; 3]),
+                std: Some([0.5; 3]),
+                fov_output: Some("field_of_view".into()),
+                ..names(
+                    "pixel_values",
+                    "predicted_depth",
+                    DenseOutput::CanonicalInverseDepth,
+                )
             },
         }
     }
@@ -226,6 +253,9 @@ pub struct DenseConfig {
     pub mask_threshold: f32,
     /// A scalar output multiplying the depth (MoGe-2's `metric_scale`).
     pub metric_scale_output: Option<String>,
+    /// A scalar output of the horizontal field of view, degrees (Depth Pro's), for
+    /// `canonical_inverse_depth` when no focal length is given.
+    pub fov_output: Option<String>,
     /// Inputs fed the same value on every run.
     pub constants: BTreeMap<String, Constant>,
     /// `[W, H]` the model takes; the image is resized to it and the output resized back.
@@ -261,6 +291,7 @@ pub struct DenseSpec {
     mask_output: Option<String>,
     mask_threshold: Option<f32>,
     metric_scale_output: Option<String>,
+    fov_output: Option<String>,
     constants: Option<BTreeMap<String, Constant>>,
     size: Option<[u32; 2]>,
     resize: Option<ResizeRule>,
@@ -282,7 +313,7 @@ impl TryFrom<DenseSpec> for DenseConfig {
         let hint = if given.preset.is_some() {
             ""
         } else {
-            " (or name a `preset`: moge-1, moge-2, depth-anything-v2)"
+            " (or name a `preset`: moge-1, moge-2, depth-anything-v2, depth-pro)"
         };
         let required = |field: &str, v: Option<String>| {
             v.ok_or_else(|| format!("missing field `{field}`{hint}"))
@@ -300,6 +331,7 @@ impl TryFrom<DenseSpec> for DenseConfig {
             mask_output: given.mask_output.or(base.mask_output),
             mask_threshold: given.mask_threshold.unwrap_or(0.5),
             metric_scale_output: given.metric_scale_output.or(base.metric_scale_output),
+            fov_output: given.fov_output.or(base.fov_output),
             constants: given.constants.or(base.constants).unwrap_or_default(),
             size: given.size.or(base.size),
             resize: given.resize.or(base.resize).unwrap_or_default(),
@@ -319,6 +351,16 @@ impl TryFrom<DenseSpec> for DenseConfig {
             execution_providers: given.execution_providers.unwrap_or_default(),
             preset: given.preset,
         };
+        if config.fov_output.is_some() && config.output_kind != DenseOutput::CanonicalInverseDepth {
+            return Err(format!(
+                "`fov_output` with `{}`: a field of view makes only `canonical_inverse_depth` \
+                 metric",
+                serde_json::to_value(config.output_kind)
+                    .ok()
+                    .and_then(|v| v.as_str().map(String::from))
+                    .unwrap_or_default()
+            ));
+        }
         if config.output_kind == DenseOutput::AffinePointMap && config.intrinsics_output.is_some() {
             return Err(
                 "`intrinsics_output` with `affine_point_map`: the intrinsics are recovered from \
@@ -548,6 +590,9 @@ impl OnnxDense {
             (InputFilter::Cubic, Some(size)) => {
                 image_to_nchw_cubic(image, size, &c.normalisation())
             }
+            (InputFilter::Bilinear, Some(size)) => {
+                image_to_nchw_bilinear(image, size, &c.normalisation())
+            }
             (_, target) => image_to_nchw(image, target, &c.normalisation()),
         };
         let mut inputs =
@@ -635,6 +680,22 @@ impl OnnxDense {
                 *d *= scale;
             }
         }
+        if c.output_kind == DenseOutput::CanonicalInverseDepth {
+            let fov_deg = match (&c.fov_output, output(&c.fov_output)) {
+                (Some(field), Some(fov)) => match fov.values.as_slice() {
+                    [v] => Some(f64::from(*v)),
+                    _ => {
+                        return Err(bad(
+                            field,
+                            format!("shape {:?}: expected one value", fov.dims),
+                        ))
+                    }
+                },
+                _ => None,
+            };
+            return canonical_to_depth(&map, image, focal_px, fov_deg, mask.as_deref())
+                .map_err(|m| bad(c.fov_output.as_deref().unwrap_or(&c.output), m));
+        }
         let affine = matches!(
             c.output_kind,
             DenseOutput::AffineDisparity | DenseOutput::AffineDepth
@@ -681,6 +742,67 @@ impl OnnxDense {
     }
 }
 
+/// Depth Pro's post-processing: canonical inverse depth made metric by the focal length
+/// (given in image pixels, else from the field of view), resized to the image, clamped and
+/// inverted; the intrinsics are that focal length at the image's centre.
+fn canonical_to_depth(
+    map: &DenseMap,
+    image: &RgbImage,
+    focal_px: Option<f64>,
+    fov_deg: Option<f64>,
+    mask: Option<&[bool]>,
+) -> Result<RelativeGeometry, String> {
+    let (w, h) = (f64::from(image.width()), f64::from(image.height()));
+    let focal = match (focal_px, fov_deg) {
+        (Some(f), _) => f,
+        (None, Some(fov)) => 0.5 * w / (0.5 * fov.to_radians()).tan(),
+        (None, None) => {
+            return Err("no focal length given and no `fov_output` to estimate one".into())
+        }
+    };
+    if !(focal.is_finite() && focal > 0.0) {
+        return Err(format!(
+            "the focal length {focal} px (field of view {fov_deg:?} degrees) is not positive"
+        ));
+    }
+    let ratio = w / focal;
+    let inverse: Vec<f32> = map
+        .values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| {
+            if mask.is_some_and(|m| !m[i]) {
+                f32::NAN
+            } else {
+                (f64::from(*v) * ratio) as f32
+            }
+        })
+        .collect();
+    let mut depth = resample_map(
+        &inverse,
+        (map.width, map.height),
+        (image.width(), image.height()),
+        false,
+        f32::is_finite,
+    );
+    for d in &mut depth.values_m {
+        *d = if d.is_finite() {
+            1.0 / d.clamp(1e-4, 1e4)
+        } else {
+            DepthMap::INVALID
+        };
+    }
+    Ok(RelativeGeometry {
+        depth,
+        kind: RelativeKind::Depth,
+        k_normalised: Some([
+            [focal / w, 0.0, 0.5],
+            [0.0, focal / h, 0.5],
+            [0.0, 0.0, 1.0],
+        ]),
+    })
+}
+
 /// A dense output read: per pixel its value (depth, inverse depth turned into depth, or
 /// the raw affine value), and for an affine point map the points themselves.
 struct DenseMap {
@@ -708,7 +830,9 @@ fn dense_map(dims: &[i64], values: &[f32], kind: DenseOutput) -> Result<DenseMap
                 height,
             })
         }
-        DenseOutput::AffineDisparity | DenseOutput::AffineDepth => {
+        DenseOutput::AffineDisparity
+        | DenseOutput::AffineDepth
+        | DenseOutput::CanonicalInverseDepth => {
             let (w, h) = plane_size(dims)?;
             Ok(plain((values.to_vec(), w, h)))
         }
@@ -822,9 +946,18 @@ impl MetricDepthModel for OnnxDense {
         image: &RgbImage,
         focal_px: Option<f64>,
     ) -> Result<MetricDepth, ModelError> {
+        let found = self.infer(image, focal_px)?;
+        let focal_px = if self.config.output_kind == DenseOutput::CanonicalInverseDepth {
+            // The focal length the depth was made metric with, given or estimated.
+            found
+                .k_normalised
+                .map(|k| k[0][0] * f64::from(image.width()))
+        } else {
+            focal_px.filter(|_| self.config.focal_input.is_some())
+        };
         Ok(MetricDepth {
-            depth: self.infer(image, focal_px)?.depth,
-            focal_px: focal_px.filter(|_| self.config.focal_input.is_some()),
+            depth: found.depth,
+            focal_px,
         })
     }
 }
@@ -837,6 +970,7 @@ impl DenseConfig {
         names.extend(self.intrinsics_output.clone());
         names.extend(self.mask_output.clone());
         names.extend(self.metric_scale_output.clone());
+        names.extend(self.fov_output.clone());
         names
     }
 
@@ -1072,6 +1206,44 @@ mod tests {
                 assert!(pair[0] + tile >= pair[1] + overlap, "overlap {s:?}");
             }
         }
+    }
+
+    /// Depth Pro's post-processing on a known map: a constant canonical inverse depth `c`
+    /// with focal `f` on a `W`-wide image is depth `f / (W c)`; without a focal the field of
+    /// view gives it; neither is an error; a field of view on another kind is refused.
+    #[test]
+    fn canonical_inverse_depth_is_made_metric_by_the_focal_length() {
+        let map = DenseMap {
+            values: vec![0.5; 4],
+            points: None,
+            width: 2,
+            height: 2,
+        };
+        let image = RgbImage::new(200, 100);
+        let g = canonical_to_depth(&map, &image, Some(400.0), None, None).unwrap();
+        assert!(g.depth.values_m.iter().all(|d| (d - 4.0).abs() < 1e-6));
+        assert_eq!(g.k_normalised.unwrap()[0][0], 2.0);
+        // A 90-degree field of view: f = W / 2.
+        let g = canonical_to_depth(&map, &image, None, Some(90.0), None).unwrap();
+        assert!(g.depth.values_m.iter().all(|d| (d - 1.0).abs() < 1e-6));
+        assert!((g.k_normalised.unwrap()[1][1] - 1.0).abs() < 1e-12);
+        // Zero inverse depth is clamped (1e4 m), a masked pixel invalid.
+        let zeros = DenseMap {
+            values: vec![0.0; 4],
+            ..map
+        };
+        let g = canonical_to_depth(&zeros, &image, Some(100.0), None, Some(&[true; 4])).unwrap();
+        assert!(g.depth.values_m.iter().all(|d| *d == 1e4));
+        assert!(canonical_to_depth(&zeros, &image, None, None, None)
+            .unwrap_err()
+            .contains("no focal length"));
+        assert!(canonical_to_depth(&zeros, &image, None, Some(0.0), None).is_err());
+        let spec: DenseSpec = toml::from_str(
+            "model = \"m.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"depth\"\nfov_output = \"fov\"\n",
+        )
+        .unwrap();
+        let err = DenseConfig::try_from(spec).unwrap_err();
+        assert!(err.contains("`fov_output` with `depth`"), "{err}");
     }
 
     #[test]

@@ -76,6 +76,22 @@ pub fn image_to_nchw_cubic(
     (out, size.0, size.1)
 }
 
+/// The image as a `[1, 3, H, W]` tensor normalised, then each plane resized as PyTorch's
+/// `interpolate(mode="bilinear", align_corners=False, antialias=False)` does (Depth Pro's
+/// processor; normalising first is the same, the weights summing to 1).
+pub fn image_to_nchw_bilinear(
+    image: &RgbImage,
+    size: (u32, u32),
+    norm: &Normalisation,
+) -> (Vec<f32>, u32, u32) {
+    let mut out = Vec::with_capacity(3 * size.0 as usize * size.1 as usize);
+    for c in 0..3 {
+        let plane: Vec<f32> = image.pixels().map(|p| norm.apply(p.0[c], c)).collect();
+        out.extend(resample_map(&plane, image.dimensions(), size, false, |_| true).values_m);
+    }
+    (out, size.0, size.1)
+}
+
 /// OpenCV's cubic weights (`interpolateCubic`, A = -0.75), in float32 as OpenCV computes them.
 fn cubic_weights(x: f32) -> [f64; 4] {
     const A: f32 = -0.75;

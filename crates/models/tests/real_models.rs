@@ -8,7 +8,9 @@
 //! through ONNX Runtime the depth agrees to 5.1e-6 relative at worst (held to 5e-5), the
 //! points to 3.0e-5 of z (2e-4), the intrinsics to 5e-5, and the mask is the same pixels;
 //! float16 outputs give a median depth error of 0.85 % (held to 2 %). Depth Anything V2's
-//! disparity agrees with `infer_image()`'s to 4.2e-7 relative (held to 1e-5). SAM's box
+//! disparity agrees with `infer_image()`'s to 4.2e-7 relative (held to 1e-4). Depth Pro's
+//! metric depth agrees with `post_process_depth_estimation`'s to 4.8e-5 relative (held to
+//! 1e-4), its focal length to 6.5e-8 (held to 1e-5). SAM's box
 //! masks differ from `SamPredictor`'s in at most 0.09 % of the pixels (held to 0.2 %), its
 //! scores by 1.5e-5 (held to 1e-4).
 
@@ -321,6 +323,85 @@ fn a_depth_anything_v2_export_gives_the_disparity_of_infer_image() {
             "image {i}: disparity off by {worst:e} relative"
         );
     }
+}
+
+/// Depth Pro (transformers' port) through the `depth-pro` preset as metric depth: with no
+/// focal length the depth of `post_process_depth_estimation` and its focal length from the
+/// field of view; with one given, the depth ml-depth-pro's `infer(f_px=...)` makes.
+#[test]
+fn a_depth_pro_export_gives_the_metric_depth_and_focal_of_its_post_processing() {
+    let Some(onnx) = onnx_setup() else {
+        return;
+    };
+    let reference = reference();
+    let side = reference["depth_pro"]["side"].as_u64().unwrap();
+    let models = load_models(
+        &onnx.library,
+        &format!(
+            "[metric_depth]\nbackend = \"onnx\"\npreset = \"depth-pro\"\nmodel = \"{}\"\nsize = [{side}, {side}]\n",
+            fixtures().join("depth_pro.onnx").display()
+        ),
+    );
+    let model = models.metric_depth.as_ref().unwrap();
+    let worst_relative = |ours: &[f32], want: &[f64]| {
+        assert_eq!(ours.len(), want.len());
+        ours.iter()
+            .zip(want)
+            .map(|(a, b)| (f64::from(*a) - b).abs() / b.abs())
+            .fold(0.0f64, f64::max)
+    };
+    for (i, r) in reference["depth_pro"]["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .enumerate()
+    {
+        let img = image(r["image"].as_str().unwrap());
+        let estimated = model.metric_depth(&img, None).unwrap();
+        let focal = estimated.focal_px.unwrap();
+        let want_focal = r["focal_length_px"].as_f64().unwrap();
+        let (_, want) = npy(&format!("depth_pro_{i}_depth.npy"));
+        let worst = worst_relative(&estimated.depth.values_m, &want);
+        eprintln!(
+            "Depth Pro image {i}: depth {worst:e} relative, focal {focal} px against {want_focal}"
+        );
+        assert!(worst < 1e-4, "image {i}: depth off by {worst:e} relative");
+        assert!(
+            (focal - want_focal).abs() / want_focal < 1e-5,
+            "image {i}: focal {focal} against {want_focal}"
+        );
+        let given = r["given_focal_px"].as_f64().unwrap();
+        let with_focal = model.metric_depth(&img, Some(given)).unwrap();
+        assert_eq!(with_focal.focal_px, Some(given));
+        let (_, want) = npy(&format!("depth_pro_{i}_depth_given_focal.npy"));
+        let worst = worst_relative(&with_focal.depth.values_m, &want);
+        eprintln!("Depth Pro image {i}: depth with focal {given} px {worst:e} relative");
+        assert!(
+            worst < 1e-4,
+            "image {i}: depth with a focal off by {worst:e} relative"
+        );
+    }
+    // As relative geometry the export gives its intrinsics too (the estimated focal).
+    let as_relative = load_models(
+        &onnx.library,
+        &format!(
+            "[relative_geometry]\nbackend = \"onnx\"\npreset = \"depth-pro\"\nmodel = \"{}\"\nsize = [{side}, {side}]\n",
+            fixtures().join("depth_pro.onnx").display()
+        ),
+    );
+    let img = image("image_0.png");
+    let g = as_relative
+        .relative_geometry
+        .as_ref()
+        .unwrap()
+        .relative_geometry(&img)
+        .unwrap();
+    let k = g.k_normalised.unwrap();
+    let want_focal = reference["depth_pro"]["images"][0]["focal_length_px"]
+        .as_f64()
+        .unwrap();
+    assert!((k[0][0] * f64::from(img.width()) - want_focal).abs() / want_focal < 1e-5);
+    assert_eq!((k[0][2], k[1][2]), (0.5, 0.5));
 }
 
 /// SAM through la3d's ONNX backend (`[segmentation]`, the encoder and the prompt decoder
