@@ -34,6 +34,7 @@ fn dense(setup: &OnnxSetup, file: &str, output: &str, kind: DenseOutput) -> Dens
         mask_output: None,
         mask_threshold: 0.5,
         metric_scale_output: None,
+        fov_output: None,
         constants: Default::default(),
         size: None,
         resize: Default::default(),
