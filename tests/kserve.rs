@@ -101,12 +101,11 @@ fn label(dir: &Path, out: &str, models: Option<&Path>) -> Value {
 
 fn label_with(dir: &Path, out: &str, models: Option<&Path>, args: &[&std::ffi::OsStr]) -> Value {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_la3d"));
-    cmd.args(["label", "--quiet"])
-        .args(args)
-        .arg("--images")
-        .arg(dir.join("images"))
-        .arg("--out")
-        .arg(dir.join(out));
+    cmd.args(["label", "--quiet"]).args(args);
+    if !args.iter().any(|a| *a == "--images") {
+        cmd.arg("--images").arg(dir.join("images"));
+    }
+    cmd.arg("--out").arg(dir.join(out));
     if let Some(m) = models {
         cmd.arg("--models").arg(m);
     }
@@ -258,6 +257,33 @@ fn label_with_models_behind_a_real_kserve_server_gives_the_artifacts_boxes() {
     ));
     assert_same_boxes(&remote, &reference, "segmentation");
 
+    // The list form of COCO3D's detections (no file names: `<image_id>.png`; Omni3D's
+    // category ids) with every capability remote: the heading run's boxes, by the order
+    // the list holds them in.
+    let (list, original_ids) = detections_list(&dir);
+    let mut all = std::fs::read_to_string(dir.join("all-true.toml")).unwrap();
+    all += &section("segmentation", "segmentation", true);
+    std::fs::write(dir.join("all-segmentation.toml"), all).unwrap();
+    let by_list = corners_by_id(&label_with(
+        &dir,
+        "list.json",
+        Some(&dir.join("all-segmentation.toml")),
+        &[
+            "--omni3d".as_ref(),
+            list.as_os_str(),
+            "--images".as_ref(),
+            dir.join("images-by-id").as_os_str(),
+            "--model-free-pose".as_ref(),
+        ],
+    ));
+    // Output ids are COCO3D's start plus the input's (the list's are its order from 1).
+    let start = la3d_formats::categories::COCO3D_ANNOTATION_ID_START_VAL;
+    let renamed: Vec<(u64, Vec<f64>)> = by_list
+        .into_iter()
+        .map(|(id, c)| (start + original_ids[(id - start) as usize - 1], c))
+        .collect();
+    assert_same_boxes(&renamed, &heading_reference, "the list form");
+
     // The matcher's answer, both ways: the server's fixed 4 x 4 grid of size fractions.
     let query = image::RgbImage::from_pixel(40, 30, image::Rgb([200, 10, 10]));
     let reference_image = image::RgbImage::from_pixel(64, 48, image::Rgb([10, 200, 10]));
@@ -380,4 +406,55 @@ fn omni3d_boxes(dir: &Path) -> PathBuf {
         "annotations": annotations});
     std::fs::write(&path, serde_json::to_vec(&boxes).unwrap()).unwrap();
     path
+}
+
+/// The dataset as the list form of `coco3d_val_oracle2d.json`: per image its K, size and
+/// boxes with Omni3D category ids, no file names (the images copied to `images-by-id/`
+/// as `<image_id>.png`); and the original annotation id of each box in list order.
+fn detections_list(dir: &Path) -> (PathBuf, Vec<u64>) {
+    let coco: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("instances.json")).unwrap()).unwrap();
+    let by_id = dir.join("images-by-id");
+    std::fs::create_dir_all(&by_id).unwrap();
+    let category_name = |id: &Value| {
+        coco["categories"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| &c["id"] == id)
+            .and_then(|c| c["name"].as_str())
+            .unwrap()
+            .to_string()
+    };
+    let mut order = Vec::new();
+    let mut list = Vec::new();
+    for im in coco["images"].as_array().unwrap() {
+        let name = im["file_name"].as_str().unwrap();
+        std::fs::copy(
+            dir.join("images").join(name),
+            by_id.join(format!("{}.png", im["id"])),
+        )
+        .unwrap();
+        let stem = Path::new(name).file_stem().unwrap().to_string_lossy();
+        let cam: Value = serde_json::from_slice(
+            &std::fs::read(dir.join("artifacts").join(&*stem).join("cam_params.json")).unwrap(),
+        )
+        .unwrap();
+        let mut instances = Vec::new();
+        for a in coco["annotations"].as_array().unwrap() {
+            if a["image_id"] != im["id"] {
+                continue;
+            }
+            let category =
+                la3d_formats::categories::by_name(&category_name(&a["category_id"])).unwrap();
+            instances.push(serde_json::json!({"category_id": category.omni3d_id,
+                "bbox": a["bbox"], "score": 0.5}));
+            order.push(a["id"].as_u64().unwrap());
+        }
+        list.push(serde_json::json!({"image_id": im["id"], "K": cam["K"],
+            "width": im["width"], "height": im["height"], "instances": instances}));
+    }
+    let path = dir.join("detections.json");
+    std::fs::write(&path, serde_json::to_vec(&list).unwrap()).unwrap();
+    (path, order)
 }

@@ -456,7 +456,33 @@ fn masks_from_boxes(
     quiet: bool,
 ) -> Result<()> {
     let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-    let dataset = la3d_formats::boxes::parse_box_dataset(&file.display().to_string(), &bytes)?;
+    // The list form names no files: `<image_id>.jpg` (or .jpeg, .png) in the images folder.
+    let file_of = |id: u64| -> Result<String, String> {
+        ["jpg", "jpeg", "png"]
+            .iter()
+            .map(|ext| format!("{id}.{ext}"))
+            .find(|name| images.join(name).is_file())
+            .ok_or_else(|| {
+                format!(
+                    "the record names no file, and no {id}.jpg, {id}.jpeg or {id}.png is in {}",
+                    images.display()
+                )
+            })
+    };
+    let dataset =
+        la3d_formats::boxes::parse_box_file(&file.display().to_string(), &bytes, &file_of)?;
+    if !dataset.left_out_categories.is_empty() && !quiet {
+        let counts: Vec<String> = dataset
+            .left_out_categories
+            .iter()
+            .map(|(id, n)| format!("{n} of category {id}"))
+            .collect();
+        eprintln!(
+            "{}: boxes of categories outside COCO3D's 80 left out: {}",
+            file.display(),
+            counts.join(", ")
+        );
+    }
     let models = la3d_worker::execute::models_for(config)?;
     let Some(segmentation) = &models.segmentation else {
         bail!(

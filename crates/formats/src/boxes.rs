@@ -13,8 +13,22 @@
 //!
 //! `file_name` is accepted for `file_path`, and a COCO `bbox` (`[x, y, w, h]`) for
 //! `bbox2D_tight` (`[x0, y0, x1, y1]`).
+//!
+//! The list form, the COCO3D val 2D detections LabelAny3D's evaluation ships
+//! (`coco3d_val_oracle2d.json`), is read too: one record per image with its boxes inside,
+//! no file names and no categories:
+//!
+//! ```json
+//! [{"image_id": 1000000, "width": 480, "height": 640, "K": [[447, 0, 240], [0, 447, 320], [0, 0, 1]],
+//!   "instances": [{"category_id": 32, "bbox": [154.1, 390.4, 100.6, 226.6], "score": 0.99}]}]
+//! ```
+//!
+//! Its category ids are Omni3D's: those of COCO3D's 80 categories are named from la3d's
+//! table and the others (OVMono3D's further classes) left out and counted. Each image's
+//! file comes from the caller (`file_of`, e.g. `<image_id>.jpg` in the images folder) when
+//! the record names none; annotation ids are given in file order from 1.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 
 use serde::Deserialize;
 use serde_json::{json, Value};
@@ -44,6 +58,9 @@ pub struct BoxAnnotation {
     /// COCO's `[x, y, w, h]`, when `bbox2D_tight` is absent.
     #[serde(default)]
     pub bbox: Option<[f64; 4]>,
+    /// Where the list form had it (`[3].instances[1]`), for messages.
+    #[serde(skip)]
+    pub record: Option<String>,
 }
 
 impl BoxAnnotation {
@@ -59,12 +76,110 @@ pub struct BoxDataset {
     pub images: Vec<BoxImage>,
     pub categories: Vec<Category>,
     pub annotations: Vec<BoxAnnotation>,
+    /// The list form's boxes of categories outside COCO3D's: how many per category id.
+    #[serde(skip)]
+    pub left_out_categories: BTreeMap<u64, usize>,
+}
+
+/// One image of the list form.
+#[derive(Debug, Deserialize)]
+struct ListImage {
+    image_id: u64,
+    #[serde(rename = "K")]
+    k: [[f64; 3]; 3],
+    width: u32,
+    height: u32,
+    #[serde(default, alias = "file_name")]
+    file_path: Option<String>,
+    instances: Vec<ListInstance>,
+}
+
+#[derive(Debug, Deserialize)]
+struct ListInstance {
+    category_id: u64,
+    bbox: [f64; 4],
+}
+
+/// Reads either form: the Omni3D-style object, or the list form with `file_of` naming an
+/// image's file where its record does not (an error message when it cannot).
+pub fn parse_box_file(
+    file: &str,
+    bytes: &[u8],
+    file_of: &dyn Fn(u64) -> Result<String, String>,
+) -> Result<BoxDataset, FileError> {
+    let first = bytes.iter().find(|b| !b.is_ascii_whitespace());
+    if first != Some(&b'[') {
+        return parse_box_dataset(file, bytes);
+    }
+    let list: Vec<ListImage> = parse_located(file, bytes, crate::located::describe_member)?;
+    let mut dataset = BoxDataset {
+        images: Vec::with_capacity(list.len()),
+        categories: Vec::new(),
+        annotations: Vec::new(),
+        left_out_categories: BTreeMap::new(),
+    };
+    let mut used = BTreeMap::new();
+    for (i, entry) in list.into_iter().enumerate() {
+        let file_path = match entry.file_path {
+            Some(f) => f,
+            None => file_of(entry.image_id).map_err(|message| {
+                FileError::Record(RecordError {
+                    file: file.to_string(),
+                    record: format!("[{i}] (image {})", entry.image_id),
+                    field: "file_path".into(),
+                    message,
+                })
+            })?,
+        };
+        for (j, instance) in entry.instances.into_iter().enumerate() {
+            let known = crate::categories::CATEGORIES
+                .iter()
+                .find(|c| u64::from(c.omni3d_id) == instance.category_id);
+            let Some(category) = known else {
+                *dataset
+                    .left_out_categories
+                    .entry(instance.category_id)
+                    .or_insert(0) += 1;
+                continue;
+            };
+            used.insert(instance.category_id, category);
+            let id = dataset.annotations.len() as u64 + 1;
+            dataset.annotations.push(BoxAnnotation {
+                id,
+                image_id: entry.image_id,
+                category_id: instance.category_id,
+                bbox2d_tight: None,
+                bbox: Some(instance.bbox),
+                record: Some(format!("[{i}].instances[{j}]")),
+            });
+        }
+        dataset.images.push(BoxImage {
+            id: entry.image_id,
+            file_path,
+            width: entry.width,
+            height: entry.height,
+            k: entry.k,
+        });
+    }
+    dataset.categories = used
+        .into_iter()
+        .map(|(id, c)| Category {
+            id,
+            name: c.name.to_string(),
+            supercategory: c.supercategory.to_string(),
+        })
+        .collect();
+    check_box_dataset(file, dataset)
 }
 
 /// Parses and checks an Omni3D-style box file; errors name the file, the record and the
 /// field.
 pub fn parse_box_dataset(file: &str, bytes: &[u8]) -> Result<BoxDataset, FileError> {
     let dataset: BoxDataset = parse_located(file, bytes, crate::located::describe_member)?;
+    check_box_dataset(file, dataset)
+}
+
+fn check_box_dataset(file: &str, dataset: BoxDataset) -> Result<BoxDataset, FileError> {
     let err = |record: String, field: &str, message: String| {
         FileError::Record(RecordError {
             file: file.to_string(),
@@ -101,7 +216,16 @@ pub fn parse_box_dataset(file: &str, bytes: &[u8]) -> Result<BoxDataset, FileErr
     }
     let mut seen = HashSet::new();
     for a in &dataset.annotations {
-        let record = || format!("annotation {}", a.id);
+        let record = || {
+            a.record
+                .clone()
+                .unwrap_or_else(|| format!("annotation {}", a.id))
+        };
+        let box_field = if a.bbox2d_tight.is_some() {
+            "bbox2D_tight"
+        } else {
+            "bbox"
+        };
         let refs = crate::coco::AnnotationRefs {
             id: a.id,
             image_id: a.image_id,
@@ -131,7 +255,7 @@ pub fn parse_box_dataset(file: &str, bytes: &[u8]) -> Result<BoxDataset, FileErr
         if !inside {
             return Err(err(
                 record(),
-                "bbox2D_tight",
+                box_field,
                 format!(
                     "[{x0}, {y0}, {x1}, {y1}] is not a box on the {}x{} image",
                     im.width, im.height
@@ -243,5 +367,65 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("image 7") && e.contains("`K`"), "{e}");
+    }
+
+    const LIST: &str = r#"[
+      {"image_id": 1000000, "width": 8, "height": 6, "K": [[5, 0, 4], [0, 5, 3], [0, 0, 1]],
+       "instances": [{"category_id": 32, "bbox": [1, 1, 3, 4], "score": 0.9},
+                     {"category_id": 94, "bbox": [0, 0, 2, 2], "score": 0.5},
+                     {"category_id": 7, "bbox": [2, 0, 3, 2], "score": 0.4}]},
+      {"image_id": 1000001, "file_name": "named.png", "width": 8, "height": 6,
+       "K": [[5, 0, 4], [0, 5, 3], [0, 0, 1]], "instances": []}
+    ]"#;
+
+    /// The list form: files from the caller where the record has none, categories named by
+    /// their Omni3D ids from la3d's table, the others left out and counted, ids in order.
+    #[test]
+    fn the_list_form_of_coco3d_detections_is_read() {
+        let d = parse_box_file("oracle.json", LIST.as_bytes(), &|id| {
+            Ok(format!("{id}.jpg"))
+        })
+        .unwrap();
+        assert_eq!(d.images[0].file_path, "1000000.jpg");
+        assert_eq!(d.images[1].file_path, "named.png");
+        let names: Vec<(u64, &str)> = d
+            .categories
+            .iter()
+            .map(|c| (c.id, c.name.as_str()))
+            .collect();
+        assert_eq!(names, vec![(7, "person"), (32, "toilet")]);
+        assert_eq!(d.left_out_categories, BTreeMap::from([(94, 1)]));
+        let ids: Vec<(u64, u64)> = d
+            .annotations
+            .iter()
+            .map(|a| (a.id, a.category_id))
+            .collect();
+        assert_eq!(ids, vec![(1, 32), (2, 7)]);
+        assert_eq!(d.annotations[0].xyxy(), Some([1.0, 1.0, 4.0, 5.0]));
+        let e = parse_box_file("oracle.json", LIST.as_bytes(), &|_| {
+            Err("no such file".into())
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("oracle.json")
+                && e.contains("[0] (image 1000000)")
+                && e.contains("file_path")
+                && e.contains("no such file"),
+            "{e}"
+        );
+        let bad = LIST.replace("[2, 0, 3, 2]", "[9, 0, 3, 2]");
+        let e = parse_box_file("oracle.json", bad.as_bytes(), &|id| Ok(format!("{id}.jpg")))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("[0].instances[2]") && e.contains("`bbox`"),
+            "{e}"
+        );
+        // The object form still goes through the same entry point.
+        assert_eq!(
+            parse_box_file("boxes.json", FILE.as_bytes(), &|_| Err(String::new())).unwrap(),
+            parse_box_dataset("boxes.json", FILE.as_bytes()).unwrap()
+        );
     }
 }

@@ -223,3 +223,27 @@ fn predictions_in_both_forms() {
         "{e}"
     );
 }
+
+/// The COCO3D val 2D detections LabelAny3D's evaluation ships, in their list form: every
+/// image with its K, the detections of COCO3D's categories kept, OVMono3D's others (ids 94
+/// and 97) left out and counted (counts from the file, by Python).
+#[test]
+fn the_shared_coco3d_val_detections_read_as_a_box_file() {
+    let text = serde_json::to_vec(&shared("coco3d_val_oracle2d.json")).unwrap();
+    let d = la3d_formats::boxes::parse_box_file("coco3d_val_oracle2d.json", &text, &|id| {
+        Ok(format!("{id}.jpg"))
+    })
+    .unwrap();
+    assert_eq!(d.images.len(), 2010);
+    assert_eq!(d.images[0].file_path, "1000000.jpg");
+    assert_eq!(
+        d.left_out_categories,
+        std::collections::BTreeMap::from([(94, 25), (97, 36)])
+    );
+    assert_eq!(d.annotations.len(), 5368 - 25 - 36);
+    assert_eq!(d.categories.len(), 68);
+    assert!(d
+        .categories
+        .iter()
+        .all(|c| categories::by_name(&c.name).map(|k| u64::from(k.omni3d_id)) == Some(c.id)));
+}
