@@ -277,10 +277,17 @@ pub fn run(args: &Args) -> Result<()> {
         }
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let base = format!("http://{}", listener.local_addr()?);
+        // The embedded coordinator is reachable by anything on this machine, browsers
+        // included: tokens of its own, unguessable and never printed, and loopback names.
+        let admin_token = random_token();
+        let worker_token = random_token();
         let config = Config {
             data_roots: roots,
             lease_ms: 60_000,
             models: catalogue.clone(),
+            admin_token: Some(admin_token.clone()),
+            worker_token: Some(worker_token.clone()),
+            allowed_hosts: crate::serve::allowed_hosts(&listener.local_addr()?, &[]),
             ..Config::default()
         };
         let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
@@ -292,7 +299,12 @@ pub fn run(args: &Args) -> Result<()> {
                 let _ = server_stopped.await;
             },
         ));
-        let http = reqwest::Client::new();
+        let http = reqwest::Client::builder()
+            .default_headers(reqwest::header::HeaderMap::from_iter([(
+                reqwest::header::AUTHORIZATION,
+                reqwest::header::HeaderValue::from_str(&format!("Bearer {admin_token}"))?,
+            )]))
+            .build()?;
         let response = http
             .post(format!("{base}/v1/datasets"))
             .json(&json!({
@@ -325,6 +337,7 @@ pub fn run(args: &Args) -> Result<()> {
                 slots: 1,
                 idle_poll: Duration::from_millis(50),
                 models: Arc::new(catalogue.clone()),
+                token: Some(worker_token.clone()),
                 ..WorkerConfig::new(&base)
             };
             workers.push((
@@ -443,6 +456,14 @@ pub fn run(args: &Args) -> Result<()> {
         summary_table(&progress, started.elapsed().as_secs_f64())
     );
     Ok(())
+}
+
+/// 32 random bytes as hex.
+fn random_token() -> String {
+    use rand::RngCore;
+    let mut bytes = [0u8; 32];
+    rand::thread_rng().fill_bytes(&mut bytes);
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Segments every box of an Omni3D-style file with the run's segmentation model, an image

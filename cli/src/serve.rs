@@ -39,6 +39,32 @@ pub struct Args {
     /// Give the workers the same names. Submissions name one and cannot say more.
     #[arg(long = "models", env = "LA3D_MODELS", value_delimiter = ',')]
     models: Vec<String>,
+    /// A host name requests may be addressed to (repeatable). On loopback only localhost,
+    /// 127.0.0.1 and ::1 are answered unless more are given (so a web page whose name
+    /// rebinds to this machine cannot reach it); beyond loopback any, unless some are given.
+    #[arg(
+        long = "allowed-host",
+        env = "LA3D_ALLOWED_HOSTS",
+        value_delimiter = ','
+    )]
+    allowed_hosts: Vec<String>,
+    /// A request's headers must arrive within this (also how long an idle keep-alive
+    /// connection stays open), seconds.
+    #[arg(long, env = "LA3D_HEADER_TIMEOUT_SECONDS", default_value_t = 10.0)]
+    header_timeout_seconds: f64,
+    /// A request's body must arrive whole within this, seconds.
+    #[arg(long, env = "LA3D_BODY_TIMEOUT_SECONDS", default_value_t = 30.0)]
+    body_timeout_seconds: f64,
+    /// Connections served at once; more are closed on accept.
+    #[arg(long, env = "LA3D_MAX_CONNECTIONS", default_value_t = 1024)]
+    max_connections: usize,
+}
+
+fn seconds(name: &str, value: f64) -> Result<std::time::Duration> {
+    if !(value.is_finite() && value > 0.0) {
+        bail!("--{name} must be a positive number of seconds");
+    }
+    Ok(std::time::Duration::from_secs_f64(value))
 }
 
 pub fn config_from(args: &Args) -> Result<Config> {
@@ -64,6 +90,12 @@ pub fn config_from(args: &Args) -> Result<Config> {
         worker_token: args.worker_token.clone().filter(|t| !t.is_empty()),
         reap_interval_ms: (lease_ms / 4).clamp(50, 5_000) as u64,
         models: la3d_models::ModelCatalogue::from_entries(&args.models)?,
+        allowed_hosts: allowed_hosts(&args.listen, &args.allowed_hosts),
+        limits: la3d_coordinator::ConnectionLimits {
+            header_timeout: seconds("header-timeout-seconds", args.header_timeout_seconds)?,
+            body_timeout: seconds("body-timeout-seconds", args.body_timeout_seconds)?,
+            max_connections: args.max_connections.max(1),
+        },
         ..Config::default()
     };
     config
@@ -87,6 +119,26 @@ pub fn config_from(args: &Args) -> Result<Config> {
         (Some(_), Some(_)) => {}
     }
     Ok(config)
+}
+
+/// The `Host` names answered: loopback's on loopback, plus those given; beyond loopback
+/// only those given, or any.
+pub fn allowed_hosts(listen: &SocketAddr, given: &[String]) -> Option<Vec<String>> {
+    let mut names: Vec<String> = given
+        .iter()
+        .map(|h| la3d_coordinator::guard::host_name(h))
+        .filter(|h| !h.is_empty())
+        .collect();
+    if listen.ip().is_loopback() {
+        names.extend(
+            la3d_coordinator::guard::LOOPBACK_HOSTS
+                .iter()
+                .map(|h| h.to_string()),
+        );
+    } else if names.is_empty() {
+        return None;
+    }
+    Some(names)
 }
 
 /// Resolves on SIGTERM or Ctrl-C.

@@ -5,6 +5,7 @@
 
 pub mod api;
 pub mod export;
+pub mod guard;
 pub mod metrics;
 pub mod model;
 pub mod openapi;
@@ -49,6 +50,34 @@ pub struct Config {
     pub reap_interval_ms: u64,
     /// The models configurations submissions may name (the workers hold the same names).
     pub models: la3d_models::ModelCatalogue,
+    /// The host names requests may be addressed to (`Host`); `None`: any. A loopback
+    /// coordinator keeps to loopback names, so a page whose name rebinds to 127.0.0.1
+    /// cannot reach it.
+    pub allowed_hosts: Option<Vec<String>>,
+    /// What one client may hold of the server.
+    pub limits: ConnectionLimits,
+}
+
+/// Limits on connections, so that slow or idle clients cannot hold the server.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConnectionLimits {
+    /// A request's headers must arrive within this, counted from when the connection is
+    /// ready for a request: also how long an idle keep-alive connection stays open.
+    pub header_timeout: Duration,
+    /// A request's body must arrive whole within this.
+    pub body_timeout: Duration,
+    /// Connections served at once; further ones are closed on accept.
+    pub max_connections: usize,
+}
+
+impl Default for ConnectionLimits {
+    fn default() -> Self {
+        Self {
+            header_timeout: Duration::from_secs(10),
+            body_timeout: Duration::from_secs(30),
+            max_connections: 1024,
+        }
+    }
 }
 
 impl Default for Config {
@@ -64,6 +93,8 @@ impl Default for Config {
             body_limit: 16 << 20,
             reap_interval_ms: 1_000,
             models: la3d_models::ModelCatalogue::default(),
+            allowed_hosts: None,
+            limits: ConnectionLimits::default(),
         }
     }
 }
@@ -236,12 +267,16 @@ fn same_token(given: &str, expected: &str) -> bool {
     bool::from(given.as_bytes().ct_eq(expected.as_bytes()))
 }
 
-/// The whole application, ready to serve.
+/// The whole application, ready to serve. Outermost first: the host and cross-site
+/// rules, authentication, then the body read within its time.
 pub fn app(state: SharedState) -> axum::Router {
+    use axum::middleware::from_fn_with_state;
     api::routes()
-        .layer(axum::middleware::from_fn_with_state(
+        .layer(from_fn_with_state(state.clone(), guard::read_body_in_time))
+        .layer(from_fn_with_state(state.clone(), authenticate))
+        .layer(from_fn_with_state(
             state.clone(),
-            authenticate,
+            guard::check_browser_rules,
         ))
         .layer(axum::extract::DefaultBodyLimit::max(
             state.config.body_limit,
@@ -269,18 +304,80 @@ pub fn spawn_reaper(state: SharedState) -> tokio::task::JoinHandle<()> {
     })
 }
 
-/// Serves on `listener` until `shutdown` resolves, reaping leases meanwhile.
+/// Serves on `listener` until `shutdown` resolves, reaping leases meanwhile; then lets the
+/// requests in flight finish.
+///
+/// The accept loop is hyper's own rather than `axum::serve`, which has no header timeout
+/// and no connection limit: each connection holds a slot of `max_connections` (a
+/// connection beyond them is closed at once) and must send each request's headers within
+/// `header_timeout`.
 pub async fn serve(
     store: Arc<dyn Store>,
     config: Config,
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    let limits = config.limits.clone();
     let state = Arc::new(AppState { store, config });
     let reaper = spawn_reaper(state.clone());
-    let result = axum::serve(listener, app(state))
-        .with_graceful_shutdown(shutdown)
-        .await;
+    let router = app(state);
+    let slots = Arc::new(tokio::sync::Semaphore::new(limits.max_connections.max(1)));
+    let (closing, closing_seen) = tokio::sync::watch::channel(false);
+    let mut connections = tokio::task::JoinSet::new();
+    let mut shutdown = std::pin::pin!(shutdown);
+    loop {
+        let stream = tokio::select! {
+            accepted = listener.accept() => match accepted {
+                Ok((stream, _)) => stream,
+                Err(e) => {
+                    // Out of descriptors or the like: wait instead of spinning.
+                    tracing::warn!("accepting a connection: {e}");
+                    tokio::time::sleep(Duration::from_millis(50)).await;
+                    continue;
+                }
+            },
+            () = &mut shutdown => break,
+        };
+        while connections.try_join_next().is_some() {}
+        let Ok(slot) = slots.clone().try_acquire_owned() else {
+            metrics::connection_refused();
+            drop(stream);
+            continue;
+        };
+        let service = hyper_util::service::TowerToHyperService::new(router.clone());
+        let mut closing_seen = closing_seen.clone();
+        let header_timeout = limits.header_timeout;
+        connections.spawn(async move {
+            let _slot = slot;
+            let mut builder = hyper::server::conn::http1::Builder::new();
+            builder
+                .timer(hyper_util::rt::TokioTimer::new())
+                .header_read_timeout(header_timeout);
+            let connection =
+                builder.serve_connection(hyper_util::rt::TokioIo::new(stream), service);
+            let mut connection = std::pin::pin!(connection);
+            let closed = async move {
+                while !*closing_seen.borrow_and_update() {
+                    if closing_seen.changed().await.is_err() {
+                        break;
+                    }
+                }
+            };
+            tokio::select! {
+                result = connection.as_mut() => {
+                    if let Err(e) = result {
+                        tracing::debug!("connection: {e}");
+                    }
+                }
+                () = closed => {
+                    connection.as_mut().graceful_shutdown();
+                    let _ = connection.await;
+                }
+            }
+        });
+    }
+    let _ = closing.send(true);
+    while connections.join_next().await.is_some() {}
     reaper.abort();
-    result
+    Ok(())
 }

@@ -13,6 +13,14 @@ use crate::{now_ms, ApiError, SharedState};
 /// Workers seen within this window count as active.
 const ACTIVE_MS: i64 = 60_000;
 
+/// Connections this process closed on accept because every slot was taken (a number of
+/// this process, unlike the store's).
+static CONNECTIONS_REFUSED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+pub fn connection_refused() {
+    CONNECTIONS_REFUSED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+}
+
 #[utoipa::path(get, path = "/metrics", responses(
     (status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiError> {
@@ -77,5 +85,10 @@ pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiEr
             p.count
         );
     }
+    let _ = writeln!(
+        out,
+        "# HELP la3d_connections_refused_total Connections this coordinator closed at the connection limit.\n# TYPE la3d_connections_refused_total counter\nla3d_connections_refused_total {}",
+        CONNECTIONS_REFUSED.load(std::sync::atomic::Ordering::Relaxed)
+    );
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
 }

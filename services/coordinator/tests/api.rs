@@ -684,3 +684,202 @@ async fn metrics_report_jobs_by_state_and_counters() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// A raw HTTP/1.1 exchange: what was sent, and what came back before the server closed the
+/// connection or `wait` passed (the status line's code, or `None` if nothing came back).
+async fn raw_exchange(app: &TestApp, request: &[u8], wait: Duration) -> (Option<u16>, Duration) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let addr = app.base.trim_start_matches("http://").to_string();
+    let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap();
+    stream.write_all(request).await.unwrap();
+    let started = std::time::Instant::now();
+    let mut answer = Vec::new();
+    let _ = tokio::time::timeout(wait, stream.read_to_end(&mut answer)).await;
+    let text = String::from_utf8_lossy(&answer);
+    let status = text.split_whitespace().nth(1).and_then(|s| s.parse().ok());
+    (status, started.elapsed())
+}
+
+use std::time::Duration;
+
+/// Cross-site request forgery: a page on another site can send a form or `text/plain` POST
+/// without a preflight. With no tokens (loopback), such a POST to `/cancel` used to cancel
+/// the run. Now every state change must be JSON and same-origin, and the dataset lives on.
+#[tokio::test]
+async fn cross_site_posts_cannot_cancel_a_dataset_and_other_hosts_are_not_answered() {
+    let dir = temp_dir("csrf");
+    synth(&dir, 2, 5);
+    let app = app_with(Config {
+        allowed_hosts: Some(vec!["localhost".into(), "127.0.0.1".into(), "::1".into()]),
+        ..rooted(&dir)
+    })
+    .await;
+    let (status, body) = post(&app, "/v1/datasets", &submission(&dir, "val"), None).await;
+    assert_eq!(status, 201, "{body}");
+    let id = body["id"].as_i64().unwrap();
+    let cancel = app.url(&format!("/v1/datasets/{id}/cancel"));
+    let client = reqwest::Client::new();
+    let host = app.base.trim_start_matches("http://").to_string();
+    let attempts: Vec<(&str, reqwest::RequestBuilder, u16)> = vec![
+        (
+            "a text/plain POST from another site",
+            client
+                .post(&cancel)
+                .header("Content-Type", "text/plain")
+                .header("Origin", "http://evil.example")
+                .body("{}"),
+            403,
+        ),
+        (
+            "a text/plain POST without an Origin",
+            client
+                .post(&cancel)
+                .header("Content-Type", "text/plain")
+                .body("{}"),
+            415,
+        ),
+        (
+            "a form POST",
+            client
+                .post(&cancel)
+                .header("Content-Type", "application/x-www-form-urlencoded")
+                .body("a=1"),
+            415,
+        ),
+        ("a POST with no body type", client.post(&cancel), 415),
+        (
+            "a JSON POST from another origin",
+            client
+                .post(&cancel)
+                .header("Origin", "http://evil.example")
+                .json(&json!({})),
+            403,
+        ),
+        (
+            "a JSON POST a browser marks cross-site",
+            client
+                .post(&cancel)
+                .header("Sec-Fetch-Site", "cross-site")
+                .json(&json!({})),
+            403,
+        ),
+        (
+            "a JSON POST addressed to a rebound name",
+            client
+                .post(&cancel)
+                .header("Host", "evil.example")
+                .json(&json!({})),
+            421,
+        ),
+    ];
+    for (what, request, want) in attempts {
+        let answer = request.send().await.unwrap();
+        let status = answer.status().as_u16();
+        let body: Value = answer.json().await.unwrap();
+        assert_eq!(status, want, "{what}: {body}");
+        assert!(body["error"]["code"].is_string(), "{what}: {body}");
+    }
+    let (_, progress) = get(&app, &format!("/v1/datasets/{id}"), None).await;
+    assert_eq!(progress["state"], "queued", "{progress}");
+    // DNS rebinding: a GET under another name is not answered either.
+    let answer = client
+        .get(app.url("/v1/datasets"))
+        .header("Host", "evil.example:80")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(answer.status().as_u16(), 421);
+    // The dashboard's own request (same origin, JSON) does what it asks.
+    let answer = client
+        .post(&cancel)
+        .header("Origin", format!("http://{host}"))
+        .header("Sec-Fetch-Site", "same-origin")
+        .json(&json!({}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(answer.status().as_u16(), 200);
+    let (_, progress) = get(&app, &format!("/v1/datasets/{id}"), None).await;
+    assert_eq!(progress["state"], "cancelled", "{progress}");
+}
+
+/// Slow clients: headers that never finish, a connection left idle, a body declared large
+/// and stalled, and more connections than the limit. Each is closed by the server within
+/// its timeout, and the server goes on answering others.
+#[tokio::test]
+async fn slow_and_idle_clients_are_cut_off_and_connections_are_limited() {
+    let app = app_with(Config {
+        limits: la3d_coordinator::ConnectionLimits {
+            header_timeout: Duration::from_millis(600),
+            body_timeout: Duration::from_millis(600),
+            max_connections: 8,
+        },
+        ..Config::default()
+    })
+    .await;
+    let long = Duration::from_secs(10);
+    // Slowloris: the request line and one header, then nothing.
+    let (status, took) = raw_exchange(
+        &app,
+        b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-a: 1\r\n",
+        long,
+    )
+    .await;
+    assert!(took < Duration::from_secs(3), "held {took:?} ({status:?})");
+    // Idle keep-alive after one answer: closed after the header timeout too.
+    let (status, took) = raw_exchange(
+        &app,
+        b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n",
+        long,
+    )
+    .await;
+    assert_eq!(status, Some(200));
+    assert!(
+        took < Duration::from_secs(3),
+        "an idle connection held {took:?}"
+    );
+    // A body declared at 15 MB that stops after 10 bytes: 408, and the connection closes.
+    let (status, took) = raw_exchange(
+        &app,
+        b"POST /v1/datasets HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 15000000\r\n\r\n{\"name\": 1",
+        long,
+    )
+    .await;
+    assert_eq!(status, Some(408));
+    assert!(
+        took < Duration::from_secs(3),
+        "a stalled body held {took:?}"
+    );
+    // The limit: 8 idle connections hold every slot; a ninth is closed at once, unanswered.
+    let addr = app.base.trim_start_matches("http://").to_string();
+    let mut held = Vec::new();
+    for _ in 0..8 {
+        held.push(tokio::net::TcpStream::connect(&addr).await.unwrap());
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let (status, took) = raw_exchange(
+        &app,
+        b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n",
+        Duration::from_millis(400),
+    )
+    .await;
+    assert_eq!(status, None, "answered beyond the limit");
+    assert!(
+        took < Duration::from_millis(400),
+        "not closed at once: {took:?}"
+    );
+    // Once the idle ones time out, the server answers again.
+    tokio::time::sleep(Duration::from_millis(1200)).await;
+    let (status, _) = get(&app, "/healthz", None).await;
+    assert_eq!(status, 200);
+    let (_, metrics) = get(&app, "/metrics", None).await;
+    assert!(
+        metrics
+            .as_str()
+            .unwrap()
+            .lines()
+            .any(|l| l.starts_with("la3d_connections_refused_total ") && !l.ends_with(" 0")),
+        "{metrics}"
+    );
+    drop(held);
+}

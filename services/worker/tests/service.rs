@@ -429,6 +429,7 @@ async fn a_cancel_reaches_a_running_worker_through_its_heartbeat(backend: Backen
     .await;
     let cancelled: Value = reqwest::Client::new()
         .post(app.url(&format!("/v1/datasets/{id}/cancel")))
+        .json(&json!({}))
         .send()
         .await
         .unwrap()
