@@ -619,13 +619,16 @@ impl Store for SqlStore {
         now_ms: i64,
     ) -> Result<()> {
         // One guarded statement; when a scene job succeeds, the schema's `jobs_unblock`
-        // trigger makes its object jobs runnable in the same statement.
+        // trigger makes its object jobs runnable in the same statement. The lease token
+        // stays on the succeeded job, so that a complete retried after a lost answer is
+        // recognised as the one already stored.
+        let result = json_text(&success.result);
         let row = sqlx::query(
             "UPDATE jobs SET state = 'succeeded', result = $1, outcome = $2, finished_ms = $3, \
-             lease_token = NULL, lease_expires_ms = NULL, score = $6 WHERE id = $4 \
+             lease_expires_ms = NULL, score = $6 WHERE id = $4 \
              AND lease_token = $5 AND state = 'running' RETURNING dataset_id",
         )
-        .bind(json_text(&success.result))
+        .bind(&result)
         .bind(&success.outcome)
         .bind(now_ms)
         .bind(job)
@@ -634,6 +637,22 @@ impl Store for SqlStore {
         .fetch_optional(&self.pool)
         .await?;
         let Some(row) = row else {
+            let stored = sqlx::query(
+                "SELECT result, outcome FROM jobs WHERE id = $1 AND lease_token = $2 \
+                 AND state = 'succeeded'",
+            )
+            .bind(job)
+            .bind(token)
+            .fetch_optional(&self.pool)
+            .await?;
+            if let Some(stored) = stored {
+                let same = stored.try_get::<Option<String>, _>(0)?.as_deref() == Some(&result)
+                    && stored.try_get::<Option<String>, _>(1)?.as_deref()
+                        == Some(success.outcome.as_str());
+                if same {
+                    return Ok(());
+                }
+            }
             self.bump_counter("stale_results", 1).await?;
             return Err(StoreError::LeaseLost { job });
         };

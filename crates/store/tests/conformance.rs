@@ -293,10 +293,28 @@ async fn heartbeats_keep_a_long_job_and_a_reaped_lease_refuses_its_late_result(s
     assert_eq!(counters["stale_results"], 1);
     assert_eq!(counters["lease_expiries"], 1);
     assert_eq!(counters["attempts"], 3);
-    // A second result for a finished job is refused too.
+    // A different second result for a finished job is refused too.
     assert!(matches!(
         store
             .complete(long.id, &long.lease_token, &ok("again"), 3100)
+            .await,
+        Err(StoreError::LeaseLost { .. })
+    ));
+    // The same result under the same lease again (its answer was lost on the way back):
+    // accepted, stored once, not counted stale.
+    store
+        .complete(long.id, &long.lease_token, &ok("long"), 3200)
+        .await
+        .unwrap();
+    let page = store.results_page(1, JobKind::Noop, 0, 10).await.unwrap();
+    assert_eq!(page.len(), 2);
+    let counters: std::collections::BTreeMap<_, _> =
+        store.counters().await.unwrap().into_iter().collect();
+    assert_eq!(counters["stale_results"], 2, "\"late\" and \"again\" only");
+    // The late worker's lease never completed anything: its retry stays refused.
+    assert!(matches!(
+        store
+            .complete(lost.id, &lost.lease_token, &ok("rescuer"), 3300)
             .await,
         Err(StoreError::LeaseLost { .. })
     ));
