@@ -19,7 +19,7 @@ use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-pub use sql::{Backend, SqlStore};
+pub use sql::{Backend, SqlStore, POSTGRES_ACQUIRE_TIMEOUT};
 
 #[derive(Debug, Error)]
 pub enum StoreError {
@@ -384,7 +384,8 @@ pub trait Store: Send + Sync {
     async fn counters(&self) -> Result<Vec<(String, i64)>>;
     /// Recent stage durations over every dataset, newest first.
     async fn recent_stage_ms(&self, limit: i64) -> Result<Vec<(String, f64)>>;
-    /// A cheap round trip, for readiness.
+    /// Readiness: a read and a small write (the store must take writes); a connection whose
+    /// write failed is replaced.
     async fn ping(&self) -> Result<()>;
 }
 

@@ -47,6 +47,9 @@ pub struct SqlStore {
     /// When this process last wrote each worker's `last_seen_ms`: claims refresh it at
     /// most every [`WORKER_TOUCH_MS`], a write less on most claims.
     touched: std::sync::Mutex<BTreeMap<String, i64>>,
+    /// When the readiness probe last failed to write: write connections opened before it
+    /// are closed on their next acquire instead of used.
+    spoilt_at: std::sync::Arc<std::sync::Mutex<Option<std::time::Instant>>>,
 }
 
 const WORKER_TOUCH_MS: i64 = 2_000;
@@ -117,6 +120,13 @@ impl SqlStore {
                 Backend::Sqlite => 1,
                 Backend::Postgres => 16,
             })
+            // With the server away, sqlx keeps trying to connect until this passes: a
+            // request fails fast with a transient error instead of hanging 30 s (sqlx's
+            // default). SQLite's single writer queues longer under load, so it keeps that.
+            .acquire_timeout(match backend {
+                Backend::Sqlite => std::time::Duration::from_secs(30),
+                Backend::Postgres => POSTGRES_ACQUIRE_TIMEOUT,
+            })
             .after_connect(move |conn, _| {
                 Box::pin(async move {
                     if backend == Backend::Sqlite {
@@ -131,7 +141,23 @@ impl SqlStore {
                     Ok(())
                 })
             });
-        let pool = options.clone().connect(&url).await?;
+        // A connection older than the last failed write probe may be one of those the
+        // failure spoilt (a PostgreSQL session opened read-only keeps its default): it is
+        // closed on acquire, and the pool opens a fresh one.
+        let spoilt_at = std::sync::Arc::new(std::sync::Mutex::new(None::<std::time::Instant>));
+        let seen = spoilt_at.clone();
+        let pool = options
+            .clone()
+            .before_acquire(move |_, meta| {
+                let fresh = seen
+                    .lock()
+                    .ok()
+                    .and_then(|t| *t)
+                    .is_none_or(|t| meta.age < t.elapsed());
+                Box::pin(async move { Ok(fresh) })
+            })
+            .connect(&url)
+            .await?;
         let reads = match backend {
             Backend::Sqlite => options.max_connections(4).connect(&url).await?,
             Backend::Postgres => pool.clone(),
@@ -142,6 +168,7 @@ impl SqlStore {
             backend,
             specs: std::sync::Mutex::new(BTreeMap::new()),
             touched: std::sync::Mutex::new(BTreeMap::new()),
+            spoilt_at,
         };
         store.migrate().await?;
         Ok(store)
@@ -221,6 +248,9 @@ impl SqlStore {
         Ok(())
     }
 }
+
+/// How long a PostgreSQL request waits for a connection before it fails as transient.
+pub const POSTGRES_ACQUIRE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
 
 fn dataset_row(r: &AnyRow) -> Result<DatasetRow> {
     Ok(DatasetRow {
@@ -1134,7 +1164,24 @@ impl Store for SqlStore {
 
     async fn ping(&self) -> Result<()> {
         sqlx::query("SELECT 1").fetch_one(&self.reads).await?;
-        sqlx::query("SELECT 1").fetch_one(&self.pool).await?;
+        // Ready means taking writes, so the probe writes. Its connection is closed rather
+        // than returned when the write fails: a connection spoilt while the store could not
+        // be written (SQLite's, after a read-only or failing file; PostgreSQL's session
+        // opened read-only) is replaced by a fresh one, and the store recovers by itself.
+        let mut conn = self.pool.acquire().await?;
+        let wrote = sqlx::query(
+            "INSERT INTO counters (name, value) VALUES ('readiness_probes', 1) \
+             ON CONFLICT (name) DO UPDATE SET value = counters.value + 1",
+        )
+        .execute(&mut *conn)
+        .await;
+        if let Err(e) = wrote {
+            conn.close_on_drop();
+            if let Ok(mut t) = self.spoilt_at.lock() {
+                *t = Some(std::time::Instant::now());
+            }
+            return Err(e.into());
+        }
         Ok(())
     }
 }

@@ -80,12 +80,24 @@ pub async fn healthz() -> &'static str {
     "ok"
 }
 
-/// The store answers.
+/// How long readiness waits for the store.
+pub const READINESS_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// The store answers and takes writes, within a second.
 #[utoipa::path(get, path = "/readyz", responses(
     (status = 200, description = "ready"),
-    (status = 503, description = "the store does not answer", body = ErrorBody)))]
+    (status = 503, description = "the store does not answer or does not take writes", body = ErrorBody)))]
 pub async fn readyz(State(state): State<SharedState>) -> Result<&'static str, ApiError> {
-    state.store.ping().await?;
+    match tokio::time::timeout(READINESS_TIMEOUT, state.store.ping()).await {
+        Ok(answer) => answer?,
+        Err(_) => {
+            return Err(ApiError::new(
+                axum::http::StatusCode::SERVICE_UNAVAILABLE,
+                "store_unavailable",
+                format!("the store did not answer within {READINESS_TIMEOUT:?}"),
+            ))
+        }
+    }
     Ok("ready")
 }
 

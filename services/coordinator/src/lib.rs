@@ -298,7 +298,14 @@ pub fn spawn_reaper(state: SharedState) -> tokio::task::JoinHandle<()> {
             {
                 Ok(0) => {}
                 Ok(n) => tracing::warn!("reaped {n} expired leases"),
-                Err(e) => tracing::error!("reaper: {e}"),
+                Err(e) => {
+                    tracing::error!("reaper: {e}");
+                    // The write probe replaces connections the failure may have spoilt, so
+                    // the store recovers without a restart once it takes writes again.
+                    if let Err(e) = state.store.ping().await {
+                        tracing::error!("the store does not take writes: {e}");
+                    }
+                }
             }
         }
     })

@@ -43,6 +43,7 @@ pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiEr
             "lease_expiries" => "Leases that expired and were reaped.",
             "stale_results" => "Results and failures refused because their lease was lost.",
             "attempts" => "Job attempts started.",
+            "readiness_probes" => "Readiness probes that wrote to the store.",
             _ => "Counter.",
         };
         let _ = writeln!(
