@@ -55,7 +55,11 @@ def is_ignore(a, image_h):
         return True
     ig = any(d <= 0 for d in a["dimensions"]) or a["center_cam"][2] > 1e8
     ig |= a["lidar_pts"] == 0 or a["segmentation_pts"] == 0 or a["depth_error"] > 0.5
-    b = a["bbox2D_proj"]
+    # Omni3D's is_ignore with TRUNC_2D_BOXES (configs/Base.yaml): the projected box cut
+    # to the image when the file has it, else the projected one.
+    b = a.get("bbox2D_trunc")
+    if b is None or all(v == -1 for v in b):
+        b = a["bbox2D_proj"]
     h = b[3] - b[1]
     ig |= h <= 0.0625 * image_h or h >= 1.5 * image_h
     ig |= a["truncation"] >= 0 and a["truncation"] >= 1 / 3

@@ -553,36 +553,71 @@ fn probe_checks_a_coordinators_readiness() {
 }
 
 /// A cancelled `la3d label` says so and exits non-zero (it printed its boxes and exited
-/// 0); an output folder that does not exist is named before any work.
+/// 0); run again, it resumes the cancelled run on purpose and finishes it; an output
+/// folder that does not exist is named before any work.
 #[test]
-fn a_cancelled_label_run_fails_and_a_missing_output_folder_is_named() {
+fn a_cancelled_label_run_fails_then_resumes_and_a_missing_output_folder_is_named() {
     use la3d_store::{SqlStore, Store};
     let dir = temp_dir("label-cancelled");
     let data = dir.join("data");
-    synth_into(&data, 2, 8, "clean");
+    synth_into(&data, 40, 8, "clean");
     let label = || {
-        la3d()
-            .args(["label", "--quiet", "--coco"])
+        let mut cmd = la3d();
+        cmd.args(["label", "--quiet", "--workers", "1", "--coco"])
             .arg(data.join("instances.json"))
             .arg("--artifacts")
             .arg(data.join("artifacts"))
             .arg("--out")
-            .arg(dir.join("labels.json"))
-            .output()
-            .unwrap()
+            .arg(dir.join("labels.json"));
+        cmd
     };
-    assert!(label().status.success());
-    // Cancel the run's dataset in its store, as a cancel during the run leaves it.
+    let first = label()
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Cancel the run's dataset in its store as soon as it exists, as a cancel during the
+    // run does.
     let url = format!("sqlite://{}", dir.join("labels.json.la3d.sqlite").display());
     tokio::runtime::Runtime::new().unwrap().block_on(async {
-        let store = SqlStore::connect(&url).await.unwrap();
-        let datasets = store.datasets().await.unwrap();
-        store.cancel(datasets[0].id).await.unwrap();
+        let started = std::time::Instant::now();
+        loop {
+            assert!(
+                started.elapsed() < std::time::Duration::from_secs(60),
+                "no dataset"
+            );
+            if dir.join("labels.json.la3d.sqlite").exists() {
+                if let Ok(store) = SqlStore::connect(&url).await {
+                    if let Some(d) = store.datasets().await.ok().and_then(|d| d.first().cloned()) {
+                        store.cancel(d.id).await.unwrap();
+                        return;
+                    }
+                }
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        }
     });
-    let again = label();
-    let err = String::from_utf8_lossy(&again.stderr);
-    assert!(!again.status.success(), "{err}");
+    let out = first.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
     assert!(err.contains("the run was cancelled"), "{err}");
+    let again = label()
+        .arg("--report")
+        .arg(dir.join("report.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(again.status.success(), "{err}");
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap();
+    let coco: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(data.join("instances.json")).unwrap()).unwrap();
+    // Every annotation has its answer: a box, or a reason.
+    assert!(report["boxes"].as_u64().unwrap() > 0, "{report}");
+    assert_eq!(
+        report["boxes"].as_u64().unwrap() + report["unlabelled"].as_array().unwrap().len() as u64,
+        coco["annotations"].as_array().unwrap().len() as u64,
+        "{report}"
+    );
 
     let missing = la3d()
         .args(["label", "--coco"])

@@ -48,6 +48,18 @@ pub struct Args {
     /// category ids are another numbering).
     #[arg(long, value_enum, default_value = "id")]
     match_categories: MatchCategories,
+    /// The ground truth's 2D box the height rule measures and the relative metric pairs
+    /// by: `truncated` (Omni3D's configured protocol, `TRUNC_2D_BOXES`: bbox2D_trunc, and
+    /// the authors' pairing) or `projected` (la3d's earlier rule: bbox2D_proj for the
+    /// height, bbox2D_tight for pairing).
+    #[arg(long, value_enum, default_value = "truncated")]
+    gt_box_2d: GtBox2d,
+}
+
+#[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
+enum GtBox2d {
+    Truncated,
+    Projected,
 }
 
 #[derive(Clone, Copy, PartialEq, clap::ValueEnum)]
@@ -193,7 +205,13 @@ pub fn run(args: &Args) -> Result<()> {
         },
         relative: args.relative,
         relative_scale_step: args.relative_scale_step,
-        ..Default::default()
+        rules: la3d_eval::omni3d::IgnoreRules {
+            box_2d: match args.gt_box_2d {
+                GtBox2d::Truncated => la3d_eval::omni3d::GroundTruthBox2d::Truncated,
+                GtBox2d::Projected => la3d_eval::omni3d::GroundTruthBox2d::Projected,
+            },
+            ..Default::default()
+        },
     };
     let (report, per_object) = evaluate_3d(&gt, &pred, &options);
     print!("{}", format_table(&report));

@@ -324,6 +324,20 @@ pub fn run(args: &Args) -> Result<()> {
         }
         let submitted: Submitted = response.json().await?;
         let id = submitted.id;
+        // Running la3d label again on a run that was cancelled is asking for it to go on.
+        if submitted.progress.state == "cancelled" {
+            let resumed = http
+                .post(format!("{base}/v1/datasets/{id}/resume"))
+                .json(&json!({}))
+                .send()
+                .await?;
+            if !resumed.status().is_success() {
+                bail!("resuming the cancelled run: {}", resumed.text().await?);
+            }
+            if !args.quiet {
+                eprintln!("the last run was cancelled: resuming it");
+            }
+        }
         if !submitted.created && !args.quiet {
             eprintln!(
                 "resuming dataset {id}: {} of {} objects already done",

@@ -31,16 +31,24 @@ pub struct Args {
     /// under the name the coordinator's --models gives it.
     #[arg(long = "models", env = "LA3D_MODELS", value_delimiter = ',')]
     models: Vec<String>,
+    /// How long one job (a scene or an object stage) may run before it fails as
+    /// `timed_out` and goes back to the queue, seconds.
+    #[arg(long, env = "LA3D_JOB_TIMEOUT_SECONDS", default_value_t = 1800.0)]
+    job_timeout_seconds: f64,
 }
 
 pub fn run(args: &Args) -> Result<()> {
     crate::init_logging("info");
+    if !(args.job_timeout_seconds.is_finite() && args.job_timeout_seconds > 0.0) {
+        anyhow::bail!("--job-timeout-seconds must be a positive number of seconds");
+    }
     let config = WorkerConfig {
         token: args.token.clone().filter(|t| !t.is_empty()),
         slots: args.slots.max(1),
         kinds: args.kinds.clone(),
         grace: Duration::from_secs_f64(args.grace_seconds.max(0.0)),
         models: std::sync::Arc::new(la3d_models::ModelCatalogue::from_entries(&args.models)?),
+        job_timeout: Duration::from_secs_f64(args.job_timeout_seconds),
         ..WorkerConfig::new(&args.coordinator)
     };
     la3d_worker::execute::preload(&config.models)

@@ -11,6 +11,22 @@ use serde::Serialize;
 
 use crate::engine::{evaluate, Accumulated, Dt, Gt, Params};
 
+/// Which of a ground truth's 2D boxes the height rule measures and the relative metric
+/// pairs predictions with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GroundTruthBox2d {
+    /// Omni3D's configured protocol (`Base.yaml`'s `TRUNC_2D_BOXES: True`): the height is
+    /// `bbox2D_trunc`'s (the projected box cut to the image), else `bbox2D_proj`'s, else
+    /// `bbox2D_tight`'s; the relative metric pairs by `bbox2D_trunc` (else tight, else
+    /// projected), as the authors' `compute_optimal_scale` does.
+    #[default]
+    Truncated,
+    /// la3d's earlier rule: the height of `bbox2D_proj` (else tight), pairs by
+    /// `bbox2D_tight` (else projected).
+    Projected,
+}
+
 /// Omni3D's ground-truth filter settings.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct IgnoreRules {
@@ -20,6 +36,7 @@ pub struct IgnoreRules {
     pub max_height_fraction: f64,
     pub max_depth_m: f64,
     pub max_depth_error: f64,
+    pub box_2d: GroundTruthBox2d,
 }
 
 impl Default for IgnoreRules {
@@ -31,6 +48,7 @@ impl Default for IgnoreRules {
             max_height_fraction: 1.5,
             max_depth_m: 1e8,
             max_depth_error: 0.5,
+            box_2d: GroundTruthBox2d::Truncated,
         }
     }
 }
@@ -97,9 +115,16 @@ pub fn ground_truth(file: &Coco3dFile, rules: &IgnoreRules) -> Vec<GtBox> {
                 a.category_name.clone()
             };
             let dims = a.dimensions.unwrap_or([1.0; 3]);
-            // The projected 2D box (Omni3D's default), else the tight one.
-            let box2d = known(a.bbox2D_proj).or(known(a.bbox2D_tight));
-            let height_2d = box2d.map(|b| b[3] - b[1]);
+            let (trunc, proj, tight) = (
+                known(a.bbox2D_trunc),
+                known(a.bbox2D_proj),
+                known(a.bbox2D_tight),
+            );
+            let (height_box, pair_box) = match rules.box_2d {
+                GroundTruthBox2d::Truncated => (trunc.or(proj).or(tight), trunc.or(tight).or(proj)),
+                GroundTruthBox2d::Projected => (proj.or(tight), tight.or(proj)),
+            };
+            let height_2d = height_box.map(|b| b[3] - b[1]);
             let mut ignore = a.behind_camera || !a.valid3D;
             if !ignore {
                 ignore |= dims.iter().any(|d| *d <= 0.0);
@@ -121,7 +146,7 @@ pub fn ground_truth(file: &Coco3dFile, rules: &IgnoreRules) -> Vec<GtBox> {
                 category_name: name,
                 corners,
                 depth_m: center_z,
-                bbox2d_xyxy: known(a.bbox2D_tight).or(known(a.bbox2D_proj)),
+                bbox2d_xyxy: pair_box,
                 ignore,
             }
         })

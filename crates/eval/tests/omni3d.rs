@@ -79,11 +79,11 @@ fn every_ignore_rule_ignores() {
         ("depth_error", Box::new(|a| a.depth_error = 0.6)),
         (
             "too short",
-            Box::new(|a| a.bbox2D_proj = [10.0, 10.0, 50.0, 10.0 + 0.0625 * 480.0]),
+            Box::new(|a| a.bbox2D_trunc = [10.0, 10.0, 50.0, 10.0 + 0.0625 * 480.0]),
         ),
         (
             "too tall",
-            Box::new(|a| a.bbox2D_proj = [10.0, -400.0, 50.0, 1.5 * 480.0 - 400.0]),
+            Box::new(|a| a.bbox2D_trunc = [10.0, -400.0, 50.0, 1.5 * 480.0 - 400.0]),
         ),
         ("truncation", Box::new(|a| a.truncation = 0.34)),
         ("visibility", Box::new(|a| a.visibility = 0.33)),
@@ -227,4 +227,66 @@ fn per_category_rows_carry_ap_at_25_and_50() {
     for c in scored {
         assert_eq!((c.ap25, c.ap50), (100.0, 0.0), "{}", c.name);
     }
+}
+
+/// The 2D box rule on boxes whose truncated and projected (or tight) 2D boxes differ:
+/// Omni3D's height rule measures `bbox2D_trunc`, and the relative metric pairs by the
+/// ground truth's `bbox2D_trunc` as the authors' `compute_optimal_scale` does; la3d's
+/// earlier rule (projected height, tight pairing) stays behind `GroundTruthBox2d::Projected`.
+#[test]
+fn the_truncated_2d_box_decides_the_height_rule_and_the_relative_pairs() {
+    use la3d_eval::omni3d::GroundTruthBox2d;
+    let projected = IgnoreRules {
+        box_2d: GroundTruthBox2d::Projected,
+        ..IgnoreRules::default()
+    };
+    // Height: a box 200 px tall as projected, 20 px after the cut to the image.
+    let mut gt = scenarios::ground_truth(1, 20, 1, 4);
+    let base = ground_truth(&gt, &IgnoreRules::default())
+        .iter()
+        .position(|g| !g.ignore)
+        .unwrap();
+    let mut a = gt.annotations[base].clone();
+    a.bbox2D_proj = [100.0, 300.0, 200.0, 500.0];
+    a.bbox2D_tight = a.bbox2D_proj;
+    a.bbox2D_trunc = [100.0, 300.0, 200.0, 320.0];
+    gt.annotations = vec![a];
+    assert!(ground_truth(&gt, &IgnoreRules::default())[0].ignore);
+    assert!(!ground_truth(&gt, &projected)[0].ignore);
+
+    // Pairs: predictions at half scale whose 2D boxes are the truncated ones; the tight
+    // boxes are elsewhere. Pairing by the truncated box finds the scale of 2.
+    let mut gt = scenarios::ground_truth(10, 3, 2, 6);
+    let mut half = perfect(&gt);
+    for (p, a) in half.iter_mut().zip(gt.annotations.iter_mut()) {
+        p.bbox3D = p.bbox3D.map(|c| c.map(|v| v * 0.5));
+        a.bbox2D_trunc = a.bbox2D_proj;
+        let [x0, y0, x1, y1] = a.bbox2D_proj;
+        let w = x1 - x0;
+        a.bbox2D_tight = [x0 + 0.6 * w, y0, x1 + 0.6 * w, y1];
+    }
+    let pred = Predictions::List(half);
+    let relative = |rules: IgnoreRules| {
+        evaluate_3d(
+            &gt,
+            &pred,
+            &Options {
+                relative: true,
+                rules,
+                ..Default::default()
+            },
+        )
+        .0
+        .relative
+        .unwrap()
+    };
+    let omni3d = relative(IgnoreRules::default());
+    assert!(
+        (omni3d.mean_scale - 2.0).abs() < 1e-9,
+        "{}",
+        omni3d.mean_scale
+    );
+    let earlier = relative(projected);
+    assert_eq!(earlier.images_with_pairs, 0);
+    assert_eq!(earlier.mean_scale, 1.0);
 }

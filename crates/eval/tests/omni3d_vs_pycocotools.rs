@@ -1,5 +1,7 @@
 //! The 3D mode against pycocotools' COCOeval set up as Omni3D's evaluator, with an exact
-//! 3D IoU (fixture: scripts/fixtures/omni3d_eval.py).
+//! 3D IoU and Omni3D's configured height rule (the truncated 2D box: `TRUNC_2D_BOXES`),
+//! on ground truth of which a third lies across the image's edge, so that its truncated
+//! and projected 2D boxes differ (fixture: scripts/fixtures/omni3d_eval.py).
 
 use la3d_eval::omni3d::{evaluate_3d, Options};
 use la3d_formats::coco3d::{parse_coco3d, parse_predictions};
@@ -26,6 +28,20 @@ fn the_13_summary_numbers_match() {
     }
     // The fixture covers ignored ground truth (visibility 0.2) and every depth range.
     assert!(report.ground_truth_ignored > 0);
+    // And the 2D box rule matters on it: the projected box's height ignores other boxes
+    // and gives another AP3D.
+    let projected = Options {
+        rules: la3d_eval::omni3d::IgnoreRules {
+            box_2d: la3d_eval::omni3d::GroundTruthBox2d::Projected,
+            ..Default::default()
+        },
+        ..Options::default()
+    };
+    let (other, _) = evaluate_3d(&gt, &pred, &projected);
+    assert_ne!(other.ground_truth_ignored, report.ground_truth_ignored);
+    let gap = (other.summary.AP - theirs["AP"].as_f64().unwrap()).abs();
+    eprintln!("AP3D with the projected box's height: {gap} points from Omni3D's rule");
+    assert!(gap > 0.1, "{gap}");
     assert!(["AP_near", "AP_medium", "AP_far"]
         .iter()
         .all(|k| theirs[*k].as_f64().unwrap() >= 0.0));

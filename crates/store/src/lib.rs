@@ -29,6 +29,10 @@ pub enum StoreError {
     LeaseLost { job: i64 },
     #[error("{what} {id} not found")]
     NotFound { what: &'static str, id: i64 },
+    #[error(
+        "dataset {dataset} is cancelled: resume it first (POST /v1/datasets/{dataset}/resume)"
+    )]
+    Cancelled { dataset: i64 },
     #[error("stored {what} is not valid JSON: {message}")]
     Corrupt { what: &'static str, message: String },
     /// The URL is kept redacted ([`redact_url`]).
@@ -350,6 +354,10 @@ pub trait Store: Send + Sync {
     /// Cancels every unfinished job of the dataset, running ones included (their workers
     /// learn of it in the heartbeat reply); returns how many.
     async fn cancel(&self, dataset: i64) -> Result<i64>;
+    /// Resumes a cancelled dataset on purpose: its cancelled jobs go back to the queue
+    /// (object jobs waiting again for a scene that has not succeeded), attempts kept;
+    /// returns how many.
+    async fn resume(&self, dataset: i64, now_ms: i64) -> Result<i64>;
     async fn failures(&self, dataset: i64, limit: i64) -> Result<Vec<FailedJob>>;
     async fn skipped(&self, dataset: i64) -> Result<Vec<SkippedObject>>;
     /// Succeeded jobs of `kind` with id > `after`, at most `limit`, in id order: the

@@ -521,6 +521,7 @@ impl Store for SqlStore {
             "UPDATE jobs SET state = 'running', attempt = attempt + 1, lease_token = $1, \
              lease_expires_ms = $2, worker = $3, started_ms = $4 WHERE id IN (SELECT id FROM jobs \
              WHERE state = 'available' AND run_at_ms <= $4 AND kind IN ({}) \
+             AND dataset_id NOT IN (SELECT id FROM datasets WHERE cancelled = 1) \
              ORDER BY run_at_ms, id LIMIT $5{lock}) \
              RETURNING id, dataset_id, kind, attempt, payload, image_key",
             placeholders(6, request.kinds.len())
@@ -851,6 +852,23 @@ impl Store for SqlStore {
         now_ms: i64,
     ) -> Result<i64> {
         let mut tx = self.begin_write().await?;
+        // A cancelled dataset's dead jobs stay dead until the dataset is resumed.
+        let cancelled = sqlx::query("SELECT cancelled FROM datasets WHERE id = $1")
+            .bind(dataset)
+            .fetch_optional(&mut *tx)
+            .await?;
+        match cancelled {
+            None => {
+                return Err(StoreError::NotFound {
+                    what: "dataset",
+                    id: dataset,
+                })
+            }
+            Some(r) if r.try_get::<i64, _>(0)? != 0 => {
+                return Err(StoreError::Cancelled { dataset });
+            }
+            Some(_) => {}
+        }
         let reset = "max_attempts = attempt + $1, run_at_ms = $2, error_code = NULL, \
                      error_message = NULL, finished_ms = NULL";
         // Object jobs wait for a scene that has not succeeded; the rest run.
@@ -922,6 +940,46 @@ impl Store for SqlStore {
         .execute(&mut *tx)
         .await?
         .rows_affected();
+        tx.commit().await?;
+        Ok(n as i64)
+    }
+
+    async fn resume(&self, dataset: i64, now_ms: i64) -> Result<i64> {
+        let mut tx = self.begin_write().await?;
+        let found = sqlx::query("UPDATE datasets SET cancelled = 0 WHERE id = $1")
+            .bind(dataset)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        if found == 0 {
+            return Err(StoreError::NotFound {
+                what: "dataset",
+                id: dataset,
+            });
+        }
+        // Scenes first, so that an object job waits only for a scene that has not succeeded.
+        let mut n = 0;
+        for (kind, state) in [
+            ("scene", "'available'"),
+            (
+                "object",
+                "CASE WHEN EXISTS (SELECT 1 FROM jobs s WHERE s.dataset_id = jobs.dataset_id \
+                 AND s.image_key = jobs.image_key AND s.kind = 'scene' \
+                 AND s.state = 'succeeded') THEN 'available' ELSE 'blocked' END",
+            ),
+            ("noop", "'available'"),
+        ] {
+            n += sqlx::query(sqlx::AssertSqlSafe(format!(
+                "UPDATE jobs SET state = {state}, run_at_ms = $1, lease_token = NULL, \
+                 lease_expires_ms = NULL WHERE dataset_id = $2 AND kind = '{kind}' \
+                 AND state = 'cancelled'"
+            )))
+            .bind(now_ms)
+            .bind(dataset)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+        }
         tx.commit().await?;
         Ok(n as i64)
     }

@@ -608,6 +608,46 @@ async fn cancel_stops_queued_jobs_and_tells_running_workers(store: SqlStore) {
     ));
 }
 
+/// A cancelled dataset stays stopped: retrying its dead jobs is refused (it used to revive
+/// them, and claims handed them out), claims skip its jobs whatever their state; resumed on
+/// purpose, its cancelled jobs run again and its dead ones can be retried.
+async fn a_cancelled_dataset_stays_stopped_until_resumed(store: SqlStore) {
+    let d = store.create_dataset(&noops("n", 3), 0).await.unwrap().id;
+    let k = [JobKind::Noop];
+    let dying = store.claim(&claim("w", &k, 1, 0)).await.unwrap().remove(0);
+    let failure = JobFailure {
+        transient: false,
+        ..transient("broken")
+    };
+    store
+        .fail(dying.id, &dying.lease_token, &failure, &POLICY, 1)
+        .await
+        .unwrap();
+    assert_eq!(store.cancel(d).await.unwrap(), 2);
+    assert!(matches!(
+        store.retry_failed(d, None, 3, 2).await,
+        Err(StoreError::Cancelled { .. })
+    ));
+    assert!(store.claim(&claim("w", &k, 5, 3)).await.unwrap().is_empty());
+    // Another dataset's jobs are still handed out.
+    let other = store.create_dataset(&noops("m", 1), 3).await.unwrap().id;
+    let claimed = store.claim(&claim("w", &k, 5, 4)).await.unwrap();
+    assert_eq!(
+        claimed.iter().map(|j| j.dataset_id).collect::<Vec<_>>(),
+        vec![other]
+    );
+    assert_eq!(store.resume(d, 5).await.unwrap(), 2);
+    assert!(!store.dataset(d).await.unwrap().cancelled);
+    let resumed = store.claim(&claim("w", &k, 5, 6)).await.unwrap();
+    assert_eq!(resumed.len(), 2);
+    assert!(resumed.iter().all(|j| j.dataset_id == d));
+    assert_eq!(store.retry_failed(d, None, 3, 7).await.unwrap(), 1);
+    assert!(matches!(
+        store.resume(d + 99, 8).await,
+        Err(StoreError::NotFound { .. })
+    ));
+}
+
 async fn results_page_in_id_order(store: SqlStore) {
     let d = store.create_dataset(&noops("n", 25), 0).await.unwrap().id;
     let k = [JobKind::Noop];
@@ -717,6 +757,7 @@ conformance!(
     failures_back_off_then_die_with_their_history,
     a_dead_scene_ends_its_objects_and_retry_brings_them_back,
     cancel_stops_queued_jobs_and_tells_running_workers,
+    a_cancelled_dataset_stays_stopped_until_resumed,
     results_page_in_id_order,
     an_embedded_restart_releases_every_lease_at_once,
     retrying_one_reason_brings_back_what_it_depends_on,

@@ -59,6 +59,7 @@ pub fn routes() -> Router<SharedState> {
         .route("/v1/datasets/{id}/unlabelled", get(unlabelled))
         .route("/v1/datasets/{id}/retry-failed", post(retry_failed))
         .route("/v1/datasets/{id}/cancel", post(cancel))
+        .route("/v1/datasets/{id}/resume", post(resume))
         .route("/v1/datasets/{id}/export", get(crate::export::export))
         .route("/v1/datasets/{id}/throughput", get(throughput))
         .route("/v1/datasets/{id}/worst", get(worst))
@@ -412,7 +413,8 @@ pub async fn unlabelled(
 /// Dead jobs back to the queue with fresh attempts: all of them, or one reason's.
 #[utoipa::path(post, path = "/v1/datasets/{id}/retry-failed", params(("id" = i64, Path)),
     request_body(content = Option<RetryBody>, description = "optional: `{\"code\": ...}`"), responses(
-    (status = 200, body = Changed), (status = 404, body = ErrorBody)))]
+    (status = 200, body = Changed), (status = 404, body = ErrorBody),
+    (status = 409, description = "the dataset is cancelled", body = ErrorBody)))]
 pub async fn retry_failed(
     State(state): State<SharedState>,
     Path(id): Path<String>,
@@ -437,8 +439,21 @@ pub async fn retry_failed(
     Ok(Json(Changed { jobs }))
 }
 
+/// Resumes a cancelled dataset on purpose: its cancelled jobs go back to the queue.
+#[utoipa::path(post, path = "/v1/datasets/{id}/resume", params(("id" = i64, Path)), responses(
+    (status = 200, body = Changed), (status = 404, body = ErrorBody)))]
+pub async fn resume(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+) -> Result<Json<Changed>, ApiError> {
+    let id = parse_id("dataset", &id)?;
+    let jobs = state.store.resume(id, now_ms()).await?;
+    Ok(Json(Changed { jobs }))
+}
+
 /// Cancels the dataset: queued jobs stop at once, running workers learn it from their
-/// next heartbeat.
+/// next heartbeat; claims hand out none of its jobs, and `retry-failed` refuses it (409)
+/// until it is resumed.
 #[utoipa::path(post, path = "/v1/datasets/{id}/cancel", params(("id" = i64, Path)), responses(
     (status = 200, body = Changed), (status = 404, body = ErrorBody)))]
 pub async fn cancel(

@@ -163,6 +163,9 @@ impl From<StoreError> for ApiError {
             StoreError::NotFound { .. } => {
                 Self::new(StatusCode::NOT_FOUND, "not_found", e.to_string())
             }
+            StoreError::Cancelled { .. } => {
+                Self::new(StatusCode::CONFLICT, "dataset_cancelled", e.to_string())
+            }
             StoreError::Database(_) => {
                 tracing::error!("store: {e}");
                 Self::new(

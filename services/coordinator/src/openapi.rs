@@ -22,6 +22,7 @@ use crate::model::*;
         crate::api::unlabelled,
         crate::api::retry_failed,
         crate::api::cancel,
+        crate::api::resume,
         crate::export::export,
         crate::api::throughput,
         crate::api::worst,

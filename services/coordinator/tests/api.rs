@@ -496,6 +496,7 @@ async fn the_openapi_document_covers_every_route_and_answers_match_it() {
         ("get", "/v1/datasets/{id}/unlabelled"),
         ("post", "/v1/datasets/{id}/retry-failed"),
         ("post", "/v1/datasets/{id}/cancel"),
+        ("post", "/v1/datasets/{id}/resume"),
         ("get", "/v1/datasets/{id}/export"),
         ("get", "/v1/datasets/{id}/throughput"),
         ("get", "/v1/datasets/{id}/worst"),
@@ -801,6 +802,24 @@ async fn cross_site_posts_cannot_cancel_a_dataset_and_other_hosts_are_not_answer
     assert_eq!(answer.status().as_u16(), 200);
     let (_, progress) = get(&app, &format!("/v1/datasets/{id}"), None).await;
     assert_eq!(progress["state"], "cancelled", "{progress}");
+    // A cancelled dataset's dead jobs stay dead until it is resumed on purpose.
+    let (status, body) = post(
+        &app,
+        &format!("/v1/datasets/{id}/retry-failed"),
+        &json!({}),
+        None,
+    )
+    .await;
+    assert_eq!(
+        (status, body["error"]["code"].as_str()),
+        (409, Some("dataset_cancelled")),
+        "{body}"
+    );
+    let (status, body) = post(&app, &format!("/v1/datasets/{id}/resume"), &json!({}), None).await;
+    assert_eq!(status, 200, "{body}");
+    assert!(body["jobs"].as_i64().unwrap() > 0, "{body}");
+    let (_, progress) = get(&app, &format!("/v1/datasets/{id}"), None).await;
+    assert_eq!(progress["state"], "queued", "{progress}");
 }
 
 /// Slow clients: headers that never finish, a connection left idle, a body declared large

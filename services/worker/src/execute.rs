@@ -2,8 +2,9 @@
 //! dataset's models and artifacts, or nothing at all for the queue benchmark's no-op jobs.
 
 use std::collections::{BTreeMap, HashMap};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, OnceLock};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use la3d_coordinator::model::LeasedJob;
 use la3d_models::{ModelCatalogue, Models, ModelsConfig};
@@ -121,14 +122,43 @@ fn stage_failed(e: StageError) -> Failed {
     }
 }
 
-pub fn execute(job: &LeasedJob, catalogue: &ModelCatalogue) -> Result<Executed, Failed> {
+/// Set when the job's result is no longer wanted (its dataset cancelled, its lease lost,
+/// its time up): the work stops at the next point it looks.
+pub type StopFlag = std::sync::Arc<AtomicBool>;
+
+fn stopped(job: &LeasedJob, stop: &AtomicBool) -> Result<(), Failed> {
+    if stop.load(Ordering::Relaxed) {
+        return Err(Failed {
+            code: "stopped".into(),
+            message: format!("job {}: stopped before it finished", job.id),
+            transient: true,
+        });
+    }
+    Ok(())
+}
+
+pub fn execute(
+    job: &LeasedJob,
+    catalogue: &ModelCatalogue,
+    stop: &AtomicBool,
+) -> Result<Executed, Failed> {
     let started = Instant::now();
+    stopped(job, stop)?;
     match job.kind.as_str() {
         "noop" => {
             // A no-op may be told to take a while: how queue behaviour around long jobs
-            // (heartbeats, cancel, drain) is tested without a slow model.
+            // (heartbeats, cancel, drain, time limits) is tested without a slow model.
+            // `sleep_ms` looks at the stop flag as a stage does; `busy_ms` does not, as a
+            // stage deep in one long computation.
             if let Some(ms) = job.payload.get("sleep_ms").and_then(|v| v.as_u64()) {
-                std::thread::sleep(std::time::Duration::from_millis(ms));
+                let until = started + Duration::from_millis(ms);
+                while Instant::now() < until {
+                    stopped(job, stop)?;
+                    std::thread::sleep(Duration::from_millis(10).min(until - Instant::now()));
+                }
+            }
+            if let Some(ms) = job.payload.get("busy_ms").and_then(|v| v.as_u64()) {
+                std::thread::sleep(Duration::from_millis(ms));
             }
             Ok(Executed {
                 outcome: "ok".into(),
@@ -141,6 +171,7 @@ pub fn execute(job: &LeasedJob, catalogue: &ModelCatalogue) -> Result<Executed, 
             let spec: DatasetSpec = decode(job, "dataset spec", &job.dataset_spec)?;
             let payload: ScenePayload = decode(job, "payload", &job.payload)?;
             let sources = sources(job, &spec, catalogue)?;
+            stopped(job, stop)?;
             let (scene, summary) =
                 run_scene(&sources, &payload.image, &spec.pipeline).map_err(stage_failed)?;
             let result = SceneResult {
@@ -166,8 +197,10 @@ pub fn execute(job: &LeasedJob, catalogue: &ModelCatalogue) -> Result<Executed, 
                 job.scene.as_ref().unwrap_or(&serde_json::Value::Null),
             )?;
             let sources = sources(job, &spec, catalogue)?;
+            stopped(job, stop)?;
             let scene = load_scene(&sources, &payload.image, &scene_result.summary)
                 .map_err(stage_failed)?;
+            stopped(job, stop)?;
             let image = coco3d_image(payload.position, &payload.image, &scene.camera);
             let task = ObjectTask {
                 image: &payload.image,

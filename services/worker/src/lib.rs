@@ -17,7 +17,7 @@ use thiserror::Error;
 use tokio::sync::watch;
 use tokio::task::JoinSet;
 
-pub use execute::{execute, Executed, Failed};
+pub use execute::{execute, Executed, Failed, StopFlag};
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -35,6 +35,9 @@ pub struct WorkerConfig {
     pub idle_poll: Duration,
     /// The models configurations this worker runs, by the names datasets give.
     pub models: std::sync::Arc<la3d_models::ModelCatalogue>,
+    /// How long one job (a scene or an object stage) may run; past it the job fails as
+    /// `timed_out` (transient: it runs again, and dies after its attempts).
+    pub job_timeout: Duration,
 }
 
 impl WorkerConfig {
@@ -48,6 +51,7 @@ impl WorkerConfig {
             grace: Duration::from_secs(30),
             idle_poll: Duration::from_millis(250),
             models: Default::default(),
+            job_timeout: Duration::from_secs(30 * 60),
         }
     }
 }
@@ -223,18 +227,42 @@ where
     }
 }
 
+/// Tells the work to stop and waits until it has.
+async fn stop_and_wait<T>(
+    stop: &std::sync::atomic::AtomicBool,
+    work: &mut tokio::task::JoinHandle<T>,
+    end: JobEnd,
+) -> JobEnd {
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = work.await;
+    end
+}
+
+/// Runs one job beside its heartbeats and posts how it ended. The job's slot is held until
+/// its work has really ended: when the result is no longer wanted (cancelled, lease lost,
+/// time up, shutdown) the stop flag is set and the work is waited for, so a worker never
+/// runs more than its slots at once.
 async fn run_job(
     client: Client,
     job: LeasedJob,
     models: std::sync::Arc<la3d_models::ModelCatalogue>,
     heartbeat_every: Duration,
+    time_limit: Duration,
     mut release: watch::Receiver<bool>,
 ) -> JobEnd {
     let id = job.id;
     let token = job.lease_token.clone();
-    let mut work = tokio::task::spawn_blocking(move || execute(&job, &models));
+    let stop = StopFlag::default();
+    let flag = stop.clone();
+    let mut work = tokio::task::spawn_blocking(move || execute(&job, &models, &flag));
     let mut beat = tokio::time::interval(heartbeat_every);
     beat.tick().await;
+    let deadline = tokio::time::sleep(time_limit);
+    tokio::pin!(deadline);
+    let fail_with = |failure: FailBody| {
+        let client = client.clone();
+        async move { post_until_answered(|| client.fail(id, &failure)).await }
+    };
     loop {
         tokio::select! {
             done = &mut work => {
@@ -255,7 +283,7 @@ async fn run_job(
                     }
                     Err(f) => {
                         let body = FailBody { token: token.clone(), code: f.code, message: f.message, transient: f.transient };
-                        post_until_answered(|| client.fail(id, &body)).await.map(|_| JobEnd::Failed)
+                        fail_with(body).await.map(|_| JobEnd::Failed)
                     }
                 };
                 return match sent {
@@ -274,16 +302,31 @@ async fn run_job(
                 match client.heartbeat(id, &token).await {
                     Ok(a) if a.cancel => {
                         tracing::info!("job {id}: dataset cancelled, stopping");
-                        return JobEnd::Cancelled;
+                        return stop_and_wait(&stop, &mut work, JobEnd::Cancelled).await;
                     }
                     Ok(_) => {}
                     Err(e) if e.is_lease_lost() => {
                         tracing::warn!("job {id}: lease lost, stopping");
-                        return JobEnd::Lost;
+                        return stop_and_wait(&stop, &mut work, JobEnd::Lost).await;
                     }
                     // The coordinator may be back before the lease ends.
                     Err(e) => tracing::warn!("job {id}: heartbeat: {e}"),
                 }
+            }
+            () = &mut deadline => {
+                tracing::error!("job {id}: past the time limit of {time_limit:?}, failing it");
+                let body = FailBody {
+                    token: token.clone(),
+                    code: "timed_out".into(),
+                    message: format!(
+                        "job {id}: the stage ran past this worker's time limit of {} s \
+                         (la3d work --job-timeout-seconds)",
+                        time_limit.as_secs_f64()
+                    ),
+                    transient: true,
+                };
+                let _ = fail_with(body).await;
+                return stop_and_wait(&stop, &mut work, JobEnd::Failed).await;
             }
             _ = release.changed() => {
                 let body = FailBody {
@@ -293,6 +336,7 @@ async fn run_job(
                     transient: true,
                 };
                 let _ = client.fail(id, &body).await;
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
                 return JobEnd::Released;
             }
         }
@@ -343,6 +387,7 @@ pub async fn run(
                             job,
                             config.models.clone(),
                             every,
+                            config.job_timeout,
                             release_rx.clone(),
                         ));
                     }

@@ -102,8 +102,12 @@ fn without_timings(mut labels: Value) -> Value {
 }
 
 async fn noop_dataset(app: &TestApp, jobs: &[Value]) -> i64 {
+    noop_dataset_named(app, "noops", jobs, 5).await
+}
+
+async fn noop_dataset_named(app: &TestApp, name: &str, jobs: &[Value], attempts: i64) -> i64 {
     let new = NewDataset {
-        name: "noops".into(),
+        name: name.into(),
         spec: json!({}),
         images_total: 0,
         objects_total: 0,
@@ -119,7 +123,7 @@ async fn noop_dataset(app: &TestApp, jobs: &[Value]) -> i64 {
             })
             .collect(),
         skipped: Vec::new(),
-        max_attempts: 5,
+        max_attempts: attempts,
     };
     app.store
         .create_dataset(&new, la3d_coordinator::now_ms())
@@ -445,6 +449,104 @@ async fn a_cancel_reaches_a_running_worker_through_its_heartbeat(backend: Backen
     assert_eq!(progress(&app, id).await["state"], "cancelled");
 }
 
+async fn cancel(app: &TestApp, id: i64) {
+    let answer = reqwest::Client::new()
+        .post(app.url(&format!("/v1/datasets/{id}/cancel")))
+        .json(&json!({}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(answer.status().as_u16(), 200);
+}
+
+/// A cancelled job whose work does not look at the stop flag (`busy_ms`, a stage deep in
+/// one computation) keeps its slot until the work ends: with one slot, the next dataset's
+/// job waits for it, so `--slots` bounds the CPU. Before, the worker claimed again at once.
+async fn a_stopped_job_holds_its_slot_until_its_work_ends(backend: Backend) {
+    let Some(app) = spawn_app(backend, quick_leases(1500)).await else {
+        return;
+    };
+    let busy = noop_dataset_named(&app, "busy", &[json!({"busy_ms": 3000})], 5).await;
+    let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
+    wait_until("the busy job to run", Duration::from_secs(10), || async {
+        !app.store.running_by_worker().await.unwrap().is_empty()
+    })
+    .await;
+    let started = std::time::Instant::now();
+    let next = noop_dataset_named(&app, "next", &[json!({})], 5).await;
+    cancel(&app, busy).await;
+    wait_done(&app, next, "the next job", Duration::from_secs(20)).await;
+    let waited = started.elapsed();
+    assert!(
+        waited > Duration::from_millis(2500),
+        "the next job ran {waited:?} after the cancel, while the busy one still ran"
+    );
+    let _ = stop.send(());
+    let tally = handle.await.unwrap().unwrap();
+    assert_eq!((tally.cancelled, tally.completed), (1, 1), "{tally:?}");
+}
+
+/// The stop flag reaches work that looks at it (`sleep_ms`, as the stages do between
+/// models): a cancel ends a 20-second job within a heartbeat or two, and the slot is free.
+async fn a_cancel_stops_the_work_itself(backend: Backend) {
+    let Some(app) = spawn_app(backend, quick_leases(1500)).await else {
+        return;
+    };
+    let long = noop_dataset_named(&app, "long", &[json!({"sleep_ms": 20_000})], 5).await;
+    let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
+    wait_until("the long job to run", Duration::from_secs(10), || async {
+        !app.store.running_by_worker().await.unwrap().is_empty()
+    })
+    .await;
+    let started = std::time::Instant::now();
+    let next = noop_dataset_named(&app, "next", &[json!({})], 5).await;
+    cancel(&app, long).await;
+    wait_done(&app, next, "the next job", Duration::from_secs(10)).await;
+    assert!(
+        started.elapsed() < Duration::from_secs(5),
+        "{:?}",
+        started.elapsed()
+    );
+    let _ = stop.send(());
+    let tally = handle.await.unwrap().unwrap();
+    assert_eq!((tally.cancelled, tally.completed), (1, 1), "{tally:?}");
+}
+
+/// A stage past the worker's time limit fails as `timed_out` with the limit named, runs
+/// again, and is dead after its attempts, with the reason where users look (`/failures`).
+async fn a_job_past_its_time_limit_fails_with_the_reason(backend: Backend) {
+    let Some(app) = spawn_app(backend, quick_leases(5000)).await else {
+        return;
+    };
+    let id = noop_dataset_named(&app, "slow", &[json!({"busy_ms": 800})], 2).await;
+    let (tx, rx) = oneshot::channel::<()>();
+    let config = WorkerConfig {
+        slots: 1,
+        kinds: vec!["noop".into()],
+        idle_poll: Duration::from_millis(20),
+        job_timeout: Duration::from_millis(300),
+        ..WorkerConfig::new(&app.base)
+    };
+    let handle = tokio::spawn(la3d_worker::run(config, async {
+        let _ = rx.await;
+    }));
+    wait_until("the job to die", Duration::from_secs(30), || async {
+        progress(&app, id).await["failed"]
+            .as_object()
+            .is_some_and(|d| d.contains_key("timed_out"))
+    })
+    .await;
+    let failures = get_json(&app, &format!("/v1/datasets/{id}/failures")).await;
+    let text = failures.to_string();
+    assert!(
+        text.contains("timed_out") && text.contains("time limit of 0.3 s"),
+        "{text}"
+    );
+    let _ = tx.send(());
+    let tally = handle.await.unwrap().unwrap();
+    assert_eq!(tally.failed, 2, "{tally:?}");
+}
+
 async fn a_drained_worker_hands_back_what_it_could_not_finish(backend: Backend) {
     let Some(app) = spawn_app(backend, quick_leases(5000)).await else {
         return;
@@ -700,6 +802,9 @@ on_both_backends!(
     heartbeats_carry_a_job_longer_than_its_lease,
     a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_workers,
     a_cancel_reaches_a_running_worker_through_its_heartbeat,
+    a_stopped_job_holds_its_slot_until_its_work_ends,
+    a_cancel_stops_the_work_itself,
+    a_job_past_its_time_limit_fails_with_the_reason,
     a_drained_worker_hands_back_what_it_could_not_finish,
     a_worker_reconnects_when_its_coordinator_comes_back,
     two_coordinators_on_one_database_share_the_work,
