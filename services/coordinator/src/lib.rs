@@ -12,6 +12,7 @@ pub mod openapi;
 pub mod pictures;
 pub mod progress;
 pub mod submit;
+pub mod telemetry;
 #[cfg(feature = "testing")]
 pub mod testing;
 
@@ -270,8 +271,8 @@ fn same_token(given: &str, expected: &str) -> bool {
     bool::from(given.as_bytes().ct_eq(expected.as_bytes()))
 }
 
-/// The whole application, ready to serve. Outermost first: the host and cross-site
-/// rules, authentication, then the body read within its time.
+/// The whole application, ready to serve. Outermost first: the request's span and id,
+/// the host and cross-site rules, authentication, then the body read within its time.
 pub fn app(state: SharedState) -> axum::Router {
     use axum::middleware::from_fn_with_state;
     api::routes()
@@ -284,6 +285,7 @@ pub fn app(state: SharedState) -> axum::Router {
         .layer(axum::extract::DefaultBodyLimit::max(
             state.config.body_limit,
         ))
+        .layer(axum::middleware::from_fn(telemetry::trace_requests))
         .with_state(state)
 }
 

@@ -95,6 +95,8 @@ pub struct Client {
     http: reqwest::Client,
     base: String,
     token: Option<String>,
+    /// Prefix of this client's request ids (`worker-<pid>-<n>` in the coordinator's log).
+    tag: String,
 }
 
 impl Client {
@@ -106,6 +108,7 @@ impl Client {
                 .build()?,
             base: base.trim_end_matches('/').to_string(),
             token,
+            tag: format!("worker-{}", std::process::id()),
         })
     }
 
@@ -114,7 +117,13 @@ impl Client {
         path: &str,
         body: &B,
     ) -> Result<Option<R>, ClientError> {
-        let mut request = self.http.post(format!("{}{path}", self.base)).json(body);
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let mut request = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .header("x-request-id", format!("{}-{n}", self.tag))
+            .json(body);
         if let Some(t) = &self.token {
             request = request.bearer_auth(t);
         }
@@ -254,7 +263,9 @@ async fn run_job(
     let token = job.lease_token.clone();
     let stop = StopFlag::default();
     let flag = stop.clone();
-    let mut work = tokio::task::spawn_blocking(move || execute(&job, &models, &flag));
+    let span = tracing::Span::current();
+    let mut work =
+        tokio::task::spawn_blocking(move || span.in_scope(|| execute(&job, &models, &flag)));
     let mut beat = tokio::time::interval(heartbeat_every);
     beat.tick().await;
     let deadline = tokio::time::sleep(time_limit);
@@ -382,13 +393,22 @@ pub async fn run(
                     }
                     let every = Duration::from_millis(claimed.heartbeat_ms.max(1) as u64);
                     for job in claimed.jobs {
-                        running.spawn(run_job(
-                            client.clone(),
-                            job,
-                            config.models.clone(),
-                            every,
-                            config.job_timeout,
-                            release_rx.clone(),
+                        let span = tracing::info_span!(
+                            "job",
+                            id = job.id,
+                            kind = %job.kind,
+                            dataset = job.dataset,
+                        );
+                        running.spawn(tracing::Instrument::instrument(
+                            run_job(
+                                client.clone(),
+                                job,
+                                config.models.clone(),
+                                every,
+                                config.job_timeout,
+                                release_rx.clone(),
+                            ),
+                            span,
                         ));
                     }
                 }

@@ -1,0 +1,70 @@
+//! A span for every request, carrying its id: the client's `x-request-id` when it sends a
+//! sane one, else a fresh one; the id goes back in the answer's `x-request-id`, so a
+//! client's report and the coordinator's log meet on it.
+
+use std::time::Instant;
+
+use axum::body::Body;
+use axum::http::{HeaderValue, Request};
+use axum::middleware::Next;
+use axum::response::Response;
+use tracing::Instrument;
+
+pub const REQUEST_ID: &str = "x-request-id";
+
+/// A client's id is kept when it is short and plain (it goes into logs).
+fn sane(id: &str) -> bool {
+    !id.is_empty()
+        && id.len() <= 64
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b"-_.:/".contains(&b))
+}
+
+fn fresh_id() -> String {
+    format!("{:016x}", rand::random::<u64>())
+}
+
+pub async fn trace_requests(request: Request<Body>, next: Next) -> Response {
+    let id = request
+        .headers()
+        .get(REQUEST_ID)
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| sane(v))
+        .map_or_else(fresh_id, str::to_string);
+    let span = tracing::info_span!(
+        "request",
+        id = %id,
+        method = %request.method(),
+        path = %request.uri().path(),
+    );
+    let started = Instant::now();
+    let mut response = next.run(request).instrument(span.clone()).await;
+    let status = response.status().as_u16();
+    let ms = started.elapsed().as_secs_f64() * 1e3;
+    span.in_scope(|| match status {
+        500.. => tracing::warn!(status, ms, "answered"),
+        400..=499 => tracing::info!(status, ms, "answered"),
+        _ => tracing::debug!(status, ms, "answered"),
+    });
+    if let Ok(value) = HeaderValue::from_str(&id) {
+        response.headers_mut().insert(REQUEST_ID, value);
+    }
+    response
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_plain_short_ids_are_kept() {
+        assert!(sane("worker-1/job-42"));
+        assert!(sane("0123456789abcdef"));
+        assert!(!sane(""));
+        assert!(!sane(&"a".repeat(65)));
+        assert!(!sane("id with spaces"));
+        assert!(!sane("line\nbreak"));
+        assert_eq!(fresh_id().len(), 16);
+    }
+}
