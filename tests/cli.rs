@@ -710,3 +710,54 @@ fn eval_names_predictions_that_match_no_image_and_joins_them_on_request() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `la3d label` with an edited input or other settings and the same `--out` used to resume
+/// the old run (removed annotations still came out as boxes). The run's record names what
+/// changed and the run is refused; the same inputs again resume it.
+#[test]
+fn a_label_run_of_other_inputs_is_not_resumed_from_the_same_output() {
+    let dir = temp_dir("label-fingerprint");
+    let data = dir.join("data");
+    synth_into(&data, 2, 9, "clean");
+    let label = |extra: &[&str]| {
+        la3d()
+            .args(["label", "--quiet", "--coco"])
+            .arg(data.join("instances.json"))
+            .arg("--artifacts")
+            .arg(data.join("artifacts"))
+            .arg("--out")
+            .arg(dir.join("labels.json"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    assert!(label(&[]).status.success());
+    let original = std::fs::read(data.join("instances.json")).unwrap();
+    let mut coco: serde_json::Value = serde_json::from_slice(&original).unwrap();
+    coco["annotations"].as_array_mut().unwrap().pop();
+    std::fs::write(
+        data.join("instances.json"),
+        serde_json::to_vec(&coco).unwrap(),
+    )
+    .unwrap();
+    let edited = label(&[]);
+    let err = String::from_utf8_lossy(&edited.stderr);
+    assert!(!edited.status.success(), "{err}");
+    assert!(
+        err.contains("the COCO file's content") && err.contains("another --out"),
+        "{err}"
+    );
+    std::fs::write(data.join("instances.json"), &original).unwrap();
+    let other = label(&["--min-area-yaw"]);
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success(), "{err}");
+    assert!(err.contains("pipeline setting `min_area_yaw`"), "{err}");
+    assert!(!err.contains("COCO file's content"), "{err}");
+    let again = label(&[]);
+    assert!(
+        again.status.success(),
+        "{}",
+        String::from_utf8_lossy(&again.stderr)
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

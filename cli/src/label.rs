@@ -84,9 +84,50 @@ enum MethodArg {
 
 /// FNV-1a: a hash that stays the same across builds, so a rerun finds its dataset.
 fn stable_hash(text: &str) -> u64 {
-    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    stable_hash_bytes(text.as_bytes())
+}
+
+fn stable_hash_bytes(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(*b)).wrapping_mul(0x0100_0000_01b3)
     })
+}
+
+/// The parts of a run's record that differ, in words.
+fn what_changed(before: &serde_json::Value, now: &serde_json::Value) -> String {
+    let name = |key: &str| match key {
+        "coco" => "the COCO file's path".to_string(),
+        "coco_content" => "the COCO file's content".to_string(),
+        "images" => "the images folder".to_string(),
+        "artifacts" => "the artifacts folder".to_string(),
+        "models" => "the models file".to_string(),
+        other => other.to_string(),
+    };
+    let mut changed = Vec::new();
+    for key in ["coco", "coco_content", "images", "artifacts", "models"] {
+        if before.get(key) != now.get(key) {
+            changed.push(name(key));
+        }
+    }
+    for group in ["pipeline", "selection"] {
+        let (b, n) = (&before[group], &now[group]);
+        let keys: std::collections::BTreeSet<&String> = b
+            .as_object()
+            .into_iter()
+            .chain(n.as_object())
+            .flat_map(|o| o.keys())
+            .collect();
+        for k in keys {
+            if b.get(k) != n.get(k) {
+                changed.push(format!("{group} setting `{k}`"));
+            }
+        }
+    }
+    if changed.is_empty() {
+        "something".into()
+    } else {
+        changed.join(", ")
+    }
 }
 
 fn canonical(path: &Path, what: &str) -> Result<PathBuf> {
@@ -227,22 +268,24 @@ pub fn run(args: &Args) -> Result<()> {
     } else {
         json!({})
     };
-    let identity = format!(
-        "{}|{}|{}|{pipeline}|{selection}|{models_json}",
-        coco.display(),
-        images.display(),
-        artifacts
-            .as_ref()
-            .map(|a| a.display().to_string())
-            .unwrap_or_default()
-    );
+    let coco_bytes = std::fs::read(&coco).with_context(|| format!("reading {}", coco.display()))?;
+    let record = json!({
+        "coco": coco.display().to_string(),
+        "coco_content": format!("{:016x}", stable_hash_bytes(&coco_bytes)),
+        "images": images.display().to_string(),
+        "artifacts": artifacts.as_ref().map(|a| a.display().to_string()),
+        "pipeline": pipeline,
+        "selection": selection,
+        "models": models_json,
+    });
     let name = format!(
         "label {} #{:016x}",
         coco.file_name()
             .map(|f| f.to_string_lossy())
             .unwrap_or_default(),
-        stable_hash(&identity)
+        stable_hash(&record.to_string())
     );
+    let record_path = PathBuf::from(format!("{}.la3d.run.json", args.out.display()));
     let mut roots: Vec<PathBuf> = [
         Some(&coco),
         Some(&images),
@@ -267,6 +310,30 @@ pub fn run(args: &Args) -> Result<()> {
             Arc::new(SqlStore::connect(&db).await.with_context(|| {
                 format!("opening the job store {}", la3d_store::redact_url(&db))
             })?);
+        // A store holding another run (other inputs or settings) is not resumed: its boxes
+        // would be another dataset's. What changed is named from the run's record.
+        let stored = store.datasets().await?;
+        if let Some(other) = stored.iter().find(|d| d.name != name) {
+            let before: Option<serde_json::Value> = std::fs::read(&record_path)
+                .ok()
+                .and_then(|b| serde_json::from_slice(&b).ok());
+            let changed = before.map_or_else(
+                || "the inputs or settings".to_string(),
+                |b| what_changed(&b, &record),
+            );
+            bail!(
+                "{}: the run stored there ({:?}) was made from other inputs or settings: {changed} \
+                 changed. Give another --out, or remove {} and {} to start over",
+                la3d_store::redact_url(&db),
+                other.name,
+                la3d_store::redact_url(&db),
+                record_path.display()
+            );
+        }
+        if stored.is_empty() {
+            std::fs::write(&record_path, serde_json::to_vec_pretty(&record)?)
+                .with_context(|| format!("writing {}", record_path.display()))?;
+        }
         // Only this process uses this store: whatever was running belonged to a run that
         // stopped, so it runs again now rather than after its lease.
         let released = store
