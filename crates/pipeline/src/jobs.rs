@@ -148,10 +148,14 @@ impl Sources {
     }
 }
 
+/// An object job's failure code when its scene's output has gone missing: the queue runs
+/// the scene again and the image's objects wait for it (`la3d_store::Store::fail`).
+pub const SCENE_OUTPUT_MISSING: &str = "scene_output_missing";
+
 /// Why a stage could not run at all (as opposed to an object that got no box).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct StageError {
-    /// `artifact_error`, `image_error` or `model_error`.
+    /// `artifact_error`, `image_error`, `model_error` or [`SCENE_OUTPUT_MISSING`].
     pub code: &'static str,
     pub message: String,
     /// Worth running again later (a model server was away).
@@ -353,11 +357,21 @@ pub fn load_scene(
     };
     let read = read_depth(&path, summary.width, summary.height)
         .map_err(StageError::artifact)?
-        .ok_or_else(|| {
-            StageError::artifact(format!(
-                "{}: missing (the scene stage wrote or read it)",
+        .ok_or_else(|| match summary.depth_source {
+            // The scene stage's own output is gone (a cleaned or lost cache): the scene
+            // job can make it again, and the queue sends it back for that.
+            DepthSource::SceneCache => StageError {
+                code: SCENE_OUTPUT_MISSING,
+                message: format!(
+                    "{}: the scene stage's output is missing; its scene runs again",
+                    path.display()
+                ),
+                transient: true,
+            },
+            _ => StageError::artifact(format!(
+                "{}: missing (the scene stage read it)",
                 path.display()
-            ))
+            )),
         })?;
     let depth = if summary.depth_source == DepthSource::RelativeDepth {
         crate::scaled_depth(&read, summary.alignment_scale)

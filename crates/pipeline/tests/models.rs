@@ -214,12 +214,26 @@ fn the_scene_stage_runs_onnx_relative_geometry_and_remote_metric_depth_and_keeps
         .join("cache/a")
         .join(la3d_pipeline::jobs::SCENE_DEPTH_FILE)
         .is_file());
+    const SCENE_FILE_NAME: &str = la3d_pipeline::jobs::SCENE_DEPTH_FILE;
     let back = la3d_pipeline::jobs::load_scene(&sources, &image, &summary).unwrap();
     let bits =
         |d: &la3d_geometry::DepthMap| d.values_m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
     assert!(
         bits(&back.depth) == bits(&scene.depth),
         "the object jobs see the scene's depth"
+    );
+    // The cache deleted under a running dataset: the object job's error asks for the scene
+    // to run again (transient), instead of an artifact error that kills the object.
+    std::fs::remove_dir_all(dir.join("cache/a")).unwrap();
+    let gone = la3d_pipeline::jobs::load_scene(&sources, &image, &summary).unwrap_err();
+    assert_eq!(
+        gone.code,
+        la3d_pipeline::jobs::SCENE_OUTPUT_MISSING,
+        "{gone}"
+    );
+    assert!(
+        gone.transient && gone.message.contains(SCENE_FILE_NAME),
+        "{gone}"
     );
 
     // A metric server that is down: a transient error for the queue to retry.

@@ -21,6 +21,11 @@ use thiserror::Error;
 
 pub use sql::{Backend, SqlStore, POSTGRES_ACQUIRE_TIMEOUT};
 
+/// An object job's failure code when its scene's output has gone missing (the pipeline's
+/// `SCENE_OUTPUT_MISSING`): [`Store::fail`] runs the scene again instead of counting a
+/// failure.
+pub const SCENE_OUTPUT_MISSING: &str = "scene_output_missing";
+
 #[derive(Debug, Error)]
 pub enum StoreError {
     #[error("database: {0}")]

@@ -304,6 +304,47 @@ async fn propagate_scene_death(
     Ok(())
 }
 
+/// An object job found its scene's output missing: the scene job runs again (a
+/// succeeded one goes back to the queue) and the image's object jobs that have not finished,
+/// this one included, wait for it as they did at first. The object job gets one more
+/// attempt (attempts keep their numbers): the scene was at fault, not the object.
+async fn rerun_scene(
+    tx: &mut Tx,
+    job: i64,
+    dataset: i64,
+    image_key: i64,
+    now_ms: i64,
+) -> Result<FailOutcome> {
+    sqlx::query(
+        "UPDATE jobs SET state = 'available', run_at_ms = $1, result = NULL, outcome = NULL, \
+         finished_ms = NULL, lease_token = NULL, lease_expires_ms = NULL \
+         WHERE dataset_id = $2 AND image_key = $3 AND kind = 'scene' AND state = 'succeeded'",
+    )
+    .bind(now_ms)
+    .bind(dataset)
+    .bind(image_key)
+    .execute(&mut **tx)
+    .await?;
+    sqlx::query(
+        "UPDATE jobs SET state = 'blocked', run_at_ms = $1 WHERE dataset_id = $2 \
+         AND image_key = $3 AND kind = 'object' AND state = 'available'",
+    )
+    .bind(now_ms)
+    .bind(dataset)
+    .bind(image_key)
+    .execute(&mut **tx)
+    .await?;
+    sqlx::query(
+        "UPDATE jobs SET state = 'blocked', run_at_ms = $1, max_attempts = max_attempts + 1, \
+         lease_token = NULL, lease_expires_ms = NULL WHERE id = $2 AND state = 'running'",
+    )
+    .bind(now_ms)
+    .bind(job)
+    .execute(&mut **tx)
+    .await?;
+    Ok(FailOutcome::Retrying { run_at_ms: now_ms })
+}
+
 /// Records an attempt that did not succeed, from the job row while it still holds the
 /// attempt's worker and start time. (A succeeded attempt is the job row itself: one write
 /// less on the hot path.)
@@ -730,6 +771,21 @@ impl Store for SqlStore {
         let attempt: i64 = row.try_get("attempt")?;
         let max_attempts: i64 = row.try_get("max_attempts")?;
         let kind = kind_of(&row, "kind")?;
+        if kind == JobKind::Object && failure.code == crate::SCENE_OUTPUT_MISSING {
+            let dataset: i64 = row.try_get("dataset_id")?;
+            let image_key: i64 = row.try_get("image_key")?;
+            record_attempt(
+                &mut *tx,
+                job,
+                "failed",
+                (&failure.code, &failure.message),
+                now_ms,
+            )
+            .await?;
+            let outcome = rerun_scene(&mut tx, job, dataset, image_key, now_ms).await?;
+            tx.commit().await?;
+            return Ok(outcome);
+        }
         let outcome = if failure.transient && attempt < max_attempts {
             FailOutcome::Retrying {
                 run_at_ms: now_ms + policy.delay_ms(attempt),

@@ -608,6 +608,77 @@ async fn cancel_stops_queued_jobs_and_tells_running_workers(store: SqlStore) {
     ));
 }
 
+/// An object job that finds its scene's output gone sends the scene back to the queue and
+/// waits for it with the image's other objects, instead of dying (with the scene cache
+/// deleted mid-run, 440 of 865 objects used to die and retry-failed ran them into the same
+/// error); on the scene's new result every object runs, none is dead.
+async fn a_missing_scene_output_runs_the_scene_again(store: SqlStore) {
+    let d = store
+        .create_dataset(&dataset("d", 1, 3), 0)
+        .await
+        .unwrap()
+        .id;
+    let all = [JobKind::Scene, JobKind::Object];
+    let success = |result: serde_json::Value| JobSuccess {
+        outcome: "ok".into(),
+        result,
+        stage_ms: Vec::new(),
+        score: None,
+    };
+    let scene = store
+        .claim(&claim("w", &all, 1, 1))
+        .await
+        .unwrap()
+        .remove(0);
+    store
+        .complete(scene.id, &scene.lease_token, &success(json!({"run": 1})), 2)
+        .await
+        .unwrap();
+    let objects = store.claim(&claim("w", &all, 2, 3)).await.unwrap();
+    assert_eq!(objects.len(), 2);
+    let missing = JobFailure {
+        code: la3d_store::SCENE_OUTPUT_MISSING.into(),
+        message: "scene_depth.npy: missing".into(),
+        transient: true,
+    };
+    store
+        .fail(objects[0].id, &objects[0].lease_token, &missing, &POLICY, 4)
+        .await
+        .unwrap();
+    assert_eq!(count(&store, d, JobKind::Scene, "available").await, 1);
+    // The third object (not yet claimed) and the failing one wait; the running one's
+    // failure joins them.
+    assert_eq!(count(&store, d, JobKind::Object, "blocked").await, 2);
+    store
+        .fail(objects[1].id, &objects[1].lease_token, &missing, &POLICY, 5)
+        .await
+        .unwrap();
+    assert_eq!(count(&store, d, JobKind::Object, "blocked").await, 3);
+    assert_eq!(count(&store, d, JobKind::Object, "failed").await, 0);
+    let again = store.claim(&claim("w", &all, 5, 6)).await.unwrap();
+    assert_eq!(again.len(), 1);
+    assert_eq!((again[0].id, again[0].kind), (scene.id, JobKind::Scene));
+    store
+        .complete(
+            again[0].id,
+            &again[0].lease_token,
+            &success(json!({"run": 2})),
+            7,
+        )
+        .await
+        .unwrap();
+    let objects = store.claim(&claim("w", &all, 5, 8)).await.unwrap();
+    assert_eq!(objects.len(), 3);
+    for o in &objects {
+        assert_eq!(o.scene, Some(json!({"run": 2})));
+        store
+            .complete(o.id, &o.lease_token, &success(json!({})), 9)
+            .await
+            .unwrap();
+    }
+    assert_eq!(count(&store, d, JobKind::Object, "succeeded").await, 3);
+}
+
 /// A cancelled dataset stays stopped: retrying its dead jobs is refused (it used to revive
 /// them, and claims handed them out), claims skip its jobs whatever their state; resumed on
 /// purpose, its cancelled jobs run again and its dead ones can be retried.
@@ -758,6 +829,7 @@ conformance!(
     a_dead_scene_ends_its_objects_and_retry_brings_them_back,
     cancel_stops_queued_jobs_and_tells_running_workers,
     a_cancelled_dataset_stays_stopped_until_resumed,
+    a_missing_scene_output_runs_the_scene_again,
     results_page_in_id_order,
     an_embedded_restart_releases_every_lease_at_once,
     retrying_one_reason_brings_back_what_it_depends_on,

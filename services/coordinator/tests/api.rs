@@ -973,3 +973,12 @@ async fn every_request_has_an_id_in_its_answer_and_its_log_span() {
     );
     assert!(text.contains(&format!("id={fresh}")), "{text}");
 }
+
+/// The pipeline names a missing scene output with the code the store acts on.
+#[test]
+fn the_pipeline_and_the_store_agree_on_the_missing_scene_code() {
+    assert_eq!(
+        la3d_pipeline::jobs::SCENE_OUTPUT_MISSING,
+        la3d_store::SCENE_OUTPUT_MISSING
+    );
+}
