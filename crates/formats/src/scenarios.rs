@@ -77,3 +77,14 @@ pub fn synthetic_instances_json(
     s.push_str("]}");
     s.into_bytes()
 }
+
+/// A COCO instances JSON of one `width` x `height` image and one annotation whose
+/// `segmentation` is the JSON text given (the fuzz target's wrapper around a segmentation).
+pub fn one_annotation_instances(width: u32, height: u32, segmentation_json: &str) -> String {
+    format!(
+        "{{\"images\": [{{\"id\": 1, \"file_name\": \"a.jpg\", \"width\": {width}, \"height\": {height}}}], \
+         \"categories\": [{{\"id\": 1, \"name\": \"chair\"}}], \
+         \"annotations\": [{{\"id\": 1, \"image_id\": 1, \"category_id\": 1, \"bbox\": [0, 0, 1, 1], \
+         \"area\": 1, \"iscrowd\": 0, \"segmentation\": {segmentation_json}}}]}}"
+    )
+}

@@ -69,17 +69,22 @@ pub fn image_dir(root: &Path, stem: &str) -> PathBuf {
 
 pub fn read_camera(dir: &Path) -> Result<PinholeCamera, String> {
     let path = dir.join("cam_params.json");
-    let v: serde_json::Value =
-        serde_json::from_slice(&read(&path)?).map_err(|e| format!("{}: {e}", path.display()))?;
-    let k: [[f64; 3]; 3] = serde_json::from_value(v["K"].clone())
-        .map_err(|e| format!("{}: field `K`: {e}", path.display()))?;
-    let w = v["W"]
-        .as_u64()
-        .ok_or_else(|| format!("{}: field `W` missing", path.display()))?;
-    let h = v["H"]
-        .as_u64()
-        .ok_or_else(|| format!("{}: field `H` missing", path.display()))?;
-    PinholeCamera::from_k(k, w as u32, h as u32).map_err(|e| format!("{}: {e}", path.display()))
+    parse_camera(&path.display().to_string(), &read(&path)?)
+}
+
+/// `cam_params.json`'s text: `{"K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "W": w, "H": h}`;
+/// errors start with `file`.
+pub fn parse_camera(file: &str, bytes: &[u8]) -> Result<PinholeCamera, String> {
+    let v: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| format!("{file}: {e}"))?;
+    let k: [[f64; 3]; 3] =
+        serde_json::from_value(v["K"].clone()).map_err(|e| format!("{file}: field `K`: {e}"))?;
+    let side = |field: &str| {
+        let value = v[field]
+            .as_u64()
+            .ok_or_else(|| format!("{file}: field `{field}` missing or not a size"))?;
+        u32::try_from(value).map_err(|_| format!("{file}: field `{field}`: {value} is too large"))
+    };
+    PinholeCamera::from_k(k, side("W")?, side("H")?).map_err(|e| format!("{file}: {e}"))
 }
 
 /// A depth map file, or `None` when it does not exist.
@@ -157,16 +162,20 @@ pub fn read_elevation(dir: &Path, annotation_id: u64) -> Result<Option<f64>, Str
     if !path.is_file() {
         return Ok(None);
     }
-    let v: serde_json::Value =
-        serde_json::from_slice(&read(&path)?).map_err(|e| format!("{}: {e}", path.display()))?;
-    v["elevation_deg"]
+    parse_elevation(&path.display().to_string(), &read(&path)?).map(Some)
+}
+
+/// An elevation file's text: `{"elevation_deg": x}`, x finite and within [-90, 90] degrees.
+pub fn parse_elevation(file: &str, bytes: &[u8]) -> Result<f64, String> {
+    let v: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| format!("{file}: {e}"))?;
+    let e = v["elevation_deg"]
         .as_f64()
         .filter(|e| e.is_finite())
-        .map(Some)
-        .ok_or_else(|| {
-            format!(
-                "{}: field `elevation_deg` missing or not a number",
-                path.display()
-            )
-        })
+        .ok_or_else(|| format!("{file}: field `elevation_deg` missing or not a number"))?;
+    if !(-90.0..=90.0).contains(&e) {
+        return Err(format!(
+            "{file}: field `elevation_deg`: {e} is not an elevation (degrees in [-90, 90])"
+        ));
+    }
+    Ok(e)
 }

@@ -92,3 +92,51 @@ fn names_from_input_stay_under_their_folder_and_only_regular_files_are_read() {
     assert!(err.contains("not a regular file"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// The side JSON files: a camera whose size does not fit 32 bits was truncated to a small
+/// one; an elevation of 1e9 degrees or of text was taken, or ignored. Each is an error that
+/// names the file and the field.
+#[test]
+fn side_files_with_impossible_values_are_named() {
+    use la3d_pipeline::artifacts::{parse_camera, parse_elevation};
+    let k = "[[500, 0, 320], [0, 500, 240], [0, 0, 1]]";
+    let good = format!("{{\"K\": {k}, \"W\": 640, \"H\": 480}}");
+    let camera = parse_camera("cam_params.json", good.as_bytes()).unwrap();
+    assert_eq!((camera.width, camera.height), (640, 480));
+    for (text, field) in [
+        (
+            format!("{{\"K\": {k}, \"W\": 4294967936, \"H\": 480}}"),
+            "`W`",
+        ),
+        (format!("{{\"K\": {k}, \"W\": 640}}"), "`H`"),
+        (format!("{{\"K\": {k}, \"W\": -640, \"H\": 480}}"), "`W`"),
+        (
+            "{\"K\": [[1, 2]], \"W\": 640, \"H\": 480}".to_string(),
+            "`K`",
+        ),
+    ] {
+        let e = parse_camera("cam_params.json", text.as_bytes()).unwrap_err();
+        assert!(
+            e.contains("cam_params.json") && e.contains(field),
+            "{text}: {e}"
+        );
+    }
+    assert_eq!(
+        parse_elevation("1.elevation.json", b"{\"elevation_deg\": 12.5}").unwrap(),
+        12.5
+    );
+    for text in [
+        "{\"elevation_deg\": 1e9}",
+        "{\"elevation_deg\": \"high\"}",
+        "{\"elevation\": 12}",
+        "[12]",
+        "{\"elevation_deg\": -91}",
+    ] {
+        let e = parse_elevation("1.elevation.json", text.as_bytes()).unwrap_err();
+        assert!(
+            e.contains("1.elevation.json")
+                && (e.contains("elevation_deg") || e.contains("expected")),
+            "{text}: {e}"
+        );
+    }
+}
