@@ -85,5 +85,23 @@ fn every_kept_fuzz_input_parses_without_a_panic() {
         let _ = la3d_formats::coco3d::parse_coco3d("gt.json", d);
         let _ = la3d_formats::coco3d::parse_predictions("pred.json", d);
     });
-    assert!(total >= 14, "only {total} kept inputs found");
+    total += run("oip_answer", |d| {
+        let [mode, a, b, rest @ ..] = d else {
+            return;
+        };
+        let json_length = (mode & 1 == 1).then(|| usize::from(u16::from_le_bytes([*a, *b])));
+        if let Ok(answer) = la3d_models::remote::Answer::decode("fuzz", rest, json_length, &[]) {
+            let side = u32::from(mode >> 4) + 1;
+            for name in answer.names() {
+                let _ = answer.floats(name);
+                let _ = answer.fp32(name);
+                let _ = answer.inside(name);
+                let _ = answer.bytes(name);
+            }
+            if answer.has("depth") {
+                let _ = answer.depth(side, side);
+            }
+        }
+    });
+    assert!(total >= 16, "only {total} kept inputs found");
 }

@@ -143,11 +143,7 @@ impl RemoteModel {
 
     /// One inference: inputs by name; every output back (the request names none, so
     /// optional outputs arrive too), after checking the `required` ones are there.
-    fn infer(
-        &self,
-        inputs: &[(&str, Input)],
-        required: &[&str],
-    ) -> Result<HashMap<String, OutputTensor>, ModelError> {
+    fn infer(&self, inputs: &[(&str, Input)], required: &[&str]) -> Result<Answer, ModelError> {
         let mut body = json!({
             "inputs": inputs.iter().map(|(name, input)| match input {
                 Input::Png(bytes) => json!({
@@ -174,116 +170,7 @@ impl RemoteModel {
         let id = NEXT_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         body["id"] = json!(format!("la3d-{}-{id}", std::process::id()));
         let (answer, json_length) = self.post_with_retries(&body)?;
-        // With the binary extension the JSON part comes first, its length in a header, and
-        // the tensors' bytes follow in the order of the outputs that have them.
-        let (head, mut tail) = match json_length {
-            Some(n) if n <= answer.len() => answer.split_at(n),
-            Some(n) => {
-                return Err(ModelError::bad(
-                    &self.name,
-                    format!(
-                        "Inference-Header-Content-Length {n} is past the {} bytes answered",
-                        answer.len()
-                    ),
-                ))
-            }
-            None => (answer.as_slice(), &[][..]),
-        };
-        let v: Value = serde_json::from_slice(head)
-            .map_err(|e| ModelError::bad(&self.name, format!("not JSON: {e}")))?;
-        let list = v
-            .get("outputs")
-            .and_then(Value::as_array)
-            .ok_or_else(|| ModelError::bad(&self.name, "no `outputs` array"))?;
-        let mut found = HashMap::new();
-        for (i, o) in list.iter().enumerate() {
-            let field = |f: &str| ModelError::bad(&self.name, format!("outputs[{i}]: no `{f}`"));
-            let name = o
-                .get("name")
-                .and_then(Value::as_str)
-                .ok_or_else(|| field("name"))?;
-            let shape = o
-                .get("shape")
-                .and_then(Value::as_array)
-                .ok_or_else(|| field("shape"))?
-                .iter()
-                .map(|d| d.as_u64().map(|d| d as usize))
-                .collect::<Option<Vec<usize>>>()
-                .ok_or_else(|| {
-                    ModelError::bad(
-                        &self.name,
-                        format!("output `{name}`: `shape` is not a list of sizes"),
-                    )
-                })?;
-            let datatype = o
-                .get("datatype")
-                .and_then(Value::as_str)
-                .ok_or_else(|| field("datatype"))?;
-            let expected = shape
-                .iter()
-                .try_fold(1usize, |n, d| n.checked_mul(*d))
-                .ok_or_else(|| {
-                    ModelError::bad(
-                        &self.name,
-                        format!("output `{name}`: shape {shape:?} overflows"),
-                    )
-                })?;
-            let binary_size = o
-                .pointer("/parameters/binary_data_size")
-                .and_then(Value::as_u64);
-            let mut data = Vec::new();
-            let mut raw = None;
-            match binary_size {
-                Some(size) => {
-                    let size = usize::try_from(size).unwrap_or(usize::MAX);
-                    if size > tail.len() {
-                        return Err(ModelError::bad(
-                            &self.name,
-                            format!(
-                                "output `{name}`: binary_data_size {size}, but {} bytes follow",
-                                tail.len()
-                            ),
-                        ));
-                    }
-                    let (mine, rest) = tail.split_at(size);
-                    raw = Some(mine.to_vec());
-                    tail = rest;
-                }
-                None => {
-                    flatten(o.get("data").ok_or_else(|| field("data"))?, &mut data);
-                    if data.len() != expected {
-                        return Err(ModelError::bad(
-                            &self.name,
-                            format!("output `{name}`: {} values for shape {shape:?}", data.len()),
-                        ));
-                    }
-                }
-            }
-            let base64 = o
-                .pointer("/parameters/content_type")
-                .and_then(Value::as_str)
-                .is_none_or(|t| t == "base64");
-            found.insert(
-                name.to_string(),
-                OutputTensor {
-                    shape,
-                    datatype: datatype.to_string(),
-                    data,
-                    raw,
-                    base64,
-                },
-            );
-        }
-        for o in required {
-            if !found.contains_key(*o) {
-                let have: Vec<&String> = found.keys().collect();
-                return Err(ModelError::bad(
-                    &self.name,
-                    format!("no output `{o}` (the answer has {have:?})"),
-                ));
-            }
-        }
-        Ok(found)
+        Answer::decode(&self.name, &answer, json_length, required)
     }
 
     /// The answer's bytes and, for a binary-extension answer, the length of its JSON part.
@@ -359,29 +246,164 @@ impl RemoteModel {
             message: last,
         })
     }
+}
 
-    fn fp32(
-        &self,
-        outputs: &HashMap<String, OutputTensor>,
-        name: &str,
-    ) -> Result<(Vec<usize>, Vec<f32>), ModelError> {
-        let (shape, values) = self.floats(outputs, name)?;
+/// A decoded answer of the protocol (JSON, or the binary tensor extension's JSON header and
+/// raw tensors): its outputs by name, read the way each capability needs them. Public for
+/// the fuzz target of Open Inference Protocol answers.
+#[derive(Debug)]
+pub struct Answer {
+    model: String,
+    outputs: HashMap<String, OutputTensor>,
+}
+
+impl Answer {
+    /// Decodes `answer` (`json_length`: the `Inference-Header-Content-Length` of a binary
+    /// answer) and checks that the `required` outputs are there.
+    pub fn decode(
+        model: &str,
+        answer: &[u8],
+        json_length: Option<usize>,
+        required: &[&str],
+    ) -> Result<Self, ModelError> {
+        // With the binary extension the JSON part comes first, its length in a header, and
+        // the tensors' bytes follow in the order of the outputs that have them.
+        let (head, mut tail) = match json_length {
+            Some(n) if n <= answer.len() => answer.split_at(n),
+            Some(n) => {
+                return Err(ModelError::bad(
+                    model,
+                    format!(
+                        "Inference-Header-Content-Length {n} is past the {} bytes answered",
+                        answer.len()
+                    ),
+                ))
+            }
+            None => (answer, &[][..]),
+        };
+        let v: Value = serde_json::from_slice(head)
+            .map_err(|e| ModelError::bad(model, format!("not JSON: {e}")))?;
+        let list = v
+            .get("outputs")
+            .and_then(Value::as_array)
+            .ok_or_else(|| ModelError::bad(model, "no `outputs` array"))?;
+        let mut found = HashMap::new();
+        for (i, o) in list.iter().enumerate() {
+            let field = |f: &str| ModelError::bad(model, format!("outputs[{i}]: no `{f}`"));
+            let name = o
+                .get("name")
+                .and_then(Value::as_str)
+                .ok_or_else(|| field("name"))?;
+            let shape = o
+                .get("shape")
+                .and_then(Value::as_array)
+                .ok_or_else(|| field("shape"))?
+                .iter()
+                .map(|d| d.as_u64().map(|d| d as usize))
+                .collect::<Option<Vec<usize>>>()
+                .ok_or_else(|| {
+                    ModelError::bad(
+                        model,
+                        format!("output `{name}`: `shape` is not a list of sizes"),
+                    )
+                })?;
+            let datatype = o
+                .get("datatype")
+                .and_then(Value::as_str)
+                .ok_or_else(|| field("datatype"))?;
+            let expected = shape
+                .iter()
+                .try_fold(1usize, |n, d| n.checked_mul(*d))
+                .ok_or_else(|| {
+                    ModelError::bad(model, format!("output `{name}`: shape {shape:?} overflows"))
+                })?;
+            let binary_size = o
+                .pointer("/parameters/binary_data_size")
+                .and_then(Value::as_u64);
+            let mut data = Vec::new();
+            let mut raw = None;
+            match binary_size {
+                Some(size) => {
+                    let size = usize::try_from(size).unwrap_or(usize::MAX);
+                    if size > tail.len() {
+                        return Err(ModelError::bad(
+                            model,
+                            format!(
+                                "output `{name}`: binary_data_size {size}, but {} bytes follow",
+                                tail.len()
+                            ),
+                        ));
+                    }
+                    let (mine, rest) = tail.split_at(size);
+                    raw = Some(mine.to_vec());
+                    tail = rest;
+                }
+                None => {
+                    flatten(o.get("data").ok_or_else(|| field("data"))?, &mut data);
+                    if data.len() != expected {
+                        return Err(ModelError::bad(
+                            model,
+                            format!("output `{name}`: {} values for shape {shape:?}", data.len()),
+                        ));
+                    }
+                }
+            }
+            let base64 = o
+                .pointer("/parameters/content_type")
+                .and_then(Value::as_str)
+                .is_none_or(|t| t == "base64");
+            found.insert(
+                name.to_string(),
+                OutputTensor {
+                    shape,
+                    datatype: datatype.to_string(),
+                    data,
+                    raw,
+                    base64,
+                },
+            );
+        }
+        for o in required {
+            if !found.contains_key(*o) {
+                let have: Vec<&String> = found.keys().collect();
+                return Err(ModelError::bad(
+                    model,
+                    format!("no output `{o}` (the answer has {have:?})"),
+                ));
+            }
+        }
+        Ok(Answer {
+            model: model.to_string(),
+            outputs: found,
+        })
+    }
+
+    /// Whether the answer has an output of this name.
+    pub fn has(&self, name: &str) -> bool {
+        self.outputs.contains_key(name)
+    }
+
+    /// The outputs' names, sorted.
+    pub fn names(&self) -> Vec<&str> {
+        let mut names: Vec<&str> = self.outputs.keys().map(String::as_str).collect();
+        names.sort_unstable();
+        names
+    }
+
+    pub fn fp32(&self, name: &str) -> Result<(Vec<usize>, Vec<f32>), ModelError> {
+        let (shape, values) = self.floats(name)?;
         Ok((shape, values.into_iter().map(|v| v as f32).collect()))
     }
 
     /// An FP32 or FP64 output at its own precision (intrinsics must not lose digits).
-    fn floats(
-        &self,
-        outputs: &HashMap<String, OutputTensor>,
-        name: &str,
-    ) -> Result<(Vec<usize>, Vec<f64>), ModelError> {
+    pub fn floats(&self, name: &str) -> Result<(Vec<usize>, Vec<f64>), ModelError> {
         // `infer` checked that every requested output is present.
-        let Some(t) = outputs.get(name) else {
-            return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
+        let Some(t) = self.outputs.get(name) else {
+            return Err(ModelError::bad(&self.model, format!("no output `{name}`")));
         };
         if t.datatype != "FP32" && t.datatype != "FP64" {
             return Err(ModelError::bad(
-                &self.name,
+                &self.model,
                 format!("output `{name}`: datatype {}, expected FP32", t.datatype),
             ));
         }
@@ -390,7 +412,7 @@ impl RemoteModel {
             let count: usize = t.shape.iter().product();
             if count.checked_mul(width) != Some(raw.len()) {
                 return Err(ModelError::bad(
-                    &self.name,
+                    &self.model,
                     format!(
                         "output `{name}`: {} binary bytes for {} {} values",
                         raw.len(),
@@ -424,20 +446,16 @@ impl RemoteModel {
             .collect::<Option<Vec<f64>>>()
             .ok_or_else(|| {
                 ModelError::bad(
-                    &self.name,
+                    &self.model,
                     format!("output `{name}`: a value is not a number"),
                 )
             })?;
         Ok((t.shape.clone(), values))
     }
 
-    fn bytes(
-        &self,
-        outputs: &HashMap<String, OutputTensor>,
-        name: &str,
-    ) -> Result<Vec<u8>, ModelError> {
-        let Some(t) = outputs.get(name) else {
-            return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
+    pub fn bytes(&self, name: &str) -> Result<Vec<u8>, ModelError> {
+        let Some(t) = self.outputs.get(name) else {
+            return Err(ModelError::bad(&self.model, format!("no output `{name}`")));
         };
         if let (Some(raw), "BYTES") = (&t.raw, t.datatype.as_str()) {
             // One element: its length (4 bytes, little-endian), then its bytes.
@@ -448,14 +466,14 @@ impl RemoteModel {
             return match element {
                 Some((_, bytes)) => Ok(bytes.to_vec()),
                 None => Err(ModelError::bad(
-                    &self.name,
+                    &self.model,
                     format!("output `{name}`: expected one binary BYTES element"),
                 )),
             };
         }
         if t.datatype != "BYTES" || t.data.len() != 1 {
             return Err(ModelError::bad(
-                &self.name,
+                &self.model,
                 format!(
                     "output `{name}`: {} with {} elements, expected one BYTES element",
                     t.datatype,
@@ -465,7 +483,7 @@ impl RemoteModel {
         }
         let Some(text) = t.data[0].as_str() else {
             return Err(ModelError::bad(
-                &self.name,
+                &self.model,
                 format!("output `{name}`: element is not a string"),
             ));
         };
@@ -474,20 +492,15 @@ impl RemoteModel {
         }
         BASE64
             .decode(text)
-            .map_err(|e| ModelError::bad(&self.name, format!("output `{name}`: not base64: {e}")))
+            .map_err(|e| ModelError::bad(&self.model, format!("output `{name}`: not base64: {e}")))
     }
 
-    fn depth(
-        &self,
-        outputs: &HashMap<String, OutputTensor>,
-        width: u32,
-        height: u32,
-    ) -> Result<DepthMap, ModelError> {
-        let (shape, values) = self.fp32(outputs, "depth")?;
+    pub fn depth(&self, width: u32, height: u32) -> Result<DepthMap, ModelError> {
+        let (shape, values) = self.fp32("depth")?;
         let core: Vec<usize> = shape.iter().copied().skip_while(|d| *d == 1).collect();
         if core != [height as usize, width as usize] {
             return Err(ModelError::bad(
-                &self.name,
+                &self.model,
                 format!(
                     "output `depth`: shape {shape:?}, expected [{height}, {width}] (the image's)"
                 ),
@@ -512,23 +525,19 @@ impl RemoteModel {
 
     /// A BOOL, UINT8 or FP32 output as inside / outside (FP32 are logits, as SAM's
     /// `mask_threshold` of 0 reads them).
-    fn inside(
-        &self,
-        outputs: &HashMap<String, OutputTensor>,
-        name: &str,
-    ) -> Result<(Vec<usize>, Vec<bool>), ModelError> {
-        let Some(t) = outputs.get(name) else {
-            return Err(ModelError::bad(&self.name, format!("no output `{name}`")));
+    pub fn inside(&self, name: &str) -> Result<(Vec<usize>, Vec<bool>), ModelError> {
+        let Some(t) = self.outputs.get(name) else {
+            return Err(ModelError::bad(&self.model, format!("no output `{name}`")));
         };
         match t.datatype.as_str() {
             "FP32" | "FP64" => {
-                let (shape, v) = self.floats(outputs, name)?;
+                let (shape, v) = self.floats(name)?;
                 return Ok((shape, v.into_iter().map(|x| x > 0.0).collect()));
             }
             "BOOL" | "UINT8" => {}
             other => {
                 return Err(ModelError::bad(
-                    &self.name,
+                    &self.model,
                     format!("output `{name}`: datatype {other}, expected BOOL, UINT8 or FP32"),
                 ))
             }
@@ -542,7 +551,7 @@ impl RemoteModel {
             Some(raw) if raw.len() == count => raw.iter().map(|b| *b != 0).collect(),
             Some(raw) => {
                 return Err(ModelError::bad(
-                    &self.name,
+                    &self.model,
                     format!(
                         "output `{name}`: {} binary bytes for {count} {} values",
                         raw.len(),
@@ -561,7 +570,7 @@ impl RemoteModel {
                 .collect::<Option<Vec<bool>>>()
                 .ok_or_else(|| {
                     ModelError::bad(
-                        &self.name,
+                        &self.model,
                         format!("output `{name}`: a value is not a boolean or a number"),
                     )
                 })?,
@@ -569,9 +578,10 @@ impl RemoteModel {
         Ok((t.shape.clone(), values))
     }
 
-    fn decode_image(&self, png: &[u8], output: &str) -> Result<image::DynamicImage, ModelError> {
-        image::load_from_memory(png).map_err(|e| {
-            ModelError::bad(&self.name, format!("output `{output}`: not an image: {e}"))
+    /// A BYTES output holding an encoded image.
+    pub fn image(&self, name: &str) -> Result<image::DynamicImage, ModelError> {
+        image::load_from_memory(&self.bytes(name)?).map_err(|e| {
+            ModelError::bad(&self.model, format!("output `{name}`: not an image: {e}"))
         })
     }
 }
@@ -599,11 +609,11 @@ impl RelativeGeometryModel for RemoteModel {
     fn relative_geometry(&self, image: &RgbImage) -> Result<RelativeGeometry, ModelError> {
         let bytes = png(image);
         let out = self.infer(&[("image", Input::Png(&bytes))], &["depth"])?;
-        let depth = self.depth(&out, image.width(), image.height())?;
-        let k_normalised = match out.get("intrinsics") {
-            None => None,
-            Some(_) => {
-                let (_, v) = self.floats(&out, "intrinsics")?;
+        let depth = out.depth(image.width(), image.height())?;
+        let k_normalised = match out.has("intrinsics") {
+            false => None,
+            true => {
+                let (_, v) = out.floats("intrinsics")?;
                 Some(crate::k_from_row_major_f64(&v).ok_or_else(|| {
                     ModelError::bad(&self.name, "output `intrinsics`: expected 9 values")
                 })?)
@@ -636,7 +646,7 @@ impl MetricDepthModel for RemoteModel {
         }
         let out = self.infer(&inputs, &["depth"])?;
         Ok(MetricDepth {
-            depth: self.depth(&out, image.width(), image.height())?,
+            depth: out.depth(image.width(), image.height())?,
             focal_px,
         })
     }
@@ -650,9 +660,7 @@ impl SuperResolutionModel for RemoteModel {
     fn upscale(&self, image: &RgbImage) -> Result<RgbImage, ModelError> {
         let bytes = png(image);
         let out = self.infer(&[("image", Input::Png(&bytes))], &["image"])?;
-        let up = self
-            .decode_image(&self.bytes(&out, "image")?, "image")?
-            .to_rgb8();
+        let up = out.image("image")?.to_rgb8();
         let f = self.config.factor;
         if up.dimensions() != (image.width() * f, image.height() * f) {
             return Err(ModelError::bad(
@@ -680,9 +688,7 @@ impl AmodalCompletionModel for RemoteModel {
             ],
             &["image"],
         )?;
-        let done = self
-            .decode_image(&self.bytes(&out, "image")?, "image")?
-            .to_rgba8();
+        let done = out.image("image")?.to_rgba8();
         if done.dimensions() != crop.dimensions() {
             return Err(ModelError::bad(
                 &self.name,
@@ -701,7 +707,7 @@ impl ElevationModel for RemoteModel {
     fn elevation_deg(&self, crop: &RgbaImage) -> Result<f64, ModelError> {
         let bytes = png(crop);
         let out = self.infer(&[("image", Input::Png(&bytes))], &["elevation_deg"])?;
-        let (_, v) = self.fp32(&out, "elevation_deg")?;
+        let (_, v) = out.fp32("elevation_deg")?;
         match v.as_slice() {
             [e] if e.is_finite() => Ok(f64::from(*e)),
             _ => Err(ModelError::bad(
@@ -716,7 +722,7 @@ impl ImageTo3dModel for RemoteModel {
     fn mesh_glb(&self, crop: &RgbaImage) -> Result<Vec<u8>, ModelError> {
         let bytes = png(crop);
         let out = self.infer(&[("image", Input::Png(&bytes))], &["mesh"])?;
-        self.bytes(&out, "mesh")
+        out.bytes("mesh")
     }
 }
 
@@ -731,7 +737,7 @@ impl MatcherModel for RemoteModel {
             &[("query", Input::Png(&q)), ("reference", Input::Png(&r))],
             &["matches"],
         )?;
-        let (shape, v) = self.fp32(&out, "matches")?;
+        let (shape, v) = out.fp32("matches")?;
         let well_formed = v.is_empty() || (shape.len() == 2 && shape[1] == 4);
         if !well_formed {
             return Err(ModelError::bad(
@@ -772,7 +778,7 @@ impl SegmentationModel for RemoteModel {
             ],
             &["masks"],
         )?;
-        let (shape, inside) = self.inside(&out, "masks")?;
+        let (shape, inside) = out.inside("masks")?;
         let (w, h) = (image.width() as usize, image.height() as usize);
         // [N, H, W], or SAM's [N, 1, H, W].
         let core: Vec<usize> = match shape.split_first() {
@@ -790,10 +796,10 @@ impl SegmentationModel for RemoteModel {
                 ),
             ));
         }
-        let scores = match out.get("scores") {
-            None => vec![1.0; boxes.len()],
-            Some(_) => {
-                let (_, s) = self.fp32(&out, "scores")?;
+        let scores = match out.has("scores") {
+            false => vec![1.0; boxes.len()],
+            true => {
+                let (_, s) = out.fp32("scores")?;
                 if s.len() != boxes.len() {
                     return Err(ModelError::bad(
                         &self.name,

@@ -432,3 +432,41 @@ fn wrong_answers_are_named_by_output_and_field() {
     let err = model(&url, "sr_x2").upscale(&img).unwrap_err().to_string();
     assert!(err.contains("12x10") && err.contains("24x20"), "{err}");
 }
+
+/// A binary-extension answer decoded on its own: the JSON header of its length, then each
+/// output's raw bytes in order (FP32 depth, BOOL masks); a header length past the answer
+/// and raw sizes that do not add up are named.
+#[test]
+fn a_binary_answer_is_split_into_its_tensors() {
+    use la3d_models::remote::Answer;
+    let head = serde_json::to_vec(&json!({"outputs": [
+        {"name": "depth", "shape": [2, 2], "datatype": "FP32", "parameters": {"binary_data_size": 16}},
+        {"name": "masks", "shape": [1, 2, 2], "datatype": "BOOL", "parameters": {"binary_data_size": 4}},
+    ]}))
+    .unwrap();
+    let mut answer = head.clone();
+    for v in [1.0f32, 2.0, 3.0, 4.0] {
+        answer.extend_from_slice(&v.to_le_bytes());
+    }
+    answer.extend_from_slice(&[1, 0, 1, 1]);
+    let decoded = Answer::decode("m", &answer, Some(head.len()), &["depth", "masks"]).unwrap();
+    assert_eq!(decoded.names(), vec!["depth", "masks"]);
+    assert_eq!(
+        decoded.depth(2, 2).unwrap().values_m,
+        vec![1.0, 2.0, 3.0, 4.0]
+    );
+    assert_eq!(
+        decoded.inside("masks").unwrap(),
+        (vec![1, 2, 2], vec![true, false, true, true])
+    );
+    let past = Answer::decode("m", &answer, Some(answer.len() + 1), &[]).unwrap_err();
+    assert!(past.to_string().contains("past the"), "{past}");
+    let short =
+        Answer::decode("m", &answer[..answer.len() - 2], Some(head.len()), &[]).unwrap_err();
+    assert!(short.to_string().contains("binary_data_size 4"), "{short}");
+    let missing = Answer::decode("m", &answer, Some(head.len()), &["points"]).unwrap_err();
+    assert!(
+        missing.to_string().contains("no output `points`"),
+        "{missing}"
+    );
+}
