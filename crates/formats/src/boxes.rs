@@ -190,6 +190,7 @@ fn check_box_dataset(file: &str, dataset: BoxDataset) -> Result<BoxDataset, File
     };
     let mut images = HashMap::new();
     for im in &dataset.images {
+        crate::coco::check_id(file, &format!("image {}", im.id), "id", im.id)?;
         let valid_k = im.k.iter().flatten().all(|v| v.is_finite()) && im.k[0][0] > 0.0;
         if im.width == 0 || im.height == 0 || !valid_k {
             return Err(err(

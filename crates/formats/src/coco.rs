@@ -183,6 +183,24 @@ pub fn parse_instances(file: &str, bytes: &[u8]) -> Result<Dataset, FileError> {
     Ok(dataset)
 }
 
+/// The largest id la3d takes: the largest integer every JSON reader keeps exactly (2^53;
+/// JavaScript's, the dashboard's), well inside the job store's signed 64 bits (an id of
+/// 2^64 - 1 used to come back as -1).
+pub const MAX_ID: u64 = 1 << 53;
+
+/// An id beyond [`MAX_ID`], named.
+pub(crate) fn check_id(file: &str, record: &str, field: &str, id: u64) -> Result<(), RecordError> {
+    if id > MAX_ID {
+        return Err(RecordError {
+            file: file.to_string(),
+            record: record.to_string(),
+            field: field.to_string(),
+            message: format!("{id} is beyond 2^53, the largest id la3d keeps exactly"),
+        });
+    }
+    Ok(())
+}
+
 /// The categories' ids, each once.
 pub(crate) fn category_ids(
     file: &str,
@@ -224,6 +242,7 @@ impl AnnotationRefs {
             field: field.to_string(),
             message,
         };
+        check_id(file, &format!("annotation {}", self.id), "id", self.id)?;
         if !seen.insert(self.id) {
             return Err(err("id", "duplicate annotation id".into()));
         }
@@ -252,6 +271,7 @@ fn validate(file: &str, d: &Dataset) -> Result<(), RecordError> {
     };
     let mut images: HashMap<u64, &Image> = HashMap::with_capacity(d.images.len());
     for im in &d.images {
+        check_id(file, &format!("image {}", im.id), "id", im.id)?;
         if im.width == 0 || im.height == 0 {
             return Err(err(
                 format!("image {}", im.id),

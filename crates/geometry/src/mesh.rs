@@ -39,7 +39,16 @@ pub enum MeshError {
     },
     #[error("vertex {0} has a non-finite coordinate")]
     NonFinite(usize),
+    #[error("vertex {vertex} has a coordinate of {value:e}, beyond {MAX_COORDINATE:e} (no mesh is that large; a corrupt file)")]
+    OutOfRange { vertex: usize, value: f64 },
+    #[error("every vertex is at one point: the mesh has no extent")]
+    NoExtent,
 }
+
+/// The largest coordinate a mesh may have, in its own units: image-to-3D meshes are
+/// normalised to about 1, scans in metres or millimetres stay far below; a file beyond it
+/// is corrupt, and its extent would overflow the box fit (1e38 became a box at the camera).
+pub const MAX_COORDINATE: f64 = 1e9;
 
 /// An 8-bit sRGB texture, row-major from the top row, 4 channels.
 #[derive(Debug, Clone, PartialEq)]
@@ -89,7 +98,14 @@ impl TriangleMesh {
             if !p.iter().all(|v| v.is_finite()) {
                 return Err(MeshError::NonFinite(i));
             }
+            if let Some(v) = p.iter().find(|v| v.abs() > MAX_COORDINATE) {
+                return Err(MeshError::OutOfRange {
+                    vertex: i,
+                    value: *v,
+                });
+            }
         }
+
         let count = self.positions.len();
         for (t, tri) in self.triangles.iter().enumerate() {
             for &v in tri {
@@ -103,6 +119,16 @@ impl TriangleMesh {
             }
         }
         Ok(())
+    }
+
+    /// [`validate`](Self::validate), and the whole mesh has an extent (a part may be
+    /// degenerate; all of it may not).
+    pub fn validate_whole(&self) -> Result<(), MeshError> {
+        self.validate()?;
+        match self.bounds() {
+            Some((lo, hi)) if (hi - lo).amax() > 0.0 => Ok(()),
+            _ => Err(MeshError::NoExtent),
+        }
     }
 
     /// Axis-aligned bounds `(min, max)`, or `None` for an empty mesh.
@@ -366,7 +392,7 @@ pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, 
             out.append(part);
         }
     }
-    out.validate()?;
+    out.validate_whole()?;
     Ok(out)
 }
 
@@ -451,7 +477,7 @@ pub fn mesh_from_obj(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, M
         out.append(part);
     }
     out.materials = all_materials;
-    out.validate()?;
+    out.validate_whole()?;
     Ok(out)
 }
 

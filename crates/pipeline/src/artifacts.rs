@@ -18,14 +18,48 @@ use la3d_geometry::camera::REFERENCE_INVALID_DEPTH;
 use la3d_geometry::mesh::{mesh_from_gltf, mesh_from_obj, TriangleMesh};
 use la3d_geometry::{DepthMap, PinholeCamera};
 
+/// What went wrong with an object's artifact: it is not there, it is there but wrong, or it
+/// could not be read (shared storage away: worth trying again).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ArtifactError {
+    #[error("{0}")]
+    Missing(String),
+    #[error("{0}")]
+    Corrupt(String),
+    #[error("{0}")]
+    Io(String),
+}
+
 /// Reads a regular file whole. Anything else (a FIFO, a device, a folder) is refused
 /// before it is opened: opening a FIFO blocks until a writer comes, which is never.
 pub fn read(path: &Path) -> Result<Vec<u8>, String> {
-    let meta = std::fs::metadata(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    read_file(path).map_err(|e| e.to_string())
+}
+
+/// Whether anything is at `path` (a file, a FIFO, a folder, a dangling link): an optional
+/// artifact that is there but is not a regular file is an error, not an absence.
+fn present(path: &Path) -> bool {
+    std::fs::symlink_metadata(path).is_ok()
+}
+
+/// [`read`], telling a missing file and one that cannot be read from a wrong one.
+pub fn read_file(path: &Path) -> Result<Vec<u8>, ArtifactError> {
+    let io = |e: std::io::Error| {
+        let message = format!("{}: {e}", path.display());
+        if e.kind() == std::io::ErrorKind::NotFound {
+            ArtifactError::Missing(message)
+        } else {
+            ArtifactError::Io(message)
+        }
+    };
+    let meta = std::fs::metadata(path).map_err(io)?;
     if !meta.is_file() {
-        return Err(format!("{}: not a regular file", path.display()));
+        return Err(ArtifactError::Corrupt(format!(
+            "{}: not a regular file",
+            path.display()
+        )));
     }
-    std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))
+    std::fs::read(path).map_err(io)
 }
 
 /// `relative` (a file name from input: a COCO `file_name`, a glTF buffer or image `uri`,
@@ -89,7 +123,7 @@ pub fn parse_camera(file: &str, bytes: &[u8]) -> Result<PinholeCamera, String> {
 
 /// A depth map file, or `None` when it does not exist.
 pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Option<DepthMap>, String> {
-    if !path.is_file() {
+    if !present(path) {
         return Ok(None);
     }
     let a = read_npy(&read(path)?).map_err(|e| format!("{}: {e}", path.display()))?;
@@ -107,14 +141,15 @@ pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Option<DepthMa
 }
 
 /// The object's mesh: `<id>.glb`, else `<id>.gltf`, else `<id>.obj`.
-pub fn read_mesh(dir: &Path, annotation_id: u64) -> Result<TriangleMesh, String> {
+pub fn read_mesh(dir: &Path, annotation_id: u64) -> Result<TriangleMesh, ArtifactError> {
     let objects = dir.join("objects");
     for ext in ["glb", "gltf", "obj"] {
         let path = objects.join(format!("{annotation_id}.{ext}"));
-        if !path.is_file() {
+        // Present at all (a FIFO too, which read_file then refuses as not a regular file).
+        if !present(&path) {
             continue;
         }
-        let bytes = read(&path)?;
+        let bytes = read_file(&path)?;
         // A mesh's external files live beside it; nothing it names is read from elsewhere.
         let resolver = |uri: &str| read(&file_under(&objects, uri)?);
         let mesh = if ext == "obj" {
@@ -122,29 +157,37 @@ pub fn read_mesh(dir: &Path, annotation_id: u64) -> Result<TriangleMesh, String>
         } else {
             mesh_from_gltf(&bytes, &resolver)
         };
-        return mesh.map_err(|e| format!("{}: {e}", path.display()));
+        return mesh.map_err(|e| ArtifactError::Corrupt(format!("{}: {e}", path.display())));
     }
-    Err(format!(
+    Err(ArtifactError::Missing(format!(
         "{}: no {annotation_id}.glb, .gltf or .obj",
         objects.display()
-    ))
+    )))
 }
 
 /// `N x 5` matches, or `None` when the file does not exist.
-pub fn read_matches(dir: &Path, annotation_id: u64) -> Result<Option<Vec<[f64; 5]>>, String> {
+pub fn read_matches(
+    dir: &Path,
+    annotation_id: u64,
+) -> Result<Option<Vec<[f64; 5]>>, ArtifactError> {
     let path = dir
         .join("objects")
         .join(format!("{annotation_id}.matches.npy"));
-    if !path.is_file() {
+    if !present(&path) {
         return Ok(None);
     }
-    let a = read_npy(&read(&path)?).map_err(|e| format!("{}: {e}", path.display()))?;
+    let corrupt = |m: String| ArtifactError::Corrupt(format!("{}: {m}", path.display()));
+    let a = read_npy(&read_file(&path)?).map_err(|e| corrupt(e.to_string()))?;
     if a.shape.len() != 2 || a.shape[1] != 5 {
-        return Err(format!(
-            "{}: shape {:?}, expected [N, 5]",
-            path.display(),
-            a.shape
-        ));
+        return Err(corrupt(format!("shape {:?}, expected [N, 5]", a.shape)));
+    }
+    if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
+        return Err(corrupt(format!(
+            "row {}, column {}: {} is not a number",
+            i / 5,
+            i % 5,
+            a.data[i]
+        )));
     }
     Ok(Some(
         a.data
@@ -155,14 +198,16 @@ pub fn read_matches(dir: &Path, annotation_id: u64) -> Result<Option<Vec<[f64; 5
 }
 
 /// `objects/<id>.elevation.json` (`{"elevation_deg": x}`), or `None` when absent.
-pub fn read_elevation(dir: &Path, annotation_id: u64) -> Result<Option<f64>, String> {
+pub fn read_elevation(dir: &Path, annotation_id: u64) -> Result<Option<f64>, ArtifactError> {
     let path = dir
         .join("objects")
         .join(format!("{annotation_id}.elevation.json"));
-    if !path.is_file() {
+    if !present(&path) {
         return Ok(None);
     }
-    parse_elevation(&path.display().to_string(), &read(&path)?).map(Some)
+    parse_elevation(&path.display().to_string(), &read_file(&path)?)
+        .map(Some)
+        .map_err(ArtifactError::Corrupt)
 }
 
 /// An elevation file's text: `{"elevation_deg": x}`, x finite and within [-90, 90] degrees.

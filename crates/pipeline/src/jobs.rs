@@ -316,6 +316,15 @@ fn scene_from_artifacts(
         None => read_camera(&dir).map_err(StageError::artifact)?,
     };
     let (w, h) = (camera.width, camera.height);
+    if (w, h) != (image.width, image.height) {
+        return Err(StageError::artifact(format!(
+            "{}: fields `W`, `H`: {w}x{h}, but image {} of the COCO file is {}x{}",
+            dir.join("cam_params.json").display(),
+            image.id,
+            image.width,
+            image.height
+        )));
+    }
     let read = |file: &str| read_depth(&dir.join(file), w, h).map_err(StageError::artifact);
     let aligned = read("depth_map.npy")?;
     let source = if aligned.is_some() {
@@ -598,6 +607,38 @@ pub fn run_object(
     ))
 }
 
+/// An artifact that cannot be read now is the storage's trouble (transient: the job runs
+/// again); one that is there but wrong is this object's answer.
+fn artifact_io(message: String) -> ObjectError {
+    ObjectError::Stage(StageError {
+        code: "artifact_io",
+        message,
+        transient: true,
+    })
+}
+
+/// The mesh: missing is `no_mesh`, there but unreadable as a mesh is `mesh_invalid`.
+fn mesh_error(e: crate::artifacts::ArtifactError) -> ObjectError {
+    use crate::artifacts::ArtifactError;
+    match e {
+        ArtifactError::Missing(message) => Failure::NoMesh { message }.into(),
+        ArtifactError::Corrupt(message) => Failure::MeshInvalid { message }.into(),
+        ArtifactError::Io(message) => artifact_io(message),
+    }
+}
+
+/// Matches and elevation files: there but wrong is `artifact_invalid` (it used to read as
+/// `no_mesh`).
+fn side_file_error(e: crate::artifacts::ArtifactError) -> ObjectError {
+    use crate::artifacts::ArtifactError;
+    match e {
+        ArtifactError::Missing(message) | ArtifactError::Corrupt(message) => {
+            Failure::ArtifactInvalid { message }.into()
+        }
+        ArtifactError::Io(message) => artifact_io(message),
+    }
+}
+
 /// The pose from the artifacts folder's mesh: by its matches, or by the heading search.
 fn pose_from_artifacts(
     sources: &Sources,
@@ -608,9 +649,8 @@ fn pose_from_artifacts(
 ) -> Result<(crate::ObjectResult, Option<f64>), ObjectError> {
     let id = task.annotation.id;
     let dir = sources.artifact_dir(task.image, "the mesh")?;
-    let no_mesh = |message| Failure::NoMesh { message };
-    let mesh = read_mesh(&dir, id).map_err(no_mesh)?;
-    let r = match read_matches(&dir, id).map_err(no_mesh)? {
+    let mesh = read_mesh(&dir, id).map_err(mesh_error)?;
+    let r = match read_matches(&dir, id).map_err(side_file_error)? {
         Some(m) if !config.model_free_pose => {
             object_stage_with_matches(scene, &mesh, &m, mask, config)?
         }
@@ -622,7 +662,7 @@ fn pose_from_artifacts(
                     let (_, completed) = completed_crop(sources, task, mask)?;
                     Some(model.elevation_deg(&completed).map_err(model_err)?)
                 }
-                None => read_elevation(&dir, id).map_err(no_mesh)?,
+                None => read_elevation(&dir, id).map_err(side_file_error)?,
             };
             heading_search(scene, elevation, &mesh, mask, config)?
         }
@@ -676,7 +716,7 @@ fn pose_from_models(
             &sources.artifact_dir(task.image, "the elevation")?,
             task.annotation.id,
         )
-        .map_err(|message| Failure::NoMesh { message })?,
+        .map_err(side_file_error)?,
         (None, None) => None,
     };
     let glb = image_to_3d.mesh_glb(&completed).map_err(model_err)?;

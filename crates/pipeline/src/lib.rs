@@ -120,6 +120,10 @@ pub enum Failure {
     ModelError {
         message: String,
     },
+    /// An object's side file (matches, elevation) is there but wrong.
+    ArtifactInvalid {
+        message: String,
+    },
 }
 
 impl Failure {
@@ -134,6 +138,7 @@ impl Failure {
             Failure::MaskTooSmall { .. } => "mask_too_small",
             Failure::NoPrior { .. } => "no_prior",
             Failure::ModelError { .. } => "model_error",
+            Failure::ArtifactInvalid { .. } => "artifact_invalid",
         }
     }
 }

@@ -51,7 +51,7 @@ fn a_gltf_cannot_make_the_worker_read_files_outside_its_folder() {
         "/etc/passwd",
     ] {
         write_object(&dir, uri, &secret);
-        let err = read_mesh(&dir, 1).unwrap_err();
+        let err = read_mesh(&dir, 1).unwrap_err().to_string();
         assert!(
             err.contains("1.gltf") && err.contains("only a file name under"),
             "{uri}: {err}"
@@ -60,7 +60,7 @@ fn a_gltf_cannot_make_the_worker_read_files_outside_its_folder() {
     // A link beside the mesh that points outside is refused too.
     write_object(&dir, "link.bin", &secret);
     std::os::unix::fs::symlink(&secret, dir.join("objects/link.bin")).unwrap();
-    let err = read_mesh(&dir, 1).unwrap_err();
+    let err = read_mesh(&dir, 1).unwrap_err().to_string();
     assert!(err.contains("outside"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
     std::fs::remove_dir_all(&outside).ok();

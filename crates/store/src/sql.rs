@@ -285,20 +285,24 @@ const DATASET_COLUMNS: &str = "id, name, spec, cancelled, images_total, objects_
 
 /// Object jobs of a scene that died can never run: they end with the scene's failure as
 /// their reason, so that every selected object has one.
+/// The image's waiting object jobs die with the scene, each carrying the scene's own error
+/// (which names the file), so that a report of the objects says why.
 async fn propagate_scene_death(
     tx: &mut Tx,
     dataset: i64,
     image_key: i64,
     now_ms: i64,
+    scene_error: &str,
 ) -> Result<()> {
     sqlx::query(
         "UPDATE jobs SET state = 'failed', error_code = 'scene_failed', \
-         error_message = 'the scene job of this image failed', finished_ms = $1 \
+         error_message = $4, finished_ms = $1 \
          WHERE dataset_id = $2 AND image_key = $3 AND kind = 'object' AND state = 'blocked'",
     )
     .bind(now_ms)
     .bind(dataset)
     .bind(image_key)
+    .bind(format!("the scene job of this image failed: {scene_error}"))
     .execute(&mut **tx)
     .await?;
     Ok(())
@@ -822,7 +826,8 @@ impl Store for SqlStore {
         if kind == JobKind::Scene && outcome == FailOutcome::Dead {
             let dataset: i64 = row.try_get("dataset_id")?;
             let image_key: i64 = row.try_get("image_key")?;
-            propagate_scene_death(&mut tx, dataset, image_key, now_ms).await?;
+            let scene_error = format!("{}: {}", failure.code, failure.message);
+            propagate_scene_death(&mut tx, dataset, image_key, now_ms, &scene_error).await?;
         }
         tx.commit().await?;
         Ok(outcome)
@@ -887,7 +892,14 @@ impl Store for SqlStore {
             if !retry && kind_of(r, "kind")? == JobKind::Scene {
                 let dataset: i64 = r.try_get("dataset_id")?;
                 let image_key: i64 = r.try_get("image_key")?;
-                propagate_scene_death(&mut tx, dataset, image_key, now_ms).await?;
+                propagate_scene_death(
+                    &mut tx,
+                    dataset,
+                    image_key,
+                    now_ms,
+                    "lease_expired: its lease ran out on the last attempt",
+                )
+                .await?;
             }
         }
         if reaped > 0 {
