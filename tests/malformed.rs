@@ -19,6 +19,9 @@ use serde_json::{json, Value};
 enum Expect {
     /// `la3d label` exits non-zero and its error holds every string.
     Refused(&'static [&'static str]),
+    /// Refused by `la3d label` before it submits anything (the service's own refusal of
+    /// the same input is in `services/coordinator/tests/api.rs`).
+    RefusedFirst(&'static [&'static str]),
     /// Annotation 1 ends without a box, with this code, its detail holding every string.
     Object(&'static str, &'static [&'static str]),
     /// Every object of image 1 ends `scene_failed`, the detail holding every string.
@@ -147,6 +150,17 @@ fn corpus() -> Vec<Case> {
             text.push_str(", \"images\": [], \"categories\": [], \"annotations\": []}");
             std::fs::write(dir.join("instances.json"), text).unwrap();
         }),
+        case(
+            "COCO file a FIFO",
+            RefusedFirst(&["instances.json", "not a regular file"]),
+            |dir| {
+                std::fs::remove_file(dir.join("instances.json")).unwrap();
+                let made = Command::new("mkfifo")
+                    .arg(dir.join("instances.json"))
+                    .status();
+                assert!(made.is_ok_and(|s| s.success()), "mkfifo");
+            },
+        ),
         // Images.
         edit("image id a string", Refused(&["id"]), |v| {
             v["images"][0]["id"] = json!("1")
@@ -183,6 +197,14 @@ fn corpus() -> Vec<Case> {
         edit("image height a float", Refused(&["height"]), |v| {
             v["images"][0]["height"] = json!(427.5)
         }),
+        edit(
+            "image of 400 megapixels",
+            Refused(&["image 1", "width", "2^28"]),
+            |v| {
+                v["images"][0]["width"] = json!(20_000);
+                v["images"][0]["height"] = json!(20_000);
+            },
+        ),
         edit("image height beyond 32 bits", Refused(&["height"]), |v| {
             v["images"][0]["height"] = json!(1u64 << 33)
         }),
@@ -707,6 +729,16 @@ fn every_malformed_input_ends_as_its_case_says() {
                     Ok(())
                 }
             }
+            (Expect::RefusedFirst(words), _) => {
+                if run.status.success() {
+                    Err("ran, but must be refused".into())
+                } else {
+                    match words.iter().find(|w| !stderr.contains(**w)) {
+                        Some(w) => Err(format!("the error lacks {w:?}: {stderr}")),
+                        None => Ok(()),
+                    }
+                }
+            }
             (_, None) => Err(format!(
                 "no report (exit {:?}): {stderr}",
                 run.status.code()
@@ -781,4 +813,45 @@ fn every_malformed_input_ends_as_its_case_says() {
         failures.join("\n")
     );
     std::fs::remove_dir_all(&root).ok();
+}
+
+/// The ensemble decodes every mask of an image at full size inside the coordinator, at
+/// submission: an image whose masks would take more than the budget is refused, naming it,
+/// before any is decoded (the masks here are empty RLE, tiny in the file).
+#[test]
+fn an_ensemble_submission_past_the_mask_budget_is_refused_naming_the_image() {
+    let dir = la3d_testkit::temp_dir("ensemble-budget");
+    let side = 16_384u64;
+    let annotations: Vec<Value> = (1..=5)
+        .map(|id| {
+            json!({"id": id, "image_id": 7, "category_id": 62, "bbox": [0, 0, 10, 10],
+                   "area": 100, "iscrowd": 0,
+                   "segmentation": {"size": [side, side], "counts": [side * side]}})
+        })
+        .collect();
+    let coco = json!({
+        "images": [{"id": 7, "file_name": "big.jpg", "width": side, "height": side}],
+        "categories": [{"id": 62, "name": "chair"}],
+        "annotations": annotations,
+    });
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    std::fs::write(
+        dir.join("instances.json"),
+        serde_json::to_vec(&coco).unwrap(),
+    )
+    .unwrap();
+    let run = la3d()
+        .args(["label", "--quiet", "--method", "ensemble", "--coco"])
+        .arg(dir.join("instances.json"))
+        .arg("--out")
+        .arg(dir.join("labels.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "{err}");
+    assert!(
+        err.contains("image 7") && err.contains("5 masks") && err.contains("bad_dataset"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
 }

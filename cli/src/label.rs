@@ -268,7 +268,7 @@ pub fn run(args: &Args) -> Result<()> {
     } else {
         json!({})
     };
-    let coco_bytes = std::fs::read(&coco).with_context(|| format!("reading {}", coco.display()))?;
+    let coco_bytes = la3d_pipeline::artifacts::read(&coco).map_err(anyhow::Error::msg)?;
     let record = json!({
         "coco": coco.display().to_string(),
         "coco_content": format!("{:016x}", stable_hash_bytes(&coco_bytes)),

@@ -188,6 +188,10 @@ pub fn parse_instances(file: &str, bytes: &[u8]) -> Result<Dataset, FileError> {
 /// 2^64 - 1 used to come back as -1).
 pub const MAX_ID: u64 = 1 << 53;
 
+/// The most pixels an image may have (2^28, 268 megapixels): a mask is decoded at the
+/// image's size, so a record claiming more is refused before anything is allocated.
+pub const MAX_IMAGE_PIXELS: u64 = 1 << 28;
+
 /// An id beyond [`MAX_ID`], named.
 pub(crate) fn check_id(file: &str, record: &str, field: &str, id: u64) -> Result<(), RecordError> {
     if id > MAX_ID {
@@ -272,6 +276,16 @@ fn validate(file: &str, d: &Dataset) -> Result<(), RecordError> {
     let mut images: HashMap<u64, &Image> = HashMap::with_capacity(d.images.len());
     for im in &d.images {
         check_id(file, &format!("image {}", im.id), "id", im.id)?;
+        if u64::from(im.width) * u64::from(im.height) > MAX_IMAGE_PIXELS {
+            return Err(err(
+                format!("image {}", im.id),
+                "width",
+                format!(
+                    "{}x{} is more than {MAX_IMAGE_PIXELS} pixels (2^28), beyond any photo la3d labels",
+                    im.width, im.height
+                ),
+            ));
+        }
         if im.width == 0 || im.height == 0 {
             return Err(err(
                 format!("image {}", im.id),

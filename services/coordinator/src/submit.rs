@@ -102,13 +102,9 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
     }
     let pipeline: PipelineConfig = overrides("pipeline", &body.pipeline)?;
     let selection: SelectionRules = overrides("selection", &body.selection)?;
-    let bytes = std::fs::read(&coco_path).map_err(|e| {
-        ApiError::new(
-            axum::http::StatusCode::BAD_REQUEST,
-            "bad_dataset",
-            format!("{}: {e}", coco_path.display()),
-        )
-    })?;
+    // Only a regular file: reading a FIFO would hang the request until a writer came.
+    let bytes = la3d_pipeline::artifacts::read(&coco_path)
+        .map_err(|e| ApiError::new(axum::http::StatusCode::BAD_REQUEST, "bad_dataset", e))?;
     let name = coco_path.display().to_string();
     let coco = parse_instances(&name, &bytes).map_err(|e| {
         ApiError::new(
@@ -161,6 +157,29 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
             .flatten()
             .map(|&i| &coco.annotations[i])
             .collect();
+        // The ensemble's visibility estimate decodes every mask of the image at full size,
+        // here in the coordinator: bounded, so one huge image cannot take its memory.
+        let mask_bytes = u64::from(image.width)
+            .saturating_mul(u64::from(image.height))
+            .saturating_mul(anns.len() as u64);
+        if spec.pipeline.method == la3d_pipeline::Method::Ensemble
+            && mask_bytes > ENSEMBLE_MASK_BUDGET_BYTES
+        {
+            return Err(ApiError::new(
+                axum::http::StatusCode::BAD_REQUEST,
+                "bad_dataset",
+                format!(
+                    "{}: image {}: the ensemble's visibility estimate needs its {} masks at \
+                     {}x{} ({mask_bytes} bytes), more than the {ENSEMBLE_MASK_BUDGET_BYTES} a \
+                     submission may decode; label it with --method labelany3d or baseline",
+                    spec.coco,
+                    image.id,
+                    anns.len(),
+                    image.width,
+                    image.height
+                ),
+            ));
+        }
         let visibility = la3d_pipeline::jobs::visibility_estimates(image, &anns, &spec.pipeline);
         for (a, v) in anns.into_iter().zip(visibility) {
             match select(a, image, &selection) {
@@ -201,3 +220,7 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
         max_attempts,
     })
 }
+
+/// The most mask bytes the ensemble's visibility estimate may decode for one image at
+/// submission (1 GiB: 3,000 masks of a 640 x 480 image, 40 of a 24-megapixel one).
+pub const ENSEMBLE_MASK_BUDGET_BYTES: u64 = 1 << 30;

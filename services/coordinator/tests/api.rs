@@ -114,7 +114,16 @@ async fn bad_submissions_get_json_errors_with_stable_codes() {
     let outside = temp_dir("outside");
     std::fs::write(outside.join("instances.json"), "{}").unwrap();
     let app = app_with(rooted(&dir)).await;
+    // A FIFO as the COCO file used to hang the request (read until a writer came).
+    let fifo = dir.join("fifo.json");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status();
+    assert!(made.is_ok_and(|s| s.success()), "mkfifo");
     let cases = [
+        (
+            json!({"name": "x", "coco": fifo, "images": dir.join("images")}),
+            400,
+            "bad_dataset",
+        ),
         (
             json!({"name": "x", "coco": outside.join("instances.json"), "images": dir.join("images")}),
             403,
