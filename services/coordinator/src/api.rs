@@ -230,6 +230,7 @@ pub async fn submit(
             .await
             .map_err(|e| ApiError::internal(format!("submission task: {e}")))??;
             let c = state.store.create_dataset(&new, now_ms()).await?;
+            state.progress.clear().await;
             (c.id, c.created)
         }
     };
@@ -253,15 +254,18 @@ pub async fn submit(
 
 /// Every dataset with its progress.
 #[utoipa::path(get, path = "/v1/datasets", responses((status = 200, body = DatasetList)))]
-pub async fn list_datasets(
-    State(state): State<SharedState>,
-) -> Result<Json<DatasetList>, ApiError> {
-    let mut datasets = Vec::new();
-    let now = now_ms();
-    for d in state.store.datasets().await? {
-        datasets.push(crate::progress::progress(state.store.as_ref(), d.id, now).await?);
-    }
-    Ok(Json(DatasetList { datasets }))
+pub async fn list_datasets(State(state): State<SharedState>) -> Result<Response, ApiError> {
+    let body = state.progress.list(state.store.as_ref(), now_ms()).await?;
+    Ok(json_bytes(body))
+}
+
+/// A JSON body already serialised.
+fn json_bytes(body: bytes::Bytes) -> Response {
+    (
+        [(axum::http::header::CONTENT_TYPE, "application/json")],
+        body,
+    )
+        .into_response()
 }
 
 /// One dataset's progress.
@@ -270,11 +274,13 @@ pub async fn list_datasets(
 pub async fn dataset(
     State(state): State<SharedState>,
     Path(id): Path<String>,
-) -> Result<Json<Progress>, ApiError> {
+) -> Result<Response, ApiError> {
     let id = parse_id("dataset", &id)?;
-    Ok(Json(
-        crate::progress::progress(state.store.as_ref(), id, now_ms()).await?,
-    ))
+    let body = state
+        .progress
+        .one(state.store.as_ref(), id, now_ms())
+        .await?;
+    Ok(json_bytes(body))
 }
 
 /// Dead jobs grouped by reason, each with its attempt history.
@@ -436,6 +442,7 @@ pub async fn retry_failed(
             now_ms(),
         )
         .await?;
+    state.progress.clear().await;
     Ok(Json(Changed { jobs }))
 }
 
@@ -448,6 +455,7 @@ pub async fn resume(
 ) -> Result<Json<Changed>, ApiError> {
     let id = parse_id("dataset", &id)?;
     let jobs = state.store.resume(id, now_ms()).await?;
+    state.progress.clear().await;
     Ok(Json(Changed { jobs }))
 }
 
@@ -461,9 +469,9 @@ pub async fn cancel(
     Path(id): Path<String>,
 ) -> Result<Json<Changed>, ApiError> {
     let id = parse_id("dataset", &id)?;
-    Ok(Json(Changed {
-        jobs: state.store.cancel(id).await?,
-    }))
+    let jobs = state.store.cancel(id).await?;
+    state.progress.clear().await;
+    Ok(Json(Changed { jobs }))
 }
 
 /// Workers seen, with the jobs each holds now.

@@ -57,6 +57,8 @@ pub struct Config {
     pub allowed_hosts: Option<Vec<String>>,
     /// What one client may hold of the server.
     pub limits: ConnectionLimits,
+    /// Progress answers are computed at most once per this interval, milliseconds.
+    pub progress_cache_ms: u64,
 }
 
 /// Limits on connections, so that slow or idle clients cannot hold the server.
@@ -96,6 +98,7 @@ impl Default for Config {
             models: la3d_models::ModelCatalogue::default(),
             allowed_hosts: None,
             limits: ConnectionLimits::default(),
+            progress_cache_ms: 1_000,
         }
     }
 }
@@ -125,6 +128,19 @@ impl Config {
 pub struct AppState {
     pub store: Arc<dyn Store>,
     pub config: Config,
+    pub progress: progress::ProgressCache,
+}
+
+impl AppState {
+    pub fn new(store: Arc<dyn Store>, config: Config) -> Self {
+        let progress =
+            progress::ProgressCache::new(Duration::from_millis(config.progress_cache_ms));
+        Self {
+            store,
+            config,
+            progress,
+        }
+    }
 }
 
 pub type SharedState = Arc<AppState>;
@@ -330,7 +346,7 @@ pub async fn serve(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let limits = config.limits.clone();
-    let state = Arc::new(AppState { store, config });
+    let state = Arc::new(AppState::new(store, config));
     let reaper = spawn_reaper(state.clone());
     let router = app(state);
     let slots = Arc::new(tokio::sync::Semaphore::new(limits.max_connections.max(1)));

@@ -88,6 +88,11 @@ pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiEr
     }
     let _ = writeln!(
         out,
+        "# HELP la3d_progress_computations_total Progress answers this coordinator computed from the store (the rest came from its cache).\n# TYPE la3d_progress_computations_total counter\nla3d_progress_computations_total {}",
+        state.progress.computed.load(std::sync::atomic::Ordering::Relaxed)
+    );
+    let _ = writeln!(
+        out,
         "# HELP la3d_connections_refused_total Connections this coordinator closed at the connection limit.\n# TYPE la3d_connections_refused_total counter\nla3d_connections_refused_total {}",
         CONNECTIONS_REFUSED.load(std::sync::atomic::Ordering::Relaxed)
     );

@@ -112,6 +112,87 @@ pub async fn progress(store: &dyn Store, id: i64, now_ms: i64) -> Result<Progres
     })
 }
 
+/// Progress answers, serialised, kept for a short interval: many clients polling (the
+/// dashboard, `la3d label`, a few thousand connections in a load test) cost one store
+/// computation per interval instead of one per request, and concurrent requests for the
+/// same answer wait for the one computation rather than each starting its own. The
+/// coordinator's own state changes (submit, cancel, resume, retry) clear it; finished jobs
+/// show within the interval.
+pub struct ProgressCache {
+    ttl: std::time::Duration,
+    list: tokio::sync::Mutex<Option<(std::time::Instant, bytes::Bytes)>>,
+    one: tokio::sync::Mutex<std::collections::HashMap<i64, (std::time::Instant, bytes::Bytes)>>,
+    /// How many answers were computed from the store (for the load test and `/metrics`).
+    pub computed: std::sync::atomic::AtomicU64,
+}
+
+impl ProgressCache {
+    pub fn new(ttl: std::time::Duration) -> Self {
+        Self {
+            ttl,
+            list: Default::default(),
+            one: Default::default(),
+            computed: Default::default(),
+        }
+    }
+
+    fn fresh(&self, at: std::time::Instant) -> bool {
+        at.elapsed() < self.ttl
+    }
+
+    fn encode<T: serde::Serialize>(&self, value: &T) -> Result<bytes::Bytes, ApiError> {
+        self.computed
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        serde_json::to_vec(value)
+            .map(bytes::Bytes::from)
+            .map_err(|e| ApiError::internal(e.to_string()))
+    }
+
+    /// Every dataset's progress, as `GET /v1/datasets` answers it.
+    pub async fn list(&self, store: &dyn Store, now_ms: i64) -> Result<bytes::Bytes, ApiError> {
+        let mut slot = self.list.lock().await;
+        if let Some((at, body)) = slot.as_ref() {
+            if self.fresh(*at) {
+                return Ok(body.clone());
+            }
+        }
+        let mut datasets = Vec::new();
+        for d in store.datasets().await? {
+            datasets.push(progress(store, d.id, now_ms).await?);
+        }
+        let body = self.encode(&crate::model::DatasetList { datasets })?;
+        *slot = Some((std::time::Instant::now(), body.clone()));
+        Ok(body)
+    }
+
+    /// One dataset's progress.
+    pub async fn one(
+        &self,
+        store: &dyn Store,
+        id: i64,
+        now_ms: i64,
+    ) -> Result<bytes::Bytes, ApiError> {
+        let mut map = self.one.lock().await;
+        if let Some((at, body)) = map.get(&id) {
+            if self.fresh(*at) {
+                return Ok(body.clone());
+            }
+        }
+        let body = self.encode(&progress(store, id, now_ms).await?)?;
+        // Old entries go, so the map holds only what was asked for lately.
+        let ttl = self.ttl;
+        map.retain(|_, (at, _)| at.elapsed() < ttl);
+        map.insert(id, (std::time::Instant::now(), body.clone()));
+        Ok(body)
+    }
+
+    /// Forgets every answer (after a state change made here).
+    pub async fn clear(&self) {
+        *self.list.lock().await = None;
+        self.one.lock().await.clear();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

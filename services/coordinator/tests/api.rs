@@ -991,3 +991,62 @@ fn the_pipeline_and_the_store_agree_on_the_missing_scene_code() {
         la3d_store::SCENE_OUTPUT_MISSING
     );
 }
+
+/// Progress is computed once per interval however many clients ask: 300 concurrent requests
+/// for the list and for one dataset cost a handful of computations, answers stay the same,
+/// and a cancel made here shows at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn many_progress_requests_share_one_computation() {
+    let dir = temp_dir("progress-cache");
+    synth(&dir, 2, 11);
+    let app = app_with(Config {
+        progress_cache_ms: 60_000,
+        ..rooted(&dir)
+    })
+    .await;
+    let (status, body) = post(&app, "/v1/datasets", &submission(&dir, "p"), None).await;
+    assert_eq!(status, 201, "{body}");
+    let id = body["id"].as_i64().unwrap();
+    let computed = |metrics: &Value| -> u64 {
+        metrics
+            .as_str()
+            .unwrap()
+            .lines()
+            .find_map(|l| l.strip_prefix("la3d_progress_computations_total "))
+            .unwrap()
+            .parse()
+            .unwrap()
+    };
+    let before = computed(&get(&app, "/metrics", None).await.1);
+    let client = reqwest::Client::new();
+    let mut requests = Vec::new();
+    for i in 0..300 {
+        let url = if i % 2 == 0 {
+            app.url("/v1/datasets")
+        } else {
+            app.url(&format!("/v1/datasets/{id}"))
+        };
+        let client = client.clone();
+        requests.push(tokio::spawn(async move {
+            let r = client.get(url).send().await.unwrap();
+            assert_eq!(r.status().as_u16(), 200);
+            r.json::<Value>().await.unwrap()
+        }));
+    }
+    let mut answers = Vec::new();
+    for r in requests {
+        answers.push(r.await.unwrap());
+    }
+    let after = computed(&get(&app, "/metrics", None).await.1);
+    assert!(
+        after - before <= 2,
+        "{} computations for 300 requests",
+        after - before
+    );
+    assert!(answers.iter().step_by(2).all(|a| a == &answers[0]));
+    assert_eq!(answers[1]["state"], "queued");
+    let (status, _) = post(&app, &format!("/v1/datasets/{id}/cancel"), &json!({}), None).await;
+    assert_eq!(status, 200);
+    let (_, progress) = get(&app, &format!("/v1/datasets/{id}"), None).await;
+    assert_eq!(progress["state"], "cancelled", "{progress}");
+}
