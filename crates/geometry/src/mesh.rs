@@ -229,9 +229,58 @@ fn resolve_uri(uri: &str, resolver: Resolver) -> Result<Vec<u8>, MeshError> {
     })
 }
 
+/// Every accessor a mesh primitive names exists. gltf-json 1.4's validation indexes a
+/// primitive's POSITION accessor before checking that it does (a panic on a corrupt file,
+/// found by the `gltf` fuzz target), so the references are checked here first; anything
+/// else is left to gltf's own validation.
+fn check_accessor_references(bytes: &[u8]) -> Result<(), MeshError> {
+    let json = if bytes.starts_with(b"glTF") {
+        gltf::Glb::from_slice(bytes)
+            .map_err(|e| MeshError::Gltf(e.to_string()))?
+            .json
+            .into_owned()
+    } else {
+        bytes.to_vec()
+    };
+    // Not JSON: gltf says why.
+    let Ok(root) = gltf::json::deserialize::from_slice::<gltf::json::Value>(&json) else {
+        return Ok(());
+    };
+    let accessors = root["accessors"].as_array().map_or(0, Vec::len);
+    let meshes = root["meshes"].as_array().into_iter().flatten().enumerate();
+    for (m, mesh) in meshes {
+        let primitives = mesh["primitives"].as_array().into_iter().flatten();
+        for (p, primitive) in primitives.enumerate() {
+            let targets = primitive["targets"].as_array().into_iter().flatten();
+            let named = primitive["attributes"]
+                .as_object()
+                .into_iter()
+                .chain(targets.filter_map(gltf::json::Value::as_object))
+                .flatten()
+                .map(|(name, index)| (name.as_str(), index))
+                .chain(std::iter::once(("indices", &primitive["indices"])));
+            for (name, index) in named {
+                if let Some(i) = index.as_u64() {
+                    if i >= accessors as u64 {
+                        return Err(MeshError::Primitive {
+                            name: format!("{m}"),
+                            primitive: p,
+                            message: format!(
+                                "`{name}` names accessor {i}, but there are {accessors}"
+                            ),
+                        });
+                    }
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Decodes a GLB or glTF (JSON) file, flattening the default scene's node hierarchy into
 /// one mesh in the scene's frame.
 pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, MeshError> {
+    check_accessor_references(bytes)?;
     let gltf = gltf::Gltf::from_slice(bytes).map_err(|e| MeshError::Gltf(e.to_string()))?;
     let mut blob = gltf.blob.clone();
     let mut buffers: Vec<Vec<u8>> = Vec::new();

@@ -239,3 +239,16 @@ fn broken_obj_files_give_clear_errors() {
         Err(MeshError::Obj(_))
     ));
 }
+
+/// gltf-json 1.4 indexes a primitive's POSITION accessor before checking that it exists
+/// (the `gltf` fuzz target's crash, kept in fuzz/regressions/gltf/): such a file is a named
+/// error, not a panic.
+#[test]
+fn a_primitive_naming_a_missing_accessor_is_an_error() {
+    let json = br#"{"asset": {"version": "2.0"}, "accessors": [],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 5}}]}]}"#;
+    let e = la3d_geometry::mesh::mesh_from_gltf(json, &la3d_geometry::mesh::no_external_resources)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("POSITION") && e.contains("accessor 5"), "{e}");
+}
