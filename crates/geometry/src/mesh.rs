@@ -445,6 +445,19 @@ pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, 
     Ok(out)
 }
 
+/// Every colour line of an MTL (`Ka`, `Kd`, `Ks`, `Ke`) has three numbers: tobj 4.0
+/// unwraps a shorter one (a panic on a corrupt file, found by the `obj` fuzz target), so
+/// such a library is refused here, as an unreadable one is.
+fn mtl_colours_complete(mtl: &[u8]) -> bool {
+    String::from_utf8_lossy(mtl).lines().all(|line| {
+        let mut words = line.split_whitespace();
+        match words.next() {
+            Some("Ka" | "Kd" | "Ks" | "Ke") => words.take(3).count() == 3,
+            _ => true,
+        }
+    })
+}
+
 /// Decodes an OBJ file (vertex colours and MTL diffuse colours; faces are triangulated).
 /// MTL libraries are fetched through `resolver` by the name the OBJ gives.
 pub fn mesh_from_obj(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, MeshError> {
@@ -459,6 +472,9 @@ pub fn mesh_from_obj(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, M
         |path: &Path| {
             let name = path.to_string_lossy();
             let data = resolver(&name).map_err(|_| tobj::LoadError::OpenFileFailed)?;
+            if !mtl_colours_complete(&data) {
+                return Err(tobj::LoadError::MaterialParseError);
+            }
             tobj::load_mtl_buf(&mut BufReader::new(Cursor::new(data)))
         },
     )

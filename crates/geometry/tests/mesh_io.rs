@@ -252,3 +252,14 @@ fn a_primitive_naming_a_missing_accessor_is_an_error() {
         .to_string();
     assert!(e.contains("POSITION") && e.contains("accessor 5"), "{e}");
 }
+
+/// tobj 4.0 unwraps an MTL colour line of fewer than three numbers (the `obj` fuzz
+/// target's crash, kept in fuzz/regressions/obj/): the library is refused and the mesh
+/// keeps its default material, as with an unreadable library.
+#[test]
+fn an_mtl_colour_line_of_two_numbers_is_not_a_panic() {
+    let obj = b"mtllib a.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl m\nf 1 2 3\n";
+    let mtl = |_: &str| -> Result<Vec<u8>, String> { Ok(b"newmtl m\nKe 1 2\n".to_vec()) };
+    let mesh = la3d_geometry::mesh::mesh_from_obj(obj, &mtl).unwrap();
+    assert_eq!(mesh.triangles.len(), 1);
+}
