@@ -1,6 +1,9 @@
 //! `la3d`: one binary, one subcommand per job.
 // No unwrap, expect or panic on a path input can reach (tests may).
-#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
+#![cfg_attr(
+    not(test),
+    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
+)]
 
 mod bench;
 mod bench_models;

@@ -16,7 +16,10 @@
 //! depth is z in metres (or unitless for relative geometry) at the input image's
 //! resolution; pixels have their centres at integer coordinates.
 // No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
+#![cfg_attr(
+    not(test),
+    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
+)]
 
 pub mod builtin;
 pub mod config;

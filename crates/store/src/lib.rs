@@ -11,7 +11,10 @@
 //! the Unix epoch and are passed in by the caller, which keeps the store deterministic
 //! under test.
 // No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
+#![cfg_attr(
+    not(test),
+    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
+)]
 
 mod sql;
 #[cfg(feature = "testing")]

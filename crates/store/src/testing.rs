@@ -4,6 +4,8 @@
 //! that `LA3D_TEST_POSTGRES_URL` names (`scripts/with-postgres` starts a throwaway one).
 //! A test that needs PostgreSQL and finds no server fails, unless `LA3D_SKIP_POSTGRES=1`
 //! says to skip it, so the suite cannot pass by silently testing one backend.
+// Test support (the `testing` feature): failing loudly is its job.
+#![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
 
 use sqlx::Connection;
 

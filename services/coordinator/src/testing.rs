@@ -1,5 +1,7 @@
 //! `spawn_app()`: the real coordinator on a random loopback port with a fresh database,
 //! for tests of this crate, the worker and the CLI (feature `testing`).
+// Test support (the `testing` feature): failing loudly is its job.
+#![allow(clippy::panic, clippy::unwrap_used, clippy::expect_used)]
 
 use std::sync::Arc;
 
