@@ -242,34 +242,46 @@ fn check_accessor_references(bytes: &[u8]) -> Result<(), MeshError> {
     } else {
         bytes.to_vec()
     };
-    // Not JSON: gltf says why.
-    let Ok(root) = gltf::json::deserialize::from_slice::<gltf::json::Value>(&json) else {
+    // Read as gltf reads it (unknown fields skipped unchecked), before its validation. A
+    // file it cannot read at all, gltf says why.
+    let Ok(root) = gltf::json::deserialize::from_slice::<gltf::json::Root>(&json) else {
         return Ok(());
     };
-    let accessors = root["accessors"].as_array().map_or(0, Vec::len);
-    let meshes = root["meshes"].as_array().into_iter().flatten().enumerate();
-    for (m, mesh) in meshes {
-        let primitives = mesh["primitives"].as_array().into_iter().flatten();
-        for (p, primitive) in primitives.enumerate() {
-            let targets = primitive["targets"].as_array().into_iter().flatten();
-            let named = primitive["attributes"]
-                .as_object()
-                .into_iter()
-                .chain(targets.filter_map(gltf::json::Value::as_object))
-                .flatten()
-                .map(|(name, index)| (name.as_str(), index))
-                .chain(std::iter::once(("indices", &primitive["indices"])));
-            for (name, index) in named {
-                if let Some(i) = index.as_u64() {
-                    if i >= accessors as u64 {
-                        return Err(MeshError::Primitive {
-                            name: format!("{m}"),
-                            primitive: p,
-                            message: format!(
-                                "`{name}` names accessor {i}, but there are {accessors}"
-                            ),
-                        });
-                    }
+    let accessors = root.accessors.len();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, primitive) in mesh.primitives.iter().enumerate() {
+            let named = primitive
+                .attributes
+                .iter()
+                .map(|(semantic, index)| {
+                    // The attribute's name as the file spells it ("POSITION").
+                    let name = gltf::json::serialize::to_string(semantic)
+                        .map(|n| n.trim_matches('"').to_string())
+                        .unwrap_or_default();
+                    (name, index.value())
+                })
+                .chain(
+                    primitive
+                        .indices
+                        .iter()
+                        .map(|i| ("indices".into(), i.value())),
+                )
+                .chain(primitive.targets.iter().flatten().flat_map(|t| {
+                    [
+                        ("target POSITION", t.positions),
+                        ("target NORMAL", t.normals),
+                        ("target TANGENT", t.tangents),
+                    ]
+                    .into_iter()
+                    .filter_map(|(name, index)| index.map(|i| (name.to_string(), i.value())))
+                }));
+            for (name, i) in named {
+                if i >= accessors {
+                    return Err(MeshError::Primitive {
+                        name: format!("{m}"),
+                        primitive: p,
+                        message: format!("`{name}` names accessor {i}, but there are {accessors}"),
+                    });
                 }
             }
         }
