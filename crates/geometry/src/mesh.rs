@@ -275,18 +275,55 @@ fn check_accessor_references(bytes: &[u8]) -> Result<(), MeshError> {
                     .into_iter()
                     .filter_map(|(name, index)| index.map(|i| (name.to_string(), i.value())))
                 }));
+            let error = |message: String| MeshError::Primitive {
+                name: format!("{m}"),
+                primitive: p,
+                message,
+            };
             for (name, i) in named {
-                if i >= accessors {
-                    return Err(MeshError::Primitive {
-                        name: format!("{m}"),
-                        primitive: p,
-                        message: format!("`{name}` names accessor {i}, but there are {accessors}"),
-                    });
+                let Some(accessor) = root.accessors.get(i) else {
+                    return Err(error(format!(
+                        "`{name}` names accessor {i}, but there are {accessors}"
+                    )));
+                };
+                // gltf's readers meet any other component type or shape with
+                // `unreachable!()` (the fuzz target's third crash): the spec's are required.
+                if !readable(&name, accessor) {
+                    return Err(error(format!(
+                        "`{name}`: accessor {i} is {:?} {:?}, not a type glTF allows for it",
+                        accessor.component_type, accessor.type_
+                    )));
                 }
             }
         }
     }
     Ok(())
+}
+
+/// Whether gltf's reader for attribute `name` accepts the accessor's component type and
+/// shape (the ones the glTF 2.0 spec allows; others reach `unreachable!()` in gltf 1.4).
+fn readable(name: &str, accessor: &gltf::json::Accessor) -> bool {
+    use gltf::json::accessor::{ComponentType as C, GenericComponentType, Type as T};
+    use gltf::json::validation::Checked::Valid;
+    let (Valid(GenericComponentType(component)), Valid(shape)) =
+        (&accessor.component_type, &accessor.type_)
+    else {
+        return false;
+    };
+    match name {
+        "POSITION" | "NORMAL" | "target POSITION" | "target NORMAL" => {
+            *component == C::F32 && *shape == T::Vec3
+        }
+        "indices" => matches!(component, C::U8 | C::U16 | C::U32) && *shape == T::Scalar,
+        n if n.starts_with("COLOR_") => {
+            matches!(component, C::U8 | C::U16 | C::F32) && matches!(shape, T::Vec3 | T::Vec4)
+        }
+        n if n.starts_with("TEXCOORD_") => {
+            matches!(component, C::U8 | C::U16 | C::F32) && *shape == T::Vec2
+        }
+        // Attributes la3d does not read.
+        _ => true,
+    }
 }
 
 /// Decodes a GLB or glTF (JSON) file, flattening the default scene's node hierarchy into
