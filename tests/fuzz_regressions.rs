@@ -1,13 +1,14 @@
-//! Every input the fuzz targets keep (`fuzz/seeds/`, and the crashers found in
-//! `fuzz/regressions/`) run through the same parsers on the stable toolchain, so that a
-//! fixed crash stays fixed in CI (`scripts/fuzz` runs the targets themselves, on nightly).
+//! Every input the fuzz targets keep (`fuzz/seeds/`, the minimised corpus the runs grew in
+//! `fuzz/corpus/`, and the crashers found in `fuzz/regressions/`) run through the same
+//! parsers on the stable toolchain, so that a fixed crash stays fixed in CI
+//! (`scripts/fuzz` runs the targets themselves, on nightly).
 
 use std::path::{Path, PathBuf};
 
 fn inputs(target: &str) -> Vec<(PathBuf, Vec<u8>)> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fuzz");
     let mut found = Vec::new();
-    for kind in ["seeds", "regressions"] {
+    for kind in ["seeds", "corpus", "regressions"] {
         let dir = root.join(kind).join(target);
         let Ok(entries) = std::fs::read_dir(&dir) else {
             continue;
