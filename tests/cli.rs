@@ -7,6 +7,18 @@ fn la3d() -> Command {
 }
 
 /// Runs the command, failing the test with its stderr unless it succeeds.
+/// `la3d label --quiet` on a synthetic dataset folder's COCO file and artifacts.
+fn label_artifacts(data: &std::path::Path, out: &std::path::Path) -> Command {
+    let mut cmd = la3d();
+    cmd.args(["label", "--quiet", "--coco"])
+        .arg(data.join("instances.json"))
+        .arg("--artifacts")
+        .arg(data.join("artifacts"))
+        .arg("--out")
+        .arg(out);
+    cmd
+}
+
 fn run_ok(cmd: &mut Command) -> std::process::Output {
     let out = cmd.output().unwrap();
     assert!(
@@ -297,14 +309,7 @@ fn label_then_eval_on_a_synthetic_dataset() {
     let data = dir.join("data");
     synth_into(&data, 6, 5, "clean");
     run_ok(
-        la3d()
-            .arg("label")
-            .arg("--coco")
-            .arg(data.join("instances.json"))
-            .arg("--artifacts")
-            .arg(data.join("artifacts"))
-            .arg("--out")
-            .arg(dir.join("labels.json"))
+        label_artifacts(&data, &dir.join("labels.json"))
             .arg("--report")
             .arg(dir.join("report.json")),
     );
@@ -346,15 +351,8 @@ fn label_then_eval_on_a_synthetic_dataset() {
         "the dataset has border-cut objects: {unlabelled:?}"
     );
     run_ok(
-        la3d()
-            .arg("label")
+        label_artifacts(&data, &dir.join("labels-all.json"))
             .arg("--keep-truncated")
-            .arg("--coco")
-            .arg(data.join("instances.json"))
-            .arg("--artifacts")
-            .arg(data.join("artifacts"))
-            .arg("--out")
-            .arg(dir.join("labels-all.json"))
             .arg("--report")
             .arg(dir.join("report-all.json")),
     );
@@ -562,13 +560,8 @@ fn a_cancelled_label_run_fails_then_resumes_and_a_missing_output_folder_is_named
     let data = dir.join("data");
     synth_into(&data, 40, 8, "clean");
     let label = || {
-        let mut cmd = la3d();
-        cmd.args(["label", "--quiet", "--workers", "1", "--coco"])
-            .arg(data.join("instances.json"))
-            .arg("--artifacts")
-            .arg(data.join("artifacts"))
-            .arg("--out")
-            .arg(dir.join("labels.json"));
+        let mut cmd = label_artifacts(&data, &dir.join("labels.json"));
+        cmd.args(["--workers", "1"]);
         cmd
     };
     let first = label()
@@ -643,15 +636,7 @@ fn eval_names_predictions_that_match_no_image_and_joins_them_on_request() {
     let dir = temp_dir("eval-join");
     let data = dir.join("data");
     synth_into(&data, 4, 9, "clean");
-    run_ok(
-        la3d()
-            .args(["label", "--quiet", "--coco"])
-            .arg(data.join("instances.json"))
-            .arg("--artifacts")
-            .arg(data.join("artifacts"))
-            .arg("--out")
-            .arg(dir.join("labels.json")),
-    );
+    run_ok(&mut label_artifacts(&data, &dir.join("labels.json")));
     // The truth renumbered as the authors' files are: images from 1,000,000, categories
     // shifted, the COCO image ids kept.
     let mut gt: serde_json::Value =
@@ -720,13 +705,7 @@ fn a_label_run_of_other_inputs_is_not_resumed_from_the_same_output() {
     let data = dir.join("data");
     synth_into(&data, 2, 9, "clean");
     let label = |extra: &[&str]| {
-        la3d()
-            .args(["label", "--quiet", "--coco"])
-            .arg(data.join("instances.json"))
-            .arg("--artifacts")
-            .arg(data.join("artifacts"))
-            .arg("--out")
-            .arg(dir.join("labels.json"))
+        label_artifacts(&data, &dir.join("labels.json"))
             .args(extra)
             .output()
             .unwrap()

@@ -430,12 +430,7 @@ pub fn run(args: &Args) -> Result<()> {
         }
         let tty = std::io::stderr().is_terminal() && !args.quiet;
         let progress = loop {
-            let p: Progress = http
-                .get(format!("{base}/v1/datasets/{id}"))
-                .send()
-                .await?
-                .json()
-                .await?;
+            let p: Progress = get_json(&http, format!("{base}/v1/datasets/{id}")).await?;
             if tty {
                 eprint!("\r{}", bar(&p, started));
                 let _ = std::io::stderr().flush();
@@ -469,28 +464,15 @@ pub fn run(args: &Args) -> Result<()> {
         drop(file);
         std::fs::rename(&tmp, &args.out)
             .with_context(|| format!("writing {}", args.out.display()))?;
+        let report_url = |what: &str| format!("{base}/v1/datasets/{id}/{what}");
         // What a run without a box failed on: asked only then.
         let failures: Option<Failures> = if progress.boxes == 0 {
-            Some(
-                http.get(format!("{base}/v1/datasets/{id}/failures"))
-                    .send()
-                    .await?
-                    .error_for_status()?
-                    .json()
-                    .await?,
-            )
+            Some(get_json(&http, report_url("failures")).await?)
         } else {
             None
         };
         let unlabelled: Option<UnlabelledList> = if args.report.is_some() || progress.boxes == 0 {
-            Some(
-                http.get(format!("{base}/v1/datasets/{id}/unlabelled"))
-                    .send()
-                    .await?
-                    .error_for_status()?
-                    .json()
-                    .await?,
-            )
+            Some(get_json(&http, report_url("unlabelled")).await?)
         } else {
             None
         };
@@ -537,6 +519,14 @@ pub fn run(args: &Args) -> Result<()> {
         summary_table(&progress, started.elapsed().as_secs_f64())
     );
     Ok(())
+}
+
+/// A GET answered with JSON, refused on an error status.
+async fn get_json<T: serde::de::DeserializeOwned>(
+    http: &reqwest::Client,
+    url: String,
+) -> reqwest::Result<T> {
+    http.get(url).send().await?.error_for_status()?.json().await
 }
 
 /// 32 random bytes as hex.

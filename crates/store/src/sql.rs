@@ -285,6 +285,23 @@ const DATASET_COLUMNS: &str = "id, name, spec, cancelled, images_total, objects_
 
 /// Object jobs of a scene that died can never run: they end with the scene's failure as
 /// their reason, so that every selected object has one.
+/// Sets a dataset's cancelled flag; a dataset that is not there is `NotFound`.
+async fn set_cancelled(tx: &mut Tx, dataset: i64, cancelled: bool) -> Result<()> {
+    let found = sqlx::query("UPDATE datasets SET cancelled = $1 WHERE id = $2")
+        .bind(i64::from(cancelled))
+        .bind(dataset)
+        .execute(&mut **tx)
+        .await?
+        .rows_affected();
+    if found == 0 {
+        return Err(StoreError::NotFound {
+            what: "dataset",
+            id: dataset,
+        });
+    }
+    Ok(())
+}
+
 /// The image's waiting object jobs die with the scene, each carrying the scene's own error
 /// (which names the file), so that a report of the objects says why.
 async fn propagate_scene_death(
@@ -989,17 +1006,7 @@ impl Store for SqlStore {
 
     async fn cancel(&self, dataset: i64) -> Result<i64> {
         let mut tx = self.begin_write().await?;
-        let found = sqlx::query("UPDATE datasets SET cancelled = 1 WHERE id = $1")
-            .bind(dataset)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected();
-        if found == 0 {
-            return Err(StoreError::NotFound {
-                what: "dataset",
-                id: dataset,
-            });
-        }
+        set_cancelled(&mut tx, dataset, true).await?;
         let n = sqlx::query(
             "UPDATE jobs SET state = 'cancelled' WHERE dataset_id = $1 \
              AND state IN ('blocked', 'available', 'running')",
@@ -1014,17 +1021,7 @@ impl Store for SqlStore {
 
     async fn resume(&self, dataset: i64, now_ms: i64) -> Result<i64> {
         let mut tx = self.begin_write().await?;
-        let found = sqlx::query("UPDATE datasets SET cancelled = 0 WHERE id = $1")
-            .bind(dataset)
-            .execute(&mut *tx)
-            .await?
-            .rows_affected();
-        if found == 0 {
-            return Err(StoreError::NotFound {
-                what: "dataset",
-                id: dataset,
-            });
-        }
+        set_cancelled(&mut tx, dataset, false).await?;
         // Scenes first, so that an object job waits only for a scene that has not succeeded.
         let mut n = 0;
         for (kind, state) in [
