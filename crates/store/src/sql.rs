@@ -792,17 +792,17 @@ impl Store for SqlStore {
         let attempt: i64 = row.try_get("attempt")?;
         let max_attempts: i64 = row.try_get("max_attempts")?;
         let kind = kind_of(&row, "kind")?;
+        let dataset: i64 = row.try_get("dataset_id")?;
+        let image_key: i64 = row.try_get("image_key")?;
+        record_attempt(
+            &mut *tx,
+            job,
+            "failed",
+            (&failure.code, &failure.message),
+            now_ms,
+        )
+        .await?;
         if kind == JobKind::Object && failure.code == crate::SCENE_OUTPUT_MISSING {
-            let dataset: i64 = row.try_get("dataset_id")?;
-            let image_key: i64 = row.try_get("image_key")?;
-            record_attempt(
-                &mut *tx,
-                job,
-                "failed",
-                (&failure.code, &failure.message),
-                now_ms,
-            )
-            .await?;
             let outcome = rerun_scene(&mut tx, job, dataset, image_key, now_ms).await?;
             tx.commit().await?;
             return Ok(outcome);
@@ -818,14 +818,6 @@ impl Store for SqlStore {
             FailOutcome::Retrying { run_at_ms } => ("available", run_at_ms, None),
             FailOutcome::Dead => ("failed", now_ms, Some(now_ms)),
         };
-        record_attempt(
-            &mut *tx,
-            job,
-            "failed",
-            (&failure.code, &failure.message),
-            now_ms,
-        )
-        .await?;
         sqlx::query(
             "UPDATE jobs SET state = $1, run_at_ms = $2, error_code = $3, error_message = $4, \
              finished_ms = $5, lease_token = NULL, lease_expires_ms = NULL \
@@ -841,8 +833,6 @@ impl Store for SqlStore {
         .execute(&mut *tx)
         .await?;
         if kind == JobKind::Scene && outcome == FailOutcome::Dead {
-            let dataset: i64 = row.try_get("dataset_id")?;
-            let image_key: i64 = row.try_get("image_key")?;
             let scene_error = format!("{}: {}", failure.code, failure.message);
             propagate_scene_death(&mut tx, dataset, image_key, now_ms, &scene_error).await?;
         }
