@@ -233,20 +233,7 @@ fn resolve_uri(uri: &str, resolver: Resolver) -> Result<Vec<u8>, MeshError> {
 /// primitive's POSITION accessor before checking that it does (a panic on a corrupt file,
 /// found by the `gltf` fuzz target), so the references are checked here first; anything
 /// else is left to gltf's own validation.
-fn check_accessor_references(bytes: &[u8]) -> Result<(), MeshError> {
-    let json = if bytes.starts_with(b"glTF") {
-        gltf::Glb::from_slice(bytes)
-            .map_err(|e| MeshError::Gltf(e.to_string()))?
-            .json
-            .into_owned()
-    } else {
-        bytes.to_vec()
-    };
-    // Read as gltf reads it (unknown fields skipped unchecked), before its validation. A
-    // file it cannot read at all, gltf says why.
-    let Ok(root) = gltf::json::deserialize::from_slice::<gltf::json::Root>(&json) else {
-        return Ok(());
-    };
+fn check_accessor_references(root: &gltf::json::Root) -> Result<(), MeshError> {
     let accessors = root.accessors.len();
     for (m, mesh) in root.meshes.iter().enumerate() {
         for (p, primitive) in mesh.primitives.iter().enumerate() {
@@ -329,8 +316,14 @@ fn readable(name: &str, accessor: &gltf::json::Accessor) -> bool {
 /// Decodes a GLB or glTF (JSON) file, flattening the default scene's node hierarchy into
 /// one mesh in the scene's frame.
 pub fn mesh_from_gltf(bytes: &[u8], resolver: Resolver) -> Result<TriangleMesh, MeshError> {
-    check_accessor_references(bytes)?;
-    let gltf = gltf::Gltf::from_slice(bytes).map_err(|e| MeshError::Gltf(e.to_string()))?;
+    // Read as gltf reads it, then checked here, then by gltf's own validation.
+    let gltf_error = |e: gltf::Error| MeshError::Gltf(e.to_string());
+    let read = gltf::Gltf::from_slice_without_validation(bytes).map_err(gltf_error)?;
+    check_accessor_references(read.document.as_json())?;
+    let gltf = gltf::Gltf {
+        document: gltf::Document::from_json(read.document.into_json()).map_err(gltf_error)?,
+        blob: read.blob,
+    };
     let mut blob = gltf.blob.clone();
     let mut buffers: Vec<Vec<u8>> = Vec::new();
     for buffer in gltf.document.buffers() {
