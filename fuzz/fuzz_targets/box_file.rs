@@ -2,6 +2,4 @@
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
-    let _ = la3d_formats::boxes::parse_box_file("boxes.json", data, &|id| Ok(format!("{id}.jpg")));
-});
+fuzz_target!(|data: &[u8]| la3d_fuzz::box_file(data));

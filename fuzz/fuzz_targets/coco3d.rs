@@ -2,7 +2,4 @@
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
-    let _ = la3d_formats::coco3d::parse_coco3d("gt.json", data);
-    let _ = la3d_formats::coco3d::parse_predictions("pred.json", data);
-});
+fuzz_target!(|data: &[u8]| la3d_fuzz::coco3d(data));

@@ -2,6 +2,4 @@
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
-    let _ = la3d_formats::npy::read_npy(data);
-});
+fuzz_target!(|data: &[u8]| la3d_fuzz::npy(data));

@@ -2,7 +2,4 @@
 #![no_main]
 use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
-    let _ = la3d_pipeline::artifacts::parse_camera("cam_params.json", data);
-    let _ = la3d_pipeline::artifacts::parse_elevation("1.elevation.json", data);
-});
+fuzz_target!(|data: &[u8]| la3d_fuzz::side_json(data));

@@ -1,0 +1,118 @@
+//! What each fuzz target does with its input, as functions: the targets in
+//! `fuzz_targets/` call them, and `tests/fuzz_regressions.rs` runs every kept input through
+//! the same functions on the stable toolchain (it includes this file by path).
+
+use la3d_models::remote::Answer;
+
+/// COCO instances files: parsing, and each annotation's segmentation decoded at its
+/// image's size, as submission does.
+pub fn coco_instances(data: &[u8]) {
+    let Ok(dataset) = la3d_formats::coco::parse_instances("fuzz.json", data) else {
+        return;
+    };
+    for a in &dataset.annotations {
+        let Some(image) = dataset.images.iter().find(|i| i.id == a.image_id) else {
+            continue;
+        };
+        if let Some(seg) = &a.segmentation {
+            let _ = la3d_formats::mask::decode_segmentation(seg, image.height, image.width);
+        }
+    }
+}
+
+/// One segmentation (polygons, uncompressed or compressed RLE) decoded and rasterised at a
+/// size from the input (its first four bytes), as the pipeline does.
+pub fn segmentation(data: &[u8]) {
+    let [h0, h1, w0, w1, rest @ ..] = data else {
+        return;
+    };
+    // The image size comes from the input too, kept to what a mask may be.
+    let height = u32::from(u16::from_le_bytes([*h0, *h1]) % 2048);
+    let width = u32::from(u16::from_le_bytes([*w0, *w1]) % 2048);
+    let Ok(text) = std::str::from_utf8(rest) else {
+        return;
+    };
+    let json = la3d_formats::scenarios::one_annotation_instances(width, height, text);
+    let Ok(dataset) = la3d_formats::coco::parse_instances("fuzz.json", json.as_bytes()) else {
+        return;
+    };
+    for a in &dataset.annotations {
+        if let Some(seg) = &a.segmentation {
+            if let Ok(rle) = la3d_formats::mask::decode_segmentation(seg, height, width) {
+                let _ = rle.to_mask();
+            }
+        }
+    }
+}
+
+/// `.npy` files (depth maps, matches).
+pub fn npy(data: &[u8]) {
+    let _ = la3d_formats::npy::read_npy(data);
+}
+
+/// GLB and glTF meshes (artifacts and image-to-3D answers), no external files.
+pub fn gltf(data: &[u8]) {
+    let _ = la3d_geometry::mesh::mesh_from_gltf(data, &la3d_geometry::mesh::no_external_resources);
+}
+
+/// OBJ meshes, with an MTL that is the input again.
+pub fn obj(data: &[u8]) {
+    let mtl = |_: &str| -> Result<Vec<u8>, String> { Ok(data.to_vec()) };
+    let _ = la3d_geometry::mesh::mesh_from_obj(data, &mtl);
+}
+
+/// The artifacts' side JSON files: cam_params.json and <id>.elevation.json.
+pub fn side_json(data: &[u8]) {
+    let _ = la3d_pipeline::artifacts::parse_camera("cam_params.json", data);
+    let _ = la3d_pipeline::artifacts::parse_elevation("1.elevation.json", data);
+}
+
+/// Omni3D-style box files, both forms.
+pub fn box_file(data: &[u8]) {
+    let _ = la3d_formats::boxes::parse_box_file("boxes.json", data, &|id| Ok(format!("{id}.jpg")));
+}
+
+/// COCO3D / Omni3D ground truth and prediction files (`la3d eval`'s inputs).
+pub fn coco3d(data: &[u8]) {
+    let _ = la3d_formats::coco3d::parse_coco3d("gt.json", data);
+    let _ = la3d_formats::coco3d::parse_predictions("pred.json", data);
+}
+
+/// Open Inference Protocol answers of a model server, JSON or with the binary tensor
+/// extension (the first byte says which, the next two the JSON header's length), every
+/// output read each way a capability reads one.
+pub fn oip_answer(data: &[u8]) {
+    let [mode, a, b, rest @ ..] = data else {
+        return;
+    };
+    let json_length = (mode & 1 == 1).then(|| usize::from(u16::from_le_bytes([*a, *b])));
+    let Ok(answer) = Answer::decode("fuzz", rest, json_length, &[]) else {
+        return;
+    };
+    let side = u32::from(mode >> 4) + 1;
+    for name in answer.names() {
+        let _ = answer.floats(name);
+        let _ = answer.fp32(name);
+        let _ = answer.inside(name);
+        let _ = answer.bytes(name);
+    }
+    if answer.has("depth") {
+        let _ = answer.depth(side, side);
+    }
+}
+
+/// What a target does with one input.
+pub type Target = fn(&[u8]);
+
+/// Every target by the name `cargo fuzz` knows it by.
+pub const TARGETS: [(&str, Target); 9] = [
+    ("coco_instances", coco_instances),
+    ("segmentation", segmentation),
+    ("npy", npy),
+    ("gltf", gltf),
+    ("obj", obj),
+    ("side_json", side_json),
+    ("box_file", box_file),
+    ("coco3d", coco3d),
+    ("oip_answer", oip_answer),
+];
