@@ -275,6 +275,63 @@ fn label_fails_when_every_object_failed_on_the_models() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A stage past `la3d label --job-timeout-seconds` fails as `timed_out`, naming the limit,
+/// and a run where every object ended so exits non-zero with that reason.
+#[test]
+fn label_fails_a_stage_past_its_time_limit() {
+    let dir = la3d_testkit::temp_dir("cli-models-time-limit");
+    write_cuboid_scene(&dir, &cuboid_pose(30.0, 15.0, Vector3::new(0.3, 0.4, 5.0)));
+    // Slower than the limit; what it finally answers does not matter.
+    let server = spawn_kserve(Arc::new(|_: &str, _: &Value| {
+        Answer::After(
+            std::time::Duration::from_millis(1500),
+            Box::new(Answer::Status(404, "too late".into())),
+        )
+    }));
+    let models = format!(
+        "[image_to_3d]\nbackend = \"remote\"\nurl = \"{}\"\nmodel = \"trellis\"\nretries = 0\n",
+        server.url
+    );
+    std::fs::write(dir.join("models.toml"), models).unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["label", "--quiet", "--job-timeout-seconds", "0.3", "--coco"])
+        .arg(dir.join("instances.json"))
+        .arg("--images")
+        .arg(dir.join("images"))
+        .arg("--artifacts")
+        .arg(dir.join("artifacts"))
+        .arg("--models")
+        .arg(dir.join("models.toml"))
+        .arg("--out")
+        .arg(dir.join("labels.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "{err}");
+    assert!(
+        err.contains("time limit of 0.3 s") && err.contains("--job-timeout-seconds"),
+        "{err}"
+    );
+    assert!(server.calls("trellis") >= 2, "the job was tried again");
+    for bad in ["0", "-1", "inf", "NaN", "1e300"] {
+        let refused = Command::new(env!("CARGO_BIN_EXE_la3d"))
+            .arg("label")
+            .arg(format!("--job-timeout-seconds={bad}"))
+            .arg("--coco")
+            .arg(dir.join("instances.json"))
+            .arg("--out")
+            .arg(dir.join("never.json"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&refused.stderr);
+        assert!(
+            !refused.status.success() && err.contains("--job-timeout-seconds must be a positive"),
+            "{bad}: {err}"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
 /// `la3d bench-models` measures every configured model on real images and the scene stage
 /// end to end: here the MoGe-2 and SAM exports of the model fixtures.
 #[test]

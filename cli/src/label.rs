@@ -49,6 +49,11 @@ pub struct Args {
     /// Workers in this process.
     #[arg(long, default_value_t = 2)]
     workers: usize,
+    /// How long one job (a scene or an object stage) may run before it fails as
+    /// `timed_out` and is tried again, seconds (a model server that never answers, a
+    /// mesh that takes forever).
+    #[arg(long, default_value_t = 1800.0)]
+    job_timeout_seconds: f64,
     /// The job store (default: `sqlite://OUT.la3d.sqlite`, beside the output).
     #[arg(long)]
     db: Option<String>,
@@ -189,6 +194,7 @@ pub fn run(args: &Args) -> Result<()> {
     if args.workers == 0 {
         bail!("--workers must be at least 1");
     }
+    let job_timeout = crate::seconds("job-timeout-seconds", args.job_timeout_seconds)?;
     // Before any work: an output folder that is not there would fail only at the end.
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {
@@ -419,6 +425,7 @@ pub fn run(args: &Args) -> Result<()> {
                 idle_poll: Duration::from_millis(50),
                 models: Arc::new(catalogue.clone()),
                 token: Some(worker_token.clone()),
+                job_timeout,
                 ..WorkerConfig::new(&base)
             };
             workers.push((
@@ -648,7 +655,8 @@ fn all_failed_on_models(
     failures: Option<&Failures>,
     unlabelled: Option<&UnlabelledList>,
 ) -> Option<String> {
-    let models_codes = ["model_error", "unknown_models"];
+    // A stage past its time limit is, in practice, a model that did not answer in time.
+    let models_codes = ["model_error", "unknown_models", "timed_out"];
     let dead_on_models = progress
         .failed
         .keys()

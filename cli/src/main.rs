@@ -105,3 +105,12 @@ fn run(cli: Cli) -> Result<()> {
         Command::Probe(args) => probe::run(&args),
     }
 }
+
+/// A flag's positive number of seconds as a duration (`Duration::from_secs_f64` panics on
+/// values past its range).
+pub fn seconds(flag: &str, value: f64) -> anyhow::Result<std::time::Duration> {
+    match std::time::Duration::try_from_secs_f64(value) {
+        Ok(d) if value > 0.0 => Ok(d),
+        _ => anyhow::bail!("--{flag} must be a positive number of seconds (at most about 1.8e19)"),
+    }
+}

@@ -2,8 +2,6 @@
 //! image that has no HTTP client of its own (the compose file probes the coordinator's
 //! `/readyz`, which fails while the store does not answer).
 
-use std::time::Duration;
-
 use anyhow::{bail, Context, Result};
 
 #[derive(clap::Args)]
@@ -16,15 +14,13 @@ pub struct Args {
 }
 
 pub fn run(args: &Args) -> Result<()> {
-    if !(args.timeout_seconds.is_finite() && args.timeout_seconds > 0.0) {
-        bail!("--timeout-seconds must be positive");
-    }
+    let timeout = crate::seconds("timeout-seconds", args.timeout_seconds)?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
     let status = runtime.block_on(async {
         reqwest::Client::builder()
-            .timeout(Duration::from_secs_f64(args.timeout_seconds))
+            .timeout(timeout)
             .build()?
             .get(&args.url)
             .send()

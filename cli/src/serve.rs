@@ -60,13 +60,6 @@ pub struct Args {
     max_connections: usize,
 }
 
-fn seconds(name: &str, value: f64) -> Result<std::time::Duration> {
-    if !(value.is_finite() && value > 0.0) {
-        bail!("--{name} must be a positive number of seconds");
-    }
-    Ok(std::time::Duration::from_secs_f64(value))
-}
-
 pub fn config_from(args: &Args) -> Result<Config> {
     let roots = if args.data_roots.is_empty() {
         vec![std::env::current_dir()?]
@@ -92,8 +85,8 @@ pub fn config_from(args: &Args) -> Result<Config> {
         models: la3d_models::ModelCatalogue::from_entries(&args.models)?,
         allowed_hosts: allowed_hosts(&args.listen, &args.allowed_hosts),
         limits: la3d_coordinator::ConnectionLimits {
-            header_timeout: seconds("header-timeout-seconds", args.header_timeout_seconds)?,
-            body_timeout: seconds("body-timeout-seconds", args.body_timeout_seconds)?,
+            header_timeout: crate::seconds("header-timeout-seconds", args.header_timeout_seconds)?,
+            body_timeout: crate::seconds("body-timeout-seconds", args.body_timeout_seconds)?,
             max_connections: args.max_connections.max(1),
         },
         ..Config::default()

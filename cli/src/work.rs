@@ -39,16 +39,19 @@ pub struct Args {
 
 pub fn run(args: &Args) -> Result<()> {
     crate::init_logging("info");
-    if !(args.job_timeout_seconds.is_finite() && args.job_timeout_seconds > 0.0) {
-        anyhow::bail!("--job-timeout-seconds must be a positive number of seconds");
-    }
+    let job_timeout = crate::seconds("job-timeout-seconds", args.job_timeout_seconds)?;
+    let grace = if args.grace_seconds == 0.0 {
+        Duration::ZERO
+    } else {
+        crate::seconds("grace-seconds", args.grace_seconds)?
+    };
     let config = WorkerConfig {
         token: args.token.clone().filter(|t| !t.is_empty()),
         slots: args.slots.max(1),
         kinds: args.kinds.clone(),
-        grace: Duration::from_secs_f64(args.grace_seconds.max(0.0)),
+        grace,
         models: std::sync::Arc::new(la3d_models::ModelCatalogue::from_entries(&args.models)?),
-        job_timeout: Duration::from_secs_f64(args.job_timeout_seconds),
+        job_timeout,
         ..WorkerConfig::new(&args.coordinator)
     };
     la3d_worker::execute::preload(&config.models)

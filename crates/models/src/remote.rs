@@ -117,11 +117,14 @@ pub enum Input<'a> {
 impl RemoteModel {
     pub fn new(config: RemoteConfig) -> Result<Self, ModelError> {
         let name = format!("{} at {}", config.model, config.url);
-        if !(config.timeout_s.is_finite() && config.timeout_s > 0.0) {
-            return Err(ModelError::config(&name, "timeout_s must be positive"));
-        }
+        let timeout = Duration::try_from_secs_f64(config.timeout_s)
+            .ok()
+            .filter(|_| config.timeout_s > 0.0)
+            .ok_or_else(|| {
+                ModelError::config(&name, "timeout_s must be a positive number of seconds")
+            })?;
         let agent = ureq::Agent::config_builder()
-            .timeout_global(Some(Duration::from_secs_f64(config.timeout_s)))
+            .timeout_global(Some(timeout))
             .http_status_as_error(false)
             .build()
             .into();

@@ -336,7 +336,7 @@ async fn run_job(
                     code: "timed_out".into(),
                     message: format!(
                         "job {id}: the stage ran past this worker's time limit of {} s \
-                         (la3d work --job-timeout-seconds)",
+                         (--job-timeout-seconds)",
                         time_limit.as_secs_f64()
                     ),
                     transient: true,
