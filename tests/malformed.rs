@@ -723,7 +723,7 @@ fn every_malformed_input_ends_as_its_case_says() {
                     Err("ran, but must be refused".into())
                 } else if let Some(w) = words.iter().find(|w| !stderr.contains(**w)) {
                     Err(format!("the error lacks {w:?}: {stderr}"))
-                } else if !stderr.contains("\"code\":\"bad_dataset\"") {
+                } else if !stderr.contains("answered 400 bad_dataset: ") {
                     Err(format!("not the service's bad_dataset answer: {stderr}"))
                 } else {
                     Ok(())

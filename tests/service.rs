@@ -299,7 +299,7 @@ async fn label_resumes_after_being_killed() {
                 .await
                 .unwrap_or_default()
                 .iter()
-                .filter(|(k, s, _)| *k == JobKind::Object && s == "succeeded")
+                .filter(|(k, s, _)| *k == JobKind::Object && *s == la3d_store::JobState::Succeeded)
                 .map(|(_, _, n)| n)
                 .sum();
             if done >= 5 {

@@ -10,7 +10,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use la3d_coordinator::model::{ClaimBody, CompleteBody};
+use la3d_api::{ClaimBody, CompleteBody, JobState, JobSuccess};
 use la3d_store::{JobKind, NewDataset, NewJob, SqlStore, Store};
 use la3d_worker::Client;
 
@@ -97,7 +97,7 @@ pub fn run(args: &Args) -> Result<()> {
             tasks.push(tokio::spawn(async move {
                 let claim = ClaimBody {
                     worker: format!("bench-{w}"),
-                    kinds: vec!["noop".into()],
+                    kinds: vec![JobKind::Noop],
                     max: batch,
                 };
                 loop {
@@ -112,10 +112,7 @@ pub fn run(args: &Args) -> Result<()> {
                                 job.id,
                                 &CompleteBody {
                                     token: job.lease_token,
-                                    outcome: "ok".into(),
-                                    result: serde_json::Value::Null,
-                                    stage_ms: Default::default(),
-                                    score: None,
+                                    success: JobSuccess::ok(),
                                 },
                             )
                             .await?;
@@ -138,7 +135,7 @@ pub fn run(args: &Args) -> Result<()> {
         let succeeded: i64 = counts
             .jobs
             .iter()
-            .filter(|(_, s, _)| s == "succeeded")
+            .filter(|(_, s, _)| *s == JobState::Succeeded)
             .map(|(_, _, n)| n)
             .sum();
         if succeeded != args.jobs as i64 || completed != args.jobs as u64 {

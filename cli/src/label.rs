@@ -9,8 +9,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
-use futures_util::StreamExt;
-use la3d_coordinator::model::{Failures, Progress, Submitted, UnlabelledList};
+use la3d_api::{DatasetState, Failures, Progress, SubmitDataset, UnlabelledList};
 use la3d_coordinator::Config;
 use la3d_store::{SqlStore, Store};
 use la3d_worker::WorkerConfig;
@@ -372,41 +371,26 @@ pub fn run(args: &Args) -> Result<()> {
                 let _ = server_stopped.await;
             },
         ));
-        let http = reqwest::Client::builder()
-            .default_headers(reqwest::header::HeaderMap::from_iter([(
-                reqwest::header::AUTHORIZATION,
-                reqwest::header::HeaderValue::from_str(&format!("Bearer {admin_token}"))?,
-            )]))
-            .build()?;
-        let response = http
-            .post(format!("{base}/v1/datasets"))
-            .json(&json!({
-                "name": name,
-                "coco": coco,
-                "images": images,
-                "artifacts": artifacts,
-                "scene_cache": scene_cache,
-                "models": models_name,
-                "pipeline": pipeline,
-                "selection": selection,
-            }))
-            .send()
+        let client = la3d_api::Client::new(&base, Some(admin_token.clone()))?.tagged("label");
+        let submitted = client
+            .submit(&SubmitDataset {
+                name: name.clone(),
+                coco: coco.display().to_string(),
+                images: images.display().to_string(),
+                artifacts: artifacts.as_ref().map(|a| a.display().to_string()),
+                scene_cache: scene_cache.as_ref().map(|a| a.display().to_string()),
+                models: models_name.map(str::to_string),
+                pipeline: Some(pipeline.clone()),
+                selection: Some(selection.clone()),
+            })
             .await?;
-        if !response.status().is_success() {
-            bail!("{}", response.text().await?);
-        }
-        let submitted: Submitted = response.json().await?;
         let id = submitted.id;
         // Running la3d label again on a run that was cancelled is asking for it to go on.
-        if submitted.progress.state == "cancelled" {
-            let resumed = http
-                .post(format!("{base}/v1/datasets/{id}/resume"))
-                .json(&json!({}))
-                .send()
-                .await?;
-            if !resumed.status().is_success() {
-                bail!("resuming the cancelled run: {}", resumed.text().await?);
-            }
+        if submitted.progress.state == DatasetState::Cancelled {
+            client
+                .resume(id)
+                .await
+                .context("resuming the cancelled run")?;
             if !args.quiet {
                 eprintln!("the last run was cancelled: resuming it");
             }
@@ -437,12 +421,12 @@ pub fn run(args: &Args) -> Result<()> {
         }
         let tty = std::io::stderr().is_terminal() && !args.quiet;
         let progress = loop {
-            let p: Progress = get_json(&http, format!("{base}/v1/datasets/{id}")).await?;
+            let p: Progress = client.progress(id).await?;
             if tty {
                 eprint!("\r{}", bar(&p, started));
                 let _ = std::io::stderr().flush();
             }
-            if p.state == "done" || p.state == "cancelled" {
+            if matches!(p.state, DatasetState::Done | DatasetState::Cancelled) {
                 if tty {
                     eprintln!();
                 }
@@ -454,32 +438,26 @@ pub fn run(args: &Args) -> Result<()> {
             let _ = tx.send(());
             handle.await??;
         }
-        let mut body = http
-            .get(format!("{base}/v1/datasets/{id}/export"))
-            .send()
-            .await?
-            .error_for_status()?
-            .bytes_stream();
         let tmp = args.out.with_extension("json.partial");
         let mut file = std::io::BufWriter::new(
             std::fs::File::create(&tmp).with_context(|| format!("writing {}", tmp.display()))?,
         );
-        while let Some(chunk) = body.next().await {
-            file.write_all(&chunk?)?;
-        }
+        client
+            .export_into(id, &mut file)
+            .await
+            .with_context(|| format!("writing {}", tmp.display()))?;
         file.flush()?;
         drop(file);
         std::fs::rename(&tmp, &args.out)
             .with_context(|| format!("writing {}", args.out.display()))?;
-        let report_url = |what: &str| format!("{base}/v1/datasets/{id}/{what}");
         // What a run without a box failed on: asked only then.
         let failures: Option<Failures> = if progress.boxes == 0 {
-            Some(get_json(&http, report_url("failures")).await?)
+            Some(client.failures(id).await?)
         } else {
             None
         };
         let unlabelled: Option<UnlabelledList> = if args.report.is_some() || progress.boxes == 0 {
-            Some(get_json(&http, report_url("unlabelled")).await?)
+            Some(client.unlabelled(id).await?)
         } else {
             None
         };
@@ -499,7 +477,7 @@ pub fn run(args: &Args) -> Result<()> {
         Ok::<_, anyhow::Error>((progress, failures, unlabelled))
     })?;
     let (progress, failures, unlabelled) = progress;
-    if progress.state == "cancelled" {
+    if progress.state == DatasetState::Cancelled {
         bail!(
             "the run was cancelled (dataset {:?}): {} of {} objects were done, {} boxes written to {}",
             progress.name,
@@ -526,14 +504,6 @@ pub fn run(args: &Args) -> Result<()> {
         summary_table(&progress, started.elapsed().as_secs_f64())
     );
     Ok(())
-}
-
-/// A GET answered with JSON, refused on an error status.
-async fn get_json<T: serde::de::DeserializeOwned>(
-    http: &reqwest::Client,
-    url: String,
-) -> reqwest::Result<T> {
-    http.get(url).send().await?.error_for_status()?.json().await
 }
 
 /// 32 random bytes as hex.

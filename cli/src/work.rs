@@ -16,14 +16,15 @@ pub struct Args {
     /// Jobs run at once.
     #[arg(long, env = "LA3D_SLOTS", default_value_t = 2)]
     slots: usize,
-    /// Job kinds to take.
+    /// Job kinds to take: scene, object, noop.
     #[arg(
         long,
         env = "LA3D_KINDS",
         value_delimiter = ',',
-        default_value = "scene,object"
+        default_value = "scene,object",
+        value_parser = job_kind
     )]
-    kinds: Vec<String>,
+    kinds: Vec<la3d_api::JobKind>,
     /// On SIGTERM, seconds running jobs get to finish before they are handed back.
     #[arg(long, env = "LA3D_GRACE_SECONDS", default_value_t = 30.0)]
     grace_seconds: f64,
@@ -35,6 +36,11 @@ pub struct Args {
     /// `timed_out` and goes back to the queue, seconds.
     #[arg(long, env = "LA3D_JOB_TIMEOUT_SECONDS", default_value_t = 1800.0)]
     job_timeout_seconds: f64,
+}
+
+fn job_kind(text: &str) -> Result<la3d_api::JobKind, String> {
+    la3d_api::JobKind::parse(text)
+        .ok_or_else(|| format!("{text:?} is not a job kind (scene, object, noop)"))
 }
 
 pub fn run(args: &Args) -> Result<()> {

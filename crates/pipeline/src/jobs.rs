@@ -4,6 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
+use la3d_api::ErrorDetail;
 use la3d_formats::categories;
 use la3d_formats::coco;
 use la3d_formats::coco3d::{annotation_from_box, Annotation, AnnotationSource, Image};
@@ -78,12 +79,12 @@ impl Sources {
         }
     }
 
-    fn artifact_dir(&self, image: &coco::Image, what: &str) -> Result<PathBuf, StageError> {
+    fn artifact_dir(&self, image: &coco::Image, what: &str) -> Result<PathBuf, ErrorDetail> {
         self.artifacts
             .as_deref()
             .map(|root| image_dir(root, &image_stem(image)))
             .ok_or_else(|| {
-                StageError::artifact(format!(
+                artifact_error(format!(
                     "image {}: {what} comes from the artifacts folder, and the run has none",
                     image.id
                 ))
@@ -97,20 +98,20 @@ impl Sources {
         file: &str,
         width: u32,
         height: u32,
-    ) -> Result<la3d_geometry::DepthMap, StageError> {
+    ) -> Result<la3d_geometry::DepthMap, ErrorDetail> {
         let path = self.artifact_dir(image, file)?.join(file);
         read_depth(&path, width, height)
-            .map_err(StageError::artifact)?
-            .ok_or_else(|| StageError::artifact(format!("{}: missing", path.display())))
+            .map_err(artifact_error)?
+            .ok_or_else(|| artifact_error(format!("{}: missing", path.display())))
     }
 
-    fn scene_cache_dir(&self, image: &coco::Image) -> Result<PathBuf, StageError> {
+    fn scene_cache_dir(&self, image: &coco::Image) -> Result<PathBuf, ErrorDetail> {
         self.scene_cache
             .as_deref()
             .or(self.artifacts.as_deref())
             .map(|root| image_dir(root, &image_stem(image)))
             .ok_or_else(|| {
-                StageError::artifact(format!(
+                artifact_error(format!(
                     "image {}: depth computed by models needs a scene cache folder (or an \
                      artifacts folder) to be kept in",
                     image.id
@@ -119,22 +120,21 @@ impl Sources {
     }
 
     /// The image's pixels, checked against its COCO record's size.
-    fn load_image(&self, image: &coco::Image) -> Result<RgbImage, StageError> {
+    fn load_image(&self, image: &coco::Image) -> Result<RgbImage, ErrorDetail> {
         let root = self.images.as_deref().ok_or_else(|| {
-            StageError::image(format!(
+            image_error(format!(
                 "image {}: a model needs its pixels and the run names no images folder",
                 image.id
             ))
         })?;
-        let path = crate::artifacts::file_under(root, &image.file_name).map_err(|e| {
-            StageError::image(format!("image {}: field `file_name`: {e}", image.id))
-        })?;
-        let bytes = crate::artifacts::read(&path).map_err(StageError::image)?;
+        let path = crate::artifacts::file_under(root, &image.file_name)
+            .map_err(|e| image_error(format!("image {}: field `file_name`: {e}", image.id)))?;
+        let bytes = crate::artifacts::read(&path).map_err(image_error)?;
         let img = image::load_from_memory(&bytes)
-            .map_err(|e| StageError::image(format!("{}: {e}", path.display())))?
+            .map_err(|e| image_error(format!("{}: {e}", path.display())))?
             .to_rgb8();
         if img.dimensions() != (image.width, image.height) {
-            return Err(StageError::image(format!(
+            return Err(image_error(format!(
                 "{}: {}x{} pixels, but its COCO record (image {}) says {}x{}",
                 path.display(),
                 img.width(),
@@ -152,46 +152,20 @@ impl Sources {
 /// the scene again and the image's objects wait for it (`la3d_store::Store::fail`).
 pub const SCENE_OUTPUT_MISSING: &str = "scene_output_missing";
 
-/// Why a stage could not run at all (as opposed to an object that got no box).
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct StageError {
-    /// `artifact_error`, `image_error`, `model_error` or [`SCENE_OUTPUT_MISSING`].
-    pub code: &'static str,
-    pub message: String,
-    /// Worth running again later (a model server was away).
-    pub transient: bool,
+// Why a stage could not run at all (as opposed to an object that got no box) is the
+// contract's one error record, `la3d_api::ErrorDetail`: `artifact_error`, `image_error`,
+// `model_error` or [`SCENE_OUTPUT_MISSING`], and whether it is worth running again later.
+
+fn artifact_error(message: String) -> ErrorDetail {
+    ErrorDetail::permanent("artifact_error", message)
 }
 
-impl StageError {
-    fn artifact(message: String) -> Self {
-        Self {
-            code: "artifact_error",
-            message,
-            transient: false,
-        }
-    }
-
-    fn image(message: String) -> Self {
-        Self {
-            code: "image_error",
-            message,
-            transient: false,
-        }
-    }
-
-    fn model(e: &ModelError) -> Self {
-        Self {
-            code: "model_error",
-            message: e.to_string(),
-            transient: e.is_transient(),
-        }
-    }
+fn image_error(message: String) -> ErrorDetail {
+    ErrorDetail::permanent("image_error", message)
 }
 
-impl std::fmt::Display for StageError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "{}: {}", self.code, self.message)
-    }
+fn model_error(e: &ModelError) -> ErrorDetail {
+    ErrorDetail::new("model_error", e.to_string(), e.is_transient())
 }
 
 /// The artifacts folder of an image: its file stem, or its id when the name has none.
@@ -208,17 +182,14 @@ pub fn run_scene(
     sources: &Sources,
     image: &coco::Image,
     config: &PipelineConfig,
-) -> Result<(SceneGeometry, SceneSummary), StageError> {
+) -> Result<(SceneGeometry, SceneSummary), ErrorDetail> {
     let models = &sources.models;
     if models.relative_geometry.is_none() && models.metric_depth.is_none() {
         return scene_from_artifacts(sources, image, config);
     }
     let pixels = sources.load_image(image)?;
     let relative = match &models.relative_geometry {
-        Some(m) => Some(
-            m.relative_geometry(&pixels)
-                .map_err(|e| StageError::model(&e))?,
-        ),
+        Some(m) => Some(m.relative_geometry(&pixels).map_err(|e| model_error(&e))?),
         None => None,
     };
     let (w, h) = (image.width, image.height);
@@ -228,13 +199,14 @@ pub fn run_scene(
     ) {
         (Some(camera), _) => camera,
         (None, Some(k)) => PinholeCamera::from_normalized(k, w, h).map_err(|e| {
-            StageError::model(&ModelError::BadResponse {
+            model_error(&ModelError::BadResponse {
                 model: "relative geometry".into(),
                 message: format!("intrinsics: {e}"),
             })
         })?,
-        (None, None) => read_camera(&sources.artifact_dir(image, "the camera")?)
-            .map_err(StageError::artifact)?,
+        (None, None) => {
+            read_camera(&sources.artifact_dir(image, "the camera")?).map_err(artifact_error)?
+        }
     };
     let (relative_depth, relative_kind) = match relative {
         Some(r) => (r.depth, r.kind),
@@ -246,7 +218,7 @@ pub fn run_scene(
     let metric_depth = match &models.metric_depth {
         Some(m) => {
             m.metric_depth(&pixels, Some(camera.fx))
-                .map_err(|e| StageError::model(&e))?
+                .map_err(|e| model_error(&e))?
                 .depth
         }
         None => sources.required_depth(image, "metric_depth.npy", w, h)?,
@@ -260,7 +232,7 @@ pub fn run_scene(
         config,
     )
     .map_err(|m| {
-        StageError::model(&ModelError::BadResponse {
+        model_error(&ModelError::BadResponse {
             model: "depth".into(),
             message: format!("image {}: {m}", image.id),
         })
@@ -274,19 +246,19 @@ pub fn run_scene(
                 write_npy_f32(&[h as usize, w as usize], &scene.depth.values_m),
             )
         })
-        .map_err(|e| StageError::artifact(format!("{}: {e}", path.display())))?;
+        .map_err(|e| artifact_error(format!("{}: {e}", path.display())))?;
     let summary = summary_of(&scene, DepthSource::SceneCache);
     Ok((scene, summary))
 }
 
 /// The camera the dataset gives for the image (Omni3D-style inputs carry K): it wins
 /// over the relative-geometry model's and the artifacts folder's estimates.
-fn known_camera(image: &coco::Image) -> Result<Option<PinholeCamera>, StageError> {
+fn known_camera(image: &coco::Image) -> Result<Option<PinholeCamera>, ErrorDetail> {
     image
         .k
         .map(|k| {
             PinholeCamera::from_k(k, image.width, image.height)
-                .map_err(|e| StageError::image(format!("image {}: field `K`: {e}", image.id)))
+                .map_err(|e| image_error(format!("image {}: field `K`: {e}", image.id)))
         })
         .transpose()
 }
@@ -309,15 +281,15 @@ fn scene_from_artifacts(
     sources: &Sources,
     image: &coco::Image,
     config: &PipelineConfig,
-) -> Result<(SceneGeometry, SceneSummary), StageError> {
+) -> Result<(SceneGeometry, SceneSummary), ErrorDetail> {
     let dir = sources.artifact_dir(image, "the scene")?;
     let camera = match known_camera(image)? {
         Some(camera) => camera,
-        None => read_camera(&dir).map_err(StageError::artifact)?,
+        None => read_camera(&dir).map_err(artifact_error)?,
     };
     let (w, h) = (camera.width, camera.height);
     if (w, h) != (image.width, image.height) {
-        return Err(StageError::artifact(format!(
+        return Err(artifact_error(format!(
             "{}: fields `W`, `H`: {w}x{h}, but image {} of the COCO file is {}x{}",
             dir.join("cam_params.json").display(),
             image.id,
@@ -325,7 +297,7 @@ fn scene_from_artifacts(
             image.height
         )));
     }
-    let read = |file: &str| read_depth(&dir.join(file), w, h).map_err(StageError::artifact);
+    let read = |file: &str| read_depth(&dir.join(file), w, h).map_err(artifact_error);
     let aligned = read("depth_map.npy")?;
     let source = if aligned.is_some() {
         DepthSource::DepthMap
@@ -344,7 +316,7 @@ fn scene_from_artifacts(
         la3d_models::RelativeKind::Depth,
         config,
     )
-    .map_err(|m| StageError::artifact(format!("{}: {m}", dir.display())))?;
+    .map_err(|m| artifact_error(format!("{}: {m}", dir.display())))?;
     let summary = summary_of(&scene, source);
     Ok((scene, summary))
 }
@@ -354,9 +326,9 @@ pub fn load_scene(
     sources: &Sources,
     image: &coco::Image,
     summary: &SceneSummary,
-) -> Result<SceneGeometry, StageError> {
+) -> Result<SceneGeometry, ErrorDetail> {
     let camera = PinholeCamera::from_k(summary.k, summary.width, summary.height)
-        .map_err(|e| StageError::artifact(format!("scene summary of image {}: {e}", image.id)))?;
+        .map_err(|e| artifact_error(format!("scene summary of image {}: {e}", image.id)))?;
     let path = match summary.depth_source {
         DepthSource::DepthMap => sources.artifact_dir(image, "depth")?.join("depth_map.npy"),
         DepthSource::RelativeDepth => sources
@@ -365,19 +337,18 @@ pub fn load_scene(
         DepthSource::SceneCache => sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE),
     };
     let read = read_depth(&path, summary.width, summary.height)
-        .map_err(StageError::artifact)?
+        .map_err(artifact_error)?
         .ok_or_else(|| match summary.depth_source {
             // The scene stage's own output is gone (a cleaned or lost cache): the scene
             // job can make it again, and the queue sends it back for that.
-            DepthSource::SceneCache => StageError {
-                code: SCENE_OUTPUT_MISSING,
-                message: format!(
+            DepthSource::SceneCache => ErrorDetail::transient(
+                SCENE_OUTPUT_MISSING,
+                format!(
                     "{}: the scene stage's output is missing; its scene runs again",
                     path.display()
                 ),
-                transient: true,
-            },
-            _ => StageError::artifact(format!(
+            ),
+            _ => artifact_error(format!(
                 "{}: missing (the scene stage read it)",
                 path.display()
             )),
@@ -509,7 +480,7 @@ pub const CROP_FILL: f64 = 0.7;
 /// run.
 enum ObjectError {
     Failure(Failure),
-    Stage(StageError),
+    Stage(ErrorDetail),
 }
 
 impl From<Failure> for ObjectError {
@@ -518,8 +489,8 @@ impl From<Failure> for ObjectError {
     }
 }
 
-impl From<StageError> for ObjectError {
-    fn from(e: StageError) -> Self {
+impl From<ErrorDetail> for ObjectError {
+    fn from(e: ErrorDetail) -> Self {
         ObjectError::Stage(e)
     }
 }
@@ -534,7 +505,7 @@ impl From<crate::matcher::MatcherError> for ObjectError {
 }
 
 fn model_err(e: ModelError) -> ObjectError {
-    ObjectError::Stage(StageError::model(&e))
+    ObjectError::Stage(model_error(&e))
 }
 
 /// The object stage for one annotation: a box, or the reason it got none. `Err` only for
@@ -545,7 +516,7 @@ pub fn run_object(
     task: &ObjectTask,
     rules: &SelectionRules,
     config: &PipelineConfig,
-) -> Result<ObjectOutcome, StageError> {
+) -> Result<ObjectOutcome, ErrorDetail> {
     let ObjectTask {
         image,
         annotation,
@@ -589,7 +560,7 @@ pub fn run_object(
         Err(ObjectError::Stage(e)) => {
             return Ok(ObjectOutcome::unlabelled(
                 "pipeline",
-                e.code,
+                &e.code,
                 serde_json::json!({"message": e.message}),
             ))
         }
@@ -610,11 +581,7 @@ pub fn run_object(
 /// An artifact that cannot be read now is the storage's trouble (transient: the job runs
 /// again); one that is there but wrong is this object's answer.
 fn artifact_io(message: String) -> ObjectError {
-    ObjectError::Stage(StageError {
-        code: "artifact_io",
-        message,
-        transient: true,
-    })
+    ObjectError::Stage(ErrorDetail::transient("artifact_io", message))
 }
 
 /// The mesh: missing is `no_mesh`, there but unreadable as a mesh is `mesh_invalid`.

@@ -138,7 +138,7 @@ pub fn label_dataset(
             let outcome = run_object(sources, &scene, &task, rules, config).unwrap_or_else(|e| {
                 ObjectOutcome::Unlabelled {
                     stage: "pipeline".into(),
-                    code: e.code.into(),
+                    code: e.code,
                     detail: serde_json::json!({"message": e.message, "transient": true}),
                 }
             });

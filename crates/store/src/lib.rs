@@ -24,6 +24,9 @@ use async_trait::async_trait;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+// The job enums and the success and error records are the API's: one definition from the
+// store's rows to the wire.
+pub use la3d_api::{ErrorDetail, JobKind, JobState, JobSuccess, SkippedObject};
 pub use sql::{Backend, SqlStore, POSTGRES_ACQUIRE_TIMEOUT};
 
 /// An object job's failure code when its scene's output has gone missing (the pipeline's
@@ -79,44 +82,6 @@ pub fn redact_url(url: &str) -> String {
     out
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, PartialOrd, Ord)]
-#[serde(rename_all = "snake_case")]
-pub enum JobKind {
-    /// One per image: depth and intrinsics.
-    Scene,
-    /// One per selected annotation; runnable once its image's scene job has succeeded.
-    Object,
-    /// Does nothing: the queue benchmark's job.
-    Noop,
-}
-
-impl JobKind {
-    pub const ALL: [JobKind; 3] = [JobKind::Scene, JobKind::Object, JobKind::Noop];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            JobKind::Scene => "scene",
-            JobKind::Object => "object",
-            JobKind::Noop => "noop",
-        }
-    }
-
-    pub fn parse(s: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|k| k.as_str() == s)
-    }
-}
-
-/// Job states. `blocked` object jobs wait for their scene job; `failed` is the dead state
-/// (attempts used up or a permanent error), kept with its attempt history.
-pub const STATES: [&str; 6] = [
-    "blocked",
-    "available",
-    "running",
-    "succeeded",
-    "failed",
-    "cancelled",
-];
-
 #[derive(Debug, Clone, PartialEq)]
 pub struct NewJob {
     pub kind: JobKind,
@@ -127,14 +92,6 @@ pub struct NewJob {
     pub image_id: i64,
     pub annotation_id: Option<i64>,
     pub payload: serde_json::Value,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct SkippedObject {
-    pub image_id: i64,
-    pub annotation_id: i64,
-    pub code: String,
-    pub detail: serde_json::Value,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -170,7 +127,7 @@ pub struct DatasetRow {
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct DatasetCounts {
     /// (kind, state) -> jobs.
-    pub jobs: Vec<(JobKind, String, i64)>,
+    pub jobs: Vec<(JobKind, JobState, i64)>,
     /// Skipped at submission, by reason.
     pub skipped: Vec<(String, i64)>,
     /// Dead jobs, by error code.
@@ -213,27 +170,6 @@ pub enum HeartbeatReply {
     },
     /// The dataset was cancelled: stop, and do not post a result.
     Cancelled,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct JobSuccess {
-    /// For object jobs `box` or the reason there is none; `ok` otherwise.
-    pub outcome: String,
-    pub result: serde_json::Value,
-    /// Stage durations to record (stage, milliseconds).
-    #[serde(default)]
-    pub stage_ms: Vec<(String, f64)>,
-    /// The box's quality score, for finding the worst boxes.
-    #[serde(default)]
-    pub score: Option<f64>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct JobFailure {
-    pub code: String,
-    pub message: String,
-    /// Worth retrying (a model server timed out) or not (the image is corrupt).
-    pub transient: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -342,7 +278,7 @@ pub trait Store: Send + Sync {
         &self,
         job: i64,
         token: &str,
-        failure: &JobFailure,
+        failure: &ErrorDetail,
         policy: &RetryPolicy,
         now_ms: i64,
     ) -> Result<FailOutcome>;
@@ -397,7 +333,7 @@ pub trait Store: Send + Sync {
     async fn running_by_worker(&self) -> Result<Vec<(String, i64)>>;
     async fn workers(&self) -> Result<Vec<WorkerRow>>;
     /// Jobs by (kind, state) over every dataset.
-    async fn job_counts(&self) -> Result<Vec<(JobKind, String, i64)>>;
+    async fn job_counts(&self) -> Result<Vec<(JobKind, JobState, i64)>>;
     /// `stale_results`, `lease_expiries`, `attempts`.
     async fn counters(&self) -> Result<Vec<(String, i64)>>;
     /// Recent stage durations over every dataset, newest first.

@@ -14,9 +14,9 @@ use sqlx::any::{AnyPoolOptions, AnyRow};
 use sqlx::{AnyPool, Executor, Row};
 
 use crate::{
-    Attempt, ClaimRequest, ClaimedJob, Created, DatasetCounts, DatasetRow, FailOutcome, FailedJob,
-    HeartbeatReply, JobFailure, JobKind, JobSuccess, NewDataset, Result, ResultRow, RetryPolicy,
-    SkippedObject, Store, StoreError, WorkerRow,
+    Attempt, ClaimRequest, ClaimedJob, Created, DatasetCounts, DatasetRow, ErrorDetail,
+    FailOutcome, FailedJob, HeartbeatReply, JobKind, JobState, JobSuccess, NewDataset, Result,
+    ResultRow, RetryPolicy, SkippedObject, Store, StoreError, WorkerRow,
 };
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -76,6 +76,14 @@ where
     rows.iter()
         .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
         .collect()
+}
+
+fn state_of(row: &AnyRow, column: &str) -> Result<JobState> {
+    let text: String = row.try_get(column)?;
+    JobState::parse(&text).ok_or(StoreError::Corrupt {
+        what: "job state",
+        message: text,
+    })
 }
 
 fn kind_of(row: &AnyRow, column: &str) -> Result<JobKind> {
@@ -518,9 +526,11 @@ impl Store for SqlStore {
         .fetch_all(&self.reads)
         .await?
         {
-            counts
-                .jobs
-                .push((kind_of(&r, "kind")?, r.try_get("state")?, r.try_get("n")?));
+            counts.jobs.push((
+                kind_of(&r, "kind")?,
+                state_of(&r, "state")?,
+                r.try_get("n")?,
+            ));
         }
         let grouped = |sql: &'static str| {
             let pool = &self.reads;
@@ -771,7 +781,7 @@ impl Store for SqlStore {
         &self,
         job: i64,
         token: &str,
-        failure: &JobFailure,
+        failure: &ErrorDetail,
         policy: &RetryPolicy,
         now_ms: i64,
     ) -> Result<FailOutcome> {
@@ -1238,14 +1248,14 @@ impl Store for SqlStore {
             .collect()
     }
 
-    async fn job_counts(&self) -> Result<Vec<(JobKind, String, i64)>> {
+    async fn job_counts(&self) -> Result<Vec<(JobKind, JobState, i64)>> {
         sqlx::query(
             "SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state ORDER BY kind, state",
         )
         .fetch_all(&self.reads)
         .await?
         .iter()
-        .map(|r| Ok((kind_of(r, "kind")?, r.try_get(1)?, r.try_get(2)?)))
+        .map(|r| Ok((kind_of(r, "kind")?, state_of(r, "state")?, r.try_get(2)?)))
         .collect()
     }
 

@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use la3d_store::testing::fresh_url;
 use la3d_store::{
-    Backend, ClaimRequest, FailOutcome, HeartbeatReply, JobFailure, JobKind, JobSuccess,
+    Backend, ClaimRequest, ErrorDetail, FailOutcome, HeartbeatReply, JobKind, JobSuccess,
     NewDataset, NewJob, RetryPolicy, SkippedObject, SqlStore, Store, StoreError,
 };
 use serde_json::json;
@@ -88,13 +88,13 @@ fn ok(outcome: &str) -> JobSuccess {
     JobSuccess {
         outcome: outcome.to_string(),
         result: json!({"outcome": outcome}),
-        stage_ms: vec![("object".into(), 2.5)],
+        stage_ms: [("object".to_string(), 2.5)].into(),
         score: None,
     }
 }
 
-fn transient(code: &str) -> JobFailure {
-    JobFailure {
+fn transient(code: &str) -> ErrorDetail {
+    ErrorDetail {
         code: code.into(),
         message: format!("{code} happened"),
         transient: true,
@@ -108,7 +108,7 @@ async fn count(store: &SqlStore, dataset: i64, kind: JobKind, state: &str) -> i6
         .unwrap()
         .jobs
         .iter()
-        .filter(|(k, s, _)| *k == kind && s == state)
+        .filter(|(k, s, _)| *k == kind && s.as_str() == state)
         .map(|(_, _, n)| n)
         .sum()
 }
@@ -175,7 +175,7 @@ async fn object_jobs_wait_for_their_scene_and_carry_its_result(store: SqlStore) 
             &JobSuccess {
                 outcome: "ok".into(),
                 result: json!({"alignment_scale": 2.0}),
-                stage_ms: vec![("scene".into(), 40.0)],
+                stage_ms: [("scene".to_string(), 40.0)].into(),
                 score: None,
             },
             3,
@@ -413,7 +413,7 @@ async fn failures_back_off_then_die_with_their_history(store: SqlStore) {
         .unwrap()
         .remove(0);
     assert_eq!((again.id, again.attempt), (first.id, 4));
-    let permanent = JobFailure {
+    let permanent = ErrorDetail {
         code: "corrupt_image".into(),
         message: "bad bytes".into(),
         transient: false,
@@ -440,7 +440,7 @@ async fn a_dead_scene_ends_its_objects_and_retry_brings_them_back(store: SqlStor
         .await
         .unwrap()
         .remove(0);
-    let permanent = JobFailure {
+    let permanent = ErrorDetail {
         code: "artifact_missing".into(),
         message: "cam_params.json: not found".into(),
         transient: false,
@@ -488,7 +488,7 @@ async fn retrying_one_reason_brings_back_what_it_depends_on(store: SqlStore) {
         .iter()
         .zip(codes)
     {
-        let f = JobFailure {
+        let f = ErrorDetail {
             code: code.into(),
             message: "m".into(),
             transient: false,
@@ -622,7 +622,7 @@ async fn a_missing_scene_output_runs_the_scene_again(store: SqlStore) {
     let success = |result: serde_json::Value| JobSuccess {
         outcome: "ok".into(),
         result,
-        stage_ms: Vec::new(),
+        stage_ms: Default::default(),
         score: None,
     };
     let scene = store
@@ -636,7 +636,7 @@ async fn a_missing_scene_output_runs_the_scene_again(store: SqlStore) {
         .unwrap();
     let objects = store.claim(&claim("w", &all, 2, 3)).await.unwrap();
     assert_eq!(objects.len(), 2);
-    let missing = JobFailure {
+    let missing = ErrorDetail {
         code: la3d_store::SCENE_OUTPUT_MISSING.into(),
         message: "scene_depth.npy: missing".into(),
         transient: true,
@@ -686,7 +686,7 @@ async fn a_cancelled_dataset_stays_stopped_until_resumed(store: SqlStore) {
     let d = store.create_dataset(&noops("n", 3), 0).await.unwrap().id;
     let k = [JobKind::Noop];
     let dying = store.claim(&claim("w", &k, 1, 0)).await.unwrap().remove(0);
-    let failure = JobFailure {
+    let failure = ErrorDetail {
         transient: false,
         ..transient("broken")
     };
@@ -745,7 +745,10 @@ async fn results_page_in_id_order(store: SqlStore) {
     assert_eq!(workers.len(), 1);
     assert_eq!(workers[0].id, "w");
     let counts = store.job_counts().await.unwrap();
-    assert_eq!(counts, vec![(JobKind::Noop, "succeeded".to_string(), 25)]);
+    assert_eq!(
+        counts,
+        vec![(JobKind::Noop, la3d_store::JobState::Succeeded, 25)]
+    );
     store.ping().await.unwrap();
 }
 

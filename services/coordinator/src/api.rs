@@ -3,16 +3,19 @@
 
 use std::collections::BTreeMap;
 
-use axum::extract::rejection::JsonRejection;
-use axum::extract::{FromRequest, Path, Request, State};
+use axum::extract::rejection::{JsonRejection, PathRejection};
+use axum::extract::{FromRequest, FromRequestParts, Path, Request, State};
+use axum::http::request::Parts;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::get;
 use axum::{Json, Router};
-use la3d_store::{ClaimRequest, FailOutcome, HeartbeatReply, JobFailure, JobKind, JobSuccess};
+use la3d_store::{ClaimRequest, FailOutcome, HeartbeatReply};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-use crate::model::*;
 use crate::{now_ms, ApiError, SharedState};
+use la3d_api::*;
 
 /// `Json<T>` whose rejections are [`ApiError`]s (JSON bodies with codes), not plain text.
 pub struct ApiJson<T>(pub T);
@@ -41,38 +44,108 @@ where
     }
 }
 
-fn parse_id(what: &str, text: &str) -> Result<i64, ApiError> {
-    text.parse()
-        .map_err(|_| ApiError::bad_request(format!("{what} id {text:?} is not an integer")))
+/// `Path<T>` whose rejections are [`ApiError`]s naming the segment (`/v1/datasets/abc`:
+/// 400, not axum's plain text): the one way a handler reads its path.
+pub struct ApiPath<T>(pub T);
+
+impl<S, T> FromRequestParts<S> for ApiPath<T>
+where
+    Path<T>: FromRequestParts<S, Rejection = PathRejection>,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        match Path::<T>::from_request_parts(parts, state).await {
+            Ok(Path(v)) => Ok(ApiPath(v)),
+            Err(rejection) => Err(ApiError::bad_request(format!(
+                "path {}: {}",
+                parts.uri.path(),
+                rejection.body_text()
+            ))),
+        }
+    }
 }
 
-pub fn routes() -> Router<SharedState> {
-    Router::new()
-        .route("/healthz", get(healthz))
-        .route("/readyz", get(readyz))
-        .route("/metrics", get(crate::metrics::metrics))
-        .route("/v1/openapi.json", get(openapi_json))
-        .route("/v1/datasets", post(submit).get(list_datasets))
-        .route("/v1/datasets/{id}", get(dataset))
-        .route("/v1/datasets/{id}/failures", get(failures))
-        .route("/v1/datasets/{id}/skipped", get(skipped))
-        .route("/v1/datasets/{id}/unlabelled", get(unlabelled))
-        .route("/v1/datasets/{id}/retry-failed", post(retry_failed))
-        .route("/v1/datasets/{id}/cancel", post(cancel))
-        .route("/v1/datasets/{id}/resume", post(resume))
-        .route("/v1/datasets/{id}/export", get(crate::export::export))
-        .route("/v1/datasets/{id}/throughput", get(throughput))
-        .route("/v1/datasets/{id}/worst", get(worst))
-        .route(
-            "/v1/datasets/{id}/images/{image}/overlay.png",
-            get(crate::pictures::overlay),
-        )
-        .route("/", get(dashboard))
-        .route("/v1/workers", get(workers))
-        .route("/v1/jobs/claim", post(claim))
-        .route("/v1/jobs/{id}/heartbeat", post(heartbeat))
-        .route("/v1/jobs/{id}/complete", post(complete))
-        .route("/v1/jobs/{id}/fail", post(fail))
+/// Who a group of routes serves; each group carries its own authentication
+/// ([`crate::authorize`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Audience {
+    /// Health, readiness and metrics: open, for probes and scrapers.
+    Public,
+    /// Submitters and admins: datasets, their progress, failures and labels.
+    Datasets,
+    /// Admins: the cluster's workers.
+    Operations,
+    /// Workers: claim, heartbeat, complete, fail.
+    Jobs,
+}
+
+/// Every documented route, by audience. The router and the OpenAPI document are both made
+/// from this one list, so a route cannot be served undocumented or documented unserved.
+pub fn groups() -> Vec<(Audience, OpenApiRouter<SharedState>)> {
+    vec![
+        (
+            Audience::Public,
+            OpenApiRouter::new()
+                .routes(routes!(healthz))
+                .routes(routes!(readyz))
+                .routes(routes!(crate::metrics::metrics)),
+        ),
+        (
+            Audience::Datasets,
+            OpenApiRouter::new()
+                .routes(routes!(submit, list_datasets))
+                .routes(routes!(dataset))
+                .routes(routes!(failures))
+                .routes(routes!(skipped))
+                .routes(routes!(unlabelled))
+                .routes(routes!(retry_failed))
+                .routes(routes!(cancel))
+                .routes(routes!(resume))
+                .routes(routes!(crate::export::export))
+                .routes(routes!(throughput))
+                .routes(routes!(worst))
+                .routes(routes!(crate::pictures::overlay)),
+        ),
+        (
+            Audience::Operations,
+            OpenApiRouter::new().routes(routes!(workers)),
+        ),
+        (
+            Audience::Jobs,
+            OpenApiRouter::new()
+                .routes(routes!(claim))
+                .routes(routes!(heartbeat))
+                .routes(routes!(complete))
+                .routes(routes!(fail)),
+        ),
+    ]
+}
+
+/// The routes outside the API document: the document itself and the dashboard's page.
+pub const UNDOCUMENTED: [&str; 2] = ["/", "/v1/openapi.json"];
+
+/// The application's routes, each group behind its audience's authentication.
+pub fn router(state: &SharedState) -> Router<SharedState> {
+    use axum::middleware::from_fn_with_state;
+    let mut router = Router::new()
+        .route(UNDOCUMENTED[0], get(dashboard))
+        .route(UNDOCUMENTED[1], get(openapi_json));
+    for (audience, group) in groups() {
+        let (routes, _) = group.split_for_parts();
+        let routes = match audience {
+            Audience::Public => routes,
+            Audience::Datasets | Audience::Operations => {
+                routes.route_layer(from_fn_with_state(state.clone(), crate::admins_only))
+            }
+            Audience::Jobs => {
+                routes.route_layer(from_fn_with_state(state.clone(), crate::workers_only))
+            }
+        };
+        router = router.merge(routes);
+    }
+    router
 }
 
 /// The process is up.
@@ -138,10 +211,9 @@ fn query_int(
     (status = 200, body = Throughput), (status = 404, body = ErrorBody)))]
 pub async fn throughput(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
     axum::extract::Query(query): axum::extract::Query<BTreeMap<String, String>>,
 ) -> Result<Json<Throughput>, ApiError> {
-    let id = parse_id("dataset", &id)?;
     let minutes = query_int(&query, "minutes", 60, 24 * 60)?;
     state.store.dataset(id).await?;
     let bucket = 60_000;
@@ -175,10 +247,9 @@ pub async fn throughput(
     (status = 200, body = WorstBoxes), (status = 404, body = ErrorBody)))]
 pub async fn worst(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
     axum::extract::Query(query): axum::extract::Query<BTreeMap<String, String>>,
 ) -> Result<Json<WorstBoxes>, ApiError> {
-    let id = parse_id("dataset", &id)?;
     let limit = query_int(&query, "limit", 12, 500)?;
     state.store.dataset(id).await?;
     let boxes = state
@@ -205,8 +276,15 @@ pub async fn worst(
     Ok(Json(WorstBoxes { dataset: id, boxes }))
 }
 
+/// The document is the same for the process's life: made once.
 async fn openapi_json() -> Response {
-    Json(crate::openapi::document()).into_response()
+    static DOCUMENT: std::sync::OnceLock<bytes::Bytes> = std::sync::OnceLock::new();
+    let body = DOCUMENT.get_or_init(|| {
+        serde_json::to_vec(&crate::openapi::document())
+            .map(bytes::Bytes::from)
+            .unwrap_or_default()
+    });
+    json_bytes(body.clone())
 }
 
 /// Submits a COCO dataset: parses it, applies the selection rules and creates the jobs.
@@ -273,9 +351,8 @@ fn json_bytes(body: bytes::Bytes) -> Response {
     (status = 200, body = Progress), (status = 404, body = ErrorBody)))]
 pub async fn dataset(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
 ) -> Result<Response, ApiError> {
-    let id = parse_id("dataset", &id)?;
     let body = state
         .progress
         .one(state.store.as_ref(), id, now_ms())
@@ -288,9 +365,8 @@ pub async fn dataset(
     (status = 200, body = Failures), (status = 404, body = ErrorBody)))]
 pub async fn failures(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
 ) -> Result<Json<Failures>, ApiError> {
-    let id = parse_id("dataset", &id)?;
     state.store.dataset(id).await?;
     let counts = state.store.dataset_counts(id, now_ms(), 0).await?;
     let jobs = state.store.failures(id, 5_000).await?;
@@ -308,7 +384,7 @@ pub async fn failures(
             if g.jobs.len() < 50 {
                 g.jobs.push(FailedJobView {
                     job: j.id,
-                    kind: j.kind.as_str().to_string(),
+                    kind: j.kind,
                     image_id: j.image_id,
                     annotation_id: j.annotation_id,
                     message: j.message,
@@ -338,15 +414,13 @@ pub async fn failures(
 
 /// Objects the selection rules skipped, each with its reason.
 #[utoipa::path(get, path = "/v1/datasets/{id}/skipped", params(("id" = i64, Path)), responses(
-    (status = 200, description = "a list of {image_id, annotation_id, code, detail}"),
-    (status = 404, body = ErrorBody)))]
+    (status = 200, body = Vec<SkippedObject>), (status = 404, body = ErrorBody)))]
 pub async fn skipped(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
-) -> Result<Response, ApiError> {
-    let id = parse_id("dataset", &id)?;
+    ApiPath(id): ApiPath<i64>,
+) -> Result<Json<Vec<SkippedObject>>, ApiError> {
     state.store.dataset(id).await?;
-    Ok(Json(state.store.skipped(id).await?).into_response())
+    Ok(Json(state.store.skipped(id).await?))
 }
 
 /// Every object without a box so far, with its reason: skipped by the rules, no box from
@@ -355,9 +429,8 @@ pub async fn skipped(
     (status = 200, body = UnlabelledList), (status = 404, body = ErrorBody)))]
 pub async fn unlabelled(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
 ) -> Result<Json<UnlabelledList>, ApiError> {
-    let id = parse_id("dataset", &id)?;
     state.store.dataset(id).await?;
     let mut objects: Vec<UnlabelledObject> = state
         .store
@@ -423,10 +496,9 @@ pub async fn unlabelled(
     (status = 409, description = "the dataset is cancelled", body = ErrorBody)))]
 pub async fn retry_failed(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
     body: axum::body::Bytes,
 ) -> Result<Json<Changed>, ApiError> {
-    let id = parse_id("dataset", &id)?;
     let body: RetryBody = if body.iter().all(u8::is_ascii_whitespace) {
         RetryBody::default()
     } else {
@@ -451,9 +523,8 @@ pub async fn retry_failed(
     (status = 200, body = Changed), (status = 404, body = ErrorBody)))]
 pub async fn resume(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
 ) -> Result<Json<Changed>, ApiError> {
-    let id = parse_id("dataset", &id)?;
     let jobs = state.store.resume(id, now_ms()).await?;
     state.progress.clear().await;
     Ok(Json(Changed { jobs }))
@@ -466,9 +537,8 @@ pub async fn resume(
     (status = 200, body = Changed), (status = 404, body = ErrorBody)))]
 pub async fn cancel(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
 ) -> Result<Json<Changed>, ApiError> {
-    let id = parse_id("dataset", &id)?;
     let jobs = state.store.cancel(id).await?;
     state.progress.clear().await;
     Ok(Json(Changed { jobs }))
@@ -501,17 +571,6 @@ pub async fn claim(
     State(state): State<SharedState>,
     ApiJson(body): ApiJson<ClaimBody>,
 ) -> Result<Json<Claimed>, ApiError> {
-    let kinds = body
-        .kinds
-        .iter()
-        .map(|k| {
-            JobKind::parse(k).ok_or_else(|| {
-                ApiError::bad_request(format!(
-                    "field `kinds`: unknown kind {k:?} (expected scene, object or noop)"
-                ))
-            })
-        })
-        .collect::<Result<Vec<_>, _>>()?;
     if body.worker.is_empty() {
         return Err(ApiError::bad_request(
             "field `worker`: must not be empty".into(),
@@ -521,7 +580,7 @@ pub async fn claim(
         .store
         .claim(&ClaimRequest {
             worker: &body.worker,
-            kinds: &kinds,
+            kinds: &body.kinds,
             max: body.max.min(256),
             lease_ms: state.config.lease_ms,
             now_ms: now_ms(),
@@ -533,7 +592,7 @@ pub async fn claim(
             .map(|j| LeasedJob {
                 id: j.id,
                 dataset: j.dataset_id,
-                kind: j.kind.as_str().to_string(),
+                kind: j.kind,
                 attempt: j.attempt,
                 lease_token: j.lease_token,
                 lease_expires_ms: j.lease_expires_ms,
@@ -554,10 +613,9 @@ pub async fn claim(
     (status = 409, description = "the lease was lost", body = ErrorBody)))]
 pub async fn heartbeat(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
     ApiJson(body): ApiJson<HeartbeatBody>,
 ) -> Result<Json<HeartbeatAnswer>, ApiError> {
-    let id = parse_id("job", &id)?;
     let reply = state
         .store
         .heartbeat(id, &body.token, state.config.lease_ms, now_ms())
@@ -581,16 +639,11 @@ pub async fn heartbeat(
     (status = 409, description = "the lease was lost: the result is not applied", body = ErrorBody)))]
 pub async fn complete(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
     ApiJson(body): ApiJson<CompleteBody>,
 ) -> Result<StatusCode, ApiError> {
-    let id = parse_id("job", &id)?;
-    let success = JobSuccess {
-        outcome: body.outcome,
-        result: body.result,
-        stage_ms: body.stage_ms.into_iter().collect(),
-        score: body.score.filter(|s| s.is_finite()),
-    };
+    let mut success = body.success;
+    success.score = success.score.filter(|s| s.is_finite());
     state
         .store
         .complete(id, &body.token, &success, now_ms())
@@ -606,32 +659,26 @@ pub async fn complete(
     (status = 409, description = "the lease was lost", body = ErrorBody)))]
 pub async fn fail(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
     ApiJson(body): ApiJson<FailBody>,
 ) -> Result<Json<FailAnswer>, ApiError> {
-    let id = parse_id("job", &id)?;
-    let failure = JobFailure {
-        code: body.code,
-        message: body.message,
-        transient: body.transient,
-    };
     let outcome = state
         .store
         .fail(
             id,
             &body.token,
-            &failure,
+            &body.error,
             &state.config.retry_policy(),
             now_ms(),
         )
         .await?;
     Ok(Json(match outcome {
         FailOutcome::Retrying { run_at_ms } => FailAnswer {
-            outcome: "retrying".into(),
+            outcome: AttemptFate::Retrying,
             run_at_ms: Some(run_at_ms),
         },
         FailOutcome::Dead => FailAnswer {
-            outcome: "dead".into(),
+            outcome: AttemptFate::Dead,
             run_at_ms: None,
         },
     }))

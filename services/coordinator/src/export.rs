@@ -4,7 +4,7 @@
 use std::collections::BTreeSet;
 
 use axum::body::Body;
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::header;
 use axum::response::Response;
 use bytes::Bytes;
@@ -12,6 +12,7 @@ use la3d_pipeline::jobs::{ObjectOutcome, SceneResult};
 use la3d_pipeline::run::{labels_info, used_categories};
 use la3d_store::JobKind;
 
+use crate::api::ApiPath;
 use crate::{ApiError, SharedState};
 
 const PAGE: i64 = 500;
@@ -113,14 +114,11 @@ impl Cursor {
 /// The COCO3D labels of a dataset so far, with each box's diagnostics.
 #[utoipa::path(get, path = "/v1/datasets/{id}/export", params(("id" = i64, Path)), responses(
     (status = 200, description = "COCO3D JSON (streamed)", content_type = "application/json"),
-    (status = 404, body = crate::model::ErrorBody)))]
+    (status = 404, body = la3d_api::ErrorBody)))]
 pub async fn export(
     State(state): State<SharedState>,
-    Path(id): Path<String>,
+    ApiPath(id): ApiPath<i64>,
 ) -> Result<Response, ApiError> {
-    let id: i64 = id
-        .parse()
-        .map_err(|_| ApiError::bad_request(format!("dataset id {id:?} is not an integer")))?;
     state.store.dataset(id).await?;
     let cursor = Cursor {
         state,

@@ -12,7 +12,6 @@ pub mod api;
 pub mod export;
 pub mod guard;
 pub mod metrics;
-pub mod model;
 pub mod openapi;
 pub mod pictures;
 pub mod progress;
@@ -33,7 +32,7 @@ use axum::Json;
 use la3d_store::{RetryPolicy, Store, StoreError};
 use rand::Rng;
 
-use crate::model::{ErrorBody, ErrorDetail};
+use la3d_api::{ErrorBody, ErrorDetail};
 
 /// Settings of a coordinator.
 #[derive(Debug, Clone)]
@@ -206,11 +205,15 @@ impl From<StoreError> for ApiError {
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
+        // What a client may simply try again: the store away, a slow body, too many at once.
+        let transient = matches!(
+            self.status,
+            StatusCode::SERVICE_UNAVAILABLE
+                | StatusCode::REQUEST_TIMEOUT
+                | StatusCode::TOO_MANY_REQUESTS
+        );
         let body = ErrorBody {
-            error: ErrorDetail {
-                code: self.code.to_string(),
-                message: self.message,
-            },
+            error: ErrorDetail::new(self.code, self.message, transient),
         };
         (self.status, Json(body)).into_response()
     }
@@ -228,29 +231,37 @@ enum Role {
     Worker,
 }
 
-/// Bearer-token check: `/v1/jobs/*` takes the worker (or admin) token, the rest of `/v1`
-/// the admin token; health, metrics, the OpenAPI document and the dashboard are open.
-async fn authenticate(
+/// The admin token's routes (datasets, operations), attached to their groups by
+/// [`api::router`].
+pub async fn admins_only(
     axum::extract::State(state): axum::extract::State<SharedState>,
     request: Request<axum::body::Body>,
     next: Next,
 ) -> Response {
-    let path = request.uri().path();
-    let needed = if path.starts_with("/v1/jobs") {
-        Some(Role::Worker)
-    } else if path.starts_with("/v1/") && path != "/v1/openapi.json" {
-        Some(Role::Admin)
-    } else {
-        None
-    };
-    let Some(needed) = needed else {
-        return next.run(request).await;
-    };
+    authorize(&state, Role::Admin, request, next).await
+}
+
+/// The worker token's routes (jobs); the admin token opens them too.
+pub async fn workers_only(
+    axum::extract::State(state): axum::extract::State<SharedState>,
+    request: Request<axum::body::Body>,
+    next: Next,
+) -> Response {
+    authorize(&state, Role::Worker, request, next).await
+}
+
+/// Bearer-token check for a route that needs `needed`. Each role is enforced on its own: a
+/// route is open only when its role has no token.
+async fn authorize(
+    state: &AppState,
+    needed: Role,
+    request: Request<axum::body::Body>,
+    next: Next,
+) -> Response {
     let (admin, worker) = (
         state.config.admin_token.as_deref(),
         state.config.worker_token.as_deref(),
     );
-    // Each role is enforced on its own: a route is open only when its role has no token.
     let open = match needed {
         Role::Admin => admin.is_none(),
         Role::Worker => worker.is_none() && admin.is_none(),
@@ -293,12 +304,12 @@ fn same_token(given: &str, expected: &str) -> bool {
 }
 
 /// The whole application, ready to serve. Outermost first: the request's span and id,
-/// the host and cross-site rules, authentication, then the body read within its time.
+/// the host and cross-site rules, the body read within its time, then each route group's
+/// authentication ([`api::router`]).
 pub fn app(state: SharedState) -> axum::Router {
     use axum::middleware::from_fn_with_state;
-    api::routes()
+    api::router(&state)
         .layer(from_fn_with_state(state.clone(), guard::read_body_in_time))
-        .layer(from_fn_with_state(state.clone(), authenticate))
         .layer(from_fn_with_state(
             state.clone(),
             guard::check_browser_rules,

@@ -1,65 +1,28 @@
-//! The OpenAPI document of `/v1`, generated from the handlers and the body types.
+//! The OpenAPI document of the coordinator, generated from the routes it serves
+//! ([`crate::api::groups`]: each handler's `#[utoipa::path]` and the contract's types). The
+//! committed copy, `services/coordinator/openapi.json`, is checked against it by a test.
 
 use utoipa::OpenApi;
 
-use crate::model::*;
-
 #[derive(OpenApi)]
-#[openapi(
-    info(
-        title = "la3d coordinator",
-        description = "Jobs, progress and labels of la3d datasets."
-    ),
-    paths(
-        crate::api::healthz,
-        crate::api::readyz,
-        crate::metrics::metrics,
-        crate::api::submit,
-        crate::api::list_datasets,
-        crate::api::dataset,
-        crate::api::failures,
-        crate::api::skipped,
-        crate::api::unlabelled,
-        crate::api::retry_failed,
-        crate::api::cancel,
-        crate::api::resume,
-        crate::export::export,
-        crate::api::throughput,
-        crate::api::worst,
-        crate::pictures::overlay,
-        crate::api::workers,
-        crate::api::claim,
-        crate::api::heartbeat,
-        crate::api::complete,
-        crate::api::fail,
-    ),
-    components(schemas(
-        SubmitDataset,
-        Submitted,
-        Progress,
-        Percentiles,
-        DatasetList,
-        Failures,
-        FailureGroup,
-        FailedJobView,
-        AttemptView,
-        Changed,
-        ClaimBody,
-        Claimed,
-        LeasedJob,
-        HeartbeatBody,
-        HeartbeatAnswer,
-        CompleteBody,
-        FailBody,
-        FailAnswer,
-        WorkerView,
-        WorkerList,
-        ErrorBody,
-        ErrorDetail
-    ))
-)]
-struct ApiDoc;
+#[openapi(info(
+    title = "la3d coordinator",
+    description = "Jobs, progress and labels of la3d datasets."
+))]
+struct Info;
 
+/// The document of every documented route.
 pub fn document() -> utoipa::openapi::OpenApi {
-    ApiDoc::openapi()
+    let mut doc = Info::openapi();
+    for (_, group) in crate::api::groups() {
+        doc.merge(group.into_openapi());
+    }
+    doc
+}
+
+/// The document as committed: pretty JSON with a final newline.
+pub fn document_text() -> String {
+    let mut text = serde_json::to_string_pretty(&document()).unwrap_or_default();
+    text.push('\n');
+    text
 }

@@ -1,12 +1,13 @@
 //! `GET /v1/datasets/{id}/images/{image}/overlay.png`: an image with its boxes drawn, for
 //! the dashboard's gallery and for anyone checking a box by eye.
 
-use axum::extract::{Path, State};
+use axum::extract::State;
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use la3d_pipeline::jobs::{DatasetSpec, ObjectOutcome, SceneResult};
 use la3d_store::JobKind;
 
+use crate::api::ApiPath;
 use crate::{ApiError, SharedState};
 
 /// The image with its boxes drawn over it (PNG): all of them, or with `annotation` only
@@ -15,17 +16,16 @@ use crate::{ApiError, SharedState};
     params(("id" = i64, Path), ("image" = i64, Path, description = "COCO image id"),
         ("annotation" = Option<i64>, Query, description = "draw only this annotation's box")), responses(
     (status = 200, description = "PNG", content_type = "image/png"),
-    (status = 404, body = crate::model::ErrorBody)))]
+    (status = 404, body = la3d_api::ErrorBody)))]
 pub async fn overlay(
     State(state): State<SharedState>,
-    Path((id, image)): Path<(String, String)>,
+    ApiPath((id, image_id)): ApiPath<(i64, i64)>,
     axum::extract::Query(query): axum::extract::Query<std::collections::BTreeMap<String, String>>,
 ) -> Result<Response, ApiError> {
     let parse = |what: &str, t: &str| {
         t.parse::<i64>()
             .map_err(|_| ApiError::bad_request(format!("{what} id {t:?} is not an integer")))
     };
-    let (id, image_id) = (parse("dataset", &id)?, parse("image", &image)?);
     let only = query
         .get("annotation")
         .map(|a| parse("annotation", a))

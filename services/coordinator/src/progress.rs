@@ -4,8 +4,8 @@ use std::collections::BTreeMap;
 
 use la3d_store::{JobKind, Store};
 
-use crate::model::{Percentiles, Progress};
 use crate::ApiError;
+use la3d_api::{DatasetState, JobState, Percentiles, Progress};
 
 /// Throughput is measured over this window.
 const WINDOW_MS: i64 = 5 * 60_000;
@@ -51,19 +51,19 @@ pub async fn progress(store: &dyn Store, id: i64, now_ms: i64) -> Result<Progres
         *jobs
             .entry(kind.as_str().to_string())
             .or_default()
-            .entry(state.clone())
+            .entry(state.as_str().to_string())
             .or_default() += n;
-        match state.as_str() {
-            "blocked" | "available" => unfinished += n,
-            "running" => {
+        match state {
+            JobState::Blocked | JobState::Available => unfinished += n,
+            JobState::Running => {
                 unfinished += n;
                 started += n;
             }
-            _ => started += n,
+            JobState::Succeeded | JobState::Failed | JobState::Cancelled => started += n,
         }
         if *kind == JobKind::Object {
             selected += n;
-            if state == "failed" {
+            if *state == JobState::Failed {
                 objects_failed += n;
             }
         }
@@ -81,13 +81,13 @@ pub async fn progress(store: &dyn Store, id: i64, now_ms: i64) -> Result<Progres
         .cloned()
         .collect();
     let state = if row.cancelled {
-        "cancelled"
+        DatasetState::Cancelled
     } else if unfinished == 0 {
-        "done"
+        DatasetState::Done
     } else if started == 0 {
-        "queued"
+        DatasetState::Queued
     } else {
-        "running"
+        DatasetState::Running
     };
     let throughput_per_min = counts.succeeded_since as f64 / (WINDOW_MS as f64 / 60_000.0);
     let eta_seconds = (throughput_per_min > 0.0 && unfinished > 0)
@@ -95,7 +95,7 @@ pub async fn progress(store: &dyn Store, id: i64, now_ms: i64) -> Result<Progres
     Ok(Progress {
         id,
         name: row.name,
-        state: state.to_string(),
+        state,
         created_ms: row.created_ms,
         images: row.images_total,
         objects_total: row.objects_total,
@@ -160,7 +160,7 @@ impl ProgressCache {
         for d in store.datasets().await? {
             datasets.push(progress(store, d.id, now_ms).await?);
         }
-        let body = self.encode(&crate::model::DatasetList { datasets })?;
+        let body = self.encode(&la3d_api::DatasetList { datasets })?;
         *slot = Some((std::time::Instant::now(), body.clone()));
         Ok(body)
     }

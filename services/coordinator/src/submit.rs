@@ -10,8 +10,8 @@ use la3d_pipeline::jobs::{DatasetSpec, ObjectPayload, ScenePayload};
 use la3d_pipeline::PipelineConfig;
 use la3d_store::{JobKind, NewDataset, NewJob, SkippedObject};
 
-use crate::model::SubmitDataset;
 use crate::{ApiError, Config};
+use la3d_api::SubmitDataset;
 
 /// Resolves a submitted path (or `file://` URI) and checks that it lies under one of the
 /// roots. Other URI schemes are refused: the workers could not read them.

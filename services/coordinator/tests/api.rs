@@ -493,46 +493,28 @@ async fn the_openapi_document_covers_every_route_and_answers_match_it() {
     let (status, doc) = get(&app, "/v1/openapi.json", None).await;
     assert_eq!(status, 200);
     assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
-    let served = [
-        ("get", "/healthz"),
-        ("get", "/readyz"),
-        ("get", "/metrics"),
-        ("post", "/v1/datasets"),
-        ("get", "/v1/datasets"),
-        ("get", "/v1/datasets/{id}"),
-        ("get", "/v1/datasets/{id}/failures"),
-        ("get", "/v1/datasets/{id}/skipped"),
-        ("get", "/v1/datasets/{id}/unlabelled"),
-        ("post", "/v1/datasets/{id}/retry-failed"),
-        ("post", "/v1/datasets/{id}/cancel"),
-        ("post", "/v1/datasets/{id}/resume"),
-        ("get", "/v1/datasets/{id}/export"),
-        ("get", "/v1/datasets/{id}/throughput"),
-        ("get", "/v1/datasets/{id}/worst"),
-        ("get", "/v1/datasets/{id}/images/{image}/overlay.png"),
-        ("get", "/v1/workers"),
-        ("post", "/v1/jobs/claim"),
-        ("post", "/v1/jobs/{id}/heartbeat"),
-        ("post", "/v1/jobs/{id}/complete"),
-        ("post", "/v1/jobs/{id}/fail"),
-    ];
-    let paths = doc["paths"].as_object().unwrap();
-    let documented: usize = paths.values().map(|p| p.as_object().unwrap().len()).sum();
+    // The served document is the routes' own, as committed.
     assert_eq!(
-        documented,
-        served.len(),
-        "documented operations: {:?}",
-        paths.keys()
+        doc,
+        serde_json::to_value(la3d_coordinator::openapi::document()).unwrap()
     );
-    for (method, path) in served {
-        assert!(
-            paths[path][method].is_object(),
-            "{method} {path} is not documented"
-        );
+    let served: Vec<(String, String)> = doc["paths"]
+        .as_object()
+        .unwrap()
+        .iter()
+        .flat_map(|(path, item)| {
+            item.as_object()
+                .unwrap()
+                .keys()
+                .map(move |method| (method.clone(), path.clone()))
+        })
+        .collect();
+    assert_eq!(served.len(), 21, "{served:?}");
+    for (method, path) in &served {
         // Every documented route is served (no 404 or 405 from the router itself).
         let url = app.url(&path.replace("{id}", "1").replace("{image}", "1"));
         let client = reqwest::Client::new();
-        let resp = if method == "get" {
+        let resp = if method.as_str() == "get" {
             client.get(url).send().await.unwrap()
         } else {
             client.post(url).json(&json!({})).send().await.unwrap()
@@ -615,7 +597,7 @@ async fn the_openapi_document_covers_every_route_and_answers_match_it() {
     let (_, failed) = post(
         &app,
         &format!("/v1/jobs/{}/fail", job["id"]),
-        &json!({"token": job["lease_token"], "code": "corrupt", "message": "m", "transient": false}),
+        &json!({"token": job["lease_token"], "error": {"code": "corrupt", "message": "m", "transient": false}}),
         None,
     )
     .await;
@@ -672,7 +654,7 @@ async fn metrics_report_jobs_by_state_and_counters() {
     post(
         &app,
         &format!("/v1/jobs/{}/complete", job["id"]),
-        &json!({"token": "stale", "outcome": "ok", "result": {}}),
+        &json!({"token": "stale", "success": {"outcome": "ok", "result": {}}}),
         None,
     )
     .await;
@@ -1049,4 +1031,34 @@ async fn many_progress_requests_share_one_computation() {
     assert_eq!(status, 200);
     let (_, progress) = get(&app, &format!("/v1/datasets/{id}"), None).await;
     assert_eq!(progress["state"], "cancelled", "{progress}");
+}
+
+/// The committed document is what the routes generate: a change to the API shows in review
+/// as a change to `services/coordinator/openapi.json`. `LA3D_BLESS=1` rewrites it.
+#[test]
+fn the_committed_openapi_document_is_the_generated_one() {
+    let generated = la3d_coordinator::openapi::document_text();
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("openapi.json");
+    if std::env::var_os("LA3D_BLESS").is_some() {
+        std::fs::write(&path, &generated).unwrap();
+        return;
+    }
+    let committed = std::fs::read_to_string(&path).unwrap_or_default();
+    let first_difference = committed
+        .lines()
+        .zip(generated.lines())
+        .position(|(a, b)| a != b)
+        .map_or(
+            committed.lines().count().min(generated.lines().count()),
+            |i| i,
+        );
+    assert!(
+        committed == generated,
+        "{} differs from the document the routes generate, from line {}:\n  committed: {:?}\n  generated: {:?}\n\
+         review the API change, then run: LA3D_BLESS=1 cargo test -p la3d-coordinator --test api openapi",
+        path.display(),
+        first_difference + 1,
+        committed.lines().nth(first_difference),
+        generated.lines().nth(first_difference),
+    );
 }

@@ -6,49 +6,27 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
-use la3d_coordinator::model::LeasedJob;
+use la3d_api::{ErrorDetail, JobKind, JobSuccess, LeasedJob};
 use la3d_models::{ModelCatalogue, Models, ModelsConfig};
 use la3d_pipeline::jobs::{
     coco3d_image, load_scene, run_object, run_scene, DatasetSpec, ObjectOutcome, ObjectPayload,
-    ObjectTask, ScenePayload, SceneResult, Sources, StageError,
+    ObjectTask, ScenePayload, SceneResult, Sources,
 };
 
-/// A finished job, ready to post.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Executed {
-    pub outcome: String,
-    pub result: serde_json::Value,
-    pub stage_ms: BTreeMap<String, f64>,
-    /// Object jobs with a box: its score.
-    pub score: Option<f64>,
-}
-
-/// A failed attempt, ready to post.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Failed {
-    pub code: String,
-    pub message: String,
-    pub transient: bool,
-}
-
-pub fn permanent(code: &str, message: String) -> Failed {
-    Failed {
-        code: code.to_string(),
-        message,
-        transient: false,
-    }
+fn permanent(code: &str, message: String) -> ErrorDetail {
+    ErrorDetail::permanent(code, message)
 }
 
 fn decode<T: serde::de::DeserializeOwned>(
     job: &LeasedJob,
     what: &str,
     v: &serde_json::Value,
-) -> Result<T, Failed> {
+) -> Result<T, ErrorDetail> {
     serde_json::from_value(v.clone())
         .map_err(|e| permanent("bad_job", format!("job {}: {what}: {e}", job.id)))
 }
 
-fn encode<T: serde::Serialize>(v: &T) -> Result<serde_json::Value, Failed> {
+fn encode<T: serde::Serialize>(v: &T) -> Result<serde_json::Value, ErrorDetail> {
     serde_json::to_value(v).map_err(|e| permanent("internal", e.to_string()))
 }
 
@@ -94,17 +72,19 @@ fn sources(
     job: &LeasedJob,
     spec: &DatasetSpec,
     catalogue: &ModelCatalogue,
-) -> Result<Sources, Failed> {
+) -> Result<Sources, ErrorDetail> {
     let config = catalogue.resolve(spec.models.as_deref()).map_err(|e| {
         permanent(
             "unknown_models",
             format!("job {}: this worker's --models: {e}", job.id),
         )
     })?;
-    let models = loaded(&config).map_err(|e| Failed {
-        code: "model_error".into(),
-        message: format!("job {}: loading the models: {e}", job.id),
-        transient: e.is_transient(),
+    let models = loaded(&config).map_err(|e| {
+        ErrorDetail::new(
+            "model_error",
+            format!("job {}: loading the models: {e}", job.id),
+            e.is_transient(),
+        )
     })?;
     Ok(Sources {
         artifacts: spec.artifacts.as_deref().map(Into::into),
@@ -114,25 +94,16 @@ fn sources(
     })
 }
 
-fn stage_failed(e: StageError) -> Failed {
-    Failed {
-        code: e.code.to_string(),
-        message: e.message,
-        transient: e.transient,
-    }
-}
-
 /// Set when the job's result is no longer wanted (its dataset cancelled, its lease lost,
 /// its time up): the work stops at the next point it looks.
 pub type StopFlag = std::sync::Arc<AtomicBool>;
 
-fn stopped(job: &LeasedJob, stop: &AtomicBool) -> Result<(), Failed> {
+fn stopped(job: &LeasedJob, stop: &AtomicBool) -> Result<(), ErrorDetail> {
     if stop.load(Ordering::Relaxed) {
-        return Err(Failed {
-            code: "stopped".into(),
-            message: format!("job {}: stopped before it finished", job.id),
-            transient: true,
-        });
+        return Err(ErrorDetail::transient(
+            "stopped",
+            format!("job {}: stopped before it finished", job.id),
+        ));
     }
     Ok(())
 }
@@ -141,11 +112,11 @@ pub fn execute(
     job: &LeasedJob,
     catalogue: &ModelCatalogue,
     stop: &AtomicBool,
-) -> Result<Executed, Failed> {
+) -> Result<JobSuccess, ErrorDetail> {
     let started = Instant::now();
     stopped(job, stop)?;
-    match job.kind.as_str() {
-        "noop" => {
+    match job.kind {
+        JobKind::Noop => {
             // A no-op may be told to take a while: how queue behaviour around long jobs
             // (heartbeats, cancel, drain, time limits) is tested without a slow model.
             // `sleep_ms` looks at the stop flag as a stage does; `busy_ms` does not, as a
@@ -160,25 +131,19 @@ pub fn execute(
             if let Some(ms) = job.payload.get("busy_ms").and_then(|v| v.as_u64()) {
                 std::thread::sleep(Duration::from_millis(ms));
             }
-            Ok(Executed {
-                outcome: "ok".into(),
-                result: serde_json::Value::Null,
-                stage_ms: BTreeMap::new(),
-                score: None,
-            })
+            Ok(JobSuccess::ok())
         }
-        "scene" => {
+        JobKind::Scene => {
             let spec: DatasetSpec = decode(job, "dataset spec", &job.dataset_spec)?;
             let payload: ScenePayload = decode(job, "payload", &job.payload)?;
             let sources = sources(job, &spec, catalogue)?;
             stopped(job, stop)?;
-            let (scene, summary) =
-                run_scene(&sources, &payload.image, &spec.pipeline).map_err(stage_failed)?;
+            let (scene, summary) = run_scene(&sources, &payload.image, &spec.pipeline)?;
             let result = SceneResult {
                 image: coco3d_image(payload.position, &payload.image, &scene.camera),
                 summary,
             };
-            Ok(Executed {
+            Ok(JobSuccess {
                 outcome: "ok".into(),
                 result: encode(&result)?,
                 score: None,
@@ -188,7 +153,7 @@ pub fn execute(
                 )]),
             })
         }
-        "object" => {
+        JobKind::Object => {
             let spec: DatasetSpec = decode(job, "dataset spec", &job.dataset_spec)?;
             let payload: ObjectPayload = decode(job, "payload", &job.payload)?;
             let scene_result: SceneResult = decode(
@@ -198,8 +163,7 @@ pub fn execute(
             )?;
             let sources = sources(job, &spec, catalogue)?;
             stopped(job, stop)?;
-            let scene = load_scene(&sources, &payload.image, &scene_result.summary)
-                .map_err(stage_failed)?;
+            let scene = load_scene(&sources, &payload.image, &scene_result.summary)?;
             stopped(job, stop)?;
             let image = coco3d_image(payload.position, &payload.image, &scene.camera);
             let task = ObjectTask {
@@ -209,8 +173,7 @@ pub fn execute(
                 category_name: &payload.category_name,
                 visibility: payload.visibility,
             };
-            let outcome = run_object(&sources, &scene, &task, &spec.selection, &spec.pipeline)
-                .map_err(stage_failed)?;
+            let outcome = run_object(&sources, &scene, &task, &spec.selection, &spec.pipeline)?;
             let mut stage_ms =
                 BTreeMap::from([("object".to_string(), started.elapsed().as_secs_f64() * 1e3)]);
             let score = match &outcome {
@@ -233,16 +196,12 @@ pub fn execute(
                 }
                 ObjectOutcome::Unlabelled { code, .. } => code.clone(),
             };
-            Ok(Executed {
+            Ok(JobSuccess {
                 outcome: code,
                 result: encode(&outcome)?,
                 stage_ms,
                 score,
             })
         }
-        other => Err(permanent(
-            "bad_job",
-            format!("job {}: unknown kind {other:?}", job.id),
-        )),
     }
 }

@@ -13,16 +13,13 @@ pub mod execute;
 
 use std::time::Duration;
 
-use la3d_coordinator::model::{
-    ClaimBody, Claimed, CompleteBody, ErrorBody, FailBody, HeartbeatAnswer, HeartbeatBody,
-    LeasedJob,
-};
+use la3d_api::{ClaimBody, CompleteBody, ErrorDetail, FailBody, JobKind, LeasedJob};
+pub use la3d_api::{Client, ClientError};
 use rand::Rng;
-use thiserror::Error;
 use tokio::sync::watch;
 use tokio::task::JoinSet;
 
-pub use execute::{execute, Executed, Failed, StopFlag};
+pub use execute::{execute, StopFlag};
 
 #[derive(Debug, Clone)]
 pub struct WorkerConfig {
@@ -31,7 +28,7 @@ pub struct WorkerConfig {
     pub token: Option<String>,
     /// Jobs run at once.
     pub slots: usize,
-    pub kinds: Vec<String>,
+    pub kinds: Vec<JobKind>,
     /// Unique per process start (see [`unique_worker_id`]).
     pub id: String,
     /// How long running jobs may take to finish after shutdown is asked for.
@@ -51,7 +48,7 @@ impl WorkerConfig {
             coordinator: coordinator.trim_end_matches('/').to_string(),
             token: None,
             slots: 2,
-            kinds: vec!["scene".into(), "object".into()],
+            kinds: vec![JobKind::Scene, JobKind::Object],
             id: unique_worker_id(),
             grace: Duration::from_secs(30),
             idle_poll: Duration::from_millis(250),
@@ -72,127 +69,6 @@ pub fn unique_worker_id() -> String {
         .unwrap_or_else(|| "worker".to_string());
     let tag: u32 = rand::random();
     format!("{host}-{}-{tag:08x}", std::process::id())
-}
-
-#[derive(Debug, Error)]
-pub enum ClientError {
-    #[error("coordinator unreachable: {0}")]
-    Unreachable(#[from] reqwest::Error),
-    #[error("coordinator answered {status} {code}: {message}")]
-    Api {
-        status: u16,
-        code: String,
-        message: String,
-    },
-    #[error("coordinator answered {status} with a body that is not the API's: {body}")]
-    Malformed { status: u16, body: String },
-}
-
-impl ClientError {
-    pub fn is_lease_lost(&self) -> bool {
-        matches!(self, ClientError::Api { status: 409, .. })
-    }
-}
-
-/// The worker's side of the HTTP API.
-#[derive(Clone)]
-pub struct Client {
-    http: reqwest::Client,
-    base: String,
-    token: Option<String>,
-    /// Prefix of this client's request ids (`worker-<pid>-<n>` in the coordinator's log).
-    tag: String,
-}
-
-impl Client {
-    pub fn new(base: &str, token: Option<String>) -> Result<Self, ClientError> {
-        Ok(Self {
-            http: reqwest::Client::builder()
-                .timeout(Duration::from_secs(30))
-                .connect_timeout(Duration::from_secs(5))
-                .build()?,
-            base: base.trim_end_matches('/').to_string(),
-            token,
-            tag: format!("worker-{}", std::process::id()),
-        })
-    }
-
-    async fn post<B: serde::Serialize, R: serde::de::DeserializeOwned>(
-        &self,
-        path: &str,
-        body: &B,
-    ) -> Result<Option<R>, ClientError> {
-        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
-        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let mut request = self
-            .http
-            .post(format!("{}{path}", self.base))
-            .header("x-request-id", format!("{}-{n}", self.tag))
-            .json(body);
-        if let Some(t) = &self.token {
-            request = request.bearer_auth(t);
-        }
-        let response = request.send().await?;
-        let status = response.status();
-        let bytes = response.bytes().await?;
-        if status.is_success() {
-            if bytes.is_empty() {
-                return Ok(None);
-            }
-            return serde_json::from_slice(&bytes)
-                .map(Some)
-                .map_err(|_| ClientError::Malformed {
-                    status: status.as_u16(),
-                    body: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
-                });
-        }
-        match serde_json::from_slice::<ErrorBody>(&bytes) {
-            Ok(e) => Err(ClientError::Api {
-                status: status.as_u16(),
-                code: e.error.code,
-                message: e.error.message,
-            }),
-            Err(_) => Err(ClientError::Malformed {
-                status: status.as_u16(),
-                body: String::from_utf8_lossy(&bytes).chars().take(200).collect(),
-            }),
-        }
-    }
-
-    pub async fn claim(&self, body: &ClaimBody) -> Result<Claimed, ClientError> {
-        self.post("/v1/jobs/claim", body)
-            .await?
-            .ok_or(ClientError::Malformed {
-                status: 200,
-                body: String::new(),
-            })
-    }
-
-    pub async fn heartbeat(&self, job: i64, token: &str) -> Result<HeartbeatAnswer, ClientError> {
-        self.post(
-            &format!("/v1/jobs/{job}/heartbeat"),
-            &HeartbeatBody {
-                token: token.to_string(),
-            },
-        )
-        .await?
-        .ok_or(ClientError::Malformed {
-            status: 200,
-            body: String::new(),
-        })
-    }
-
-    pub async fn complete(&self, job: i64, body: &CompleteBody) -> Result<(), ClientError> {
-        self.post::<_, serde_json::Value>(&format!("/v1/jobs/{job}/complete"), body)
-            .await
-            .map(|_| ())
-    }
-
-    pub async fn fail(&self, job: i64, body: &FailBody) -> Result<(), ClientError> {
-        self.post::<_, serde_json::Value>(&format!("/v1/jobs/{job}/fail"), body)
-            .await
-            .map(|_| ())
-    }
 }
 
 /// What a worker did, for its log line at exit.
@@ -275,32 +151,27 @@ async fn run_job(
     beat.tick().await;
     let deadline = tokio::time::sleep(time_limit);
     tokio::pin!(deadline);
-    let fail_with = |failure: FailBody| {
+    let fail_with = |error: ErrorDetail| {
         let client = client.clone();
-        async move { post_until_answered(|| client.fail(id, &failure)).await }
+        let body = FailBody {
+            token: token.clone(),
+            error,
+        };
+        async move { post_until_answered(|| async { client.fail(id, &body).await.map(|_| ()) }).await }
     };
     loop {
         tokio::select! {
             done = &mut work => {
-                let executed = done.unwrap_or_else(|e| Err(execute::permanent(
+                let executed = done.unwrap_or_else(|e| Err(ErrorDetail::permanent(
                     "worker_panic",
                     format!("the job's task ended abnormally: {e}"),
                 )));
                 let sent = match executed {
-                    Ok(ok) => {
-                        let body = CompleteBody {
-                            token: token.clone(),
-                            outcome: ok.outcome,
-                            result: ok.result,
-                            stage_ms: ok.stage_ms,
-                            score: ok.score,
-                        };
+                    Ok(success) => {
+                        let body = CompleteBody { token: token.clone(), success };
                         post_until_answered(|| client.complete(id, &body)).await.map(|_| JobEnd::Completed)
                     }
-                    Err(f) => {
-                        let body = FailBody { token: token.clone(), code: f.code, message: f.message, transient: f.transient };
-                        fail_with(body).await.map(|_| JobEnd::Failed)
-                    }
+                    Err(error) => fail_with(error).await.map(|_| JobEnd::Failed),
                 };
                 return match sent {
                     Ok(end) => end,
@@ -331,25 +202,24 @@ async fn run_job(
             }
             () = &mut deadline => {
                 tracing::error!("job {id}: past the time limit of {time_limit:?}, failing it");
-                let body = FailBody {
-                    token: token.clone(),
-                    code: "timed_out".into(),
-                    message: format!(
+                let error = ErrorDetail::transient(
+                    "timed_out",
+                    format!(
                         "job {id}: the stage ran past this worker's time limit of {} s \
                          (--job-timeout-seconds)",
                         time_limit.as_secs_f64()
                     ),
-                    transient: true,
-                };
-                let _ = fail_with(body).await;
+                );
+                let _ = fail_with(error).await;
                 return stop_and_wait(&stop, &mut work, JobEnd::Failed).await;
             }
             _ = release.changed() => {
                 let body = FailBody {
                     token: token.clone(),
-                    code: "worker_shutdown".into(),
-                    message: "the worker shut down before the job finished".into(),
-                    transient: true,
+                    error: ErrorDetail::transient(
+                        "worker_shutdown",
+                        "the worker shut down before the job finished",
+                    ),
                 };
                 let _ = client.fail(id, &body).await;
                 stop.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -364,7 +234,8 @@ pub async fn run(
     config: WorkerConfig,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<Tally, ClientError> {
-    let client = Client::new(&config.coordinator, config.token.clone())?;
+    let client = Client::new(&config.coordinator, config.token.clone())?
+        .tagged(format!("worker-{}", std::process::id()));
     let (release_tx, release_rx) = watch::channel(false);
     let mut running: JoinSet<JobEnd> = JoinSet::new();
     let mut tally = Tally::default();
@@ -417,18 +288,10 @@ pub async fn run(
                         ));
                     }
                 }
-                Err(ClientError::Api {
-                    status,
-                    code,
-                    message,
-                }) if status < 500 => {
+                Err(e @ ClientError::Api { status, .. }) if status < 500 => {
                     // The coordinator refuses this worker (bad token, bad kinds): retrying
                     // cannot help.
-                    return Err(ClientError::Api {
-                        status,
-                        code,
-                        message,
-                    });
+                    return Err(e);
                 }
                 Err(e) => {
                     let wait = backoff(failures);

@@ -46,7 +46,7 @@ fn start_worker_with(
     let (tx, rx) = oneshot::channel::<()>();
     let config = WorkerConfig {
         slots,
-        kinds: kinds.iter().map(|k| k.to_string()).collect(),
+        kinds: kinds.iter().filter_map(|k| JobKind::parse(k)).collect(),
         grace,
         idle_poll: Duration::from_millis(20),
         models: std::sync::Arc::new(models),
@@ -376,9 +376,9 @@ async fn a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_wo
     let id = noop_dataset(&app, &[json!({})]).await;
     let cut_off = Client::new(&app.base, None).unwrap();
     let claimed = cut_off
-        .claim(&la3d_coordinator::model::ClaimBody {
+        .claim(&la3d_api::ClaimBody {
             worker: "cut-off".into(),
-            kinds: vec!["noop".into()],
+            kinds: vec![JobKind::Noop],
             max: 1,
         })
         .await
@@ -398,12 +398,14 @@ async fn a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_wo
     let late = cut_off
         .complete(
             job.id,
-            &la3d_coordinator::model::CompleteBody {
+            &la3d_api::CompleteBody {
                 token: job.lease_token.clone(),
-                outcome: "late".into(),
-                result: json!({"from": "cut-off"}),
-                stage_ms: BTreeMap::new(),
-                score: None,
+                success: la3d_api::JobSuccess {
+                    outcome: "late".into(),
+                    result: json!({"from": "cut-off"}),
+                    stage_ms: BTreeMap::new(),
+                    score: None,
+                },
             },
         )
         .await;
@@ -522,7 +524,7 @@ async fn a_job_past_its_time_limit_fails_with_the_reason(backend: Backend) {
     let (tx, rx) = oneshot::channel::<()>();
     let config = WorkerConfig {
         slots: 1,
-        kinds: vec!["noop".into()],
+        kinds: vec![JobKind::Noop],
         idle_poll: Duration::from_millis(20),
         job_timeout: Duration::from_millis(300),
         ..WorkerConfig::new(&app.base)

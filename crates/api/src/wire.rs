@@ -1,10 +1,12 @@
-//! The JSON bodies of the HTTP API. These types are the API: the OpenAPI document is
-//! generated from them, and the worker and the CLI deserialise the same ones.
+//! The JSON bodies of the HTTP API. These types are the API: the coordinator's OpenAPI
+//! document is generated from them, and the worker, the CLI and the tests use the same ones.
 
 use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
+
+use crate::{ErrorDetail, JobKind, JobSuccess};
 
 /// `POST /v1/datasets`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -59,13 +61,24 @@ pub struct Percentiles {
     pub max: f64,
 }
 
+/// Where a dataset is, as a whole.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DatasetState {
+    /// Nothing has started yet.
+    Queued,
+    Running,
+    /// Every job has finished (succeeded or dead).
+    Done,
+    Cancelled,
+}
+
 /// A dataset's progress, as users want it.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Progress {
     pub id: i64,
     pub name: String,
-    /// `queued`, `running`, `done` or `cancelled`.
-    pub state: String,
+    pub state: DatasetState,
     pub created_ms: i64,
     pub images: i64,
     /// Annotations in the COCO file.
@@ -110,7 +123,7 @@ pub struct AttemptView {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct FailedJobView {
     pub job: i64,
-    pub kind: String,
+    pub kind: JobKind,
     /// The COCO image id.
     pub image_id: i64,
     pub annotation_id: Option<i64>,
@@ -131,6 +144,16 @@ pub struct Failures {
     pub dataset: i64,
     pub total: i64,
     pub groups: Vec<FailureGroup>,
+}
+
+/// An object the selection rules skipped, and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct SkippedObject {
+    pub image_id: i64,
+    pub annotation_id: i64,
+    pub code: String,
+    #[schema(value_type = Object)]
+    pub detail: serde_json::Value,
 }
 
 /// An object without a box, and why.
@@ -206,8 +229,7 @@ pub struct Changed {
 pub struct ClaimBody {
     /// Unique per worker process start.
     pub worker: String,
-    /// `scene`, `object`, `noop`.
-    pub kinds: Vec<String>,
+    pub kinds: Vec<JobKind>,
     /// Free slots: at most this many jobs are leased.
     pub max: usize,
 }
@@ -216,7 +238,7 @@ pub struct ClaimBody {
 pub struct LeasedJob {
     pub id: i64,
     pub dataset: i64,
-    pub kind: String,
+    pub kind: JobKind,
     pub attempt: i64,
     /// Carry it in every heartbeat, complete and fail of this job.
     pub lease_token: String,
@@ -253,36 +275,35 @@ pub struct HeartbeatAnswer {
     pub lease_expires_ms: Option<i64>,
 }
 
+/// `POST /v1/jobs/{id}/complete`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CompleteBody {
     pub token: String,
-    /// Object jobs: `box` or the reason there is none; `ok` otherwise.
-    pub outcome: String,
-    #[schema(value_type = Object)]
-    pub result: serde_json::Value,
-    /// Stage durations, milliseconds.
-    #[serde(default)]
-    pub stage_ms: BTreeMap<String, f64>,
-    /// Object jobs with a box: its score (the dashboard shows the worst).
-    #[serde(default)]
-    pub score: Option<f64>,
+    pub success: JobSuccess,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+/// `POST /v1/jobs/{id}/fail`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FailBody {
     pub token: String,
-    pub code: String,
-    pub message: String,
-    /// Worth retrying (e.g. a model server timed out); permanent errors are not retried.
-    pub transient: bool,
+    pub error: ErrorDetail,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+/// What became of a failed attempt's job.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum AttemptFate {
+    /// Back in the queue, runnable at `run_at_ms`.
+    Retrying,
+    /// Dead: attempts used up or the error was permanent.
+    Dead,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 pub struct FailAnswer {
-    /// `retrying` or `dead`.
-    pub outcome: String,
+    pub outcome: AttemptFate,
     pub run_at_ms: Option<i64>,
 }
 
@@ -298,15 +319,6 @@ pub struct WorkerView {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct WorkerList {
     pub workers: Vec<WorkerView>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
-pub struct ErrorDetail {
-    /// Stable, machine-readable: `not_found`, `lease_lost`, `bad_request`,
-    /// `unauthorized`, `forbidden`, `path_outside_roots`, `bad_dataset`, `payload_too_large`,
-    /// `store_unavailable`, `internal`.
-    pub code: String,
-    pub message: String,
 }
 
 /// Every error answer.

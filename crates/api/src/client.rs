@@ -1,0 +1,285 @@
+//! A typed client of the coordinator's API, for admins (submit, watch, retry, cancel,
+//! export) and for workers (claim, heartbeat, complete, fail). Every answer is decoded into
+//! the contract's types; every error answer into an [`ErrorDetail`].
+
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Duration;
+
+use reqwest::Method;
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+
+use crate::wire::*;
+use crate::ErrorDetail;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error("coordinator unreachable: {0}")]
+    Unreachable(#[from] reqwest::Error),
+    #[error("coordinator answered {status} {}: {}", error.code, error.message)]
+    Api { status: u16, error: ErrorDetail },
+    #[error("coordinator answered {status} with a body that is not the API's: {body}")]
+    Malformed { status: u16, body: String },
+    #[error("writing the coordinator's answer: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+impl ClientError {
+    /// The job's lease is gone (reaped, cancelled, finished): its result is not wanted.
+    pub fn is_lease_lost(&self) -> bool {
+        matches!(self, ClientError::Api { status: 409, error } if error.code == "lease_lost")
+    }
+
+    /// The answer's status, when there was one.
+    pub fn status(&self) -> Option<u16> {
+        match self {
+            ClientError::Api { status, .. } | ClientError::Malformed { status, .. } => {
+                Some(*status)
+            }
+            ClientError::Unreachable(e) => e.status().map(|s| s.as_u16()),
+            ClientError::Io(_) => None,
+        }
+    }
+
+    /// The API's error code, when it answered with one.
+    pub fn code(&self) -> Option<&str> {
+        match self {
+            ClientError::Api { error, .. } => Some(&error.code),
+            _ => None,
+        }
+    }
+}
+
+pub type Result<T> = std::result::Result<T, ClientError>;
+
+/// The body of a POST that carries nothing: the API takes only JSON where state changes.
+#[derive(Serialize)]
+struct Empty {}
+
+const EMPTY: Empty = Empty {};
+
+/// The coordinator at one base URL, with one bearer token (admin or worker).
+#[derive(Clone)]
+pub struct Client {
+    http: reqwest::Client,
+    base: String,
+    token: Option<String>,
+    /// Prefix of this client's request ids (`x-request-id`, in the coordinator's log).
+    tag: String,
+}
+
+fn body_excerpt(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).chars().take(200).collect()
+}
+
+impl Client {
+    /// `base` is e.g. `http://127.0.0.1:8080`. Requests time out after 30 s (5 s to
+    /// connect).
+    pub fn new(base: &str, token: Option<String>) -> Result<Self> {
+        Self::with_timeout(base, token, Duration::from_secs(30))
+    }
+
+    pub fn with_timeout(base: &str, token: Option<String>, timeout: Duration) -> Result<Self> {
+        Ok(Self {
+            http: reqwest::Client::builder()
+                .timeout(timeout)
+                .connect_timeout(Duration::from_secs(5).min(timeout))
+                .build()?,
+            base: base.trim_end_matches('/').to_string(),
+            token: token.filter(|t| !t.is_empty()),
+            tag: format!("client-{}", std::process::id()),
+        })
+    }
+
+    /// Request ids are `TAG-N`.
+    pub fn tagged(mut self, tag: impl Into<String>) -> Self {
+        self.tag = tag.into();
+        self
+    }
+
+    pub fn base(&self) -> &str {
+        &self.base
+    }
+
+    /// Sends one request: a success's response, its body still to read; an error answer
+    /// decoded.
+    async fn start<B: Serialize + ?Sized>(
+        &self,
+        method: Method,
+        path: &str,
+        body: Option<&B>,
+    ) -> Result<reqwest::Response> {
+        static NEXT: AtomicU64 = AtomicU64::new(1);
+        let n = NEXT.fetch_add(1, Ordering::Relaxed);
+        let mut request = self
+            .http
+            .request(method, format!("{}{path}", self.base))
+            .header("x-request-id", format!("{}-{n}", self.tag));
+        if let Some(body) = body {
+            request = request.json(body);
+        }
+        if let Some(t) = &self.token {
+            request = request.bearer_auth(t);
+        }
+        let response = request.send().await?;
+        let status = response.status().as_u16();
+        if (200..300).contains(&status) {
+            return Ok(response);
+        }
+        let bytes = response.bytes().await?;
+        match serde_json::from_slice::<ErrorBody>(&bytes) {
+            Ok(e) => Err(ClientError::Api {
+                status,
+                error: e.error,
+            }),
+            Err(_) => Err(ClientError::Malformed {
+                status,
+                body: body_excerpt(&bytes),
+            }),
+        }
+    }
+
+    /// Sends one request; a success's body as bytes.
+    async fn send<B: Serialize + ?Sized>(
+        &self,
+        method: Method,
+        path: &str,
+        body: Option<&B>,
+    ) -> Result<(u16, bytes::Bytes)> {
+        let response = self.start(method, path, body).await?;
+        let status = response.status().as_u16();
+        Ok((status, response.bytes().await?))
+    }
+
+    fn decode<R: DeserializeOwned>(status: u16, bytes: &[u8]) -> Result<R> {
+        serde_json::from_slice(bytes).map_err(|e| ClientError::Malformed {
+            status,
+            body: format!("{e}: {}", body_excerpt(bytes)),
+        })
+    }
+
+    async fn get<R: DeserializeOwned>(&self, path: &str) -> Result<R> {
+        let (status, bytes) = self.send::<()>(Method::GET, path, None).await?;
+        Self::decode(status, &bytes)
+    }
+
+    async fn post<B: Serialize + ?Sized, R: DeserializeOwned>(
+        &self,
+        path: &str,
+        body: Option<&B>,
+    ) -> Result<R> {
+        let (status, bytes) = self.send(Method::POST, path, body).await?;
+        Self::decode(status, &bytes)
+    }
+
+    // Admins.
+
+    /// Submits a dataset (or returns the one of that name, unchanged).
+    pub async fn submit(&self, dataset: &SubmitDataset) -> Result<Submitted> {
+        self.post("/v1/datasets", Some(dataset)).await
+    }
+
+    pub async fn datasets(&self) -> Result<DatasetList> {
+        self.get("/v1/datasets").await
+    }
+
+    pub async fn progress(&self, dataset: i64) -> Result<Progress> {
+        self.get(&format!("/v1/datasets/{dataset}")).await
+    }
+
+    pub async fn failures(&self, dataset: i64) -> Result<Failures> {
+        self.get(&format!("/v1/datasets/{dataset}/failures")).await
+    }
+
+    pub async fn skipped(&self, dataset: i64) -> Result<Vec<SkippedObject>> {
+        self.get(&format!("/v1/datasets/{dataset}/skipped")).await
+    }
+
+    pub async fn unlabelled(&self, dataset: i64) -> Result<UnlabelledList> {
+        self.get(&format!("/v1/datasets/{dataset}/unlabelled"))
+            .await
+    }
+
+    /// Dead jobs back to the queue: all of them, or those that died of `code`.
+    pub async fn retry_failed(&self, dataset: i64, code: Option<&str>) -> Result<Changed> {
+        let body = RetryBody {
+            code: code.map(str::to_string),
+        };
+        self.post(&format!("/v1/datasets/{dataset}/retry-failed"), Some(&body))
+            .await
+    }
+
+    pub async fn cancel(&self, dataset: i64) -> Result<Changed> {
+        self.post(&format!("/v1/datasets/{dataset}/cancel"), Some(&EMPTY))
+            .await
+    }
+
+    pub async fn resume(&self, dataset: i64) -> Result<Changed> {
+        self.post(&format!("/v1/datasets/{dataset}/resume"), Some(&EMPTY))
+            .await
+    }
+
+    /// The COCO3D file of the dataset's boxes so far, whole in memory.
+    pub async fn export_bytes(&self, dataset: i64) -> Result<bytes::Bytes> {
+        let (_, bytes) = self
+            .send::<()>(Method::GET, &format!("/v1/datasets/{dataset}/export"), None)
+            .await?;
+        Ok(bytes)
+    }
+
+    /// The COCO3D file written into `out` as it streams (it may be large); its size.
+    pub async fn export_into(&self, dataset: i64, out: &mut impl std::io::Write) -> Result<u64> {
+        let mut response = self
+            .start::<()>(Method::GET, &format!("/v1/datasets/{dataset}/export"), None)
+            .await?;
+        let mut written = 0u64;
+        while let Some(chunk) = response.chunk().await? {
+            out.write_all(&chunk)?;
+            written = written.saturating_add(chunk.len() as u64);
+        }
+        Ok(written)
+    }
+
+    pub async fn throughput(&self, dataset: i64) -> Result<Throughput> {
+        self.get(&format!("/v1/datasets/{dataset}/throughput"))
+            .await
+    }
+
+    pub async fn worst(&self, dataset: i64, limit: i64) -> Result<WorstBoxes> {
+        self.get(&format!("/v1/datasets/{dataset}/worst?limit={limit}"))
+            .await
+    }
+
+    pub async fn workers(&self) -> Result<WorkerList> {
+        self.get("/v1/workers").await
+    }
+
+    // Workers.
+
+    pub async fn claim(&self, body: &ClaimBody) -> Result<Claimed> {
+        self.post("/v1/jobs/claim", Some(body)).await
+    }
+
+    pub async fn heartbeat(&self, job: i64, token: &str) -> Result<HeartbeatAnswer> {
+        let body = HeartbeatBody {
+            token: token.to_string(),
+        };
+        self.post(&format!("/v1/jobs/{job}/heartbeat"), Some(&body))
+            .await
+    }
+
+    /// Posts a job's result (204: nothing to decode).
+    pub async fn complete(&self, job: i64, body: &CompleteBody) -> Result<()> {
+        self.send(
+            Method::POST,
+            &format!("/v1/jobs/{job}/complete"),
+            Some(body),
+        )
+        .await
+        .map(|_| ())
+    }
+
+    pub async fn fail(&self, job: i64, body: &FailBody) -> Result<FailAnswer> {
+        self.post(&format!("/v1/jobs/{job}/fail"), Some(body)).await
+    }
+}
