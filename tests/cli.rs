@@ -555,7 +555,7 @@ fn probe_checks_a_coordinators_readiness() {
 /// folder that does not exist is named before any work.
 #[test]
 fn a_cancelled_label_run_fails_then_resumes_and_a_missing_output_folder_is_named() {
-    use la3d_store::{SqlStore, Store};
+    use la3d_store::{Queue, Reports, SqlStore};
     let dir = temp_dir("label-cancelled");
     let data = dir.join("data");
     synth_into(&data, 40, 8, "clean");

@@ -18,7 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use la3d_store::{JobKind, SqlStore, Store};
+use la3d_store::{JobKind, Reports, SqlStore};
 use la3d_testkit::{synth_into, temp_dir};
 use serde_json::Value;
 

@@ -10,7 +10,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use la3d_store::{Backend, JobKind, SqlStore, Store};
+use la3d_store::{Backend, JobKind, Reports, SqlStore};
 use serde_json::Value;
 
 fn la3d() -> Command {

@@ -11,7 +11,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use la3d_api::{ClaimBody, CompleteBody, JobState, JobSuccess};
-use la3d_store::{JobKind, NewDataset, NewJob, SqlStore, Store};
+use la3d_store::{JobKind, NewDataset, NewJob, Queue, Reports, SqlStore};
 use la3d_worker::Client;
 
 #[derive(clap::Args)]

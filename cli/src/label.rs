@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use la3d_api::{DatasetState, Failures, Progress, SubmitDataset, UnlabelledList};
 use la3d_coordinator::Config;
-use la3d_store::{SqlStore, Store};
+use la3d_store::{Queue, Reports, SqlStore};
 use la3d_worker::WorkerConfig;
 use serde_json::json;
 

@@ -240,26 +240,17 @@ pub struct WorkerRow {
     pub last_seen_ms: i64,
 }
 
+/// The queue: what changes jobs. Every state change is guarded by the job's state and lease
+/// token in the same statement.
 #[async_trait]
-pub trait Store: Send + Sync {
+pub trait Queue: Send + Sync {
     /// Creates the dataset with its jobs and skipped objects in one transaction, or returns
     /// the existing dataset of that name untouched.
     async fn create_dataset(&self, new: &NewDataset, now_ms: i64) -> Result<Created>;
-    async fn dataset(&self, id: i64) -> Result<DatasetRow>;
-    async fn datasets(&self) -> Result<Vec<DatasetRow>>;
-    /// The dataset of that name, if any (names are unique).
-    async fn dataset_named(&self, name: &str) -> Result<Option<DatasetRow>>;
-    /// Counts for a progress report; `since_ms` bounds the throughput window and
-    /// `stage_samples` the durations returned.
-    async fn dataset_counts(
-        &self,
-        id: i64,
-        since_ms: i64,
-        stage_samples: i64,
-    ) -> Result<DatasetCounts>;
 
     /// Atomically leases up to `max` runnable jobs of the given kinds.
     async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<ClaimedJob>>;
+
     async fn heartbeat(
         &self,
         job: i64,
@@ -267,6 +258,7 @@ pub trait Store: Send + Sync {
         lease_ms: i64,
         now_ms: i64,
     ) -> Result<HeartbeatReply>;
+
     async fn complete(
         &self,
         job: i64,
@@ -274,6 +266,7 @@ pub trait Store: Send + Sync {
         success: &JobSuccess,
         now_ms: i64,
     ) -> Result<()>;
+
     async fn fail(
         &self,
         job: i64,
@@ -282,6 +275,7 @@ pub trait Store: Send + Sync {
         policy: &RetryPolicy,
         now_ms: i64,
     ) -> Result<FailOutcome>;
+
     /// Returns expired leases to the queue (or to the dead state when their attempts are
     /// used up); returns how many.
     async fn reap_expired(&self, policy: &RetryPolicy, now_ms: i64) -> Result<i64>;
@@ -297,15 +291,52 @@ pub trait Store: Send + Sync {
         extra_attempts: i64,
         now_ms: i64,
     ) -> Result<i64>;
+
     /// Cancels every unfinished job of the dataset, running ones included (their workers
     /// learn of it in the heartbeat reply); returns how many.
     async fn cancel(&self, dataset: i64) -> Result<i64>;
+
     /// Resumes a cancelled dataset on purpose: its cancelled jobs go back to the queue
     /// (object jobs waiting again for a scene that has not succeeded), attempts kept;
     /// returns how many.
     async fn resume(&self, dataset: i64, now_ms: i64) -> Result<i64>;
+
+    /// Every running job back to the queue at once, its attempt recorded as `abandoned`:
+    /// for an embedded run restarting after a crash, when no other process can hold a
+    /// lease. Returns how many.
+    async fn release_all_running(&self, now_ms: i64) -> Result<i64>;
+
+    async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()>;
+
+    /// Readiness: a read and a small write (the store must take writes); a connection whose
+    /// write failed is replaced.
+    async fn ping(&self) -> Result<()>;
+}
+
+/// What is reported about datasets, jobs and workers: reads only, which never change a job
+/// (on SQLite they go to a pool of their own, beside the one writer).
+#[async_trait]
+pub trait Reports: Send + Sync {
+    async fn dataset(&self, id: i64) -> Result<DatasetRow>;
+
+    async fn datasets(&self) -> Result<Vec<DatasetRow>>;
+
+    /// The dataset of that name, if any (names are unique).
+    async fn dataset_named(&self, name: &str) -> Result<Option<DatasetRow>>;
+
+    /// Counts for a progress report; `since_ms` bounds the throughput window and
+    /// `stage_samples` the durations returned.
+    async fn dataset_counts(
+        &self,
+        id: i64,
+        since_ms: i64,
+        stage_samples: i64,
+    ) -> Result<DatasetCounts>;
+
     async fn failures(&self, dataset: i64, limit: i64) -> Result<Vec<FailedJob>>;
+
     async fn skipped(&self, dataset: i64) -> Result<Vec<SkippedObject>>;
+
     /// Succeeded jobs of `kind` with id > `after`, at most `limit`, in id order: the
     /// export streams pages of these.
     async fn results_page(
@@ -316,32 +347,34 @@ pub trait Store: Send + Sync {
         limit: i64,
     ) -> Result<Vec<ResultRow>>;
 
-    /// Every running job back to the queue at once, its attempt recorded as `abandoned`:
-    /// for an embedded run restarting after a crash, when no other process can hold a
-    /// lease. Returns how many.
-    async fn release_all_running(&self, now_ms: i64) -> Result<i64>;
-
     /// Succeeded jobs per minute since `since_ms`: (minute start, ms since the epoch; jobs).
     async fn finished_per_minute(&self, dataset: i64, since_ms: i64) -> Result<Vec<(i64, i64)>>;
+
     /// Succeeded object jobs with a box, lowest score first.
     async fn lowest_scores(&self, dataset: i64, limit: i64) -> Result<Vec<ResultRow>>;
+
     /// Succeeded jobs of one image (by COCO image id): its scene and its objects.
     async fn image_results(&self, dataset: i64, image_id: i64) -> Result<Vec<ResultRow>>;
 
-    async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()>;
     /// Running jobs per worker.
     async fn running_by_worker(&self) -> Result<Vec<(String, i64)>>;
+
     async fn workers(&self) -> Result<Vec<WorkerRow>>;
+
     /// Jobs by (kind, state) over every dataset.
     async fn job_counts(&self) -> Result<Vec<(JobKind, JobState, i64)>>;
+
     /// `stale_results`, `lease_expiries`, `attempts`.
     async fn counters(&self) -> Result<Vec<(String, i64)>>;
+
     /// Recent stage durations over every dataset, newest first.
     async fn recent_stage_ms(&self, limit: i64) -> Result<Vec<(String, f64)>>;
-    /// Readiness: a read and a small write (the store must take writes); a connection whose
-    /// write failed is replaced.
-    async fn ping(&self) -> Result<()>;
 }
+
+/// A whole store: the queue and its reports. The coordinator holds one as `dyn Store`.
+pub trait Store: Queue + Reports {}
+
+impl<T: Queue + Reports> Store for T {}
 
 /// A fresh random lease token (128 bits, hex).
 pub fn new_token() -> String {

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use la3d_store::testing::fresh_url;
 use la3d_store::{
     Backend, ClaimRequest, ErrorDetail, FailOutcome, HeartbeatReply, JobKind, JobSuccess,
-    NewDataset, NewJob, RetryPolicy, SkippedObject, SqlStore, Store, StoreError,
+    NewDataset, NewJob, Queue, Reports, RetryPolicy, SkippedObject, SqlStore, StoreError,
 };
 use serde_json::json;
 

@@ -13,7 +13,7 @@ use la3d_formats::selection::SelectionRules;
 use la3d_models::ModelCatalogue;
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::PipelineConfig;
-use la3d_store::{Backend, JobKind, NewDataset, NewJob, Store};
+use la3d_store::{Backend, JobKind, NewDataset, NewJob, Queue, Reports};
 use la3d_synth::Profile;
 use la3d_worker::{Client, ClientError, Tally, WorkerConfig};
 use serde_json::{json, Value};

@@ -1,295 +1,22 @@
-//! [`Store`] on SQLite and PostgreSQL through sqlx's runtime-chosen `Any` driver with
-//! runtime (not compile-time checked) queries. The SQL is shared; where the dialects
-//! differ (claiming with `FOR UPDATE SKIP LOCKED`, write transactions, start-up pragmas,
-//! the migration lock) [`Backend`] picks the text.
-//!
-//! SQLite write transactions start with `BEGIN IMMEDIATE`: a deferred transaction that
-//! reads and then writes fails with SQLITE_BUSY, without waiting, when another writer
-//! committed in between.
+//! The job lifecycle: datasets created with their jobs, claims, heartbeats, results and
+//! failures, the reaper, retries, cancel and resume, and the readiness write.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::BTreeSet;
 
 use async_trait::async_trait;
-use sqlx::any::{AnyPoolOptions, AnyRow};
-use sqlx::{AnyPool, Executor, Row};
+use sqlx::Row;
 
+use super::*;
 use crate::{
-    Attempt, ClaimRequest, ClaimedJob, Created, DatasetCounts, DatasetRow, ErrorDetail,
-    FailOutcome, FailedJob, HeartbeatReply, JobKind, JobState, JobSuccess, NewDataset, Result,
-    ResultRow, RetryPolicy, SkippedObject, Store, StoreError, WorkerRow,
+    ClaimRequest, ClaimedJob, Created, ErrorDetail, FailOutcome, HeartbeatReply, JobKind,
+    JobSuccess, NewDataset, Queue, Result, RetryPolicy, StoreError,
 };
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Backend {
-    Sqlite,
-    Postgres,
-}
-
-const MIGRATIONS_SQLITE: &[(i64, &str)] =
-    &[(1, include_str!("../../../migrations/sqlite/0001_init.sql"))];
-const MIGRATIONS_POSTGRES: &[(i64, &str)] = &[(
-    1,
-    include_str!("../../../migrations/postgres/0001_init.sql"),
-)];
 
 /// Job rows are inserted this many at a time when a dataset is created.
 const INSERT_BATCH: usize = 200;
 
-pub struct SqlStore {
-    /// Every write goes through this pool (one connection on SQLite).
-    pool: AnyPool,
-    /// Reads: on SQLite a separate pool, so reports and exports never queue behind the
-    /// writer; on PostgreSQL the same pool.
-    reads: AnyPool,
-    backend: Backend,
-    /// Dataset specs never change once created, so claims need not read them again.
-    specs: std::sync::Mutex<BTreeMap<i64, serde_json::Value>>,
-    /// When this process last wrote each worker's `last_seen_ms`: claims refresh it at
-    /// most every [`WORKER_TOUCH_MS`], a write less on most claims.
-    touched: std::sync::Mutex<BTreeMap<String, i64>>,
-    /// When the readiness probe last failed to write: write connections opened before it
-    /// are closed on their next acquire instead of used.
-    spoilt_at: std::sync::Arc<std::sync::Mutex<Option<std::time::Instant>>>,
-}
-
+/// Claims refresh a worker's `last_seen_ms` at most this often.
 const WORKER_TOUCH_MS: i64 = 2_000;
-
-type Tx = sqlx::Transaction<'static, sqlx::Any>;
-
-fn json_text(v: &serde_json::Value) -> String {
-    v.to_string()
-}
-
-fn parse_json(what: &'static str, text: &str) -> Result<serde_json::Value> {
-    serde_json::from_str(text).map_err(|e| StoreError::Corrupt {
-        what,
-        message: e.to_string(),
-    })
-}
-
-/// The first two columns of each row.
-fn pairs<A, B>(rows: &[AnyRow]) -> Result<Vec<(A, B)>>
-where
-    A: for<'r> sqlx::Decode<'r, sqlx::Any> + sqlx::Type<sqlx::Any>,
-    B: for<'r> sqlx::Decode<'r, sqlx::Any> + sqlx::Type<sqlx::Any>,
-{
-    rows.iter()
-        .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
-        .collect()
-}
-
-fn state_of(row: &AnyRow, column: &str) -> Result<JobState> {
-    let text: String = row.try_get(column)?;
-    JobState::parse(&text).ok_or(StoreError::Corrupt {
-        what: "job state",
-        message: text,
-    })
-}
-
-fn kind_of(row: &AnyRow, column: &str) -> Result<JobKind> {
-    let text: String = row.try_get(column)?;
-    JobKind::parse(&text).ok_or(StoreError::Corrupt {
-        what: "job kind",
-        message: text,
-    })
-}
-
-/// `$first, $first+1, ...`: placeholders for an `IN (...)` list.
-fn placeholders(first: usize, n: usize) -> String {
-    (first..first + n)
-        .map(|i| format!("${i}"))
-        .collect::<Vec<_>>()
-        .join(", ")
-}
-
-impl SqlStore {
-    /// Connects to `sqlite://FILE` (created if missing) or `postgres://...` and applies the
-    /// migrations not yet applied.
-    pub async fn connect(url: &str) -> Result<Self> {
-        sqlx::any::install_default_drivers();
-        let (backend, url) = if let Some(rest) = url.strip_prefix("sqlite://") {
-            let with_mode = if rest.contains('?') {
-                format!("sqlite://{rest}")
-            } else {
-                format!("sqlite://{rest}?mode=rwc")
-            };
-            (Backend::Sqlite, with_mode)
-        } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
-            (Backend::Postgres, url.to_string())
-        } else {
-            return Err(StoreError::BadUrl(crate::redact_url(url)));
-        };
-        let options = AnyPoolOptions::new()
-            // SQLite has one writer at a time; several connections contending for it
-            // wait in SQLite's sleeping busy handler, while one connection queues in the
-            // pool without sleeping (queue benchmark, same code otherwise: 4 connections
-            // 1,140 lifecycles/s, 1 connection 1,440).
-            .max_connections(match backend {
-                Backend::Sqlite => 1,
-                Backend::Postgres => 16,
-            })
-            // With the server away, sqlx keeps trying to connect until this passes: a
-            // request fails fast with a transient error instead of hanging 30 s (sqlx's
-            // default). SQLite's single writer queues longer under load, so it keeps that.
-            .acquire_timeout(match backend {
-                Backend::Sqlite => std::time::Duration::from_secs(30),
-                Backend::Postgres => POSTGRES_ACQUIRE_TIMEOUT,
-            })
-            .after_connect(move |conn, _| {
-                Box::pin(async move {
-                    if backend == Backend::Sqlite {
-                        // WAL lets readers run beside the writer; NORMAL syncs at
-                        // checkpoints, durable against process crashes (not power loss).
-                        conn.execute(
-                            "PRAGMA journal_mode = WAL; PRAGMA synchronous = NORMAL; \
-                             PRAGMA busy_timeout = 30000; PRAGMA foreign_keys = ON;",
-                        )
-                        .await?;
-                    }
-                    Ok(())
-                })
-            });
-        // A connection older than the last failed write probe may be one of those the
-        // failure spoilt (a PostgreSQL session opened read-only keeps its default): it is
-        // closed on acquire, and the pool opens a fresh one.
-        let spoilt_at = std::sync::Arc::new(std::sync::Mutex::new(None::<std::time::Instant>));
-        let seen = spoilt_at.clone();
-        let pool = options
-            .clone()
-            .before_acquire(move |_, meta| {
-                let fresh = seen
-                    .lock()
-                    .ok()
-                    .and_then(|t| *t)
-                    .is_none_or(|t| meta.age < t.elapsed());
-                Box::pin(async move { Ok(fresh) })
-            })
-            .connect(&url)
-            .await?;
-        let reads = match backend {
-            Backend::Sqlite => options.max_connections(4).connect(&url).await?,
-            Backend::Postgres => pool.clone(),
-        };
-        let store = Self {
-            pool,
-            reads,
-            backend,
-            specs: std::sync::Mutex::new(BTreeMap::new()),
-            touched: std::sync::Mutex::new(BTreeMap::new()),
-            spoilt_at,
-        };
-        store.migrate().await?;
-        Ok(store)
-    }
-
-    pub fn backend(&self) -> Backend {
-        self.backend
-    }
-
-    async fn begin_write(&self) -> Result<Tx> {
-        Ok(match self.backend {
-            Backend::Sqlite => self.pool.begin_with("BEGIN IMMEDIATE").await?,
-            Backend::Postgres => self.pool.begin().await?,
-        })
-    }
-
-    async fn migrate(&self) -> Result<()> {
-        let mut tx = self.begin_write().await?;
-        if self.backend == Backend::Postgres {
-            // Several coordinators may start at once; one applies, the others wait.
-            tx.execute("SELECT pg_advisory_xact_lock(74263001)").await?;
-        }
-        tx.execute("CREATE TABLE IF NOT EXISTS la3d_migrations (version BIGINT PRIMARY KEY)")
-            .await?;
-        let applied: BTreeSet<i64> = sqlx::query("SELECT version FROM la3d_migrations")
-            .fetch_all(&mut *tx)
-            .await?
-            .iter()
-            .map(|r| r.try_get::<i64, _>(0))
-            .collect::<std::result::Result<_, _>>()?;
-        let all = match self.backend {
-            Backend::Sqlite => MIGRATIONS_SQLITE,
-            Backend::Postgres => MIGRATIONS_POSTGRES,
-        };
-        for (version, text) in all {
-            if applied.contains(version) {
-                continue;
-            }
-            sqlx::raw_sql(sqlx::AssertSqlSafe(*text))
-                .execute(&mut *tx)
-                .await?;
-            sqlx::query("INSERT INTO la3d_migrations (version) VALUES ($1)")
-                .bind(*version)
-                .execute(&mut *tx)
-                .await?;
-        }
-        tx.commit().await?;
-        Ok(())
-    }
-
-    async fn spec(&self, dataset: i64) -> Result<serde_json::Value> {
-        if let Some(v) = self
-            .specs
-            .lock()
-            .ok()
-            .and_then(|m| m.get(&dataset).cloned())
-        {
-            return Ok(v);
-        }
-        let row = sqlx::query("SELECT spec FROM datasets WHERE id = $1")
-            .bind(dataset)
-            .fetch_one(&self.reads)
-            .await?;
-        let spec = parse_json("dataset spec", &row.try_get::<String, _>(0)?)?;
-        if let Ok(mut m) = self.specs.lock() {
-            m.insert(dataset, spec.clone());
-        }
-        Ok(spec)
-    }
-
-    async fn bump_counter(&self, name: &str, by: i64) -> Result<()> {
-        sqlx::query("UPDATE counters SET value = value + $1 WHERE name = $2")
-            .bind(by)
-            .bind(name)
-            .execute(&self.pool)
-            .await?;
-        Ok(())
-    }
-}
-
-/// How long a PostgreSQL request waits for a connection before it fails as transient.
-pub const POSTGRES_ACQUIRE_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
-
-fn dataset_row(r: &AnyRow) -> Result<DatasetRow> {
-    Ok(DatasetRow {
-        id: r.try_get("id")?,
-        name: r.try_get("name")?,
-        spec: parse_json("dataset spec", &r.try_get::<String, _>("spec")?)?,
-        cancelled: r.try_get::<i64, _>("cancelled")? != 0,
-        images_total: r.try_get("images_total")?,
-        objects_total: r.try_get("objects_total")?,
-        created_ms: r.try_get("created_ms")?,
-    })
-}
-
-const RESULT_COLUMNS: &str = "id, kind, image_key, image_id, annotation_id, outcome, score, result";
-
-fn result_row(r: &AnyRow) -> Result<ResultRow> {
-    Ok(ResultRow {
-        job_id: r.try_get("id")?,
-        kind: kind_of(r, "kind")?,
-        image_key: r.try_get("image_key")?,
-        image_id: r.try_get("image_id")?,
-        annotation_id: r.try_get("annotation_id")?,
-        outcome: r
-            .try_get::<Option<String>, _>("outcome")?
-            .unwrap_or_default(),
-        score: r.try_get("score")?,
-        result: parse_json("job result", &r.try_get::<String, _>("result")?)?,
-    })
-}
-
-const DATASET_COLUMNS: &str = "id, name, spec, cancelled, images_total, objects_total, created_ms";
 
 /// Object jobs of a scene that died can never run: they end with the scene's failure as
 /// their reason, so that every selected object has one.
@@ -400,7 +127,7 @@ async fn record_attempt<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
 }
 
 #[async_trait]
-impl Store for SqlStore {
+impl Queue for SqlStore {
     async fn create_dataset(&self, new: &NewDataset, now_ms: i64) -> Result<Created> {
         let mut tx = self.begin_write().await?;
         let existing = sqlx::query("SELECT id FROM datasets WHERE name = $1")
@@ -475,107 +202,6 @@ impl Store for SqlStore {
         }
         tx.commit().await?;
         Ok(Created { id, created: true })
-    }
-
-    async fn dataset(&self, id: i64) -> Result<DatasetRow> {
-        let text = format!("SELECT {DATASET_COLUMNS} FROM datasets WHERE id = $1");
-        let row = sqlx::query(sqlx::AssertSqlSafe(text))
-            .bind(id)
-            .fetch_optional(&self.reads)
-            .await?
-            .ok_or(StoreError::NotFound {
-                what: "dataset",
-                id,
-            })?;
-        dataset_row(&row)
-    }
-
-    async fn datasets(&self) -> Result<Vec<DatasetRow>> {
-        let text = format!("SELECT {DATASET_COLUMNS} FROM datasets ORDER BY id");
-        sqlx::query(sqlx::AssertSqlSafe(text))
-            .fetch_all(&self.reads)
-            .await?
-            .iter()
-            .map(dataset_row)
-            .collect()
-    }
-
-    async fn dataset_named(&self, name: &str) -> Result<Option<DatasetRow>> {
-        let text = format!("SELECT {DATASET_COLUMNS} FROM datasets WHERE name = $1");
-        sqlx::query(sqlx::AssertSqlSafe(text))
-            .bind(name)
-            .fetch_optional(&self.reads)
-            .await?
-            .as_ref()
-            .map(dataset_row)
-            .transpose()
-    }
-
-    async fn dataset_counts(
-        &self,
-        id: i64,
-        since_ms: i64,
-        stage_samples: i64,
-    ) -> Result<DatasetCounts> {
-        let mut counts = DatasetCounts::default();
-        for r in sqlx::query(
-            "SELECT kind, state, COUNT(*) AS n FROM jobs WHERE dataset_id = $1 \
-             GROUP BY kind, state ORDER BY kind, state",
-        )
-        .bind(id)
-        .fetch_all(&self.reads)
-        .await?
-        {
-            counts.jobs.push((
-                kind_of(&r, "kind")?,
-                state_of(&r, "state")?,
-                r.try_get("n")?,
-            ));
-        }
-        let grouped = |sql: &'static str| {
-            let pool = &self.reads;
-            async move {
-                sqlx::query(sql)
-                    .bind(id)
-                    .fetch_all(pool)
-                    .await
-                    .map_err(StoreError::from)
-                    .and_then(|rows| pairs(&rows))
-            }
-        };
-        counts.skipped = grouped(
-            "SELECT code, COUNT(*) FROM skipped WHERE dataset_id = $1 GROUP BY code ORDER BY code",
-        )
-        .await?;
-        counts.failed = grouped(
-            "SELECT COALESCE(error_code, 'unknown'), COUNT(*) FROM jobs \
-             WHERE dataset_id = $1 AND state = 'failed' GROUP BY error_code ORDER BY 1",
-        )
-        .await?;
-        counts.object_outcomes = grouped(
-            "SELECT COALESCE(outcome, 'unknown'), COUNT(*) FROM jobs WHERE dataset_id = $1 \
-             AND kind = 'object' AND state = 'succeeded' GROUP BY outcome ORDER BY 1",
-        )
-        .await?;
-        counts.succeeded_since = sqlx::query(
-            "SELECT COUNT(*) FROM jobs WHERE dataset_id = $1 AND state = 'succeeded' \
-             AND finished_ms >= $2",
-        )
-        .bind(id)
-        .bind(since_ms)
-        .fetch_one(&self.reads)
-        .await?
-        .try_get(0)?;
-        counts.stage_ms = sqlx::query(
-            "SELECT stage, ms FROM stage_times WHERE dataset_id = $1 ORDER BY id DESC LIMIT $2",
-        )
-        .bind(id)
-        .bind(stage_samples)
-        .fetch_all(&self.reads)
-        .await
-        .map_err(StoreError::from)
-        .and_then(|rows| pairs(&rows))?;
-        Ok(counts)
     }
 
     async fn claim(&self, request: &ClaimRequest<'_>) -> Result<Vec<ClaimedJob>> {
@@ -1049,144 +675,6 @@ impl Store for SqlStore {
         Ok(n as i64)
     }
 
-    async fn failures(&self, dataset: i64, limit: i64) -> Result<Vec<FailedJob>> {
-        let rows = sqlx::query(
-            "SELECT id, kind, image_key, image_id, annotation_id, error_code, error_message FROM jobs \
-             WHERE dataset_id = $1 AND state = 'failed' ORDER BY id LIMIT $2",
-        )
-        .bind(dataset)
-        .bind(limit)
-        .fetch_all(&self.reads)
-        .await?;
-        let mut out = Vec::with_capacity(rows.len());
-        for r in &rows {
-            let id: i64 = r.try_get("id")?;
-            let attempts = sqlx::query(
-                "SELECT attempt, worker, started_ms, finished_ms, outcome, error_code, \
-                 error_message FROM attempts WHERE job_id = $1 ORDER BY attempt",
-            )
-            .bind(id)
-            .fetch_all(&self.reads)
-            .await?
-            .iter()
-            .map(|a| {
-                Ok(Attempt {
-                    attempt: a.try_get("attempt")?,
-                    worker: a.try_get("worker")?,
-                    started_ms: a.try_get("started_ms")?,
-                    finished_ms: a.try_get("finished_ms")?,
-                    outcome: a.try_get("outcome")?,
-                    error_code: a.try_get("error_code")?,
-                    error_message: a.try_get("error_message")?,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-            out.push(FailedJob {
-                id,
-                kind: kind_of(r, "kind")?,
-                image_key: r.try_get("image_key")?,
-                image_id: r.try_get("image_id")?,
-                annotation_id: r.try_get("annotation_id")?,
-                code: r
-                    .try_get::<Option<String>, _>("error_code")?
-                    .unwrap_or_default(),
-                message: r
-                    .try_get::<Option<String>, _>("error_message")?
-                    .unwrap_or_default(),
-                attempts,
-            });
-        }
-        Ok(out)
-    }
-
-    async fn skipped(&self, dataset: i64) -> Result<Vec<SkippedObject>> {
-        sqlx::query(
-            "SELECT image_id, annotation_id, code, detail FROM skipped WHERE dataset_id = $1 \
-             ORDER BY annotation_id",
-        )
-        .bind(dataset)
-        .fetch_all(&self.reads)
-        .await?
-        .iter()
-        .map(|r| {
-            Ok(SkippedObject {
-                image_id: r.try_get(0)?,
-                annotation_id: r.try_get(1)?,
-                code: r.try_get(2)?,
-                detail: parse_json("skip detail", &r.try_get::<String, _>(3)?)?,
-            })
-        })
-        .collect()
-    }
-
-    async fn results_page(
-        &self,
-        dataset: i64,
-        kind: JobKind,
-        after: i64,
-        limit: i64,
-    ) -> Result<Vec<ResultRow>> {
-        let text = format!(
-            "SELECT {RESULT_COLUMNS} FROM jobs WHERE dataset_id = $1 AND kind = $2 \
-             AND state = 'succeeded' AND id > $3 ORDER BY id LIMIT $4"
-        );
-        sqlx::query(sqlx::AssertSqlSafe(text))
-            .bind(dataset)
-            .bind(kind.as_str())
-            .bind(after)
-            .bind(limit)
-            .fetch_all(&self.reads)
-            .await?
-            .iter()
-            .map(result_row)
-            .collect()
-    }
-
-    async fn finished_per_minute(&self, dataset: i64, since_ms: i64) -> Result<Vec<(i64, i64)>> {
-        sqlx::query(
-            "SELECT (finished_ms / 60000) * 60000 AS minute, COUNT(*) FROM jobs \
-             WHERE dataset_id = $1 AND state = 'succeeded' AND finished_ms >= $2 \
-             GROUP BY minute ORDER BY minute",
-        )
-        .bind(dataset)
-        .bind(since_ms)
-        .fetch_all(&self.reads)
-        .await
-        .map_err(StoreError::from)
-        .and_then(|rows| pairs(&rows))
-    }
-
-    async fn lowest_scores(&self, dataset: i64, limit: i64) -> Result<Vec<ResultRow>> {
-        let text = format!(
-            "SELECT {RESULT_COLUMNS} FROM jobs WHERE dataset_id = $1 AND kind = 'object' \
-             AND state = 'succeeded' AND outcome = 'box' AND score IS NOT NULL \
-             ORDER BY score, id LIMIT $2"
-        );
-        sqlx::query(sqlx::AssertSqlSafe(text))
-            .bind(dataset)
-            .bind(limit)
-            .fetch_all(&self.reads)
-            .await?
-            .iter()
-            .map(result_row)
-            .collect()
-    }
-
-    async fn image_results(&self, dataset: i64, image_id: i64) -> Result<Vec<ResultRow>> {
-        let text = format!(
-            "SELECT {RESULT_COLUMNS} FROM jobs WHERE dataset_id = $1 AND image_id = $2 \
-             AND state = 'succeeded' AND kind IN ('scene', 'object') ORDER BY id"
-        );
-        sqlx::query(sqlx::AssertSqlSafe(text))
-            .bind(dataset)
-            .bind(image_id)
-            .fetch_all(&self.reads)
-            .await?
-            .iter()
-            .map(result_row)
-            .collect()
-    }
-
     async fn release_all_running(&self, now_ms: i64) -> Result<i64> {
         let mut tx = self.begin_write().await?;
         sqlx::query(
@@ -1210,17 +698,6 @@ impl Store for SqlStore {
         Ok(n as i64)
     }
 
-    async fn running_by_worker(&self) -> Result<Vec<(String, i64)>> {
-        sqlx::query(
-            "SELECT worker, COUNT(*) FROM jobs WHERE state = 'running' AND worker IS NOT NULL \
-             GROUP BY worker ORDER BY worker",
-        )
-        .fetch_all(&self.reads)
-        .await
-        .map_err(StoreError::from)
-        .and_then(|rows| pairs(&rows))
-    }
-
     async fn touch_worker(&self, worker: &str, now_ms: i64) -> Result<()> {
         sqlx::query(
             "INSERT INTO workers (id, started_ms, last_seen_ms) VALUES ($1, $2, $2) \
@@ -1231,58 +708,6 @@ impl Store for SqlStore {
         .execute(&self.pool)
         .await?;
         Ok(())
-    }
-
-    async fn workers(&self) -> Result<Vec<WorkerRow>> {
-        sqlx::query("SELECT id, started_ms, last_seen_ms FROM workers ORDER BY id")
-            .fetch_all(&self.reads)
-            .await?
-            .iter()
-            .map(|r| {
-                Ok(WorkerRow {
-                    id: r.try_get(0)?,
-                    started_ms: r.try_get(1)?,
-                    last_seen_ms: r.try_get(2)?,
-                })
-            })
-            .collect()
-    }
-
-    async fn job_counts(&self) -> Result<Vec<(JobKind, JobState, i64)>> {
-        sqlx::query(
-            "SELECT kind, state, COUNT(*) FROM jobs GROUP BY kind, state ORDER BY kind, state",
-        )
-        .fetch_all(&self.reads)
-        .await?
-        .iter()
-        .map(|r| Ok((kind_of(r, "kind")?, state_of(r, "state")?, r.try_get(2)?)))
-        .collect()
-    }
-
-    async fn counters(&self) -> Result<Vec<(String, i64)>> {
-        let mut out: Vec<(String, i64)> =
-            sqlx::query("SELECT name, value FROM counters ORDER BY name")
-                .fetch_all(&self.reads)
-                .await?
-                .iter()
-                .map(|r| Ok((r.try_get(0)?, r.try_get(1)?)))
-                .collect::<Result<_>>()?;
-        let attempts: i64 =
-            sqlx::query("SELECT CAST(COALESCE(SUM(attempt), 0) AS BIGINT) FROM jobs")
-                .fetch_one(&self.reads)
-                .await?
-                .try_get(0)?;
-        out.push(("attempts".to_string(), attempts));
-        Ok(out)
-    }
-
-    async fn recent_stage_ms(&self, limit: i64) -> Result<Vec<(String, f64)>> {
-        sqlx::query("SELECT stage, ms FROM stage_times ORDER BY id DESC LIMIT $1")
-            .bind(limit)
-            .fetch_all(&self.reads)
-            .await
-            .map_err(StoreError::from)
-            .and_then(|rows| pairs(&rows))
     }
 
     async fn ping(&self) -> Result<()> {
@@ -1298,12 +723,26 @@ impl Store for SqlStore {
         )
         .execute(&mut *conn)
         .await;
-        if let Err(e) = wrote {
-            conn.close_on_drop();
+        let spoil = || {
             if let Ok(mut t) = self.spoilt_at.lock() {
                 *t = Some(std::time::Instant::now());
             }
+        };
+        if let Err(e) = wrote {
+            conn.close_on_drop();
+            spoil();
+            self.probe_failed
+                .store(true, std::sync::atomic::Ordering::Relaxed);
             return Err(e.into());
+        }
+        // Back after a failure: a connection opened while writes were refused but not yet
+        // tried by a probe (a PostgreSQL session read-only by default) would fail the next
+        // request that draws it, so every connection older than this moment is replaced.
+        if self
+            .probe_failed
+            .swap(false, std::sync::atomic::Ordering::Relaxed)
+        {
+            spoil();
         }
         Ok(())
     }
