@@ -1,0 +1,211 @@
+//! The scene job: intrinsics and metric depth for one image, and their rebuilding for the
+//! image's object jobs.
+
+use super::contract::*;
+use super::errors::*;
+
+use la3d_api::ErrorDetail;
+use la3d_formats::coco;
+use la3d_formats::npy::write_npy_f32;
+use la3d_geometry::PinholeCamera;
+use la3d_models::ModelError;
+
+use crate::artifacts::{read_camera, read_depth};
+use crate::{scene_stage, PipelineConfig, SceneGeometry};
+
+/// The scene stage: intrinsics, relative and metric depth from the models or artifacts
+/// the run names, aligned. Depth computed by models is stored in the scene cache for the
+/// object jobs. Errors name the file or model at fault.
+pub fn run_scene(
+    sources: &Sources,
+    image: &coco::Image,
+    config: &PipelineConfig,
+) -> Result<(SceneGeometry, SceneSummary), ErrorDetail> {
+    let models = &sources.models;
+    if models.relative_geometry.is_none() && models.metric_depth.is_none() {
+        return scene_from_artifacts(sources, image, config);
+    }
+    let pixels = sources.load_image(image)?;
+    let relative = match &models.relative_geometry {
+        Some(m) => Some(m.relative_geometry(&pixels).map_err(|e| model_error(&e))?),
+        None => None,
+    };
+    let (w, h) = (image.width, image.height);
+    let camera = match (
+        known_camera(image)?,
+        relative.as_ref().and_then(|r| r.k_normalised),
+    ) {
+        (Some(camera), _) => camera,
+        (None, Some(k)) => PinholeCamera::from_normalized(k, w, h).map_err(|e| {
+            model_error(&ModelError::BadResponse {
+                model: "relative geometry".into(),
+                message: format!("intrinsics: {e}"),
+            })
+        })?,
+        (None, None) => {
+            read_camera(&sources.artifact_dir(image, "the camera")?).map_err(artifact_error)?
+        }
+    };
+    let (relative_depth, relative_kind) = match relative {
+        Some(r) => (r.depth, r.kind),
+        None => (
+            sources.required_depth(image, "relative_depth.npy", w, h)?,
+            la3d_models::RelativeKind::Depth,
+        ),
+    };
+    let metric_depth = match &models.metric_depth {
+        Some(m) => {
+            m.metric_depth(&pixels, Some(camera.fx))
+                .map_err(|e| model_error(&e))?
+                .depth
+        }
+        None => sources.required_depth(image, "metric_depth.npy", w, h)?,
+    };
+    let scene = scene_stage(
+        camera,
+        None,
+        Some(&relative_depth),
+        Some(&metric_depth),
+        relative_kind,
+        config,
+    )
+    .map_err(|m| {
+        model_error(&ModelError::BadResponse {
+            model: "depth".into(),
+            message: format!("image {}: {m}", image.id),
+        })
+    })?;
+    let dir = sources.scene_cache_dir(image)?;
+    let path = dir.join(SCENE_DEPTH_FILE);
+    std::fs::create_dir_all(&dir)
+        .and_then(|()| {
+            std::fs::write(
+                &path,
+                write_npy_f32(&[h as usize, w as usize], &scene.depth.values_m),
+            )
+        })
+        .map_err(|e| artifact_error(format!("{}: {e}", path.display())))?;
+    let summary = summary_of(&scene, DepthSource::SceneCache);
+    Ok((scene, summary))
+}
+
+/// The camera the dataset gives for the image (Omni3D-style inputs carry K): it wins
+/// over the relative-geometry model's and the artifacts folder's estimates.
+pub(super) fn known_camera(image: &coco::Image) -> Result<Option<PinholeCamera>, ErrorDetail> {
+    image
+        .k
+        .map(|k| {
+            PinholeCamera::from_k(k, image.width, image.height)
+                .map_err(|e| image_error(format!("image {}: field `K`: {e}", image.id)))
+        })
+        .transpose()
+}
+
+pub(super) fn summary_of(scene: &SceneGeometry, source: DepthSource) -> SceneSummary {
+    SceneSummary {
+        k: scene.camera.k_rows(),
+        width: scene.camera.width,
+        height: scene.camera.height,
+        depth_source: source,
+        alignment_scale: scene.alignment_scale,
+        alignment_shift: scene.alignment_shift,
+        ground: scene
+            .ground
+            .map(|g| [g.normal.x, g.normal.y, g.normal.z, g.offset_m]),
+    }
+}
+
+pub(super) fn scene_from_artifacts(
+    sources: &Sources,
+    image: &coco::Image,
+    config: &PipelineConfig,
+) -> Result<(SceneGeometry, SceneSummary), ErrorDetail> {
+    let dir = sources.artifact_dir(image, "the scene")?;
+    let camera = match known_camera(image)? {
+        Some(camera) => camera,
+        None => read_camera(&dir).map_err(artifact_error)?,
+    };
+    let (w, h) = (camera.width, camera.height);
+    if (w, h) != (image.width, image.height) {
+        return Err(artifact_error(format!(
+            "{}: fields `W`, `H`: {w}x{h}, but image {} of the COCO file is {}x{}",
+            dir.join("cam_params.json").display(),
+            image.id,
+            image.width,
+            image.height
+        )));
+    }
+    let read = |file: &str| read_depth(&dir.join(file), w, h).map_err(artifact_error);
+    let aligned = read("depth_map.npy")?;
+    let source = if aligned.is_some() {
+        DepthSource::DepthMap
+    } else {
+        DepthSource::RelativeDepth
+    };
+    let (relative, metric) = match aligned {
+        Some(_) => (None, None),
+        None => (read("relative_depth.npy")?, read("metric_depth.npy")?),
+    };
+    let scene = scene_stage(
+        camera,
+        aligned,
+        relative.as_ref(),
+        metric.as_ref(),
+        la3d_models::RelativeKind::Depth,
+        config,
+    )
+    .map_err(|m| artifact_error(format!("{}: {m}", dir.display())))?;
+    let summary = summary_of(&scene, source);
+    Ok((scene, summary))
+}
+
+/// Rebuilds the scene stage's output from its summary, without fitting again.
+pub fn load_scene(
+    sources: &Sources,
+    image: &coco::Image,
+    summary: &SceneSummary,
+) -> Result<SceneGeometry, ErrorDetail> {
+    let camera = PinholeCamera::from_k(summary.k, summary.width, summary.height)
+        .map_err(|e| artifact_error(format!("scene summary of image {}: {e}", image.id)))?;
+    let path = match summary.depth_source {
+        DepthSource::DepthMap => sources.artifact_dir(image, "depth")?.join("depth_map.npy"),
+        DepthSource::RelativeDepth => sources
+            .artifact_dir(image, "depth")?
+            .join("relative_depth.npy"),
+        DepthSource::SceneCache => sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE),
+    };
+    let read = read_depth(&path, summary.width, summary.height)
+        .map_err(artifact_error)?
+        .ok_or_else(|| match summary.depth_source {
+            // The scene stage's own output is gone (a cleaned or lost cache): the scene
+            // job can make it again, and the queue sends it back for that.
+            DepthSource::SceneCache => ErrorDetail::transient(
+                SCENE_OUTPUT_MISSING,
+                format!(
+                    "{}: the scene stage's output is missing; its scene runs again",
+                    path.display()
+                ),
+            ),
+            _ => artifact_error(format!(
+                "{}: missing (the scene stage read it)",
+                path.display()
+            )),
+        })?;
+    let depth = if summary.depth_source == DepthSource::RelativeDepth {
+        crate::scaled_depth(&read, summary.alignment_scale)
+    } else {
+        read
+    };
+    Ok(SceneGeometry {
+        camera,
+        depth,
+        alignment_scale: summary.alignment_scale,
+        alignment_shift: summary.alignment_shift,
+        ground: summary
+            .ground
+            .map(|[x, y, z, offset_m]| la3d_geometry::plane::Plane {
+                normal: la3d_geometry::Vector3::new(x, y, z),
+                offset_m,
+            }),
+    })
+}
