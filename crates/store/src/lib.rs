@@ -348,6 +348,8 @@ pub trait Reports: Send + Sync {
     ) -> Result<Vec<ResultRow>>;
 
     /// Succeeded jobs per minute since `since_ms`: (minute start, ms since the epoch; jobs).
+    /// A consistent view for reads of many pages.
+    async fn snapshot(&self) -> Result<Box<dyn Snapshot>>;
     async fn finished_per_minute(&self, dataset: i64, since_ms: i64) -> Result<Vec<(i64, i64)>>;
 
     /// Succeeded object jobs with a box, lowest score first.
@@ -369,6 +371,21 @@ pub trait Reports: Send + Sync {
 
     /// Recent stage durations over every dataset, newest first.
     async fn recent_stage_ms(&self, limit: i64) -> Result<Vec<(String, f64)>>;
+}
+
+/// The store as it was at one moment, for a read of many pages (the export): every page
+/// comes from the same committed state, so a job finishing meanwhile is in none of them
+/// rather than in some.
+#[async_trait]
+pub trait Snapshot: Send {
+    /// [`Reports::results_page`], as of the snapshot.
+    async fn results_page(
+        &mut self,
+        dataset: i64,
+        kind: JobKind,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<ResultRow>>;
 }
 
 /// A whole store: the queue and its reports. The coordinator holds one as `dyn Store`.

@@ -787,6 +787,85 @@ async fn migrations_apply_once(backend: Backend) {
     );
 }
 
+/// A snapshot's pages all show the store as it was when it was opened: a scene and its
+/// object finishing after it are in none of its pages (the export's `images` and
+/// `annotations` agree), while a fresh read sees them.
+async fn a_snapshot_reads_every_page_as_of_one_moment(store: SqlStore) {
+    let id = store
+        .create_dataset(&dataset("snap", 3, 1), 0)
+        .await
+        .unwrap()
+        .id;
+    let scenes = [JobKind::Scene];
+    let objects = [JobKind::Object];
+    // The first image is done before the snapshot; the second after it.
+    let first = store.claim(&claim("w", &scenes, 1, 1)).await.unwrap();
+    store
+        .complete(first[0].id, &first[0].lease_token, &ok("ok"), 2)
+        .await
+        .unwrap();
+    let mut snapshot = store.snapshot().await.unwrap();
+    let before = snapshot
+        .results_page(id, JobKind::Scene, 0, 100)
+        .await
+        .unwrap();
+    assert_eq!(before.len(), 1);
+    let second = store.claim(&claim("w", &scenes, 1, 3)).await.unwrap();
+    store
+        .complete(second[0].id, &second[0].lease_token, &ok("ok"), 4)
+        .await
+        .unwrap();
+    let object = store.claim(&claim("w", &objects, 2, 5)).await.unwrap();
+    assert_eq!(
+        object.len(),
+        2,
+        "both finished scenes' objects are runnable"
+    );
+    for o in &object {
+        store
+            .complete(o.id, &o.lease_token, &ok("box"), 6)
+            .await
+            .unwrap();
+    }
+    // The snapshot: one scene, none of the objects; a page after the first one too.
+    let scenes_now = snapshot
+        .results_page(id, JobKind::Scene, 0, 100)
+        .await
+        .unwrap();
+    assert_eq!(
+        scenes_now.iter().map(|r| r.job_id).collect::<Vec<_>>(),
+        vec![first[0].id]
+    );
+    assert!(snapshot
+        .results_page(id, JobKind::Scene, first[0].id, 100)
+        .await
+        .unwrap()
+        .is_empty());
+    assert!(snapshot
+        .results_page(id, JobKind::Object, 0, 100)
+        .await
+        .unwrap()
+        .is_empty());
+    drop(snapshot);
+    // Outside it, the store as it is.
+    assert_eq!(
+        store
+            .results_page(id, JobKind::Scene, 0, 100)
+            .await
+            .unwrap()
+            .len(),
+        2
+    );
+    assert_eq!(
+        store
+            .results_page(id, JobKind::Object, 0, 100)
+            .await
+            .unwrap()
+            .len(),
+        2
+    );
+}
+
 macro_rules! conformance {
     ($($case:ident),* $(,)?) => {
         mod sqlite {
@@ -837,6 +916,7 @@ conformance!(
     an_embedded_restart_releases_every_lease_at_once,
     retrying_one_reason_brings_back_what_it_depends_on,
     scores_minutes_and_images_are_queryable,
+    a_snapshot_reads_every_page_as_of_one_moment,
 );
 
 #[test]

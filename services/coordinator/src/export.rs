@@ -10,7 +10,7 @@ use axum::response::Response;
 use bytes::Bytes;
 use la3d_pipeline::jobs::{ObjectOutcome, SceneResult};
 use la3d_pipeline::run::{labels_info, used_categories};
-use la3d_store::JobKind;
+use la3d_store::{JobKind, Snapshot};
 
 use crate::api::ApiPath;
 use crate::{ApiError, SharedState};
@@ -26,7 +26,9 @@ enum Phase {
 }
 
 struct Cursor {
-    state: SharedState,
+    /// Every page from one snapshot: a scene finishing during the export is in neither
+    /// `images` nor `annotations`, never in one only.
+    snapshot: Box<dyn Snapshot>,
     dataset: i64,
     phase: Phase,
     categories: BTreeSet<u32>,
@@ -39,7 +41,6 @@ fn to_json<T: serde::Serialize>(v: &T) -> Result<Vec<u8>, std::io::Error> {
 impl Cursor {
     /// The next chunk of the document, or `None` at its end.
     async fn next_chunk(&mut self) -> Result<Option<Bytes>, std::io::Error> {
-        let store = self.state.store.clone();
         let mut out = Vec::new();
         match &mut self.phase {
             Phase::Start => {
@@ -52,7 +53,8 @@ impl Cursor {
                 };
             }
             Phase::Images { after, first } => {
-                let page = store
+                let page = self
+                    .snapshot
                     .results_page(self.dataset, JobKind::Scene, *after, PAGE)
                     .await
                     .map_err(std::io::Error::other)?;
@@ -76,7 +78,8 @@ impl Cursor {
                 }
             }
             Phase::Annotations { after, first } => {
-                let page = store
+                let page = self
+                    .snapshot
                     .results_page(self.dataset, JobKind::Object, *after, PAGE)
                     .await
                     .map_err(std::io::Error::other)?;
@@ -121,7 +124,7 @@ pub async fn export(
 ) -> Result<Response, ApiError> {
     state.store.dataset(id).await?;
     let cursor = Cursor {
-        state,
+        snapshot: state.store.snapshot().await?,
         dataset: id,
         phase: Phase::Start,
         categories: BTreeSet::new(),

@@ -7,7 +7,7 @@ use sqlx::Row;
 use super::*;
 use crate::{
     Attempt, DatasetCounts, DatasetRow, FailedJob, JobKind, JobState, Reports, Result, ResultRow,
-    SkippedObject, WorkerRow,
+    SkippedObject, Snapshot, WorkerRow,
 };
 
 #[async_trait]
@@ -190,20 +190,22 @@ impl Reports for SqlStore {
         after: i64,
         limit: i64,
     ) -> Result<Vec<ResultRow>> {
-        let text = format!(
-            "SELECT {RESULT_COLUMNS} FROM jobs WHERE dataset_id = $1 AND kind = $2 \
-             AND state = 'succeeded' AND id > $3 ORDER BY id LIMIT $4"
-        );
-        sqlx::query(sqlx::AssertSqlSafe(text))
-            .bind(dataset)
-            .bind(kind.as_str())
-            .bind(after)
-            .bind(limit)
-            .fetch_all(&self.reads)
-            .await?
-            .iter()
-            .map(result_row)
-            .collect()
+        results_page(&self.reads, dataset, kind, after, limit).await
+    }
+
+    async fn snapshot(&self) -> Result<Box<dyn Snapshot>> {
+        let tx = match self.backend {
+            // The snapshot is the transaction's first statement's: every page after it
+            // sees the same committed jobs.
+            Backend::Postgres => {
+                self.reads
+                    .begin_with("BEGIN ISOLATION LEVEL REPEATABLE READ READ ONLY")
+                    .await?
+            }
+            // A WAL read transaction sees the database as of its first read.
+            Backend::Sqlite => self.reads.begin().await?,
+        };
+        Ok(Box::new(SqlSnapshot { tx }))
     }
 
     async fn finished_per_minute(&self, dataset: i64, since_ms: i64) -> Result<Vec<(i64, i64)>> {
@@ -312,5 +314,47 @@ impl Reports for SqlStore {
             .await
             .map_err(StoreError::from)
             .and_then(|rows| pairs(&rows))
+    }
+}
+
+/// Succeeded jobs of `kind` with id > `after`, in id order.
+async fn results_page<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
+    executor: E,
+    dataset: i64,
+    kind: JobKind,
+    after: i64,
+    limit: i64,
+) -> Result<Vec<ResultRow>> {
+    let text = format!(
+        "SELECT {RESULT_COLUMNS} FROM jobs WHERE dataset_id = $1 AND kind = $2 \
+         AND state = 'succeeded' AND id > $3 ORDER BY id LIMIT $4"
+    );
+    sqlx::query(sqlx::AssertSqlSafe(text))
+        .bind(dataset)
+        .bind(kind.as_str())
+        .bind(after)
+        .bind(limit)
+        .fetch_all(executor)
+        .await?
+        .iter()
+        .map(result_row)
+        .collect()
+}
+
+/// One read transaction, held for a long read; rolled back (it wrote nothing) when dropped.
+struct SqlSnapshot {
+    tx: sqlx::Transaction<'static, sqlx::Any>,
+}
+
+#[async_trait]
+impl Snapshot for SqlSnapshot {
+    async fn results_page(
+        &mut self,
+        dataset: i64,
+        kind: JobKind,
+        after: i64,
+        limit: i64,
+    ) -> Result<Vec<ResultRow>> {
+        results_page(&mut *self.tx, dataset, kind, after, limit).await
     }
 }
