@@ -18,6 +18,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use la3d_api::{Client, DatasetState, SubmitDataset};
 use la3d_store::{JobKind, Reports, SqlStore};
 use la3d_testkit::{synth_into, temp_dir};
 use serde_json::Value;
@@ -297,24 +298,14 @@ fn terminate(child: &mut Child) {
     let _ = child.wait();
 }
 
+/// The contract's typed client, and the metrics text beside it.
 struct Api {
+    client: Client,
     http: reqwest::Client,
     base: String,
 }
 
 impl Api {
-    async fn get(&self, path: &str) -> Value {
-        self.http
-            .get(format!("{}{path}", self.base))
-            .bearer_auth(ADMIN)
-            .send()
-            .await
-            .unwrap()
-            .json()
-            .await
-            .unwrap()
-    }
-
     async fn metric(&self, name: &str) -> f64 {
         let text = self
             .http
@@ -472,12 +463,14 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         .args(["--retry-base-ms", "50"]);
     let (mut server, line, _) = start(serve, &dir.join("serve.log"));
     assert!(line.starts_with("listening on "), "{line}");
+    let base = format!("http://10.201.0.2:{PORT}");
     let api = Api {
+        client: Client::new(&base, Some(ADMIN.into())).unwrap(),
         http: reqwest::Client::builder()
             .timeout(Duration::from_secs(30))
             .build()
             .unwrap(),
-        base: format!("http://10.201.0.2:{PORT}"),
+        base,
     };
 
     // The impaired link's cost, measured before any work runs.
@@ -498,25 +491,21 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         impaired * 1e3
     );
 
-    let submitted: Value = api
-        .http
-        .post(format!("{}/v1/datasets", api.base))
-        .bearer_auth(ADMIN)
-        .json(&serde_json::json!({
-            "name": "netns-30",
-            "coco": data.join("instances.json"),
-            "images": data.join("images"),
-            "artifacts": data.join("artifacts"),
-        }))
-        .send()
+    let id = api
+        .client
+        .submit(&SubmitDataset {
+            name: "netns-30".into(),
+            coco: data.join("instances.json").display().to_string(),
+            images: data.join("images").display().to_string(),
+            artifacts: Some(data.join("artifacts").display().to_string()),
+            scene_cache: None,
+            models: None,
+            pipeline: None,
+            selection: None,
+        })
         .await
         .unwrap()
-        .json()
-        .await
-        .unwrap();
-    let id = submitted["id"]
-        .as_i64()
-        .unwrap_or_else(|| panic!("{submitted}"));
+        .id;
 
     let mut workers: Vec<(Child, String, BufReader<ChildStdout>)> = hosts
         .workers
@@ -542,18 +531,16 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         "the first worker to hold a job",
         Duration::from_secs(60),
         || async {
-            api.get("/v1/workers").await["workers"]
-                .as_array()
-                .is_some_and(|ws| {
-                    ws.iter()
-                        .any(|w| w["id"] == victim.as_str() && w["running"].as_i64() > Some(0))
-                })
+            api.client
+                .workers()
+                .await
+                .is_ok_and(|l| l.workers.iter().any(|w| w.id == victim && w.running > 0))
         },
     )
     .await;
     must(&["-n", &hosts.hub, "link", "set", "w1", "down"]);
     let cut = Instant::now();
-    let held_at_cut = api.get("/v1/workers").await;
+    let held_at_cut = api.client.workers().await.unwrap();
     wait_for(
         "the cut worker's lease to be reaped",
         Duration::from_secs(30),
@@ -563,10 +550,14 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     tokio::time::sleep(Duration::from_secs(4 * LEASE_SECONDS).saturating_sub(cut.elapsed())).await;
     must(&["-n", &hosts.hub, "link", "set", "w1", "up"]);
     println!(
-        "partitioned {} for {:.1} s (lease {LEASE_SECONDS} s); workers at the cut: {}",
+        "partitioned {} for {:.1} s (lease {LEASE_SECONDS} s); workers at the cut: {:?}",
         hosts.workers[0],
         cut.elapsed().as_secs_f64(),
-        held_at_cut["workers"]
+        held_at_cut
+            .workers
+            .iter()
+            .map(|w| (w.id.as_str(), w.running))
+            .collect::<Vec<_>>()
     );
 
     // The cut worker's late result comes back after the heal and is refused.
@@ -579,7 +570,12 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     wait_for(
         "the dataset to finish",
         Duration::from_secs(300),
-        || async { api.get(&format!("/v1/datasets/{id}")).await["state"] == "done" },
+        || async {
+            api.client
+                .progress(id)
+                .await
+                .is_ok_and(|p| p.state == DatasetState::Done)
+        },
     )
     .await;
     heal_impairment(impairment, &hosts.hub, &hosts.workers[1], "w2");
@@ -599,25 +595,17 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         "the worker on the bad link still did work"
     );
 
-    let progress = api.get(&format!("/v1/datasets/{id}")).await;
-    assert!(
-        progress["failed"].as_object().is_some_and(|f| f.is_empty()),
-        "{progress}"
-    );
-    let exported = api.get(&format!("/v1/datasets/{id}/export")).await;
-    let unlabelled = api.get(&format!("/v1/datasets/{id}/unlabelled")).await;
+    let progress = api.client.progress(id).await.unwrap();
+    assert!(progress.failed.is_empty(), "{progress:?}");
+    let exported: Value =
+        serde_json::from_slice(&api.client.export_bytes(id).await.unwrap()).unwrap();
+    let unlabelled = api.client.unlabelled(id).await.unwrap();
     let mut accounted: Vec<i64> = exported["annotations"]
         .as_array()
         .unwrap()
         .iter()
         .map(|a| a["coco_annotation_id"].as_i64().unwrap())
-        .chain(
-            unlabelled["objects"]
-                .as_array()
-                .unwrap()
-                .iter()
-                .map(|o| o["annotation_id"].as_i64().unwrap()),
-        )
+        .chain(unlabelled.objects.iter().map(|o| o.annotation_id))
         .collect();
     accounted.sort_unstable();
     let coco: Value =
@@ -642,13 +630,7 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
             assert!(jobs.insert(r.job_id), "job {} has two results", r.job_id);
         }
     }
-    let total: i64 = progress["jobs"]
-        .as_object()
-        .unwrap()
-        .values()
-        .flat_map(|s| s.as_object().unwrap().values())
-        .filter_map(Value::as_i64)
-        .sum();
+    let total: i64 = progress.jobs.values().flat_map(|s| s.values()).sum();
     assert_eq!(jobs.len() as i64, total);
 
     let out = dir.join("label.json");
@@ -671,7 +653,7 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     assert_eq!(without_timings(exported), without_timings(labelled));
     println!(
         "exported {} boxes, each object once; stale results refused: {}, leases reaped: {}",
-        progress["boxes"],
+        progress.boxes,
         api.metric("la3d_stale_results_total").await,
         api.metric("la3d_lease_expiries_total").await
     );

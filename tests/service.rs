@@ -10,6 +10,7 @@ use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use la3d_api::{Client, DatasetState, SubmitDataset};
 use la3d_store::{Backend, JobKind, Reports, SqlStore};
 use serde_json::Value;
 
@@ -73,10 +74,6 @@ fn worker(base: &str) -> (Child, String) {
     (child, id)
 }
 
-async fn get(url: &str) -> Value {
-    reqwest::get(url).await.unwrap().json().await.unwrap()
-}
-
 async fn wait_for<F, Fut>(what: &str, timeout: Duration, mut ready: F)
 where
     F: FnMut() -> Fut,
@@ -138,22 +135,22 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
             .args(["--lease-seconds", "2", "--retry-base-ms", "50"]),
     );
     let base = line.strip_prefix("listening on ").unwrap().to_string();
-    let submitted: Value = reqwest::Client::new()
-        .post(format!("{base}/v1/datasets"))
-        .json(&serde_json::json!({
-            "name": "synthetic-30",
-            "coco": data.join("instances.json"),
-            "images": data.join("images"),
-            "artifacts": data.join("artifacts"),
-        }))
-        .send()
-        .await
-        .unwrap()
-        .json()
+    // The admin's side through the contract's typed client.
+    let api = Client::new(&base, None).unwrap();
+    let submitted = api
+        .submit(&SubmitDataset {
+            name: "synthetic-30".into(),
+            coco: data.join("instances.json").display().to_string(),
+            images: data.join("images").display().to_string(),
+            artifacts: Some(data.join("artifacts").display().to_string()),
+            scene_cache: None,
+            models: None,
+            pipeline: None,
+            selection: None,
+        })
         .await
         .unwrap();
-    let id = submitted["id"].as_i64().unwrap();
-    let progress_url = format!("{base}/v1/datasets/{id}");
+    let id = submitted.id;
     let mut workers: Vec<(Child, String)> = (0..3).map(|_| worker(&base)).collect();
 
     // SIGKILL the first worker while it holds jobs.
@@ -162,11 +159,12 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
         "the first worker to hold a job",
         Duration::from_secs(60),
         || async {
-            get(&format!("{base}/v1/workers")).await["workers"]
-                .as_array()
+            api.workers()
+                .await
                 .unwrap()
+                .workers
                 .iter()
-                .any(|w| w["id"] == victim.as_str() && w["running"].as_i64() > Some(0))
+                .any(|w| w.id == victim && w.running > 0)
         },
     )
     .await;
@@ -179,13 +177,13 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
     wait_for(
         "the dataset to finish",
         Duration::from_secs(300),
-        || async { get(&progress_url).await["state"] == "done" },
+        || async { api.progress(id).await.unwrap().state == DatasetState::Done },
     )
     .await;
     for (child, _) in workers.iter_mut().skip(1) {
         terminate(child);
     }
-    let p = get(&progress_url).await;
+    let p = api.progress(id).await.unwrap();
     let metrics = reqwest::get(format!("{base}/metrics"))
         .await
         .unwrap()
@@ -202,24 +200,20 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
         expiries >= 1,
         "the killed worker's leases were reaped:\n{metrics}"
     );
-    assert!(p["jobs"]["object"]["blocked"].is_null() && p["jobs"]["object"]["available"].is_null());
-    assert!(p["failed"].as_object().unwrap().is_empty(), "{p}");
+    let objects = &p.jobs["object"];
+    assert!(!objects.contains_key("blocked") && !objects.contains_key("available"));
+    assert!(p.failed.is_empty(), "{p:?}");
 
     // Every object: exactly one box or one recorded reason.
-    let exported: Value = get(&format!("{base}/v1/datasets/{id}/export")).await;
-    let unlabelled = get(&format!("{base}/v1/datasets/{id}/unlabelled")).await;
+    let exported: Value = serde_json::from_slice(&api.export_bytes(id).await.unwrap()).unwrap();
+    let unlabelled = api.unlabelled(id).await.unwrap();
     let boxed: Vec<i64> = exported["annotations"]
         .as_array()
         .unwrap()
         .iter()
         .map(|a| a["coco_annotation_id"].as_i64().unwrap())
         .collect();
-    let reasons: Vec<i64> = unlabelled["objects"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|o| o["annotation_id"].as_i64().unwrap())
-        .collect();
+    let reasons: Vec<i64> = unlabelled.objects.iter().map(|o| o.annotation_id).collect();
     let coco: Value =
         serde_json::from_slice(&std::fs::read(data.join("instances.json")).unwrap()).unwrap();
     let all: BTreeSet<i64> = coco["annotations"]
@@ -236,7 +230,7 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
         all.iter().copied().collect::<Vec<_>>(),
         "each object once"
     );
-    assert_eq!(boxed.len() as i64, p["boxes"].as_i64().unwrap());
+    assert_eq!(boxed.len() as i64, p.boxes);
 
     // No job was done twice: one succeeded result per job in the store.
     let store = SqlStore::connect(&db).await.unwrap();
@@ -247,13 +241,7 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
             assert!(ids.insert(r.job_id));
         }
     }
-    let total_jobs: i64 = p["jobs"]
-        .as_object()
-        .unwrap()
-        .values()
-        .flat_map(|s| s.as_object().unwrap().values())
-        .map(|n| n.as_i64().unwrap())
-        .sum();
+    let total_jobs: i64 = p.jobs.values().flat_map(|s| s.values()).sum();
     assert_eq!(ids.len() as i64, total_jobs);
 
     let labelled = label_into(&data, &dir.join("label.json"));
