@@ -26,6 +26,10 @@ pub struct Args {
     /// Bearer token of workers (required beyond loopback).
     #[arg(long, env = "LA3D_WORKER_TOKEN", hide_env_values = true)]
     worker_token: Option<String>,
+    /// Bearer token of annotators: they read datasets and review them (no submitting,
+    /// cancelling or retrying).
+    #[arg(long, env = "LA3D_ANNOTATOR_TOKEN", hide_env_values = true)]
+    annotator_token: Option<String>,
     /// Lease of a claimed job without heartbeats, seconds.
     #[arg(long, env = "LA3D_LEASE_SECONDS", default_value_t = 30.0)]
     lease_seconds: f64,
@@ -81,6 +85,7 @@ pub fn config_from(args: &Args) -> Result<Config> {
         data_roots,
         admin_token: args.admin_token.clone().filter(|t| !t.is_empty()),
         worker_token: args.worker_token.clone().filter(|t| !t.is_empty()),
+        annotator_token: args.annotator_token.clone().filter(|t| !t.is_empty()),
         reap_interval_ms: (lease_ms / 4).clamp(50, 5_000) as u64,
         models: la3d_models::ModelCatalogue::from_entries(&args.models)?,
         allowed_hosts: allowed_hosts(&args.listen, &args.allowed_hosts),

@@ -9,6 +9,7 @@ use reqwest::Method;
 use serde::de::DeserializeOwned;
 use serde::Serialize;
 
+use crate::review::*;
 use crate::wire::*;
 use crate::ErrorDetail;
 
@@ -252,6 +253,72 @@ impl Client {
 
     pub async fn workers(&self) -> Result<WorkerList> {
         self.get("/v1/workers").await
+    }
+
+    // The review (admins open it; annotators and admins do the rest).
+
+    /// Opens the dataset for review (again: adds what finished since); images added.
+    pub async fn open_review(&self, dataset: i64) -> Result<Changed> {
+        self.post(&format!("/v1/datasets/{dataset}/review"), Some(&EMPTY))
+            .await
+    }
+
+    pub async fn claim_review(
+        &self,
+        dataset: i64,
+        body: &ReviewClaimBody,
+    ) -> Result<ReviewClaimed> {
+        self.post(&format!("/v1/datasets/{dataset}/review/claim"), Some(body))
+            .await
+    }
+
+    pub async fn review_image(&self, dataset: i64, image: i64) -> Result<ImageReview> {
+        self.get(&format!("/v1/datasets/{dataset}/review/images/{image}"))
+            .await
+    }
+
+    pub async fn renew_review(
+        &self,
+        dataset: i64,
+        image: i64,
+        token: &str,
+    ) -> Result<HeartbeatAnswer> {
+        let body = ReviewLeaseBody {
+            token: token.to_string(),
+        };
+        self.post(
+            &format!("/v1/datasets/{dataset}/review/images/{image}/renew"),
+            Some(&body),
+        )
+        .await
+    }
+
+    pub async fn change_review(
+        &self,
+        dataset: i64,
+        image: i64,
+        body: &ReviewChangeBody,
+    ) -> Result<ImageReview> {
+        self.post(
+            &format!("/v1/datasets/{dataset}/review/images/{image}/changes"),
+            Some(body),
+        )
+        .await
+    }
+
+    pub async fn submit_review(
+        &self,
+        dataset: i64,
+        image: i64,
+        body: &ReviewSubmitBody,
+    ) -> Result<()> {
+        self.send(
+            Method::POST,
+            &format!("/v1/datasets/{dataset}/review/images/{image}/submit"),
+            Some(body),
+        )
+        .await
+        .map(|_| ())
     }
 
     // Workers.

@@ -13,6 +13,7 @@
 
 #[cfg(feature = "client")]
 pub mod client;
+pub mod review;
 pub mod wire;
 
 use std::collections::BTreeMap;
@@ -22,6 +23,7 @@ use utoipa::ToSchema;
 
 #[cfg(feature = "client")]
 pub use client::{Client, ClientError};
+pub use review::*;
 pub use wire::*;
 
 /// What a job does.

@@ -19,6 +19,7 @@
 
 pub mod affine_points;
 pub mod box3d;
+pub mod box_edit;
 pub mod boxfit;
 pub mod camera;
 pub mod depth_scale;

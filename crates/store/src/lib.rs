@@ -16,6 +16,7 @@
     deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
 )]
 
+pub mod review;
 mod sql;
 #[cfg(feature = "testing")]
 pub mod testing;
@@ -40,6 +41,16 @@ pub enum StoreError {
     Database(#[from] sqlx::Error),
     #[error("job {job} is not running under this lease (it was reaped, cancelled or finished)")]
     LeaseLost { job: i64 },
+    #[error("image {image} is not held under this lease (it ran out, or the image was submitted)")]
+    ReviewLeaseLost { image: i64 },
+    #[error(
+        "image {image} is at version {current}, not {given}: reload it (another change came first)"
+    )]
+    StaleVersion {
+        image: i64,
+        given: i64,
+        current: i64,
+    },
     #[error("{what} {id} not found")]
     NotFound { what: &'static str, id: i64 },
     #[error(
@@ -388,10 +399,11 @@ pub trait Snapshot: Send {
     ) -> Result<Vec<ResultRow>>;
 }
 
-/// A whole store: the queue and its reports. The coordinator holds one as `dyn Store`.
-pub trait Store: Queue + Reports {}
+/// A whole store: the queue, its reports and the review. The coordinator holds one as
+/// `dyn Store`.
+pub trait Store: Queue + Reports + review::Review {}
 
-impl<T: Queue + Reports> Store for T {}
+impl<T: Queue + Reports + review::Review> Store for T {}
 
 /// A fresh random lease token (128 bits, hex).
 pub fn new_token() -> String {

@@ -4,6 +4,9 @@
 use std::collections::BTreeSet;
 use std::sync::Arc;
 
+use la3d_store::review::{
+    BoxState, ClaimOrder, NewReviewBox, NewReviewImage, Review, ReviewTarget, ReviewWrite,
+};
 use la3d_store::testing::fresh_url;
 use la3d_store::{
     Backend, ClaimRequest, ErrorDetail, FailOutcome, HeartbeatReply, JobKind, JobSuccess,
@@ -866,6 +869,238 @@ async fn a_snapshot_reads_every_page_as_of_one_moment(store: SqlStore) {
     );
 }
 
+/// An image with two boxes and a boxless annotation, entered into the review.
+async fn reviewed_dataset(store: &SqlStore) -> i64 {
+    let id = store
+        .create_dataset(&dataset("review", 2, 1), 0)
+        .await
+        .unwrap()
+        .id;
+    let boxed = |score: f64| {
+        json!({"center_cam": [0.0, 0.0, 5.0], "dimensions": [1.0, 1.0, 1.0],
+        "R_cam": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], "score": score, "category_name": "chair"})
+    };
+    let images = vec![
+        NewReviewImage {
+            image_id: 1000,
+            min_score: Some(0.7),
+            category: Some("chair".into()),
+            boxes: vec![NewReviewBox {
+                annotation_id: 1,
+                pseudo: Some(boxed(0.7)),
+                score: Some(0.7),
+                category_name: "chair".into(),
+            }],
+        },
+        NewReviewImage {
+            image_id: 1001,
+            min_score: Some(0.2),
+            category: Some("chair".into()),
+            boxes: vec![
+                NewReviewBox {
+                    annotation_id: 2,
+                    pseudo: Some(boxed(0.2)),
+                    score: Some(0.2),
+                    category_name: "chair".into(),
+                },
+                NewReviewBox {
+                    annotation_id: 3,
+                    pseudo: None,
+                    score: None,
+                    category_name: "".into(),
+                },
+            ],
+        },
+    ];
+    assert_eq!(store.open_review(id, &images).await.unwrap(), 2);
+    // Opening again adds nothing and changes nothing.
+    assert_eq!(store.open_review(id, &images).await.unwrap(), 0);
+    id
+}
+
+fn edited(status: &str, x: f64) -> BoxState {
+    BoxState {
+        status: status.into(),
+        current: Some(
+            json!({"center_cam": [x, 0.0, 5.0], "dimensions": [1.0, 1.0, 1.0],
+            "R_cam": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]}),
+        ),
+        reason: None,
+        annotator: Some("ann".into()),
+        edits: 1,
+    }
+}
+
+/// Images are leased one annotator at a time, lowest score first; a lapsed lease frees the
+/// image; each change needs the live lease and the current version (else 409, nothing
+/// changes); undo and redo walk the history; submit ends the lease.
+async fn review_leases_versions_undo_and_redo(store: SqlStore) {
+    let id = reviewed_dataset(&store).await;
+    let first = store
+        .claim_review(id, "ann", ClaimOrder::Score, 1000, 10)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(first.image_id, 1001, "lowest score first");
+    let second = store
+        .claim_review(id, "bob", ClaimOrder::Score, 1000, 10)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(second.image_id, 1000, "never the image another holds");
+    assert!(store
+        .claim_review(id, "carl", ClaimOrder::Score, 1000, 10)
+        .await
+        .unwrap()
+        .is_none());
+    let token = first.lease_token.clone().unwrap();
+    let write = |version: i64, now_ms: i64| ReviewWrite {
+        dataset: id,
+        image: 1001,
+        token: &token,
+        version,
+        annotator: "ann",
+        now_ms,
+    };
+    let target = |x: f64| ReviewTarget::Box {
+        annotation_id: 2,
+        after: edited("refined", x),
+    };
+    let v1 = store
+        .change_review(&write(0, 20), &target(0.5))
+        .await
+        .unwrap();
+    assert_eq!(v1, 1);
+    // A stale page: refused, nothing changed.
+    let stale = store.change_review(&write(0, 21), &target(9.0)).await;
+    assert!(
+        matches!(stale, Err(StoreError::StaleVersion { current: 1, .. })),
+        "{stale:?}"
+    );
+    // A wrong token: refused.
+    let wrong = ReviewWrite {
+        token: "nope",
+        ..write(1, 21)
+    };
+    assert!(matches!(
+        store.change_review(&wrong, &target(9.0)).await,
+        Err(StoreError::ReviewLeaseLost { .. })
+    ));
+    let v2 = store
+        .change_review(&write(1, 22), &target(0.7))
+        .await
+        .unwrap();
+    let v3 = store
+        .change_review(
+            &write(v2, 23),
+            &ReviewTarget::Image {
+                discarded: Some("wrong_geometry".into()),
+            },
+        )
+        .await
+        .unwrap();
+    let r = store.review_image(id, 1001).await.unwrap();
+    assert_eq!(
+        (r.image.version, r.image.discarded.as_deref()),
+        (3, Some("wrong_geometry"))
+    );
+    assert!(r.can_undo && !r.can_redo);
+    let x = |r: &la3d_store::review::ReviewImage| {
+        r.boxes[0].state.current.as_ref().unwrap()["center_cam"][0]
+            .as_f64()
+            .unwrap()
+    };
+    assert_eq!(x(&r), 0.7);
+    // Undo twice: the discard, then the second edit.
+    let v4 = store.undo_review(&write(v3, 24), false).await.unwrap();
+    let v5 = store.undo_review(&write(v4, 25), false).await.unwrap();
+    let r = store.review_image(id, 1001).await.unwrap();
+    assert_eq!((r.image.discarded.as_deref(), x(&r)), (None, 0.5));
+    assert!(r.can_undo && r.can_redo);
+    // Redo brings back the second edit.
+    let v6 = store.undo_review(&write(v5, 26), true).await.unwrap();
+    let r = store.review_image(id, 1001).await.unwrap();
+    assert_eq!(x(&r), 0.7);
+    // A new change clears what is left to redo (the discard).
+    let v7 = store
+        .change_review(&write(v6, 27), &target(0.9))
+        .await
+        .unwrap();
+    let r = store.review_image(id, 1001).await.unwrap();
+    assert!(!r.can_redo);
+    assert_eq!(
+        store.undo_review(&write(v7, 28), true).await.unwrap(),
+        v7,
+        "nothing to redo"
+    );
+    // Every change is an event, with what was before and after.
+    let events = store.review_events(id).await.unwrap();
+    let actions: Vec<&str> = events.iter().map(|e| e.action.as_str()).collect();
+    assert_eq!(
+        actions,
+        ["refined", "refined", "discard", "undo", "undo", "redo", "refined"]
+    );
+    assert_eq!(
+        events[1].before.as_ref().unwrap()["box"]["center_cam"][0],
+        0.5
+    );
+    assert_eq!(
+        events[1].after.as_ref().unwrap()["box"]["center_cam"][0],
+        0.7
+    );
+    // The lease runs out: another annotator gets the image, the first is refused.
+    let taken = store
+        .claim_review(id, "carl", ClaimOrder::Score, 1000, 2000)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(taken.image_id, 1001);
+    assert!(matches!(
+        store.change_review(&write(v7, 2001), &target(1.0)).await,
+        Err(StoreError::ReviewLeaseLost { .. })
+    ));
+    let carl = taken.lease_token.unwrap();
+    let carl_write = ReviewWrite {
+        dataset: id,
+        image: 1001,
+        token: &carl,
+        version: v7,
+        annotator: "carl",
+        now_ms: 2001,
+    };
+    assert_eq!(
+        store
+            .renew_review(id, 1001, &carl, 1000, 2500)
+            .await
+            .unwrap(),
+        3500
+    );
+    store.submit_review(&carl_write, 40_000).await.unwrap();
+    let (images, boxes) = store.review_rows(id).await.unwrap();
+    let done = images.iter().find(|i| i.image_id == 1001).unwrap();
+    assert_eq!(
+        (
+            done.state.as_str(),
+            done.time_ms,
+            done.lease_token.as_deref()
+        ),
+        ("done", 40_000, None)
+    );
+    assert_eq!(boxes.len(), 3);
+    // Bob's lease lapsed too: his image comes back; the submitted one never does.
+    let next = store
+        .claim_review(id, "carl", ClaimOrder::Score, 1000, 2600)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(next.image_id, 1000);
+    assert!(store
+        .claim_review(id, "dan", ClaimOrder::Score, 1000, 2700)
+        .await
+        .unwrap()
+        .is_none());
+}
+
 macro_rules! conformance {
     ($($case:ident),* $(,)?) => {
         mod sqlite {
@@ -917,6 +1152,7 @@ conformance!(
     retrying_one_reason_brings_back_what_it_depends_on,
     scores_minutes_and_images_are_queryable,
     a_snapshot_reads_every_page_as_of_one_moment,
+    review_leases_versions_undo_and_redo,
 );
 
 #[test]

@@ -73,8 +73,12 @@ where
 pub enum Audience {
     /// Health, readiness and metrics: open, for probes and scrapers.
     Public,
-    /// Submitters and admins: datasets, their progress, failures and labels.
-    Datasets,
+    /// Admins and annotators: reading datasets, their progress, failures and labels.
+    DatasetReads,
+    /// Admins: submitting, retrying, cancelling, resuming, opening a review.
+    DatasetWrites,
+    /// Admins and annotators: the review's leases and changes.
+    Review,
     /// Admins: the cluster's workers.
     Operations,
     /// Workers: claim, heartbeat, complete, fail.
@@ -93,20 +97,35 @@ pub fn groups() -> Vec<(Audience, OpenApiRouter<SharedState>)> {
                 .routes(routes!(crate::metrics::metrics)),
         ),
         (
-            Audience::Datasets,
+            Audience::DatasetReads,
             OpenApiRouter::new()
-                .routes(routes!(submit, list_datasets))
+                .routes(routes!(list_datasets))
                 .routes(routes!(dataset))
                 .routes(routes!(failures))
                 .routes(routes!(skipped))
                 .routes(routes!(unlabelled))
-                .routes(routes!(retry_failed))
-                .routes(routes!(cancel))
-                .routes(routes!(resume))
                 .routes(routes!(crate::export::export))
                 .routes(routes!(throughput))
                 .routes(routes!(worst))
                 .routes(routes!(crate::pictures::overlay)),
+        ),
+        (
+            Audience::DatasetWrites,
+            OpenApiRouter::new()
+                .routes(routes!(submit))
+                .routes(routes!(retry_failed))
+                .routes(routes!(cancel))
+                .routes(routes!(resume))
+                .routes(routes!(crate::review::open)),
+        ),
+        (
+            Audience::Review,
+            OpenApiRouter::new()
+                .routes(routes!(crate::review::claim))
+                .routes(routes!(crate::review::image))
+                .routes(routes!(crate::review::renew))
+                .routes(routes!(crate::review::change))
+                .routes(routes!(crate::review::submit)),
         ),
         (
             Audience::Operations,
@@ -136,8 +155,11 @@ pub fn router(state: &SharedState) -> Router<SharedState> {
         let (routes, _) = group.split_for_parts();
         let routes = match audience {
             Audience::Public => routes,
-            Audience::Datasets | Audience::Operations => {
+            Audience::DatasetWrites | Audience::Operations => {
                 routes.route_layer(from_fn_with_state(state.clone(), crate::admins_only))
+            }
+            Audience::DatasetReads | Audience::Review => {
+                routes.route_layer(from_fn_with_state(state.clone(), crate::readers_only))
             }
             Audience::Jobs => {
                 routes.route_layer(from_fn_with_state(state.clone(), crate::workers_only))

@@ -15,6 +15,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod pictures;
 pub mod progress;
+pub mod review;
 pub mod submit;
 pub mod telemetry;
 #[cfg(feature = "testing")]
@@ -49,6 +50,9 @@ pub struct Config {
     pub admin_token: Option<String>,
     /// Bearer token of workers.
     pub worker_token: Option<String>,
+    /// Bearer token of annotators: they read datasets and review them, and nothing else
+    /// (no submitting, cancelling or retrying).
+    pub annotator_token: Option<String>,
     /// Largest request body accepted, bytes.
     pub body_limit: usize,
     /// How often this coordinator reaps expired leases.
@@ -97,6 +101,7 @@ impl Default for Config {
             data_roots: Vec::new(),
             admin_token: None,
             worker_token: None,
+            annotator_token: None,
             body_limit: 16 << 20,
             reap_interval_ms: 1_000,
             models: la3d_models::ModelCatalogue::default(),
@@ -178,8 +183,11 @@ impl ApiError {
 impl From<StoreError> for ApiError {
     fn from(e: StoreError) -> Self {
         match e {
-            StoreError::LeaseLost { .. } => {
+            StoreError::LeaseLost { .. } | StoreError::ReviewLeaseLost { .. } => {
                 Self::new(StatusCode::CONFLICT, "lease_lost", e.to_string())
+            }
+            StoreError::StaleVersion { .. } => {
+                Self::new(StatusCode::CONFLICT, "stale_version", e.to_string())
             }
             StoreError::NotFound { .. } => {
                 Self::new(StatusCode::NOT_FOUND, "not_found", e.to_string())
@@ -229,6 +237,18 @@ pub fn now_ms() -> i64 {
 enum Role {
     Admin,
     Worker,
+    Annotator,
+}
+
+/// What a route needs.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Needs {
+    /// The admin token.
+    Admin,
+    /// The worker token (or the admin's).
+    Worker,
+    /// The annotator token (or the admin's): reading datasets and reviewing them.
+    Reader,
 }
 
 /// The admin token's routes (datasets, operations), attached to their groups by
@@ -238,7 +258,16 @@ pub async fn admins_only(
     request: Request<axum::body::Body>,
     next: Next,
 ) -> Response {
-    authorize(&state, Role::Admin, request, next).await
+    authorize(&state, Needs::Admin, request, next).await
+}
+
+/// Routes annotators share with admins: reading datasets, and the review.
+pub async fn readers_only(
+    axum::extract::State(state): axum::extract::State<SharedState>,
+    request: Request<axum::body::Body>,
+    next: Next,
+) -> Response {
+    authorize(&state, Needs::Reader, request, next).await
 }
 
 /// The worker token's routes (jobs); the admin token opens them too.
@@ -247,24 +276,26 @@ pub async fn workers_only(
     request: Request<axum::body::Body>,
     next: Next,
 ) -> Response {
-    authorize(&state, Role::Worker, request, next).await
+    authorize(&state, Needs::Worker, request, next).await
 }
 
 /// Bearer-token check for a route that needs `needed`. Each role is enforced on its own: a
 /// route is open only when its role has no token.
 async fn authorize(
     state: &AppState,
-    needed: Role,
+    needed: Needs,
     request: Request<axum::body::Body>,
     next: Next,
 ) -> Response {
-    let (admin, worker) = (
+    let (admin, worker, annotator) = (
         state.config.admin_token.as_deref(),
         state.config.worker_token.as_deref(),
+        state.config.annotator_token.as_deref(),
     );
     let open = match needed {
-        Role::Admin => admin.is_none(),
-        Role::Worker => worker.is_none() && admin.is_none(),
+        Needs::Admin => admin.is_none(),
+        Needs::Worker => worker.is_none() && admin.is_none(),
+        Needs::Reader => annotator.is_none() && admin.is_none(),
     };
     if open {
         return next.run(request).await;
@@ -277,8 +308,15 @@ async fn authorize(
     let role = match given {
         Some(t) if admin.is_some_and(|a| same_token(t, a)) => Some(Role::Admin),
         Some(t) if worker.is_some_and(|w| same_token(t, w)) => Some(Role::Worker),
+        Some(t) if annotator.is_some_and(|w| same_token(t, w)) => Some(Role::Annotator),
         _ => None,
     };
+    let allowed = matches!(
+        (needed, role),
+        (_, Some(Role::Admin))
+            | (Needs::Worker, Some(Role::Worker))
+            | (Needs::Reader, Some(Role::Annotator))
+    );
     match role {
         None => ApiError::new(
             StatusCode::UNAUTHORIZED,
@@ -286,13 +324,13 @@ async fn authorize(
             "a valid bearer token is required".into(),
         )
         .into_response(),
-        Some(Role::Worker) if needed == Role::Admin => ApiError::new(
+        Some(_) if allowed => next.run(request).await,
+        Some(_) => ApiError::new(
             StatusCode::FORBIDDEN,
             "forbidden",
-            "the worker token cannot do this".into(),
+            "this token's role cannot do this".into(),
         )
         .into_response(),
-        Some(_) => next.run(request).await,
     }
 }
 

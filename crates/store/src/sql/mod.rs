@@ -31,6 +31,10 @@ const MIGRATIONS_SQLITE: &[(i64, &str)] = &[
         2,
         include_str!("../../../../migrations/sqlite/0002_job_checks.sql"),
     ),
+    (
+        3,
+        include_str!("../../../../migrations/sqlite/0003_review.sql"),
+    ),
 ];
 const MIGRATIONS_POSTGRES: &[(i64, &str)] = &[
     (
@@ -40,6 +44,10 @@ const MIGRATIONS_POSTGRES: &[(i64, &str)] = &[
     (
         2,
         include_str!("../../../../migrations/postgres/0002_job_checks.sql"),
+    ),
+    (
+        3,
+        include_str!("../../../../migrations/postgres/0003_review.sql"),
     ),
 ];
 
@@ -341,3 +349,4 @@ const DATASET_COLUMNS: &str = "id, name, spec, cancelled, images_total, objects_
 // The job lifecycle (the `Queue` side) and what is reported (the read-only `Reports` side).
 mod queue;
 mod reports;
+mod review;

@@ -1,0 +1,191 @@
+//! The review's bodies: people refining a dataset's boxes, image by image, under a lease,
+//! each change naming the image's version (a stale page gets 409, never a lost update).
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+/// Which image an annotator gets next.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ReviewOrder {
+    /// The image whose worst box scored lowest first: what most likely needs a person.
+    #[default]
+    Score,
+    /// By its boxes' category, then score.
+    Category,
+    /// By COCO image id.
+    Image,
+}
+
+/// Where a box stands in the review.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum BoxStatus {
+    /// As the pipeline made it; nobody has looked yet.
+    Pseudo,
+    /// Looked at and kept unchanged.
+    Accepted,
+    /// Changed by a person.
+    Refined,
+    /// Not an object to label (see the reason).
+    Rejected,
+    /// Drawn by a person for an annotation the pipeline gave no box.
+    Added,
+}
+
+/// Why a box is rejected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum RejectReason {
+    /// A mirror's, window's or screen's image of an object.
+    Reflection,
+    /// A poster, a symbol, a picture of the object.
+    Depiction,
+    /// The reconstruction or its alignment is wrong beyond fixing.
+    BadReconstruction,
+    NotAnObject,
+    Other,
+}
+
+/// Why a whole image is left out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DiscardReason {
+    /// The relative geometry of the scene is wrong.
+    WrongGeometry,
+    NoValidObject,
+}
+
+/// A box as Omni3D writes it: centre in the camera frame (metres), `[w, h, l]` (metres),
+/// `R_cam` (object to camera, rows).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CameraBox {
+    pub center_cam: [f64; 3],
+    pub dimensions: [f64; 3],
+    #[serde(rename = "R_cam")]
+    pub r_cam: [[f64; 3]; 3],
+}
+
+/// One change to an image under review.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(tag = "action", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ReviewChange {
+    /// Keep the box as it is.
+    Accept { annotation_id: i64 },
+    /// The box, changed (the page applies the edit; the server checks it is a box).
+    Edit {
+        annotation_id: i64,
+        #[serde(rename = "box")]
+        new_box: CameraBox,
+    },
+    Reject {
+        annotation_id: i64,
+        reason: RejectReason,
+        /// Free text, for `other` above all.
+        #[serde(default)]
+        text: Option<String>,
+    },
+    /// A box for an annotation of this image that has none.
+    Add {
+        annotation_id: i64,
+        #[serde(rename = "box")]
+        new_box: CameraBox,
+    },
+    /// Leave the whole image out.
+    Discard { reason: DiscardReason },
+    /// Take the image back in after a discard.
+    Restore,
+    /// Take back the latest change still in force.
+    Undo,
+    /// Put back the latest change undone, if nothing changed since.
+    Redo,
+}
+
+/// `POST /v1/datasets/{id}/review/claim`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReviewClaimBody {
+    /// Who is reviewing (recorded with every change).
+    pub annotator: String,
+    #[serde(default)]
+    pub order: ReviewOrder,
+}
+
+/// What a lease on an image needs to name.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReviewLeaseBody {
+    pub token: String,
+}
+
+/// `POST /v1/datasets/{id}/review/images/{image}/changes`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReviewChangeBody {
+    pub token: String,
+    /// The image's version the page showed; another is 409.
+    pub version: i64,
+    pub change: ReviewChange,
+}
+
+/// `POST /v1/datasets/{id}/review/images/{image}/submit`: done with the image.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ReviewSubmitBody {
+    pub token: String,
+    pub version: i64,
+    /// Time the annotator spent on the image, milliseconds.
+    #[serde(default)]
+    pub time_ms: i64,
+}
+
+/// An image's state in the review.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ReviewImageState {
+    Open,
+    Held,
+    Done,
+}
+
+/// A box in the review, with where it came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ReviewedBox {
+    pub annotation_id: i64,
+    pub status: BoxStatus,
+    /// The box now (none for an annotation without one yet).
+    #[serde(rename = "box")]
+    pub current: Option<CameraBox>,
+    /// The pipeline's box, as it was.
+    pub pseudo: Option<CameraBox>,
+    pub score: Option<f64>,
+    pub category_name: String,
+    #[serde(default)]
+    pub reason: Option<String>,
+    pub annotator: Option<String>,
+    pub edits: i64,
+}
+
+/// An image under review, as the page shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ImageReview {
+    pub dataset: i64,
+    pub image_id: i64,
+    pub state: ReviewImageState,
+    pub version: i64,
+    pub holder: Option<String>,
+    /// Given only in the answer to the claim that made the lease.
+    pub lease_token: Option<String>,
+    pub lease_expires_ms: Option<i64>,
+    pub discarded: Option<DiscardReason>,
+    pub boxes: Vec<ReviewedBox>,
+    pub can_undo: bool,
+    pub can_redo: bool,
+}
+
+/// The review's answer to a claim: an image, or none left.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ReviewClaimed {
+    pub image: Option<ImageReview>,
+}

@@ -1,0 +1,437 @@
+//! The review: people refining a dataset's pseudo labels into a benchmark, in the same
+//! store as the labelling. An admin opens a dataset for review; annotators claim images
+//! (leased like jobs, renewed while the page is open), change their boxes under the image's
+//! version, undo and redo, and submit; the refined export and the report read the result.
+
+use axum::extract::State;
+use axum::http::StatusCode;
+use axum::Json;
+use la3d_api::{
+    BoxStatus, CameraBox, DiscardReason, ImageReview, ReviewChange, ReviewChangeBody,
+    ReviewClaimBody, ReviewClaimed, ReviewImageState, ReviewLeaseBody, ReviewOrder,
+    ReviewSubmitBody, ReviewedBox,
+};
+use la3d_geometry::{Box3D, Point3, Rotation3};
+use la3d_pipeline::jobs::ObjectOutcome;
+use la3d_store::review::{
+    BoxState, ClaimOrder, NewReviewBox, NewReviewImage, ReviewImage, ReviewTarget, ReviewWrite,
+};
+use la3d_store::JobKind;
+
+use crate::api::{ApiJson, ApiPath};
+use crate::{now_ms, ApiError, SharedState};
+
+/// How long a claimed image stays with its annotator without a renewal.
+pub const REVIEW_LEASE_MS: i64 = 120_000;
+
+/// The box of a labelled annotation, as the review keeps it.
+fn camera_box(a: &la3d_formats::coco3d::Annotation) -> Option<CameraBox> {
+    Some(CameraBox {
+        center_cam: a.center_cam?,
+        dimensions: a.dimensions?,
+        r_cam: a.R_cam?,
+    })
+}
+
+/// A camera box as a valid box: finite, positive dimensions, `R_cam` a rotation.
+pub fn checked_box(b: &CameraBox) -> Result<Box3D, ApiError> {
+    let m = la3d_geometry::Matrix3::from_fn(|i, j| b.r_cam[i][j]);
+    let orthonormal = (m.transpose() * m - la3d_geometry::Matrix3::identity()).norm() < 1e-6
+        && (m.determinant() - 1.0).abs() < 1e-6;
+    if !orthonormal {
+        return Err(ApiError::bad_request(
+            "field `box.R_cam`: not a rotation (orthonormal, determinant 1)".into(),
+        ));
+    }
+    let [x, y, z] = b.center_cam;
+    Box3D::new(
+        Point3::new(x, y, z),
+        b.dimensions,
+        Rotation3::from_matrix_unchecked(m),
+    )
+    .map_err(|e| ApiError::bad_request(format!("field `box`: {e}")))
+}
+
+fn status_name(s: BoxStatus) -> &'static str {
+    match s {
+        BoxStatus::Pseudo => "pseudo",
+        BoxStatus::Accepted => "accepted",
+        BoxStatus::Refined => "refined",
+        BoxStatus::Rejected => "rejected",
+        BoxStatus::Added => "added",
+    }
+}
+
+fn status_of(text: &str) -> Result<BoxStatus, ApiError> {
+    serde_json::from_value(serde_json::Value::String(text.into()))
+        .map_err(|_| ApiError::internal(format!("stored box status {text:?} is not one")))
+}
+
+fn decode<T: serde::de::DeserializeOwned>(
+    what: &str,
+    v: &Option<serde_json::Value>,
+) -> Result<Option<T>, ApiError> {
+    v.clone()
+        .map(serde_json::from_value)
+        .transpose()
+        .map_err(|e| ApiError::internal(format!("stored {what}: {e}")))
+}
+
+/// The page's view of an image's review.
+fn view(dataset: i64, r: &ReviewImage, token: Option<String>) -> Result<ImageReview, ApiError> {
+    let state = match r.image.state.as_str() {
+        "open" => ReviewImageState::Open,
+        "held" => ReviewImageState::Held,
+        _ => ReviewImageState::Done,
+    };
+    let discarded = r
+        .image
+        .discarded
+        .as_deref()
+        .map(|d| {
+            serde_json::from_value::<DiscardReason>(serde_json::Value::String(d.into()))
+                .map_err(|_| ApiError::internal(format!("stored discard reason {d:?}")))
+        })
+        .transpose()?;
+    let boxes = r
+        .boxes
+        .iter()
+        .map(|b| {
+            Ok(ReviewedBox {
+                annotation_id: b.annotation_id,
+                status: status_of(&b.state.status)?,
+                current: decode("box", &b.state.current)?,
+                pseudo: decode("pseudo box", &b.pseudo)?,
+                score: b.score,
+                category_name: b.category_name.clone(),
+                reason: b.state.reason.clone(),
+                annotator: b.state.annotator.clone(),
+                edits: b.state.edits,
+            })
+        })
+        .collect::<Result<Vec<_>, ApiError>>()?;
+    Ok(ImageReview {
+        dataset,
+        image_id: r.image.image_id,
+        state,
+        version: r.image.version,
+        holder: r.image.holder.clone(),
+        lease_token: token,
+        lease_expires_ms: r.image.lease_expires_ms,
+        discarded,
+        boxes,
+        can_undo: r.can_undo,
+        can_redo: r.can_redo,
+    })
+}
+
+/// Opens the dataset for review: every image with a finished scene enters it with its
+/// boxes and its boxless annotations (for boxes a person adds). Opening again adds what
+/// finished since and changes nothing reviewed.
+#[utoipa::path(post, path = "/v1/datasets/{id}/review", params(("id" = i64, Path)), responses(
+    (status = 200, body = la3d_api::Changed), (status = 404, body = la3d_api::ErrorBody)))]
+pub async fn open(
+    State(state): State<SharedState>,
+    ApiPath(id): ApiPath<i64>,
+) -> Result<Json<la3d_api::Changed>, ApiError> {
+    state.store.dataset(id).await?;
+    let mut images: std::collections::BTreeMap<i64, NewReviewImage> = Default::default();
+    let mut after = 0;
+    loop {
+        let page = state
+            .store
+            .results_page(id, JobKind::Scene, after, 1000)
+            .await?;
+        let Some(last) = page.last() else { break };
+        after = last.job_id;
+        for row in page {
+            images.insert(
+                row.image_id,
+                NewReviewImage {
+                    image_id: row.image_id,
+                    min_score: None,
+                    category: None,
+                    boxes: Vec::new(),
+                },
+            );
+        }
+    }
+    let mut after = 0;
+    loop {
+        let page = state
+            .store
+            .results_page(id, JobKind::Object, after, 1000)
+            .await?;
+        let Some(last) = page.last() else { break };
+        after = last.job_id;
+        for row in page {
+            let (Some(image), Some(annotation_id)) =
+                (images.get_mut(&row.image_id), row.annotation_id)
+            else {
+                continue;
+            };
+            let pseudo = match serde_json::from_value(row.result) {
+                Ok(ObjectOutcome::Labelled { annotation }) => Some(annotation),
+                _ => None,
+            };
+            let category_name = pseudo
+                .as_ref()
+                .map(|a| a.category_name.clone())
+                .unwrap_or_default();
+            if let Some(a) = &pseudo {
+                if let Some(s) = a.score {
+                    image.min_score = Some(image.min_score.map_or(s, |m: f64| m.min(s)));
+                }
+                image
+                    .category
+                    .get_or_insert_with(|| a.category_name.clone());
+            }
+            image.boxes.push(NewReviewBox {
+                annotation_id,
+                pseudo: pseudo
+                    .as_ref()
+                    .and_then(|a| camera_box(a))
+                    .and_then(|b| serde_json::to_value(b).ok()),
+                score: pseudo.as_ref().and_then(|a| a.score),
+                category_name,
+            });
+        }
+    }
+    let images: Vec<NewReviewImage> = images.into_values().collect();
+    let jobs = state.store.open_review(id, &images).await?;
+    Ok(Json(la3d_api::Changed { jobs }))
+}
+
+/// Leases the next image to review to the annotator, in the order asked for.
+#[utoipa::path(post, path = "/v1/datasets/{id}/review/claim", params(("id" = i64, Path)),
+    request_body = ReviewClaimBody, responses(
+    (status = 200, body = ReviewClaimed), (status = 404, body = la3d_api::ErrorBody)))]
+pub async fn claim(
+    State(state): State<SharedState>,
+    ApiPath(id): ApiPath<i64>,
+    ApiJson(body): ApiJson<ReviewClaimBody>,
+) -> Result<Json<ReviewClaimed>, ApiError> {
+    if body.annotator.trim().is_empty() {
+        return Err(ApiError::bad_request(
+            "field `annotator`: must not be empty".into(),
+        ));
+    }
+    let order = match body.order {
+        ReviewOrder::Score => ClaimOrder::Score,
+        ReviewOrder::Category => ClaimOrder::Category,
+        ReviewOrder::Image => ClaimOrder::Image,
+    };
+    let claimed = state
+        .store
+        .claim_review(id, &body.annotator, order, REVIEW_LEASE_MS, now_ms())
+        .await?;
+    let Some(row) = claimed else {
+        return Ok(Json(ReviewClaimed { image: None }));
+    };
+    let r = state.store.review_image(id, row.image_id).await?;
+    Ok(Json(ReviewClaimed {
+        image: Some(view(id, &r, row.lease_token)?),
+    }))
+}
+
+/// One image's review as it stands.
+#[utoipa::path(get, path = "/v1/datasets/{id}/review/images/{image}",
+    params(("id" = i64, Path), ("image" = i64, Path)), responses(
+    (status = 200, body = ImageReview), (status = 404, body = la3d_api::ErrorBody)))]
+pub async fn image(
+    State(state): State<SharedState>,
+    ApiPath((id, image)): ApiPath<(i64, i64)>,
+) -> Result<Json<ImageReview>, ApiError> {
+    let r = state.store.review_image(id, image).await?;
+    Ok(Json(view(id, &r, None)?))
+}
+
+/// Keeps the image's lease while the page is open.
+#[utoipa::path(post, path = "/v1/datasets/{id}/review/images/{image}/renew",
+    params(("id" = i64, Path), ("image" = i64, Path)), request_body = ReviewLeaseBody, responses(
+    (status = 200, body = la3d_api::HeartbeatAnswer),
+    (status = 409, description = "the lease was lost", body = la3d_api::ErrorBody)))]
+pub async fn renew(
+    State(state): State<SharedState>,
+    ApiPath((id, image)): ApiPath<(i64, i64)>,
+    ApiJson(body): ApiJson<ReviewLeaseBody>,
+) -> Result<Json<la3d_api::HeartbeatAnswer>, ApiError> {
+    let until = state
+        .store
+        .renew_review(id, image, &body.token, REVIEW_LEASE_MS, now_ms())
+        .await?;
+    Ok(Json(la3d_api::HeartbeatAnswer {
+        cancel: false,
+        lease_expires_ms: Some(until),
+    }))
+}
+
+/// The box state a change leads to, from the box's state before it.
+fn box_after(
+    before: &BoxState,
+    pseudo: Option<&serde_json::Value>,
+    change: &ReviewChange,
+    annotator: &str,
+) -> Result<BoxState, ApiError> {
+    let mut after = before.clone();
+    after.annotator = Some(annotator.to_string());
+    match change {
+        ReviewChange::Accept { .. } => {
+            if before.current.is_none() {
+                return Err(ApiError::new(
+                    StatusCode::CONFLICT,
+                    "no_box",
+                    "this annotation has no box to accept: add one".into(),
+                ));
+            }
+            after.reason = None;
+            // Kept as the pipeline made it, or as a person last changed it.
+            after.status = match before.status.as_str() {
+                "refined" | "added" => before.status.clone(),
+                _ => "accepted".into(),
+            };
+        }
+        ReviewChange::Edit { new_box, .. } | ReviewChange::Add { new_box, .. } => {
+            checked_box(new_box)?;
+            let adding = matches!(change, ReviewChange::Add { .. });
+            if adding && pseudo.is_some() {
+                return Err(ApiError::new(
+                    StatusCode::CONFLICT,
+                    "has_box",
+                    "this annotation has the pipeline's box: edit it instead".into(),
+                ));
+            }
+            if !adding && before.current.is_none() {
+                return Err(ApiError::new(
+                    StatusCode::CONFLICT,
+                    "no_box",
+                    "this annotation has no box to edit: add one".into(),
+                ));
+            }
+            after.current =
+                Some(serde_json::to_value(new_box).map_err(|e| ApiError::internal(e.to_string()))?);
+            after.reason = None;
+            after.edits = before.edits.saturating_add(1);
+            after.status = if adding || before.status == "added" {
+                "added".into()
+            } else {
+                "refined".into()
+            };
+        }
+        ReviewChange::Reject { reason, text, .. } => {
+            let tag = serde_json::to_value(reason)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string))
+                .unwrap_or_default();
+            after.status = status_name(BoxStatus::Rejected).into();
+            after.reason = Some(match text.as_deref().map(str::trim) {
+                Some(t) if !t.is_empty() => {
+                    format!("{tag}: {}", t.chars().take(500).collect::<String>())
+                }
+                _ => tag,
+            });
+        }
+        _ => {}
+    }
+    Ok(after)
+}
+
+/// One change to the image: a box accepted, edited, rejected or added, the image discarded
+/// or taken back, or the latest change undone or redone. Durable before the answer; on
+/// another version than the image's, 409 and nothing changes.
+#[utoipa::path(post, path = "/v1/datasets/{id}/review/images/{image}/changes",
+    params(("id" = i64, Path), ("image" = i64, Path)), request_body = ReviewChangeBody, responses(
+    (status = 200, body = ImageReview),
+    (status = 409, description = "the lease was lost, the version is stale, or the change does not apply", body = la3d_api::ErrorBody)))]
+pub async fn change(
+    State(state): State<SharedState>,
+    ApiPath((id, image)): ApiPath<(i64, i64)>,
+    ApiJson(body): ApiJson<ReviewChangeBody>,
+) -> Result<Json<ImageReview>, ApiError> {
+    let current = state.store.review_image(id, image).await?;
+    let annotator = current.image.holder.clone().unwrap_or_default();
+    let write = ReviewWrite {
+        dataset: id,
+        image,
+        token: &body.token,
+        version: body.version,
+        annotator: &annotator,
+        now_ms: now_ms(),
+    };
+    match &body.change {
+        ReviewChange::Undo => {
+            state.store.undo_review(&write, false).await?;
+        }
+        ReviewChange::Redo => {
+            state.store.undo_review(&write, true).await?;
+        }
+        ReviewChange::Discard { reason } => {
+            let tag = serde_json::to_value(reason)
+                .ok()
+                .and_then(|v| v.as_str().map(str::to_string));
+            state
+                .store
+                .change_review(&write, &ReviewTarget::Image { discarded: tag })
+                .await?;
+        }
+        ReviewChange::Restore => {
+            state
+                .store
+                .change_review(&write, &ReviewTarget::Image { discarded: None })
+                .await?;
+        }
+        ReviewChange::Accept { annotation_id }
+        | ReviewChange::Edit { annotation_id, .. }
+        | ReviewChange::Reject { annotation_id, .. }
+        | ReviewChange::Add { annotation_id, .. } => {
+            let b = current
+                .boxes
+                .iter()
+                .find(|b| b.annotation_id == *annotation_id)
+                .ok_or_else(|| {
+                    ApiError::new(
+                        StatusCode::NOT_FOUND,
+                        "not_found",
+                        format!("annotation {annotation_id} is not in image {image}'s review"),
+                    )
+                })?;
+            let after = box_after(&b.state, b.pseudo.as_ref(), &body.change, &annotator)?;
+            state
+                .store
+                .change_review(
+                    &write,
+                    &ReviewTarget::Box {
+                        annotation_id: *annotation_id,
+                        after,
+                    },
+                )
+                .await?;
+        }
+    }
+    let r = state.store.review_image(id, image).await?;
+    Ok(Json(view(id, &r, None)?))
+}
+
+/// Done with the image: its lease ends and its time is counted.
+#[utoipa::path(post, path = "/v1/datasets/{id}/review/images/{image}/submit",
+    params(("id" = i64, Path), ("image" = i64, Path)), request_body = ReviewSubmitBody, responses(
+    (status = 204, description = "submitted"),
+    (status = 409, description = "the lease was lost or the version is stale", body = la3d_api::ErrorBody)))]
+pub async fn submit(
+    State(state): State<SharedState>,
+    ApiPath((id, image)): ApiPath<(i64, i64)>,
+    ApiJson(body): ApiJson<ReviewSubmitBody>,
+) -> Result<StatusCode, ApiError> {
+    let current = state.store.review_image(id, image).await?;
+    let annotator = current.image.holder.clone().unwrap_or_default();
+    let write = ReviewWrite {
+        dataset: id,
+        image,
+        token: &body.token,
+        version: body.version,
+        annotator: &annotator,
+        now_ms: now_ms(),
+    };
+    state.store.submit_review(&write, body.time_ms).await?;
+    Ok(StatusCode::NO_CONTENT)
+}

@@ -1,0 +1,338 @@
+//! The review over HTTP, on both stores: a labelled synthetic dataset opened for review,
+//! two annotators who never hold one image, an edit made with the geometry's own edit and
+//! stored exactly, a stale page refused with 409, reject, discard, undo and redo, submit,
+//! and the annotator role kept to reading and reviewing.
+
+use std::time::Duration;
+
+use la3d_api::{
+    BoxStatus, CameraBox, Client, ClientError, DatasetState, DiscardReason, ImageReview,
+    RejectReason, ReviewChange, ReviewChangeBody, ReviewClaimBody, ReviewOrder, ReviewSubmitBody,
+    SubmitDataset,
+};
+use la3d_coordinator::testing::spawn_app;
+use la3d_coordinator::Config;
+use la3d_geometry::box_edit::{apply, BoxEdit, LocalAxis};
+use la3d_geometry::{Box3D, Matrix3, Point3, Rotation3};
+use la3d_store::Backend;
+use la3d_worker::WorkerConfig;
+
+const ADMIN: &str = "review-admin";
+const WORKER: &str = "review-worker";
+const ANNOTATOR: &str = "review-annotator";
+
+fn to_box(b: &CameraBox) -> Box3D {
+    let [x, y, z] = b.center_cam;
+    Box3D::new(
+        Point3::new(x, y, z),
+        b.dimensions,
+        Rotation3::from_matrix_unchecked(Matrix3::from_fn(|i, j| b.r_cam[i][j])),
+    )
+    .unwrap()
+}
+
+fn from_box(b: &Box3D) -> CameraBox {
+    let m = b.cam_from_obj.matrix();
+    CameraBox {
+        center_cam: [b.center_in_cam.x, b.center_in_cam.y, b.center_in_cam.z],
+        dimensions: b.dimensions_whl_m,
+        r_cam: [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]),
+    }
+}
+
+async fn change(
+    client: &Client,
+    dataset: i64,
+    image: &ImageReview,
+    token: &str,
+    change: ReviewChange,
+) -> Result<ImageReview, ClientError> {
+    client
+        .change_review(
+            dataset,
+            image.image_id,
+            &ReviewChangeBody {
+                token: token.to_string(),
+                version: image.version,
+                change,
+            },
+        )
+        .await
+}
+
+async fn a_review_round_trip(backend: Backend) {
+    let dir = la3d_testkit::temp_dir("review");
+    la3d_testkit::synth_into(&dir, 4, 5, la3d_synth::Profile::Realistic);
+    let Some(app) = spawn_app(
+        backend,
+        Config {
+            data_roots: vec![dir.clone()],
+            admin_token: Some(ADMIN.into()),
+            worker_token: Some(WORKER.into()),
+            annotator_token: Some(ANNOTATOR.into()),
+            ..Config::default()
+        },
+    )
+    .await
+    else {
+        return;
+    };
+    let admin = Client::new(&app.base, Some(ADMIN.into())).unwrap();
+    let id = admin
+        .submit(&SubmitDataset {
+            name: "review".into(),
+            coco: dir.join("instances.json").display().to_string(),
+            images: dir.join("images").display().to_string(),
+            artifacts: Some(dir.join("artifacts").display().to_string()),
+            scene_cache: None,
+            models: None,
+            pipeline: None,
+            selection: None,
+        })
+        .await
+        .unwrap()
+        .id;
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let worker = tokio::spawn(la3d_worker::run(
+        WorkerConfig {
+            token: Some(WORKER.into()),
+            idle_poll: Duration::from_millis(20),
+            ..WorkerConfig::new(&app.base)
+        },
+        async {
+            let _ = stopped.await;
+        },
+    ));
+    let started = std::time::Instant::now();
+    while admin.progress(id).await.unwrap().state != DatasetState::Done {
+        assert!(started.elapsed() < Duration::from_secs(120), "labelling");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let _ = stop.send(());
+    worker.await.unwrap().unwrap();
+    assert_eq!(admin.open_review(id).await.unwrap().jobs, 4);
+
+    // The annotator reads and reviews; it cannot submit, cancel or retry.
+    let alice = Client::new(&app.base, Some(ANNOTATOR.into())).unwrap();
+    assert_eq!(alice.progress(id).await.unwrap().id, id);
+    for refused in [
+        alice.cancel(id).await.map(|_| ()),
+        alice.retry_failed(id, None).await.map(|_| ()),
+        alice.open_review(id).await.map(|_| ()),
+    ] {
+        assert_eq!(refused.unwrap_err().status(), Some(403));
+    }
+
+    // Lowest score first; a second annotator gets another image.
+    let claim = |who: &str| ReviewClaimBody {
+        annotator: who.into(),
+        order: ReviewOrder::Score,
+    };
+    let mine = alice
+        .claim_review(id, &claim("alice"))
+        .await
+        .unwrap()
+        .image
+        .unwrap();
+    let token = mine.lease_token.clone().unwrap();
+    let bobs = alice
+        .claim_review(id, &claim("bob"))
+        .await
+        .unwrap()
+        .image
+        .unwrap();
+    assert_ne!(
+        mine.image_id, bobs.image_id,
+        "two annotators never hold one image"
+    );
+    let scores: Vec<f64> = mine.boxes.iter().filter_map(|b| b.score).collect();
+    let bob_scores: Vec<f64> = bobs.boxes.iter().filter_map(|b| b.score).collect();
+    let low = |s: &[f64]| s.iter().copied().fold(f64::INFINITY, f64::min);
+    assert!(
+        low(&scores) <= low(&bob_scores),
+        "{scores:?} then {bob_scores:?}"
+    );
+
+    // Nudge the first box 0.1 m along its own x with the geometry's edit: stored exactly.
+    let first = mine.boxes.iter().find(|b| b.current.is_some()).unwrap();
+    let moved = apply(
+        &to_box(first.current.as_ref().unwrap()),
+        &BoxEdit::Nudge {
+            axis: LocalAxis::X,
+            by_m: 0.1,
+        },
+    )
+    .unwrap();
+    let after = change(
+        &alice,
+        id,
+        &mine,
+        &token,
+        ReviewChange::Edit {
+            annotation_id: first.annotation_id,
+            new_box: from_box(&moved),
+        },
+    )
+    .await
+    .unwrap();
+    assert_eq!(after.version, mine.version + 1);
+    let stored = alice.review_image(id, mine.image_id).await.unwrap();
+    let b = stored
+        .boxes
+        .iter()
+        .find(|b| b.annotation_id == first.annotation_id)
+        .unwrap();
+    assert_eq!((b.status, b.edits), (BoxStatus::Refined, 1));
+    assert_eq!(b.current.unwrap(), from_box(&moved));
+    assert_eq!(
+        b.pseudo, first.pseudo,
+        "the pipeline's box is kept beside it"
+    );
+    let shift = to_box(&b.current.unwrap()).center_in_cam
+        - to_box(first.current.as_ref().unwrap()).center_in_cam;
+    assert!((shift.norm() - 0.1).abs() < 1e-12);
+
+    // A page still on the old version: 409 stale_version, nothing changed.
+    let stale = change(
+        &alice,
+        id,
+        &mine,
+        &token,
+        ReviewChange::Accept {
+            annotation_id: first.annotation_id,
+        },
+    )
+    .await;
+    let e = stale.unwrap_err();
+    assert_eq!((e.status(), e.code()), (Some(409), Some("stale_version")));
+    // Someone else's lease: 409 lease_lost.
+    let e = change(
+        &alice,
+        id,
+        &bobs,
+        &token,
+        ReviewChange::Discard {
+            reason: DiscardReason::NoValidObject,
+        },
+    )
+    .await
+    .unwrap_err();
+    assert_eq!((e.status(), e.code()), (Some(409), Some("lease_lost")));
+    // A box that is not a box: 400.
+    let mut skew = from_box(&moved);
+    skew.r_cam[0][0] = 2.0;
+    let e = change(
+        &alice,
+        id,
+        &after,
+        &token,
+        ReviewChange::Edit {
+            annotation_id: first.annotation_id,
+            new_box: skew,
+        },
+    )
+    .await
+    .unwrap_err();
+    assert_eq!(e.status(), Some(400));
+
+    // Reject, discard, undo both, redo one.
+    let r = change(
+        &alice,
+        id,
+        &after,
+        &token,
+        ReviewChange::Reject {
+            annotation_id: first.annotation_id,
+            reason: RejectReason::Reflection,
+            text: None,
+        },
+    )
+    .await
+    .unwrap();
+    let rb = r
+        .boxes
+        .iter()
+        .find(|b| b.annotation_id == first.annotation_id)
+        .unwrap();
+    assert_eq!(
+        (rb.status, rb.reason.as_deref()),
+        (BoxStatus::Rejected, Some("reflection"))
+    );
+    let d = change(
+        &alice,
+        id,
+        &r,
+        &token,
+        ReviewChange::Discard {
+            reason: DiscardReason::WrongGeometry,
+        },
+    )
+    .await
+    .unwrap();
+    assert_eq!(d.discarded, Some(DiscardReason::WrongGeometry));
+    let u1 = change(&alice, id, &d, &token, ReviewChange::Undo)
+        .await
+        .unwrap();
+    let u2 = change(&alice, id, &u1, &token, ReviewChange::Undo)
+        .await
+        .unwrap();
+    assert_eq!(u2.discarded, None);
+    let ub = u2
+        .boxes
+        .iter()
+        .find(|b| b.annotation_id == first.annotation_id)
+        .unwrap();
+    assert_eq!(ub.status, BoxStatus::Refined);
+    assert!(u2.can_redo);
+    let re = change(&alice, id, &u2, &token, ReviewChange::Redo)
+        .await
+        .unwrap();
+    let rb = re
+        .boxes
+        .iter()
+        .find(|b| b.annotation_id == first.annotation_id)
+        .unwrap();
+    assert_eq!(rb.status, BoxStatus::Rejected);
+
+    // Renew, then submit: the image leaves the lease, and a claim never hands it out again.
+    assert!(alice
+        .renew_review(id, mine.image_id, &token)
+        .await
+        .unwrap()
+        .lease_expires_ms
+        .is_some());
+    alice
+        .submit_review(
+            id,
+            mine.image_id,
+            &ReviewSubmitBody {
+                token: token.clone(),
+                version: re.version,
+                time_ms: 4200,
+            },
+        )
+        .await
+        .unwrap();
+    let e = alice
+        .renew_review(id, mine.image_id, &token)
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Some("lease_lost"));
+    let mut seen = vec![bobs.image_id];
+    while let Some(next) = alice.claim_review(id, &claim("carl")).await.unwrap().image {
+        assert_ne!(next.image_id, mine.image_id);
+        seen.push(next.image_id);
+    }
+    assert_eq!(seen.len(), 3);
+    app.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sqlite_review_round_trip() {
+    a_review_round_trip(Backend::Sqlite).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn postgres_review_round_trip() {
+    a_review_round_trip(Backend::Postgres).await;
+}
