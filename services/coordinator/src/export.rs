@@ -1,15 +1,19 @@
 //! `GET /v1/datasets/{id}/export`: the COCO3D JSON of the boxes so far, streamed page by
 //! page from the store, so memory stays flat in the number of objects.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 
 use axum::body::Body;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::Response;
 use bytes::Bytes;
+use la3d_api::CameraBox;
+use la3d_formats::categories;
+use la3d_formats::coco3d::{annotation_from_box, Annotation, AnnotationSource, Image};
 use la3d_pipeline::jobs::{ObjectOutcome, SceneResult};
 use la3d_pipeline::run::{labels_info, used_categories};
+use la3d_store::review::ReviewBoxRow;
 use la3d_store::{JobKind, Snapshot};
 
 use crate::api::ApiPath;
@@ -32,6 +36,90 @@ struct Cursor {
     dataset: i64,
     phase: Phase,
     categories: BTreeSet<u32>,
+    /// `labels=refined`: the review's outcome applied.
+    refined: Option<Refined>,
+}
+
+/// What the review made of the pseudo labels.
+struct Refined {
+    discarded: BTreeSet<i64>,
+    boxes: BTreeMap<i64, ReviewBoxRow>,
+    /// The export's images so far, for rebuilding a changed box's projected fields.
+    images: BTreeMap<i64, Image>,
+}
+
+impl Refined {
+    /// The annotation as the review left it, or `None` when it is left out.
+    fn apply(&self, mut a: Annotation) -> Result<Option<Annotation>, std::io::Error> {
+        let coco_id = a.coco_annotation_id.and_then(|i| i64::try_from(i).ok());
+        let Some(row) = coco_id.and_then(|i| self.boxes.get(&i)) else {
+            // Not in the review (it finished after the review was opened): as it came.
+            return Ok(Some(provenance(a, "pseudo", None, 0)));
+        };
+        if self.discarded.contains(&row.image_id) {
+            return Ok(None);
+        }
+        let status = row.state.status.as_str();
+        match status {
+            "rejected" => return Ok(None),
+            "refined" | "added" => {
+                let Some(image) = self.images.get(&row.image_id) else {
+                    return Ok(None);
+                };
+                let b: CameraBox = row
+                    .state
+                    .current
+                    .clone()
+                    .map(serde_json::from_value)
+                    .transpose()
+                    .map_err(std::io::Error::other)?
+                    .ok_or_else(|| std::io::Error::other("a refined box without a box"))?;
+                let category = categories::by_omni3d_id(a.category_id as u32)
+                    .ok_or_else(|| std::io::Error::other("unknown category"))?;
+                let [x, y, w, h] = [
+                    a.bbox2D_tight[0],
+                    a.bbox2D_tight[1],
+                    a.bbox2D_tight[2] - a.bbox2D_tight[0],
+                    a.bbox2D_tight[3] - a.bbox2D_tight[1],
+                ];
+                let source = AnnotationSource {
+                    id: a.id,
+                    image,
+                    category,
+                    coco_bbox_xywh: (a.bbox2D_tight[0] >= 0.0).then_some([x, y, w, h]),
+                    coco_annotation_id: a.coco_annotation_id,
+                    score: a.score,
+                    diagnostics: a.diagnostics.clone(),
+                };
+                let fitted =
+                    crate::review::checked_box(&b).map_err(|e| std::io::Error::other(e.message))?;
+                a = annotation_from_box(&source, &fitted).map_err(std::io::Error::other)?;
+            }
+            _ => {}
+        }
+        Ok(Some(provenance(
+            a,
+            if status == "pseudo" { "pseudo" } else { status },
+            row.state.annotator.as_deref(),
+            row.state.edits,
+        )))
+    }
+}
+
+/// The box's provenance, in its diagnostics: how the review left it, who, how many edits.
+fn provenance(mut a: Annotation, status: &str, annotator: Option<&str>, edits: i64) -> Annotation {
+    let mut d = a
+        .diagnostics
+        .take()
+        .unwrap_or_else(|| serde_json::json!({}));
+    if let Some(map) = d.as_object_mut() {
+        map.insert(
+            "review".into(),
+            serde_json::json!({"status": status, "annotator": annotator, "edits": edits}),
+        );
+    }
+    a.diagnostics = Some(d);
+    a
 }
 
 fn to_json<T: serde::Serialize>(v: &T) -> Result<Vec<u8>, std::io::Error> {
@@ -61,6 +149,12 @@ impl Cursor {
                 for row in &page {
                     let scene: SceneResult = serde_json::from_value(row.result.clone())
                         .map_err(|e| std::io::Error::other(format!("job {}: {e}", row.job_id)))?;
+                    if let Some(r) = &mut self.refined {
+                        if r.discarded.contains(&row.image_id) {
+                            continue;
+                        }
+                        r.images.insert(row.image_id, scene.image.clone());
+                    }
                     if !std::mem::take(first) {
                         out.push(b',');
                     }
@@ -90,6 +184,13 @@ impl Cursor {
                     let outcome: ObjectOutcome = serde_json::from_value(row.result.clone())
                         .map_err(|e| std::io::Error::other(format!("job {}: {e}", row.job_id)))?;
                     if let ObjectOutcome::Labelled { annotation } = outcome {
+                        let annotation = match &self.refined {
+                            Some(r) => match r.apply(*annotation)? {
+                                Some(a) => Box::new(a),
+                                None => continue,
+                            },
+                            None => annotation,
+                        };
                         self.categories.insert(annotation.category_id as u32);
                         if !std::mem::take(first) {
                             out.push(b',');
@@ -114,16 +215,43 @@ impl Cursor {
     }
 }
 
-/// The COCO3D labels of a dataset so far, with each box's diagnostics.
-#[utoipa::path(get, path = "/v1/datasets/{id}/export", params(("id" = i64, Path)), responses(
+/// The COCO3D labels of a dataset so far, with each box's diagnostics. With
+/// `labels=refined`, as the review left them: rejected boxes and discarded images left out,
+/// refined boxes as people made them, each box's provenance in `diagnostics.review`.
+#[utoipa::path(get, path = "/v1/datasets/{id}/export",
+    params(("id" = i64, Path),
+        ("labels" = Option<String>, Query, description = "`pseudo` (the default) or `refined`")),
+    responses(
     (status = 200, description = "COCO3D JSON (streamed)", content_type = "application/json"),
-    (status = 404, body = la3d_api::ErrorBody)))]
+    (status = 400, body = la3d_api::ErrorBody), (status = 404, body = la3d_api::ErrorBody)))]
 pub async fn export(
     State(state): State<SharedState>,
     ApiPath(id): ApiPath<i64>,
+    axum::extract::Query(query): axum::extract::Query<BTreeMap<String, String>>,
 ) -> Result<Response, ApiError> {
     state.store.dataset(id).await?;
+    let refined = match query.get("labels").map(String::as_str) {
+        None | Some("pseudo") => None,
+        Some("refined") => {
+            let (images, boxes) = state.store.review_rows(id).await?;
+            Some(Refined {
+                discarded: images
+                    .iter()
+                    .filter(|i| i.discarded.is_some())
+                    .map(|i| i.image_id)
+                    .collect(),
+                boxes: boxes.into_iter().map(|b| (b.annotation_id, b)).collect(),
+                images: BTreeMap::new(),
+            })
+        }
+        Some(other) => {
+            return Err(ApiError::bad_request(format!(
+                "query `labels`: {other:?} is not `pseudo` or `refined`"
+            )))
+        }
+    };
     let cursor = Cursor {
+        refined,
         snapshot: state.store.snapshot().await?,
         dataset: id,
         phase: Phase::Start,

@@ -134,7 +134,41 @@ pub async fn open(
     State(state): State<SharedState>,
     ApiPath(id): ApiPath<i64>,
 ) -> Result<Json<la3d_api::Changed>, ApiError> {
-    state.store.dataset(id).await?;
+    let row = state.store.dataset(id).await?;
+    let spec: la3d_pipeline::jobs::DatasetSpec = serde_json::from_value(row.spec)
+        .map_err(|e| ApiError::internal(format!("dataset {id}: spec: {e}")))?;
+    // Every annotation of the COCO file, so that a person can add the box the pipeline
+    // did not make (skipped by the rules or without one).
+    let coco = tokio::task::spawn_blocking(move || {
+        let bytes = std::fs::read(&spec.coco).map_err(|e| format!("{}: {e}", spec.coco))?;
+        la3d_formats::coco::parse_instances(&spec.coco, &bytes).map_err(|e| e.to_string())
+    })
+    .await
+    .map_err(|e| ApiError::internal(format!("reading the COCO file: {e}")))?
+    .map_err(|e| ApiError::new(StatusCode::CONFLICT, "bad_dataset", e))?;
+    let names: std::collections::BTreeMap<u64, &str> = coco
+        .categories
+        .iter()
+        .map(|c| (c.id, c.name.as_str()))
+        .collect();
+    let mut pseudo: std::collections::BTreeMap<i64, la3d_formats::coco3d::Annotation> =
+        Default::default();
+    let mut after = 0;
+    loop {
+        let page = state
+            .store
+            .results_page(id, JobKind::Object, after, 1000)
+            .await?;
+        let Some(last) = page.last() else { break };
+        after = last.job_id;
+        for row in page {
+            if let (Some(annotation_id), Ok(ObjectOutcome::Labelled { annotation })) =
+                (row.annotation_id, serde_json::from_value(row.result))
+            {
+                pseudo.insert(annotation_id, *annotation);
+            }
+        }
+    }
     let mut images: std::collections::BTreeMap<i64, NewReviewImage> = Default::default();
     let mut after = 0;
     loop {
@@ -156,46 +190,30 @@ pub async fn open(
             );
         }
     }
-    let mut after = 0;
-    loop {
-        let page = state
-            .store
-            .results_page(id, JobKind::Object, after, 1000)
-            .await?;
-        let Some(last) = page.last() else { break };
-        after = last.job_id;
-        for row in page {
-            let (Some(image), Some(annotation_id)) =
-                (images.get_mut(&row.image_id), row.annotation_id)
-            else {
-                continue;
-            };
-            let pseudo = match serde_json::from_value(row.result) {
-                Ok(ObjectOutcome::Labelled { annotation }) => Some(annotation),
-                _ => None,
-            };
-            let category_name = pseudo
-                .as_ref()
-                .map(|a| a.category_name.clone())
-                .unwrap_or_default();
-            if let Some(a) = &pseudo {
-                if let Some(s) = a.score {
-                    image.min_score = Some(image.min_score.map_or(s, |m: f64| m.min(s)));
-                }
-                image
-                    .category
-                    .get_or_insert_with(|| a.category_name.clone());
-            }
-            image.boxes.push(NewReviewBox {
-                annotation_id,
-                pseudo: pseudo
-                    .as_ref()
-                    .and_then(|a| camera_box(a))
-                    .and_then(|b| serde_json::to_value(b).ok()),
-                score: pseudo.as_ref().and_then(|a| a.score),
-                category_name,
-            });
+    for a in &coco.annotations {
+        let (Ok(image_id), Ok(annotation_id)) = (i64::try_from(a.image_id), i64::try_from(a.id))
+        else {
+            continue;
+        };
+        let Some(image) = images.get_mut(&image_id) else {
+            continue;
+        };
+        let box_of = pseudo.get(&annotation_id);
+        if let Some(s) = box_of.and_then(|b| b.score) {
+            image.min_score = Some(image.min_score.map_or(s, |m: f64| m.min(s)));
         }
+        let category_name = names.get(&a.category_id).copied().unwrap_or("").to_string();
+        if box_of.is_some() {
+            image.category.get_or_insert_with(|| category_name.clone());
+        }
+        image.boxes.push(NewReviewBox {
+            annotation_id,
+            pseudo: box_of
+                .and_then(camera_box)
+                .and_then(|b| serde_json::to_value(b).ok()),
+            score: box_of.and_then(|b| b.score),
+            category_name,
+        });
     }
     let images: Vec<NewReviewImage> = images.into_values().collect();
     let jobs = state.store.open_review(id, &images).await?;

@@ -324,6 +324,92 @@ async fn a_review_round_trip(backend: Backend) {
         seen.push(next.image_id);
     }
     assert_eq!(seen.len(), 3);
+
+    // Bob refines a box of the image he holds.
+    let bob_token = bobs.lease_token.clone().unwrap();
+    let theirs = bobs.boxes.iter().find(|b| b.current.is_some()).unwrap();
+    let grown = apply(
+        &to_box(theirs.current.as_ref().unwrap()),
+        &BoxEdit::Resize {
+            axis: LocalAxis::Y,
+            by_m: 0.2,
+            anchor: la3d_geometry::box_edit::Anchor::NegativeFace,
+        },
+    )
+    .unwrap();
+    change(
+        &alice,
+        id,
+        &bobs,
+        &bob_token,
+        ReviewChange::Edit {
+            annotation_id: theirs.annotation_id,
+            new_box: from_box(&grown),
+        },
+    )
+    .await
+    .unwrap();
+
+    // The refined export: the rejected box left out, the refined one as edited (its
+    // corners rebuilt from it), every box with its provenance; the pseudo export unchanged.
+    let read =
+        |bytes: bytes::Bytes| -> serde_json::Value { serde_json::from_slice(&bytes).unwrap() };
+    let pseudo = read(admin.export_bytes(id).await.unwrap());
+    let refined: serde_json::Value = {
+        let url = format!("{}/v1/datasets/{id}/export?labels=refined", app.base);
+        reqwest::Client::new()
+            .get(url)
+            .bearer_auth(ANNOTATOR)
+            .send()
+            .await
+            .unwrap()
+            .json()
+            .await
+            .unwrap()
+    };
+    let by_coco = |doc: &serde_json::Value, ann: i64| {
+        doc["annotations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|a| a["coco_annotation_id"] == ann)
+            .cloned()
+    };
+    assert!(by_coco(&pseudo, first.annotation_id).is_some());
+    assert!(
+        by_coco(&refined, first.annotation_id).is_none(),
+        "rejected: left out"
+    );
+    let edited = by_coco(&refined, theirs.annotation_id).unwrap();
+    assert_eq!(edited["diagnostics"]["review"]["status"], "refined");
+    assert_eq!(edited["diagnostics"]["review"]["annotator"], "bob");
+    assert_eq!(edited["diagnostics"]["review"]["edits"], 1);
+    let dims = edited["dimensions"].as_array().unwrap();
+    assert!((dims[1].as_f64().unwrap() - grown.dimensions_whl_m[1]).abs() < 1e-12);
+    let corner0 = edited["bbox3D_cam"][0].as_array().unwrap();
+    let want = grown.corners()[0];
+    assert!((corner0[1].as_f64().unwrap() - want.y).abs() < 1e-9);
+    assert_eq!(
+        refined["annotations"].as_array().unwrap().len() + 1,
+        pseudo["annotations"].as_array().unwrap().len()
+    );
+    let untouched = refined["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|a| a["diagnostics"]["review"]["status"] == "pseudo")
+        .count();
+    assert_eq!(
+        untouched + 2,
+        pseudo["annotations"].as_array().unwrap().len()
+    );
+    let bad = reqwest::Client::new()
+        .get(format!("{}/v1/datasets/{id}/export?labels=mine", app.base))
+        .bearer_auth(ADMIN)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(bad.status().as_u16(), 400);
     app.stop().await;
 }
 
