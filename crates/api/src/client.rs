@@ -321,6 +321,11 @@ impl Client {
         .map(|_| ())
     }
 
+    pub async fn review_report(&self, dataset: i64) -> Result<ReviewReport> {
+        self.get(&format!("/v1/datasets/{dataset}/review/report"))
+            .await
+    }
+
     // Workers.
 
     pub async fn claim(&self, body: &ClaimBody) -> Result<Claimed> {

@@ -189,3 +189,36 @@ pub struct ImageReview {
 pub struct ReviewClaimed {
     pub image: Option<ImageReview>,
 }
+
+/// One category's boxes by where they stand in the review.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct CategoryCounts {
+    pub category: String,
+    pub pseudo: i64,
+    pub accepted: i64,
+    pub refined: i64,
+    pub rejected: i64,
+    pub added: i64,
+    /// Annotations without a box that nobody added one for.
+    pub without_box: i64,
+}
+
+/// `GET /v1/datasets/{id}/review/report`: what the review made of the pseudo labels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ReviewReport {
+    pub dataset: i64,
+    pub images: i64,
+    pub images_done: i64,
+    pub images_held: i64,
+    pub images_discarded: i64,
+    /// By category, then summed over all (`category` = `all`, last).
+    pub boxes: Vec<CategoryCounts>,
+    /// Reject reasons and discard reasons, with counts.
+    pub reject_reasons: std::collections::BTreeMap<String, i64>,
+    pub discard_reasons: std::collections::BTreeMap<String, i64>,
+    /// Time annotators spent on the submitted images, milliseconds.
+    pub time_ms: i64,
+    pub ms_per_image: Option<f64>,
+    /// Over the boxes of submitted images.
+    pub ms_per_box: Option<f64>,
+}

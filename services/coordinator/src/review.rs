@@ -7,9 +7,9 @@ use axum::extract::State;
 use axum::http::StatusCode;
 use axum::Json;
 use la3d_api::{
-    BoxStatus, CameraBox, DiscardReason, ImageReview, ReviewChange, ReviewChangeBody,
-    ReviewClaimBody, ReviewClaimed, ReviewImageState, ReviewLeaseBody, ReviewOrder,
-    ReviewSubmitBody, ReviewedBox,
+    BoxStatus, CameraBox, CategoryCounts, DiscardReason, ImageReview, ReviewChange,
+    ReviewChangeBody, ReviewClaimBody, ReviewClaimed, ReviewImageState, ReviewLeaseBody,
+    ReviewOrder, ReviewReport, ReviewSubmitBody, ReviewedBox,
 };
 use la3d_geometry::{Box3D, Point3, Rotation3};
 use la3d_pipeline::jobs::ObjectOutcome;
@@ -452,4 +452,80 @@ pub async fn submit(
     };
     state.store.submit_review(&write, body.time_ms).await?;
     Ok(StatusCode::NO_CONTENT)
+}
+
+/// What the review made of the pseudo labels: boxes by category and status, reasons, and
+/// the time annotators spent.
+#[utoipa::path(get, path = "/v1/datasets/{id}/review/report", params(("id" = i64, Path)),
+    responses((status = 200, body = ReviewReport), (status = 404, body = la3d_api::ErrorBody)))]
+pub async fn report(
+    State(state): State<SharedState>,
+    ApiPath(id): ApiPath<i64>,
+) -> Result<Json<ReviewReport>, ApiError> {
+    state.store.dataset(id).await?;
+    let (images, boxes) = state.store.review_rows(id).await?;
+    let mut by: std::collections::BTreeMap<String, CategoryCounts> = Default::default();
+    let mut reject_reasons: std::collections::BTreeMap<String, i64> = Default::default();
+    let mut total = CategoryCounts {
+        category: "all".into(),
+        ..CategoryCounts::default()
+    };
+    for b in &boxes {
+        let c = by
+            .entry(b.category_name.clone())
+            .or_insert_with(|| CategoryCounts {
+                category: b.category_name.clone(),
+                ..CategoryCounts::default()
+            });
+        for counts in [&mut *c, &mut total] {
+            match b.state.status.as_str() {
+                "accepted" => counts.accepted += 1,
+                "refined" => counts.refined += 1,
+                "rejected" => counts.rejected += 1,
+                "added" => counts.added += 1,
+                _ if b.state.current.is_none() => counts.without_box += 1,
+                _ => counts.pseudo += 1,
+            }
+        }
+        if b.state.status == "rejected" {
+            let tag = b.state.reason.as_deref().unwrap_or("");
+            let tag = tag.split(':').next().unwrap_or(tag).to_string();
+            *reject_reasons.entry(tag).or_default() += 1;
+        }
+    }
+    let mut discard_reasons: std::collections::BTreeMap<String, i64> = Default::default();
+    for i in &images {
+        if let Some(d) = &i.discarded {
+            *discard_reasons.entry(d.clone()).or_default() += 1;
+        }
+    }
+    let done: Vec<i64> = images
+        .iter()
+        .filter(|i| i.state == "done")
+        .map(|i| i.image_id)
+        .collect();
+    let time_ms: i64 = images
+        .iter()
+        .filter(|i| i.state == "done")
+        .map(|i| i.time_ms)
+        .sum();
+    let done_boxes = boxes
+        .iter()
+        .filter(|b| done.contains(&b.image_id) && b.state.current.is_some())
+        .count();
+    let mut categories: Vec<CategoryCounts> = by.into_values().collect();
+    categories.push(total);
+    Ok(Json(ReviewReport {
+        dataset: id,
+        images: images.len() as i64,
+        images_done: done.len() as i64,
+        images_held: images.iter().filter(|i| i.state == "held").count() as i64,
+        images_discarded: images.iter().filter(|i| i.discarded.is_some()).count() as i64,
+        boxes: categories,
+        reject_reasons,
+        discard_reasons,
+        time_ms,
+        ms_per_image: (!done.is_empty()).then(|| time_ms as f64 / done.len() as f64),
+        ms_per_box: (done_boxes > 0).then(|| time_ms as f64 / done_boxes as f64),
+    }))
 }

@@ -403,6 +403,22 @@ async fn a_review_round_trip(backend: Backend) {
         untouched + 2,
         pseudo["annotations"].as_array().unwrap().len()
     );
+    // The report: one rejected (a reflection), one refined, one image done in 4.2 s.
+    let report = alice.review_report(id).await.unwrap();
+    let all = report.boxes.last().unwrap();
+    assert_eq!(all.category, "all");
+    assert_eq!((all.rejected, all.refined, all.added), (1, 1, 0));
+    let boxed_in_review = refined["annotations"].as_array().unwrap().len() as i64 + 1;
+    assert_eq!(
+        all.pseudo + all.accepted + all.refined + all.rejected,
+        boxed_in_review
+    );
+    assert_eq!(report.reject_reasons.get("reflection"), Some(&1));
+    assert_eq!(
+        (report.images, report.images_done, report.time_ms),
+        (4, 1, 4200)
+    );
+    assert_eq!(report.ms_per_image, Some(4200.0));
     let bad = reqwest::Client::new()
         .get(format!("{}/v1/datasets/{id}/export?labels=mine", app.base))
         .bearer_auth(ADMIN)
