@@ -494,14 +494,12 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     let id = api
         .client
         .submit(&SubmitDataset {
-            name: "netns-30".into(),
-            coco: data.join("instances.json").display().to_string(),
-            images: data.join("images").display().to_string(),
             artifacts: Some(data.join("artifacts").display().to_string()),
-            scene_cache: None,
-            models: None,
-            pipeline: None,
-            selection: None,
+            ..SubmitDataset::new(
+                "netns-30",
+                data.join("instances.json").display().to_string(),
+                data.join("images").display().to_string(),
+            )
         })
         .await
         .unwrap()

@@ -139,14 +139,12 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
     let api = Client::new(&base, None).unwrap();
     let submitted = api
         .submit(&SubmitDataset {
-            name: "synthetic-30".into(),
-            coco: data.join("instances.json").display().to_string(),
-            images: data.join("images").display().to_string(),
             artifacts: Some(data.join("artifacts").display().to_string()),
-            scene_cache: None,
-            models: None,
-            pipeline: None,
-            selection: None,
+            ..SubmitDataset::new(
+                "synthetic-30",
+                data.join("instances.json").display().to_string(),
+                data.join("images").display().to_string(),
+            )
         })
         .await
         .unwrap();

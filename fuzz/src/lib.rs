@@ -101,11 +101,64 @@ pub fn oip_answer(data: &[u8]) {
     }
 }
 
+/// An annotator's change to an image under review (`POST .../review/images/{image}/changes`),
+/// and a box it carries checked and edited the ways the page edits one: the first byte
+/// picks the edit, the next eight give its amount.
+pub fn review_change(data: &[u8]) {
+    use la3d_geometry::box_edit::{apply, fit_to_points, Anchor, BoxEdit, LocalAxis};
+    let [pick, amount @ ..] = data else {
+        return;
+    };
+    let Ok(body) = serde_json::from_slice::<la3d_api::ReviewChangeBody>(amount) else {
+        return;
+    };
+    let (la3d_api::ReviewChange::Edit { new_box, .. }
+    | la3d_api::ReviewChange::Add { new_box, .. }) = body.change
+    else {
+        return;
+    };
+    let Ok(b) = la3d_geometry::Box3D::from_omni3d(
+        new_box.center_cam,
+        new_box.dimensions,
+        new_box.r_cam,
+        1e-6,
+    ) else {
+        return;
+    };
+    let by = new_box.center_cam[0];
+    let axis = [LocalAxis::X, LocalAxis::Y, LocalAxis::Z][usize::from(*pick % 3)];
+    let edit = match pick / 3 % 7 {
+        0 => BoxEdit::Nudge { axis, by_m: by },
+        1 => BoxEdit::Resize {
+            axis,
+            by_m: by,
+            anchor: Anchor::NegativeFace,
+        },
+        2 => BoxEdit::Rotate {
+            axis_in_cam: la3d_geometry::Vector3::new(by, 1.0, new_box.center_cam[1]),
+            angle_rad: new_box.center_cam[2],
+        },
+        3 => BoxEdit::FlipHeading,
+        4 => BoxEdit::DragCorner {
+            corner: usize::from(*pick % 9),
+            to_in_cam: la3d_geometry::Point3::new(by, new_box.dimensions[0], 5.0),
+        },
+        5 => BoxEdit::Translate {
+            by_in_cam: la3d_geometry::Vector3::new(by, by, by),
+        },
+        _ => {
+            let _ = fit_to_points(&b, &b.corners());
+            return;
+        }
+    };
+    let _ = apply(&b, &edit);
+}
+
 /// What a target does with one input.
 pub type Target = fn(&[u8]);
 
 /// Every target by the name `cargo fuzz` knows it by.
-pub const TARGETS: [(&str, Target); 9] = [
+pub const TARGETS: [(&str, Target); 10] = [
     ("coco_instances", coco_instances),
     ("segmentation", segmentation),
     ("npy", npy),
@@ -115,4 +168,5 @@ pub const TARGETS: [(&str, Target); 9] = [
     ("box_file", box_file),
     ("coco3d", coco3d),
     ("oip_answer", oip_answer),
+    ("review_change", review_change),
 ];

@@ -42,6 +42,26 @@ pub struct SubmitDataset {
     pub selection: Option<serde_json::Value>,
 }
 
+impl SubmitDataset {
+    /// A dataset of a COCO file and its images, with every other setting left default.
+    pub fn new(
+        name: impl Into<String>,
+        coco: impl Into<String>,
+        images: impl Into<String>,
+    ) -> Self {
+        Self {
+            name: name.into(),
+            coco: coco.into(),
+            images: images.into(),
+            artifacts: None,
+            scene_cache: None,
+            models: None,
+            pipeline: None,
+            selection: None,
+        }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct Submitted {
     pub id: i64,

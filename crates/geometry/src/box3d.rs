@@ -38,6 +38,14 @@ pub enum BoxError {
     Degenerate,
     #[error("corners are mirrored (left-handed): not a rotation of Omni3D's corner order")]
     Mirrored,
+    #[error(
+        "R is not a rotation: |R^T R - I| = {deviation} (tolerance {tolerance}), det {determinant}"
+    )]
+    NotARotation {
+        deviation: f64,
+        determinant: f64,
+        tolerance: f64,
+    },
     #[error("corners are not a box: a corner lies {max_deviation_m} m from the fitted box (tolerance {tolerance_m} m)")]
     NotABox {
         max_deviation_m: f64,
@@ -80,6 +88,34 @@ impl Box3D {
     }
 
     /// Half-extents along local (x, y, z) = (l/2, h/2, w/2).
+    /// A box from Omni3D's stored fields (`center_cam`, `dimensions`, `R_cam` as rows),
+    /// refused unless `R_cam` is a rotation within `tolerance` (orthonormal, determinant 1);
+    /// kept as given, not re-orthonormalised, so a stored box reads back exactly.
+    pub fn from_omni3d(
+        center_cam: [f64; 3],
+        dimensions_whl_m: [f64; 3],
+        r_cam_rows: [[f64; 3]; 3],
+        tolerance: f64,
+    ) -> Result<Self, BoxError> {
+        let m = Matrix3::from_fn(|i, j| r_cam_rows[i][j]);
+        let deviation = (m.transpose() * m - Matrix3::identity()).norm();
+        let determinant = m.determinant();
+        // NaN fails both comparisons.
+        if !(deviation <= tolerance && (determinant - 1.0).abs() <= tolerance) {
+            return Err(BoxError::NotARotation {
+                deviation,
+                determinant,
+                tolerance,
+            });
+        }
+        let [x, y, z] = center_cam;
+        Self::new(
+            Point3::new(x, y, z),
+            dimensions_whl_m,
+            Rotation3::from_matrix_unchecked(m),
+        )
+    }
+
     pub fn half_extents_local(&self) -> Vector3<f64> {
         let [w, h, l] = self.dimensions_whl_m;
         Vector3::new(l / 2.0, h / 2.0, w / 2.0)
@@ -184,6 +220,28 @@ impl Box3D {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn omni3d_fields_must_hold_a_rotation() {
+        let r = Rotation3::from_euler_angles(0.3, -0.2, 1.1);
+        let m = r.matrix();
+        let rows = [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]);
+        let b = Box3D::from_omni3d([0.0, 1.0, 4.0], [1.0, 2.0, 3.0], rows, 1e-9).unwrap();
+        assert_eq!(b.cam_from_obj.matrix(), m);
+        let mut skew = rows;
+        skew[0][0] += 0.1;
+        assert!(matches!(
+            Box3D::from_omni3d([0.0; 3], [1.0; 3], skew, 1e-9),
+            Err(BoxError::NotARotation { .. })
+        ));
+        let mut mirror = rows;
+        mirror[2] = mirror[2].map(|v| -v);
+        assert!(Box3D::from_omni3d([0.0; 3], [1.0; 3], mirror, 1e-9).is_err());
+        let mut nan = rows;
+        nan[1][1] = f64::NAN;
+        assert!(Box3D::from_omni3d([0.0; 3], [1.0; 3], nan, 1e-9).is_err());
+        assert!(Box3D::from_omni3d([0.0; 3], [0.0, 1.0, 1.0], rows, 1e-9).is_err());
+    }
 
     #[test]
     fn corners_follow_omni3d_order() {

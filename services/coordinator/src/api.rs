@@ -468,32 +468,27 @@ pub async fn unlabelled(
             detail: s.detail,
         })
         .collect();
-    let mut after = 0;
-    loop {
-        let page = state
-            .store
-            .results_page(id, JobKind::Object, after, 1000)
-            .await?;
-        let Some(last) = page.last() else { break };
-        after = last.job_id;
-        for row in page.into_iter().filter(|r| r.outcome != "box") {
-            let (stage, code, detail) = match serde_json::from_value(row.result) {
-                Ok(la3d_pipeline::jobs::ObjectOutcome::Unlabelled {
-                    stage,
-                    code,
-                    detail,
-                }) => (stage, code, detail),
-                _ => ("pipeline".to_string(), row.outcome, serde_json::Value::Null),
-            };
-            objects.push(UnlabelledObject {
-                image_id: row.image_id,
-                annotation_id: row.annotation_id.unwrap_or(-1),
+    crate::each_result(state.store.as_ref(), id, JobKind::Object, |row| {
+        if row.outcome == "box" {
+            return;
+        }
+        let (stage, code, detail) = match serde_json::from_value(row.result) {
+            Ok(la3d_pipeline::jobs::ObjectOutcome::Unlabelled {
                 stage,
                 code,
                 detail,
-            });
-        }
-    }
+            }) => (stage, code, detail),
+            _ => ("pipeline".to_string(), row.outcome, serde_json::Value::Null),
+        };
+        objects.push(UnlabelledObject {
+            image_id: row.image_id,
+            annotation_id: row.annotation_id.unwrap_or(-1),
+            stage,
+            code,
+            detail,
+        });
+    })
+    .await?;
     for job in state.store.failures(id, i64::MAX).await? {
         if let Some(annotation_id) = job.annotation_id {
             objects.push(UnlabelledObject {

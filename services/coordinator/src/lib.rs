@@ -227,6 +227,24 @@ impl IntoResponse for ApiError {
     }
 }
 
+/// Every succeeded job of `kind`, page by page in id order, each handed to `visit`.
+pub async fn each_result(
+    store: &dyn Store,
+    dataset: i64,
+    kind: la3d_store::JobKind,
+    mut visit: impl FnMut(la3d_store::ResultRow),
+) -> Result<(), ApiError> {
+    let mut after = 0;
+    loop {
+        let page = store.results_page(dataset, kind, after, 1000).await?;
+        let Some(last) = page.last() else {
+            return Ok(());
+        };
+        after = last.job_id;
+        page.into_iter().for_each(&mut visit);
+    }
+}
+
 pub fn now_ms() -> i64 {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)

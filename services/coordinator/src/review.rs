@@ -11,7 +11,7 @@ use la3d_api::{
     ReviewChangeBody, ReviewClaimBody, ReviewClaimed, ReviewImageState, ReviewLeaseBody,
     ReviewOrder, ReviewReport, ReviewSubmitBody, ReviewedBox,
 };
-use la3d_geometry::{Box3D, Point3, Rotation3};
+use la3d_geometry::Box3D;
 use la3d_pipeline::jobs::ObjectOutcome;
 use la3d_store::review::{
     BoxState, ClaimOrder, NewReviewBox, NewReviewImage, ReviewImage, ReviewTarget, ReviewWrite,
@@ -35,21 +35,8 @@ fn camera_box(a: &la3d_formats::coco3d::Annotation) -> Option<CameraBox> {
 
 /// A camera box as a valid box: finite, positive dimensions, `R_cam` a rotation.
 pub fn checked_box(b: &CameraBox) -> Result<Box3D, ApiError> {
-    let m = la3d_geometry::Matrix3::from_fn(|i, j| b.r_cam[i][j]);
-    let orthonormal = (m.transpose() * m - la3d_geometry::Matrix3::identity()).norm() < 1e-6
-        && (m.determinant() - 1.0).abs() < 1e-6;
-    if !orthonormal {
-        return Err(ApiError::bad_request(
-            "field `box.R_cam`: not a rotation (orthonormal, determinant 1)".into(),
-        ));
-    }
-    let [x, y, z] = b.center_cam;
-    Box3D::new(
-        Point3::new(x, y, z),
-        b.dimensions,
-        Rotation3::from_matrix_unchecked(m),
-    )
-    .map_err(|e| ApiError::bad_request(format!("field `box`: {e}")))
+    Box3D::from_omni3d(b.center_cam, b.dimensions, b.r_cam, 1e-6)
+        .map_err(|e| ApiError::bad_request(format!("field `box`: {e}")))
 }
 
 fn status_name(s: BoxStatus) -> &'static str {
@@ -153,43 +140,27 @@ pub async fn open(
         .collect();
     let mut pseudo: std::collections::BTreeMap<i64, la3d_formats::coco3d::Annotation> =
         Default::default();
-    let mut after = 0;
-    loop {
-        let page = state
-            .store
-            .results_page(id, JobKind::Object, after, 1000)
-            .await?;
-        let Some(last) = page.last() else { break };
-        after = last.job_id;
-        for row in page {
-            if let (Some(annotation_id), Ok(ObjectOutcome::Labelled { annotation })) =
-                (row.annotation_id, serde_json::from_value(row.result))
-            {
-                pseudo.insert(annotation_id, *annotation);
-            }
+    crate::each_result(state.store.as_ref(), id, JobKind::Object, |row| {
+        if let (Some(annotation_id), Ok(ObjectOutcome::Labelled { annotation })) =
+            (row.annotation_id, serde_json::from_value(row.result))
+        {
+            pseudo.insert(annotation_id, *annotation);
         }
-    }
+    })
+    .await?;
     let mut images: std::collections::BTreeMap<i64, NewReviewImage> = Default::default();
-    let mut after = 0;
-    loop {
-        let page = state
-            .store
-            .results_page(id, JobKind::Scene, after, 1000)
-            .await?;
-        let Some(last) = page.last() else { break };
-        after = last.job_id;
-        for row in page {
-            images.insert(
-                row.image_id,
-                NewReviewImage {
-                    image_id: row.image_id,
-                    min_score: None,
-                    category: None,
-                    boxes: Vec::new(),
-                },
-            );
-        }
-    }
+    crate::each_result(state.store.as_ref(), id, JobKind::Scene, |row| {
+        images.insert(
+            row.image_id,
+            NewReviewImage {
+                image_id: row.image_id,
+                min_score: None,
+                category: None,
+                boxes: Vec::new(),
+            },
+        );
+    })
+    .await?;
     for a in &coco.annotations {
         let (Ok(image_id), Ok(annotation_id)) = (i64::try_from(a.image_id), i64::try_from(a.id))
         else {

@@ -80,14 +80,12 @@ async fn a_review_round_trip(backend: Backend) {
     let admin = Client::new(&app.base, Some(ADMIN.into())).unwrap();
     let id = admin
         .submit(&SubmitDataset {
-            name: "review".into(),
-            coco: dir.join("instances.json").display().to_string(),
-            images: dir.join("images").display().to_string(),
             artifacts: Some(dir.join("artifacts").display().to_string()),
-            scene_cache: None,
-            models: None,
-            pipeline: None,
-            selection: None,
+            ..SubmitDataset::new(
+                "review",
+                dir.join("instances.json").display().to_string(),
+                dir.join("images").display().to_string(),
+            )
         })
         .await
         .unwrap()
