@@ -62,6 +62,10 @@ pub struct Args {
     /// Connections served at once; more are closed on accept.
     #[arg(long, env = "LA3D_MAX_CONNECTIONS", default_value_t = 1024)]
     max_connections: usize,
+    /// The folder of the review page's npm install (`npm ci --prefix
+    /// services/coordinator/web` makes one; default: that folder of this build's source).
+    #[arg(long, env = "LA3D_WEB_ASSETS")]
+    web_assets: Option<PathBuf>,
 }
 
 pub fn config_from(args: &Args) -> Result<Config> {
@@ -94,6 +98,7 @@ pub fn config_from(args: &Args) -> Result<Config> {
             body_timeout: crate::seconds("body-timeout-seconds", args.body_timeout_seconds)?,
             max_connections: args.max_connections.max(1),
         },
+        web_assets: args.web_assets.clone(),
         ..Config::default()
     };
     config

@@ -13,6 +13,7 @@
 
 #[cfg(feature = "client")]
 pub mod client;
+pub mod points;
 pub mod review;
 pub mod wire;
 
@@ -23,6 +24,7 @@ use utoipa::ToSchema;
 
 #[cfg(feature = "client")]
 pub use client::{Client, ClientError};
+pub use points::{PointCloud, PointsError};
 pub use review::*;
 pub use wire::*;
 

@@ -79,6 +79,9 @@ pub enum ReviewChange {
         #[serde(rename = "box")]
         new_box: CameraBox,
     },
+    /// Shrink the box to the scene's points inside it, robustly (the server fits it on the
+    /// full-resolution points: la3d-geometry's `fit_to_points`).
+    Fit { annotation_id: i64 },
     Reject {
         annotation_id: i64,
         reason: RejectReason,

@@ -205,16 +205,16 @@ pub fn fit_to_points(b: &Box3D, points_in_cam: &[Point3<f64>]) -> Result<Box3D, 
     if local.is_empty() {
         return Err(EditError::NoPoints);
     }
-    let mut bounds = [(0.0, 0.0); 3];
-    for (axis, bound) in bounds.iter_mut().enumerate() {
-        let mut v: Vec<f64> = local.iter().map(|p| p[axis]).collect();
+    // Axis by axis on the points still kept, so that the median point of each pass stays
+    // and the kept set is never empty (three runs found independently may not overlap on
+    // grid-like depth points).
+    let mut kept: Vec<&Vector3<f64>> = local.iter().collect();
+    for axis in 0..3 {
+        let mut v: Vec<f64> = kept.iter().map(|p| p[axis]).collect();
         v.sort_by(f64::total_cmp);
-        *bound = dense_run(&v);
+        let (lo, hi) = dense_run(&v);
+        kept.retain(|p| p[axis] >= lo && p[axis] <= hi);
     }
-    let kept: Vec<&Vector3<f64>> = local
-        .iter()
-        .filter(|p| (0..3).all(|a| p[a] >= bounds[a].0 && p[a] <= bounds[a].1))
-        .collect();
     if kept.is_empty() {
         return Err(EditError::NoPoints);
     }
@@ -466,6 +466,30 @@ mod tests {
 
     /// The points of a known box (seeded samples through it and its 8 corners) and stray
     /// points that the first, looser box also holds: the fit gives the known box.
+    #[test]
+    fn fit_keeps_one_cluster_when_the_axes_medians_fall_in_different_ones() {
+        // Two equal clusters on a grid: along x the median lies in the second, along y in
+        // the first. Runs found per axis independently would not overlap.
+        let b = Box3D::new(
+            Point3::new(0.0, 0.0, 5.0),
+            [1.0, 1.0, 1.0],
+            Rotation3::identity(),
+        )
+        .unwrap();
+        let mut points = Vec::new();
+        for i in 0..10 {
+            for j in 0..10 {
+                let (u, v) = (f64::from(i) * 0.01, f64::from(j) * 0.01);
+                points.push(Point3::new(-0.4 + u, 0.3 + v, 5.0));
+                points.push(Point3::new(0.3 + u, -0.4 + v, 5.0));
+            }
+        }
+        let fit = fit_to_points(&b, &points).unwrap();
+        assert!((fit.center_in_cam - Point3::new(0.345, -0.355, 5.0)).norm() < 1e-9);
+        assert!((fit.dimensions_whl_m[2] - 0.09).abs() < 1e-9);
+        assert!((fit.dimensions_whl_m[1] - 0.09).abs() < 1e-9);
+    }
+
     #[test]
     fn fit_to_points_on_known_points_returns_the_known_box() {
         let seed = 7;

@@ -107,7 +107,9 @@ pub fn groups() -> Vec<(Audience, OpenApiRouter<SharedState>)> {
                 .routes(routes!(crate::export::export))
                 .routes(routes!(throughput))
                 .routes(routes!(worst))
-                .routes(routes!(crate::pictures::overlay)),
+                .routes(routes!(crate::pictures::overlay))
+                .routes(routes!(crate::pictures::source_image))
+                .routes(routes!(crate::pictures::points)),
         ),
         (
             Audience::DatasetWrites,
@@ -143,15 +145,25 @@ pub fn groups() -> Vec<(Audience, OpenApiRouter<SharedState>)> {
     ]
 }
 
-/// The routes outside the API document: the document itself and the dashboard's page.
-pub const UNDOCUMENTED: [&str; 2] = ["/", "/v1/openapi.json"];
+/// The routes outside the API document: the document itself, the dashboard's page and the
+/// review's page with its script and libraries.
+pub const UNDOCUMENTED: [&str; 5] = [
+    "/",
+    "/v1/openapi.json",
+    "/review",
+    "/review/review.js",
+    "/review/lib/{name}",
+];
 
 /// The application's routes, each group behind its audience's authentication.
 pub fn router(state: &SharedState) -> Router<SharedState> {
     use axum::middleware::from_fn_with_state;
     let mut router = Router::new()
         .route(UNDOCUMENTED[0], get(dashboard))
-        .route(UNDOCUMENTED[1], get(openapi_json));
+        .route(UNDOCUMENTED[1], get(openapi_json))
+        .route(UNDOCUMENTED[2], get(crate::review_page::page))
+        .route(UNDOCUMENTED[3], get(crate::review_page::script))
+        .route(UNDOCUMENTED[4], get(crate::review_page::library));
     for (audience, group) in groups() {
         let (routes, _) = group.split_for_parts();
         let routes = match audience {
@@ -208,7 +220,7 @@ async fn dashboard() -> Response {
 }
 
 /// A query parameter as an integer within bounds, or a JSON error naming it.
-fn query_int(
+pub(crate) fn query_int(
     query: &BTreeMap<String, String>,
     name: &str,
     default: i64,

@@ -16,6 +16,7 @@ pub mod openapi;
 pub mod pictures;
 pub mod progress;
 pub mod review;
+pub mod review_page;
 pub mod submit;
 pub mod telemetry;
 #[cfg(feature = "testing")]
@@ -67,6 +68,9 @@ pub struct Config {
     pub limits: ConnectionLimits,
     /// Progress answers are computed at most once per this interval, milliseconds.
     pub progress_cache_ms: u64,
+    /// The folder of the review page's npm install (`web/`: its `node_modules`); `None`:
+    /// [`review_page::DEFAULT_WEB_ASSETS`].
+    pub web_assets: Option<PathBuf>,
 }
 
 /// Limits on connections, so that slow or idle clients cannot hold the server.
@@ -108,6 +112,7 @@ impl Default for Config {
             allowed_hosts: None,
             limits: ConnectionLimits::default(),
             progress_cache_ms: 1_000,
+            web_assets: None,
         }
     }
 }

@@ -325,6 +325,53 @@ fn box_after(
     Ok(after)
 }
 
+/// The box shrunk to the scene's points inside it (every pixel's point, not the page's
+/// downsampled ones).
+async fn fitted(
+    state: &SharedState,
+    id: i64,
+    image: i64,
+    before: &BoxState,
+) -> Result<CameraBox, ApiError> {
+    let current: CameraBox = decode("box", &before.current)?.ok_or_else(|| {
+        ApiError::new(
+            StatusCode::CONFLICT,
+            "no_box",
+            "this annotation has no box to fit: add one".into(),
+        )
+    })?;
+    let b = checked_box(&current)?;
+    let shown = crate::pictures::finished_scene(state, id, image).await?;
+    let cloud = crate::pictures::scene_cloud(&shown, image, usize::MAX).await?;
+    let points: Vec<la3d_geometry::Point3<f64>> = cloud
+        .positions
+        .iter()
+        .map(|p| la3d_geometry::Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+        .collect();
+    let fit = la3d_geometry::box_edit::fit_to_points(&b, &points).map_err(|e| {
+        ApiError::new(
+            StatusCode::CONFLICT,
+            "cannot_fit",
+            format!("fit to points: {e}"),
+        )
+    })?;
+    Ok(omni3d_box(&fit))
+}
+
+/// A box in Omni3D's fields.
+pub fn omni3d_box(b: &Box3D) -> CameraBox {
+    let m = b.cam_from_obj.matrix();
+    CameraBox {
+        center_cam: [b.center_in_cam.x, b.center_in_cam.y, b.center_in_cam.z],
+        dimensions: b.dimensions_whl_m,
+        r_cam: [
+            [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
+            [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
+            [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
+        ],
+    }
+}
+
 /// One change to the image: a box accepted, edited, rejected or added, the image discarded
 /// or taken back, or the latest change undone or redone. Durable before the answer; on
 /// another version than the image's, 409 and nothing changes.
@@ -370,6 +417,7 @@ pub async fn change(
                 .await?;
         }
         ReviewChange::Accept { annotation_id }
+        | ReviewChange::Fit { annotation_id }
         | ReviewChange::Edit { annotation_id, .. }
         | ReviewChange::Reject { annotation_id, .. }
         | ReviewChange::Add { annotation_id, .. } => {
@@ -384,7 +432,14 @@ pub async fn change(
                         format!("annotation {annotation_id} is not in image {image}'s review"),
                     )
                 })?;
-            let after = box_after(&b.state, b.pseudo.as_ref(), &body.change, &annotator)?;
+            let change = match &body.change {
+                ReviewChange::Fit { annotation_id } => ReviewChange::Edit {
+                    annotation_id: *annotation_id,
+                    new_box: fitted(&state, id, image, &b.state).await?,
+                },
+                other => other.clone(),
+            };
+            let after = box_after(&b.state, b.pseudo.as_ref(), &change, &annotator)?;
             state
                 .store
                 .change_review(

@@ -60,23 +60,24 @@ async fn change(
         .await
 }
 
-async fn a_review_round_trip(backend: Backend) {
+/// A coordinator with a labelled 4-image synthetic dataset (its id), and the admin's client.
+async fn labelled(
+    backend: Backend,
+    config: Config,
+) -> Option<(la3d_coordinator::testing::TestApp, Client, i64)> {
     let dir = la3d_testkit::temp_dir("review");
     la3d_testkit::synth_into(&dir, 4, 5, la3d_synth::Profile::Realistic);
-    let Some(app) = spawn_app(
+    let app = spawn_app(
         backend,
         Config {
             data_roots: vec![dir.clone()],
             admin_token: Some(ADMIN.into()),
             worker_token: Some(WORKER.into()),
             annotator_token: Some(ANNOTATOR.into()),
-            ..Config::default()
+            ..config
         },
     )
-    .await
-    else {
-        return;
-    };
+    .await?;
     let admin = Client::new(&app.base, Some(ADMIN.into())).unwrap();
     let id = admin
         .submit(&SubmitDataset {
@@ -108,6 +109,13 @@ async fn a_review_round_trip(backend: Backend) {
     }
     let _ = stop.send(());
     worker.await.unwrap().unwrap();
+    Some((app, admin, id))
+}
+
+async fn a_review_round_trip(backend: Backend) {
+    let Some((app, admin, id)) = labelled(backend, Config::default()).await else {
+        return;
+    };
     assert_eq!(admin.open_review(id).await.unwrap().jobs, 4);
 
     // The annotator reads and reviews; it cannot submit, cancel or retry.
@@ -435,4 +443,178 @@ async fn sqlite_review_round_trip() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn postgres_review_round_trip() {
     a_review_round_trip(Backend::Postgres).await;
+}
+
+/// A GET with the annotator's token: status, content type, body.
+async fn get(app_base: &str, path: &str) -> (u16, String, Vec<u8>) {
+    let r = reqwest::Client::new()
+        .get(format!("{app_base}{path}"))
+        .bearer_auth(ANNOTATOR)
+        .send()
+        .await
+        .unwrap();
+    let status = r.status().as_u16();
+    let kind = r
+        .headers()
+        .get("content-type")
+        .map(|v| v.to_str().unwrap().to_string())
+        .unwrap_or_default();
+    (status, kind, r.bytes().await.unwrap().to_vec())
+}
+
+/// The page's data: the scene as points (every one on its pixel through the image's K, at
+/// most as many as asked for), the source image, the page and its libraries; and the fit,
+/// made on the full-resolution points.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_scene_as_points_the_page_and_the_fit() {
+    let no_install = la3d_testkit::temp_dir("review-no-install");
+    let Some((app, admin, id)) = labelled(
+        Backend::Sqlite,
+        Config {
+            web_assets: Some(no_install),
+            ..Config::default()
+        },
+    )
+    .await
+    else {
+        return;
+    };
+    admin.open_review(id).await.unwrap();
+    let alice = Client::new(&app.base, Some(ANNOTATOR.into())).unwrap();
+    let mine = alice
+        .claim_review(
+            id,
+            &ReviewClaimBody {
+                annotator: "alice".into(),
+                order: ReviewOrder::Image,
+            },
+        )
+        .await
+        .unwrap()
+        .image
+        .unwrap();
+    let image = mine.image_id;
+    let export: serde_json::Value =
+        serde_json::from_slice(&admin.export_bytes(id).await.unwrap()).unwrap();
+    let record = export["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|i| i["coco_image_id"] == image)
+        .unwrap()
+        .clone();
+    let k: [[f64; 3]; 3] = serde_json::from_value(record["K"].clone()).unwrap();
+    let (w, h) = (
+        record["width"].as_u64().unwrap() as u32,
+        record["height"].as_u64().unwrap() as u32,
+    );
+
+    let (status, kind, bytes) = get(
+        &app.base,
+        &format!("/v1/datasets/{id}/images/{image}/points?max_points=5000"),
+    )
+    .await;
+    assert_eq!((status, kind.as_str()), (200, "application/octet-stream"));
+    let small = la3d_api::PointCloud::from_bytes(&bytes).unwrap();
+    assert_eq!((small.width, small.height, small.k), (w, h, k));
+    assert!(small.positions.len() <= 5000 && small.positions.len() > 1000);
+    let cells = u64::from(w.div_ceil(small.stride)) * u64::from(h.div_ceil(small.stride));
+    let finer = u64::from(w.div_ceil(small.stride - 1)) * u64::from(h.div_ceil(small.stride - 1));
+    assert!(
+        cells <= 5000 && finer > 5000,
+        "the smallest stride within the budget"
+    );
+    for p in &small.positions {
+        let [x, y, z] = p.map(f64::from);
+        assert!(z > 0.0);
+        let (u, v) = (
+            (k[0][0] * x + k[0][1] * y + k[0][2] * z) / z,
+            (k[1][1] * y + k[1][2] * z) / z,
+        );
+        let s = f64::from(small.stride);
+        assert!(
+            (u / s - (u / s).round()).abs() * s < 1e-2
+                && (v / s - (v / s).round()).abs() * s < 1e-2,
+            "a point at ({u}, {v}) is not on the stride-{s} pixel grid"
+        );
+    }
+    let (_, _, bytes) = get(
+        &app.base,
+        &format!("/v1/datasets/{id}/images/{image}/points?max_points=4000000"),
+    )
+    .await;
+    let full = la3d_api::PointCloud::from_bytes(&bytes).unwrap();
+    assert_eq!(full.stride, 1);
+    let (status, _, bad) = get(
+        &app.base,
+        &format!("/v1/datasets/{id}/images/{image}/points?max_points=0"),
+    )
+    .await;
+    assert_eq!(status, 400, "{}", String::from_utf8_lossy(&bad));
+
+    let (status, kind, png) = get(
+        &app.base,
+        &format!("/v1/datasets/{id}/images/{image}/image.png"),
+    )
+    .await;
+    assert_eq!((status, kind.as_str()), (200, "image/png"));
+    assert_eq!(&png[1..4], b"PNG");
+    let be = |i: usize| u32::from_be_bytes([png[i], png[i + 1], png[i + 2], png[i + 3]]);
+    assert_eq!((be(16), be(20)), (w, h));
+
+    // The fit: the server's box is la3d-geometry's fit on every pixel's point.
+    let b = mine
+        .boxes
+        .iter()
+        .find(|b| b.current.is_some())
+        .unwrap()
+        .clone();
+    let token = mine.lease_token.clone().unwrap();
+    let after = change(
+        &alice,
+        id,
+        &mine,
+        &token,
+        ReviewChange::Fit {
+            annotation_id: b.annotation_id,
+        },
+    )
+    .await
+    .unwrap();
+    let fitted = after
+        .boxes
+        .iter()
+        .find(|x| x.annotation_id == b.annotation_id)
+        .unwrap();
+    assert_eq!(fitted.status, BoxStatus::Refined);
+    let points: Vec<Point3<f64>> = full
+        .positions
+        .iter()
+        .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
+        .collect();
+    let expected =
+        la3d_geometry::box_edit::fit_to_points(&to_box(b.current.as_ref().unwrap()), &points)
+            .unwrap();
+    assert_eq!(fitted.current.unwrap(), from_box(&expected));
+    for i in 0..3 {
+        assert!(expected.dimensions_whl_m[i] <= b.current.unwrap().dimensions[i] + 1e-12);
+    }
+
+    // The page and its script are served; its libraries come only from the deployment's
+    // npm install, by name, and a missing install says how to make one.
+    let (status, kind, html) = get(&app.base, "/review").await;
+    assert_eq!((status, kind.as_str()), (200, "text/html; charset=utf-8"));
+    assert!(String::from_utf8_lossy(&html).contains("/review/review.js"));
+    assert_eq!(get(&app.base, "/review/review.js").await.0, 200);
+    let (status, _, missing) = get(&app.base, "/review/lib/three.module.min.js").await;
+    assert_eq!(status, 503);
+    assert!(String::from_utf8_lossy(&missing).contains("npm ci --prefix services/coordinator/web"));
+    for name in ["package.json", "..%2F..%2FCargo.toml", "three.js"] {
+        assert_eq!(
+            get(&app.base, &format!("/review/lib/{name}")).await.0,
+            404,
+            "{name}"
+        );
+    }
+    app.stop().await;
 }

@@ -11,4 +11,4 @@ mod scene;
 
 pub use contract::*;
 pub use object::{run_object, visibility_estimates, ObjectTask, CROP_FILL, CROP_SIDE_PX};
-pub use scene::{load_scene, run_scene};
+pub use scene::{load_scene, points_of, run_scene, scene_points};

@@ -209,3 +209,62 @@ pub fn load_scene(
             }),
     })
 }
+
+/// The image's scene as coloured points for a person to look at (the review page): the
+/// aligned depth the object jobs read, unprojected at every `stride`-th pixel of every
+/// `stride`-th row, `stride` the smallest that keeps at most `max_points` pixels.
+pub fn scene_points(
+    sources: &Sources,
+    image: &coco::Image,
+    summary: &SceneSummary,
+    max_points: usize,
+) -> Result<la3d_api::PointCloud, ErrorDetail> {
+    let scene = load_scene(sources, image, summary)?;
+    let pixels = sources.load_image(image)?;
+    Ok(points_of(&scene, &pixels, max_points))
+}
+
+/// [`scene_points`] on a scene already loaded: pure.
+pub fn points_of(
+    scene: &SceneGeometry,
+    pixels: &la3d_models::RgbImage,
+    max_points: usize,
+) -> la3d_api::PointCloud {
+    // The depth map's own size bounds the reads (it is the camera's when loaded).
+    let (w, h) = (scene.depth.width, scene.depth.height);
+    let total = u64::from(w) * u64::from(h);
+    let budget = max_points.max(1) as u64;
+    let mut stride: u32 = 1;
+    while (u64::from(w.div_ceil(stride)) * u64::from(h.div_ceil(stride))) > budget
+        && u64::from(stride) * u64::from(stride) < total
+    {
+        stride += 1;
+    }
+    let mut positions = Vec::new();
+    let mut colours = Vec::new();
+    for row in (0..h).step_by(stride as usize) {
+        for col in (0..w).step_by(stride as usize) {
+            let Some(z) = scene.depth.get(col, row) else {
+                continue;
+            };
+            let p = scene.camera.unproject(
+                &la3d_geometry::Point2::new(f64::from(col), f64::from(row)),
+                f64::from(z),
+            );
+            positions.push([p.x as f32, p.y as f32, p.z as f32]);
+            colours.push(
+                pixels
+                    .get_pixel_checked(col, row)
+                    .map_or([128, 128, 128], |c| c.0),
+            );
+        }
+    }
+    la3d_api::PointCloud {
+        width: scene.camera.width,
+        height: scene.camera.height,
+        stride,
+        k: scene.camera.k_rows(),
+        positions,
+        colours,
+    }
+}
