@@ -331,3 +331,169 @@ async fn label_resumes_after_being_killed() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The review's durability: an annotator's edits stream to `la3d serve`, which is killed
+/// with SIGKILL mid-stream and restarted on the same store. Every edit it acknowledged is
+/// there, in order, as the box and as an event; at most the one in flight is beyond them.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_coordinator_loses_no_acknowledged_edit() {
+    use la3d_api::{CameraBox, ReviewChange, ReviewChangeBody, ReviewClaimBody, ReviewOrder};
+    use la3d_store::review::Review;
+    let dir = temp_dir("review-kill");
+    let data = dir.join("data");
+    synth(&data, 4, 31);
+    let out = dir.join("labels.json");
+    label_into(&data, &out);
+    let db = format!("sqlite://{}.la3d.sqlite", out.display());
+    let serve = || {
+        start(
+            la3d()
+                .args(["serve", "--db", &db, "--listen", "127.0.0.1:0"])
+                .args(["--admin-token", "kill-admin", "--data-root"])
+                .arg(&dir),
+        )
+    };
+    let (mut server, line) = serve();
+    let base = line.strip_prefix("listening on ").unwrap().to_string();
+    let admin = Client::new(&base, Some("kill-admin".into())).unwrap();
+    let id = admin.datasets().await.unwrap().datasets[0].id;
+    admin.open_review(id).await.unwrap();
+    let image = admin
+        .claim_review(
+            id,
+            &ReviewClaimBody {
+                annotator: "kim".into(),
+                order: ReviewOrder::Image,
+            },
+        )
+        .await
+        .unwrap()
+        .image
+        .unwrap();
+    let token = image.lease_token.clone().unwrap();
+    let target = image.boxes.iter().find(|b| b.current.is_some()).unwrap();
+    let (annotation, start_box) = (target.annotation_id, target.current.unwrap());
+    // Edit i puts the centre i millimetres to the right of where it was.
+    let edit = move |i: usize| CameraBox {
+        center_cam: [
+            start_box.center_cam[0] + i as f64 * 1e-3,
+            start_box.center_cam[1],
+            start_box.center_cam[2],
+        ],
+        ..start_box
+    };
+    let acknowledged = std::sync::Arc::new(std::sync::Mutex::new(Vec::<i64>::new()));
+    let stream = {
+        let (acknowledged, client, image_id) =
+            (acknowledged.clone(), admin.clone(), image.image_id);
+        let mut version = image.version;
+        tokio::spawn(async move {
+            for i in 1.. {
+                let body = ReviewChangeBody {
+                    token: token.clone(),
+                    version,
+                    change: ReviewChange::Edit {
+                        annotation_id: annotation,
+                        new_box: edit(i),
+                    },
+                };
+                match client.change_review(id, image_id, &body).await {
+                    Ok(answer) => {
+                        version = answer.version;
+                        acknowledged.lock().unwrap().push(answer.version);
+                    }
+                    Err(_) => break,
+                }
+            }
+        })
+    };
+    wait_for("25 acknowledged edits", Duration::from_secs(60), || {
+        let n = acknowledged.lock().unwrap().len();
+        async move { n >= 25 }
+    })
+    .await;
+    server.kill().unwrap();
+    server.wait().unwrap();
+    stream.await.unwrap();
+    let acked = acknowledged.lock().unwrap().clone();
+    let n = acked.len();
+    assert_eq!(
+        acked,
+        (1..=n as i64)
+            .map(|k| image.version + k)
+            .collect::<Vec<_>>()
+    );
+
+    let (mut server, line) = serve();
+    let base = line.strip_prefix("listening on ").unwrap().to_string();
+    let admin = Client::new(&base, Some("kill-admin".into())).unwrap();
+    let stored = admin.review_image(id, image.image_id).await.unwrap();
+    let beyond = usize::try_from(stored.version - image.version).unwrap() - n;
+    assert!(
+        beyond <= 1,
+        "{n} acknowledged, the store is {beyond} beyond them"
+    );
+    let b = stored
+        .boxes
+        .iter()
+        .find(|b| b.annotation_id == annotation)
+        .unwrap();
+    assert_eq!(b.current.unwrap(), edit(n + beyond));
+    let store = SqlStore::connect(&db).await.unwrap();
+    let events: Vec<CameraBox> = store
+        .review_events(id)
+        .await
+        .unwrap()
+        .into_iter()
+        .filter(|e| e.image_id == image.image_id && e.annotation_id == Some(annotation))
+        .map(|e| {
+            let after: la3d_store::review::BoxState =
+                serde_json::from_value(e.after.unwrap()).unwrap();
+            serde_json::from_value(after.current.unwrap()).unwrap()
+        })
+        .collect();
+    assert_eq!(events, (1..=n + beyond).map(edit).collect::<Vec<_>>());
+    eprintln!("{n} edits acknowledged before SIGKILL, all kept ({beyond} in flight also kept)");
+
+    // `la3d review`: the refined export has the edited box, the pseudo one the pipeline's,
+    // the report counts one refined box.
+    let review = |args: &[&str]| {
+        let out = la3d()
+            .arg("review")
+            .args(args)
+            .args(["--coordinator", &base, "--token", "kill-admin"])
+            .args(["--dataset", &id.to_string()])
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let centre_of = |file: &Path| -> [f64; 3] {
+        let v: Value = serde_json::from_slice(&std::fs::read(file).unwrap()).unwrap();
+        let a = v["annotations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|a| a["coco_annotation_id"] == annotation)
+            .unwrap()
+            .clone();
+        serde_json::from_value(a["center_cam"].clone()).unwrap()
+    };
+    let (refined, pseudo) = (dir.join("refined.json"), dir.join("pseudo.json"));
+    review(&["export", "--out", refined.to_str().unwrap()]);
+    review(&["export", "--pseudo", "--out", pseudo.to_str().unwrap()]);
+    let got = centre_of(&refined);
+    for (g, want) in got.iter().zip(edit(n + beyond).center_cam) {
+        assert!((g - want).abs() < 1e-9);
+    }
+    assert_eq!(centre_of(&pseudo), start_box.center_cam);
+    let report = review(&["report", "--json"]);
+    let report: la3d_api::ReviewReport = serde_json::from_str(&report).unwrap();
+    assert_eq!(report.boxes.last().unwrap().refined, 1);
+    assert!(review(&["report"]).contains("refined"));
+    terminate(&mut server);
+}

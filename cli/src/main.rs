@@ -17,6 +17,7 @@ mod pnp_trials;
 mod probe;
 mod quality;
 mod render;
+mod review;
 mod serve;
 mod synth;
 mod work;
@@ -64,6 +65,9 @@ enum Command {
     Render(render::Args),
     /// The label-quality table of the pipeline on the synthetic world.
     Quality(quality::Args),
+    /// A coordinator's review: open a dataset, write its refined labels, print its report,
+    /// measure its latencies.
+    Review(review::Args),
     /// Exit 0 when a URL answers 200 (container healthchecks: the coordinator's /readyz).
     Probe(probe::Args),
 }
@@ -103,6 +107,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(args) => render::run(&args),
         Command::Quality(args) => quality::run(&args),
         Command::Probe(args) => probe::run(&args),
+        Command::Review(args) => review::run(&args),
     }
 }
 

@@ -154,11 +154,23 @@ pub fn review_change(data: &[u8]) {
     let _ = apply(&b, &edit);
 }
 
+/// A point cloud as the coordinator sends the review page one (`GET .../points`): decoded,
+/// and what decodes encodes back to the same bytes.
+pub fn point_cloud(data: &[u8]) {
+    if let Ok(cloud) = la3d_api::PointCloud::from_bytes(data) {
+        let again = cloud.to_bytes();
+        assert!(
+            again.as_deref() == Ok(data),
+            "a decoded cloud encodes to other bytes"
+        );
+    }
+}
+
 /// What a target does with one input.
 pub type Target = fn(&[u8]);
 
 /// Every target by the name `cargo fuzz` knows it by.
-pub const TARGETS: [(&str, Target); 10] = [
+pub const TARGETS: [(&str, Target); 11] = [
     ("coco_instances", coco_instances),
     ("segmentation", segmentation),
     ("npy", npy),
@@ -169,4 +181,5 @@ pub const TARGETS: [(&str, Target); 10] = [
     ("coco3d", coco3d),
     ("oip_answer", oip_answer),
     ("review_change", review_change),
+    ("point_cloud", point_cloud),
 ];

@@ -230,8 +230,23 @@ impl Client {
 
     /// The COCO3D file written into `out` as it streams (it may be large); its size.
     pub async fn export_into(&self, dataset: i64, out: &mut impl std::io::Write) -> Result<u64> {
+        self.export_labels_into(dataset, false, out).await
+    }
+
+    /// [`Self::export_into`], of the pseudo labels or (`refined`) of the review's outcome.
+    pub async fn export_labels_into(
+        &self,
+        dataset: i64,
+        refined: bool,
+        out: &mut impl std::io::Write,
+    ) -> Result<u64> {
+        let labels = if refined { "refined" } else { "pseudo" };
         let mut response = self
-            .start::<()>(Method::GET, &format!("/v1/datasets/{dataset}/export"), None)
+            .start::<()>(
+                Method::GET,
+                &format!("/v1/datasets/{dataset}/export?labels={labels}"),
+                None,
+            )
             .await?;
         let mut written = 0u64;
         while let Some(chunk) = response.chunk().await? {
@@ -319,6 +334,27 @@ impl Client {
         )
         .await
         .map(|_| ())
+    }
+
+    /// The scene's coloured points (at most `max_points`), as the review page reads them.
+    pub async fn points(
+        &self,
+        dataset: i64,
+        image: i64,
+        max_points: Option<u64>,
+    ) -> Result<crate::PointCloud> {
+        let query = max_points.map_or(String::new(), |n| format!("?max_points={n}"));
+        let (status, bytes) = self
+            .send::<()>(
+                Method::GET,
+                &format!("/v1/datasets/{dataset}/images/{image}/points{query}"),
+                None,
+            )
+            .await?;
+        crate::PointCloud::from_bytes(&bytes).map_err(|e| ClientError::Malformed {
+            status,
+            body: e.to_string(),
+        })
     }
 
     pub async fn review_report(&self, dataset: i64) -> Result<ReviewReport> {

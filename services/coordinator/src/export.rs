@@ -38,6 +38,9 @@ struct Cursor {
     categories: BTreeSet<u32>,
     /// `labels=refined`: the review's outcome applied.
     refined: Option<Refined>,
+    /// Annotations written so far, and the largest id among them.
+    written: u64,
+    max_id: u64,
 }
 
 /// What the review made of the pseudo labels.
@@ -46,9 +49,54 @@ struct Refined {
     boxes: BTreeMap<i64, ReviewBoxRow>,
     /// The export's images so far, for rebuilding a changed box's projected fields.
     images: BTreeMap<i64, Image>,
+    /// The COCO boxes `[x, y, w, h]` of the annotations a person added a box for.
+    added_bboxes: BTreeMap<i64, [f64; 4]>,
 }
 
 impl Refined {
+    /// The boxes people added (for annotations the pipeline gave none), as COCO3D records
+    /// numbered from `next_id`, in annotation order; none of a discarded image.
+    fn added(&self, mut next_id: u64) -> Result<Vec<Annotation>, std::io::Error> {
+        let mut out = Vec::new();
+        for row in self.boxes.values() {
+            if row.state.status != "added" || self.discarded.contains(&row.image_id) {
+                continue;
+            }
+            let (Some(image), Some(current)) = (self.images.get(&row.image_id), &row.state.current)
+            else {
+                continue;
+            };
+            let b: CameraBox =
+                serde_json::from_value(current.clone()).map_err(std::io::Error::other)?;
+            let category = categories::by_name(&row.category_name).ok_or_else(|| {
+                std::io::Error::other(format!(
+                    "annotation {}: category {:?} is not one of COCO's",
+                    row.annotation_id, row.category_name
+                ))
+            })?;
+            let source = AnnotationSource {
+                id: next_id,
+                image,
+                category,
+                coco_bbox_xywh: self.added_bboxes.get(&row.annotation_id).copied(),
+                coco_annotation_id: u64::try_from(row.annotation_id).ok(),
+                score: None,
+                diagnostics: None,
+            };
+            next_id = next_id.saturating_add(1);
+            let fitted =
+                crate::review::checked_box(&b).map_err(|e| std::io::Error::other(e.message))?;
+            let a = annotation_from_box(&source, &fitted).map_err(std::io::Error::other)?;
+            out.push(provenance(
+                a,
+                "added",
+                row.state.annotator.as_deref(),
+                row.state.edits,
+            ));
+        }
+        Ok(out)
+    }
+
     /// The annotation as the review left it, or `None` when it is left out.
     fn apply(&self, mut a: Annotation) -> Result<Option<Annotation>, std::io::Error> {
         let coco_id = a.coco_annotation_id.and_then(|i| i64::try_from(i).ok());
@@ -195,6 +243,8 @@ impl Cursor {
                         if !std::mem::take(first) {
                             out.push(b',');
                         }
+                        self.written += 1;
+                        self.max_id = self.max_id.max(annotation.id);
                         out.extend(to_json(&annotation)?);
                     }
                 }
@@ -204,6 +254,16 @@ impl Cursor {
                 }
             }
             Phase::End => {
+                if let Some(r) = &self.refined {
+                    for a in r.added(self.max_id.saturating_add(1))? {
+                        self.categories.insert(a.category_id as u32);
+                        if self.written > 0 {
+                            out.push(b',');
+                        }
+                        self.written += 1;
+                        out.extend(to_json(&a)?);
+                    }
+                }
                 out.extend_from_slice(b"],\"categories\":");
                 out.extend(to_json(&used_categories(&self.categories))?);
                 out.push(b'}');
@@ -229,12 +289,23 @@ pub async fn export(
     ApiPath(id): ApiPath<i64>,
     axum::extract::Query(query): axum::extract::Query<BTreeMap<String, String>>,
 ) -> Result<Response, ApiError> {
-    state.store.dataset(id).await?;
+    let dataset = state.store.dataset(id).await?;
     let refined = match query.get("labels").map(String::as_str) {
         None | Some("pseudo") => None,
         Some("refined") => {
             let (images, boxes) = state.store.review_rows(id).await?;
+            let added: BTreeSet<i64> = boxes
+                .iter()
+                .filter(|b| b.state.status == "added")
+                .map(|b| b.annotation_id)
+                .collect();
+            let added_bboxes = if added.is_empty() {
+                BTreeMap::new()
+            } else {
+                coco_bboxes(dataset.spec, added).await?
+            };
             Some(Refined {
+                added_bboxes,
                 discarded: images
                     .iter()
                     .filter(|i| i.discarded.is_some())
@@ -256,6 +327,8 @@ pub async fn export(
         dataset: id,
         phase: Phase::Start,
         categories: BTreeSet::new(),
+        written: 0,
+        max_id: 0,
     };
     let stream = futures_util::stream::try_unfold(cursor, |mut c| async move {
         Ok::<_, std::io::Error>(c.next_chunk().await?.map(|chunk| (chunk, c)))
@@ -264,4 +337,31 @@ pub async fn export(
         .header(header::CONTENT_TYPE, "application/json")
         .body(Body::from_stream(stream))
         .map_err(|e| ApiError::internal(e.to_string()))
+}
+
+/// The COCO boxes of `wanted` annotations, from the dataset's COCO file (the review keeps
+/// only its own fields; a box people added takes its 2D box from the annotation).
+async fn coco_bboxes(
+    spec: serde_json::Value,
+    wanted: BTreeSet<i64>,
+) -> Result<BTreeMap<i64, [f64; 4]>, ApiError> {
+    let spec: la3d_pipeline::jobs::DatasetSpec = serde_json::from_value(spec)
+        .map_err(|e| ApiError::internal(format!("dataset spec: {e}")))?;
+    tokio::task::spawn_blocking(move || {
+        let bytes = std::fs::read(&spec.coco).map_err(|e| format!("{}: {e}", spec.coco))?;
+        let coco =
+            la3d_formats::coco::parse_instances(&spec.coco, &bytes).map_err(|e| e.to_string())?;
+        Ok(coco
+            .annotations
+            .iter()
+            .filter_map(|a| {
+                let id = i64::try_from(a.id).ok()?;
+                let b: [f64; 4] = a.bbox.as_slice().try_into().ok()?;
+                wanted.contains(&id).then_some((id, b))
+            })
+            .collect())
+    })
+    .await
+    .map_err(|e| ApiError::internal(format!("reading the COCO file: {e}")))?
+    .map_err(|e: String| ApiError::new(axum::http::StatusCode::CONFLICT, "bad_dataset", e))
 }

@@ -60,11 +60,17 @@ async fn change(
         .await
 }
 
-/// A coordinator with a labelled 4-image synthetic dataset (its id), and the admin's client.
+/// A coordinator with a labelled 4-image synthetic dataset (its id and folder), and the
+/// admin's client.
 async fn labelled(
     backend: Backend,
     config: Config,
-) -> Option<(la3d_coordinator::testing::TestApp, Client, i64)> {
+) -> Option<(
+    la3d_coordinator::testing::TestApp,
+    Client,
+    i64,
+    std::path::PathBuf,
+)> {
     let dir = la3d_testkit::temp_dir("review");
     la3d_testkit::synth_into(&dir, 4, 5, la3d_synth::Profile::Realistic);
     let app = spawn_app(
@@ -109,11 +115,11 @@ async fn labelled(
     }
     let _ = stop.send(());
     worker.await.unwrap().unwrap();
-    Some((app, admin, id))
+    Some((app, admin, id, dir))
 }
 
 async fn a_review_round_trip(backend: Backend) {
-    let Some((app, admin, id)) = labelled(backend, Config::default()).await else {
+    let Some((app, admin, id, _)) = labelled(backend, Config::default()).await else {
         return;
     };
     assert_eq!(admin.open_review(id).await.unwrap().jobs, 4);
@@ -468,7 +474,7 @@ async fn get(app_base: &str, path: &str) -> (u16, String, Vec<u8>) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_scene_as_points_the_page_and_the_fit() {
     let no_install = la3d_testkit::temp_dir("review-no-install");
-    let Some((app, admin, id)) = labelled(
+    let Some((app, admin, id, dir)) = labelled(
         Backend::Sqlite,
         Config {
             web_assets: Some(no_install),
@@ -599,6 +605,82 @@ async fn the_scene_as_points_the_page_and_the_fit() {
     for i in 0..3 {
         assert!(expected.dimensions_whl_m[i] <= b.current.unwrap().dimensions[i] + 1e-12);
     }
+
+    // A box added for an annotation the pipeline gave none is in the refined export, with
+    // the annotation's COCO box as its 2D box and a fresh id.
+    let mut held = after.clone();
+    let mut held_token = token.clone();
+    let missing = loop {
+        if let Some(m) = held.boxes.iter().find(|b| b.current.is_none()) {
+            break m.annotation_id;
+        }
+        let next = alice
+            .claim_review(
+                id,
+                &ReviewClaimBody {
+                    annotator: "alice".into(),
+                    order: ReviewOrder::Image,
+                },
+            )
+            .await
+            .unwrap()
+            .image
+            .expect("the dataset has an annotation without a box");
+        held_token = next.lease_token.clone().unwrap();
+        held = next;
+    };
+    let drawn = CameraBox {
+        center_cam: [0.2, 0.1, 4.0],
+        dimensions: [0.5, 0.4, 0.6],
+        r_cam: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    };
+    change(
+        &alice,
+        id,
+        &held,
+        &held_token,
+        ReviewChange::Add {
+            annotation_id: missing,
+            new_box: drawn,
+        },
+    )
+    .await
+    .unwrap();
+    let refined: serde_json::Value = serde_json::from_slice(
+        &get(
+            &app.base,
+            &format!("/v1/datasets/{id}/export?labels=refined"),
+        )
+        .await
+        .2,
+    )
+    .unwrap();
+    let annotations = refined["annotations"].as_array().unwrap();
+    let added = annotations
+        .iter()
+        .find(|a| a["coco_annotation_id"] == missing)
+        .expect("the added box is exported");
+    assert_eq!(added["diagnostics"]["review"]["status"], "added");
+    assert_eq!(added["center_cam"], serde_json::json!(drawn.center_cam));
+    let coco: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("instances.json")).unwrap()).unwrap();
+    let bbox = coco["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["id"] == missing)
+        .unwrap()["bbox"]
+        .clone();
+    let [x, y, bw, bh]: [f64; 4] = serde_json::from_value(bbox).unwrap();
+    assert_eq!(
+        added["bbox2D_tight"],
+        serde_json::json!([x, y, x + bw, y + bh])
+    );
+    let ids: std::collections::BTreeSet<u64> = annotations
+        .iter()
+        .map(|a| a["id"].as_u64().unwrap())
+        .collect();
+    assert_eq!(ids.len(), annotations.len(), "annotation ids are unique");
 
     // The page and its script are served; its libraries come only from the deployment's
     // npm install, by name, and a missing install says how to make one.
