@@ -199,8 +199,8 @@ fn the_dockerfile_builds_and_runs_the_la3d_binary() {
     let from: Vec<&str> = text.lines().filter(|l| l.starts_with("FROM ")).collect();
     assert_eq!(
         from.len(),
-        3,
-        "a build stage, ONNX Runtime's wheel and the runtime stage"
+        4,
+        "a build stage, ONNX Runtime's wheel, the review page's npm install and the runtime stage"
     );
     assert!(text.contains("cargo build --release --locked -p la3d"));
     assert!(text.contains("ENTRYPOINT [\"la3d\"]"));
@@ -221,6 +221,19 @@ fn the_dockerfile_builds_and_runs_the_la3d_binary() {
     assert!(text.contains(&format!(
         "COPY --from=onnxruntime /libonnxruntime.so.{version} {lib}"
     )));
+    // The review page's libraries: installed from the committed lock, where the flag
+    // `serve --web-assets` (its variable) says.
+    assert!(text.contains(
+        "COPY services/coordinator/web/package.json services/coordinator/web/package-lock.json"
+    ));
+    assert!(text.contains("RUN npm ci"));
+    let assets = text
+        .lines()
+        .find_map(|l| l.strip_prefix("ENV LA3D_WEB_ASSETS="))
+        .expect("the image sets LA3D_WEB_ASSETS");
+    assert!(text.contains(&format!("COPY --from=web /web/node_modules {assets}/node_modules")));
+    let env = BTreeMap::from([("LA3D_WEB_ASSETS".to_string(), assets.to_string())]);
+    check_command("deploy/Dockerfile", &["serve".to_string()], &env).unwrap();
 }
 
 #[test]
