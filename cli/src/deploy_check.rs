@@ -231,7 +231,9 @@ fn the_dockerfile_builds_and_runs_the_la3d_binary() {
         .lines()
         .find_map(|l| l.strip_prefix("ENV LA3D_WEB_ASSETS="))
         .expect("the image sets LA3D_WEB_ASSETS");
-    assert!(text.contains(&format!("COPY --from=web /web/node_modules {assets}/node_modules")));
+    assert!(text.contains(&format!(
+        "COPY --from=web /web/node_modules {assets}/node_modules"
+    )));
     let env = BTreeMap::from([("LA3D_WEB_ASSETS".to_string(), assets.to_string())]);
     check_command("deploy/Dockerfile", &["serve".to_string()], &env).unwrap();
 }
