@@ -364,6 +364,7 @@ async fn a_killed_coordinator_loses_no_acknowledged_edit() {
             &ReviewClaimBody {
                 annotator: "kim".into(),
                 order: ReviewOrder::Image,
+                image: None,
             },
         )
         .await
@@ -495,5 +496,250 @@ async fn a_killed_coordinator_loses_no_acknowledged_edit() {
     let report: la3d_api::ReviewReport = serde_json::from_str(&report).unwrap();
     assert_eq!(report.boxes.last().unwrap().refined, 1);
     assert!(review(&["report"]).contains("refined"));
+    terminate(&mut server);
+}
+
+/// The LabelAny3D authors' refinement tool, both ways: `la3d review annotator-export`
+/// writes its layout; what the tool writes back (its sizes as `[h, w, l]`, its own
+/// `R_cam`, corners in Omni3D order) is imported from the corners as events: a box moved
+/// and turned is refined to exactly that box, a box deleted there is rejected, the rest
+/// accepted, a deleted image discarded, the tool's time and annotator kept; a folder with
+/// a corner set that is no box is refused by name and its image left unclaimed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_authors_annotator_round_trip() {
+    use la3d_api::{BoxStatus, DiscardReason, ReviewImageState};
+    use la3d_formats::annotator::AnnotatorBox;
+    use la3d_geometry::{Box3D, Rotation3, Vector3};
+    let dir = temp_dir("annotator");
+    let data = dir.join("data");
+    synth(&data, 4, 5);
+    let out = dir.join("labels.json");
+    label_into(&data, &out);
+    let db = format!("sqlite://{}.la3d.sqlite", out.display());
+    let (mut server, line) = start(
+        la3d()
+            .args(["serve", "--db", &db, "--listen", "127.0.0.1:0"])
+            .args(["--admin-token", "tool-admin", "--data-root"])
+            .arg(&dir),
+    );
+    let base = line.strip_prefix("listening on ").unwrap().to_string();
+    let admin = Client::new(&base, Some("tool-admin".into())).unwrap();
+    let id = admin.datasets().await.unwrap().datasets[0].id;
+    admin.open_review(id).await.unwrap();
+    let review = |args: &[&str]| {
+        la3d()
+            .arg("review")
+            .args(args)
+            .args(["--coordinator", &base, "--token", "tool-admin"])
+            .args(["--dataset", &id.to_string()])
+            .output()
+            .unwrap()
+    };
+    let tool = dir.join("tool");
+    let exported = review(&["annotator-export", "--out", tool.to_str().unwrap()]);
+    assert!(
+        exported.status.success(),
+        "{}",
+        String::from_utf8_lossy(&exported.stderr)
+    );
+
+    // The layout: one folder per image, each file as the tool reads it.
+    let labels: Value = serde_json::from_slice(&admin.export_bytes(id).await.unwrap()).unwrap();
+    let mut folders: Vec<(std::path::PathBuf, i64, Vec<AnnotatorBox>)> = Vec::new();
+    for image in labels["images"].as_array().unwrap() {
+        let stem = Path::new(image["file_path"].as_str().unwrap())
+            .file_stem()
+            .unwrap()
+            .to_string_lossy()
+            .to_string();
+        let folder = tool.join(stem);
+        let image_id = image["coco_image_id"].as_i64().unwrap();
+        let cam: Value =
+            serde_json::from_slice(&std::fs::read(folder.join("cam_params.json")).unwrap())
+                .unwrap();
+        assert_eq!(cam["K"], image["K"]);
+        assert_eq!(
+            (cam["W"].clone(), cam["H"].clone()),
+            (image["width"].clone(), image["height"].clone())
+        );
+        let png = std::fs::read(folder.join("input.png")).unwrap();
+        assert_eq!(&png[1..4], b"PNG");
+        let ply = std::fs::read(folder.join("depth_scene.ply")).unwrap();
+        let text = String::from_utf8_lossy(&ply[..300.min(ply.len())]).to_string();
+        let n: usize = text
+            .lines()
+            .find_map(|l| l.strip_prefix("element vertex "))
+            .unwrap()
+            .parse()
+            .unwrap();
+        let header = text.find("end_header\n").unwrap() + "end_header\n".len();
+        assert!(n > 1000);
+        assert_eq!(
+            ply.len(),
+            header + 15 * n,
+            "binary x, y, z floats and r, g, b bytes"
+        );
+        let which: Value =
+            serde_json::from_slice(&std::fs::read(folder.join("la3d_image.json")).unwrap())
+                .unwrap();
+        assert_eq!(
+            (which["dataset"].as_i64(), which["image_id"].as_i64()),
+            (Some(id), Some(image_id))
+        );
+        let boxes: Vec<AnnotatorBox> =
+            serde_json::from_slice(&std::fs::read(folder.join("3dbbox.json")).unwrap()).unwrap();
+        let stored = admin.review_image(id, image_id).await.unwrap();
+        for b in &boxes {
+            let ours = stored
+                .boxes
+                .iter()
+                .find(|x| x.annotation_id.to_string() == b.obj_id)
+                .unwrap();
+            assert_eq!(b.category_name, ours.category_name);
+            let c = ours.current.unwrap();
+            assert_eq!(
+                (b.center_cam, b.dimensions, b.R_cam),
+                (c.center_cam, c.dimensions, c.r_cam)
+            );
+        }
+        folders.push((folder, image_id, boxes));
+    }
+    folders.sort_by_key(|(_, _, b)| std::cmp::Reverse(b.len()));
+    assert!(
+        folders.len() >= 3 && folders[0].2.len() >= 3,
+        "a folder with three boxes"
+    );
+
+    // What the tool writes: the first box moved 0.2 m and turned 10 degrees about its own
+    // up, the second deleted, the rest as they were; sizes written [h, w, l].
+    let written = |b: &Box3D, obj_id: &str, category: &str| {
+        let mut a = AnnotatorBox::from_box(obj_id, category, b);
+        let [w, h, l] = a.dimensions;
+        a.dimensions = [h, w, l];
+        a
+    };
+    let as_box =
+        |a: &AnnotatorBox| Box3D::from_omni3d(a.center_cam, a.dimensions, a.R_cam, 1e-6).unwrap();
+    let (edited_folder, edited_image, boxes) = folders[0].clone();
+    let first = as_box(&boxes[0]);
+    let turned = Box3D::new(
+        first.center_in_cam + Vector3::new(0.2, 0.0, 0.0),
+        first.dimensions_whl_m,
+        first.cam_from_obj * Rotation3::from_axis_angle(&Vector3::y_axis(), 10f64.to_radians()),
+    )
+    .unwrap();
+    let mut refined = vec![written(&turned, &boxes[0].obj_id, &boxes[0].category_name)];
+    for b in &boxes[2..] {
+        refined.push(written(&as_box(b), &b.obj_id, &b.category_name));
+    }
+    std::fs::write(
+        edited_folder.join("3dbox_refined.json"),
+        serde_json::to_vec_pretty(&refined).unwrap(),
+    )
+    .unwrap();
+    std::fs::write(
+        edited_folder.join("annotation_meta.json"),
+        br#"{"annotator": "Jin", "durationSeconds": 12.5, "boundingBoxCount": 2}"#,
+    )
+    .unwrap();
+    let (deleted_folder, deleted_image, _) = folders[1].clone();
+    std::fs::write(
+        deleted_folder.join("deleted.json"),
+        br#"{"annotator": "Jin"}"#,
+    )
+    .unwrap();
+    let (broken_folder, broken_image, broken_boxes) = folders[2].clone();
+    let mut skewed = broken_boxes[0].clone();
+    skewed.bbox3D_cam[6] = [
+        skewed.bbox3D_cam[6][0] + 0.4,
+        skewed.bbox3D_cam[6][1],
+        skewed.bbox3D_cam[6][2],
+    ];
+    std::fs::write(
+        broken_folder.join("3dbox_refined.json"),
+        serde_json::to_vec(&vec![skewed]).unwrap(),
+    )
+    .unwrap();
+
+    let imported = review(&["annotator-import", "--dir", tool.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&imported.stderr).to_string();
+    assert!(!imported.status.success(), "a folder was refused: {stderr}");
+    let refused = broken_folder
+        .join("3dbox_refined.json")
+        .display()
+        .to_string();
+    assert!(
+        stderr.contains(&refused) && stderr.contains("record 0") && stderr.contains("bbox3D_cam"),
+        "{stderr}"
+    );
+    assert!(stderr.contains("2 images imported"), "{stderr}");
+
+    let after = admin.review_image(id, edited_image).await.unwrap();
+    assert_eq!(after.state, ReviewImageState::Done);
+    let status = |obj: &str| {
+        after
+            .boxes
+            .iter()
+            .find(|b| b.annotation_id.to_string() == obj)
+            .unwrap()
+            .clone()
+    };
+    let moved = status(&boxes[0].obj_id);
+    assert_eq!(
+        (moved.status, moved.annotator.as_deref()),
+        (BoxStatus::Refined, Some("Jin"))
+    );
+    let got = as_box(&AnnotatorBox {
+        center_cam: moved.current.unwrap().center_cam,
+        dimensions: moved.current.unwrap().dimensions,
+        R_cam: moved.current.unwrap().r_cam,
+        ..boxes[0].clone()
+    });
+    for (p, q) in got.corners().iter().zip(turned.corners()) {
+        assert!((p - q).norm() < 1e-9, "{p} vs {q}");
+    }
+    for (g, w) in got.dimensions_whl_m.iter().zip(first.dimensions_whl_m) {
+        assert!(
+            (g - w).abs() < 1e-9,
+            "the sizes in la3d's order, not the tool's"
+        );
+    }
+    let gone = status(&boxes[1].obj_id);
+    assert_eq!(gone.status, BoxStatus::Rejected);
+    assert_eq!(
+        gone.reason.as_deref(),
+        Some("other: deleted in 3d_annotator")
+    );
+    for b in &boxes[2..] {
+        assert_eq!(status(&b.obj_id).status, BoxStatus::Accepted);
+    }
+    let discarded = admin.review_image(id, deleted_image).await.unwrap();
+    assert_eq!(
+        (discarded.state, discarded.discarded),
+        (ReviewImageState::Done, Some(DiscardReason::WrongGeometry))
+    );
+    let untouched = admin.review_image(id, broken_image).await.unwrap();
+    assert_eq!(
+        (untouched.state, untouched.version),
+        (ReviewImageState::Open, 0)
+    );
+    let report = admin.review_report(id).await.unwrap();
+    assert_eq!((report.images_done, report.time_ms), (2, 12_500));
+    // Scored on the one image imported and not discarded: one box moved 0.2 m and turned
+    // 10 degrees, one rejected, the rest kept as the pipeline made them.
+    let q = report.quality.unwrap();
+    assert_eq!((q.images, q.predictions as usize), (1, boxes.len()));
+    assert_eq!(q.ground_truth as usize, boxes.len() - 1);
+    let mean = q.mean_iou.unwrap();
+    let one = la3d_geometry::iou::iou_omni3d(&first.corners(), &turned.corners());
+    let want = (one + (boxes.len() - 2) as f64) / (boxes.len() - 1) as f64;
+    assert!((mean - want).abs() < 1e-9, "{mean} vs {want}");
+    let table = review(&["report"]);
+    let table = String::from_utf8_lossy(&table.stdout).to_string();
+    assert!(
+        table.contains("pseudo-label quality against the review (1 images"),
+        "{table}"
+    );
+    eprintln!("{table}");
     terminate(&mut server);
 }

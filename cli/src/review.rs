@@ -7,9 +7,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use la3d_api::{
-    CameraBox, Client, ReviewChange, ReviewChangeBody, ReviewClaimBody, ReviewOrder,
-    ReviewSubmitBody,
+    BoxStatus, CameraBox, Client, DiscardReason, ImageReview, RejectReason, ReviewChange,
+    ReviewChangeBody, ReviewClaimBody, ReviewOrder, ReviewSubmitBody,
 };
+use la3d_formats::annotator as tool;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -53,6 +54,36 @@ enum Command {
         /// The report as the API's JSON instead of a table.
         #[arg(long)]
         json: bool,
+    },
+    /// Write the dataset's images under review in the layout of the LabelAny3D authors'
+    /// refinement tool (3d_annotator): per image a folder (the image's file stem) with
+    /// `cam_params.json`, `input.png`, `depth_scene.ply` (the scene's points, camera
+    /// frame), `3dbbox.json` (its boxes as the review has them, `obj_id` the COCO
+    /// annotation id) and `la3d_image.json` (which dataset and image it is).
+    AnnotatorExport {
+        #[command(flatten)]
+        target: Target,
+        /// The tool's data folder (its `public/assets/val/`); created.
+        #[arg(long)]
+        out: PathBuf,
+        /// At most this many points per scene.
+        #[arg(long, default_value_t = 1_000_000)]
+        max_points: u64,
+    },
+    /// Read back what the tool wrote in a folder `annotator-export` made: each image with
+    /// a `3dbox_refined.json` or a `deleted.json` is claimed, its boxes accepted (the same
+    /// box), refined (another one, rebuilt from the corners), added, or rejected (left
+    /// out of the file), or the image discarded, as events under the annotator's name
+    /// (`annotation_meta.json`'s, else `--annotator`), then submitted with the time the
+    /// tool counted. An image held by someone else or already done is reported and left.
+    AnnotatorImport {
+        #[command(flatten)]
+        target: Target,
+        #[arg(long)]
+        dir: PathBuf,
+        /// Who made the edits, when the folder's annotation_meta.json does not say.
+        #[arg(long, default_value = "3d_annotator")]
+        annotator: String,
     },
     /// Measure the review: `--edits` edits of one box, each timed until the coordinator
     /// acknowledges it (durable in the store), and `--loads` loads of the image's point
@@ -112,6 +143,16 @@ pub fn run(args: &Args) -> Result<()> {
                 edits,
                 loads,
             } => bench(&client(target)?, target.dataset, *edits, *loads).await?,
+            Command::AnnotatorExport {
+                target,
+                out,
+                max_points,
+            } => annotator_export(&client(target)?, target.dataset, out, *max_points).await?,
+            Command::AnnotatorImport {
+                target,
+                dir,
+                annotator,
+            } => annotator_import(&client(target)?, target.dataset, dir, annotator).await?,
         }
         Ok(())
     })
@@ -151,6 +192,39 @@ fn print_report(r: &la3d_api::ReviewReport) {
         per(r.ms_per_image),
         per(r.ms_per_box)
     );
+    let Some(q) = &r.quality else {
+        println!("pseudo-label quality: no image submitted yet");
+        return;
+    };
+    let iou = |v: Option<f64>| v.map_or("-".to_string(), |m| format!("{m:.3}"));
+    println!(
+        "pseudo-label quality against the review ({} images, {} kept boxes, {} pseudo boxes): \
+         AP3D {:.1} (AP15 {:.1}, AP25 {:.1}, AP50 {:.1}), AR3D {:.1}, mean IoU {}",
+        q.images,
+        q.ground_truth,
+        q.predictions,
+        q.ap3d,
+        q.ap3d_15,
+        q.ap3d_25,
+        q.ap3d_50,
+        q.ar3d,
+        iou(q.mean_iou)
+    );
+    println!(
+        "{:<20} {:>6} {:>6} {:>7} {:>7} {:>9}",
+        "category", "kept", "pseudo", "AP3D", "AR3D", "mean IoU"
+    );
+    for c in &q.categories {
+        println!(
+            "{:<20} {:>6} {:>6} {:>7.1} {:>7.1} {:>9}",
+            c.category,
+            c.ground_truth,
+            c.predictions,
+            c.ap3d,
+            c.ar3d,
+            iou(c.mean_iou)
+        );
+    }
 }
 
 /// The `q` quantile of sorted durations, milliseconds.
@@ -172,6 +246,7 @@ async fn bench(client: &Client, dataset: i64, edits: usize, loads: usize) -> Res
             &ReviewClaimBody {
                 annotator: "la3d-review-bench".into(),
                 order: ReviewOrder::Score,
+                image: None,
             },
         )
         .await?;
@@ -291,4 +366,328 @@ async fn bench(client: &Client, dataset: i64, edits: usize, loads: usize) -> Res
         }
     );
     Ok(())
+}
+
+/// Which dataset and image a folder of the tool's layout is (written beside its files).
+const IMAGE_FILE: &str = "la3d_image.json";
+
+fn to_box(b: &CameraBox) -> Result<la3d_geometry::Box3D> {
+    Ok(la3d_geometry::Box3D::from_omni3d(
+        b.center_cam,
+        b.dimensions,
+        b.r_cam,
+        1e-6,
+    )?)
+}
+
+fn camera_box(b: &la3d_geometry::Box3D) -> CameraBox {
+    let m = b.cam_from_obj.matrix();
+    CameraBox {
+        center_cam: [b.center_in_cam.x, b.center_in_cam.y, b.center_in_cam.z],
+        dimensions: b.dimensions_whl_m,
+        r_cam: [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]),
+    }
+}
+
+fn write(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
+    std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
+}
+
+async fn annotator_export(
+    client: &Client,
+    dataset: i64,
+    out: &std::path::Path,
+    max_points: u64,
+) -> Result<()> {
+    let mut labels = Vec::new();
+    client.export_into(dataset, &mut labels).await?;
+    let file = la3d_formats::coco3d::parse_coco3d("export", &labels)?;
+    let mut written = 0;
+    for image in &file.images {
+        let Some(image_id) = image.coco_image_id.and_then(|i| i64::try_from(i).ok()) else {
+            continue;
+        };
+        let review = match client.review_image(dataset, image_id).await {
+            Ok(r) => r,
+            // Not in the review (it finished after the review was opened): open it again.
+            Err(e) if e.status() == Some(404) => continue,
+            Err(e) => return Err(e.into()),
+        };
+        if review.discarded.is_some() {
+            continue;
+        }
+        let stem = std::path::Path::new(&image.file_path)
+            .file_stem()
+            .map_or_else(|| image_id.to_string(), |s| s.to_string_lossy().to_string());
+        let dir = out.join(&stem);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let boxes = review
+            .boxes
+            .iter()
+            .filter(|b| b.status != BoxStatus::Rejected)
+            .filter_map(|b| {
+                let current = b.current.as_ref()?;
+                Some(to_box(current).map(|x| {
+                    tool::AnnotatorBox::from_box(&b.annotation_id.to_string(), &b.category_name, &x)
+                }))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        write(&dir.join(tool::BOXES_FILE), &serde_json::to_vec(&boxes)?)?;
+        write(
+            &dir.join(tool::CAMERA_FILE),
+            &tool::cam_params_json(image.k, image.width, image.height),
+        )?;
+        write(
+            &dir.join(tool::IMAGE_FILE),
+            &client.source_png(dataset, image_id).await?,
+        )?;
+        let cloud = client.points(dataset, image_id, Some(max_points)).await?;
+        write(
+            &dir.join(tool::POINTS_FILE),
+            &la3d_render::points_ply(&cloud.positions, &cloud.colours),
+        )?;
+        write(
+            &dir.join(IMAGE_FILE),
+            &serde_json::to_vec(&serde_json::json!({"dataset": dataset, "image_id": image_id}))?,
+        )?;
+        written += 1;
+    }
+    eprintln!(
+        "{written} images of dataset {dataset} written for 3d_annotator under {}",
+        out.display()
+    );
+    Ok(())
+}
+
+/// What one folder's import did.
+#[derive(Default)]
+struct Imported {
+    accepted: usize,
+    refined: usize,
+    added: usize,
+    rejected: usize,
+    discarded: bool,
+}
+
+fn read_if_there(path: &std::path::Path) -> Result<Option<Vec<u8>>> {
+    match std::fs::read(path) {
+        Ok(b) => Ok(Some(b)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(anyhow::anyhow!("{}: {e}", path.display())),
+    }
+}
+
+async fn annotator_import(
+    client: &Client,
+    dataset: i64,
+    dir: &std::path::Path,
+    fallback: &str,
+) -> Result<()> {
+    let mut folders: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.join(IMAGE_FILE).is_file())
+        .collect();
+    folders.sort();
+    let (mut done, mut problems) = (0, Vec::new());
+    for folder in &folders {
+        match import_folder(client, dataset, folder, fallback).await {
+            Ok(Some(i)) => {
+                done += 1;
+                println!(
+                    "{}: {}",
+                    folder.display(),
+                    if i.discarded {
+                        "discarded".to_string()
+                    } else {
+                        format!(
+                            "{} accepted, {} refined, {} added, {} rejected",
+                            i.accepted, i.refined, i.added, i.rejected
+                        )
+                    }
+                );
+            }
+            Ok(None) => {}
+            Err(e) => problems.push(format!("{}: {e:#}", folder.display())),
+        }
+    }
+    eprintln!("{done} images imported from {}", dir.display());
+    if !problems.is_empty() {
+        bail!(
+            "{} folders not imported:\n{}",
+            problems.len(),
+            problems.join("\n")
+        );
+    }
+    Ok(())
+}
+
+/// One folder: `None` when the tool wrote nothing there.
+async fn import_folder(
+    client: &Client,
+    dataset: i64,
+    folder: &std::path::Path,
+    fallback: &str,
+) -> Result<Option<Imported>> {
+    let refined_path = folder.join(tool::REFINED_FILE);
+    let refined = read_if_there(&refined_path)?;
+    let deleted = folder.join(tool::DELETED_FILE).is_file();
+    if refined.is_none() && !deleted {
+        return Ok(None);
+    }
+    let which_path = folder.join(IMAGE_FILE);
+    let which: serde_json::Value = serde_json::from_slice(&std::fs::read(&which_path)?)
+        .with_context(|| format!("{}", which_path.display()))?;
+    if which["dataset"].as_i64() != Some(dataset) {
+        bail!(
+            "{}: field `dataset`: not dataset {dataset}",
+            which_path.display()
+        );
+    }
+    let image = which["image_id"]
+        .as_i64()
+        .with_context(|| format!("{}: field `image_id`: not an integer", which_path.display()))?;
+    // Everything is read and checked before the image is claimed.
+    let boxes = refined
+        .map(|bytes| tool::parse_refined(&refined_path.display().to_string(), &bytes))
+        .transpose()?;
+    let meta_path = folder.join(tool::META_FILE);
+    let meta = read_if_there(&meta_path)?
+        .map(|b| tool::parse_meta(&meta_path.display().to_string(), &b))
+        .transpose()?
+        .unwrap_or_default();
+    let annotator = meta
+        .annotator
+        .clone()
+        .unwrap_or_else(|| fallback.to_string());
+    let claimed = client
+        .claim_review(
+            dataset,
+            &ReviewClaimBody {
+                annotator: annotator.clone(),
+                order: ReviewOrder::Image,
+                image: Some(image),
+            },
+        )
+        .await?;
+    let Some(mut held) = claimed.image else {
+        bail!("image {image} is not free to import into (someone holds it, or it is done)");
+    };
+    let token = held
+        .lease_token
+        .clone()
+        .context("the claim's answer has no lease token")?;
+    let send = |held: &ImageReview, change: ReviewChange| ReviewChangeBody {
+        token: token.clone(),
+        version: held.version,
+        change,
+    };
+    let mut out = Imported::default();
+    if deleted {
+        held = client
+            .change_review(
+                dataset,
+                image,
+                &send(
+                    &held,
+                    ReviewChange::Discard {
+                        reason: DiscardReason::WrongGeometry,
+                    },
+                ),
+            )
+            .await?;
+        out.discarded = true;
+    } else if let Some(boxes) = boxes {
+        let mut listed = std::collections::BTreeSet::new();
+        for (index, b) in boxes.iter().enumerate() {
+            let annotation: i64 = b.obj_id.parse().with_context(|| {
+                format!(
+                    "{}: record {index}: field `obj_id`: {:?} is not an annotation id",
+                    refined_path.display(),
+                    b.obj_id
+                )
+            })?;
+            let Some(ours) = held.boxes.iter().find(|x| x.annotation_id == annotation) else {
+                bail!(
+                    "{}: record {index}: field `obj_id`: annotation {annotation} is not in image {image}",
+                    refined_path.display()
+                );
+            };
+            listed.insert(annotation);
+            let new_box = camera_box(&b.refined);
+            let same = ours.current.as_ref().is_some_and(|c| {
+                to_box(c).is_ok_and(|c| {
+                    c.corners()
+                        .iter()
+                        .zip(b.refined.corners())
+                        .all(|(p, q)| (p - q).norm() < 1e-9)
+                })
+            });
+            let change = match (&ours.current, same) {
+                (Some(_), true) => {
+                    out.accepted += 1;
+                    ReviewChange::Accept {
+                        annotation_id: annotation,
+                    }
+                }
+                (Some(_), false) => {
+                    out.refined += 1;
+                    ReviewChange::Edit {
+                        annotation_id: annotation,
+                        new_box,
+                    }
+                }
+                (None, _) => {
+                    out.added += 1;
+                    ReviewChange::Add {
+                        annotation_id: annotation,
+                        new_box,
+                    }
+                }
+            };
+            held = client
+                .change_review(dataset, image, &send(&held, change))
+                .await?;
+        }
+        // A box the tool was given and did not write back was deleted there.
+        let left_out: Vec<i64> = held
+            .boxes
+            .iter()
+            .filter(|b| b.current.is_some() && b.status != BoxStatus::Rejected)
+            .map(|b| b.annotation_id)
+            .filter(|a| !listed.contains(a))
+            .collect();
+        for annotation in left_out {
+            out.rejected += 1;
+            held = client
+                .change_review(
+                    dataset,
+                    image,
+                    &send(
+                        &held,
+                        ReviewChange::Reject {
+                            annotation_id: annotation,
+                            reason: RejectReason::Other,
+                            text: Some("deleted in 3d_annotator".into()),
+                        },
+                    ),
+                )
+                .await?;
+        }
+    }
+    let time_ms = meta
+        .duration_seconds
+        .map_or(0, |s| (s * 1e3).round().min(i64::MAX as f64) as i64);
+    client
+        .submit_review(
+            dataset,
+            image,
+            &ReviewSubmitBody {
+                token: token.clone(),
+                version: held.version,
+                time_ms,
+            },
+        )
+        .await?;
+    Ok(Some(out))
 }

@@ -166,11 +166,28 @@ pub fn point_cloud(data: &[u8]) {
     }
 }
 
+/// The authors' refinement tool's output (`3dbox_refined.json`, `annotation_meta.json`),
+/// as `la3d review annotator-import` reads it: every box rebuilt from its corners must be a
+/// box whose own corners are within the tolerance of the ones given.
+pub fn annotator_refined(data: &[u8]) {
+    use la3d_formats::annotator::{parse_meta, parse_refined, CORNER_TOLERANCE_M};
+    if let Ok(boxes) = parse_refined("3dbox_refined.json", data) {
+        for b in boxes {
+            let d = b.refined.dimensions_whl_m;
+            assert!(d.iter().all(|v| v.is_finite() && *v > 0.0), "{d:?}");
+            let m = b.refined.cam_from_obj.matrix();
+            assert!((m.determinant() - 1.0).abs() < 1e-6, "not a rotation: {m}");
+            let _ = CORNER_TOLERANCE_M;
+        }
+    }
+    let _ = parse_meta("annotation_meta.json", data);
+}
+
 /// What a target does with one input.
 pub type Target = fn(&[u8]);
 
 /// Every target by the name `cargo fuzz` knows it by.
-pub const TARGETS: [(&str, Target); 11] = [
+pub const TARGETS: [(&str, Target); 12] = [
     ("coco_instances", coco_instances),
     ("segmentation", segmentation),
     ("npy", npy),
@@ -182,4 +199,5 @@ pub const TARGETS: [(&str, Target); 11] = [
     ("oip_answer", oip_answer),
     ("review_change", review_change),
     ("point_cloud", point_cloud),
+    ("annotator_refined", annotator_refined),
 ];

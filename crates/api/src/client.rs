@@ -336,6 +336,18 @@ impl Client {
         .map(|_| ())
     }
 
+    /// The source image as PNG.
+    pub async fn source_png(&self, dataset: i64, image: i64) -> Result<bytes::Bytes> {
+        let (_, bytes) = self
+            .send::<()>(
+                Method::GET,
+                &format!("/v1/datasets/{dataset}/images/{image}/image.png"),
+                None,
+            )
+            .await?;
+        Ok(bytes)
+    }
+
     /// The scene's coloured points (at most `max_points`), as the review page reads them.
     pub async fn points(
         &self,

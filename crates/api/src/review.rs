@@ -113,6 +113,10 @@ pub struct ReviewClaimBody {
     pub annotator: String,
     #[serde(default)]
     pub order: ReviewOrder,
+    /// This image only (its COCO id), if nobody holds it: for a tool importing edits, or
+    /// an annotator going back to one. The answer has no image when it is not free.
+    #[serde(default)]
+    pub image: Option<i64>,
 }
 
 /// What a lease on an image needs to name.
@@ -224,4 +228,40 @@ pub struct ReviewReport {
     pub ms_per_image: Option<f64>,
     /// Over the boxes of submitted images.
     pub ms_per_box: Option<f64>,
+    /// The pseudo labels scored against the refined ones on the submitted images that
+    /// were not discarded (none before one is submitted).
+    pub quality: Option<PseudoQuality>,
+}
+
+/// The paper's table of pseudo-label quality: the pipeline's boxes as predictions (with
+/// their scores), the review's outcome as ground truth, Omni3D's evaluation (`la3d eval`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct PseudoQuality {
+    /// Submitted images compared (discarded ones left out).
+    pub images: i64,
+    /// Boxes the review kept (accepted, refined, added, or left as they were).
+    pub ground_truth: i64,
+    /// The pipeline's boxes on those images, rejected ones included.
+    pub predictions: i64,
+    /// Omni3D's AP3D over IoU 0.05 to 0.5, and at 0.15, 0.25, 0.5; AR3D (x100).
+    pub ap3d: f64,
+    pub ap3d_15: f64,
+    pub ap3d_25: f64,
+    pub ap3d_50: f64,
+    pub ar3d: f64,
+    /// Mean 3D IoU of each kept box with the pipeline's box of the same annotation (0 for
+    /// an added box, which had none): how far people moved the boxes.
+    pub mean_iou: Option<f64>,
+    pub categories: Vec<CategoryQuality>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CategoryQuality {
+    pub category: String,
+    pub ground_truth: i64,
+    pub predictions: i64,
+    /// x100; -1 without ground truth.
+    pub ap3d: f64,
+    pub ar3d: f64,
+    pub mean_iou: Option<f64>,
 }

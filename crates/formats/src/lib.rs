@@ -9,6 +9,7 @@
     deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
 )]
 
+pub mod annotator;
 pub mod boxes;
 pub mod categories;
 pub mod coco;

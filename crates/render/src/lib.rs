@@ -323,3 +323,21 @@ pub fn scene_ply(
     }
     out
 }
+
+/// A binary PLY of coloured points (metres, the camera frame): what three.js's PLYLoader
+/// and the authors' 3d_annotator read as `depth_scene.ply`.
+pub fn points_ply(positions: &[[f32; 3]], colours: &[[u8; 3]]) -> Vec<u8> {
+    let n = positions.len().min(colours.len());
+    let header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment la3d scene points (metres, camera frame)\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    );
+    let mut out = header.into_bytes();
+    out.reserve(n * 15);
+    for (p, c) in positions.iter().zip(colours) {
+        for v in p {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+        out.extend_from_slice(c);
+    }
+    out
+}

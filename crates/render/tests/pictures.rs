@@ -123,6 +123,28 @@ fn the_scene_ply_reads_back_with_a_real_parser() {
     }
 }
 
+#[test]
+fn the_points_ply_reads_back_with_a_real_parser() {
+    use ply_rs::parser::Parser;
+    use ply_rs::ply::{DefaultElement, Property};
+    let positions = [[0.5f32, -1.25, 3.0], [1e-3, 2.0, 40.0]];
+    let colours = [[1u8, 2, 3], [250, 128, 0]];
+    let bytes = la3d_render::points_ply(&positions, &colours);
+    let ply = Parser::<DefaultElement>::new()
+        .read_ply(&mut std::io::Cursor::new(bytes))
+        .unwrap();
+    let vertices = &ply.payload["vertex"];
+    assert_eq!(vertices.len(), 2);
+    for (v, (p, c)) in vertices.iter().zip(positions.iter().zip(colours)) {
+        for (name, want) in ["x", "y", "z"].iter().zip(p) {
+            assert_eq!(v[*name], Property::Float(*want));
+        }
+        for (name, want) in ["red", "green", "blue"].iter().zip(c) {
+            assert_eq!(v[*name], Property::UChar(want));
+        }
+    }
+}
+
 fn golden_scene() -> (Canvas, Canvas) {
     let cam = camera();
     let pixels = (0..240u32)

@@ -120,6 +120,9 @@ pub enum ClaimOrder {
     Score,
     Category,
     Image,
+    /// This image only, if it is free (a tool importing its edits, an annotator going
+    /// back to one).
+    Only(i64),
 }
 
 /// The review's side of the store. Every change is durable before it returns, and names

@@ -931,6 +931,47 @@ fn edited(status: &str, x: f64) -> BoxState {
     }
 }
 
+/// A claim naming an image takes that one, out of the order, only while nobody holds it;
+/// an image not in the review is never handed out.
+async fn a_named_image_is_claimed_only_when_free(store: SqlStore) {
+    let id = reviewed_dataset(&store).await;
+    let ann = store
+        .claim_review(id, "ann", ClaimOrder::Only(1000), 1000, 10)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        ann.image_id, 1000,
+        "the named image, not the lowest score's"
+    );
+    assert!(store
+        .claim_review(id, "bob", ClaimOrder::Only(1000), 1000, 10)
+        .await
+        .unwrap()
+        .is_none());
+    assert!(store
+        .claim_review(id, "bob", ClaimOrder::Only(4242), 1000, 10)
+        .await
+        .unwrap()
+        .is_none());
+    let bob = store
+        .claim_review(id, "bob", ClaimOrder::Only(1001), 1000, 10)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(bob.image_id, 1001);
+    // Ann's lease lapses: the image is free to be named again.
+    let carl = store
+        .claim_review(id, "carl", ClaimOrder::Only(1000), 1000, 2000)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        (carl.image_id, carl.holder.as_deref()),
+        (1000, Some("carl"))
+    );
+}
+
 /// Images are leased one annotator at a time, lowest score first; a lapsed lease frees the
 /// image; each change needs the live lease and the current version (else 409, nothing
 /// changes); undo and redo walk the history; submit ends the lease.
@@ -1153,6 +1194,7 @@ conformance!(
     scores_minutes_and_images_are_queryable,
     a_snapshot_reads_every_page_as_of_one_moment,
     review_leases_versions_undo_and_redo,
+    a_named_image_is_claimed_only_when_free,
 );
 
 #[test]

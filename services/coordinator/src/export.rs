@@ -289,47 +289,7 @@ pub async fn export(
     ApiPath(id): ApiPath<i64>,
     axum::extract::Query(query): axum::extract::Query<BTreeMap<String, String>>,
 ) -> Result<Response, ApiError> {
-    let dataset = state.store.dataset(id).await?;
-    let refined = match query.get("labels").map(String::as_str) {
-        None | Some("pseudo") => None,
-        Some("refined") => {
-            let (images, boxes) = state.store.review_rows(id).await?;
-            let added: BTreeSet<i64> = boxes
-                .iter()
-                .filter(|b| b.state.status == "added")
-                .map(|b| b.annotation_id)
-                .collect();
-            let added_bboxes = if added.is_empty() {
-                BTreeMap::new()
-            } else {
-                coco_bboxes(dataset.spec, added).await?
-            };
-            Some(Refined {
-                added_bboxes,
-                discarded: images
-                    .iter()
-                    .filter(|i| i.discarded.is_some())
-                    .map(|i| i.image_id)
-                    .collect(),
-                boxes: boxes.into_iter().map(|b| (b.annotation_id, b)).collect(),
-                images: BTreeMap::new(),
-            })
-        }
-        Some(other) => {
-            return Err(ApiError::bad_request(format!(
-                "query `labels`: {other:?} is not `pseudo` or `refined`"
-            )))
-        }
-    };
-    let cursor = Cursor {
-        refined,
-        snapshot: state.store.snapshot().await?,
-        dataset: id,
-        phase: Phase::Start,
-        categories: BTreeSet::new(),
-        written: 0,
-        max_id: 0,
-    };
+    let cursor = cursor(&state, id, query.get("labels").map(String::as_str)).await?;
     let stream = futures_util::stream::try_unfold(cursor, |mut c| async move {
         Ok::<_, std::io::Error>(c.next_chunk().await?.map(|chunk| (chunk, c)))
     });
@@ -364,4 +324,68 @@ async fn coco_bboxes(
     .await
     .map_err(|e| ApiError::internal(format!("reading the COCO file: {e}")))?
     .map_err(|e: String| ApiError::new(axum::http::StatusCode::CONFLICT, "bad_dataset", e))
+}
+
+/// A cursor over the dataset's export: `labels` `None` or `pseudo`, or `refined`.
+async fn cursor(state: &SharedState, id: i64, labels: Option<&str>) -> Result<Cursor, ApiError> {
+    let dataset = state.store.dataset(id).await?;
+    let refined = match labels {
+        None | Some("pseudo") => None,
+        Some("refined") => {
+            let (images, boxes) = state.store.review_rows(id).await?;
+            let added: BTreeSet<i64> = boxes
+                .iter()
+                .filter(|b| b.state.status == "added")
+                .map(|b| b.annotation_id)
+                .collect();
+            let added_bboxes = if added.is_empty() {
+                BTreeMap::new()
+            } else {
+                coco_bboxes(dataset.spec, added).await?
+            };
+            Some(Refined {
+                added_bboxes,
+                discarded: images
+                    .iter()
+                    .filter(|i| i.discarded.is_some())
+                    .map(|i| i.image_id)
+                    .collect(),
+                boxes: boxes.into_iter().map(|b| (b.annotation_id, b)).collect(),
+                images: BTreeMap::new(),
+            })
+        }
+        Some(other) => {
+            return Err(ApiError::bad_request(format!(
+                "query `labels`: {other:?} is not `pseudo` or `refined`"
+            )))
+        }
+    };
+    Ok(Cursor {
+        refined,
+        snapshot: state.store.snapshot().await?,
+        dataset: id,
+        phase: Phase::Start,
+        categories: BTreeSet::new(),
+        written: 0,
+        max_id: 0,
+    })
+}
+
+/// The whole export in memory, parsed (the review's report scores one against the other).
+pub async fn collect(
+    state: &SharedState,
+    id: i64,
+    labels: &str,
+) -> Result<la3d_formats::coco3d::Coco3dFile, ApiError> {
+    let mut c = cursor(state, id, Some(labels)).await?;
+    let mut bytes = Vec::new();
+    while let Some(chunk) = c
+        .next_chunk()
+        .await
+        .map_err(|e| ApiError::internal(format!("export of dataset {id}: {e}")))?
+    {
+        bytes.extend_from_slice(&chunk);
+    }
+    la3d_formats::coco3d::parse_coco3d("export", &bytes)
+        .map_err(|e| ApiError::internal(format!("export of dataset {id}: {e}")))
 }

@@ -205,10 +205,11 @@ pub async fn claim(
             "field `annotator`: must not be empty".into(),
         ));
     }
-    let order = match body.order {
-        ReviewOrder::Score => ClaimOrder::Score,
-        ReviewOrder::Category => ClaimOrder::Category,
-        ReviewOrder::Image => ClaimOrder::Image,
+    let order = match (body.image, body.order) {
+        (Some(image), _) => ClaimOrder::Only(image),
+        (None, ReviewOrder::Score) => ClaimOrder::Score,
+        (None, ReviewOrder::Category) => ClaimOrder::Category,
+        (None, ReviewOrder::Image) => ClaimOrder::Image,
     };
     let claimed = state
         .store
@@ -541,6 +542,22 @@ pub async fn report(
         .count();
     let mut categories: Vec<CategoryCounts> = by.into_values().collect();
     categories.push(total);
+    let compared: std::collections::BTreeSet<i64> = images
+        .iter()
+        .filter(|i| i.state == "done" && i.discarded.is_none())
+        .map(|i| i.image_id)
+        .collect();
+    let quality = if compared.is_empty() {
+        None
+    } else {
+        let refined = crate::export::collect(&state, id, "refined").await?;
+        let pseudo = crate::export::collect(&state, id, "pseudo").await?;
+        Some(
+            tokio::task::spawn_blocking(move || pseudo_quality(refined, pseudo, &compared))
+                .await
+                .map_err(|e| ApiError::internal(format!("scoring the pseudo labels: {e}")))?,
+        )
+    };
     Ok(Json(ReviewReport {
         dataset: id,
         images: images.len() as i64,
@@ -553,5 +570,87 @@ pub async fn report(
         time_ms,
         ms_per_image: (!done.is_empty()).then(|| time_ms as f64 / done.len() as f64),
         ms_per_box: (done_boxes > 0).then(|| time_ms as f64 / done_boxes as f64),
+        quality,
     }))
+}
+
+/// The export restricted to the `images` (COCO ids) and their boxes.
+fn only_images(
+    mut file: la3d_formats::coco3d::Coco3dFile,
+    images: &std::collections::BTreeSet<i64>,
+) -> la3d_formats::coco3d::Coco3dFile {
+    file.images.retain(|i| {
+        i.coco_image_id
+            .and_then(|c| i64::try_from(c).ok())
+            .is_some_and(|c| images.contains(&c))
+    });
+    let kept: std::collections::BTreeSet<u64> = file.images.iter().map(|i| i.id).collect();
+    file.annotations.retain(|a| kept.contains(&a.image_id));
+    file
+}
+
+fn corners_of(a: &la3d_formats::coco3d::Annotation) -> [la3d_geometry::Point3<f64>; 8] {
+    a.bbox3D_cam
+        .map(|[x, y, z]| la3d_geometry::Point3::new(x, y, z))
+}
+
+/// The pseudo labels scored against the review's outcome on `images`: Omni3D's AP3D and
+/// AR3D (la3d-eval, as `la3d eval` runs it), and each kept box's IoU with the pipeline's
+/// box of the same annotation.
+pub fn pseudo_quality(
+    refined: la3d_formats::coco3d::Coco3dFile,
+    pseudo: la3d_formats::coco3d::Coco3dFile,
+    images: &std::collections::BTreeSet<i64>,
+) -> la3d_api::PseudoQuality {
+    use la3d_eval::omni3d::{evaluate_3d, Options};
+    let gt = only_images(refined, images);
+    let pred = only_images(pseudo, images);
+    let by_annotation: std::collections::BTreeMap<u64, &la3d_formats::coco3d::Annotation> = pred
+        .annotations
+        .iter()
+        .filter_map(|a| Some((a.coco_annotation_id?, a)))
+        .collect();
+    let mut ious: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    for a in &gt.annotations {
+        let iou = a
+            .coco_annotation_id
+            .and_then(|id| by_annotation.get(&id))
+            .map_or(0.0, |p| {
+                la3d_geometry::iou::iou_omni3d(&corners_of(p), &corners_of(a))
+            });
+        ious.entry(a.category_name.clone()).or_default().push(iou);
+    }
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let all: Vec<f64> = ious.values().flatten().copied().collect();
+    let predictions = pred.annotations.len() as i64;
+    let (report, _) = evaluate_3d(
+        &gt,
+        &la3d_formats::coco3d::Predictions::Coco3d(pred),
+        &Options::default(),
+    );
+    la3d_api::PseudoQuality {
+        images: gt.images.len() as i64,
+        ground_truth: gt.annotations.len() as i64,
+        predictions,
+        ap3d: report.summary.AP,
+        ap3d_15: report.summary.AP15,
+        ap3d_25: report.summary.AP25,
+        ap3d_50: report.summary.AP50,
+        ar3d: report.summary.AR3D,
+        mean_iou: mean(&all),
+        categories: report
+            .categories
+            .iter()
+            // A category of the dataset with no box on the compared images says nothing.
+            .filter(|c| c.ground_truth > 0 || c.predictions > 0)
+            .map(|c| la3d_api::CategoryQuality {
+                category: c.name.clone(),
+                ground_truth: c.ground_truth as i64,
+                predictions: c.predictions as i64,
+                ap3d: c.ap3d,
+                ar3d: c.ar3d,
+                mean_iou: ious.get(&c.name).and_then(|v| mean(v)),
+            })
+            .collect(),
+    }
 }

@@ -139,6 +139,7 @@ async fn a_review_round_trip(backend: Backend) {
     let claim = |who: &str| ReviewClaimBody {
         annotator: who.into(),
         order: ReviewOrder::Score,
+        image: None,
     };
     let mine = alice
         .claim_review(id, &claim("alice"))
@@ -431,6 +432,43 @@ async fn a_review_round_trip(backend: Backend) {
         (4, 1, 4200)
     );
     assert_eq!(report.ms_per_image, Some(4200.0));
+
+    // The pseudo labels scored against the review on the one submitted image: its kept
+    // boxes are the pipeline's own (IoU 1), the rejected one a false positive. The same
+    // numbers as la3d-eval on files made here from the pseudo export alone: the image's
+    // boxes as predictions, all but the rejected one as ground truth.
+    let q = report.quality.clone().expect("a submitted image is scored");
+    let with_box = mine.boxes.iter().filter(|b| b.current.is_some()).count() as i64;
+    assert_eq!(
+        (q.images, q.ground_truth, q.predictions),
+        (1, with_box - 1, with_box)
+    );
+    assert!((q.mean_iou.unwrap() - 1.0).abs() < 1e-9, "{:?}", q.mean_iou);
+    let pseudo_file: la3d_formats::coco3d::Coco3dFile =
+        serde_json::from_value(pseudo.clone()).unwrap();
+    let mut pred = pseudo_file.clone();
+    pred.images
+        .retain(|i| i.coco_image_id == Some(mine.image_id as u64));
+    let kept = pred.images[0].id;
+    pred.annotations.retain(|a| a.image_id == kept);
+    let mut truth = pred.clone();
+    truth
+        .annotations
+        .retain(|a| a.coco_annotation_id != Some(first.annotation_id as u64));
+    let (expected, _) = la3d_eval::omni3d::evaluate_3d(
+        &truth,
+        &la3d_formats::coco3d::Predictions::Coco3d(pred),
+        &la3d_eval::omni3d::Options::default(),
+    );
+    assert_eq!(
+        (q.ap3d, q.ap3d_25, q.ar3d),
+        (
+            expected.summary.AP,
+            expected.summary.AP25,
+            expected.summary.AR3D
+        )
+    );
+    assert!(q.ar3d > 99.999, "every kept box is found: {}", q.ar3d);
     let bad = reqwest::Client::new()
         .get(format!("{}/v1/datasets/{id}/export?labels=mine", app.base))
         .bearer_auth(ADMIN)
@@ -493,6 +531,7 @@ async fn the_scene_as_points_the_page_and_the_fit() {
             &ReviewClaimBody {
                 annotator: "alice".into(),
                 order: ReviewOrder::Image,
+                image: None,
             },
         )
         .await
@@ -620,6 +659,7 @@ async fn the_scene_as_points_the_page_and_the_fit() {
                 &ReviewClaimBody {
                     annotator: "alice".into(),
                     order: ReviewOrder::Image,
+                    image: None,
                 },
             )
             .await

@@ -300,7 +300,12 @@ impl Review for SqlStore {
             ClaimOrder::Category => {
                 "category, CASE WHEN min_score IS NULL THEN 1 ELSE 0 END, min_score, image_id"
             }
-            ClaimOrder::Image => "image_id",
+            ClaimOrder::Image | ClaimOrder::Only(_) => "image_id",
+        };
+        // Which image, when one is named; `$6` is bound to it (and to -1 otherwise, unused).
+        let (only, only_id) = match order {
+            ClaimOrder::Only(image) => (" AND image_id = $6", image),
+            _ => (" AND $6 = $6", -1),
         };
         let lock = match self.backend {
             Backend::Postgres => " FOR UPDATE SKIP LOCKED",
@@ -310,7 +315,7 @@ impl Review for SqlStore {
         let text = format!(
             "UPDATE review_images SET state = 'held', holder = $1, lease_token = $2, \
              lease_expires_ms = $3 WHERE dataset_id = $4 AND {free} AND image_id = \
-             (SELECT image_id FROM review_images WHERE dataset_id = $4 AND {free} \
+             (SELECT image_id FROM review_images WHERE dataset_id = $4 AND {free}{only} \
               ORDER BY {order_by} LIMIT 1{lock}) RETURNING {IMAGE_COLUMNS}"
         );
         let mut tx = self.begin_write().await?;
@@ -320,6 +325,7 @@ impl Review for SqlStore {
             .bind(now_ms.saturating_add(lease_ms))
             .bind(dataset)
             .bind(now_ms)
+            .bind(only_id)
             .fetch_optional(&mut *tx)
             .await?;
         tx.commit().await?;
