@@ -18,6 +18,7 @@ mod probe;
 mod quality;
 mod render;
 mod review;
+mod score_study;
 mod serve;
 mod synth;
 mod work;
@@ -68,6 +69,9 @@ enum Command {
     /// A coordinator's review: open a dataset, write its refined labels, print its report,
     /// measure its latencies.
     Review(review::Args),
+    /// How well box scores order boxes by their true IoU, on the profiles and on worlds
+    /// drawn outside them (the review's order).
+    ScoreStudy(score_study::Args),
     /// Exit 0 when a URL answers 200 (container healthchecks: the coordinator's /readyz).
     Probe(probe::Args),
 }
@@ -108,6 +112,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Quality(args) => quality::run(&args),
         Command::Probe(args) => probe::run(&args),
         Command::Review(args) => review::run(&args),
+        Command::ScoreStudy(args) => score_study::run(&args),
     }
 }
 

@@ -64,6 +64,7 @@ pub fn run(args: &Args) -> Result<()> {
             seed: args.seed,
             profile,
             cameras: cameras.clone(),
+            errors: None,
         };
         generate(&options, &mut crate::synth::write_into(&dir))?;
         let coco_path = dir.join("instances.json");

@@ -53,6 +53,7 @@ pub fn bench_options(images: usize, seed: u64, profile: Profile) -> SynthOptions
             height: 480,
             focal_px: 560.0,
         }],
+        errors: None,
     }
 }
 
@@ -86,6 +87,7 @@ pub fn run(args: &Args) -> Result<()> {
             ProfileArg::Hard => Profile::Hard,
         },
         cameras,
+        errors: None,
     };
     let out = &args.out;
     let summary = generate(&options, &mut write_into(out))?;

@@ -58,6 +58,9 @@ pub struct SynthOptions {
     pub seed: u64,
     pub profile: Profile,
     pub cameras: Vec<CameraModel>,
+    /// The errors of the simulated models, when not the profile's own (worlds drawn
+    /// outside the profiles, for checking what was tuned on them).
+    pub errors: Option<models::ErrorModel>,
 }
 
 /// Camera models from COCO3D's `coco3d_val_oracle2d.json` (image sizes and K).
@@ -140,7 +143,9 @@ pub fn generate(
     options: &SynthOptions,
     sink: &mut FileSink,
 ) -> Result<GenerationSummary, SynthError> {
-    let errors = models::ErrorModel::of(options.profile);
+    let errors = options
+        .errors
+        .unwrap_or_else(|| models::ErrorModel::of(options.profile));
     if options.cameras.is_empty() {
         return Err(SynthError::NoCameras);
     }

@@ -51,6 +51,7 @@ pub fn synth_into(dir: &Path, images: usize, seed: u64, profile: Profile) {
         seed,
         profile,
         cameras: cameras_from_oracle_json(&value),
+        errors: None,
     };
     generate(&options, &mut |name: &str, bytes: Vec<u8>| {
         let p = dir.join(name);

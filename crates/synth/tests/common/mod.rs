@@ -27,6 +27,7 @@ pub fn options(images: usize, seed: u64, profile: Profile) -> SynthOptions {
         seed,
         profile,
         cameras: cameras(),
+        errors: None,
     }
 }
 
