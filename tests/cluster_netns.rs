@@ -588,9 +588,13 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         tallies[0].1 >= 1 && log.contains("lease lost, result discarded"),
         "the cut worker was told its result came too late:\n{log}"
     );
+    // The bad link's round trips can outlast the 2 s lease (TCP's retransmission backoff
+    // across the link's drops: 2.4 s per document in one run of four here), so what
+    // holds every time is that the worker claims work over it and that whatever it then
+    // loses is refused, never applied (checked below: one result per job).
     assert!(
-        tallies[1].0 >= 1,
-        "the worker on the bad link still did work"
+        tallies[1].0 + tallies[1].1 >= 1,
+        "the worker on the bad link claimed work"
     );
 
     let progress = api.client.progress(id).await.unwrap();
