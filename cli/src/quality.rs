@@ -66,14 +66,7 @@ pub fn run(args: &Args) -> Result<()> {
             cameras: cameras.clone(),
             errors: None,
         };
-        generate(&options, &mut crate::synth::write_into(&dir))?;
-        let coco_path = dir.join("instances.json");
-        let coco = parse_instances(
-            &coco_path.display().to_string(),
-            &std::fs::read(&coco_path)?,
-        )?;
-        let gt_path = dir.join("coco3d_gt.json");
-        let gt = parse_coco3d(&gt_path.display().to_string(), &std::fs::read(&gt_path)?)?;
+        let (coco, gt) = world(&options, &dir)?;
         let mut per_class: Vec<(&str, std::collections::BTreeMap<String, f64>)> = Vec::new();
         let mut table = Table {
             profile,
@@ -296,6 +289,22 @@ impl Table<'_> {
             per_object,
         }
     }
+}
+
+/// A synthetic world written into `dir`, read back: its COCO file and its COCO3D truth.
+pub fn world(
+    options: &SynthOptions,
+    dir: &std::path::Path,
+) -> Result<(la3d_formats::coco::Dataset, Coco3dFile)> {
+    generate(options, &mut crate::synth::write_into(dir))?;
+    let coco_path = dir.join("instances.json");
+    let coco = parse_instances(
+        &coco_path.display().to_string(),
+        &std::fs::read(&coco_path)?,
+    )?;
+    let gt_path = dir.join("coco3d_gt.json");
+    let gt = parse_coco3d(&gt_path.display().to_string(), &std::fs::read(&gt_path)?)?;
+    Ok((coco, gt))
 }
 
 /// The labels with each box's score replaced by its own relative 3D IoU with the ground

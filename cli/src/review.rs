@@ -7,8 +7,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use la3d_api::{
-    BoxStatus, CameraBox, Client, DiscardReason, ImageReview, RejectReason, ReviewChange,
-    ReviewChangeBody, ReviewClaimBody, ReviewOrder, ReviewSubmitBody,
+    BoxStatus, CameraBox, Client, DiscardReason, RejectReason, ReviewChange, ReviewChangeBody,
+    ReviewClaimBody, ReviewOrder, ReviewSubmitBody,
 };
 use la3d_formats::annotator as tool;
 
@@ -380,15 +380,6 @@ fn to_box(b: &CameraBox) -> Result<la3d_geometry::Box3D> {
     )?)
 }
 
-fn camera_box(b: &la3d_geometry::Box3D) -> CameraBox {
-    let m = b.cam_from_obj.matrix();
-    CameraBox {
-        center_cam: [b.center_in_cam.x, b.center_in_cam.y, b.center_in_cam.z],
-        dimensions: b.dimensions_whl_m,
-        r_cam: [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]),
-    }
-}
-
 fn write(path: &std::path::Path, bytes: &[u8]) -> Result<()> {
     std::fs::write(path, bytes).with_context(|| format!("writing {}", path.display()))
 }
@@ -577,26 +568,14 @@ async fn import_folder(
         .lease_token
         .clone()
         .context("the claim's answer has no lease token")?;
-    let send = |held: &ImageReview, change: ReviewChange| ReviewChangeBody {
-        token: token.clone(),
-        version: held.version,
-        change,
-    };
+    // Every change is worked out from the claimed image before the first is sent.
     let mut out = Imported::default();
+    let mut changes = Vec::new();
     if deleted {
-        held = client
-            .change_review(
-                dataset,
-                image,
-                &send(
-                    &held,
-                    ReviewChange::Discard {
-                        reason: DiscardReason::WrongGeometry,
-                    },
-                ),
-            )
-            .await?;
         out.discarded = true;
+        changes.push(ReviewChange::Discard {
+            reason: DiscardReason::WrongGeometry,
+        });
     } else if let Some(boxes) = boxes {
         let mut listed = std::collections::BTreeSet::new();
         for (index, b) in boxes.iter().enumerate() {
@@ -614,7 +593,7 @@ async fn import_folder(
                 );
             };
             listed.insert(annotation);
-            let new_box = camera_box(&b.refined);
+            let new_box = la3d_coordinator::review::omni3d_box(&b.refined);
             let same = ours.current.as_ref().is_some_and(|c| {
                 to_box(c).is_ok_and(|c| {
                     c.corners()
@@ -623,7 +602,7 @@ async fn import_folder(
                         .all(|(p, q)| (p - q).norm() < 1e-9)
                 })
             });
-            let change = match (&ours.current, same) {
+            changes.push(match (&ours.current, same) {
                 (Some(_), true) => {
                     out.accepted += 1;
                     ReviewChange::Accept {
@@ -644,36 +623,30 @@ async fn import_folder(
                         new_box,
                     }
                 }
-            };
-            held = client
-                .change_review(dataset, image, &send(&held, change))
-                .await?;
+            });
         }
         // A box the tool was given and did not write back was deleted there.
-        let left_out: Vec<i64> = held
-            .boxes
-            .iter()
-            .filter(|b| b.current.is_some() && b.status != BoxStatus::Rejected)
-            .map(|b| b.annotation_id)
-            .filter(|a| !listed.contains(a))
-            .collect();
-        for annotation in left_out {
-            out.rejected += 1;
-            held = client
-                .change_review(
-                    dataset,
-                    image,
-                    &send(
-                        &held,
-                        ReviewChange::Reject {
-                            annotation_id: annotation,
-                            reason: RejectReason::Other,
-                            text: Some("deleted in 3d_annotator".into()),
-                        },
-                    ),
-                )
-                .await?;
+        for b in &held.boxes {
+            if b.current.is_some()
+                && b.status != BoxStatus::Rejected
+                && !listed.contains(&b.annotation_id)
+            {
+                out.rejected += 1;
+                changes.push(ReviewChange::Reject {
+                    annotation_id: b.annotation_id,
+                    reason: RejectReason::Other,
+                    text: Some("deleted in 3d_annotator".into()),
+                });
+            }
         }
+    }
+    for change in changes {
+        let body = ReviewChangeBody {
+            token: token.clone(),
+            version: held.version,
+            change,
+        };
+        held = client.change_review(dataset, image, &body).await?;
     }
     let time_ms = meta
         .duration_seconds

@@ -10,13 +10,12 @@ use std::path::PathBuf;
 
 use anyhow::Result;
 use la3d_eval::omni3d::{evaluate_3d, Options};
-use la3d_formats::coco::parse_instances;
-use la3d_formats::coco3d::{parse_coco3d, Predictions};
+use la3d_formats::coco3d::Predictions;
 use la3d_formats::selection::SelectionRules;
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::PipelineConfig;
 use la3d_synth::models::ErrorModel;
-use la3d_synth::{generate, Profile, SynthOptions};
+use la3d_synth::{Profile, SynthOptions};
 use rand::{Rng, SeedableRng};
 
 #[derive(clap::Args)]
@@ -162,14 +161,7 @@ pub fn run(args: &Args) -> Result<()> {
             cameras: cameras.clone(),
             errors: *errors,
         };
-        generate(&options, &mut crate::synth::write_into(&dir))?;
-        let coco_path = dir.join("instances.json");
-        let coco = parse_instances(
-            &coco_path.display().to_string(),
-            &std::fs::read(&coco_path)?,
-        )?;
-        let gt_path = dir.join("coco3d_gt.json");
-        let gt = parse_coco3d(&gt_path.display().to_string(), &std::fs::read(&gt_path)?)?;
+        let (coco, gt) = crate::quality::world(&options, &dir)?;
         let (labels, _) = label_dataset(
             &coco,
             &la3d_pipeline::jobs::Sources::artifacts(&dir.join("artifacts")),

@@ -167,17 +167,16 @@ pub fn point_cloud(data: &[u8]) {
 }
 
 /// The authors' refinement tool's output (`3dbox_refined.json`, `annotation_meta.json`),
-/// as `la3d review annotator-import` reads it: every box rebuilt from its corners must be a
-/// box whose own corners are within the tolerance of the ones given.
+/// as `la3d review annotator-import` reads it: every box rebuilt from its corners must have
+/// positive finite sizes and a rotation.
 pub fn annotator_refined(data: &[u8]) {
-    use la3d_formats::annotator::{parse_meta, parse_refined, CORNER_TOLERANCE_M};
+    use la3d_formats::annotator::{parse_meta, parse_refined};
     if let Ok(boxes) = parse_refined("3dbox_refined.json", data) {
         for b in boxes {
             let d = b.refined.dimensions_whl_m;
             assert!(d.iter().all(|v| v.is_finite() && *v > 0.0), "{d:?}");
             let m = b.refined.cam_from_obj.matrix();
             assert!((m.determinant() - 1.0).abs() < 1e-6, "not a rotation: {m}");
-            let _ = CORNER_TOLERANCE_M;
         }
     }
     let _ = parse_meta("annotation_meta.json", data);

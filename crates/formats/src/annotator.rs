@@ -40,12 +40,11 @@ pub struct AnnotatorBox {
 impl AnnotatorBox {
     /// A box to refine, in Omni3D's fields (`dimensions` `[w, h, l]`).
     pub fn from_box(obj_id: &str, category_name: &str, b: &Box3D) -> Self {
-        let m = b.cam_from_obj.matrix();
         Self {
             obj_id: obj_id.to_string(),
             category_name: category_name.to_string(),
             center_cam: [b.center_in_cam.x, b.center_in_cam.y, b.center_in_cam.z],
-            R_cam: [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]),
+            R_cam: b.r_cam_rows(),
             dimensions: b.dimensions_whl_m,
             bbox3D_cam: b.corners().map(|c| [c.x, c.y, c.z]),
         }

@@ -224,10 +224,6 @@ pub fn xywh_to_xyxy(b: [f64; 4]) -> [f64; 4] {
     [b[0], b[1], b[0] + b[2], b[1] + b[3]]
 }
 
-fn rows(m: &Matrix3<f64>) -> [[f64; 3]; 3] {
-    [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]])
-}
-
 /// What an annotation records besides its box.
 #[derive(Debug, Clone, PartialEq)]
 pub struct AnnotationSource<'a> {
@@ -263,7 +259,7 @@ pub fn annotation_from_box(
         bbox3D_cam: corners.map(|c| [c.x, c.y, c.z]),
         center_cam: Some([b.center_in_cam.x, b.center_in_cam.y, b.center_in_cam.z]),
         dimensions: Some(b.dimensions_whl_m),
-        R_cam: Some(rows(b.cam_from_obj.matrix())),
+        R_cam: Some(b.r_cam_rows()),
         behind_camera: b.behind_camera(),
         visibility: -1.0,
         truncation: -1.0,

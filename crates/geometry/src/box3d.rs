@@ -88,6 +88,12 @@ impl Box3D {
     }
 
     /// Half-extents along local (x, y, z) = (l/2, h/2, w/2).
+    /// `R_cam` as Omni3D stores it, as rows: what [`Self::from_omni3d`] reads back.
+    pub fn r_cam_rows(&self) -> [[f64; 3]; 3] {
+        let m = self.cam_from_obj.matrix();
+        [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]])
+    }
+
     /// A box from Omni3D's stored fields (`center_cam`, `dimensions`, `R_cam` as rows),
     /// refused unless `R_cam` is a rotation within `tolerance` (orthonormal, determinant 1);
     /// kept as given, not re-orthonormalised, so a stored box reads back exactly.

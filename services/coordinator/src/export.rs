@@ -66,8 +66,6 @@ impl Refined {
             else {
                 continue;
             };
-            let b: CameraBox =
-                serde_json::from_value(current.clone()).map_err(std::io::Error::other)?;
             let category = categories::by_name(&row.category_name).ok_or_else(|| {
                 std::io::Error::other(format!(
                     "annotation {}: category {:?} is not one of COCO's",
@@ -84,9 +82,7 @@ impl Refined {
                 diagnostics: None,
             };
             next_id = next_id.saturating_add(1);
-            let fitted =
-                crate::review::checked_box(&b).map_err(|e| std::io::Error::other(e.message))?;
-            let a = annotation_from_box(&source, &fitted).map_err(std::io::Error::other)?;
+            let a = rebuilt(&source, Some(current))?;
             out.push(provenance(
                 a,
                 "added",
@@ -114,14 +110,6 @@ impl Refined {
                 let Some(image) = self.images.get(&row.image_id) else {
                     return Ok(None);
                 };
-                let b: CameraBox = row
-                    .state
-                    .current
-                    .clone()
-                    .map(serde_json::from_value)
-                    .transpose()
-                    .map_err(std::io::Error::other)?
-                    .ok_or_else(|| std::io::Error::other("a refined box without a box"))?;
                 let category = categories::by_omni3d_id(a.category_id as u32)
                     .ok_or_else(|| std::io::Error::other("unknown category"))?;
                 let [x, y, w, h] = [
@@ -139,9 +127,7 @@ impl Refined {
                     score: a.score,
                     diagnostics: a.diagnostics.clone(),
                 };
-                let fitted =
-                    crate::review::checked_box(&b).map_err(|e| std::io::Error::other(e.message))?;
-                a = annotation_from_box(&source, &fitted).map_err(std::io::Error::other)?;
+                a = rebuilt(&source, row.state.current.as_ref())?;
             }
             _ => {}
         }
@@ -152,6 +138,22 @@ impl Refined {
             row.state.edits,
         )))
     }
+}
+
+/// The COCO3D record of a box a person made (`current`, the API's `CameraBox`), every
+/// projected field derived from it.
+fn rebuilt(
+    source: &AnnotationSource,
+    current: Option<&serde_json::Value>,
+) -> Result<Annotation, std::io::Error> {
+    let b: CameraBox = current
+        .cloned()
+        .map(serde_json::from_value)
+        .transpose()
+        .map_err(std::io::Error::other)?
+        .ok_or_else(|| std::io::Error::other("a refined box without a box"))?;
+    let fitted = crate::review::checked_box(&b).map_err(|e| std::io::Error::other(e.message))?;
+    annotation_from_box(source, &fitted).map_err(std::io::Error::other)
 }
 
 /// The box's provenance, in its diagnostics: how the review left it, who, how many edits.

@@ -76,18 +76,20 @@ pub async fn points(
     let max_points =
         crate::api::query_int(&query, "max_points", DEFAULT_MAX_POINTS, 4_000_000)? as usize;
     let shown = finished_scene(&state, id, image_id).await?;
-    let bytes = scene_cloud(&shown, image_id, max_points)
+    let bytes = scene_cloud(&shown, image_id, max_points, true)
         .await?
         .to_bytes()
         .map_err(|e| ApiError::internal(e.to_string()))?;
     Ok(([(header::CONTENT_TYPE, "application/octet-stream")], bytes).into_response())
 }
 
-/// The scene's points, at most `max_points` of them, read on the blocking pool.
+/// The scene's points, at most `max_points` of them (coloured from the image when `colours`),
+/// read on the blocking pool.
 pub(crate) async fn scene_cloud(
     shown: &FinishedScene,
     image_id: i64,
     max_points: usize,
+    colours: bool,
 ) -> Result<la3d_api::PointCloud, ApiError> {
     let sources = la3d_pipeline::jobs::Sources {
         artifacts: shown.spec.artifacts.as_ref().map(std::path::PathBuf::from),
@@ -102,13 +104,15 @@ pub(crate) async fn scene_cloud(
     let image = coco_image(&shown.scene.image, image_id);
     let summary = shown.scene.summary.clone();
     tokio::task::spawn_blocking(move || {
-        la3d_pipeline::jobs::scene_points(&sources, &image, &summary, max_points).map_err(|e| {
-            ApiError::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "scene_unavailable",
-                format!("{}: {}", e.code, e.message),
-            )
-        })
+        la3d_pipeline::jobs::scene_points(&sources, &image, &summary, max_points, colours).map_err(
+            |e| {
+                ApiError::new(
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "scene_unavailable",
+                    format!("{}: {}", e.code, e.message),
+                )
+            },
+        )
     })
     .await
     .map_err(|e| ApiError::internal(format!("point cloud task: {e}")))?

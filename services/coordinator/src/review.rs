@@ -343,7 +343,7 @@ async fn fitted(
     })?;
     let b = checked_box(&current)?;
     let shown = crate::pictures::finished_scene(state, id, image).await?;
-    let cloud = crate::pictures::scene_cloud(&shown, image, usize::MAX).await?;
+    let cloud = crate::pictures::scene_cloud(&shown, image, usize::MAX, false).await?;
     let points: Vec<la3d_geometry::Point3<f64>> = cloud
         .positions
         .iter()
@@ -361,15 +361,10 @@ async fn fitted(
 
 /// A box in Omni3D's fields.
 pub fn omni3d_box(b: &Box3D) -> CameraBox {
-    let m = b.cam_from_obj.matrix();
     CameraBox {
         center_cam: [b.center_in_cam.x, b.center_in_cam.y, b.center_in_cam.z],
         dimensions: b.dimensions_whl_m,
-        r_cam: [
-            [m[(0, 0)], m[(0, 1)], m[(0, 2)]],
-            [m[(1, 0)], m[(1, 1)], m[(1, 2)]],
-            [m[(2, 0)], m[(2, 1)], m[(2, 2)]],
-        ],
+        r_cam: b.r_cam_rows(),
     }
 }
 

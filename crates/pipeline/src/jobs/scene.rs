@@ -212,22 +212,24 @@ pub fn load_scene(
 
 /// The image's scene as coloured points for a person to look at (the review page): the
 /// aligned depth the object jobs read, unprojected at every `stride`-th pixel of every
-/// `stride`-th row, `stride` the smallest that keeps at most `max_points` pixels.
+/// `stride`-th row, `stride` the smallest that keeps at most `max_points` pixels. With
+/// `colours` false the image is not read (the points come grey): a fit needs none.
 pub fn scene_points(
     sources: &Sources,
     image: &coco::Image,
     summary: &SceneSummary,
     max_points: usize,
+    colours: bool,
 ) -> Result<la3d_api::PointCloud, ErrorDetail> {
     let scene = load_scene(sources, image, summary)?;
-    let pixels = sources.load_image(image)?;
-    Ok(points_of(&scene, &pixels, max_points))
+    let pixels = colours.then(|| sources.load_image(image)).transpose()?;
+    Ok(points_of(&scene, pixels.as_ref(), max_points))
 }
 
 /// [`scene_points`] on a scene already loaded: pure.
 pub fn points_of(
     scene: &SceneGeometry,
-    pixels: &la3d_models::RgbImage,
+    pixels: Option<&la3d_models::RgbImage>,
     max_points: usize,
 ) -> la3d_api::PointCloud {
     // The depth map's own size bounds the reads (it is the camera's when loaded).
@@ -254,7 +256,7 @@ pub fn points_of(
             positions.push([p.x as f32, p.y as f32, p.z as f32]);
             colours.push(
                 pixels
-                    .get_pixel_checked(col, row)
+                    .and_then(|p| p.get_pixel_checked(col, row))
                     .map_or([128, 128, 128], |c| c.0),
             );
         }
