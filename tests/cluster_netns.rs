@@ -523,22 +523,33 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         })
         .collect();
 
-    // Cut the first worker's link while it holds a job, for four leases.
+    // Cut the first worker's link while it holds a job, for four leases. A job takes
+    // milliseconds, so the worker may finish what it held between the check and the cut:
+    // then the link comes back and the cut is made again, until it holds one at the cut.
     let victim = workers[0].1.clone();
-    wait_for(
-        "the first worker to hold a job",
-        Duration::from_secs(60),
-        || async {
-            api.client
-                .workers()
-                .await
-                .is_ok_and(|l| l.workers.iter().any(|w| w.id == victim && w.running > 0))
-        },
-    )
-    .await;
-    must(&["-n", &hosts.hub, "link", "set", "w1", "down"]);
-    let cut = Instant::now();
-    let held_at_cut = api.client.workers().await.unwrap();
+    let mut tries = 0;
+    let (cut, held_at_cut) = loop {
+        tries += 1;
+        assert!(tries <= 20, "the first worker never held a job at the cut");
+        wait_for(
+            "the first worker to hold a job",
+            Duration::from_secs(60),
+            || async {
+                api.client
+                    .workers()
+                    .await
+                    .is_ok_and(|l| l.workers.iter().any(|w| w.id == victim && w.running > 0))
+            },
+        )
+        .await;
+        must(&["-n", &hosts.hub, "link", "set", "w1", "down"]);
+        let cut = Instant::now();
+        let held = api.client.workers().await.unwrap();
+        if held.workers.iter().any(|w| w.id == victim && w.running > 0) {
+            break (cut, held);
+        }
+        must(&["-n", &hosts.hub, "link", "set", "w1", "up"]);
+    };
     wait_for(
         "the cut worker's lease to be reaped",
         Duration::from_secs(30),
