@@ -8,7 +8,9 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
+use std::io::Write;
+
+use anyhow::{Context, Result};
 use la3d_eval::omni3d::{evaluate_3d, Options};
 use la3d_formats::coco3d::Predictions;
 use la3d_formats::selection::SelectionRules;
@@ -34,6 +36,10 @@ pub struct Args {
     /// Image sizes and intrinsics to draw from (see `la3d synth`).
     #[arg(long)]
     cameras: Option<PathBuf>,
+    /// Also write every box as a JSON line (world, image, category, score, diagnostics,
+    /// true and relative IoU) to this file, for studying other scores.
+    #[arg(long)]
+    dump: Option<PathBuf>,
 }
 
 /// IoU under which a box counts as bad.
@@ -121,6 +127,12 @@ pub fn run(args: &Args) -> Result<()> {
         std::env::temp_dir().join(format!("la3d-score-study-{}", std::process::id()))
     });
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(args.seed ^ 0x5c0e_5c0e);
+    let mut dump = match &args.dump {
+        Some(path) => Some(std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("{}", path.display()))?,
+        )),
+        None => None,
+    };
     let mut worlds: Vec<(String, Profile, Option<ErrorModel>)> =
         [Profile::Clean, Profile::Realistic, Profile::Hard]
             .into_iter()
@@ -138,18 +150,18 @@ pub fn run(args: &Args) -> Result<()> {
         args.images, args.seed, args.seed
     );
     println!(
-        "{:<10} {:>5} {:>5} {:>9} {:>16}   {:>5} {:>9} {:>16}",
-        "", "", "true IoU:", "", "", "relative:", "", ""
+        "{:<10} {:>5} {:<34}   {:<34}",
+        "", "", "true IoU:", "relative:"
     );
     println!(
-        "{:<10} {:>5} {:>5} {:>9} {:>16}   {:>5} {:>9} {:>16}  errors",
+        "{:<10} {:>5} {:>5} {:>11} {:>16}   {:>5} {:>11} {:>16}  errors",
         "world",
         "boxes",
         "bad",
-        "Spearman",
+        "rho own/set",
         "1st fifth (max)",
         "bad",
-        "Spearman",
+        "rho own/set",
         "1st fifth (max)"
     );
     for (name, profile, errors) in &worlds {
@@ -168,12 +180,20 @@ pub fn run(args: &Args) -> Result<()> {
             &SelectionRules::default(),
             &PipelineConfig::default(),
         );
+        // The dataset score (`la3d_pipeline::dataset_score`), which orders the review, and
+        // the box's own.
         let scores: Vec<f64> = labels
+            .annotations
+            .iter()
+            .map(|a| la3d_pipeline::dataset_score::of(a).unwrap_or(0.0))
+            .collect();
+        let own: Vec<f64> = labels
             .annotations
             .iter()
             .map(|a| a.score.unwrap_or(0.0))
             .collect();
         let mut cells = Vec::new();
+        let mut per_box_ious = Vec::new();
         // The true IoU as is, and after each image's best common scale (the relative
         // layout, what a box's own evidence can know: a global metric-depth scale leaves no
         // trace in one box).
@@ -194,13 +214,34 @@ pub fn run(args: &Args) -> Result<()> {
                 .map(|a| iou_of.get(&a.id).copied().unwrap_or(0.0))
                 .collect();
             let bad = ious.iter().filter(|i| **i < BAD_IOU).count();
+            per_box_ious.push(ious.clone());
             cells.push(format!(
-                "{:>5} {:>9.2} {:>5.0} % ({:>3.0} %)",
+                "{:>5} {:>5.2} {:>5.2} {:>5.0} % ({:>3.0} %)",
                 bad,
+                spearman(&own, &ious),
                 spearman(&scores, &ious),
                 100.0 * first_fifth_share(&scores, &ious),
                 100.0 * first_fifth_ceiling(&ious)
             ));
+        }
+        if let Some(out) = dump.as_mut() {
+            for (k, a) in labels.annotations.iter().enumerate() {
+                let row = serde_json::json!({
+                    "world": name,
+                    "image_id": a.image_id,
+                    "category": a.category_name,
+                    "center": a.center_cam,
+                    "dimensions": a.dimensions,
+                    "visibility": a.visibility,
+                    "truncation": a.truncation,
+                    "score": scores[k],
+                    "own_score": own[k],
+                    "diagnostics": a.diagnostics,
+                    "iou": per_box_ious[0][k],
+                    "relative_iou": per_box_ious[1][k],
+                });
+                writeln!(out, "{row}")?;
+            }
         }
         let e = errors.unwrap_or_else(|| ErrorModel::of(*profile));
         println!(
@@ -218,9 +259,13 @@ pub fn run(args: &Args) -> Result<()> {
             e.axis_stretch
         );
     }
+    if let Some(mut out) = dump {
+        out.flush()?;
+    }
     println!(
-        "goals: Spearman >= 0.6 and first fifth >= 50 % on every world; (max) is the most a \
-         fifth of the boxes can hold"
+        "rho: Spearman of the box's own score and of the dataset score (the one the review \
+         orders by) with the IoU; 1st fifth: the dataset score's; (max): the most a fifth of \
+         the boxes can hold; goals: Spearman >= 0.6 and first fifth >= 50 % on every world"
     );
     Ok(())
 }

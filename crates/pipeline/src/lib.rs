@@ -14,6 +14,7 @@
 pub mod artifacts;
 pub mod baseline;
 pub mod crop;
+pub mod dataset_score;
 pub mod jobs;
 pub mod matcher;
 pub mod model_free;

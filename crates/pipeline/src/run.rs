@@ -162,5 +162,6 @@ pub fn label_dataset(
         out.images.push(c3_image);
     }
     out.categories = used_categories(&used);
+    crate::dataset_score::rescore(&mut out.annotations, config);
     (out, report)
 }

@@ -24,6 +24,19 @@ fn own_ious_and_scores(
     dir: &Path,
     config: &PipelineConfig,
 ) -> (Vec<(f64, f64)>, la3d_pipeline::run::RunReport) {
+    let (triples, report) = ious_and_both_scores(dir, config);
+    (
+        triples.into_iter().map(|(i, s, _)| (i, s)).collect(),
+        report,
+    )
+}
+
+/// Per labelled object: its 3D IoU with its own ground truth, its score (the box's own)
+/// and its dataset score.
+fn ious_and_both_scores(
+    dir: &Path,
+    config: &PipelineConfig,
+) -> (Vec<(f64, f64, f64)>, la3d_pipeline::run::RunReport) {
     let coco = parse_instances(
         "instances.json",
         &std::fs::read(dir.join("instances.json")).unwrap(),
@@ -49,6 +62,7 @@ fn own_ious_and_scores(
             (
                 iou_omni3d(&corners_of(&a.bbox3D_cam), &corners_of(&g.bbox3D_cam)),
                 a.score.unwrap(),
+                la3d_pipeline::dataset_score::of(a).unwrap(),
             )
         })
         .collect();
@@ -140,15 +154,55 @@ fn the_score_ranks_boxes_by_true_iou_on_the_realistic_world() {
     let seed = 9;
     let dir = std::env::temp_dir().join(format!("la3d-pipeline-score-{}", std::process::id()));
     synth(&dir, 200, seed, Profile::Realistic);
-    let (pairs, _) = own_ious_and_scores(&dir, &PipelineConfig::default());
-    let (ious, scores): (Vec<f64>, Vec<f64>) = pairs.into_iter().unzip();
-    let rho = spearman(&scores, &ious);
+    let (triples, _) = ious_and_both_scores(&dir, &PipelineConfig::default());
+    let ious: Vec<f64> = triples.iter().map(|t| t.0).collect();
+    let own: Vec<f64> = triples.iter().map(|t| t.1).collect();
+    let dataset: Vec<f64> = triples.iter().map(|t| t.2).collect();
+    let (rho_own, rho_dataset) = (spearman(&own, &ious), spearman(&dataset, &ious));
     eprintln!(
-        "seed {seed}: Spearman(score, true 3D IoU) = {rho:.3} over {} boxes",
-        scores.len()
+        "seed {seed}: Spearman with the true 3D IoU over {} boxes: own score {rho_own:.3}, \
+         dataset score {rho_dataset:.3}",
+        ious.len()
     );
-    assert!(scores.len() > 300);
-    assert!(rho >= 0.5, "{rho}");
+    assert!(ious.len() > 300);
+    assert!(rho_own >= 0.5, "{rho_own}");
+    assert!(rho_dataset >= 0.45, "{rho_dataset}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Beyond the hard profile, where a global metric-scale error makes most boxes bad, the
+/// image's scale read from its boxes' sizes against their categories' must rank boxes
+/// clearly better than each box's own evidence can.
+#[test]
+fn the_dataset_score_sees_the_images_scale_on_a_world_beyond_hard() {
+    let seed = 11;
+    let errors = la3d_synth::models::ErrorModel {
+        relative_warp: 0.12,
+        relative_noise: 0.04,
+        metric_noise: 0.15,
+        metric_scale_error: 0.45,
+        focal_error: 0.18,
+        outlier_fraction: 0.6,
+        match_noise_px: 4.5,
+        axis_stretch: 0.28,
+        vertex_noise: 0.03,
+        elevation_noise_deg: 15.0,
+        ..la3d_synth::models::ErrorModel::of(Profile::Hard)
+    };
+    let dir = std::env::temp_dir().join(format!("la3d-pipeline-beyond-{}", std::process::id()));
+    la3d_testkit::synth_with_errors(&dir, 150, seed, Profile::Hard, Some(errors));
+    let (triples, _) = ious_and_both_scores(&dir, &PipelineConfig::default());
+    let ious: Vec<f64> = triples.iter().map(|t| t.0).collect();
+    let own: Vec<f64> = triples.iter().map(|t| t.1).collect();
+    let dataset: Vec<f64> = triples.iter().map(|t| t.2).collect();
+    let (rho_own, rho_dataset) = (spearman(&own, &ious), spearman(&dataset, &ious));
+    eprintln!(
+        "seed {seed}: Spearman with the true 3D IoU over {} boxes: own score {rho_own:.3}, \
+         dataset score {rho_dataset:.3}",
+        ious.len()
+    );
+    assert!(ious.len() > 250);
+    assert!(rho_dataset >= rho_own + 0.1, "{rho_dataset} vs {rho_own}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

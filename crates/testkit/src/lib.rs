@@ -42,6 +42,17 @@ pub fn temp_dir(tag: &str) -> PathBuf {
 
 /// Writes a synthetic dataset (`la3d synth`'s files) into `dir`.
 pub fn synth_into(dir: &Path, images: usize, seed: u64, profile: Profile) {
+    synth_with_errors(dir, images, seed, profile, None);
+}
+
+/// As `synth_into`, with the simulated models' errors given instead of the profile's.
+pub fn synth_with_errors(
+    dir: &Path,
+    images: usize,
+    seed: u64,
+    profile: Profile,
+    errors: Option<la3d_synth::models::ErrorModel>,
+) {
     let path = cameras_file();
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let value: serde_json::Value =
@@ -51,7 +62,7 @@ pub fn synth_into(dir: &Path, images: usize, seed: u64, profile: Profile) {
         seed,
         profile,
         cameras: cameras_from_oracle_json(&value),
-        errors: None,
+        errors,
     };
     generate(&options, &mut |name: &str, bytes: Vec<u8>| {
         let p = dir.join(name);

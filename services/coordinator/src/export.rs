@@ -1,5 +1,6 @@
 //! `GET /v1/datasets/{id}/export`: the COCO3D JSON of the boxes so far, streamed page by
-//! page from the store, so memory stays flat in the number of objects.
+//! page from the store. Memory grows by three numbers per box, the scale prior's first
+//! pass (the dataset score needs every box's size); the records themselves stream.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -11,8 +12,10 @@ use bytes::Bytes;
 use la3d_api::CameraBox;
 use la3d_formats::categories;
 use la3d_formats::coco3d::{annotation_from_box, Annotation, AnnotationSource, Image};
+use la3d_pipeline::dataset_score::{BoxFacts, ScalePrior, SizeFact};
 use la3d_pipeline::jobs::{ObjectOutcome, SceneResult};
 use la3d_pipeline::run::{labels_info, used_categories};
+use la3d_pipeline::PipelineConfig;
 use la3d_store::review::ReviewBoxRow;
 use la3d_store::{JobKind, Snapshot};
 
@@ -38,6 +41,10 @@ struct Cursor {
     categories: BTreeSet<u32>,
     /// `labels=refined`: the review's outcome applied.
     refined: Option<Refined>,
+    /// Each image's scale as the dataset's boxes see it, and the run's configuration: every
+    /// box's score is its dataset score (`la3d_pipeline::dataset_score`).
+    prior: ScalePrior,
+    pipeline: PipelineConfig,
     /// Annotations written so far, and the largest id among them.
     written: u64,
     max_id: u64,
@@ -233,7 +240,15 @@ impl Cursor {
                     }
                     let outcome: ObjectOutcome = serde_json::from_value(row.result.clone())
                         .map_err(|e| std::io::Error::other(format!("job {}: {e}", row.job_id)))?;
-                    if let ObjectOutcome::Labelled { annotation } = outcome {
+                    if let ObjectOutcome::Labelled { mut annotation } = outcome {
+                        if let Some(facts) = BoxFacts::of(&annotation) {
+                            la3d_pipeline::dataset_score::apply(
+                                &mut annotation,
+                                &facts,
+                                &self.prior,
+                                &self.pipeline,
+                            );
+                        }
                         let annotation = match &self.refined {
                             Some(r) => match r.apply(*annotation)? {
                                 Some(a) => Box::new(a),
@@ -343,7 +358,7 @@ async fn cursor(state: &SharedState, id: i64, labels: Option<&str>) -> Result<Cu
             let added_bboxes = if added.is_empty() {
                 BTreeMap::new()
             } else {
-                coco_bboxes(dataset.spec, added).await?
+                coco_bboxes(dataset.spec.clone(), added).await?
             };
             Some(Refined {
                 added_bboxes,
@@ -362,15 +377,44 @@ async fn cursor(state: &SharedState, id: i64, labels: Option<&str>) -> Result<Cu
             )))
         }
     };
+    let pipeline = serde_json::from_value::<la3d_pipeline::jobs::DatasetSpec>(dataset.spec)
+        .map(|s| s.pipeline)
+        .map_err(|e| ApiError::internal(format!("dataset {id}: spec: {e}")))?;
+    let mut snapshot = state.store.snapshot().await?;
+    let prior = scale_prior(snapshot.as_mut(), id).await?;
     Ok(Cursor {
         refined,
-        snapshot: state.store.snapshot().await?,
+        prior,
+        pipeline,
+        snapshot,
         dataset: id,
         phase: Phase::Start,
         categories: BTreeSet::new(),
         written: 0,
         max_id: 0,
     })
+}
+
+/// The scale prior over every box of the snapshot: a first pass that keeps three numbers
+/// per box, so that each box's score in the export can use the whole dataset's evidence.
+async fn scale_prior(snapshot: &mut dyn Snapshot, dataset: i64) -> Result<ScalePrior, ApiError> {
+    let mut sizes: Vec<SizeFact> = Vec::new();
+    let mut after = 0;
+    loop {
+        let page = snapshot
+            .results_page(dataset, JobKind::Object, after, PAGE)
+            .await?;
+        let Some(last) = page.last() else { break };
+        after = last.job_id;
+        for row in page.iter().filter(|r| r.outcome == "box") {
+            if let Ok(ObjectOutcome::Labelled { annotation }) =
+                serde_json::from_value::<ObjectOutcome>(row.result.clone())
+            {
+                sizes.extend(BoxFacts::of(&annotation).and_then(|f| f.size()));
+            }
+        }
+    }
+    Ok(ScalePrior::from_sizes(&sizes))
 }
 
 /// The whole export in memory, parsed (the review's report scores one against the other).

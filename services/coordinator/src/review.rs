@@ -124,6 +124,7 @@ pub async fn open(
     let row = state.store.dataset(id).await?;
     let spec: la3d_pipeline::jobs::DatasetSpec = serde_json::from_value(row.spec)
         .map_err(|e| ApiError::internal(format!("dataset {id}: spec: {e}")))?;
+    let pipeline = spec.pipeline;
     // Every annotation of the COCO file, so that a person can add the box the pipeline
     // did not make (skipped by the rules or without one).
     let coco = tokio::task::spawn_blocking(move || {
@@ -148,6 +149,12 @@ pub async fn open(
         }
     })
     .await?;
+    // The order people see: the dataset score, which reads each image's scale from all
+    // the dataset's boxes (the box's own score where there is none).
+    la3d_pipeline::dataset_score::rescore(pseudo.values_mut(), &pipeline);
+    for a in pseudo.values_mut() {
+        a.score = la3d_pipeline::dataset_score::of(a).or(a.score);
+    }
     let mut images: std::collections::BTreeMap<i64, NewReviewImage> = Default::default();
     crate::each_result(state.store.as_ref(), id, JobKind::Scene, |row| {
         images.insert(

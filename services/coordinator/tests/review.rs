@@ -368,6 +368,42 @@ async fn a_review_round_trip(backend: Backend) {
     let read =
         |bytes: bytes::Bytes| -> serde_json::Value { serde_json::from_slice(&bytes).unwrap() };
     let pseudo = read(admin.export_bytes(id).await.unwrap());
+    // Every exported box carries its dataset score over the export's boxes beside its own
+    // score; the review's order used the dataset scores.
+    let mut file =
+        la3d_formats::coco3d::parse_coco3d("pseudo export", &serde_json::to_vec(&pseudo).unwrap())
+            .unwrap();
+    let exported: Vec<Option<f64>> = file
+        .annotations
+        .iter()
+        .map(la3d_pipeline::dataset_score::of)
+        .collect();
+    for a in &mut file.annotations {
+        assert!(a.diagnostics.as_ref().unwrap()["image_scale"]["factor"].is_f64());
+        assert_eq!(a.score, a.diagnostics.as_ref().unwrap()["score"].as_f64());
+        a.diagnostics.as_mut().unwrap()["dataset_score"] = serde_json::Value::Null;
+    }
+    let own: Vec<Option<f64>> = file.annotations.iter().map(|a| a.score).collect();
+    la3d_pipeline::dataset_score::rescore(
+        file.annotations.iter_mut(),
+        &la3d_pipeline::PipelineConfig::default(),
+    );
+    let recomputed: Vec<Option<f64>> = file
+        .annotations
+        .iter()
+        .map(la3d_pipeline::dataset_score::of)
+        .collect();
+    assert!(exported.iter().all(Option::is_some));
+    assert_eq!(exported, recomputed);
+    assert_ne!(exported, own, "the dataset score is not the box's own");
+    for b in &mine.boxes {
+        let in_export = file
+            .annotations
+            .iter()
+            .find(|a| a.coco_annotation_id == u64::try_from(b.annotation_id).ok())
+            .and_then(la3d_pipeline::dataset_score::of);
+        assert_eq!(b.score, in_export, "annotation {}", b.annotation_id);
+    }
     let refined: serde_json::Value = {
         let url = format!("{}/v1/datasets/{id}/export?labels=refined", app.base);
         reqwest::Client::new()
