@@ -46,13 +46,13 @@ const browser = await chromium.launch({
 });
 const problems = [];
 
-async function annotatorPage(name) {
+async function annotatorPage(name, image) {
   const context = await browser.newContext({ viewport: { width: 1400, height: 900 } });
   const page = await context.newPage();
   page.on("pageerror", (e) => problems.push(`${name}: page error: ${e.message}`));
   page.on("console", (m) => { if (m.type() === "error") problems.push(`${name}: console: ${m.text()}`); });
   await page.addInitScript((t) => localStorage.setItem("la3d-token", t), annotatorToken);
-  await page.goto(`${base}/review?dataset=${dataset}&annotator=${name}`);
+  await page.goto(`${base}/review?dataset=${dataset}&annotator=${name}${image ? `&image=${image}` : ""}`);
   await page.waitForSelector('body[data-ready="true"]', { timeout: 30000 });
   return page;
 }
@@ -69,10 +69,18 @@ async function settled(page, version) {
 }
 
 try {
-  const a = await annotatorPage("ann-a");
+  // A opens, by the page's `image=` link, the image with the most boxes (the checks below
+  // need three); B takes the next in the order.
+  const pseudo = await api(`/v1/datasets/${dataset}/export`);
+  const cocoOf = new Map(pseudo.images.map((i) => [i.id, i.coco_image_id]));
+  const counts = new Map();
+  for (const x of pseudo.annotations) counts.set(cocoOf.get(x.image_id), (counts.get(cocoOf.get(x.image_id)) || 0) + 1);
+  const busiest = [...counts.entries()].sort((p, q) => q[1] - p[1] || p[0] - q[0])[0][0];
+  const a = await annotatorPage("ann-a", busiest);
   const b = await annotatorPage("ann-b");
   const sa = await shown(a), sb = await shown(b);
   const imageA = Number(sa.image), imageB = Number(sb.image);
+  expect(imageA === busiest, `the page opened the image its link names (${imageA}, not ${busiest})`);
   expect(imageA !== imageB, `two annotators hold one image (${imageA})`);
   expect((await review(imageA)).holder === "ann-a" && (await review(imageB)).holder === "ann-b",
     "each image is held by the annotator whose page shows it");

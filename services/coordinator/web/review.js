@@ -284,9 +284,18 @@ async function show(imageReview, lease, readOnly = false) {
 async function claimNext() {
   stopRenewing();
   sessionStorage.removeItem(LEASE_KEY);
-  const answer = await apiJson(`/v1/datasets/${S.dataset}/review/claim`, {
-    json: { annotator: S.annotator, order: S.order },
+  // A link may name the image to open first (`&image=`); when it is not free, the next one
+  // in the order instead.
+  const wanted = S.wanted;
+  S.wanted = null;
+  const claim = (extra) => apiJson(`/v1/datasets/${S.dataset}/review/claim`, {
+    json: Object.assign({ annotator: S.annotator, order: S.order }, extra),
   });
+  let answer = await claim(wanted ? { image: wanted } : {});
+  if (!answer.image && wanted) {
+    banner(`image ${wanted} is not free for review; the next one instead`);
+    answer = await claim({});
+  }
   if (!answer.image) {
     S.image = null;
     S.lease = null;
@@ -830,6 +839,7 @@ const params = new URLSearchParams(location.search);
 $("dataset").value = params.get("dataset") || "";
 $("annotator").value = params.get("annotator") || localStorage.getItem(ANNOTATOR_KEY) || "";
 $("order").value = params.get("order") || "score";
+S.wanted = Number(params.get("image")) || null;
 body.dataset.webgl = String(scene3d.available());
 if ($("dataset").value && $("annotator").value) start().catch(failed);
 else setStatus("give a dataset id and your name, then Start");
