@@ -154,15 +154,15 @@ pub fn run(args: &Args) -> Result<()> {
         "", "", "true IoU:", "relative:"
     );
     println!(
-        "{:<10} {:>5} {:>5} {:>11} {:>16}   {:>5} {:>11} {:>16}  errors",
+        "{:<10} {:>5} {:>5} {:>11} {:>20}   {:>5} {:>11} {:>20}  errors",
         "world",
         "boxes",
         "bad",
         "rho own/set",
-        "1st fifth (max)",
+        "1st fifth own/set",
         "bad",
         "rho own/set",
-        "1st fifth (max)"
+        "1st fifth own/set"
     );
     for (name, profile, errors) in &worlds {
         let dir = work.join(name.replace(' ', "-"));
@@ -216,10 +216,11 @@ pub fn run(args: &Args) -> Result<()> {
             let bad = ious.iter().filter(|i| **i < BAD_IOU).count();
             per_box_ious.push(ious.clone());
             cells.push(format!(
-                "{:>5} {:>5.2} {:>5.2} {:>5.0} % ({:>3.0} %)",
+                "{:>5} {:>5.2} {:>5.2} {:>3.0} / {:>3.0} % ({:>3.0} %)",
                 bad,
                 spearman(&own, &ious),
                 spearman(&scores, &ious),
+                100.0 * first_fifth_share(&own, &ious),
                 100.0 * first_fifth_share(&scores, &ious),
                 100.0 * first_fifth_ceiling(&ious)
             ));
@@ -264,8 +265,9 @@ pub fn run(args: &Args) -> Result<()> {
     }
     println!(
         "rho: Spearman of the box's own score and of the dataset score (the one the review \
-         orders by) with the IoU; 1st fifth: the dataset score's; (max): the most a fifth of \
-         the boxes can hold; goals: Spearman >= 0.6 and first fifth >= 50 % on every world"
+         orders by) with the IoU; 1st fifth: the share of the bad boxes each one's lowest \
+         fifth holds; (max): the most a fifth of the boxes can hold; goals: Spearman >= 0.6 \
+         and first fifth >= 50 % on every world"
     );
     Ok(())
 }

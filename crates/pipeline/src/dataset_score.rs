@@ -38,11 +38,12 @@ pub struct BoxFacts {
     pub category_id: u64,
     pub box_in_cam: Box3D,
     pub mask_iou: f64,
+    pub depth_residual: f64,
 }
 
 impl BoxFacts {
     /// The facts of a COCO3D record, when it has a valid camera box; a record without a
-    /// mask IoU in its diagnostics counts as a perfect mask.
+    /// mask IoU or a depth residual in its diagnostics counts as a perfect mask and depth.
     pub fn of(a: &Annotation) -> Option<Self> {
         let box_in_cam = Box3D::from_omni3d(a.center_cam?, a.dimensions?, a.R_cam?, 1e-6).ok()?;
         let diagnostic = |key: &str| {
@@ -57,6 +58,7 @@ impl BoxFacts {
             category_id: a.category_id,
             box_in_cam,
             mask_iou: diagnostic("mask_iou").unwrap_or(1.0),
+            depth_residual: diagnostic("depth_residual").unwrap_or(0.0),
         })
     }
 
@@ -224,7 +226,7 @@ fn yaw_term(b: &Box3D) -> f64 {
 /// the offset is real), times the yaw term under the reference's PCA yaw.
 pub fn dataset_score(facts: &BoxFacts, image: ImageScale, config: &PipelineConfig) -> f64 {
     let b = &facts.box_in_cam;
-    let (_, own) = crate::box_quality(b, facts.mask_iou, config);
+    let (_, own) = crate::box_quality(b, facts.mask_iou, facts.depth_residual, config);
     let scale = iou(b, &b.scaled_about_camera((-image.log_offset).exp()));
     let yaw = if config.min_area_yaw {
         1.0
@@ -309,6 +311,7 @@ mod tests {
             category_id,
             box_in_cam: b.scaled_about_camera(scale),
             mask_iou: 1.0,
+            depth_residual: 0.0,
         }
     }
 

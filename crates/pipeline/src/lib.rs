@@ -319,8 +319,9 @@ pub struct Diagnostics {
     /// `L / (L + sigma d)`: the box's extent L along its viewing ray against the depth
     /// uncertainty at its distance d; the IoU a box can keep under a metric-depth error.
     pub depth_term: f64,
-    /// In [0, 1], higher is better: `depth_term`, cut down when the rendered mask agrees
-    /// poorly with the observed one (`min(1, mask_iou / 0.5)`).
+    /// In [0, 1], higher is better: `depth_term`, times `L / (L + depth_residual d)` (the
+    /// measured depth disagreement against the box's extent), cut down when the rendered
+    /// mask agrees poorly with the observed one (`min(1, mask_iou / 0.5)`).
     pub score: f64,
     pub stage_ms: StageTimes,
 }
@@ -410,7 +411,7 @@ pub fn object_stage_with_matches(
     let scale_ms = scale_started.elapsed().as_secs_f64() * 1e3;
     let box_started = std::time::Instant::now();
     let box_in_cam = box_of_posed_mesh(mesh, &cam_from_mesh, config)?;
-    let (depth_term, score) = box_quality(&box_in_cam, mask_iou, config);
+    let (depth_term, score) = box_quality(&box_in_cam, mask_iou, depth_residual, config);
     let box_ms = box_started.elapsed().as_secs_f64() * 1e3;
     Ok(ObjectResult {
         box_in_cam,
@@ -435,27 +436,38 @@ pub fn object_stage_with_matches(
 }
 
 /// The box's `(depth_term, score)`: `depth_term = L / (L + sigma d)`, the box's extent L
-/// along its viewing ray against the depth uncertainty at its distance d, cut down when
-/// the rendered mask agrees poorly with the observed one.
+/// along its viewing ray against the assumed depth uncertainty at its distance d; the score
+/// is that, times the same ratio with the measured disagreement in place of the assumed
+/// one (`L / (L + r d)`, r the depth residual: the metres by which the posed mesh and the
+/// depth differ, against the box's extent), cut down when the rendered mask agrees poorly
+/// with the observed one.
 pub(crate) fn box_quality(
     box_in_cam: &Box3D,
     mask_iou: f64,
+    depth_residual: f64,
     config: &PipelineConfig,
 ) -> (f64, f64) {
-    // Measured on the realistic synthetic world (200 images): this ranks boxes by their
-    // true IoU with Spearman 0.56, where inlier ratio, mask IoU and depth residual alone
-    // rank them at -0.28 to 0.04 (the dominant errors, a global metric-depth scale and
-    // mesh distortion, leave no trace in them).
+    // Measured on the realistic synthetic world (200 images): the depth term ranks boxes
+    // by their true IoU with Spearman 0.56, where inlier ratio, mask IoU and depth
+    // residual alone rank them at -0.28 to 0.04 (the dominant errors, a global
+    // metric-depth scale and mesh distortion, leave no trace in them). The residual's
+    // ratio adds to it on the worlds `la3d score-study` draws, most against the relative
+    // IoU (README).
     let corners = box_in_cam.corners();
     let distance = box_in_cam.center_in_cam.coords.norm();
     let ray = box_in_cam.center_in_cam.coords / distance.max(f64::MIN_POSITIVE);
     let along: Vec<f64> = corners.iter().map(|c| c.coords.dot(&ray)).collect();
     let extent = along.iter().copied().fold(f64::MIN, f64::max)
         - along.iter().copied().fold(f64::MAX, f64::min);
-    let depth_term =
-        extent / (extent + config.metric_depth_relative_error * distance).max(f64::MIN_POSITIVE);
-    let score = (depth_term * (mask_iou / 0.5).min(1.0)).clamp(0.0, 1.0);
-    (depth_term, score)
+    let ratio = |sigma: f64| extent / (extent + sigma * distance).max(f64::MIN_POSITIVE);
+    let depth_term = ratio(config.metric_depth_relative_error);
+    let residual = if depth_residual.is_finite() {
+        depth_residual.max(0.0)
+    } else {
+        1.0
+    };
+    let score = (depth_term * ratio(residual) * (mask_iou / 0.5).min(1.0)).clamp(0.0, 1.0);
+    (depth_term, if score.is_finite() { score } else { 0.0 })
 }
 
 /// The upright box of a posed mesh: surface samples in the camera frame, up along the
@@ -521,4 +533,32 @@ pub(crate) fn depth_residual(
         .map(|((r, d), _)| ((f64::from(*d) - scale * f64::from(*r)) / f64::from(*d)).abs())
         .collect();
     la3d_geometry::ransac::median(&mut residuals).unwrap_or(1.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use la3d_geometry::{Point3, Rotation3};
+
+    #[test]
+    fn the_score_is_the_depth_term_times_the_residuals_ratio_and_the_mask() {
+        // A unit cube 9.5 m straight ahead: its extent along the ray is 1 m, at distance
+        // 9.5 m. The depth term is 1 / (1 + 0.1 * 9.5); a residual of 2 % gives
+        // 1 / (1 + 0.02 * 9.5); a mask IoU of 0.4 cuts by 0.8.
+        let b = Box3D::new(Point3::new(0.0, 0.0, 9.5), [1.0; 3], Rotation3::identity()).unwrap();
+        let config = PipelineConfig::default();
+        let (depth_term, score) = box_quality(&b, 1.0, 0.0, &config);
+        assert!((depth_term - 1.0 / 1.95).abs() < 1e-12, "{depth_term}");
+        assert!((score - depth_term).abs() < 1e-12);
+        let (_, with_residual) = box_quality(&b, 1.0, 0.02, &config);
+        assert!(
+            (with_residual - depth_term / 1.19).abs() < 1e-12,
+            "{with_residual}"
+        );
+        let (_, both) = box_quality(&b, 0.4, 0.02, &config);
+        assert!((both - 0.8 * depth_term / 1.19).abs() < 1e-12, "{both}");
+        // A residual that is not a number trusts nothing of the depth.
+        let (_, unknown) = box_quality(&b, 1.0, f64::NAN, &config);
+        assert!((unknown - depth_term / 10.5).abs() < 1e-12, "{unknown}");
+    }
 }

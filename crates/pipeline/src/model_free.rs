@@ -258,7 +258,7 @@ pub fn object_stage_model_free(
     let scale_ms = scale_started.elapsed().as_secs_f64() * 1e3;
     let box_started = std::time::Instant::now();
     let box_in_cam = box_of_posed_mesh(mesh, &cam_from_mesh, config)?;
-    let (depth_term, score) = box_quality(&box_in_cam, iou, config);
+    let (depth_term, score) = box_quality(&box_in_cam, iou, depth_residual, config);
     Ok(ObjectResult {
         box_in_cam,
         cam_from_mesh,
