@@ -230,6 +230,7 @@ pub fn run(args: &Args) -> Result<()> {
                 let row = serde_json::json!({
                     "world": name,
                     "image_id": a.image_id,
+                    "coco_annotation_id": a.coco_annotation_id,
                     "category": a.category_name,
                     "center": a.center_cam,
                     "dimensions": a.dimensions,
