@@ -556,43 +556,60 @@ fn probe_checks_a_coordinators_readiness() {
 #[test]
 fn a_cancelled_label_run_fails_then_resumes_and_a_missing_output_folder_is_named() {
     use la3d_store::{Queue, Reports, SqlStore};
-    let dir = temp_dir("label-cancelled");
-    let data = dir.join("data");
-    synth_into(&data, 40, 8, "clean");
-    let label = || {
-        let mut cmd = label_artifacts(&data, &dir.join("labels.json"));
-        cmd.args(["--workers", "1"]);
-        cmd
-    };
-    let first = label()
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    // Cancel the run's dataset in its store as soon as it exists, as a cancel during the
-    // run does.
-    let url = format!("sqlite://{}", dir.join("labels.json.la3d.sqlite").display());
-    tokio::runtime::Runtime::new().unwrap().block_on(async {
-        let started = std::time::Instant::now();
-        loop {
-            assert!(
-                started.elapsed() < std::time::Duration::from_secs(60),
-                "no dataset"
-            );
-            if dir.join("labels.json.la3d.sqlite").exists() {
-                if let Ok(store) = SqlStore::connect(&url).await {
-                    if let Some(d) = store.datasets().await.ok().and_then(|d| d.first().cloned()) {
-                        store.cancel(d.id).await.unwrap();
-                        return;
+    // The cancel must land while the run works. Reaching the store takes the test a
+    // moment (connecting, beside a run writing to it); a run that finished first, seen
+    // under load, is made again in a fresh folder.
+    let mut attempt = 0;
+    let (dir, data, label) = loop {
+        attempt += 1;
+        let dir = temp_dir("label-cancelled");
+        let data = dir.join("data");
+        synth_into(&data, 80, 8, "clean");
+        let out_file = dir.join("labels.json");
+        let (data_for_label, out_for_label) = (data.clone(), out_file.clone());
+        let label = move || {
+            let mut cmd = label_artifacts(&data_for_label, &out_for_label);
+            cmd.args(["--workers", "1"]);
+            cmd
+        };
+        let first = label()
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // Cancel the run's dataset in its store as soon as it exists, as a cancel during
+        // the run does.
+        let url = format!("sqlite://{}", dir.join("labels.json.la3d.sqlite").display());
+        tokio::runtime::Runtime::new().unwrap().block_on(async {
+            let started = std::time::Instant::now();
+            loop {
+                assert!(
+                    started.elapsed() < std::time::Duration::from_secs(60),
+                    "no dataset"
+                );
+                if dir.join("labels.json.la3d.sqlite").exists() {
+                    if let Ok(store) = SqlStore::connect(&url).await {
+                        if let Some(d) =
+                            store.datasets().await.ok().and_then(|d| d.first().cloned())
+                        {
+                            store.cancel(d.id).await.unwrap();
+                            return;
+                        }
                     }
                 }
+                tokio::time::sleep(std::time::Duration::from_millis(10)).await;
             }
-            tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+        });
+        let out = first.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        if out.status.success() && attempt < 3 {
+            eprintln!("attempt {attempt}: the run finished before the cancel reached it");
+            std::fs::remove_dir_all(&dir).ok();
+            continue;
         }
-    });
-    let out = first.wait_with_output().unwrap();
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{err}");
-    assert!(err.contains("the run was cancelled"), "{err}");
+        assert!(!out.status.success(), "{err}");
+        assert!(err.contains("the run was cancelled"), "{err}");
+        break (dir, data, label);
+    };
     let again = label()
         .arg("--report")
         .arg(dir.join("report.json"))
