@@ -23,6 +23,7 @@ use std::collections::{BTreeMap, HashMap};
 
 use la3d_formats::coco3d::Annotation;
 use la3d_geometry::iou::box_overlap;
+use la3d_geometry::ransac::median;
 use la3d_geometry::{Box3D, Rotation3, Vector3};
 
 use crate::PipelineConfig;
@@ -98,18 +99,6 @@ pub struct ScalePrior {
     pub within_sd: f64,
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n == 0 {
-        0.0
-    } else if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        (v[n / 2 - 1] + v[n / 2]) / 2.0
-    }
-}
-
 impl ScalePrior {
     pub fn from_boxes(boxes: &[BoxFacts]) -> Self {
         let sizes: Vec<SizeFact> = boxes.iter().filter_map(BoxFacts::size).collect();
@@ -126,7 +115,7 @@ impl ScalePrior {
         }
         let medians: BTreeMap<u64, f64> = by_category
             .into_iter()
-            .map(|(c, mut v)| (c, median(&mut v)))
+            .filter_map(|(c, mut v)| Some((c, median(&mut v)?)))
             .collect();
         let mut by_image: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
         for b in sizes {

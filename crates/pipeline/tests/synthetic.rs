@@ -149,12 +149,10 @@ fn spearman(a: &[f64], b: &[f64]) -> f64 {
     cov / (va * vb).sqrt()
 }
 
-#[test]
-fn the_score_ranks_boxes_by_true_iou_on_the_realistic_world() {
-    let seed = 9;
-    let dir = std::env::temp_dir().join(format!("la3d-pipeline-score-{}", std::process::id()));
-    synth(&dir, 200, seed, Profile::Realistic);
-    let (triples, _) = ious_and_both_scores(&dir, &PipelineConfig::default());
+/// The world in `dir` labelled: its box count and the Spearman correlations of the own
+/// and the dataset score with the true 3D IoU (printed with the seed).
+fn score_spearmans(dir: &Path, seed: u64) -> (usize, f64, f64) {
+    let (triples, _) = ious_and_both_scores(dir, &PipelineConfig::default());
     let ious: Vec<f64> = triples.iter().map(|t| t.0).collect();
     let own: Vec<f64> = triples.iter().map(|t| t.1).collect();
     let dataset: Vec<f64> = triples.iter().map(|t| t.2).collect();
@@ -164,7 +162,16 @@ fn the_score_ranks_boxes_by_true_iou_on_the_realistic_world() {
          dataset score {rho_dataset:.3}",
         ious.len()
     );
-    assert!(ious.len() > 300);
+    (ious.len(), rho_own, rho_dataset)
+}
+
+#[test]
+fn the_score_ranks_boxes_by_true_iou_on_the_realistic_world() {
+    let seed = 9;
+    let dir = std::env::temp_dir().join(format!("la3d-pipeline-score-{}", std::process::id()));
+    synth(&dir, 200, seed, Profile::Realistic);
+    let (boxes, rho_own, rho_dataset) = score_spearmans(&dir, seed);
+    assert!(boxes > 300);
     assert!(rho_own >= 0.5, "{rho_own}");
     assert!(rho_dataset >= 0.45, "{rho_dataset}");
     std::fs::remove_dir_all(&dir).unwrap();
@@ -191,17 +198,8 @@ fn the_dataset_score_sees_the_images_scale_on_a_world_beyond_hard() {
     };
     let dir = std::env::temp_dir().join(format!("la3d-pipeline-beyond-{}", std::process::id()));
     la3d_testkit::synth_with_errors(&dir, 150, seed, Profile::Hard, Some(errors));
-    let (triples, _) = ious_and_both_scores(&dir, &PipelineConfig::default());
-    let ious: Vec<f64> = triples.iter().map(|t| t.0).collect();
-    let own: Vec<f64> = triples.iter().map(|t| t.1).collect();
-    let dataset: Vec<f64> = triples.iter().map(|t| t.2).collect();
-    let (rho_own, rho_dataset) = (spearman(&own, &ious), spearman(&dataset, &ious));
-    eprintln!(
-        "seed {seed}: Spearman with the true 3D IoU over {} boxes: own score {rho_own:.3}, \
-         dataset score {rho_dataset:.3}",
-        ious.len()
-    );
-    assert!(ious.len() > 250);
+    let (boxes, rho_own, rho_dataset) = score_spearmans(&dir, seed);
+    assert!(boxes > 250);
     assert!(rho_dataset >= rho_own + 0.1, "{rho_dataset} vs {rho_own}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -526,6 +526,22 @@ async fn postgres_review_round_trip() {
 }
 
 /// A GET with the annotator's token: status, content type, body.
+/// The next image to review in image-id order, leased to `who`.
+async fn claim_by_image_id(client: &Client, id: i64, who: &str) -> Option<ImageReview> {
+    client
+        .claim_review(
+            id,
+            &ReviewClaimBody {
+                annotator: who.into(),
+                order: ReviewOrder::Image,
+                image: None,
+            },
+        )
+        .await
+        .unwrap()
+        .image
+}
+
 async fn get(app_base: &str, path: &str) -> (u16, String, Vec<u8>) {
     let r = reqwest::Client::new()
         .get(format!("{app_base}{path}"))
@@ -561,19 +577,9 @@ async fn the_scene_as_points_the_page_and_the_fit() {
     };
     admin.open_review(id).await.unwrap();
     let alice = Client::new(&app.base, Some(ANNOTATOR.into())).unwrap();
-    let mine = alice
-        .claim_review(
-            id,
-            &ReviewClaimBody {
-                annotator: "alice".into(),
-                order: ReviewOrder::Image,
-                image: None,
-            },
-        )
+    let mine = claim_by_image_id(&alice, id, "alice")
         .await
-        .unwrap()
-        .image
-        .unwrap();
+        .expect("an image to review");
     let image = mine.image_id;
     let export: serde_json::Value =
         serde_json::from_slice(&admin.export_bytes(id).await.unwrap()).unwrap();
@@ -689,18 +695,8 @@ async fn the_scene_as_points_the_page_and_the_fit() {
         if let Some(m) = held.boxes.iter().find(|b| b.current.is_none()) {
             break m.annotation_id;
         }
-        let next = alice
-            .claim_review(
-                id,
-                &ReviewClaimBody {
-                    annotator: "alice".into(),
-                    order: ReviewOrder::Image,
-                    image: None,
-                },
-            )
+        let next = claim_by_image_id(&alice, id, "alice")
             .await
-            .unwrap()
-            .image
             .expect("the dataset has an annotation without a box");
         held_token = next.lease_token.clone().unwrap();
         held = next;
