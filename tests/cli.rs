@@ -438,20 +438,15 @@ fn the_demo_runs_from_a_folder_with_nothing_beside_it() {
         !dir.canonicalize().unwrap().starts_with(&repo),
         "the test folder must be outside the repository"
     );
-    let out = run_ok(
-        la3d()
-            .current_dir(&dir)
-            .env_remove("LA3D_SHARED_DATA")
-            .args([
-                "demo",
-                "--images",
-                "3",
-                "--seed",
-                "4",
-                "--quality-images",
-                "1",
-            ]),
-    );
+    let out = run_ok(la3d().current_dir(&dir).args([
+        "demo",
+        "--images",
+        "3",
+        "--seed",
+        "4",
+        "--quality-images",
+        "1",
+    ]));
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(!text.contains("--cameras"), "{text}");
     for expected in [
@@ -517,16 +512,18 @@ fn a_database_password_is_not_printed() {
 fn probe_checks_a_coordinators_readiness() {
     use std::io::BufRead;
     let dir = temp_dir("probe");
-    let mut serve = la3d()
-        .args(["serve", "--listen", "127.0.0.1:0", "--db"])
-        .arg(format!("sqlite://{}", dir.join("store.sqlite").display()))
-        .arg("--data-root")
-        .arg(&dir)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let stdout = serve.stdout.take().unwrap();
+    let mut serve = la3d_testkit::process::Proc(
+        la3d()
+            .args(["serve", "--listen", "127.0.0.1:0", "--db"])
+            .arg(format!("sqlite://{}", dir.join("store.sqlite").display()))
+            .arg("--data-root")
+            .arg(&dir)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let stdout = serve.0.stdout.take().unwrap();
     let line = std::io::BufReader::new(stdout)
         .lines()
         .map_while(Result::ok)
@@ -536,8 +533,7 @@ fn probe_checks_a_coordinators_readiness() {
     let probe = |url: &str| la3d().args(["probe", url]).output().unwrap();
     let ready = probe(&format!("{base}/readyz"));
     let missing = probe(&format!("{base}/nothing-here"));
-    serve.kill().ok();
-    serve.wait().ok();
+    serve.kill();
     assert!(
         ready.status.success(),
         "{}",
@@ -572,10 +568,12 @@ fn a_cancelled_label_run_fails_then_resumes_and_a_missing_output_folder_is_named
             cmd.args(["--workers", "1"]);
             cmd
         };
-        let first = label()
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut first = la3d_testkit::process::Proc(
+            label()
+                .stderr(std::process::Stdio::piped())
+                .spawn()
+                .unwrap(),
+        );
         // Cancel the run's dataset in its store as soon as it exists, as a cancel during
         // the run does.
         let url = format!("sqlite://{}", dir.join("labels.json.la3d.sqlite").display());
@@ -599,14 +597,15 @@ fn a_cancelled_label_run_fails_then_resumes_and_a_missing_output_folder_is_named
                 tokio::time::sleep(std::time::Duration::from_millis(10)).await;
             }
         });
-        let out = first.wait_with_output().unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        if out.status.success() && attempt < 3 {
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut first.0.stderr.take().unwrap(), &mut err).unwrap();
+        let status = first.0.wait().unwrap();
+        if status.success() && attempt < 3 {
             eprintln!("attempt {attempt}: the run finished before the cancel reached it");
             std::fs::remove_dir_all(&dir).ok();
             continue;
         }
-        assert!(!out.status.success(), "{err}");
+        assert!(!status.success(), "{err}");
         assert!(err.contains("the run was cancelled"), "{err}");
         break (dir, data, label);
     };

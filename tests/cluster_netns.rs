@@ -6,6 +6,12 @@
 //! another worker's link is impaired (latency and loss), and everything heals: every object
 //! is exported exactly once and the export equals `la3d label`'s.
 //!
+//! Nothing it asserts depends on which worker wins a race: the worker on the bad link runs
+//! alone until it has finished a job, and the cut worker is cut while it holds a job that
+//! sleeps (a `noop` only it takes) and is healed only after that job has ended, so its late
+//! result is always posted into the partition. `LA3D_NETNS_NO_NETEM=1` forces the impairment
+//! used where the kernel has no `sch_netem`, to test that path on a kernel that has it.
+//!
 //! It needs root (namespaces, links, a PostgreSQL server started as `postgres`), so it is
 //! `#[ignore]`d in the workspace run and run on its own by `scripts/test`, which prints its
 //! output: `SKIPPED: ...` with the reason when the machine does not allow it.
@@ -13,13 +19,14 @@
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader, Read};
 use std::path::{Path, PathBuf};
-use std::process::{Child, ChildStdout, Command, Stdio};
+use std::process::{ChildStdout, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use la3d_api::{Client, DatasetState, SubmitDataset};
-use la3d_store::{JobKind, Reports, SqlStore};
+use la3d_store::{JobKind, JobState, Reports, SqlStore};
+use la3d_testkit::process::{hold_job, Proc};
 use la3d_testkit::{synth_into, temp_dir};
 use serde_json::Value;
 
@@ -27,6 +34,8 @@ const ADMIN: &str = "cluster-admin-token";
 const WORKER: &str = "cluster-worker-token";
 const PORT: u16 = 8080;
 const LEASE_SECONDS: u64 = 2;
+/// How long the cut worker's held job sleeps: longer than the test takes to see it running.
+const HOLD: Duration = Duration::from_secs(3);
 
 fn la3d() -> PathBuf {
     PathBuf::from(env!("CARGO_BIN_EXE_la3d"))
@@ -69,10 +78,8 @@ impl Hosts {
         let hub = format!("{tag}-hub");
         let workers: Vec<String> = (1..=3).map(|k| format!("{tag}-w{k}")).collect();
         let uplink = format!("{tag}u");
-        // Whatever a killed run left behind.
-        for ns in std::iter::once(&hub).chain(&workers) {
-            let _ = ip(&["netns", "del", ns]);
-        }
+        // Whatever a killed run of this test left behind, under any tag.
+        sweep_leftovers();
         let _ = ip(&["link", "del", &uplink]);
         ip(&["netns", "add", &hub])?;
         let hosts = Self {
@@ -154,9 +161,66 @@ impl Hosts {
 impl Drop for Hosts {
     fn drop(&mut self) {
         for ns in std::iter::once(&self.hub).chain(&self.workers) {
-            let _ = ip(&["netns", "del", ns]);
+            remove_namespace(ns);
         }
         let _ = ip(&["link", "del", &self.uplink]);
+    }
+}
+
+/// Kills every process on `ns`, then deletes it. A process keeps its namespace alive after
+/// `ip netns del`, out of any listing: a coordinator left so would run on for good.
+fn remove_namespace(ns: &str) {
+    for _ in 0..50 {
+        let pids = Command::new("ip")
+            .args(["netns", "pids", ns])
+            .output()
+            .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+            .unwrap_or_default();
+        let pids: Vec<&str> = pids.split_whitespace().collect();
+        if pids.is_empty() {
+            break;
+        }
+        let _ = Command::new("kill").arg("-KILL").args(&pids).status();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let _ = ip(&["netns", "del", ns]);
+}
+
+/// The namespaces and uplinks of earlier runs of this test (`l3dN-hub`, `l3dN-wK`, `l3dNu`).
+fn sweep_leftovers() {
+    let ours = |name: &str| {
+        name.strip_prefix("l3d").is_some_and(|rest| {
+            let digits = rest.chars().take_while(char::is_ascii_digit).count();
+            digits > 0
+                && matches!(
+                    &rest[digits..],
+                    "-hub" | "-w1" | "-w2" | "-w3" | "-probe" | "u"
+                )
+        })
+    };
+    let listed = Command::new("ip")
+        .args(["netns", "list"])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+        .unwrap_or_default();
+    for ns in listed.lines().filter_map(|l| l.split_whitespace().next()) {
+        if ours(ns) {
+            remove_namespace(ns);
+        }
+    }
+    let links = Command::new("ip")
+        .args(["-o", "link", "show"])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+        .unwrap_or_default();
+    for name in links
+        .lines()
+        .filter_map(|l| l.split(':').nth(1))
+        .map(|n| n.trim().split('@').next().unwrap_or(""))
+    {
+        if ours(name) {
+            let _ = ip(&["link", "del", name]);
+        }
     }
 }
 
@@ -262,16 +326,67 @@ impl Drop for Postgres {
 
 /// Starts a process, its stderr into `log`, and returns it with the first line it prints
 /// and the rest of its output to come.
-fn start(mut cmd: Command, log: &Path) -> (Child, String, BufReader<ChildStdout>) {
-    let mut child = cmd
-        .stdout(Stdio::piped())
-        .stderr(std::fs::File::create(log).unwrap())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
+fn start(mut cmd: Command, log: &Path) -> (Proc, String, BufReader<ChildStdout>) {
+    let mut child = Proc(
+        cmd.stdout(Stdio::piped())
+            .stderr(std::fs::File::create(log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let mut out = BufReader::new(child.0.stdout.take().unwrap());
     let mut line = String::new();
     out.read_line(&mut line).unwrap();
     (child, line.trim().to_string(), out)
+}
+
+/// `la3d work` on worker host `k` (1-based), taking `kinds`.
+fn start_worker(hosts: &Hosts, k: usize, kinds: &str, dir: &Path) -> Worker {
+    let mut cmd = Hosts::on(&hosts.workers[k - 1], &la3d());
+    cmd.args([
+        "work",
+        "--coordinator",
+        &format!("http://10.201.{k}.1:{PORT}"),
+    ])
+    .args(["--token", WORKER, "--slots", "2", "--grace-seconds", "5"])
+    .args(["--kinds", kinds]);
+    let log = dir.join(format!("worker{k}.log"));
+    let (child, line, out) = start(cmd, &log);
+    let id = line.strip_prefix("worker ").unwrap_or(&line).to_string();
+    Worker {
+        child,
+        id,
+        out,
+        log,
+    }
+}
+
+struct Worker {
+    child: Proc,
+    id: String,
+    out: BufReader<ChildStdout>,
+    log: PathBuf,
+}
+
+/// Jobs of `kind` in `state`, over every dataset, as the store has them now.
+async fn jobs_in(store: &SqlStore, kind: JobKind, state: JobState) -> i64 {
+    store
+        .job_counts()
+        .await
+        .unwrap()
+        .iter()
+        .filter(|(k, s, _)| *k == kind && *s == state)
+        .map(|(_, _, n)| n)
+        .sum()
+}
+
+async fn counter(store: &SqlStore, name: &str) -> i64 {
+    store
+        .counters()
+        .await
+        .unwrap()
+        .into_iter()
+        .find(|(n, _)| n == name)
+        .map_or(0, |(_, v)| v)
 }
 
 /// The worker's closing line: how many jobs it completed and how many results were lost.
@@ -289,13 +404,6 @@ fn tally(out: &mut BufReader<ChildStdout>) -> (u64, u64) {
             .unwrap_or_else(|| panic!("no `{what}` in the worker's output: {rest}"))
     };
     (count("completed"), count("lost"))
-}
-
-fn terminate(child: &mut Child) {
-    let _ = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status();
-    let _ = child.wait();
 }
 
 /// The contract's typed client, and the metrics text beside it.
@@ -346,23 +454,30 @@ enum Impairment {
 }
 
 fn impair(hub: &str, worker_ns: &str, hub_end: &str) -> Impairment {
-    let netem = [(hub, hub_end), (worker_ns, "eth0")]
-        .iter()
-        .all(|(ns, dev)| {
-            ip(&["-n", ns, "link", "set", dev, "up"]).is_ok()
-                && Command::new("tc")
-                    .args(["-n", ns, "qdisc", "add", "dev", dev, "root", "netem"])
-                    .args(["delay", "60ms", "20ms", "loss", "5%"])
-                    .output()
-                    .is_ok_and(|o| o.status.success())
-        });
+    let forced = std::env::var_os("LA3D_NETNS_NO_NETEM").is_some_and(|v| v != "0");
+    let netem = !forced
+        && [(hub, hub_end), (worker_ns, "eth0")]
+            .iter()
+            .all(|(ns, dev)| {
+                ip(&["-n", ns, "link", "set", dev, "up"]).is_ok()
+                    && Command::new("tc")
+                        .args(["-n", ns, "qdisc", "add", "dev", dev, "root", "netem"])
+                        .args(["delay", "60ms", "20ms", "loss", "5%"])
+                        .output()
+                        .is_ok_and(|o| o.status.success())
+            });
     if netem {
         println!("impairment: tc netem delay 60ms ±20ms, loss 5% both ways on {worker_ns}");
         return Impairment::Netem;
     }
+    let why = if forced {
+        "LA3D_NETNS_NO_NETEM is set"
+    } else {
+        "this kernel has no sch_netem (`tc qdisc add ... netem`: \"Specified qdisc kind is \
+         unknown\")"
+    };
     println!(
-        "impairment: this kernel has no sch_netem (`tc qdisc add ... netem`: \"Specified qdisc \
-         kind is unknown\"), so {worker_ns}'s link gets the kernel's token bucket filter \
+        "impairment: {why}, so {worker_ns}'s link gets the kernel's token bucket filter \
          (1 Mbit/s, both ways) and drops for 150 ms of every second instead"
     );
     for (ns, dev) in [(hub, hub_end), (worker_ns, "eth0")] {
@@ -472,6 +587,11 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
             .unwrap(),
         base,
     };
+    // The store itself, over the test's link: the queue's state as it is, not as a cached
+    // progress report has it.
+    let store = SqlStore::connect("postgres://la3d@10.201.0.2:5432/postgres")
+        .await
+        .unwrap();
 
     // The impaired link's cost, measured before any work runs.
     let clean = fetch_seconds(
@@ -505,63 +625,85 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         .unwrap()
         .id;
 
-    let mut workers: Vec<(Child, String, BufReader<ChildStdout>)> = hosts
-        .workers
-        .iter()
-        .enumerate()
-        .map(|(i, ns)| {
-            let mut cmd = Hosts::on(ns, &la3d());
-            cmd.args([
-                "work",
-                "--coordinator",
-                &format!("http://10.201.{}.1:{PORT}", i + 1),
-            ])
-            .args(["--token", WORKER, "--slots", "2", "--grace-seconds", "5"]);
-            let (child, line, out) = start(cmd, &dir.join(format!("worker{}.log", i + 1)));
-            let id = line.strip_prefix("worker ").unwrap_or(&line).to_string();
-            (child, id, out)
-        })
-        .collect();
+    // The worker on the bad link runs alone until the store has a result from it (a job
+    // succeeded, or a late result refused): a healthy worker started beside it could take
+    // every job before its first claim gets through.
+    let started = Instant::now();
+    let mut workers = vec![start_worker(&hosts, 2, "scene,object", &dir)];
+    wait_for(
+        "the worker on the bad link to post a result",
+        Duration::from_secs(180),
+        || async {
+            jobs_in(&store, JobKind::Scene, JobState::Succeeded).await
+                + jobs_in(&store, JobKind::Object, JobState::Succeeded).await
+                + counter(&store, "stale_results").await
+                >= 1
+        },
+    )
+    .await;
+    println!(
+        "the worker on the bad link posted its first result {:.1} s after it started",
+        started.elapsed().as_secs_f64()
+    );
 
-    // Cut the first worker's link while it holds a job, for four leases. A job takes
-    // milliseconds, so the worker may finish what it held between the check and the cut:
-    // then the link comes back and the cut is made again, until it holds one at the cut.
-    let victim = workers[0].1.clone();
-    let mut tries = 0;
-    let (cut, held_at_cut) = loop {
-        tries += 1;
-        assert!(tries <= 20, "the first worker never held a job at the cut");
+    // The worker to be cut takes the `noop` kind as well; a held job that sleeps is waiting
+    // for it, so it holds a lease for HOLD whatever the other workers do. It is cut once the
+    // store shows that job running, and healed after four leases and after the job has
+    // surely ended: its result is then posted into the partition and comes back late.
+    workers.insert(0, start_worker(&hosts, 1, "scene,object,noop", &dir));
+    let victim = workers[0].id.clone();
+    let mut held = 0;
+    let (cut, seen_running) = loop {
+        held += 1;
+        assert!(
+            held <= 5,
+            "the first worker never held the long job at the cut"
+        );
+        let done = jobs_in(&store, JobKind::Noop, JobState::Succeeded).await;
+        hold_job(&store, &format!("hold-{held}"), HOLD).await;
         wait_for(
-            "the first worker to hold a job",
+            "the first worker to hold the long job",
             Duration::from_secs(60),
             || async {
-                api.client
-                    .workers()
-                    .await
-                    .is_ok_and(|l| l.workers.iter().any(|w| w.id == victim && w.running > 0))
+                jobs_in(&store, JobKind::Noop, JobState::Running).await == 1
+                    || jobs_in(&store, JobKind::Noop, JobState::Succeeded).await > done
             },
         )
         .await;
+        let seen = Instant::now();
         must(&["-n", &hosts.hub, "link", "set", "w1", "down"]);
         let cut = Instant::now();
-        let held = api.client.workers().await.unwrap();
-        if held.workers.iter().any(|w| w.id == victim && w.running > 0) {
-            break (cut, held);
+        // Only the first worker takes noops, and nothing it sends crosses the cut link.
+        if jobs_in(&store, JobKind::Noop, JobState::Running).await == 1 {
+            break (cut, seen);
         }
+        // The job ended before it was seen running (a stall longer than HOLD): again.
         must(&["-n", &hosts.hub, "link", "set", "w1", "up"]);
     };
+    let held_at_cut = api.client.workers().await.unwrap();
+    // The third worker comes now, and takes the cut worker's jobs once they are reaped.
+    workers.push(start_worker(&hosts, 3, "scene,object,noop", &dir));
     wait_for(
-        "the cut worker's lease to be reaped",
+        "the cut worker's leases to be reaped",
         Duration::from_secs(30),
-        || async { api.metric("la3d_lease_expiries_total").await >= 1.0 },
+        || async {
+            api.client
+                .workers()
+                .await
+                .is_ok_and(|l| l.workers.iter().all(|w| w.id != victim || w.running == 0))
+        },
     )
     .await;
-    tokio::time::sleep(Duration::from_secs(4 * LEASE_SECONDS).saturating_sub(cut.elapsed())).await;
+    let heal_at = (cut + Duration::from_secs(4 * LEASE_SECONDS))
+        .max(seen_running + HOLD + Duration::from_secs(2));
+    tokio::time::sleep(heal_at.saturating_duration_since(Instant::now())).await;
     must(&["-n", &hosts.hub, "link", "set", "w1", "up"]);
     println!(
-        "partitioned {} for {:.1} s (lease {LEASE_SECONDS} s); workers at the cut: {:?}",
+        "partitioned {} for {:.1} s (lease {LEASE_SECONDS} s) while it held a job of {:.0} s; \
+         workers at the cut: {:?}",
         hosts.workers[0],
         cut.elapsed().as_secs_f64(),
+        HOLD.as_secs_f64(),
         held_at_cut
             .workers
             .iter()
@@ -572,41 +714,46 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     // The cut worker's late result comes back after the heal and is refused.
     wait_for(
         "the cut worker's late result to be refused",
-        Duration::from_secs(60),
-        || async { api.metric("la3d_stale_results_total").await >= 1.0 },
+        Duration::from_secs(90),
+        || async {
+            std::fs::read_to_string(&workers[0].log)
+                .is_ok_and(|log| log.contains("lease lost, result discarded"))
+        },
     )
     .await;
     wait_for(
-        "the dataset to finish",
+        "the dataset and the held jobs to finish",
         Duration::from_secs(300),
         || async {
             api.client
                 .progress(id)
                 .await
                 .is_ok_and(|p| p.state == DatasetState::Done)
+                && jobs_in(&store, JobKind::Noop, JobState::Succeeded).await == held
         },
     )
     .await;
     heal_impairment(impairment, &hosts.hub, &hosts.workers[1], "w2");
     let mut tallies = Vec::new();
-    for (child, _, out) in &mut workers {
-        terminate(child);
-        tallies.push(tally(out));
+    for w in &mut workers {
+        w.child.terminate();
+        tallies.push(tally(&mut w.out));
     }
     println!("workers' (completed, lost) jobs: {tallies:?}");
-    let log = std::fs::read_to_string(dir.join("worker1.log")).unwrap();
     assert!(
-        tallies[0].1 >= 1 && log.contains("lease lost, result discarded"),
-        "the cut worker was told its result came too late:\n{log}"
+        tallies[0].1 >= 1,
+        "the cut worker was told its result came too late"
     );
     // The bad link's round trips can outlast the 2 s lease (TCP's retransmission backoff
-    // across the link's drops: 2.4 s per document in one run of four here), so what
-    // holds every time is that the worker claims work over it and that whatever it then
-    // loses is refused, never applied (checked below: one result per job).
+    // across the link's drops), so what holds every time is that the worker finished a job
+    // over it (completed, or refused as late: its first result was in the store before any
+    // other worker started) and that whatever it loses is refused, never applied (checked
+    // below: one result per job).
     assert!(
         tallies[1].0 + tallies[1].1 >= 1,
-        "the worker on the bad link claimed work"
+        "the worker on the bad link finished a job"
     );
+    assert!(counter(&store, "stale_results").await >= 1);
 
     let progress = api.client.progress(id).await.unwrap();
     assert!(progress.failed.is_empty(), "{progress:?}");
@@ -634,9 +781,6 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     assert_eq!(accounted, all, "every object exactly once");
 
     // One succeeded result per job: the refused one was never applied.
-    let store = SqlStore::connect("postgres://la3d@10.201.0.2:5432/postgres")
-        .await
-        .unwrap();
     let mut jobs = BTreeSet::new();
     for kind in [JobKind::Scene, JobKind::Object] {
         for r in store.results_page(id, kind, 0, 100_000).await.unwrap() {
@@ -670,7 +814,7 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         api.metric("la3d_stale_results_total").await,
         api.metric("la3d_lease_expiries_total").await
     );
-    terminate(&mut server);
+    server.terminate();
     drop(hosts);
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -3,11 +3,15 @@
 //! SIGKILL while it holds jobs and another is stopped and restarted; afterwards every
 //! object has exactly one box or one recorded reason and the export equals what
 //! `la3d label` writes. And `la3d label` itself, killed mid-run, resumes.
+//!
+//! The worker killed while it holds a lease holds one for certain: it alone takes the
+//! `noop` kind, and is killed while the store shows its job that sleeps running. Every
+//! process a test starts is a `Proc`, killed when the test ends, passing or failing.
 
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use la3d_api::{Client, DatasetState, SubmitDataset};
@@ -18,6 +22,7 @@ fn la3d() -> Command {
     Command::new(env!("CARGO_BIN_EXE_la3d"))
 }
 
+use la3d_testkit::process::{hold_job, Proc};
 use la3d_testkit::{cameras_file as cameras, temp_dir};
 
 fn synth(out: &Path, images: u32, seed: u64) {
@@ -40,27 +45,21 @@ fn synth(out: &Path, images: u32, seed: u64) {
 }
 
 /// Starts a process and returns it with the first line it prints (its address or id).
-fn start(cmd: &mut Command) -> (Child, String) {
-    let mut child = cmd
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+fn start(cmd: &mut Command) -> (Proc, String) {
+    let mut child = Proc(
+        cmd.stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
+    BufReader::new(child.0.stdout.take().unwrap())
         .read_line(&mut line)
         .unwrap();
     (child, line.trim().to_string())
 }
 
-fn terminate(child: &mut Child) {
-    let _ = Command::new("kill")
-        .args(["-TERM", &child.id().to_string()])
-        .status();
-    let _ = child.wait();
-}
-
-fn worker(base: &str) -> (Child, String) {
+fn worker(base: &str, kinds: &str) -> (Proc, String) {
     let (child, line) = start(la3d().args([
         "work",
         "--coordinator",
@@ -69,9 +68,23 @@ fn worker(base: &str) -> (Child, String) {
         "2",
         "--grace-seconds",
         "10",
+        "--kinds",
+        kinds,
     ]));
     let id = line.strip_prefix("worker ").unwrap_or(&line).to_string();
     (child, id)
+}
+
+/// Noop jobs in `state`, over every dataset, as the store has them now.
+async fn noops(store: &SqlStore, state: la3d_store::JobState) -> i64 {
+    store
+        .job_counts()
+        .await
+        .unwrap()
+        .iter()
+        .filter(|(k, s, _)| *k == JobKind::Noop && *s == state)
+        .map(|(_, _, n)| n)
+        .sum()
 }
 
 async fn wait_for<F, Fut>(what: &str, timeout: Duration, mut ready: F)
@@ -149,37 +162,50 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
         .await
         .unwrap();
     let id = submitted.id;
-    let mut workers: Vec<(Child, String)> = (0..3).map(|_| worker(&base)).collect();
+    let store = SqlStore::connect(&db).await.unwrap();
+    let mut workers: Vec<(Proc, String)> = vec![worker(&base, "scene,object,noop")];
+    workers.extend((0..2).map(|_| worker(&base, "scene,object")));
 
-    // SIGKILL the first worker while it holds jobs.
-    let victim = workers[0].1.clone();
+    // SIGKILL the first worker while it holds a lease: the job that sleeps, which only it
+    // takes, seen running in the store. Should it end before it is seen (a stall longer
+    // than the job), another is made.
+    let mut held = 0;
+    loop {
+        held += 1;
+        assert!(held <= 5, "the first worker never held the long job");
+        let done = noops(&store, la3d_store::JobState::Succeeded).await;
+        hold_job(&store, &format!("hold-{held}"), Duration::from_secs(3)).await;
+        wait_for(
+            "the first worker to hold the long job",
+            Duration::from_secs(60),
+            || async {
+                noops(&store, la3d_store::JobState::Running).await == 1
+                    || noops(&store, la3d_store::JobState::Succeeded).await > done
+            },
+        )
+        .await;
+        workers[0].0.kill();
+        if noops(&store, la3d_store::JobState::Running).await == 1 {
+            break;
+        }
+        workers[0] = worker(&base, "scene,object,noop");
+    }
+    // Stop the second one gracefully and start a fresh worker in its place; it takes the
+    // killed worker's held job once its lease is reaped.
+    workers[1].0.terminate();
+    workers.push(worker(&base, "scene,object,noop"));
+
     wait_for(
-        "the first worker to hold a job",
-        Duration::from_secs(60),
+        "the dataset and the held job to finish",
+        Duration::from_secs(300),
         || async {
-            api.workers()
-                .await
-                .unwrap()
-                .workers
-                .iter()
-                .any(|w| w.id == victim && w.running > 0)
+            api.progress(id).await.unwrap().state == DatasetState::Done
+                && noops(&store, la3d_store::JobState::Succeeded).await == held
         },
     )
     .await;
-    workers[0].0.kill().unwrap();
-    workers[0].0.wait().unwrap();
-    // Stop the second one gracefully and start a fresh worker in its place.
-    terminate(&mut workers[1].0);
-    workers.push(worker(&base));
-
-    wait_for(
-        "the dataset to finish",
-        Duration::from_secs(300),
-        || async { api.progress(id).await.unwrap().state == DatasetState::Done },
-    )
-    .await;
     for (child, _) in workers.iter_mut().skip(1) {
-        terminate(child);
+        child.terminate();
     }
     let p = api.progress(id).await.unwrap();
     let metrics = reqwest::get(format!("{base}/metrics"))
@@ -231,7 +257,6 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
     assert_eq!(boxed.len() as i64, p.boxes);
 
     // No job was done twice: one succeeded result per job in the store.
-    let store = SqlStore::connect(&db).await.unwrap();
     let mut ids = BTreeSet::new();
     for kind in [JobKind::Scene, JobKind::Object] {
         let rows = store.results_page(id, kind, 0, 100_000).await.unwrap();
@@ -244,7 +269,7 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
 
     let labelled = label_into(&data, &dir.join("label.json"));
     assert_eq!(without_timings(exported), without_timings(labelled));
-    terminate(&mut server);
+    server.terminate();
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -264,18 +289,20 @@ async fn label_resumes_after_being_killed() {
     let data = dir.join("data");
     synth(&data, 40, 23);
     let out = dir.join("labels.json");
-    let mut run = la3d()
-        .arg("label")
-        .arg("--coco")
-        .arg(data.join("instances.json"))
-        .arg("--artifacts")
-        .arg(data.join("artifacts"))
-        .arg("--out")
-        .arg(&out)
-        .args(["--quiet", "--workers", "2"])
-        .stdout(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut run = Proc(
+        la3d()
+            .arg("label")
+            .arg("--coco")
+            .arg(data.join("instances.json"))
+            .arg("--artifacts")
+            .arg(data.join("artifacts"))
+            .arg("--out")
+            .arg(&out)
+            .args(["--quiet", "--workers", "2"])
+            .stdout(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
     let db = format!("sqlite://{}.la3d.sqlite", out.display());
     let started = Instant::now();
     loop {
@@ -295,8 +322,7 @@ async fn label_resumes_after_being_killed() {
         assert!(started.elapsed() < Duration::from_secs(120), "no progress");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    run.kill().unwrap();
-    run.wait().unwrap();
+    run.kill();
     assert!(!out.exists(), "killed before it finished");
 
     let resumed = la3d()
@@ -413,8 +439,7 @@ async fn a_killed_coordinator_loses_no_acknowledged_edit() {
         async move { n >= 25 }
     })
     .await;
-    server.kill().unwrap();
-    server.wait().unwrap();
+    server.kill();
     stream.await.unwrap();
     let acked = acknowledged.lock().unwrap().clone();
     let n = acked.len();
@@ -496,7 +521,7 @@ async fn a_killed_coordinator_loses_no_acknowledged_edit() {
     let report: la3d_api::ReviewReport = serde_json::from_str(&report).unwrap();
     assert_eq!(report.boxes.last().unwrap().refined, 1);
     assert!(review(&["report"]).contains("refined"));
-    terminate(&mut server);
+    server.terminate();
 }
 
 /// The LabelAny3D authors' refinement tool, both ways: `la3d review annotator-export`
@@ -741,5 +766,5 @@ async fn the_authors_annotator_round_trip() {
         "{table}"
     );
     eprintln!("{table}");
-    terminate(&mut server);
+    server.terminate();
 }

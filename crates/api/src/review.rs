@@ -57,14 +57,83 @@ pub enum DiscardReason {
 }
 
 /// A box as Omni3D writes it: centre in the camera frame (metres), `[w, h, l]` (metres),
-/// `R_cam` (object to camera, rows).
+/// `R_cam` (object to camera, rows). A box a person sends stays within [`BoxLimits`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct CameraBox {
+    /// Metres; in front of the camera: `z` from 0.05 to 1000, `x` and `y` within ±1000.
     pub center_cam: [f64; 3],
+    /// `[w, h, l]`, metres, each from 0.005 to 500.
     pub dimensions: [f64; 3],
     #[serde(rename = "R_cam")]
     pub r_cam: [[f64; 3]; 3],
+}
+
+/// What a box can be: an object a photo shows, in metres. Wider than any COCO object (an
+/// airliner is 80 m long, a train seen whole a few hundred) and than any depth a
+/// monocular estimate gives, narrow enough that every field derived from the box (its
+/// corners, projection and depth) stays finite.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BoxLimits {
+    pub min_size_m: f64,
+    pub max_size_m: f64,
+    /// The centre's least depth: a box is in front of the camera.
+    pub min_depth_m: f64,
+    /// The largest any centre coordinate may be.
+    pub max_distance_m: f64,
+}
+
+pub const BOX_LIMITS: BoxLimits = BoxLimits {
+    min_size_m: 0.005,
+    max_size_m: 500.0,
+    min_depth_m: 0.05,
+    max_distance_m: 1000.0,
+};
+
+/// A box outside [`BOX_LIMITS`]: the field and why.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("field `{field}`: {message}")]
+pub struct OutOfBounds {
+    pub field: &'static str,
+    pub message: String,
+}
+
+impl CameraBox {
+    /// Checks the centre and sizes against [`BOX_LIMITS`] (the rotation is the geometry's
+    /// to check).
+    pub fn within_limits(&self) -> Result<(), OutOfBounds> {
+        let l = BOX_LIMITS;
+        for (axis, d) in ["w", "h", "l"].iter().zip(self.dimensions) {
+            if !(l.min_size_m..=l.max_size_m).contains(&d) {
+                return Err(OutOfBounds {
+                    field: "box.dimensions",
+                    message: format!(
+                        "{axis} = {d} m is not a size from {} to {} m",
+                        l.min_size_m, l.max_size_m
+                    ),
+                });
+            }
+        }
+        for (axis, c) in ["x", "y", "z"].iter().zip(self.center_cam) {
+            if !(c.is_finite() && c.abs() <= l.max_distance_m) {
+                return Err(OutOfBounds {
+                    field: "box.center_cam",
+                    message: format!("{axis} = {c} m is beyond ±{} m", l.max_distance_m),
+                });
+            }
+        }
+        let z = self.center_cam[2];
+        if z < l.min_depth_m {
+            return Err(OutOfBounds {
+                field: "box.center_cam",
+                message: format!(
+                    "z = {z} m: the centre must be in front of the camera (z at least {} m)",
+                    l.min_depth_m
+                ),
+            });
+        }
+        Ok(())
+    }
 }
 
 /// One change to an image under review.

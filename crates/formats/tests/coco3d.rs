@@ -8,11 +8,8 @@ use la3d_formats::coco3d::{
 use la3d_geometry::{Box3D, PinholeCamera, Point3, Rotation3};
 
 fn shared(name: &str) -> serde_json::Value {
-    let path = std::env::var_os("LA3D_SHARED_DATA")
-        .map_or_else(
-            || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
-            std::path::PathBuf::from,
-        )
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../testdata")
         .join(name);
     serde_json::from_str(
         &std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),

@@ -1,4 +1,4 @@
-//! The geometry core against the outside references in `../shared/data`.
+//! The geometry core against the outside references in `testdata/`.
 
 mod common;
 

@@ -1,4 +1,4 @@
-//! The baseline labeler, OVM3D-Det (`../shared/reference/baseline.md`), on the same
+//! The baseline labeler, OVM3D-Det (the paper's baseline, Huang et al.), on the same
 //! depth as the pipeline: the eroded mask lifted to points, levelled on the ground plane,
 //! a PCA-yaw tight box, then the per-category size-prior correction with its
 //! ray-tracing footprint search. And the estimate of visibility from masks that the

@@ -53,6 +53,8 @@ pub enum StoreError {
     },
     #[error("{what} {id} not found")]
     NotFound { what: &'static str, id: i64 },
+    #[error(transparent)]
+    ChangeRefused(#[from] review::ChangeRefused),
     #[error(
         "dataset {dataset} is cancelled: resume it first (POST /v1/datasets/{dataset}/resume)"
     )]

@@ -102,7 +102,8 @@ pub enum ReviewTarget {
     },
 }
 
-/// Who changes what, under which lease and version.
+/// Which image changes, under which lease and version. Who changes it is the lease's
+/// holder, as the changing transaction reads it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ReviewWrite<'a> {
     pub dataset: i64,
@@ -110,9 +111,22 @@ pub struct ReviewWrite<'a> {
     pub token: &'a str,
     /// The version the change was made on; the store refuses it on another.
     pub version: i64,
-    pub annotator: &'a str,
     pub now_ms: i64,
 }
+
+/// Why a change does not apply to the box as it is (a box to accept that is not there).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{message}")]
+pub struct ChangeRefused {
+    /// A stable code for clients (`no_box`, `has_box`, ...).
+    pub code: &'static str,
+    pub message: String,
+}
+
+/// Makes a box's new state from the box as the changing transaction reads it (after the
+/// lease and the version are checked) and the name of the lease's holder.
+pub type BoxChange<'a> =
+    dyn Fn(&ReviewBoxRow, &str) -> std::result::Result<BoxState, ChangeRefused> + Send + Sync + 'a;
 
 /// The order claims hand out images in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -154,6 +168,16 @@ pub trait Review: Send + Sync {
     async fn review_image(&self, dataset: i64, image: i64) -> Result<ReviewImage>;
     /// Applies a change; returns the image's new version.
     async fn change_review(&self, write: &ReviewWrite<'_>, target: &ReviewTarget) -> Result<i64>;
+    /// Changes one box by what `build` makes of it as this transaction reads it: a change
+    /// is always made on the state whose version it names, never on an earlier read (two
+    /// changes sent at once, at v and v+1, leave both in force). Returns the new version;
+    /// a refusal of `build` is [`crate::StoreError::ChangeRefused`] and changes nothing.
+    async fn change_box(
+        &self,
+        write: &ReviewWrite<'_>,
+        annotation_id: i64,
+        build: &BoxChange<'_>,
+    ) -> Result<i64>;
     /// Takes back the latest change in force (`redo == false`) or puts back the latest one
     /// undone; returns the new version. Nothing to do is not an error: the version stays.
     async fn undo_review(&self, write: &ReviewWrite<'_>, redo: bool) -> Result<i64>;

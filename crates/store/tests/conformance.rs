@@ -5,7 +5,8 @@ use std::collections::BTreeSet;
 use std::sync::Arc;
 
 use la3d_store::review::{
-    BoxState, ClaimOrder, NewReviewBox, NewReviewImage, Review, ReviewTarget, ReviewWrite,
+    BoxState, ChangeRefused, ClaimOrder, NewReviewBox, NewReviewImage, Review, ReviewBoxRow,
+    ReviewTarget, ReviewWrite,
 };
 use la3d_store::testing::fresh_url;
 use la3d_store::{
@@ -1000,7 +1001,6 @@ async fn review_leases_versions_undo_and_redo(store: SqlStore) {
         image: 1001,
         token: &token,
         version,
-        annotator: "ann",
         now_ms,
     };
     let target = |x: f64| ReviewTarget::Box {
@@ -1106,7 +1106,6 @@ async fn review_leases_versions_undo_and_redo(store: SqlStore) {
         image: 1001,
         token: &carl,
         version: v7,
-        annotator: "carl",
         now_ms: 2001,
     };
     assert_eq!(
@@ -1140,6 +1139,129 @@ async fn review_leases_versions_undo_and_redo(store: SqlStore) {
         .await
         .unwrap()
         .is_none());
+}
+
+/// A box change is made from the box as the changing transaction reads it, with the
+/// lease's holder as the annotator: a change at v+1 sent with one at v keeps the first
+/// (before, the caller built it from its own earlier read and reverted the first). A
+/// refusal of the builder changes nothing.
+async fn a_box_change_is_built_from_the_row_it_checks(store: SqlStore) {
+    let id = reviewed_dataset(&store).await;
+    let held = store
+        .claim_review(id, "ann", ClaimOrder::Only(1001), 60_000, 10)
+        .await
+        .unwrap()
+        .unwrap();
+    let token = held.lease_token.unwrap();
+    let write = |version: i64| ReviewWrite {
+        dataset: id,
+        image: 1001,
+        token: &token,
+        version,
+        now_ms: 20,
+    };
+    let edit = |row: &ReviewBoxRow, holder: &str| {
+        let mut after = edited("refined", 0.5);
+        after.annotator = Some(holder.to_string());
+        after.edits = row.state.edits + 1;
+        Ok(after)
+    };
+    let v1 = store.change_box(&write(0), 2, &edit).await.unwrap();
+    let seen = std::sync::Mutex::new(None);
+    let reject = |row: &ReviewBoxRow, _: &str| {
+        *seen.lock().unwrap() = Some(row.state.clone());
+        Ok(BoxState {
+            status: "rejected".into(),
+            ..row.state.clone()
+        })
+    };
+    let v2 = store.change_box(&write(v1), 2, &reject).await.unwrap();
+    assert_eq!(v2, v1 + 1);
+    let r = store.review_image(id, 1001).await.unwrap();
+    let b = &r.boxes[0];
+    assert_eq!(b.state.status, "rejected");
+    assert_eq!(
+        b.state.current,
+        edited("refined", 0.5).current,
+        "the edit stays"
+    );
+    assert_eq!(b.state.annotator.as_deref(), Some("ann"));
+    assert_eq!(seen.lock().unwrap().as_ref().unwrap().status, "refined");
+    // Refused: the version and the box stay, and no event is written.
+    let events = store.review_events(id).await.unwrap().len();
+    let refuse = |_: &ReviewBoxRow, _: &str| {
+        Err(ChangeRefused {
+            code: "no_box",
+            message: "nothing to accept".into(),
+        })
+    };
+    let refused = store.change_box(&write(v2), 2, &refuse).await;
+    assert!(
+        matches!(&refused, Err(StoreError::ChangeRefused(r)) if r.code == "no_box"),
+        "{refused:?}"
+    );
+    let after = store.review_image(id, 1001).await.unwrap();
+    assert_eq!(after.image.version, v2);
+    assert_eq!(after.boxes, r.boxes);
+    assert_eq!(store.review_events(id).await.unwrap().len(), events);
+    // A box of another image, or none: not found, nothing changes.
+    assert!(matches!(
+        store.change_box(&write(v2), 1, &edit).await,
+        Err(StoreError::NotFound { .. })
+    ));
+    let events = store.review_events(id).await.unwrap();
+    assert!(events.iter().all(|e| e.annotator == "ann"), "{events:?}");
+}
+
+/// Two changes of one image at one version, at once: exactly one is applied and the other
+/// is refused as stale, every time (PostgreSQL's default isolation let both pass the
+/// version check before; the image's row is now locked by it).
+async fn concurrent_changes_at_one_version_apply_once(store: SqlStore) {
+    let id = reviewed_dataset(&store).await;
+    let held = store
+        .claim_review(id, "ann", ClaimOrder::Only(1001), 600_000, 10)
+        .await
+        .unwrap()
+        .unwrap();
+    let token = held.lease_token.unwrap();
+    let store = Arc::new(store);
+    let mut version = 0;
+    for trial in 0..20 {
+        let change = |x: f64| {
+            let store = store.clone();
+            let token = token.clone();
+            tokio::spawn(async move {
+                let write = ReviewWrite {
+                    dataset: id,
+                    image: 1001,
+                    token: &token,
+                    version,
+                    now_ms: 20,
+                };
+                let target = ReviewTarget::Box {
+                    annotation_id: 2,
+                    after: edited("refined", x),
+                };
+                store.change_review(&write, &target).await
+            })
+        };
+        let (a, b) = (change(1.0 + trial as f64), change(-1.0 - trial as f64));
+        let (a, b) = (a.await.unwrap(), b.await.unwrap());
+        let applied: Vec<i64> = [&a, &b]
+            .iter()
+            .filter_map(|r| r.as_ref().ok().copied())
+            .collect();
+        assert_eq!(applied.len(), 1, "trial {trial}: {a:?} {b:?}");
+        assert!(
+            [&a, &b]
+                .iter()
+                .any(|r| matches!(r, Err(StoreError::StaleVersion { .. }))),
+            "trial {trial}: {a:?} {b:?}"
+        );
+        version = applied[0];
+        let events = store.review_events(id).await.unwrap();
+        assert_eq!(events.len() as i64, version, "one event per applied change");
+    }
 }
 
 macro_rules! conformance {
@@ -1195,6 +1317,8 @@ conformance!(
     a_snapshot_reads_every_page_as_of_one_moment,
     review_leases_versions_undo_and_redo,
     a_named_image_is_claimed_only_when_free,
+    a_box_change_is_built_from_the_row_it_checks,
+    concurrent_changes_at_one_version_apply_once,
 );
 
 #[test]

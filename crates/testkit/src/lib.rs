@@ -1,27 +1,24 @@
 //! Helpers shared by la3d's tests (a dev-dependency only; it does file I/O so that the
-//! library crates need not): unique temporary folders, the shared reference data, and
+//! library crates need not): unique temporary folders, the reference data in `testdata/`, and
 //! synthetic datasets written to disk.
 
 pub mod cuboid;
 pub mod kserve;
+pub mod process;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
 
-/// The shared reference data: `LA3D_SHARED_DATA`, else `../shared/data` beside the
-/// repository.
-pub fn shared_data() -> PathBuf {
-    std::env::var_os("LA3D_SHARED_DATA").map_or_else(
-        || Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
-        PathBuf::from,
-    )
+/// The repository's reference data (`testdata/`, its sources in `testdata/SOURCES.md`).
+pub fn test_data() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../testdata")
 }
 
 /// COCO3D val's cameras, the synthetic world's image sizes and intrinsics.
 pub fn cameras_file() -> PathBuf {
-    shared_data().join("coco3d_val_oracle2d.json")
+    test_data().join("coco3d_val_oracle2d.json")
 }
 
 /// A new, empty folder under the system's temporary folder, canonical.

@@ -62,8 +62,10 @@ struct Refined {
 
 impl Refined {
     /// The boxes people added (for annotations the pipeline gave none), as COCO3D records
-    /// numbered from `next_id`, in annotation order; none of a discarded image.
-    fn added(&self, mut next_id: u64) -> Result<Vec<Annotation>, std::io::Error> {
+    /// numbered from `next_id`, in annotation order; none of a discarded image. One the
+    /// export cannot write (a box stored before edits were bounded) is left out and logged:
+    /// the export never fails on what an annotator stored.
+    fn added(&self, mut next_id: u64) -> Vec<Annotation> {
         let mut out = Vec::new();
         for row in self.boxes.values() {
             if row.state.status != "added" || self.discarded.contains(&row.image_id) {
@@ -73,12 +75,15 @@ impl Refined {
             else {
                 continue;
             };
-            let category = categories::by_name(&row.category_name).ok_or_else(|| {
-                std::io::Error::other(format!(
-                    "annotation {}: category {:?} is not one of COCO's",
-                    row.annotation_id, row.category_name
-                ))
-            })?;
+            let Some(category) = categories::by_name(&row.category_name) else {
+                tracing::warn!(
+                    "refined export: annotation {}: category {:?} is not one of COCO's; \
+                     its added box is left out",
+                    row.annotation_id,
+                    row.category_name
+                );
+                continue;
+            };
             let source = AnnotationSource {
                 id: next_id,
                 image,
@@ -88,8 +93,18 @@ impl Refined {
                 score: None,
                 diagnostics: None,
             };
+            let a = match rebuilt(&source, Some(current)) {
+                Ok(a) => a,
+                Err(e) => {
+                    tracing::warn!(
+                        "refined export: annotation {}: the added box cannot be written ({e}); \
+                         it is left out",
+                        row.annotation_id
+                    );
+                    continue;
+                }
+            };
             next_id = next_id.saturating_add(1);
-            let a = rebuilt(&source, Some(current))?;
             out.push(provenance(
                 a,
                 "added",
@@ -97,7 +112,7 @@ impl Refined {
                 row.state.edits,
             ));
         }
-        Ok(out)
+        out
     }
 
     /// The annotation as the review left it, or `None` when it is left out.
@@ -134,7 +149,28 @@ impl Refined {
                     score: a.score,
                     diagnostics: a.diagnostics.clone(),
                 };
-                a = rebuilt(&source, row.state.current.as_ref())?;
+                match rebuilt(&source, row.state.current.as_ref()) {
+                    Ok(refined) => a = refined,
+                    Err(e) => {
+                        // Kept from before edits were bounded: the pipeline's box stays,
+                        // marked, so the export is whole and the reason is in the file.
+                        let mut kept = provenance(
+                            a,
+                            "invalid_edit",
+                            row.state.annotator.as_deref(),
+                            row.state.edits,
+                        );
+                        if let Some(review) = kept
+                            .diagnostics
+                            .as_mut()
+                            .and_then(|d| d.get_mut("review"))
+                            .and_then(|r| r.as_object_mut())
+                        {
+                            review.insert("error".into(), e.to_string().into());
+                        }
+                        return Ok(Some(kept));
+                    }
+                }
             }
             _ => {}
         }
@@ -272,7 +308,7 @@ impl Cursor {
             }
             Phase::End => {
                 if let Some(r) = &self.refined {
-                    for a in r.added(self.max_id.saturating_add(1))? {
+                    for a in r.added(self.max_id.saturating_add(1)) {
                         self.categories.insert(a.category_id as u32);
                         if self.written > 0 {
                             out.push(b',');

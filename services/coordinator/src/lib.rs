@@ -200,6 +200,9 @@ impl From<StoreError> for ApiError {
             StoreError::Cancelled { .. } => {
                 Self::new(StatusCode::CONFLICT, "dataset_cancelled", e.to_string())
             }
+            StoreError::ChangeRefused(refused) => {
+                Self::new(StatusCode::CONFLICT, refused.code, refused.message)
+            }
             StoreError::Database(_) => {
                 tracing::error!("store: {e}");
                 Self::new(

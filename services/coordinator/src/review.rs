@@ -14,7 +14,8 @@ use la3d_api::{
 use la3d_geometry::Box3D;
 use la3d_pipeline::jobs::ObjectOutcome;
 use la3d_store::review::{
-    BoxState, ClaimOrder, NewReviewBox, NewReviewImage, ReviewImage, ReviewTarget, ReviewWrite,
+    BoxState, ChangeRefused, ClaimOrder, NewReviewBox, NewReviewImage, ReviewBoxRow, ReviewImage,
+    ReviewTarget, ReviewWrite,
 };
 use la3d_store::JobKind;
 
@@ -35,6 +36,8 @@ fn camera_box(a: &la3d_formats::coco3d::Annotation) -> Option<CameraBox> {
 
 /// A camera box as a valid box: finite, positive dimensions, `R_cam` a rotation.
 pub fn checked_box(b: &CameraBox) -> Result<Box3D, ApiError> {
+    b.within_limits()
+        .map_err(|e| ApiError::bad_request(e.to_string()))?;
     Box3D::from_omni3d(b.center_cam, b.dimensions, b.r_cam, 1e-6)
         .map_err(|e| ApiError::bad_request(format!("field `box`: {e}")))
 }
@@ -264,21 +267,27 @@ pub async fn renew(
 }
 
 /// The box state a change leads to, from the box's state before it.
+/// What `change` makes of a box: run by the store on the box as the changing transaction
+/// reads it. `new_box` is the change's box, checked already.
 fn box_after(
     before: &BoxState,
     pseudo: Option<&serde_json::Value>,
     change: &ReviewChange,
+    new_box: Option<&serde_json::Value>,
     annotator: &str,
-) -> Result<BoxState, ApiError> {
+) -> Result<BoxState, ChangeRefused> {
+    let refuse = |code: &'static str, message: &str| ChangeRefused {
+        code,
+        message: message.to_string(),
+    };
     let mut after = before.clone();
     after.annotator = Some(annotator.to_string());
     match change {
         ReviewChange::Accept { .. } => {
             if before.current.is_none() {
-                return Err(ApiError::new(
-                    StatusCode::CONFLICT,
+                return Err(refuse(
                     "no_box",
-                    "this annotation has no box to accept: add one".into(),
+                    "this annotation has no box to accept: add one",
                 ));
             }
             after.reason = None;
@@ -288,25 +297,21 @@ fn box_after(
                 _ => "accepted".into(),
             };
         }
-        ReviewChange::Edit { new_box, .. } | ReviewChange::Add { new_box, .. } => {
-            checked_box(new_box)?;
+        ReviewChange::Edit { .. } | ReviewChange::Add { .. } => {
             let adding = matches!(change, ReviewChange::Add { .. });
             if adding && pseudo.is_some() {
-                return Err(ApiError::new(
-                    StatusCode::CONFLICT,
+                return Err(refuse(
                     "has_box",
-                    "this annotation has the pipeline's box: edit it instead".into(),
+                    "this annotation has the pipeline's box: edit it instead",
                 ));
             }
             if !adding && before.current.is_none() {
-                return Err(ApiError::new(
-                    StatusCode::CONFLICT,
+                return Err(refuse(
                     "no_box",
-                    "this annotation has no box to edit: add one".into(),
+                    "this annotation has no box to edit: add one",
                 ));
             }
-            after.current =
-                Some(serde_json::to_value(new_box).map_err(|e| ApiError::internal(e.to_string()))?);
+            after.current = new_box.cloned();
             after.reason = None;
             after.edits = before.edits.saturating_add(1);
             after.status = if adding || before.status == "added" {
@@ -387,14 +392,11 @@ pub async fn change(
     ApiPath((id, image)): ApiPath<(i64, i64)>,
     ApiJson(body): ApiJson<ReviewChangeBody>,
 ) -> Result<Json<ImageReview>, ApiError> {
-    let current = state.store.review_image(id, image).await?;
-    let annotator = current.image.holder.clone().unwrap_or_default();
     let write = ReviewWrite {
         dataset: id,
         image,
         token: &body.token,
         version: body.version,
-        annotator: &annotator,
         now_ms: now_ms(),
     };
     match &body.change {
@@ -424,34 +426,64 @@ pub async fn change(
         | ReviewChange::Edit { annotation_id, .. }
         | ReviewChange::Reject { annotation_id, .. }
         | ReviewChange::Add { annotation_id, .. } => {
-            let b = current
-                .boxes
-                .iter()
-                .find(|b| b.annotation_id == *annotation_id)
-                .ok_or_else(|| {
-                    ApiError::new(
-                        StatusCode::NOT_FOUND,
-                        "not_found",
-                        format!("annotation {annotation_id} is not in image {image}'s review"),
-                    )
-                })?;
-            let change = match &body.change {
-                ReviewChange::Fit { annotation_id } => ReviewChange::Edit {
-                    annotation_id: *annotation_id,
-                    new_box: fitted(&state, id, image, &b.state).await?,
-                },
-                other => other.clone(),
+            // A fit reads the scene's points, which no transaction should wait on: it is
+            // made from the box as read here and applies only if the store still has that
+            // box when the change is written.
+            let (change, fitted_from) = match &body.change {
+                ReviewChange::Fit { annotation_id } => {
+                    let current = state.store.review_image(id, image).await?;
+                    let b = current
+                        .boxes
+                        .iter()
+                        .find(|b| b.annotation_id == *annotation_id)
+                        .ok_or_else(|| {
+                            ApiError::new(
+                                StatusCode::NOT_FOUND,
+                                "not_found",
+                                format!(
+                                    "annotation {annotation_id} is not in image {image}'s review"
+                                ),
+                            )
+                        })?;
+                    let change = ReviewChange::Edit {
+                        annotation_id: *annotation_id,
+                        new_box: fitted(&state, id, image, &b.state).await?,
+                    };
+                    (change, Some(b.state.current.clone()))
+                }
+                other => (other.clone(), None),
             };
-            let after = box_after(&b.state, b.pseudo.as_ref(), &change, &annotator)?;
+            let new_box = match &change {
+                ReviewChange::Edit { new_box, .. } | ReviewChange::Add { new_box, .. } => {
+                    checked_box(new_box)?;
+                    Some(
+                        serde_json::to_value(new_box)
+                            .map_err(|e| ApiError::internal(e.to_string()))?,
+                    )
+                }
+                _ => None,
+            };
+            let build = |row: &ReviewBoxRow, holder: &str| {
+                if fitted_from
+                    .as_ref()
+                    .is_some_and(|f| *f != row.state.current)
+                {
+                    return Err(ChangeRefused {
+                        code: "box_changed",
+                        message: "the box changed while it was being fitted: fit it again".into(),
+                    });
+                }
+                box_after(
+                    &row.state,
+                    row.pseudo.as_ref(),
+                    &change,
+                    new_box.as_ref(),
+                    holder,
+                )
+            };
             state
                 .store
-                .change_review(
-                    &write,
-                    &ReviewTarget::Box {
-                        annotation_id: *annotation_id,
-                        after,
-                    },
-                )
+                .change_box(&write, *annotation_id, &build)
                 .await?;
         }
     }
@@ -469,14 +501,11 @@ pub async fn submit(
     ApiPath((id, image)): ApiPath<(i64, i64)>,
     ApiJson(body): ApiJson<ReviewSubmitBody>,
 ) -> Result<StatusCode, ApiError> {
-    let current = state.store.review_image(id, image).await?;
-    let annotator = current.image.holder.clone().unwrap_or_default();
     let write = ReviewWrite {
         dataset: id,
         image,
         token: &body.token,
         version: body.version,
-        annotator: &annotator,
         now_ms: now_ms(),
     };
     state.store.submit_review(&write, body.time_ms).await?;

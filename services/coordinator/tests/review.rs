@@ -772,3 +772,250 @@ async fn the_scene_as_points_the_page_and_the_fit() {
     }
     app.stop().await;
 }
+
+/// An edit at version v and a reject at v+1 sent at once: the edit is acknowledged, and the
+/// reject (once it applies, at once or after a 409 sent again) keeps the edit's box. Before,
+/// the reject was built from a read made before the edit committed and put the old box back
+/// (23 of 23 trials).
+async fn an_edit_and_a_reject_sent_at_once_keep_the_edit(backend: Backend) {
+    let Some((app, admin, id, _)) = labelled(backend, Config::default()).await else {
+        return;
+    };
+    admin.open_review(id).await.unwrap();
+    let alice = Client::new(&app.base, Some(ANNOTATOR.into())).unwrap();
+    let mut image = claim_by_image_id(&alice, id, "alice").await.unwrap();
+    let token = image.lease_token.clone().unwrap();
+    let target = image
+        .boxes
+        .iter()
+        .find(|b| b.current.is_some())
+        .unwrap()
+        .annotation_id;
+    let mut both_at_once = 0;
+    for trial in 0..20 {
+        let b = image
+            .boxes
+            .iter()
+            .find(|b| b.annotation_id == target)
+            .unwrap();
+        let moved = from_box(
+            &apply(
+                &to_box(b.current.as_ref().unwrap()),
+                &BoxEdit::Nudge {
+                    axis: LocalAxis::X,
+                    by_m: 0.01,
+                },
+            )
+            .unwrap(),
+        );
+        let body = |version: i64, change: ReviewChange| ReviewChangeBody {
+            token: token.clone(),
+            version,
+            change,
+        };
+        let edit = body(
+            image.version,
+            ReviewChange::Edit {
+                annotation_id: target,
+                new_box: moved,
+            },
+        );
+        let reject = |version| {
+            body(
+                version,
+                ReviewChange::Reject {
+                    annotation_id: target,
+                    reason: RejectReason::Reflection,
+                    text: None,
+                },
+            )
+        };
+        let ahead = reject(image.version + 1);
+        let (edited, rejected) = tokio::join!(
+            alice.change_review(id, image.image_id, &edit),
+            alice.change_review(id, image.image_id, &ahead),
+        );
+        let edited = edited.unwrap_or_else(|e| panic!("trial {trial}: the edit: {e}"));
+        image = match rejected {
+            Ok(r) => {
+                both_at_once += 1;
+                r
+            }
+            Err(e) if e.code() == Some("stale_version") => alice
+                .change_review(id, image.image_id, &reject(edited.version))
+                .await
+                .unwrap(),
+            Err(e) => panic!("trial {trial}: the reject: {e}"),
+        };
+        let stored = alice.review_image(id, image.image_id).await.unwrap();
+        let b = stored
+            .boxes
+            .iter()
+            .find(|b| b.annotation_id == target)
+            .unwrap();
+        assert_eq!(
+            (b.status, b.current),
+            (BoxStatus::Rejected, Some(moved)),
+            "trial {trial}: the acknowledged edit's box stays"
+        );
+        image = stored;
+    }
+    println!("{both_at_once} of 20 trials had both changes answered 200 at once");
+}
+
+/// A box is what an object can be: sizes from 5 mm to 500 m, the centre in front of the
+/// camera and within 1 km. Anything else is refused with 400 naming the field. And a box
+/// stored beyond that (past the API, as a store written before the bounds holds one)
+/// leaves the refined export and the report whole: before, a box of 1e308 m made the
+/// export write `null` and the report answer 500 for good.
+async fn boxes_are_bounded_and_the_export_and_report_stay_whole(backend: Backend) {
+    use la3d_store::review::{BoxState, Review, ReviewTarget, ReviewWrite};
+
+    let Some((app, admin, id, _)) = labelled(backend, Config::default()).await else {
+        return;
+    };
+    admin.open_review(id).await.unwrap();
+    let alice = Client::new(&app.base, Some(ANNOTATOR.into())).unwrap();
+    let image = claim_by_image_id(&alice, id, "alice").await.unwrap();
+    let token = image.lease_token.clone().unwrap();
+    let first = image.boxes.iter().find(|b| b.current.is_some()).unwrap();
+    let good = first.current.unwrap();
+    let with = |f: &dyn Fn(&mut CameraBox)| {
+        let mut b = good;
+        f(&mut b);
+        b
+    };
+    let refused = [
+        (with(&|b| b.dimensions = [1e308; 3]), "box.dimensions"),
+        (with(&|b| b.dimensions[1] = 1e-300), "box.dimensions"),
+        (
+            with(&|b| b.center_cam = [1e308, 1e308, 1e308]),
+            "box.center_cam",
+        ),
+        (with(&|b| b.center_cam[2] = -2.0), "box.center_cam"),
+        (with(&|b| b.center_cam[2] = 0.0), "box.center_cam"),
+        (with(&|b| b.center_cam[0] = 5000.0), "box.center_cam"),
+    ];
+    for (new_box, field) in refused {
+        let e = change(
+            &alice,
+            id,
+            &image,
+            &token,
+            ReviewChange::Edit {
+                annotation_id: first.annotation_id,
+                new_box,
+            },
+        )
+        .await
+        .unwrap_err();
+        assert_eq!(e.status(), Some(400), "{new_box:?}: {e}");
+        assert!(e.to_string().contains(field), "{new_box:?}: {e}");
+    }
+    assert_eq!(
+        alice
+            .review_image(id, image.image_id)
+            .await
+            .unwrap()
+            .version,
+        image.version,
+        "nothing changed"
+    );
+
+    // A huge box stored past the API, the image submitted: export and report still answer.
+    let huge = CameraBox {
+        center_cam: [1e308; 3],
+        dimensions: [1e308; 3],
+        ..good
+    };
+    let write = ReviewWrite {
+        dataset: id,
+        image: image.image_id,
+        token: &token,
+        version: image.version,
+        now_ms: la3d_coordinator::now_ms(),
+    };
+    let version = app
+        .store
+        .change_review(
+            &write,
+            &ReviewTarget::Box {
+                annotation_id: first.annotation_id,
+                after: BoxState {
+                    status: "refined".into(),
+                    current: Some(serde_json::to_value(huge).unwrap()),
+                    reason: None,
+                    annotator: Some("alice".into()),
+                    edits: 1,
+                },
+            },
+        )
+        .await
+        .unwrap();
+    alice
+        .submit_review(
+            id,
+            image.image_id,
+            &ReviewSubmitBody {
+                token: token.clone(),
+                version,
+                time_ms: 1000,
+            },
+        )
+        .await
+        .unwrap();
+    let mut refined = Vec::new();
+    admin
+        .export_labels_into(id, true, &mut refined)
+        .await
+        .unwrap();
+    let refined: serde_json::Value = serde_json::from_slice(&refined).unwrap();
+    let record = refined["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["coco_annotation_id"] == first.annotation_id)
+        .unwrap();
+    assert_eq!(
+        record["diagnostics"]["review"]["status"], "invalid_edit",
+        "{record}"
+    );
+    for a in refined["annotations"].as_array().unwrap() {
+        for field in ["bbox2D_proj", "bbox3D_cam", "center_cam", "dimensions"] {
+            assert!(
+                !a[field].to_string().contains("null"),
+                "annotation {}: {field} = {}",
+                a["id"],
+                a[field]
+            );
+        }
+    }
+    let report = alice.review_report(id).await.unwrap();
+    assert_eq!(report.images_done, 1);
+}
+
+macro_rules! on_both_backends {
+    ($($case:ident),* $(,)?) => {
+        mod sqlite {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $case() {
+                    super::$case(la3d_store::Backend::Sqlite).await;
+                }
+            )*
+        }
+        mod postgres {
+            $(
+                #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+                async fn $case() {
+                    super::$case(la3d_store::Backend::Postgres).await;
+                }
+            )*
+        }
+    };
+}
+
+on_both_backends!(
+    an_edit_and_a_reject_sent_at_once_keep_the_edit,
+    boxes_are_bounded_and_the_export_and_report_stay_whole,
+);

@@ -148,6 +148,9 @@ async fn run_job(
     let mut work =
         tokio::task::spawn_blocking(move || span.in_scope(|| execute(&job, &models, &flag)));
     let mut beat = tokio::time::interval(heartbeat_every);
+    // After a heartbeat that waited out its limit, the next one is an interval away, not
+    // a burst of the ticks it missed.
+    beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     beat.tick().await;
     let deadline = tokio::time::sleep(time_limit);
     tokio::pin!(deadline);
@@ -159,8 +162,15 @@ async fn run_job(
         };
         async move { post_until_answered(|| async { client.fail(id, &body).await.map(|_| ()) }).await }
     };
+    // A heartbeat may hang on a link that went quiet (a pooled connection waits for its
+    // request timeout); it must not keep the job's result from being posted, so it gets
+    // the heartbeat interval and no more.
+    let beat_limit = heartbeat_every.max(Duration::from_millis(500));
     loop {
         tokio::select! {
+            // A finished job's result goes before a heartbeat that is due at the same
+            // time: the heartbeat could only learn what posting the result learns.
+            biased;
             done = &mut work => {
                 let executed = done.unwrap_or_else(|e| Err(ErrorDetail::permanent(
                     "worker_panic",
@@ -186,18 +196,19 @@ async fn run_job(
                 };
             }
             _ = beat.tick() => {
-                match client.heartbeat(id, &token).await {
-                    Ok(a) if a.cancel => {
+                match tokio::time::timeout(beat_limit, client.heartbeat(id, &token)).await {
+                    Err(_) => tracing::warn!("job {id}: heartbeat: no answer within {beat_limit:?}"),
+                    Ok(Ok(a)) if a.cancel => {
                         tracing::info!("job {id}: dataset cancelled, stopping");
                         return stop_and_wait(&stop, &mut work, JobEnd::Cancelled).await;
                     }
-                    Ok(_) => {}
-                    Err(e) if e.is_lease_lost() => {
+                    Ok(Ok(_)) => {}
+                    Ok(Err(e)) if e.is_lease_lost() => {
                         tracing::warn!("job {id}: lease lost, stopping");
                         return stop_and_wait(&stop, &mut work, JobEnd::Lost).await;
                     }
                     // The coordinator may be back before the lease ends.
-                    Err(e) => tracing::warn!("job {id}: heartbeat: {e}"),
+                    Ok(Err(e)) => tracing::warn!("job {id}: heartbeat: {e}"),
                 }
             }
             () = &mut deadline => {

@@ -604,12 +604,52 @@ async fn two_coordinators_on_one_database_share_the_work(backend: Backend) {
     };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let second = spawn_app_on(&first.database_url, Config::default(), listener).await;
-    let jobs: Vec<Value> = (0..300).map(|_| json!({})).collect();
-    let id = noop_dataset(&first, &jobs).await;
-    let workers: Vec<_> = [&first.base, &second.base, &first.base, &second.base]
-        .into_iter()
-        .map(|base| start_worker(base, 3, &["noop"], Duration::from_secs(5)))
+    // Twelve jobs that sleep come first, three for each worker's three slots: a worker
+    // started when the one before holds its three is sure of a job, however fast the
+    // others drain the 288 quick ones (on a loaded machine one could find none left).
+    let jobs: Vec<Value> = (0..300)
+        .map(|i| {
+            if i < 12 {
+                json!({"sleep_ms": 2000})
+            } else {
+                json!({})
+            }
+        })
         .collect();
+    let id = noop_dataset(&first, &jobs).await;
+    let mut workers = Vec::new();
+    for (k, base) in [&first.base, &second.base, &first.base, &second.base]
+        .into_iter()
+        .enumerate()
+    {
+        let (tx, rx) = oneshot::channel::<()>();
+        let worker = format!("worker-{k}");
+        let config = WorkerConfig {
+            slots: 3,
+            kinds: vec![JobKind::Noop],
+            idle_poll: Duration::from_millis(20),
+            id: worker.clone(),
+            ..WorkerConfig::new(base)
+        };
+        let handle = tokio::spawn(la3d_worker::run(config, async {
+            let _ = rx.await;
+        }));
+        workers.push((tx, handle));
+        wait_until(
+            "the worker to hold a job",
+            Duration::from_secs(30),
+            || async {
+                first
+                    .store
+                    .running_by_worker()
+                    .await
+                    .unwrap()
+                    .iter()
+                    .any(|(w, _)| *w == worker)
+            },
+        )
+        .await;
+    }
     wait_done(&second, id, "the jobs", Duration::from_secs(60)).await;
     let mut per_worker = Vec::new();
     for (stop, handle) in workers {
@@ -776,6 +816,81 @@ async fn a_worker_runs_only_the_models_configurations_it_was_given(backend: Back
     stop.send(()).ok();
     worker.await.unwrap().unwrap();
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A heartbeat that never answers (a link gone quiet under a pooled connection) must not
+/// hold back the result of a job that has finished: the result is posted at once, not
+/// after the heartbeat's request timeout (30 s). Against a coordinator of the test's own
+/// whose heartbeat route never answers.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_heartbeat_that_never_answers_does_not_hold_back_the_result() {
+    use axum::routing::post;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+
+    let handed_out = Arc::new(AtomicBool::new(false));
+    let (done_tx, done_rx) = tokio::sync::mpsc::unbounded_channel::<()>();
+    let (beat_tx, mut beat_rx) = tokio::sync::mpsc::unbounded_channel::<()>();
+    let claim = {
+        let handed_out = handed_out.clone();
+        move || async move {
+            let jobs = if handed_out.swap(true, Ordering::SeqCst) {
+                vec![]
+            } else {
+                vec![la3d_api::LeasedJob {
+                    id: 7,
+                    dataset: 1,
+                    kind: JobKind::Noop,
+                    attempt: 1,
+                    lease_token: "t".into(),
+                    lease_expires_ms: i64::MAX,
+                    payload: json!({"sleep_ms": 1200}),
+                    dataset_spec: json!({}),
+                    scene: None,
+                }]
+            };
+            axum::Json(la3d_api::Claimed {
+                jobs,
+                lease_ms: 60_000,
+                heartbeat_ms: 200,
+            })
+        }
+    };
+    let app = axum::Router::new()
+        .route("/v1/jobs/claim", post(claim))
+        .route(
+            "/v1/jobs/{id}/heartbeat",
+            post(move || {
+                let _ = beat_tx.send(());
+                std::future::pending::<axum::Json<Value>>()
+            }),
+        )
+        .route(
+            "/v1/jobs/{id}/complete",
+            post(move || {
+                let _ = done_tx.send(());
+                async { axum::http::StatusCode::NO_CONTENT }
+            }),
+        );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let base = format!("http://{}", listener.local_addr().unwrap());
+    tokio::spawn(async move { axum::serve(listener, app).await });
+    let (stop, handle) = start_worker(&base, 1, &["noop"], Duration::from_secs(5));
+    // The first heartbeat hangs while the job still runs.
+    tokio::time::timeout(Duration::from_secs(10), beat_rx.recv())
+        .await
+        .expect("a heartbeat was sent");
+    let started = std::time::Instant::now();
+    let mut done_rx = done_rx;
+    let posted = tokio::time::timeout(Duration::from_secs(20), done_rx.recv()).await;
+    assert!(
+        posted.is_ok(),
+        "the result was not posted within 20 s of a hanging heartbeat ({:?})",
+        started.elapsed()
+    );
+    let _ = stop.send(());
+    let tally = handle.await.unwrap().unwrap();
+    assert_eq!(tally.completed, 1, "{tally:?}");
 }
 
 macro_rules! on_both_backends {

@@ -6,16 +6,13 @@ use std::path::PathBuf;
 use la3d_geometry::Point3;
 use serde_json::Value;
 
-/// `../shared/data` from the repository root (override with `LA3D_SHARED_DATA`).
-pub fn shared_data() -> PathBuf {
-    if let Ok(dir) = std::env::var("LA3D_SHARED_DATA") {
-        return PathBuf::from(dir);
-    }
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data")
+/// The repository's reference data (`testdata/`, its sources in `testdata/SOURCES.md`).
+pub fn test_data() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../testdata")
 }
 
 pub fn load_json(name: &str) -> Value {
-    let path = shared_data().join(name);
+    let path = test_data().join(name);
     let text = std::fs::read_to_string(&path)
         .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
     serde_json::from_str(&text).unwrap_or_else(|e| panic!("{} is not JSON: {e}", path.display()))

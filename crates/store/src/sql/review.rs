@@ -63,12 +63,19 @@ fn parse_state(text: &str) -> Result<BoxState> {
     })
 }
 
-/// The image's version under a live lease of `token`, or why not.
-async fn check_lease(tx: &mut Tx, write: &ReviewWrite<'_>) -> Result<i64> {
-    let row = sqlx::query(
-        "SELECT version FROM review_images WHERE dataset_id = $1 AND image_id = $2 \
-         AND state = 'held' AND lease_token = $3 AND lease_expires_ms >= $4",
-    )
+/// The image's holder under a live lease of `token` at the version the write names, or why
+/// not. On PostgreSQL the image's row stays locked until the transaction ends, so two
+/// changes of one image never both pass this check on one version (SQLite's writes are one
+/// at a time already).
+async fn check_lease(tx: &mut Tx, backend: Backend, write: &ReviewWrite<'_>) -> Result<String> {
+    let lock = match backend {
+        Backend::Postgres => " FOR UPDATE",
+        Backend::Sqlite => "",
+    };
+    let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+        "SELECT version, holder FROM review_images WHERE dataset_id = $1 AND image_id = $2 \
+         AND state = 'held' AND lease_token = $3 AND lease_expires_ms >= $4{lock}"
+    )))
     .bind(write.dataset)
     .bind(write.image)
     .bind(write.token)
@@ -86,7 +93,8 @@ async fn check_lease(tx: &mut Tx, write: &ReviewWrite<'_>) -> Result<i64> {
             current: version,
         });
     }
-    Ok(version)
+    let holder: Option<String> = row.try_get(1)?;
+    Ok(holder.unwrap_or_default())
 }
 
 /// Sets a box's state or the image's discard, as `target` says.
@@ -198,6 +206,7 @@ fn target_from(annotation_id: Option<i64>, text: &str) -> Result<ReviewTarget> {
 async fn record_event(
     tx: &mut Tx,
     write: &ReviewWrite<'_>,
+    annotator: &str,
     annotation_id: Option<i64>,
     action: &str,
     before: Option<&str>,
@@ -213,7 +222,7 @@ async fn record_event(
     .bind(write.dataset)
     .bind(write.image)
     .bind(annotation_id)
-    .bind(write.annotator)
+    .bind(annotator)
     .bind(write.now_ms)
     .bind(action)
     .bind(before)
@@ -234,6 +243,56 @@ async fn bump_version(tx: &mut Tx, write: &ReviewWrite<'_>) -> Result<i64> {
         .execute(&mut **tx)
         .await?;
     Ok(next)
+}
+
+/// Writes a change checked by [`check_lease`] in the same transaction: the target, the
+/// event with what it replaced, and the image's next version.
+async fn apply_change(
+    tx: &mut Tx,
+    write: &ReviewWrite<'_>,
+    holder: &str,
+    target: &ReviewTarget,
+) -> Result<i64> {
+    let before = current_of(tx, write.dataset, write.image, target).await?;
+    set_target(tx, write.dataset, write.image, target).await?;
+    // A new change clears what redo could have brought back.
+    sqlx::query(
+        "UPDATE review_events SET undone = 2 WHERE dataset_id = $1 AND image_id = $2 \
+         AND undone = 1",
+    )
+    .bind(write.dataset)
+    .bind(write.image)
+    .execute(&mut **tx)
+    .await?;
+    let version = bump_version(tx, write).await?;
+    let (annotation_id, action) = match target {
+        ReviewTarget::Box {
+            annotation_id,
+            after,
+        } => (Some(*annotation_id), after.status.clone()),
+        ReviewTarget::Image { discarded } => (
+            None,
+            if discarded.is_some() {
+                "discard".to_string()
+            } else {
+                "restore".to_string()
+            },
+        ),
+    };
+    let after = target_json(target)?;
+    record_event(
+        tx,
+        write,
+        holder,
+        annotation_id,
+        &action,
+        before.as_deref(),
+        Some(&after),
+        version,
+        None,
+    )
+    .await?;
+    Ok(version)
 }
 
 /// The events undo and redo act on: changes, not undos or redos themselves.
@@ -402,52 +461,46 @@ impl Review for SqlStore {
 
     async fn change_review(&self, write: &ReviewWrite<'_>, target: &ReviewTarget) -> Result<i64> {
         let mut tx = self.begin_write().await?;
-        check_lease(&mut tx, write).await?;
-        let before = current_of(&mut tx, write.dataset, write.image, target).await?;
-        set_target(&mut tx, write.dataset, write.image, target).await?;
-        // A new change clears what redo could have brought back.
-        sqlx::query(
-            "UPDATE review_events SET undone = 2 WHERE dataset_id = $1 AND image_id = $2 \
-             AND undone = 1",
-        )
+        let holder = check_lease(&mut tx, self.backend, write).await?;
+        let version = apply_change(&mut tx, write, &holder, target).await?;
+        tx.commit().await?;
+        Ok(version)
+    }
+
+    async fn change_box(
+        &self,
+        write: &ReviewWrite<'_>,
+        annotation_id: i64,
+        build: &BoxChange<'_>,
+    ) -> Result<i64> {
+        let mut tx = self.begin_write().await?;
+        let holder = check_lease(&mut tx, self.backend, write).await?;
+        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {BOX_COLUMNS} FROM review_boxes WHERE dataset_id = $1 AND image_id = $2 \
+             AND annotation_id = $3"
+        )))
         .bind(write.dataset)
         .bind(write.image)
-        .execute(&mut *tx)
-        .await?;
-        let version = bump_version(&mut tx, write).await?;
-        let (annotation_id, action) = match target {
-            ReviewTarget::Box {
-                annotation_id,
-                after,
-            } => (Some(*annotation_id), after.status.clone()),
-            ReviewTarget::Image { discarded } => (
-                None,
-                if discarded.is_some() {
-                    "discard".to_string()
-                } else {
-                    "restore".to_string()
-                },
-            ),
-        };
-        let after = target_json(target)?;
-        record_event(
-            &mut tx,
-            write,
+        .bind(annotation_id)
+        .fetch_optional(&mut *tx)
+        .await?
+        .ok_or(StoreError::NotFound {
+            what: "annotation in this image's review",
+            id: annotation_id,
+        })?;
+        let after = build(&box_row(&row)?, &holder)?;
+        let target = ReviewTarget::Box {
             annotation_id,
-            &action,
-            before.as_deref(),
-            Some(&after),
-            version,
-            None,
-        )
-        .await?;
+            after,
+        };
+        let version = apply_change(&mut tx, write, &holder, &target).await?;
         tx.commit().await?;
         Ok(version)
     }
 
     async fn undo_review(&self, write: &ReviewWrite<'_>, redo: bool) -> Result<i64> {
         let mut tx = self.begin_write().await?;
-        check_lease(&mut tx, write).await?;
+        let holder = check_lease(&mut tx, self.backend, write).await?;
         // Undone changes are a suffix of the history: redo takes its first, undo the last in force.
         let (want, order) = if redo { (1, "ASC") } else { (0, "DESC") };
         let row = sqlx::query(sqlx::AssertSqlSafe(format!(
@@ -495,6 +548,7 @@ impl Review for SqlStore {
         record_event(
             &mut tx,
             write,
+            &holder,
             annotation_id,
             if redo { "redo" } else { "undo" },
             now_is.as_deref(),
@@ -509,7 +563,7 @@ impl Review for SqlStore {
 
     async fn submit_review(&self, write: &ReviewWrite<'_>, time_ms: i64) -> Result<()> {
         let mut tx = self.begin_write().await?;
-        check_lease(&mut tx, write).await?;
+        check_lease(&mut tx, self.backend, write).await?;
         sqlx::query(
             "UPDATE review_images SET state = 'done', lease_token = NULL, lease_expires_ms = NULL, \
              time_ms = time_ms + $1, version = version + 1 WHERE dataset_id = $2 AND image_id = $3",

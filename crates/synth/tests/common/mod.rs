@@ -6,15 +6,10 @@ use std::collections::BTreeMap;
 use la3d_synth::scene::CameraModel;
 use la3d_synth::{cameras_from_oracle_json, generate, Profile, SynthOptions};
 
-/// COCO3D val's 2,010 cameras from the shared reference data (`LA3D_SHARED_DATA`, else
-/// `../shared/data` beside the repository).
+/// COCO3D val's 2,010 cameras from the repository's reference data (`testdata/`).
 pub fn cameras() -> Vec<CameraModel> {
-    let path = std::env::var_os("LA3D_SHARED_DATA")
-        .map_or_else(
-            || std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data"),
-            std::path::PathBuf::from,
-        )
-        .join("coco3d_val_oracle2d.json");
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../testdata/coco3d_val_oracle2d.json");
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let c = cameras_from_oracle_json(&serde_json::from_str(&text).unwrap());
     assert_eq!(c.len(), 2010);
