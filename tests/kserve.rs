@@ -8,13 +8,13 @@
 //! `scripts/test` makes at `.cache/venv-kserve`. Without one the test fails saying so,
 //! unless `LA3D_SKIP_KSERVE=1`.
 
-use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Command, Stdio};
+use std::time::Duration;
 
 use la3d_models::remote::{RemoteConfig, RemoteModel};
 use la3d_models::RelativeGeometryModel;
+use la3d_testkit::process::{free_port, wait_ready, Proc};
 use serde_json::Value;
 
 fn repo() -> PathBuf {
@@ -37,49 +37,6 @@ fn kserve_python() -> Option<PathBuf> {
          LA3D_SKIP_KSERVE=1 to skip)",
         python.display()
     );
-}
-
-/// The server process, killed when the test ends however it ends.
-struct Server(Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn get_status(port: u16, path: &str) -> Option<u16> {
-    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
-    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
-    )
-    .ok()?;
-    let mut text = String::new();
-    s.read_to_string(&mut text).ok()?;
-    text.split_whitespace().nth(1)?.parse().ok()
-}
-
-/// The synthetic dataset with its images as PNG (lossless: the server's decoder and la3d's
-/// see the same pixels, which is how the server finds the image a request is about).
-fn png_dataset(dir: &Path) {
-    la3d_testkit::synth_into(dir, 3, 5, la3d_synth::Profile::Realistic);
-    let path = dir.join("instances.json");
-    let mut coco: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
-    for image in coco["images"].as_array_mut().unwrap() {
-        let name = image["file_name"].as_str().unwrap().to_string();
-        let png = Path::new(&name).with_extension("png");
-        let jpg = dir.join("images").join(&name);
-        image::open(&jpg)
-            .unwrap()
-            .save(dir.join("images").join(&png))
-            .unwrap();
-        std::fs::remove_file(jpg).unwrap();
-        image["file_name"] = Value::String(png.display().to_string());
-    }
-    std::fs::write(path, serde_json::to_vec(&coco).unwrap()).unwrap();
 }
 
 /// `la3d label` on the dataset's COCO file with its artifacts, and `args` besides.
@@ -143,14 +100,10 @@ fn label_with_models_behind_a_real_kserve_server_gives_the_artifacts_boxes() {
         return;
     };
     let dir = la3d_testkit::temp_dir("kserve");
-    png_dataset(&dir);
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    la3d_testkit::png_dataset(&dir, 3, 5);
+    let port = free_port();
     let log = std::fs::File::create(dir.join("server.log")).unwrap();
-    let _server = Server(
+    let mut server = Proc(
         Command::new(python)
             .arg(repo().join("scripts/kserve_artifacts.py"))
             .arg("--images")
@@ -165,15 +118,13 @@ fn label_with_models_behind_a_real_kserve_server_gives_the_artifacts_boxes() {
             .spawn()
             .unwrap(),
     );
-    let started = Instant::now();
-    while get_status(port, "/v2/health/ready") != Some(200) {
-        assert!(
-            started.elapsed() < Duration::from_secs(120),
-            "KServe did not come up: {}",
-            std::fs::read_to_string(dir.join("server.log")).unwrap_or_default()
-        );
-        std::thread::sleep(Duration::from_millis(250));
-    }
+    wait_ready(
+        &mut server,
+        port,
+        "/v2/health/ready",
+        Duration::from_secs(120),
+        &dir.join("server.log"),
+    );
     let reference = corners_by_id(&label(&dir, "artifacts.json", None));
     assert!(reference.len() >= 3, "{reference:?}");
     let section = |name: &str, model: &str, binary: bool| {

@@ -151,3 +151,26 @@ fn onnx_test_models(root: &Path, python: &Path) -> PathBuf {
     }
     models
 }
+
+/// A synthetic dataset of `images` images with its photos as PNG (lossless: a model
+/// server's decoder and la3d's see the same pixels).
+pub fn png_dataset(dir: &Path, images: usize, seed: u64) {
+    synth_into(dir, images, seed, Profile::Realistic);
+    let path = dir.join("instances.json");
+    let read = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut coco: serde_json::Value =
+        serde_json::from_slice(&read).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    for image in coco["images"].as_array_mut().into_iter().flatten() {
+        let name = image["file_name"].as_str().unwrap_or_default().to_string();
+        let png = Path::new(&name).with_extension("png");
+        let jpg = dir.join("images").join(&name);
+        let decoded = image::open(&jpg).unwrap_or_else(|e| panic!("{}: {e}", jpg.display()));
+        decoded
+            .save(dir.join("images").join(&png))
+            .unwrap_or_else(|e| panic!("{}: {e}", png.display()));
+        let _ = std::fs::remove_file(&jpg);
+        image["file_name"] = serde_json::Value::String(png.display().to_string());
+    }
+    let text = serde_json::to_vec(&coco).unwrap_or_default();
+    std::fs::write(&path, text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+}

@@ -1,8 +1,9 @@
 //! Processes a test starts, ended whatever way the test ends: a failing assertion unwinds
 //! through [`Proc`]'s drop, so no coordinator or worker outlives the test that started it.
 
+use std::io::{Read, Write};
 use std::process::{Child, Command};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use la3d_store::{JobKind, NewDataset, NewJob, Queue, SqlStore};
 
@@ -64,5 +65,43 @@ pub async fn hold_job(store: &SqlStore, name: &str, hold: Duration) -> i64 {
     match store.create_dataset(&new, now).await {
         Ok(created) => created.id,
         Err(e) => panic!("creating the hold job {name}: {e}"),
+    }
+}
+
+/// The status of `GET path` on 127.0.0.1:`port`, or `None` when nothing answers.
+pub fn http_status(port: u16, path: &str) -> Option<u16> {
+    let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).ok()?;
+    s.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+    )
+    .ok()?;
+    let mut text = String::new();
+    s.read_to_string(&mut text).ok()?;
+    text.split_whitespace().nth(1)?.parse().ok()
+}
+
+/// Waits until `server` answers 200 at `path` on `port`; panics with its log if it exits
+/// or is not ready within `limit` (a hang detector, not a timing).
+pub fn wait_ready(server: &mut Proc, port: u16, path: &str, limit: Duration, log: &std::path::Path) {
+    let started = Instant::now();
+    while http_status(port, path) != Some(200) {
+        let log = || std::fs::read_to_string(log).unwrap_or_default();
+        if let Ok(Some(status)) = server.0.try_wait() {
+            panic!("the server exited ({status}) before it was ready:\n{}", log());
+        }
+        if started.elapsed() > limit {
+            panic!("the server was not ready within {limit:?}:\n{}", log());
+        }
+        std::thread::sleep(Duration::from_millis(250));
+    }
+}
+
+/// A free port on loopback (bound, then released).
+pub fn free_port() -> u16 {
+    match std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()) {
+        Ok(addr) => addr.port(),
+        Err(e) => panic!("no free port on loopback: {e}"),
     }
 }

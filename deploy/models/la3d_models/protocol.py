@@ -1,0 +1,101 @@
+"""la3d's side of the Open Inference Protocol, on KServe's `Model`: images in as la3d sends
+them (a BYTES tensor of shape [1] holding a PNG, base64 in JSON), tensors out in JSON or in
+the binary tensor data extension, as the request asks; errors with a name la3d records.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import io
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from kserve import InferOutput, InferRequest, InferResponse
+from kserve.errors import InferenceError, InvalidInput
+
+
+def find_input(payload: InferRequest, name: str):
+    for tensor in payload.inputs:
+        if tensor.name == name:
+            return tensor
+    return None
+
+
+def image_input(payload: InferRequest, name: str = "image", mode: str = "RGB") -> np.ndarray:
+    """The PNG (or JPEG) of input `name` as an array [H, W, C] of uint8."""
+    tensor = find_input(payload, name)
+    if tensor is None:
+        raise InvalidInput(f"input `{name}` is missing (a BYTES tensor [1] holding a PNG)")
+    if not tensor.data:
+        raise InvalidInput(f"input `{name}` has no element")
+    value = tensor.data[0]
+    raw = value.encode() if isinstance(value, str) else bytes(value)
+    # A BYTES element sent with content_type base64 reaches the model as its text.
+    if not raw.startswith((b"\x89PNG", b"\xff\xd8")):
+        try:
+            raw = base64.b64decode(raw, validate=True)
+        except (binascii.Error, ValueError) as e:
+            raise InvalidInput(f"input `{name}`: neither an image nor base64 ({e})") from e
+    try:
+        image = Image.open(io.BytesIO(raw))
+        image.load()
+    except (UnidentifiedImageError, OSError) as e:
+        raise InvalidInput(f"input `{name}`: not an image la3d sends (PNG): {e}") from e
+    return np.asarray(image.convert(mode))
+
+
+def float_input(payload: InferRequest, name: str) -> np.ndarray | None:
+    tensor = find_input(payload, name)
+    if tensor is None:
+        return None
+    try:
+        values = np.asarray(tensor.as_numpy(), dtype=np.float64)
+    except (ValueError, TypeError) as e:
+        raise InvalidInput(f"input `{name}`: not numbers ({e})") from e
+    if values.size == 0 or not np.all(np.isfinite(values)):
+        raise InvalidInput(f"input `{name}`: expected finite numbers, got {values.ravel()[:4].tolist()}")
+    return values
+
+
+def requested(payload: InferRequest, default: tuple[str, ...], available: tuple[str, ...]) -> list[str]:
+    """The outputs the request names (all of them known), else `default`."""
+    names = [o.name for o in (payload.request_outputs or [])]
+    if not names:
+        return list(default)
+    unknown = [n for n in names if n not in available]
+    if unknown:
+        raise InvalidInput(f"output(s) {unknown} are not outputs of this model ({list(available)})")
+    return names
+
+
+def tensor_output(name: str, array: np.ndarray, payload: InferRequest) -> InferOutput:
+    if array.dtype == np.bool_:
+        datatype = "BOOL"
+    elif array.dtype == np.float64:
+        datatype = "FP64"
+    else:
+        array = array.astype(np.float32)
+        datatype = "FP32"
+    out = InferOutput(name=name, shape=list(array.shape), datatype=datatype)
+    out.set_data_from_numpy(np.ascontiguousarray(array), binary_data=payload.use_binary_outputs)
+    return out
+
+
+def respond(
+    model_name: str, payload: InferRequest, outputs: list[InferOutput], parameters: dict | None = None
+) -> InferResponse:
+    return InferResponse(
+        response_id=payload.id,
+        model_name=model_name,
+        infer_outputs=outputs,
+        parameters=parameters,
+        use_binary_outputs=payload.use_binary_outputs,
+        requested_outputs=payload.request_outputs,
+    )
+
+
+def model_error(model: str, what: str) -> InferenceError:
+    """A 500 whose text names the model: la3d records it with the object, as final."""
+    return InferenceError(f"model_error: {model}: {what}")

@@ -1,0 +1,227 @@
+//! `la3d label` against la3d's own model servers (`deploy/models`, `python -m la3d_models`):
+//! MoGe-2 built with random weights in its real architecture (the checkpoint written by
+//! `deploy/models/tests/tiny.py`, loaded by MoGe's own `from_pretrained` as a user's
+//! weights are) serves relative geometry and metric depth; the other stages come from the
+//! dataset's artifacts. Boxes from random weights mean nothing (here their point maps give
+//! negative focal lengths and depth the alignment cannot use, which la3d refuses and
+//! records), so what is checked is the flow: every object gets a box or a reason, every
+//! box is finite and in front of the camera, every answer is read as a tensor of the
+//! image's shape, the depth came from the server (its log has the calls), and a model that
+//! answers NaN becomes each affected object's recorded error, not a crash.
+//!
+//! The servers need the Python of `scripts/setup-models` (`LA3D_MODELS_PYTHON`, else
+//! `.cache/venv-models`); without it the test fails saying so, unless
+//! `LA3D_SKIP_MODEL_SERVERS=1`.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use la3d_testkit::process::{free_port, wait_ready, Proc};
+use serde_json::Value;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+fn models_python() -> Option<PathBuf> {
+    let python = std::env::var_os("LA3D_MODELS_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join(".cache/venv-models/bin/python"));
+    if python.is_file() {
+        return Some(python);
+    }
+    if std::env::var("LA3D_SKIP_MODEL_SERVERS").as_deref() == Ok("1") {
+        eprintln!("LA3D_SKIP_MODEL_SERVERS=1: skipping the model servers' test");
+        return None;
+    }
+    panic!(
+        "no Python with the model servers' packages at {} (scripts/setup-models installs \
+         one; set LA3D_MODELS_PYTHON, or LA3D_SKIP_MODEL_SERVERS=1 to skip)",
+        python.display()
+    );
+}
+
+/// `tiny.write_checkpoint`: MoGe's real architecture, random weights (seeded).
+fn checkpoint(python: &Path, path: &Path, seed: u64, poison: bool) {
+    let script = format!(
+        "import sys; sys.path.insert(0, {tests:?}); import tiny; \
+         tiny.write_checkpoint('moge-2', {path:?}, {seed}, poison={poison})",
+        tests = repo().join("deploy/models/tests").display().to_string(),
+        path = path.display().to_string(),
+        poison = if poison { "True" } else { "False" },
+    );
+    let done = Command::new(python).args(["-c", &script]).output().unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+}
+
+fn label(dir: &Path, out: &str, models: &Path) -> (std::process::Output, Option<Value>) {
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["label", "--quiet", "--coco"])
+        .arg(dir.join("instances.json"))
+        .arg("--images")
+        .arg(dir.join("images"))
+        .arg("--artifacts")
+        .arg(dir.join("artifacts"))
+        .arg("--models")
+        .arg(models)
+        .arg("--report")
+        .arg(dir.join(format!("{out}.report.json")))
+        .arg("--out")
+        .arg(dir.join(out))
+        .output()
+        .unwrap();
+    let report = std::fs::read(dir.join(format!("{out}.report.json")))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok());
+    (run, report)
+}
+
+/// `la3d label` with `models`: it succeeds, every object has a box or a reason, every box
+/// is finite and in front of the camera. The number of boxes, and each reason (its code,
+/// or its message when the job failed).
+fn label_and_account(dir: &Path, out: &str, models: &Path, objects: usize) -> (usize, Vec<String>) {
+    let (run, report) = label(dir, out, models);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{out}: {err}");
+    let report = report.unwrap();
+    let labels: Value = serde_json::from_slice(&std::fs::read(dir.join(out)).unwrap()).unwrap();
+    let boxes = labels["annotations"].as_array().unwrap();
+    let unlabelled = report["unlabelled"].as_array().unwrap();
+    assert_eq!(
+        boxes.len() + unlabelled.len(),
+        objects,
+        "{out}: a box or a reason for every object: {report}"
+    );
+    for a in boxes {
+        let centre: Vec<f64> = serde_json::from_value(a["center_cam"].clone()).unwrap();
+        let dims: Vec<f64> = serde_json::from_value(a["dimensions"].clone()).unwrap();
+        assert!(
+            centre.iter().chain(&dims).all(|v| v.is_finite()) && centre[2] > 0.0,
+            "{out}: {a}"
+        );
+    }
+    let reasons = unlabelled
+        .iter()
+        .map(|u| {
+            u["detail"]["message"]
+                .as_str()
+                .or(u["code"].as_str())
+                .unwrap_or_default()
+                .to_string()
+        })
+        .collect();
+    (boxes.len(), reasons)
+}
+
+#[test]
+fn label_runs_on_moge_served_by_la3ds_model_server() {
+    let Some(python) = models_python() else {
+        return;
+    };
+    let dir = la3d_testkit::temp_dir("model-servers");
+    la3d_testkit::png_dataset(&dir, 3, 5);
+    let (good, poisoned) = (dir.join("moge2.pt"), dir.join("poisoned.pt"));
+    checkpoint(&python, &good, 12, false);
+    checkpoint(&python, &poisoned, 13, true);
+    let port = free_port();
+    let mut config = String::new();
+    for (name, capability, weights) in [
+        ("relative", "relative_geometry", &good),
+        ("metric", "metric_depth", &good),
+        ("poisoned", "relative_geometry", &poisoned),
+    ] {
+        config += &format!(
+            "[[models]]\nname = \"{name}\"\narchitecture = \"moge-2\"\ncapability = \
+             \"{capability}\"\nweights = {:?}\n[models.options]\nnum_tokens = 300\n\n",
+            weights.display().to_string()
+        );
+    }
+    std::fs::write(dir.join("servers.toml"), config).unwrap();
+    let log = dir.join("server.log");
+    let mut server = Proc(
+        Command::new(&python)
+            .args(["-m", "la3d_models", "--config"])
+            .arg(dir.join("servers.toml"))
+            .args(["--http-port", &port.to_string()])
+            .current_dir(repo().join("deploy/models"))
+            .stdout(std::fs::File::create(&log).unwrap())
+            .stderr(Stdio::from(std::fs::File::create(dir.join("server.err")).unwrap()))
+            .spawn()
+            .unwrap(),
+    );
+    wait_ready(
+        &mut server,
+        port,
+        "/v2/health/ready",
+        Duration::from_secs(180),
+        &dir.join("server.err"),
+    );
+    let section = |capability: &str, model: &str, binary: bool| {
+        format!(
+            "[{capability}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \
+             \"{model}\"\nretries = 0\nbinary_data = {binary}\n"
+        )
+    };
+    let coco: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("instances.json")).unwrap()).unwrap();
+    let objects = coco["annotations"].as_array().unwrap().len();
+    // Metric depth from the server, the rest from the artifacts: boxes come out.
+    let mut reasons = Vec::new();
+    for binary in [true, false] {
+        let models = dir.join(format!("models-{binary}.toml"));
+        std::fs::write(&models, section("metric_depth", "metric", binary)).unwrap();
+        let (boxes, why) = label_and_account(&dir, &format!("labels-{binary}.json"), &models, objects);
+        println!("metric depth served, binary {binary}: {boxes} boxes, reasons {why:?}");
+        reasons.extend(why);
+    }
+    // Relative geometry from the server too. Random weights may give a point map whose
+    // focal comes out negative: la3d then refuses the answer and says so for each object
+    // of that image, which is what is checked here (the flow, not the quality).
+    let models = dir.join("models-both.toml");
+    std::fs::write(
+        &models,
+        section("relative_geometry", "relative", true) + &section("metric_depth", "metric", true),
+    )
+    .unwrap();
+    let (boxes, why) = label_and_account(&dir, "labels-both.json", &models, objects);
+    println!("relative geometry and metric depth served: {boxes} boxes, reasons {why:?}");
+    reasons.extend(why);
+    // Every answer was read as a tensor of the image's shape (a decoding failure names the
+    // output): what stops an object is la3d's own check of what random weights make.
+    for reason in &reasons {
+        assert!(!reason.contains("output `"), "an answer la3d could not read: {reason}");
+    }
+    let calls = std::fs::read_to_string(&log).unwrap_or_default()
+        + &std::fs::read_to_string(dir.join("server.err")).unwrap_or_default();
+    for model in ["relative", "metric"] {
+        assert!(
+            calls.contains(&format!("/v2/models/{model}/infer")),
+            "the server was asked for {model}: {calls}"
+        );
+    }
+
+    // A model that answers NaN: the server names it, la3d records it with every object of
+    // the images it could not see.
+    let models = dir.join("models-poisoned.toml");
+    std::fs::write(
+        &models,
+        section("relative_geometry", "poisoned", true) + &section("metric_depth", "metric", true),
+    )
+    .unwrap();
+    let (run, report) = label(&dir, "labels-poisoned.json", &models);
+    let err = String::from_utf8_lossy(&run.stderr);
+    let report = report.unwrap_or_default();
+    let text = format!("{err}\n{report}");
+    assert!(
+        text.contains("model_error: poisoned"),
+        "the server's named error reaches the user (exit {:?}): {text}",
+        run.status.code()
+    );
+    println!("a model answering NaN: exit {:?}", run.status.code());
+    server.terminate();
+}
