@@ -150,7 +150,9 @@ fn label_runs_on_moge_served_by_la3ds_model_server() {
             .args(["--http-port", &port.to_string()])
             .current_dir(repo().join("deploy/models"))
             .stdout(std::fs::File::create(&log).unwrap())
-            .stderr(Stdio::from(std::fs::File::create(dir.join("server.err")).unwrap()))
+            .stderr(Stdio::from(
+                std::fs::File::create(dir.join("server.err")).unwrap(),
+            ))
             .spawn()
             .unwrap(),
     );
@@ -175,7 +177,8 @@ fn label_runs_on_moge_served_by_la3ds_model_server() {
     for binary in [true, false] {
         let models = dir.join(format!("models-{binary}.toml"));
         std::fs::write(&models, section("metric_depth", "metric", binary)).unwrap();
-        let (boxes, why) = label_and_account(&dir, &format!("labels-{binary}.json"), &models, objects);
+        let (boxes, why) =
+            label_and_account(&dir, &format!("labels-{binary}.json"), &models, objects);
         println!("metric depth served, binary {binary}: {boxes} boxes, reasons {why:?}");
         reasons.extend(why);
     }
@@ -194,7 +197,10 @@ fn label_runs_on_moge_served_by_la3ds_model_server() {
     // Every answer was read as a tensor of the image's shape (a decoding failure names the
     // output): what stops an object is la3d's own check of what random weights make.
     for reason in &reasons {
-        assert!(!reason.contains("output `"), "an answer la3d could not read: {reason}");
+        assert!(
+            !reason.contains("output `"),
+            "an answer la3d could not read: {reason}"
+        );
     }
     let calls = std::fs::read_to_string(&log).unwrap_or_default()
         + &std::fs::read_to_string(dir.join("server.err")).unwrap_or_default();

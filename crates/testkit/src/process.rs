@@ -84,12 +84,21 @@ pub fn http_status(port: u16, path: &str) -> Option<u16> {
 
 /// Waits until `server` answers 200 at `path` on `port`; panics with its log if it exits
 /// or is not ready within `limit` (a hang detector, not a timing).
-pub fn wait_ready(server: &mut Proc, port: u16, path: &str, limit: Duration, log: &std::path::Path) {
+pub fn wait_ready(
+    server: &mut Proc,
+    port: u16,
+    path: &str,
+    limit: Duration,
+    log: &std::path::Path,
+) {
     let started = Instant::now();
     while http_status(port, path) != Some(200) {
         let log = || std::fs::read_to_string(log).unwrap_or_default();
         if let Ok(Some(status)) = server.0.try_wait() {
-            panic!("the server exited ({status}) before it was ready:\n{}", log());
+            panic!(
+                "the server exited ({status}) before it was ready:\n{}",
+                log()
+            );
         }
         if started.elapsed() > limit {
             panic!("the server was not ready within {limit:?}:\n{}", log());
