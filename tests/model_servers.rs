@@ -87,7 +87,12 @@ fn label(dir: &Path, out: &str, models: &Path) -> (std::process::Output, Option<
 fn label_and_account(dir: &Path, out: &str, models: &Path, objects: usize) -> (usize, Vec<String>) {
     let (run, report) = label(dir, out, models);
     let err = String::from_utf8_lossy(&run.stderr);
-    assert!(run.status.success(), "{out}: {err}");
+    // A run where every selected object failed on its models exits non-zero and says so;
+    // anything else is a success.
+    assert!(
+        run.status.success() || err.contains("every one failed on the models"),
+        "{out}: {err}"
+    );
     let report = report.unwrap();
     let labels: Value = serde_json::from_slice(&std::fs::read(dir.join(out)).unwrap()).unwrap();
     let boxes = labels["annotations"].as_array().unwrap();
@@ -97,6 +102,7 @@ fn label_and_account(dir: &Path, out: &str, models: &Path, objects: usize) -> (u
         objects,
         "{out}: a box or a reason for every object: {report}"
     );
+    assert_eq!(run.status.success(), !boxes.is_empty(), "{out}: {err}");
     for a in boxes {
         let centre: Vec<f64> = serde_json::from_value(a["center_cam"].clone()).unwrap();
         let dims: Vec<f64> = serde_json::from_value(a["dimensions"].clone()).unwrap();
@@ -222,12 +228,16 @@ fn label_runs_on_moge_served_by_la3ds_model_server() {
     let (run, report) = label(&dir, "labels-poisoned.json", &models);
     let err = String::from_utf8_lossy(&run.stderr);
     let report = report.unwrap_or_default();
-    let text = format!("{err}\n{report}");
+    // Every selected object failed on its models: the run says so and exits non-zero
+    // (before, a run whose scenes all died on their models exited 0).
+    assert!(!run.status.success(), "{err}");
     assert!(
-        text.contains("model_error: poisoned"),
-        "the server's named error reaches the user (exit {:?}): {text}",
-        run.status.code()
+        err.contains("every one failed on the models") && err.contains("model_error: poisoned"),
+        "the server's named error reaches the user: {err}"
     );
-    println!("a model answering NaN: exit {:?}", run.status.code());
+    assert!(
+        report.to_string().contains("model_error: poisoned"),
+        "{report}"
+    );
     server.terminate();
 }

@@ -627,10 +627,12 @@ fn all_failed_on_models(
 ) -> Option<String> {
     // A stage past its time limit is, in practice, a model that did not answer in time.
     let models_codes = ["model_error", "unknown_models", "timed_out"];
+    // An object whose scene died is `scene_failed`; the scene's own code is beside it, so a
+    // scene that died of something else than its models still keeps the rule false.
     let dead_on_models = progress
         .failed
         .keys()
-        .all(|c| models_codes.contains(&c.as_str()));
+        .all(|c| models_codes.contains(&c.as_str()) || c == "scene_failed");
     let no_box_on_models = progress
         .no_box
         .keys()

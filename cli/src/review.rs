@@ -648,9 +648,15 @@ async fn import_folder(
         };
         held = client.change_review(dataset, image, &body).await?;
     }
-    let time_ms = meta
-        .duration_seconds
-        .map_or(0, |s| (s * 1e3).round().min(i64::MAX as f64) as i64);
+    let time_ms = meta.duration_seconds.map_or(0, |s| {
+        // The tool's clock, bounded as the API bounds one submit (a day); NaN is 0.
+        let ms = (s * 1e3).round();
+        if ms.is_nan() {
+            0
+        } else {
+            ms.clamp(0.0, la3d_api::MAX_REVIEW_TIME_MS as f64) as i64
+        }
+    });
     client
         .submit_review(
             dataset,

@@ -69,6 +69,13 @@ pub struct CameraBox {
     pub r_cam: [[f64; 3]; 3],
 }
 
+/// The longest name (a dataset's, an annotator's, a worker's id), in characters.
+pub const MAX_NAME_CHARS: usize = 200;
+/// The longest free text (a reject's note), in characters.
+pub const MAX_TEXT_CHARS: usize = 500;
+/// The longest time one submit may count for its image: a day, in milliseconds.
+pub const MAX_REVIEW_TIME_MS: i64 = 86_400_000;
+
 /// What a box can be: an object a photo shows, in metres. Wider than any COCO object (an
 /// airliner is 80 m long, a train seen whole a few hundred) and than any depth a
 /// monocular estimate gives, narrow enough that every field derived from the box (its
@@ -154,7 +161,7 @@ pub enum ReviewChange {
     Reject {
         annotation_id: i64,
         reason: RejectReason,
-        /// Free text, for `other` above all.
+        /// Free text, for `other` above all. At most 500 characters, no NUL.
         #[serde(default)]
         text: Option<String>,
     },
@@ -178,7 +185,7 @@ pub enum ReviewChange {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ReviewClaimBody {
-    /// Who is reviewing (recorded with every change).
+    /// Who is reviewing (recorded with every change). At most 200 characters, no NUL.
     pub annotator: String,
     #[serde(default)]
     pub order: ReviewOrder,
@@ -211,7 +218,7 @@ pub struct ReviewChangeBody {
 pub struct ReviewSubmitBody {
     pub token: String,
     pub version: i64,
-    /// Time the annotator spent on the image, milliseconds.
+    /// Time the annotator spent on the image, milliseconds: from 0 to a day.
     #[serde(default)]
     pub time_ms: i64,
 }

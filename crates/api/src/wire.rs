@@ -12,7 +12,8 @@ use crate::{ErrorDetail, JobKind, JobSuccess};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct SubmitDataset {
-    /// Submitting the same name again returns the existing dataset.
+    /// Submitting the same name again returns the existing dataset. At most 200
+    /// characters, no NUL.
     pub name: String,
     /// COCO instances JSON: a path (or `file://` URI) under one of the coordinator's data
     /// roots, readable by the workers at the same path.
@@ -247,7 +248,7 @@ pub struct Changed {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ClaimBody {
-    /// Unique per worker process start.
+    /// Unique per worker process start. At most 200 characters, no NUL.
     pub worker: String,
     pub kinds: Vec<JobKind>,
     /// Free slots: at most this many jobs are leased.

@@ -15,6 +15,14 @@ def build(spec):
         from .moge import MoGeServed
 
         return MoGeServed(spec)
+    if spec.architecture == "depth-pro":
+        from .depth_pro import DepthProServed
+
+        return DepthProServed(spec)
+    if spec.architecture.startswith("sam-"):
+        from .sam import SamServed
+
+        return SamServed(spec)
     raise config.ConfigError(f"model {spec.name!r}: no server for {spec.architecture}")
 
 

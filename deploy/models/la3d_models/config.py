@@ -36,6 +36,10 @@ ARCHITECTURES: dict[str, tuple[tuple[str, ...], frozenset[str]]] = {
         ("relative_geometry", "metric_depth"),
         frozenset({"resolution_level", "num_tokens", "use_fp16"}),
     ),
+    "depth-pro": (("metric_depth",), frozenset()),
+    "sam-vit-b": (("segmentation",), frozenset()),
+    "sam-vit-l": (("segmentation",), frozenset()),
+    "sam-vit-h": (("segmentation",), frozenset()),
 }
 
 
@@ -56,6 +60,7 @@ class ServerConfig:
 
 
 def _looks_like_path(weights: str) -> bool:
+    """A local checkpoint (file or folder) rather than a hub id (`owner/name`)."""
     return weights.startswith(("/", ".", "~")) or weights.endswith((".pt", ".pth", ".safetensors"))
 
 
@@ -104,8 +109,8 @@ def parse(text: str, source: str = "models.toml") -> ServerConfig:
         weights = entry["weights"]
         if _looks_like_path(weights):
             path = Path(weights).expanduser()
-            if not path.is_file():
-                raise ConfigError(f"{where}: weights {weights!r}: no such file")
+            if not path.exists():
+                raise ConfigError(f"{where}: weights {weights!r}: no such file or folder")
             weights = str(path)
         if any(m.name == entry["name"] for m in models):
             raise ConfigError(f"{where}: a second model of that name")

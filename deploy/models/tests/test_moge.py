@@ -7,67 +7,21 @@ the model's name; a model that answers NaN is a named error."""
 
 from __future__ import annotations
 
-import base64
-import io
-import json
 import math
-import os
-import socket
-import subprocess
-import sys
-import time
 import urllib.error
 import urllib.request
+import json
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from PIL import Image
 
 import tiny
+from serving import image_tensor, infer as infer_raw, photo, run_module, server as serve, write_config
 
-HERE = Path(__file__).resolve().parent
-REPO = HERE.parents[2]
-PHOTO = REPO / "testdata" / "coco_examples" / "000000044260.jpg"
 TOKENS = 300
-
-
-def photo(width: int, height: int) -> np.ndarray:
-    return np.asarray(Image.open(PHOTO).convert("RGB").resize((width, height), Image.BILINEAR))
-
-
-def png_b64(rgb: np.ndarray) -> str:
-    buffer = io.BytesIO()
-    Image.fromarray(rgb).save(buffer, format="PNG")
-    return base64.b64encode(buffer.getvalue()).decode()
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def write_config(path: Path, models: list[dict], port: int = 8080) -> None:
-    lines = [f"[server]\nhttp_port = {port}\n"]
-    for m in models:
-        lines.append("[[models]]")
-        for key in ("name", "architecture", "capability", "weights", "device"):
-            if key in m:
-                lines.append(f"{key} = {json.dumps(m[key])}")
-        lines.append("[models.options]")
-        lines.append(f"num_tokens = {TOKENS}")
-        lines.append("")
-    path.write_text("\n".join(lines))
-
-
-def run_module(config: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "la3d_models", "--config", str(config), *extra],
-        cwd=HERE.parent, capture_output=True, text=True, timeout=timeout,
-    )
+OPTIONS = {"num_tokens": TOKENS}
 
 
 @pytest.fixture(scope="module")
@@ -83,57 +37,22 @@ def weights(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(weights, tmp_path_factory):
-    port = free_port()
-    config = tmp_path_factory.mktemp("config") / "models.toml"
-    write_config(config, [
-        {"name": "relative2", "architecture": "moge-2", "weights": str(weights["moge-2"])},
-        {"name": "metric2", "architecture": "moge-2", "capability": "metric_depth", "weights": str(weights["moge-2"])},
-        {"name": "relative1", "architecture": "moge-1", "weights": str(weights["moge-1"])},
-        {"name": "poisoned", "architecture": "moge-2", "weights": str(weights["poisoned"])},
-    ], port)
-    log = open(config.with_suffix(".log"), "w")
-    process = subprocess.Popen([sys.executable, "-m", "la3d_models", "--config", str(config)],
-                               cwd=HERE.parent, stdout=log, stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    started = time.monotonic()
-    try:
-        while True:
-            assert process.poll() is None, open(config.with_suffix(".log")).read()
-            try:
-                if urllib.request.urlopen(f"{base}/v2/health/ready", timeout=2).status == 200:
-                    break
-            except (urllib.error.URLError, ConnectionError):
-                pass
-            assert time.monotonic() - started < 180, "the model server did not come up"
-            time.sleep(0.25)
+    models = [
+        {"name": "relative2", "architecture": "moge-2", "weights": str(weights["moge-2"]), "options": OPTIONS},
+        {"name": "metric2", "architecture": "moge-2", "capability": "metric_depth",
+         "weights": str(weights["moge-2"]), "options": OPTIONS},
+        {"name": "relative1", "architecture": "moge-1", "weights": str(weights["moge-1"]), "options": OPTIONS},
+        {"name": "poisoned", "architecture": "moge-2", "weights": str(weights["poisoned"]), "options": OPTIONS},
+    ]
+    with serve(models, tmp_path_factory.mktemp("moge-server")) as base:
         yield base
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            process.kill()
 
 
 def infer(base: str, model: str, rgb: np.ndarray, outputs=(), focal_px=None):
-    """A request as la3d's remote backend sends it (JSON answer), and the answer's tensors."""
-    inputs = [{"name": "image", "shape": [1], "datatype": "BYTES", "data": [png_b64(rgb)],
-               "parameters": {"content_type": "base64"}}]
+    inputs = [image_tensor(rgb)]
     if focal_px is not None:
         inputs.append({"name": "focal_px", "shape": [1], "datatype": "FP32", "data": [focal_px]})
-    body = {"id": "t", "inputs": inputs}
-    if outputs:
-        body["outputs"] = [{"name": n} for n in outputs]
-    request = urllib.request.Request(f"{base}/v2/models/{model}/infer", data=json.dumps(body).encode(),
-                                     headers={"Content-Type": "application/json"})
-    with urllib.request.urlopen(request, timeout=120) as r:
-        answer = json.load(r)
-    tensors = {}
-    for o in answer["outputs"]:
-        data = [np.nan if v is None else v for v in o["data"]]
-        dtype = bool if o["datatype"] == "BOOL" else np.float64
-        tensors[o["name"]] = np.array(data, dtype=dtype).reshape(o["shape"])
-    return tensors, answer
+    return infer_raw(base, model, inputs, outputs)
 
 
 def reference(weights: Path, architecture: str, rgb: np.ndarray, fov_x=None) -> dict:
@@ -224,7 +143,8 @@ def test_a_bad_image_is_refused_as_bad_input(server):
 
 def test_weights_that_do_not_exist_stop_the_start(tmp_path):
     config = tmp_path / "models.toml"
-    write_config(config, [{"name": "depth", "architecture": "moge-2", "weights": str(tmp_path / "missing.pt")}])
+    write_config(config, [{"name": "depth", "architecture": "moge-2", "weights": str(tmp_path / "missing.pt"),
+                           "options": OPTIONS}])
     done = run_module(config, "--check")
     assert done.returncode == 2, done
     assert "model 'depth'" in done.stderr and "missing.pt" in done.stderr and "no such file" in done.stderr
@@ -234,7 +154,7 @@ def test_weights_that_are_not_a_checkpoint_stop_the_start(tmp_path):
     bad = tmp_path / "broken.pt"
     bad.write_bytes(b"not a checkpoint")
     config = tmp_path / "models.toml"
-    write_config(config, [{"name": "depth", "architecture": "moge-1", "weights": str(bad)}])
+    write_config(config, [{"name": "depth", "architecture": "moge-1", "weights": str(bad), "options": OPTIONS}])
     done = run_module(config, "--check")
     assert done.returncode == 3, done
     assert "model 'depth' (moge-1, weights" in done.stderr and "cannot load" in done.stderr, done.stderr

@@ -68,3 +68,31 @@ def write_checkpoint(architecture: str, path: str, seed: int, poison: bool = Fal
     if poison:
         state = {k: torch.full_like(v, float("nan")) if v.is_floating_point() else v for k, v in state.items()}
     torch.save({"model_config": config, "model": state}, path)
+
+
+def write_sam_checkpoint(path: str, seed: int) -> None:
+    """SAM ViT-B (the smallest of the paper's three) with random weights, as the state dict
+    `sam_model_registry` loads from a `.pth`."""
+    from segment_anything import build_sam_vit_b
+
+    torch.manual_seed(seed)
+    torch.save(build_sam_vit_b(checkpoint=None).state_dict(), path)
+
+
+def write_depth_pro(folder: str, seed: int) -> None:
+    """Depth Pro's architecture (patch, image and field-of-view encoders, each a DINOv2)
+    made small: 64-pixel patches of 16, 32-wide encoders of 4 layers; 0.5 M parameters.
+    Written with `save_pretrained`, the model and its image processor (256 x 256 input,
+    four times the patch as Depth Pro's 1536 is of its 384)."""
+    from transformers import DepthProConfig, DepthProForDepthEstimation, DepthProImageProcessor
+
+    torch.manual_seed(seed)
+    encoder = dict(model_type="dinov2", hidden_size=32, num_hidden_layers=4, num_attention_heads=2,
+                   patch_size=16, image_size=64, intermediate_size=64)
+    config = DepthProConfig(
+        patch_size=64, fusion_hidden_size=32, intermediate_hook_ids=[3, 1], intermediate_feature_dims=[32, 32],
+        scaled_images_feature_dims=[32, 32, 16], use_fov_model=True,
+        image_model_config=dict(encoder), patch_model_config=dict(encoder), fov_model_config=dict(encoder),
+    )
+    DepthProForDepthEstimation(config).eval().save_pretrained(folder)
+    DepthProImageProcessor(size={"height": 256, "width": 256}).save_pretrained(folder)

@@ -331,6 +331,7 @@ pub async fn submit(
     State(state): State<SharedState>,
     ApiJson(body): ApiJson<SubmitDataset>,
 ) -> Result<Response, ApiError> {
+    crate::check_text("name", &body.name, la3d_api::MAX_NAME_CHARS, true)?;
     let existing = state.store.dataset_named(&body.name).await?;
     let (id, created) = match existing {
         Some(d) => (d.id, false),
@@ -601,11 +602,7 @@ pub async fn claim(
     State(state): State<SharedState>,
     ApiJson(body): ApiJson<ClaimBody>,
 ) -> Result<Json<Claimed>, ApiError> {
-    if body.worker.is_empty() {
-        return Err(ApiError::bad_request(
-            "field `worker`: must not be empty".into(),
-        ));
-    }
+    crate::check_text("worker", &body.worker, la3d_api::MAX_NAME_CHARS, true)?;
     let jobs = state
         .store
         .claim(&ClaimRequest {
@@ -690,8 +687,15 @@ pub async fn complete(
 pub async fn fail(
     State(state): State<SharedState>,
     ApiPath(id): ApiPath<i64>,
-    ApiJson(body): ApiJson<FailBody>,
+    ApiJson(mut body): ApiJson<FailBody>,
 ) -> Result<Json<FailAnswer>, ApiError> {
+    // What went wrong is kept whatever it says: a NUL (which no PostgreSQL text holds)
+    // becomes U+FFFD and the message is cut at 4,000 characters.
+    for text in [&mut body.error.code, &mut body.error.message] {
+        if text.contains('\0') || text.chars().count() > 4000 {
+            *text = text.replace('\0', "\u{fffd}").chars().take(4000).collect();
+        }
+    }
     let outcome = state
         .store
         .fail(

@@ -219,6 +219,29 @@ impl From<StoreError> for ApiError {
     }
 }
 
+/// A text field as every store keeps it: not blank (when `required`), no NUL character
+/// (PostgreSQL's text has none: sent on, it is a store error that clients would retry),
+/// at most `max` characters. Else 400 naming the field.
+pub fn check_text(field: &str, value: &str, max: usize, required: bool) -> Result<(), ApiError> {
+    if required && value.trim().is_empty() {
+        return Err(ApiError::bad_request(format!(
+            "field `{field}`: must not be empty"
+        )));
+    }
+    if value.contains('\0') {
+        return Err(ApiError::bad_request(format!(
+            "field `{field}`: contains a NUL character"
+        )));
+    }
+    let chars = value.chars().count();
+    if chars > max {
+        return Err(ApiError::bad_request(format!(
+            "field `{field}`: {chars} characters, at most {max}"
+        )));
+    }
+    Ok(())
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         // What a client may simply try again: the store away, a slow body, too many at once.

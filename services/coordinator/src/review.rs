@@ -210,11 +210,7 @@ pub async fn claim(
     ApiPath(id): ApiPath<i64>,
     ApiJson(body): ApiJson<ReviewClaimBody>,
 ) -> Result<Json<ReviewClaimed>, ApiError> {
-    if body.annotator.trim().is_empty() {
-        return Err(ApiError::bad_request(
-            "field `annotator`: must not be empty".into(),
-        ));
-    }
+    crate::check_text("annotator", &body.annotator, la3d_api::MAX_NAME_CHARS, true)?;
     let order = match (body.image, body.order) {
         (Some(image), _) => ClaimOrder::Only(image),
         (None, ReviewOrder::Score) => ClaimOrder::Score,
@@ -327,9 +323,7 @@ fn box_after(
                 .unwrap_or_default();
             after.status = status_name(BoxStatus::Rejected).into();
             after.reason = Some(match text.as_deref().map(str::trim) {
-                Some(t) if !t.is_empty() => {
-                    format!("{tag}: {}", t.chars().take(500).collect::<String>())
-                }
+                Some(t) if !t.is_empty() => format!("{tag}: {t}"),
                 _ => tag,
             });
         }
@@ -392,6 +386,12 @@ pub async fn change(
     ApiPath((id, image)): ApiPath<(i64, i64)>,
     ApiJson(body): ApiJson<ReviewChangeBody>,
 ) -> Result<Json<ImageReview>, ApiError> {
+    if let ReviewChange::Reject {
+        text: Some(text), ..
+    } = &body.change
+    {
+        crate::check_text("change.text", text, la3d_api::MAX_TEXT_CHARS, false)?;
+    }
     let write = ReviewWrite {
         dataset: id,
         image,
@@ -508,6 +508,13 @@ pub async fn submit(
         version: body.version,
         now_ms: now_ms(),
     };
+    if !(0..=la3d_api::MAX_REVIEW_TIME_MS).contains(&body.time_ms) {
+        return Err(ApiError::bad_request(format!(
+            "field `time_ms`: {} is not a time from 0 to {} ms (a day)",
+            body.time_ms,
+            la3d_api::MAX_REVIEW_TIME_MS
+        )));
+    }
     state.store.submit_review(&write, body.time_ms).await?;
     Ok(StatusCode::NO_CONTENT)
 }
@@ -528,7 +535,14 @@ pub async fn report(
         category: "all".into(),
         ..CategoryCounts::default()
     };
-    for b in &boxes {
+    // A discarded image's boxes leave the export, so they leave the counts too (its
+    // discard is counted with its reason below).
+    let discarded: std::collections::BTreeSet<i64> = images
+        .iter()
+        .filter(|i| i.discarded.is_some())
+        .map(|i| i.image_id)
+        .collect();
+    for b in boxes.iter().filter(|b| !discarded.contains(&b.image_id)) {
         let c = by
             .entry(b.category_name.clone())
             .or_insert_with(|| CategoryCounts {
@@ -565,8 +579,7 @@ pub async fn report(
     let time_ms: i64 = images
         .iter()
         .filter(|i| i.state == "done")
-        .map(|i| i.time_ms)
-        .sum();
+        .fold(0i64, |sum, i| sum.saturating_add(i.time_ms.max(0)));
     let done_boxes = boxes
         .iter()
         .filter(|b| done.contains(&b.image_id) && b.state.current.is_some())

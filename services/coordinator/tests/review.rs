@@ -994,6 +994,130 @@ async fn boxes_are_bounded_and_the_export_and_report_stay_whole(backend: Backend
     assert_eq!(report.images_done, 1);
 }
 
+/// Hostile text and time, refused with 400 naming the field on both stores (before, a NUL
+/// on PostgreSQL was a 503 `store_unavailable` marked transient, so clients retried bad
+/// input; an 8 MB name was stored with every change; `time_ms` of i64::MAX wrapped the
+/// report's time negative). And a discarded image's boxes leave the report's counts as
+/// they leave the export.
+async fn hostile_text_and_time_are_refused_and_discards_leave_the_counts(backend: Backend) {
+    let Some((app, admin, id, dir)) = labelled(backend, Config::default()).await else {
+        return;
+    };
+    admin.open_review(id).await.unwrap();
+    let alice = Client::new(&app.base, Some(ANNOTATOR.into())).unwrap();
+    let claim = |who: String| ReviewClaimBody {
+        annotator: who,
+        order: ReviewOrder::Image,
+        image: None,
+    };
+    for (who, why) in [
+        ("a\0b".to_string(), "NUL"),
+        ("x".repeat(la3d_api::MAX_NAME_CHARS + 1), "at most 200"),
+        ("  ".to_string(), "must not be empty"),
+    ] {
+        let e = alice.claim_review(id, &claim(who)).await.unwrap_err();
+        assert_eq!(e.status(), Some(400), "{e}");
+        assert!(
+            e.to_string().contains("annotator") && e.to_string().contains(why),
+            "{e}"
+        );
+    }
+    let submitted = admin
+        .submit(&SubmitDataset::new(
+            "bad\0name",
+            dir.join("instances.json").display().to_string(),
+            dir.join("images").display().to_string(),
+        ))
+        .await
+        .unwrap_err();
+    assert_eq!(submitted.status(), Some(400), "{submitted}");
+    let worker = Client::new(&app.base, Some(WORKER.into())).unwrap();
+    let e = worker
+        .claim(&la3d_api::ClaimBody {
+            worker: "w\0".into(),
+            kinds: vec![la3d_api::JobKind::Object],
+            max: 1,
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.status(), Some(400), "{e}");
+
+    let mut image = claim_by_image_id(&alice, id, "alice").await.unwrap();
+    let token = image.lease_token.clone().unwrap();
+    let target = image.boxes[0].annotation_id;
+    for text in [
+        "no\0te".to_string(),
+        "y".repeat(la3d_api::MAX_TEXT_CHARS + 1),
+    ] {
+        let e = change(
+            &alice,
+            id,
+            &image,
+            &token,
+            ReviewChange::Reject {
+                annotation_id: target,
+                reason: RejectReason::Other,
+                text: Some(text),
+            },
+        )
+        .await
+        .unwrap_err();
+        assert_eq!(e.status(), Some(400), "{e}");
+        assert!(e.to_string().contains("change.text"), "{e}");
+    }
+    let submit = |version: i64, time_ms: i64| ReviewSubmitBody {
+        token: token.clone(),
+        version,
+        time_ms,
+    };
+    for time_ms in [i64::MAX, -1, la3d_api::MAX_REVIEW_TIME_MS + 1] {
+        let e = alice
+            .submit_review(id, image.image_id, &submit(image.version, time_ms))
+            .await
+            .unwrap_err();
+        assert_eq!(e.status(), Some(400), "{time_ms}: {e}");
+        assert!(e.to_string().contains("time_ms"), "{e}");
+    }
+    // Discard the image, submit it at the longest time allowed; the report leaves its
+    // boxes out of the counts and its time stays what was sent.
+    let boxes_here = image.boxes.len() as i64;
+    image = change(
+        &alice,
+        id,
+        &image,
+        &token,
+        ReviewChange::Discard {
+            reason: DiscardReason::WrongGeometry,
+        },
+    )
+    .await
+    .unwrap();
+    alice
+        .submit_review(
+            id,
+            image.image_id,
+            &submit(image.version, la3d_api::MAX_REVIEW_TIME_MS),
+        )
+        .await
+        .unwrap();
+    let report = alice.review_report(id).await.unwrap();
+    let all = report.boxes.last().unwrap();
+    let counted =
+        all.pseudo + all.accepted + all.refined + all.rejected + all.added + all.without_box;
+    let everything: i64 = {
+        let mut n = 0;
+        for i in 1..=report.images {
+            if let Ok(r) = alice.review_image(id, i).await {
+                n += r.boxes.len() as i64;
+            }
+        }
+        n
+    };
+    assert_eq!(counted, everything - boxes_here, "{report:?}");
+    assert_eq!(report.time_ms, la3d_api::MAX_REVIEW_TIME_MS);
+    assert_eq!(report.images_discarded, 1);
+}
+
 macro_rules! on_both_backends {
     ($($case:ident),* $(,)?) => {
         mod sqlite {
@@ -1016,6 +1140,7 @@ macro_rules! on_both_backends {
 }
 
 on_both_backends!(
+    hostile_text_and_time_are_refused_and_discards_leave_the_counts,
     an_edit_and_a_reject_sent_at_once_keep_the_edit,
     boxes_are_bounded_and_the_export_and_report_stay_whole,
 );

@@ -564,10 +564,16 @@ impl Review for SqlStore {
     async fn submit_review(&self, write: &ReviewWrite<'_>, time_ms: i64) -> Result<()> {
         let mut tx = self.begin_write().await?;
         check_lease(&mut tx, self.backend, write).await?;
-        sqlx::query(
+        // The image's time saturates (far beyond any review) instead of overflowing.
+        let least = match self.backend {
+            Backend::Postgres => "LEAST",
+            Backend::Sqlite => "MIN",
+        };
+        sqlx::query(sqlx::AssertSqlSafe(format!(
             "UPDATE review_images SET state = 'done', lease_token = NULL, lease_expires_ms = NULL, \
-             time_ms = time_ms + $1, version = version + 1 WHERE dataset_id = $2 AND image_id = $3",
-        )
+             time_ms = {least}(time_ms + $1, 4000000000000000), version = version + 1 \
+             WHERE dataset_id = $2 AND image_id = $3"
+        )))
         .bind(time_ms.max(0))
         .bind(write.dataset)
         .bind(write.image)

@@ -1,0 +1,80 @@
+"""Depth Pro (transformers' `DepthProForDepthEstimation`) behind la3d's `metric_depth`.
+
+The answer is the package's own: `DepthProImageProcessor` on the RGB image, the model, then
+`post_process_depth_estimation(outputs, target_sizes=[(H, W)])`. When la3d knows the focal
+length (`focal_px`), it goes in as the field of view the post-processing turns back into
+that focal (`fov = 2 atan(W / 2f)`), which is how Depth Pro takes a known focal; otherwise
+the model's own field-of-view head gives it. Outputs `depth` FP32 [H, W] (metres) and, on
+request, `focal_px` FP32 [1]. Weights: a folder written by `save_pretrained` (the model and
+its `preprocessor_config.json`) or a hub id (`apple/DepthPro-hf`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+
+import numpy as np
+import torch
+
+from kserve import InferRequest, InferResponse, Model
+
+from . import protocol
+
+
+def load(weights: str, device: str):
+    from transformers import DepthProForDepthEstimation, DepthProImageProcessor
+
+    processor = DepthProImageProcessor.from_pretrained(weights)
+    model = DepthProForDepthEstimation.from_pretrained(weights).to(torch.device(device)).eval()
+    return processor, model
+
+
+def estimate(processor, model, rgb: np.ndarray, focal_px: float | None, device: str):
+    height, width = rgb.shape[:2]
+    inputs = processor(images=rgb, return_tensors="pt").to(torch.device(device))
+    with torch.inference_mode():
+        outputs = model(**inputs)
+    if focal_px is not None:
+        fov = math.degrees(2.0 * math.atan(0.5 * width / focal_px))
+        outputs.field_of_view = torch.full_like(outputs.field_of_view, fov)
+    post = processor.post_process_depth_estimation(outputs, target_sizes=[(height, width)])[0]
+    depth = post["predicted_depth"].detach().float().cpu().numpy()
+    focal = post["focal_length"]
+    return depth, None if focal is None else float(focal)
+
+
+class DepthProServed(Model):
+    def __init__(self, spec):
+        super().__init__(spec.name)
+        self.spec = spec
+        self.processor = None
+        self.model = None
+
+    def load(self) -> bool:
+        self.processor, self.model = load(self.spec.weights, self.spec.device)
+        if not self.model.config.use_fov_model:
+            raise ValueError("this Depth Pro has no field-of-view head (use_fov_model = false)")
+        self.ready = True
+        return self.ready
+
+    async def predict(self, payload: InferRequest, headers=None, response_headers=None) -> InferResponse:
+        rgb = protocol.image_input(payload)
+        focal = protocol.float_input(payload, "focal_px")
+        if focal is not None and (focal.size != 1 or focal[0] <= 0):
+            raise protocol.InvalidInput("input `focal_px`: one positive focal length, pixels")
+        known = None if focal is None else float(focal[0])
+        try:
+            depth, focal_px = await asyncio.to_thread(
+                estimate, self.processor, self.model, rgb, known, self.spec.device
+            )
+        except torch.OutOfMemoryError as e:
+            raise protocol.model_error(self.name, f"out of memory on {self.spec.device}: {e}") from e
+        except (RuntimeError, ValueError) as e:
+            raise protocol.model_error(self.name, f"{type(e).__name__}: {e}") from e
+        if not np.isfinite(depth).any() or focal_px is None or not math.isfinite(focal_px):
+            raise protocol.model_error(self.name, "the depth or the focal came out NaN (are the weights right?)")
+        names = protocol.requested(payload, ("depth",), ("depth", "focal_px"))
+        values = {"depth": depth.astype(np.float32), "focal_px": np.array([focal_px], dtype=np.float32)}
+        outputs = [protocol.tensor_output(n, values[n], payload) for n in names]
+        return protocol.respond(self.name, payload, outputs)
