@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 
 use la3d_api::{Client, DatasetState, SubmitDataset};
 use la3d_store::{JobKind, JobState, Reports, SqlStore};
-use la3d_testkit::process::{hold_job, Proc};
+use la3d_testkit::process::{hold_job, jobs_in, Proc};
 use la3d_testkit::{synth_into, temp_dir};
 use serde_json::Value;
 
@@ -365,18 +365,6 @@ struct Worker {
     id: String,
     out: BufReader<ChildStdout>,
     log: PathBuf,
-}
-
-/// Jobs of `kind` in `state`, over every dataset, as the store has them now.
-async fn jobs_in(store: &SqlStore, kind: JobKind, state: JobState) -> i64 {
-    store
-        .job_counts()
-        .await
-        .unwrap()
-        .iter()
-        .filter(|(k, s, _)| *k == kind && *s == state)
-        .map(|(_, _, n)| n)
-        .sum()
 }
 
 async fn counter(store: &SqlStore, name: &str) -> i64 {

@@ -22,21 +22,12 @@ fn repo() -> PathBuf {
 }
 
 fn kserve_python() -> Option<PathBuf> {
-    let python = std::env::var_os("LA3D_KSERVE_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".cache/venv-kserve/bin/python"));
-    if python.is_file() {
-        return Some(python);
-    }
-    if std::env::var("LA3D_SKIP_KSERVE").as_deref() == Ok("1") {
-        eprintln!("LA3D_SKIP_KSERVE=1: skipping the real KServe test");
-        return None;
-    }
-    panic!(
-        "no Python with kserve at {} (scripts/test installs one; set LA3D_KSERVE_PYTHON, or \
-         LA3D_SKIP_KSERVE=1 to skip)",
-        python.display()
-    );
+    la3d_testkit::process::test_python(
+        "LA3D_KSERVE_PYTHON",
+        "venv-kserve",
+        "LA3D_SKIP_KSERVE",
+        "scripts/test",
+    )
 }
 
 /// `la3d label` on the dataset's COCO file with its artifacts, and `args` besides.

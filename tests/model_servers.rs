@@ -25,21 +25,12 @@ fn repo() -> PathBuf {
 }
 
 fn models_python() -> Option<PathBuf> {
-    let python = std::env::var_os("LA3D_MODELS_PYTHON")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join(".cache/venv-models/bin/python"));
-    if python.is_file() {
-        return Some(python);
-    }
-    if std::env::var("LA3D_SKIP_MODEL_SERVERS").as_deref() == Ok("1") {
-        eprintln!("LA3D_SKIP_MODEL_SERVERS=1: skipping the model servers' test");
-        return None;
-    }
-    panic!(
-        "no Python with the model servers' packages at {} (scripts/setup-models installs \
-         one; set LA3D_MODELS_PYTHON, or LA3D_SKIP_MODEL_SERVERS=1 to skip)",
-        python.display()
-    );
+    la3d_testkit::process::test_python(
+        "LA3D_MODELS_PYTHON",
+        "venv-models",
+        "LA3D_SKIP_MODEL_SERVERS",
+        "scripts/setup-models",
+    )
 }
 
 /// `tiny.write_checkpoint`: MoGe's real architecture, random weights (seeded).

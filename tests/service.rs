@@ -77,14 +77,7 @@ fn worker(base: &str, kinds: &str) -> (Proc, String) {
 
 /// Noop jobs in `state`, over every dataset, as the store has them now.
 async fn noops(store: &SqlStore, state: la3d_store::JobState) -> i64 {
-    store
-        .job_counts()
-        .await
-        .unwrap()
-        .iter()
-        .filter(|(k, s, _)| *k == JobKind::Noop && *s == state)
-        .map(|(_, _, n)| n)
-        .sum()
+    la3d_testkit::process::jobs_in(store, JobKind::Noop, state).await
 }
 
 async fn wait_for<F, Fut>(what: &str, timeout: Duration, mut ready: F)

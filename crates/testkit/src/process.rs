@@ -5,7 +5,7 @@ use std::io::{Read, Write};
 use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
-use la3d_store::{JobKind, NewDataset, NewJob, Queue, SqlStore};
+use la3d_store::{JobKind, JobState, NewDataset, NewJob, Queue, Reports, SqlStore};
 
 /// A child process killed (SIGKILL) and reaped when dropped, unless it has ended already.
 #[derive(Debug)]
@@ -112,5 +112,45 @@ pub fn free_port() -> u16 {
     match std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()) {
         Ok(addr) => addr.port(),
         Err(e) => panic!("no free port on loopback: {e}"),
+    }
+}
+
+/// The Python a test's real server runs on: `$var`, else `.cache/VENV/bin/python` in the
+/// repository (what `scripts/test` installs). Without one the test fails saying how to get
+/// one, unless `$skip` is `1` (then `None`: the test is skipped, and says so).
+pub fn test_python(
+    var: &str,
+    venv: &str,
+    skip: &str,
+    installer: &str,
+) -> Option<std::path::PathBuf> {
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let python = std::env::var_os(var).map_or_else(
+        || repo.join(".cache").join(venv).join("bin/python"),
+        std::path::PathBuf::from,
+    );
+    if python.is_file() {
+        return Some(python);
+    }
+    if std::env::var(skip).as_deref() == Ok("1") {
+        eprintln!("{skip}=1: skipping a test that needs {}", python.display());
+        return None;
+    }
+    panic!(
+        "no Python at {} ({installer} installs one; set {var}, or {skip}=1 to skip)",
+        python.display()
+    );
+}
+
+/// Jobs of `kind` in `state` over every dataset, as the store has them now (not as a
+/// cached progress report has them).
+pub async fn jobs_in(store: &SqlStore, kind: JobKind, state: JobState) -> i64 {
+    match store.job_counts().await {
+        Ok(counts) => counts
+            .iter()
+            .filter(|(k, s, _)| *k == kind && *s == state)
+            .map(|(_, _, n)| n)
+            .sum(),
+        Err(e) => panic!("reading the store's job counts: {e}"),
     }
 }
