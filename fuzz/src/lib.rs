@@ -102,7 +102,7 @@ pub fn oip_answer(data: &[u8]) {
 }
 
 /// An annotator's change to an image under review (`POST .../review/images/{image}/changes`),
-/// and a box it carries checked and edited the ways the page edits one: the first byte
+/// and a box it carries bounded (`within_limits`), checked and edited the ways the page edits one: the first byte
 /// picks the edit, the next eight give its amount.
 pub fn review_change(data: &[u8]) {
     use la3d_geometry::box_edit::{apply, fit_to_points, Anchor, BoxEdit, LocalAxis};
@@ -117,6 +117,8 @@ pub fn review_change(data: &[u8]) {
     else {
         return;
     };
+    // The coordinator's bound on a person's box comes first (a box beyond it is refused).
+    let _ = new_box.within_limits();
     let Ok(b) = la3d_geometry::Box3D::from_omni3d(
         new_box.center_cam,
         new_box.dimensions,

@@ -60,7 +60,7 @@ class ServerConfig:
 
 
 def _looks_like_path(weights: str) -> bool:
-    """A local checkpoint (file or folder) rather than a hub id (`owner/name`)."""
+    """Meant as a local checkpoint even where none exists (so a typo is not sent to the hub)."""
     return weights.startswith(("/", ".", "~")) or weights.endswith((".pt", ".pth", ".safetensors"))
 
 
@@ -107,11 +107,11 @@ def parse(text: str, source: str = "models.toml") -> ServerConfig:
         if not isinstance(device, str) or not (device == "cpu" or device.startswith("cuda")):
             raise ConfigError(f"{where}: device {device!r} is not cpu or cuda[:N]")
         weights = entry["weights"]
-        if _looks_like_path(weights):
-            path = Path(weights).expanduser()
-            if not path.exists():
-                raise ConfigError(f"{where}: weights {weights!r}: no such file or folder")
+        path = Path(weights).expanduser()
+        if path.exists():
             weights = str(path)
+        elif _looks_like_path(weights):
+            raise ConfigError(f"{where}: weights {weights!r}: no such file or folder")
         if any(m.name == entry["name"] for m in models):
             raise ConfigError(f"{where}: a second model of that name")
         models.append(ModelSpec(entry["name"], arch, capability, weights, device, dict(options)))
