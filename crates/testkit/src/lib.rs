@@ -21,8 +21,11 @@ pub fn cameras_file() -> PathBuf {
     test_data().join("coco3d_val_oracle2d.json")
 }
 
-/// A new, empty folder under the system's temporary folder, canonical.
-pub fn temp_dir(tag: &str) -> PathBuf {
+/// A new, empty folder under the system's temporary folder, canonical, removed when the guard
+/// drops. A failing test keeps it (and says where) so that its files can be read; a passing
+/// one leaves nothing behind, since a full run writes gigabytes of datasets and checkpoints
+/// and a CI machine's disk is not ours to fill.
+pub fn temp_dir(tag: &str) -> TempDir {
     static NEXT: AtomicU64 = AtomicU64::new(0);
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
@@ -33,8 +36,52 @@ pub fn temp_dir(tag: &str) -> PathBuf {
         NEXT.fetch_add(1, Ordering::Relaxed)
     ));
     std::fs::create_dir_all(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
-    dir.canonicalize()
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+    let path = dir
+        .canonicalize()
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    TempDir { path }
+}
+
+/// A folder from [`temp_dir`]; it derefs to its path.
+#[derive(Debug)]
+pub struct TempDir {
+    path: PathBuf,
+}
+
+impl TempDir {
+    /// The folder.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for TempDir {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for TempDir {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.path.as_os_str()
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("kept for the failed test: {}", self.path.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
 }
 
 /// Writes a synthetic dataset (`la3d synth`'s files) into `dir`.

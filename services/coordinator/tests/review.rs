@@ -69,14 +69,14 @@ async fn labelled(
     la3d_coordinator::testing::TestApp,
     Client,
     i64,
-    std::path::PathBuf,
+    la3d_testkit::TempDir,
 )> {
     let dir = la3d_testkit::temp_dir("review");
     la3d_testkit::synth_into(&dir, 4, 5, la3d_synth::Profile::Realistic);
     let app = spawn_app(
         backend,
         Config {
-            data_roots: vec![dir.clone()],
+            data_roots: vec![dir.to_path_buf()],
             admin_token: Some(ADMIN.into()),
             worker_token: Some(WORKER.into()),
             annotator_token: Some(ANNOTATOR.into()),
@@ -119,7 +119,7 @@ async fn labelled(
 }
 
 async fn a_review_round_trip(backend: Backend) {
-    let Some((app, admin, id, _)) = labelled(backend, Config::default()).await else {
+    let Some((app, admin, id, _dir)) = labelled(backend, Config::default()).await else {
         return;
     };
     assert_eq!(admin.open_review(id).await.unwrap().jobs, 4);
@@ -567,7 +567,7 @@ async fn the_scene_as_points_the_page_and_the_fit() {
     let Some((app, admin, id, dir)) = labelled(
         Backend::Sqlite,
         Config {
-            web_assets: Some(no_install),
+            web_assets: Some(no_install.to_path_buf()),
             ..Config::default()
         },
     )
@@ -778,7 +778,7 @@ async fn the_scene_as_points_the_page_and_the_fit() {
 /// the reject was built from a read made before the edit committed and put the old box back
 /// (23 of 23 trials).
 async fn an_edit_and_a_reject_sent_at_once_keep_the_edit(backend: Backend) {
-    let Some((app, admin, id, _)) = labelled(backend, Config::default()).await else {
+    let Some((app, admin, id, _dir)) = labelled(backend, Config::default()).await else {
         return;
     };
     admin.open_review(id).await.unwrap();
@@ -871,7 +871,7 @@ async fn an_edit_and_a_reject_sent_at_once_keep_the_edit(backend: Backend) {
 async fn boxes_are_bounded_and_the_export_and_report_stay_whole(backend: Backend) {
     use la3d_store::review::{BoxState, Review, ReviewTarget, ReviewWrite};
 
-    let Some((app, admin, id, _)) = labelled(backend, Config::default()).await else {
+    let Some((app, admin, id, _dir)) = labelled(backend, Config::default()).await else {
         return;
     };
     admin.open_review(id).await.unwrap();

@@ -165,7 +165,7 @@ async fn workers_over_http_label_a_dataset_as_the_in_process_run_does(backend: B
     let Some(app) = spawn_app(
         backend,
         Config {
-            data_roots: vec![dir.clone()],
+            data_roots: vec![dir.to_path_buf()],
             ..Config::default()
         },
     )
@@ -710,7 +710,7 @@ async fn a_model_server_that_is_away_delays_objects_and_never_loses_them(backend
     let Some(app) = spawn_app(
         backend,
         Config {
-            data_roots: vec![dir.clone()],
+            data_roots: vec![dir.to_path_buf()],
             max_attempts: 4,
             models: models.clone(),
             ..quick_leases(30_000)
@@ -783,7 +783,7 @@ async fn a_worker_runs_only_the_models_configurations_it_was_given(backend: Back
     let Some(app) = spawn_app(
         backend,
         Config {
-            data_roots: vec![dir.clone()],
+            data_roots: vec![dir.to_path_buf()],
             models,
             ..quick_leases(30_000)
         },
