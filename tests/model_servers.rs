@@ -232,3 +232,286 @@ fn label_runs_on_moge_served_by_la3ds_model_server() {
     );
     server.terminate();
 }
+
+/// Every stage an object goes through after its scene, served by la3d's model servers at
+/// once: super-resolution (the x4 diffusion upscaler), amodal completion
+/// (InstructPix2Pix), image to 3D (Shap-E) and the matcher (LoFTR), all random weights in
+/// their real architectures. The scene comes from the artifacts: random MoGe answers give
+/// focal lengths or depth la3d refuses, which would end every object at its scene before
+/// these stages (the first test serves the scene). Each server was asked, every object has
+/// a box or a reason, and no answer was unreadable.
+#[test]
+fn label_runs_with_every_object_stage_on_la3ds_model_servers() {
+    let Some(python) = models_python() else {
+        return;
+    };
+    let dir = la3d_testkit::temp_dir("model-servers-all");
+    la3d_testkit::png_dataset(&dir, 2, 8);
+    // At most two objects: each takes 16 matcher calls, a mesh and two diffusion runs on CPU.
+    let path = dir.join("instances.json");
+    let mut coco: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    coco["annotations"].as_array_mut().unwrap().truncate(2);
+    let objects = coco["annotations"].as_array().unwrap().len();
+    std::fs::write(&path, serde_json::to_vec(&coco).unwrap()).unwrap();
+    let weights = dir.join("weights");
+    let script = format!(
+        "import sys; sys.path.insert(0, {tests:?}); import tiny; tiny.write_every_stage({w:?}, 51)",
+        tests = repo().join("deploy/models/tests").display().to_string(),
+        w = weights.display().to_string(),
+    );
+    let done = Command::new(&python)
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    println!("weights seeded 51 to 55 in {}", weights.display());
+
+    let port = free_port();
+    let served = [
+        (
+            "upscale",
+            "sd-x4-upscaler",
+            "super_resolution",
+            "upscaler",
+            "num_inference_steps = 2",
+        ),
+        (
+            "amodal",
+            "instruct-pix2pix",
+            "amodal_completion",
+            "ip2p",
+            "num_inference_steps = 2",
+        ),
+        (
+            "mesh",
+            "shap-e",
+            "image_to_3d",
+            "shap-e",
+            "num_inference_steps = 2\nframe_size = 32",
+        ),
+        (
+            "matcher",
+            "loftr",
+            "matcher",
+            "loftr.ckpt",
+            "threshold = 0.0\nmax_side = 128",
+        ),
+    ];
+    let mut servers = String::new();
+    let mut models = String::new();
+    for (name, architecture, capability, file, options) in served {
+        servers += &format!(
+            "[[models]]\nname = \"{name}\"\narchitecture = \"{architecture}\"\ncapability = \
+             \"{capability}\"\nweights = {:?}\n[models.options]\n{options}\n\n",
+            weights.join(file).display().to_string()
+        );
+        models += &format!(
+            "[{capability}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \
+             \"{name}\"\nretries = 0\ntimeout_s = 600\nbinary_data = true\n\n"
+        );
+    }
+    std::fs::write(dir.join("servers.toml"), servers).unwrap();
+    std::fs::write(dir.join("models.toml"), models).unwrap();
+    let log = dir.join("server.log");
+    let mut server = Proc(
+        Command::new(&python)
+            .args(["-m", "la3d_models", "--config"])
+            .arg(dir.join("servers.toml"))
+            .args(["--http-port", &port.to_string()])
+            .current_dir(repo().join("deploy/models"))
+            .stdout(std::fs::File::create(&log).unwrap())
+            .stderr(Stdio::from(
+                std::fs::File::create(dir.join("server.err")).unwrap(),
+            ))
+            .spawn()
+            .unwrap(),
+    );
+    wait_ready(
+        &mut server,
+        port,
+        "/v2/health/ready",
+        Duration::from_secs(300),
+        &dir.join("server.err"),
+    );
+    let (boxes, reasons) =
+        label_and_account(&dir, "labels.json", &dir.join("models.toml"), objects);
+    println!("every object stage served: {boxes} boxes, reasons {reasons:?}");
+    for reason in &reasons {
+        assert!(
+            !reason.contains("output `"),
+            "an answer la3d could not read: {reason}"
+        );
+    }
+    let calls = std::fs::read_to_string(&log).unwrap_or_default()
+        + &std::fs::read_to_string(dir.join("server.err")).unwrap_or_default();
+    for (name, ..) in served {
+        assert!(
+            calls.contains(&format!("/v2/models/{name}/infer")),
+            "the server was asked for {name}: {reasons:?}"
+        );
+    }
+    server.terminate();
+}
+
+/// Photos with no annotations at all, only category names: `la3d label --photos DIR
+/// --categories ...` finds the objects with OWLv2, segments them with SAM (both la3d's
+/// servers, random weights in the real architectures) and labels the COCO file it made,
+/// the scene from MoGe-2. The photos are real (two COCO val images). What is checked is
+/// the flow: the COCO file beside the labels holds every photo and, for each detection,
+/// a mask of the photo's size in one of the categories asked for; every object then has a
+/// box or a reason.
+#[test]
+fn label_photos_with_only_category_names() {
+    let Some(python) = models_python() else {
+        return;
+    };
+    let dir = la3d_testkit::temp_dir("model-servers-photos");
+    let photos = dir.join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    for name in ["000000044260.jpg", "000000088432.jpg"] {
+        std::fs::copy(
+            la3d_testkit::test_data().join("coco_examples").join(name),
+            photos.join(name),
+        )
+        .unwrap();
+    }
+    let weights = dir.join("weights");
+    let script = format!(
+        "import sys; sys.path.insert(0, {tests:?}); import tiny, os; os.makedirs({w:?}); \
+         tiny.write_owlv2(os.path.join({w:?}, 'owlv2'), 71); \
+         tiny.write_sam_checkpoint(os.path.join({w:?}, 'sam.pth'), 72); \
+         tiny.write_checkpoint('moge-2', os.path.join({w:?}, 'moge2.pt'), 73)",
+        tests = repo().join("deploy/models/tests").display().to_string(),
+        w = weights.display().to_string(),
+    );
+    let done = Command::new(&python)
+        .args(["-c", &script])
+        .output()
+        .unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    println!("OWLv2 seeded 71, SAM 72, MoGe-2 73");
+    let port = free_port();
+    let served = [
+        (
+            "detect",
+            "owlv2",
+            "detection",
+            "owlv2",
+            "threshold = 0.0\nmax_detections = 2",
+        ),
+        ("sam", "sam-vit-b", "segmentation", "sam.pth", ""),
+        (
+            "relative",
+            "moge-2",
+            "relative_geometry",
+            "moge2.pt",
+            "num_tokens = 300",
+        ),
+        (
+            "metric",
+            "moge-2",
+            "metric_depth",
+            "moge2.pt",
+            "num_tokens = 300",
+        ),
+    ];
+    let mut servers = String::new();
+    let mut models = String::new();
+    for (name, architecture, capability, file, options) in served {
+        servers += &format!(
+            "[[models]]\nname = \"{name}\"\narchitecture = \"{architecture}\"\ncapability = \
+             \"{capability}\"\nweights = {:?}\n[models.options]\n{options}\n\n",
+            weights.join(file).display().to_string()
+        );
+        models += &format!(
+            "[{capability}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \
+             \"{name}\"\nretries = 0\ntimeout_s = 600\nbinary_data = true\n\n"
+        );
+    }
+    std::fs::write(dir.join("servers.toml"), servers).unwrap();
+    std::fs::write(dir.join("models.toml"), models).unwrap();
+    let mut server = Proc(
+        Command::new(&python)
+            .args(["-m", "la3d_models", "--config"])
+            .arg(dir.join("servers.toml"))
+            .args(["--http-port", &port.to_string()])
+            .current_dir(repo().join("deploy/models"))
+            .stdout(std::fs::File::create(dir.join("server.log")).unwrap())
+            .stderr(Stdio::from(
+                std::fs::File::create(dir.join("server.err")).unwrap(),
+            ))
+            .spawn()
+            .unwrap(),
+    );
+    wait_ready(
+        &mut server,
+        port,
+        "/v2/health/ready",
+        Duration::from_secs(300),
+        &dir.join("server.err"),
+    );
+    let out = dir.join("labels.json");
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["label", "--quiet", "--photos"])
+        .arg(&photos)
+        .args(["--categories", "chair, person,dining table"])
+        .arg("--models")
+        .arg(dir.join("models.toml"))
+        .arg("--report")
+        .arg(dir.join("report.json"))
+        .arg("--keep-truncated")
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        run.status.success() || err.contains("every one failed on the models"),
+        "{err}"
+    );
+    let coco: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("labels.json.coco.json")).unwrap()).unwrap();
+    let images = coco["images"].as_array().unwrap();
+    assert_eq!(images.len(), 2, "{coco}");
+    let annotations = coco["annotations"].as_array().unwrap();
+    assert!(
+        !annotations.is_empty() && annotations.len() <= 4,
+        "up to two detections a photo: {}",
+        annotations.len()
+    );
+    for a in annotations {
+        assert!(
+            [62, 1, 67].contains(&a["category_id"].as_u64().unwrap()),
+            "{a}"
+        );
+        let image = images.iter().find(|i| i["id"] == a["image_id"]).unwrap();
+        assert_eq!(
+            a["segmentation"]["size"],
+            serde_json::json!([image["height"], image["width"]]),
+            "{a}"
+        );
+    }
+    assert!(
+        images.iter().all(|i| i.get("K").is_none()),
+        "no K was known"
+    );
+    let report: Value =
+        serde_json::from_slice(&std::fs::read(dir.join("report.json")).unwrap()).unwrap();
+    let labels: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    let boxes = labels["annotations"].as_array().unwrap().len();
+    let unlabelled = report["unlabelled"].as_array().unwrap().len();
+    println!(
+        "photos: {} objects found, {boxes} boxes, {unlabelled} without",
+        annotations.len()
+    );
+    assert_eq!(boxes + unlabelled, annotations.len(), "{report}");
+    server.terminate();
+}

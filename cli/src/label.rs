@@ -18,13 +18,27 @@ use serde_json::json;
 #[derive(clap::Args)]
 pub struct Args {
     /// COCO instances JSON (masks from its segmentations).
-    #[arg(long, required_unless_present = "omni3d", conflicts_with = "omni3d")]
+    #[arg(
+        long,
+        required_unless_present_any = ["omni3d", "photos"],
+        conflicts_with_all = ["omni3d", "photos"]
+    )]
     coco: Option<PathBuf>,
     /// An Omni3D-style file instead: images with K and 2D boxes, no masks. Each box's mask
     /// comes from the models file's `[segmentation]` model, and each image's K wins over
     /// estimated intrinsics; the COCO file made from them is kept as OUT.coco.json.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "photos")]
     omni3d: Option<PathBuf>,
+    /// A folder of photos (.jpg, .jpeg, .png) with no annotations at all: the objects of
+    /// `--categories` in each are found by the models file's `[detection]` model and
+    /// segmented by its `[segmentation]` model; the COCO file made from them is kept as
+    /// OUT.coco.json.
+    #[arg(long, requires = "categories", conflicts_with = "images")]
+    photos: Option<PathBuf>,
+    /// With --photos: the categories to find, comma-separated COCO3D names
+    /// ("chair,person,potted plant").
+    #[arg(long, requires = "photos")]
+    categories: Option<String>,
     /// The images folder (default: `images/` beside the COCO or Omni3D file).
     #[arg(long)]
     images: Option<PathBuf>,
@@ -204,15 +218,23 @@ pub fn run(args: &Args) -> Result<()> {
             );
         }
     }
-    let input = match (&args.coco, &args.omni3d) {
-        (Some(file), _) => canonical(file, "COCO file")?,
-        (None, Some(file)) => canonical(file, "Omni3D file")?,
-        (None, None) => bail!("give --coco or --omni3d"),
+    let input = match (&args.coco, &args.omni3d, &args.photos) {
+        (Some(file), _, _) => canonical(file, "COCO file")?,
+        (None, Some(file), _) => canonical(file, "Omni3D file")?,
+        (None, None, Some(dir)) => canonical(dir, "photos folder")?,
+        (None, None, None) => bail!("give --coco, --omni3d or --photos"),
     };
-    let images = match &args.images {
-        Some(i) => canonical(i, "images folder")?,
-        None => input.parent().map(|p| p.join("images")).unwrap_or_default(),
+    let images = match (&args.images, &args.photos) {
+        (Some(i), _) => canonical(i, "images folder")?,
+        (None, Some(_)) => input.clone(),
+        (None, None) => input.parent().map(|p| p.join("images")).unwrap_or_default(),
     };
+    // Before any model loads: names that are not COCO3D's would find nothing to label.
+    let wanted = args
+        .categories
+        .as_deref()
+        .map(crate::photos::categories)
+        .transpose()?;
     let artifacts = args
         .artifacts
         .as_ref()
@@ -245,13 +267,17 @@ pub fn run(args: &Args) -> Result<()> {
             .map_err(anyhow::Error::msg)
             .with_context(|| format!("models file {}", file.display()))?;
     }
-    let coco = match &args.omni3d {
-        None => input,
-        Some(_) => {
-            let derived = PathBuf::from(format!("{}.coco.json", args.out.display()));
+    let derived = PathBuf::from(format!("{}.coco.json", args.out.display()));
+    let coco = match (&args.omni3d, &wanted) {
+        (Some(_), _) => {
             masks_from_boxes(&input, &images, &models, &derived, args.quiet)?;
             canonical(&derived, "COCO file")?
         }
+        (None, Some(wanted)) => {
+            crate::photos::detect_and_segment(&images, wanted, &models, &derived, args.quiet)?;
+            canonical(&derived, "COCO file")?
+        }
+        (None, None) => input,
     };
     let db = args
         .db

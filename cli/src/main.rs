@@ -13,6 +13,7 @@ mod demo;
 mod deploy_check;
 mod eval;
 mod label;
+mod photos;
 mod pnp_trials;
 mod probe;
 mod quality;

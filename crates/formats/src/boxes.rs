@@ -44,8 +44,10 @@ pub struct BoxImage {
     pub file_path: String,
     pub width: u32,
     pub height: u32,
-    #[serde(rename = "K")]
-    pub k: [[f64; 3]; 3],
+    /// Required in a box file; absent for photos whose boxes came from a detector (their
+    /// intrinsics are then estimated, as for any COCO image).
+    #[serde(default, rename = "K")]
+    pub k: Option<[[f64; 3]; 3]>,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -158,7 +160,7 @@ pub fn parse_box_file(
             file_path,
             width: entry.width,
             height: entry.height,
-            k: entry.k,
+            k: Some(entry.k),
         });
     }
     dataset.categories = used
@@ -191,12 +193,13 @@ fn check_box_dataset(file: &str, dataset: BoxDataset) -> Result<BoxDataset, File
     let mut images = HashMap::new();
     for im in &dataset.images {
         crate::coco::check_id(file, &format!("image {}", im.id), "id", im.id)?;
-        let valid_k = im.k.iter().flatten().all(|v| v.is_finite()) && im.k[0][0] > 0.0;
+        let valid_k =
+            im.k.is_some_and(|k| k.iter().flatten().all(|v| v.is_finite()) && k[0][0] > 0.0);
         if im.width == 0 || im.height == 0 || !valid_k {
             return Err(err(
                 format!("image {}", im.id),
                 if valid_k { "width" } else { "K" },
-                "an empty size or a K without a positive focal length".into(),
+                "an empty size, or a K missing or without a positive focal length".into(),
             ));
         }
         if images.insert(im.id, im).is_some() {
@@ -299,8 +302,12 @@ pub fn coco_with_masks(dataset: &BoxDataset, masks: &HashMap<u64, Mask>) -> (Val
         .images
         .iter()
         .map(|im| {
-            json!({"id": im.id, "file_name": im.file_path, "width": im.width,
-                   "height": im.height, "K": im.k})
+            let mut image = json!({"id": im.id, "file_name": im.file_path, "width": im.width,
+                                   "height": im.height});
+            if let Some(k) = im.k {
+                image["K"] = json!(k);
+            }
+            image
         })
         .collect();
     (

@@ -66,13 +66,19 @@ impl Default for SuperResolutionBackend {
     }
 }
 
-/// Amodal completion or matching: absent, or a remote model.
+/// Amodal completion, matching or detection: absent, or a remote model.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(tag = "backend", rename_all = "snake_case")]
 pub enum OptionalBackend {
     #[default]
     None,
     Remote(RemoteConfig),
+}
+
+impl OptionalBackend {
+    pub fn is_none(&self) -> bool {
+        matches!(self, Self::None)
+    }
 }
 
 /// Elevation or the mesh: the artifacts folder, or a remote model.
@@ -108,6 +114,11 @@ pub struct ModelsConfig {
     pub matcher: OptionalBackend,
     /// Masks from 2D boxes, for datasets that have boxes but no masks.
     pub segmentation: SegmentationBackend,
+    /// Boxes from category names, for photos with no annotations (`la3d label --photos`).
+    /// Left out of the serialised form when absent, so that runs recorded before it keep
+    /// their names.
+    #[serde(skip_serializing_if = "OptionalBackend::is_none")]
+    pub detection: OptionalBackend,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -263,6 +274,7 @@ pub struct Models {
     pub image_to_3d: Option<Arc<dyn ImageTo3dModel>>,
     pub matcher: Option<Arc<dyn MatcherModel>>,
     pub segmentation: Option<Arc<dyn crate::SegmentationModel>>,
+    pub detection: Option<Arc<dyn crate::DetectionModel>>,
 }
 
 impl Default for Models {
@@ -277,6 +289,7 @@ impl Default for Models {
             image_to_3d: None,
             matcher: None,
             segmentation: None,
+            detection: None,
         }
     }
 }
@@ -290,6 +303,7 @@ impl std::fmt::Debug for Models {
             .field("image_to_3d", &self.image_to_3d.is_some())
             .field("matcher", &self.matcher.is_some())
             .field("segmentation", &self.segmentation.is_some())
+            .field("detection", &self.detection.is_some())
             .finish()
     }
 }
@@ -381,6 +395,12 @@ impl Models {
                 SegmentationBackend::Remote(c) => Some(remote(c).map_err(section("segmentation"))?
                     as Arc<dyn crate::SegmentationModel>),
             };
+        let detection = match &config.detection {
+            OptionalBackend::None => None,
+            OptionalBackend::Remote(c) => {
+                Some(remote(c).map_err(section("detection"))? as Arc<dyn crate::DetectionModel>)
+            }
+        };
         Ok(Self {
             relative_geometry,
             metric_depth,
@@ -390,6 +410,7 @@ impl Models {
             image_to_3d,
             matcher,
             segmentation,
+            detection,
         })
     }
 }

@@ -212,6 +212,23 @@ pub trait SegmentationModel: Send + Sync {
     ) -> Result<Vec<BoxMask>, ModelError>;
 }
 
+/// An object a detector found for one of the category names it was given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Detection {
+    /// `[x0, y0, x1, y1]`, pixels, inside the image.
+    pub xyxy: [f64; 4],
+    pub score: f32,
+    /// Which of the names asked for (its index).
+    pub category: usize,
+}
+
+/// Open-vocabulary detection: the objects of the named categories in a photo, so photos
+/// with no annotations at all can be labelled (detect, segment, then the method).
+pub trait DetectionModel: Send + Sync {
+    fn detect(&self, image: &RgbImage, categories: &[String])
+        -> Result<Vec<Detection>, ModelError>;
+}
+
 pub trait MatcherModel: Send + Sync {
     fn matches(
         &self,

@@ -14,6 +14,7 @@
 //! | image to 3D       | `image` (RGBA)                           | `mesh` BYTES [1], GLB                      |
 //! | matcher           | `query`, `reference`                     | `matches` FP32 [N, 4]: query u, v, reference u, v |
 //! | segmentation      | `image`, `boxes` FP32 [N, 4] (x0, y0, x1, y1) | `masks` BOOL, UINT8 or FP32 [N, H, W] (FP32: logits, inside above 0); `scores` FP32 [N], optional |
+//! | detection         | `image`, `categories` BYTES [K] (names)  | `boxes` FP32 [N, 4] (x0, y0, x1, y1); `scores` FP32 [N]; `labels` [N], indices into `categories` |
 //!
 //! Images travel as BYTES tensors of shape [1] holding a PNG, base64-encoded in the JSON
 //! (marked `"content_type": "base64"` in the tensor's parameters, MLServer's convention);
@@ -30,9 +31,10 @@ use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 
 use crate::{
-    AmodalCompletionModel, BoxMask, DepthMap, ElevationModel, ImageTo3dModel, MatcherModel,
-    MetricDepth, MetricDepthModel, ModelError, PixelMatch, RelativeGeometry, RelativeGeometryModel,
-    RgbImage, RgbaImage, SegmentationModel, SuperResolutionModel,
+    AmodalCompletionModel, BoxMask, DepthMap, Detection, DetectionModel, ElevationModel,
+    ImageTo3dModel, MatcherModel, MetricDepth, MetricDepthModel, ModelError, PixelMatch,
+    RelativeGeometry, RelativeGeometryModel, RgbImage, RgbaImage, SegmentationModel,
+    SuperResolutionModel,
 };
 
 fn default_timeout_s() -> f64 {
@@ -111,7 +113,12 @@ pub struct RemoteModel {
 pub enum Input<'a> {
     Png(&'a [u8]),
     Text(&'a str),
-    Fp32 { shape: Vec<usize>, data: Vec<f32> },
+    /// BYTES [K], one string each.
+    Texts(&'a [String]),
+    Fp32 {
+        shape: Vec<usize>,
+        data: Vec<f32>,
+    },
 }
 
 impl RemoteModel {
@@ -158,6 +165,11 @@ impl RemoteModel {
                     "name": name, "shape": [1], "datatype": "BYTES",
                     "parameters": {"content_type": "str"},
                     "data": [text],
+                }),
+                Input::Texts(texts) => json!({
+                    "name": name, "shape": [texts.len()], "datatype": "BYTES",
+                    "parameters": {"content_type": "str"},
+                    "data": texts,
                 }),
                 Input::Fp32 { shape, data } => json!({
                     "name": name, "shape": shape, "datatype": "FP32", "data": data,
@@ -526,6 +538,65 @@ impl Answer {
         })
     }
 
+    /// An index output: INT32 or INT64, or whole numbers in FP32 / FP64 (what a server
+    /// that sends every tensor as float gives).
+    pub fn integers(&self, name: &str) -> Result<Vec<i64>, ModelError> {
+        let Some(t) = self.outputs.get(name) else {
+            return Err(ModelError::bad(&self.model, format!("no output `{name}`")));
+        };
+        let bad = |what: String| ModelError::bad(&self.model, format!("output `{name}`: {what}"));
+        match t.datatype.as_str() {
+            "FP32" | "FP64" => {
+                let (_, values) = self.floats(name)?;
+                values
+                    .into_iter()
+                    .map(|x| {
+                        if x.fract() == 0.0 && x.abs() < 9.0e15 {
+                            Ok(x as i64)
+                        } else {
+                            Err(bad(format!("{x} is not a whole number")))
+                        }
+                    })
+                    .collect()
+            }
+            "INT32" | "INT64" => match &t.raw {
+                Some(raw) => {
+                    let width = if t.datatype == "INT32" { 4 } else { 8 };
+                    if raw.len() % width != 0 {
+                        return Err(bad(format!(
+                            "{} binary bytes for {}",
+                            raw.len(),
+                            t.datatype
+                        )));
+                    }
+                    Ok(raw
+                        .chunks_exact(width)
+                        .map(|c| {
+                            let mut eight = [0u8; 8];
+                            eight[..width].copy_from_slice(c);
+                            if width == 4 {
+                                i64::from(i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                            } else {
+                                i64::from_le_bytes(eight)
+                            }
+                        })
+                        .collect())
+                }
+                None => t
+                    .data
+                    .iter()
+                    .map(|v| {
+                        v.as_i64()
+                            .ok_or_else(|| bad(format!("{v} is not an integer")))
+                    })
+                    .collect(),
+            },
+            other => Err(bad(format!(
+                "datatype {other}, expected INT32, INT64 or FP32"
+            ))),
+        }
+    }
+
     /// A BOOL, UINT8 or FP32 output as inside / outside (FP32 are logits, as SAM's
     /// `mask_threshold` of 0 reads them).
     pub fn inside(&self, name: &str) -> Result<(Vec<usize>, Vec<bool>), ModelError> {
@@ -754,6 +825,83 @@ impl MatcherModel for RemoteModel {
                 reference_px: [f64::from(m[2]), f64::from(m[3])],
             })
             .collect())
+    }
+}
+
+impl DetectionModel for RemoteModel {
+    fn detect(
+        &self,
+        image: &RgbImage,
+        categories: &[String],
+    ) -> Result<Vec<Detection>, ModelError> {
+        if categories.is_empty() {
+            return Ok(Vec::new());
+        }
+        let bytes = png(image);
+        let out = self.infer(
+            &[
+                ("image", Input::Png(&bytes)),
+                ("categories", Input::Texts(categories)),
+            ],
+            &["boxes", "scores", "labels"],
+        )?;
+        let (shape, boxes) = out.floats("boxes")?;
+        let n = boxes.len() / 4;
+        if !(boxes.is_empty() || (shape.len() == 2 && shape[1] == 4)) {
+            return Err(ModelError::bad(
+                &self.name,
+                format!("output `boxes`: shape {shape:?}, expected [N, 4]"),
+            ));
+        }
+        let (_, scores) = out.floats("scores")?;
+        let labels = out.integers("labels")?;
+        if scores.len() != n || labels.len() != n {
+            return Err(ModelError::bad(
+                &self.name,
+                format!(
+                    "outputs `scores` ({}) and `labels` ({}): expected one per box ({n})",
+                    scores.len(),
+                    labels.len()
+                ),
+            ));
+        }
+        let (w, h) = (f64::from(image.width()), f64::from(image.height()));
+        let mut found = Vec::with_capacity(n);
+        for ((b, score), label) in boxes.chunks_exact(4).zip(scores).zip(labels) {
+            let category = usize::try_from(label)
+                .ok()
+                .filter(|c| *c < categories.len())
+                .ok_or_else(|| {
+                    ModelError::bad(
+                        &self.name,
+                        format!(
+                            "output `labels`: {label} is not an index of the {} categories asked for",
+                            categories.len()
+                        ),
+                    )
+                })?;
+            if !b.iter().chain([&score]).all(|v| v.is_finite()) || b[2] < b[0] || b[3] < b[1] {
+                return Err(ModelError::bad(
+                    &self.name,
+                    format!("output `boxes`: {b:?} (score {score}) is not a box x0, y0, x1, y1"),
+                ));
+            }
+            // Detectors that pad to a square may reach past the image: its part inside.
+            let xyxy = [
+                b[0].clamp(0.0, w),
+                b[1].clamp(0.0, h),
+                b[2].clamp(0.0, w),
+                b[3].clamp(0.0, h),
+            ];
+            if xyxy[2] > xyxy[0] && xyxy[3] > xyxy[1] {
+                found.push(Detection {
+                    xyxy,
+                    score: score as f32,
+                    category,
+                });
+            }
+        }
+        Ok(found)
     }
 }
 

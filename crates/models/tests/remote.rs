@@ -9,8 +9,8 @@ use std::time::Duration;
 use la3d_geometry::mesh::{box_mesh, mesh_from_gltf, mesh_to_glb, no_external_resources};
 use la3d_models::remote::{png, RemoteConfig, RemoteModel};
 use la3d_models::{
-    AmodalCompletionModel, ElevationModel, ImageTo3dModel, MatcherModel, MetricDepthModel,
-    ModelError, RelativeGeometryModel, RgbImage, RgbaImage, SegmentationModel,
+    AmodalCompletionModel, DetectionModel, ElevationModel, ImageTo3dModel, MatcherModel,
+    MetricDepthModel, ModelError, RelativeGeometryModel, RgbImage, RgbaImage, SegmentationModel,
     SuperResolutionModel,
 };
 use la3d_testkit::kserve::{
@@ -163,6 +163,48 @@ fn answer(memory: &Memory, model: &str, body: &Value) -> Answer {
                     &vec![0.0; n * h * (w - 1)],
                 )),
             }
+        }
+        "detect" | "detect_int" | "detect_bad_label" | "detect_flipped" => {
+            let names: Vec<String> = input(body, "categories")
+                .and_then(|c| c["data"].as_array())
+                .map(|d| {
+                    d.iter()
+                        .filter_map(|v| v.as_str().map(String::from))
+                        .collect()
+                })
+                .unwrap_or_default();
+            memory.prompts.lock().unwrap().extend(names.iter().cloned());
+            // One box per name, the last reaching past the image's right edge (as a detector
+            // that pads to a square answers), and one that is only a line.
+            let n = names.len();
+            let mut boxes = Vec::new();
+            for i in 0..n {
+                let x = 2.0 * i as f32;
+                boxes.extend([x, 1.0, x + 3.0, 4.0]);
+            }
+            boxes.extend([5.0, 2.0, 40.0, 6.0, 1.0, 1.0, 1.0, 3.0]);
+            if model == "detect_flipped" {
+                boxes[2] = -1.0;
+            }
+            let labels: Vec<Value> = (0..n + 2)
+                .map(|i| {
+                    if model == "detect_bad_label" {
+                        json!(n + 5)
+                    } else {
+                        json!(i.min(n - 1))
+                    }
+                })
+                .collect();
+            let datatype = if model == "detect_int" {
+                "INT64"
+            } else {
+                "FP32"
+            };
+            Answer::Outputs(vec![
+                fp32_output("boxes", &[n + 2, 4], &boxes),
+                fp32_output("scores", &[n + 2], &vec![0.75; n + 2]),
+                json!({"name": "labels", "shape": [n + 2], "datatype": datatype, "data": labels}),
+            ])
         }
         other => Answer::Status(404, format!("unknown model {other}")),
     }
@@ -403,6 +445,50 @@ fn box_prompted_masks_come_back_as_booleans_or_logits() {
         err.contains("output `masks`") && err.contains("expected [2, 7, 12]"),
         "{err}"
     );
+}
+
+/// Detection: the names go out as a BYTES tensor of one string each; boxes come back
+/// clipped to the image, with their category's index (FP32 or INT64 labels); a box that is
+/// only a line is dropped; a label past the names and a flipped box are named errors.
+#[test]
+fn detections_come_back_inside_the_image_with_their_category() {
+    let (server, memory) = spawn_server();
+    let url = server.url.clone();
+    let img = noise_image(12, 7);
+    let names = ["chair".to_string(), "potted plant".to_string()];
+    for name in ["detect", "detect_int"] {
+        let found = model(&url, name).detect(&img, &names).unwrap();
+        let boxes: Vec<[f64; 4]> = found.iter().map(|d| d.xyxy).collect();
+        assert_eq!(
+            boxes,
+            [
+                [0.0, 1.0, 3.0, 4.0],
+                [2.0, 1.0, 5.0, 4.0],
+                [5.0, 2.0, 12.0, 6.0]
+            ],
+            "{name}"
+        );
+        let categories: Vec<usize> = found.iter().map(|d| d.category).collect();
+        assert_eq!(categories, [0, 1, 1], "{name}");
+        assert!(found.iter().all(|d| d.score == 0.75));
+    }
+    assert_eq!(
+        memory.prompts.lock().unwrap()[..2],
+        ["chair".to_string(), "potted plant".to_string()]
+    );
+    assert!(model(&url, "detect").detect(&img, &[]).unwrap().is_empty());
+    let err = model(&url, "detect_bad_label")
+        .detect(&img, &names)
+        .unwrap_err();
+    assert!(
+        err.to_string()
+            .contains("output `labels`: 7 is not an index of the 2"),
+        "{err}"
+    );
+    let err = model(&url, "detect_flipped")
+        .detect(&img, &names)
+        .unwrap_err();
+    assert!(err.to_string().contains("output `boxes`"), "{err}");
 }
 
 #[test]

@@ -22,9 +22,9 @@ pub fn cameras_file() -> PathBuf {
 }
 
 /// A new, empty folder under the system's temporary folder, canonical, removed when the guard
-/// drops. A failing test keeps it (and says where) so that its files can be read; a passing
-/// one leaves nothing behind, since a full run writes gigabytes of datasets and checkpoints
-/// and a CI machine's disk is not ours to fill.
+/// drops. A failing test keeps it (and says where) so that its files can be read, as does
+/// any test when `LA3D_KEEP_TEMP=1`; a passing one leaves nothing behind, since a full run
+/// writes gigabytes of datasets and checkpoints and a CI machine's disk is not ours to fill.
 pub fn temp_dir(tag: &str) -> TempDir {
     static NEXT: AtomicU64 = AtomicU64::new(0);
     let nanos = std::time::SystemTime::now()
@@ -78,6 +78,8 @@ impl Drop for TempDir {
     fn drop(&mut self) {
         if std::thread::panicking() {
             eprintln!("kept for the failed test: {}", self.path.display());
+        } else if std::env::var_os("LA3D_KEEP_TEMP").is_some_and(|v| v == "1") {
+            eprintln!("kept (LA3D_KEEP_TEMP=1): {}", self.path.display());
         } else {
             let _ = std::fs::remove_dir_all(&self.path);
         }

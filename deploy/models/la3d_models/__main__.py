@@ -23,6 +23,18 @@ def build(spec):
         from .sam import SamServed
 
         return SamServed(spec)
+    if spec.architecture == "owlv2":
+        from .owlv2 import Owlv2Served
+
+        return Owlv2Served(spec)
+    if spec.architecture == "loftr":
+        from .loftr import LoftrServed
+
+        return LoftrServed(spec)
+    if spec.architecture in ("sd-x4-upscaler", "instruct-pix2pix", "shap-e"):
+        from .diffusion import DiffusionServed
+
+        return DiffusionServed(spec)
     raise config.ConfigError(f"model {spec.name!r}: no server for {spec.architecture}")
 
 

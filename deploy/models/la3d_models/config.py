@@ -40,6 +40,17 @@ ARCHITECTURES: dict[str, tuple[tuple[str, ...], frozenset[str]]] = {
     "sam-vit-b": (("segmentation",), frozenset()),
     "sam-vit-l": (("segmentation",), frozenset()),
     "sam-vit-h": (("segmentation",), frozenset()),
+    "loftr": (("matcher",), frozenset({"threshold", "max_side"})),
+    "sd-x4-upscaler": (
+        ("super_resolution",),
+        frozenset({"prompt", "num_inference_steps", "guidance_scale", "noise_level", "seed"}),
+    ),
+    "instruct-pix2pix": (
+        ("amodal_completion",),
+        frozenset({"num_inference_steps", "image_guidance_scale", "guidance_scale", "background_tolerance", "seed"}),
+    ),
+    "owlv2": (("detection",), frozenset({"threshold", "max_detections"})),
+    "shap-e": (("image_to_3d",), frozenset({"num_inference_steps", "guidance_scale", "frame_size", "seed"})),
 }
 
 
@@ -61,7 +72,7 @@ class ServerConfig:
 
 def _looks_like_path(weights: str) -> bool:
     """Meant as a local checkpoint even where none exists (so a typo is not sent to the hub)."""
-    return weights.startswith(("/", ".", "~")) or weights.endswith((".pt", ".pth", ".safetensors"))
+    return weights.startswith(("/", ".", "~")) or weights.endswith((".pt", ".pth", ".ckpt", ".safetensors"))
 
 
 def parse(text: str, source: str = "models.toml") -> ServerConfig:

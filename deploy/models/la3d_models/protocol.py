@@ -46,6 +46,21 @@ def image_input(payload: InferRequest, name: str = "image", mode: str = "RGB") -
     return np.asarray(image.convert(mode))
 
 
+def text_input(payload: InferRequest, name: str, limit: int = 1000) -> str:
+    """A BYTES tensor [1] holding UTF-8 text (la3d sends the prompt as a plain string)."""
+    tensor = find_input(payload, name)
+    if tensor is None or not tensor.data:
+        raise InvalidInput(f"input `{name}` is missing (a BYTES tensor [1] holding text)")
+    value = tensor.data[0]
+    try:
+        text = value if isinstance(value, str) else bytes(value).decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise InvalidInput(f"input `{name}`: not UTF-8 text ({e})") from e
+    if len(text) > limit or "\0" in text:
+        raise InvalidInput(f"input `{name}`: at most {limit} characters and no NUL")
+    return text
+
+
 def float_input(payload: InferRequest, name: str) -> np.ndarray | None:
     tensor = find_input(payload, name)
     if tensor is None:
@@ -81,6 +96,23 @@ def tensor_output(name: str, array: np.ndarray, payload: InferRequest) -> InferO
     out = InferOutput(name=name, shape=list(array.shape), datatype=datatype)
     out.set_data_from_numpy(np.ascontiguousarray(array), binary_data=payload.use_binary_outputs)
     return out
+
+
+def bytes_output(name: str, data: bytes, payload: InferRequest) -> InferOutput:
+    """One BYTES element: raw in the binary extension, else base64 marked as such (the
+    convention la3d reads, MLServer's)."""
+    if payload.use_binary_outputs:
+        out = InferOutput(name=name, shape=[1], datatype="BYTES")
+        out.set_data_from_numpy(np.array([data], dtype=np.object_), binary_data=True)
+        return out
+    return InferOutput(name=name, shape=[1], datatype="BYTES", data=[base64.b64encode(data).decode()],
+                       parameters={"content_type": "base64"})
+
+
+def png_bytes(pixels: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="PNG")
+    return buffer.getvalue()
 
 
 def respond(
