@@ -565,13 +565,9 @@ async fn the_authors_annotator_round_trip() {
     let labels: Value = serde_json::from_slice(&admin.export_bytes(id).await.unwrap()).unwrap();
     let mut folders: Vec<(std::path::PathBuf, i64, Vec<AnnotatorBox>)> = Vec::new();
     for image in labels["images"].as_array().unwrap() {
-        let stem = Path::new(image["file_path"].as_str().unwrap())
-            .file_stem()
-            .unwrap()
-            .to_string_lossy()
-            .to_string();
-        let folder = tool.join(stem);
         let image_id = image["coco_image_id"].as_i64().unwrap();
+        // Named by the image id: file stems repeat across an image tree's folders.
+        let folder = tool.join(image_id.to_string());
         let cam: Value =
             serde_json::from_slice(&std::fs::read(folder.join("cam_params.json")).unwrap())
                 .unwrap();
@@ -740,6 +736,44 @@ async fn the_authors_annotator_round_trip() {
     assert_eq!(
         (untouched.state, untouched.version),
         (ReviewImageState::Open, 0)
+    );
+    // A record naming a box the image does not have is refused before the claim too: the
+    // image stays free (before, it was claimed first and then held for the lease).
+    for bad in ["999", "../../etc/passwd"] {
+        let mut named = broken_boxes[0].clone();
+        named.obj_id = bad.to_string();
+        std::fs::write(
+            broken_folder.join("3dbox_refined.json"),
+            serde_json::to_vec(&vec![named]).unwrap(),
+        )
+        .unwrap();
+        let again = review(&["annotator-import", "--dir", tool.to_str().unwrap()]);
+        let stderr = String::from_utf8_lossy(&again.stderr).to_string();
+        assert!(
+            !again.status.success() && stderr.contains(&refused) && stderr.contains("obj_id"),
+            "{bad}: {stderr}"
+        );
+        let free = admin.review_image(id, broken_image).await.unwrap();
+        assert_eq!(
+            (free.state, free.version, free.holder),
+            (ReviewImageState::Open, 0, None),
+            "{bad}"
+        );
+    }
+    // Exporting again into the folder is fine; a folder naming another image is refused.
+    std::fs::write(
+        broken_folder.join("la3d_image.json"),
+        format!(
+            r#"{{"dataset": {id}, "image_id": {}}}"#,
+            broken_image + 1000
+        ),
+    )
+    .unwrap();
+    let clash = review(&["annotator-export", "--out", tool.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&clash.stderr).to_string();
+    assert!(
+        !clash.status.success() && stderr.contains("from another export"),
+        "{stderr}"
     );
     let report = admin.review_report(id).await.unwrap();
     assert_eq!((report.images_done, report.time_ms), (2, 12_500));

@@ -56,7 +56,8 @@ enum Command {
         json: bool,
     },
     /// Write the dataset's images under review in the layout of the LabelAny3D authors'
-    /// refinement tool (3d_annotator): per image a folder (the image's file stem) with
+    /// refinement tool (3d_annotator): per image a folder named by its COCO image id (as
+    /// the authors' sample is; file stems repeat across folders) with
     /// `cam_params.json`, `input.png`, `depth_scene.ply` (the scene's points, camera
     /// frame), `3dbbox.json` (its boxes as the review has them, `obj_id` the COCO
     /// annotation id) and `la3d_image.json` (which dataset and image it is).
@@ -407,10 +408,21 @@ async fn annotator_export(
         if review.discarded.is_some() {
             continue;
         }
-        let stem = std::path::Path::new(&image.file_path)
-            .file_stem()
-            .map_or_else(|| image_id.to_string(), |s| s.to_string_lossy().to_string());
-        let dir = out.join(&stem);
+        let dir = out.join(image_id.to_string());
+        // A folder of another dataset's image (an earlier export into the same folder) is
+        // not overwritten: importing it would then edit the wrong image.
+        if let Some(bytes) = read_if_there(&dir.join(IMAGE_FILE))? {
+            let which: serde_json::Value = serde_json::from_slice(&bytes).unwrap_or_default();
+            if which["dataset"].as_i64() != Some(dataset)
+                || which["image_id"].as_i64() != Some(image_id)
+            {
+                bail!(
+                    "{}: already holds {which} from another export, not dataset {dataset}'s \
+                     image {image_id}: export into an empty folder",
+                    dir.join(IMAGE_FILE).display()
+                );
+            }
+        }
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         let boxes = review
             .boxes
@@ -513,6 +525,31 @@ async fn annotator_import(
     Ok(())
 }
 
+/// The box of `boxes` a refined file's record names by its `obj_id`.
+fn annotation_in<'a>(
+    file: &std::path::Path,
+    index: usize,
+    obj_id: &str,
+    boxes: &'a [la3d_api::ReviewedBox],
+    image: i64,
+) -> Result<&'a la3d_api::ReviewedBox> {
+    let annotation: i64 = obj_id.parse().with_context(|| {
+        format!(
+            "{}: record {index}: field `obj_id`: {obj_id:?} is not an annotation id",
+            file.display()
+        )
+    })?;
+    boxes
+        .iter()
+        .find(|x| x.annotation_id == annotation)
+        .with_context(|| {
+            format!(
+                "{}: record {index}: field `obj_id`: annotation {annotation} is not in image {image}",
+                file.display()
+            )
+        })
+}
+
 /// One folder: `None` when the tool wrote nothing there.
 async fn import_folder(
     client: &Client,
@@ -551,6 +588,14 @@ async fn import_folder(
         .annotator
         .clone()
         .unwrap_or_else(|| fallback.to_string());
+    // The boxes checked against the image as the review has it, still before the claim: a
+    // file naming a box that is not there must not leave the image held for a lease.
+    if let Some(boxes) = &boxes {
+        let before = client.review_image(dataset, image).await?;
+        for (index, b) in boxes.iter().enumerate() {
+            annotation_in(&refined_path, index, &b.obj_id, &before.boxes, image)?;
+        }
+    }
     let claimed = client
         .claim_review(
             dataset,
@@ -579,19 +624,8 @@ async fn import_folder(
     } else if let Some(boxes) = boxes {
         let mut listed = std::collections::BTreeSet::new();
         for (index, b) in boxes.iter().enumerate() {
-            let annotation: i64 = b.obj_id.parse().with_context(|| {
-                format!(
-                    "{}: record {index}: field `obj_id`: {:?} is not an annotation id",
-                    refined_path.display(),
-                    b.obj_id
-                )
-            })?;
-            let Some(ours) = held.boxes.iter().find(|x| x.annotation_id == annotation) else {
-                bail!(
-                    "{}: record {index}: field `obj_id`: annotation {annotation} is not in image {image}",
-                    refined_path.display()
-                );
-            };
+            let ours = annotation_in(&refined_path, index, &b.obj_id, &held.boxes, image)?;
+            let annotation = ours.annotation_id;
             listed.insert(annotation);
             let new_box = la3d_coordinator::review::omni3d_box(&b.refined);
             let same = ours.current.as_ref().is_some_and(|c| {
