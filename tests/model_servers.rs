@@ -247,10 +247,11 @@ fn label_runs_with_every_object_stage_on_la3ds_model_servers() {
     };
     let dir = la3d_testkit::temp_dir("model-servers-all");
     la3d_testkit::png_dataset(&dir, 2, 8);
-    // At most two objects: each takes 16 matcher calls, a mesh and two diffusion runs on CPU.
+    // One object: it takes 16 matcher calls, a mesh and two diffusion runs, about a minute
+    // on CPU (`.ci/run` has to stay under 45 minutes cold).
     let path = dir.join("instances.json");
     let mut coco: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
-    coco["annotations"].as_array_mut().unwrap().truncate(2);
+    coco["annotations"].as_array_mut().unwrap().truncate(1);
     let objects = coco["annotations"].as_array().unwrap().len();
     std::fs::write(&path, serde_json::to_vec(&coco).unwrap()).unwrap();
     let weights = dir.join("weights");
@@ -360,8 +361,9 @@ fn label_runs_with_every_object_stage_on_la3ds_model_servers() {
 /// Photos with no annotations at all, only category names: `la3d label --photos DIR
 /// --categories ...` finds the objects with OWLv2, segments them with SAM (both la3d's
 /// servers, random weights in the real architectures) and labels the COCO file it made,
-/// the scene from MoGe-2. The photos are real (two COCO val images). What is checked is
-/// the flow: the COCO file beside the labels holds every photo and, for each detection,
+/// the scene from MoGe-2. The photo is real (a COCO val image; SAM's ViT-B takes about 17 s
+/// a photo on CPU). What is checked is the flow: the COCO file beside the labels holds the
+/// photo and, for each detection,
 /// a mask of the photo's size in one of the categories asked for; every object then has a
 /// box or a reason.
 #[test]
@@ -372,13 +374,12 @@ fn label_photos_with_only_category_names() {
     let dir = la3d_testkit::temp_dir("model-servers-photos");
     let photos = dir.join("photos");
     std::fs::create_dir_all(&photos).unwrap();
-    for name in ["000000044260.jpg", "000000088432.jpg"] {
-        std::fs::copy(
-            la3d_testkit::test_data().join("coco_examples").join(name),
-            photos.join(name),
-        )
-        .unwrap();
-    }
+    let name = "000000044260.jpg";
+    std::fs::copy(
+        la3d_testkit::test_data().join("coco_examples").join(name),
+        photos.join(name),
+    )
+    .unwrap();
     let weights = dir.join("weights");
     let script = format!(
         "import sys; sys.path.insert(0, {tests:?}); import tiny, os; os.makedirs({w:?}); \
@@ -480,10 +481,10 @@ fn label_photos_with_only_category_names() {
     let coco: Value =
         serde_json::from_slice(&std::fs::read(dir.join("labels.json.coco.json")).unwrap()).unwrap();
     let images = coco["images"].as_array().unwrap();
-    assert_eq!(images.len(), 2, "{coco}");
+    assert_eq!(images.len(), 1, "{coco}");
     let annotations = coco["annotations"].as_array().unwrap();
     assert!(
-        !annotations.is_empty() && annotations.len() <= 4,
+        !annotations.is_empty() && annotations.len() <= 2,
         "up to two detections a photo: {}",
         annotations.len()
     );
