@@ -95,6 +95,7 @@ pub fn oip_answer(data: &[u8]) {
         let _ = answer.fp32(name);
         let _ = answer.inside(name);
         let _ = answer.bytes(name);
+        let _ = answer.integers(name);
     }
     if answer.has("depth") {
         let _ = answer.depth(side, side);
