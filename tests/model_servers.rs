@@ -42,12 +42,71 @@ fn checkpoint(python: &Path, path: &Path, seed: u64, poison: bool) {
         path = path.display().to_string(),
         poison = if poison { "True" } else { "False" },
     );
-    let done = Command::new(python).args(["-c", &script]).output().unwrap();
+    run_python(python, &script);
+}
+
+/// Runs Python code with the models' interpreter; a failure shows its stderr.
+fn run_python(python: &Path, script: &str) {
+    let done = Command::new(python).args(["-c", script]).output().unwrap();
     assert!(
         done.status.success(),
         "{}",
         String::from_utf8_lossy(&done.stderr)
     );
+}
+
+/// `python -m la3d_models` on `dir/servers.toml` at `port`, once it answers ready; its
+/// output in `dir/server.log` and `dir/server.err`.
+fn start_servers(python: &Path, dir: &Path, port: u16, ready_within: Duration) -> Proc {
+    let mut server = Proc(
+        Command::new(python)
+            .args(["-m", "la3d_models", "--config"])
+            .arg(dir.join("servers.toml"))
+            .args(["--http-port", &port.to_string()])
+            .current_dir(repo().join("deploy/models"))
+            .stdout(std::fs::File::create(dir.join("server.log")).unwrap())
+            .stderr(Stdio::from(
+                std::fs::File::create(dir.join("server.err")).unwrap(),
+            ))
+            .spawn()
+            .unwrap(),
+    );
+    wait_ready(
+        &mut server,
+        port,
+        "/v2/health/ready",
+        ready_within,
+        &dir.join("server.err"),
+    );
+    server
+}
+
+/// One served model: its name, architecture, capability, weights (a file or folder under
+/// the weights folder) and options (TOML lines).
+type Served<'a> = (&'a str, &'a str, &'a str, &'a str, &'a str);
+
+/// Servers for `served` (their weights under `weights`) and la3d's models file naming
+/// each as its capability's remote model: the running servers and that file.
+fn serve(python: &Path, dir: &Path, weights: &Path, served: &[Served]) -> (Proc, PathBuf) {
+    let port = free_port();
+    let mut servers = String::new();
+    let mut models = String::new();
+    for (name, architecture, capability, file, options) in served {
+        servers += &format!(
+            "[[models]]\nname = \"{name}\"\narchitecture = \"{architecture}\"\ncapability = \
+             \"{capability}\"\nweights = {:?}\n[models.options]\n{options}\n\n",
+            weights.join(file).display().to_string()
+        );
+        models += &format!(
+            "[{capability}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \
+             \"{name}\"\nretries = 0\ntimeout_s = 600\nbinary_data = true\n\n"
+        );
+    }
+    std::fs::write(dir.join("servers.toml"), servers).unwrap();
+    let file = dir.join("models.toml");
+    std::fs::write(&file, models).unwrap();
+    let server = start_servers(python, dir, port, Duration::from_secs(300));
+    (server, file)
 }
 
 fn label(dir: &Path, out: &str, models: &Path) -> (std::process::Output, Option<Value>) {
@@ -140,26 +199,7 @@ fn label_runs_on_moge_served_by_la3ds_model_server() {
     }
     std::fs::write(dir.join("servers.toml"), config).unwrap();
     let log = dir.join("server.log");
-    let mut server = Proc(
-        Command::new(&python)
-            .args(["-m", "la3d_models", "--config"])
-            .arg(dir.join("servers.toml"))
-            .args(["--http-port", &port.to_string()])
-            .current_dir(repo().join("deploy/models"))
-            .stdout(std::fs::File::create(&log).unwrap())
-            .stderr(Stdio::from(
-                std::fs::File::create(dir.join("server.err")).unwrap(),
-            ))
-            .spawn()
-            .unwrap(),
-    );
-    wait_ready(
-        &mut server,
-        port,
-        "/v2/health/ready",
-        Duration::from_secs(180),
-        &dir.join("server.err"),
-    );
+    let mut server = start_servers(&python, &dir, port, Duration::from_secs(180));
     let section = |capability: &str, model: &str, binary: bool| {
         format!(
             "[{capability}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \
@@ -260,18 +300,9 @@ fn label_runs_with_every_object_stage_on_la3ds_model_servers() {
         tests = repo().join("deploy/models/tests").display().to_string(),
         w = weights.display().to_string(),
     );
-    let done = Command::new(&python)
-        .args(["-c", &script])
-        .output()
-        .unwrap();
-    assert!(
-        done.status.success(),
-        "{}",
-        String::from_utf8_lossy(&done.stderr)
-    );
+    run_python(&python, &script);
     println!("weights seeded 51 to 55 in {}", weights.display());
 
-    let port = free_port();
     let served = [
         (
             "upscale",
@@ -302,44 +333,8 @@ fn label_runs_with_every_object_stage_on_la3ds_model_servers() {
             "threshold = 0.0\nmax_side = 128",
         ),
     ];
-    let mut servers = String::new();
-    let mut models = String::new();
-    for (name, architecture, capability, file, options) in served {
-        servers += &format!(
-            "[[models]]\nname = \"{name}\"\narchitecture = \"{architecture}\"\ncapability = \
-             \"{capability}\"\nweights = {:?}\n[models.options]\n{options}\n\n",
-            weights.join(file).display().to_string()
-        );
-        models += &format!(
-            "[{capability}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \
-             \"{name}\"\nretries = 0\ntimeout_s = 600\nbinary_data = true\n\n"
-        );
-    }
-    std::fs::write(dir.join("servers.toml"), servers).unwrap();
-    std::fs::write(dir.join("models.toml"), models).unwrap();
-    let log = dir.join("server.log");
-    let mut server = Proc(
-        Command::new(&python)
-            .args(["-m", "la3d_models", "--config"])
-            .arg(dir.join("servers.toml"))
-            .args(["--http-port", &port.to_string()])
-            .current_dir(repo().join("deploy/models"))
-            .stdout(std::fs::File::create(&log).unwrap())
-            .stderr(Stdio::from(
-                std::fs::File::create(dir.join("server.err")).unwrap(),
-            ))
-            .spawn()
-            .unwrap(),
-    );
-    wait_ready(
-        &mut server,
-        port,
-        "/v2/health/ready",
-        Duration::from_secs(300),
-        &dir.join("server.err"),
-    );
-    let (boxes, reasons) =
-        label_and_account(&dir, "labels.json", &dir.join("models.toml"), objects);
+    let (mut server, models) = serve(&python, &dir, &weights, &served);
+    let (boxes, reasons) = label_and_account(&dir, "labels.json", &models, objects);
     println!("every object stage served: {boxes} boxes, reasons {reasons:?}");
     for reason in &reasons {
         assert!(
@@ -347,7 +342,7 @@ fn label_runs_with_every_object_stage_on_la3ds_model_servers() {
             "an answer la3d could not read: {reason}"
         );
     }
-    let calls = std::fs::read_to_string(&log).unwrap_or_default()
+    let calls = std::fs::read_to_string(dir.join("server.log")).unwrap_or_default()
         + &std::fs::read_to_string(dir.join("server.err")).unwrap_or_default();
     for (name, ..) in served {
         assert!(
@@ -389,17 +384,8 @@ fn label_photos_with_only_category_names() {
         tests = repo().join("deploy/models/tests").display().to_string(),
         w = weights.display().to_string(),
     );
-    let done = Command::new(&python)
-        .args(["-c", &script])
-        .output()
-        .unwrap();
-    assert!(
-        done.status.success(),
-        "{}",
-        String::from_utf8_lossy(&done.stderr)
-    );
+    run_python(&python, &script);
     println!("OWLv2 seeded 71, SAM 72, MoGe-2 73");
-    let port = free_port();
     let served = [
         (
             "detect",
@@ -424,48 +410,14 @@ fn label_photos_with_only_category_names() {
             "num_tokens = 300",
         ),
     ];
-    let mut servers = String::new();
-    let mut models = String::new();
-    for (name, architecture, capability, file, options) in served {
-        servers += &format!(
-            "[[models]]\nname = \"{name}\"\narchitecture = \"{architecture}\"\ncapability = \
-             \"{capability}\"\nweights = {:?}\n[models.options]\n{options}\n\n",
-            weights.join(file).display().to_string()
-        );
-        models += &format!(
-            "[{capability}]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{port}\"\nmodel = \
-             \"{name}\"\nretries = 0\ntimeout_s = 600\nbinary_data = true\n\n"
-        );
-    }
-    std::fs::write(dir.join("servers.toml"), servers).unwrap();
-    std::fs::write(dir.join("models.toml"), models).unwrap();
-    let mut server = Proc(
-        Command::new(&python)
-            .args(["-m", "la3d_models", "--config"])
-            .arg(dir.join("servers.toml"))
-            .args(["--http-port", &port.to_string()])
-            .current_dir(repo().join("deploy/models"))
-            .stdout(std::fs::File::create(dir.join("server.log")).unwrap())
-            .stderr(Stdio::from(
-                std::fs::File::create(dir.join("server.err")).unwrap(),
-            ))
-            .spawn()
-            .unwrap(),
-    );
-    wait_ready(
-        &mut server,
-        port,
-        "/v2/health/ready",
-        Duration::from_secs(300),
-        &dir.join("server.err"),
-    );
+    let (mut server, models) = serve(&python, &dir, &weights, &served);
     let out = dir.join("labels.json");
     let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
         .args(["label", "--quiet", "--photos"])
         .arg(&photos)
         .args(["--categories", "chair, person,dining table"])
         .arg("--models")
-        .arg(dir.join("models.toml"))
+        .arg(&models)
         .arg("--report")
         .arg(dir.join("report.json"))
         .arg("--keep-truncated")

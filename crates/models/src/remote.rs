@@ -571,12 +571,11 @@ impl Answer {
                     }
                     Ok(raw
                         .chunks_exact(width)
-                        .map(|c| {
-                            let mut eight = [0u8; 8];
-                            eight[..width].copy_from_slice(c);
-                            if width == 4 {
-                                i64::from(i32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                            } else {
+                        .map(|c| match c {
+                            [a, b, c, d] => i64::from(i32::from_le_bytes([*a, *b, *c, *d])),
+                            _ => {
+                                let mut eight = [0u8; 8];
+                                eight.copy_from_slice(c);
                                 i64::from_le_bytes(eight)
                             }
                         })

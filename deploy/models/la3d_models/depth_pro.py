@@ -11,7 +11,6 @@ its `preprocessor_config.json`) or a hub id (`apple/DepthPro-hf`).
 
 from __future__ import annotations
 
-import asyncio
 import math
 
 import numpy as np
@@ -64,14 +63,8 @@ class DepthProServed(Model):
         if focal is not None and (focal.size != 1 or focal[0] <= 0):
             raise protocol.InvalidInput("input `focal_px`: one positive focal length, pixels")
         known = None if focal is None else float(focal[0])
-        try:
-            depth, focal_px = await asyncio.to_thread(
-                estimate, self.processor, self.model, rgb, known, self.spec.device
-            )
-        except torch.OutOfMemoryError as e:
-            raise protocol.model_error(self.name, f"out of memory on {self.spec.device}: {e}") from e
-        except (RuntimeError, ValueError) as e:
-            raise protocol.model_error(self.name, f"{type(e).__name__}: {e}") from e
+        depth, focal_px = await protocol.run_model(self.name, self.spec.device, None, estimate, self.processor,
+                                                   self.model, rgb, known, self.spec.device)
         if not np.isfinite(depth).any() or focal_px is None or not math.isfinite(focal_px):
             raise protocol.model_error(self.name, "the depth or the focal came out NaN (are the weights right?)")
         names = protocol.requested(payload, ("depth",), ("depth", "focal_px"))

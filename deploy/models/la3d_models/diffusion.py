@@ -78,11 +78,11 @@ def on_white(rgba: np.ndarray) -> np.ndarray:
     return np.round(rgba[..., :3] * alpha + 255.0 * (1.0 - alpha)).astype(np.uint8)
 
 
-class NotFinite(ValueError):
+class NotFinite(protocol.Unusable):
     """The pipeline's image has NaN or infinite values (its PIL output would hide them as 0)."""
 
 
-class NoSurface(ValueError):
+class NoSurface(protocol.Unusable):
     """Shap-E's signed distance never crosses zero: no mesh."""
 
 
@@ -188,15 +188,5 @@ class DiffusionServed(Model):
         return protocol.png_bytes(pixels)
 
     async def predict(self, payload: InferRequest, headers=None, response_headers=None) -> InferResponse:
-        try:
-            async with self.lock:
-                name, data = await asyncio.to_thread(self.answer, payload)
-        except (protocol.InvalidInput, protocol.InferenceError):
-            raise
-        except (NotFinite, NoSurface) as e:
-            raise protocol.model_error(self.name, str(e)) from e
-        except torch.OutOfMemoryError as e:
-            raise protocol.model_error(self.name, f"out of memory on {self.spec.device}: {e}") from e
-        except (RuntimeError, ValueError) as e:
-            raise protocol.model_error(self.name, f"{type(e).__name__}: {e}") from e
+        name, data = await protocol.run_model(self.name, self.spec.device, self.lock, self.answer, payload)
         return protocol.respond(self.name, payload, [protocol.bytes_output(name, data, payload)])

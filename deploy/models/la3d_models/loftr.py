@@ -89,14 +89,8 @@ class LoftrServed(Model):
         query = protocol.image_input(payload, "query")
         reference = protocol.image_input(payload, "reference")
         names = protocol.requested(payload, ("matches", "confidence"), ("matches", "confidence"))
-        try:
-            async with self.lock:
-                matches, confidence = await asyncio.to_thread(
-                    match, self.model, query, reference, self.spec.options.get("max_side"))
-        except torch.OutOfMemoryError as e:
-            raise protocol.model_error(self.name, f"out of memory on {self.spec.device}: {e}") from e
-        except (RuntimeError, ValueError) as e:
-            raise protocol.model_error(self.name, f"{type(e).__name__}: {e}") from e
+        matches, confidence = await protocol.run_model(self.name, self.spec.device, self.lock, match, self.model,
+                                                       query, reference, self.spec.options.get("max_side"))
         if not np.all(np.isfinite(matches)):
             raise protocol.model_error(self.name, "the matches came out NaN (are the weights right?)")
         tensors = {"matches": matches, "confidence": confidence}

@@ -77,14 +77,9 @@ class Owlv2Served(Model):
         names = [v if isinstance(v, str) else bytes(v).decode("utf-8", "replace") for v in tensor.data]
         if any(not n.strip() or len(n) > 200 or "\0" in n for n in names):
             raise protocol.InvalidInput("input `categories`: each name 1 to 200 characters, no NUL")
-        try:
-            async with self.lock:
-                boxes, scores, labels = await asyncio.to_thread(
-                    detect, self.processor, self.model, rgb, names, self.threshold, self.limit)
-        except torch.OutOfMemoryError as e:
-            raise protocol.model_error(self.name, f"out of memory on {self.spec.device}: {e}") from e
-        except (RuntimeError, ValueError) as e:
-            raise protocol.model_error(self.name, f"{type(e).__name__}: {e}") from e
+        boxes, scores, labels = await protocol.run_model(self.name, self.spec.device, self.lock, detect,
+                                                         self.processor, self.model, rgb, names, self.threshold,
+                                                         self.limit)
         if not (np.all(np.isfinite(boxes)) and np.all(np.isfinite(scores))):
             raise protocol.model_error(self.name, "the boxes came out NaN (are the weights right?)")
         outputs = [protocol.tensor_output(n, a, payload)

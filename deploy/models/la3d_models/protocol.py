@@ -5,11 +5,14 @@ the binary tensor data extension, as the request asks; errors with a name la3d r
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import binascii
+import contextlib
 import io
 
 import numpy as np
+import torch
 from PIL import Image, UnidentifiedImageError
 
 from kserve import InferOutput, InferRequest, InferResponse
@@ -131,3 +134,24 @@ def respond(
 def model_error(model: str, what: str) -> InferenceError:
     """A 500 whose text names the model: la3d records it with the object, as final."""
     return InferenceError(f"model_error: {model}: {what}")
+
+
+class Unusable(ValueError):
+    """The model ran but its answer is unusable (NaN, empty): weights that are wrong."""
+
+
+async def run_model(model: str, device: str, lock, fn, *args):
+    """`fn(*args)` on a thread (one at a time under `lock`, when given), its failures as
+    named errors la3d records: bad input and named errors as they are, an unusable answer
+    by its message, out of memory, and any other error of the model's code by its type."""
+    try:
+        async with lock if lock is not None else contextlib.nullcontext():
+            return await asyncio.to_thread(fn, *args)
+    except (InvalidInput, InferenceError):
+        raise
+    except Unusable as e:
+        raise model_error(model, str(e)) from e
+    except torch.OutOfMemoryError as e:
+        raise model_error(model, f"out of memory on {device}: {e}") from e
+    except (RuntimeError, ValueError) as e:
+        raise model_error(model, f"{type(e).__name__}: {e}") from e

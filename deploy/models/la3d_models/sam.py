@@ -60,13 +60,8 @@ class SamServed(Model):
         boxes = boxes.reshape(-1, 4)
         if np.any(boxes[:, 2] < boxes[:, 0]) or np.any(boxes[:, 3] < boxes[:, 1]):
             raise protocol.InvalidInput("input `boxes`: each box is x0, y0, x1, y1 with x1 >= x0, y1 >= y0")
-        try:
-            async with self.lock:
-                masks, scores = await asyncio.to_thread(masks_for, self.predictor, rgb, boxes)
-        except torch.OutOfMemoryError as e:
-            raise protocol.model_error(self.name, f"out of memory on {self.spec.device}: {e}") from e
-        except (RuntimeError, ValueError) as e:
-            raise protocol.model_error(self.name, f"{type(e).__name__}: {e}") from e
+        masks, scores = await protocol.run_model(self.name, self.spec.device, self.lock, masks_for, self.predictor,
+                                                 rgb, boxes)
         if not np.all(np.isfinite(scores)):
             raise protocol.model_error(self.name, "the scores came out NaN (are the weights right?)")
         outputs = [protocol.tensor_output("masks", masks, payload), protocol.tensor_output("scores", scores, payload)]
