@@ -20,7 +20,8 @@ services:
       context: .
       dockerfile: deploy/Dockerfile
     image: la3d:latest
-    command: ["serve", "--listen", "0.0.0.0:8080", "--data-root", "/data"]
+    # Probes on a listener of their own: answered even when clients hold every connection.
+    command: ["serve", "--listen", "0.0.0.0:8080", "--probe-listen", "127.0.0.1:8081", "--data-root", "/data"]
     environment:
       LA3D_DB: postgres://la3d:la3d@postgres:5432/la3d
       LA3D_ADMIN_TOKEN: ${LA3D_ADMIN_TOKEN:?set LA3D_ADMIN_TOKEN}
@@ -35,7 +36,7 @@ services:
         condition: service_healthy
     healthcheck:
       # Ready only while the store answers (`--version` could never fail).
-      test: ["CMD", "la3d", "probe", "http://127.0.0.1:8080/readyz"]
+      test: ["CMD", "la3d", "probe", "http://127.0.0.1:8081/readyz"]
       interval: 5s
       retries: 6
 

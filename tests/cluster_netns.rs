@@ -4,7 +4,9 @@
 //! While a synthetic dataset is labelled, one worker's link is cut for longer than a lease
 //! (its job goes to another worker; its late result is refused with 409 and never applied),
 //! another worker's link is impaired (latency and loss), and everything heals: every object
-//! is exported exactly once and the export equals `la3d label`'s.
+//! is exported exactly once and the export equals `la3d label`'s. Every connection to the
+//! coordinator is HTTPS with a CA of the test's own, and every client shows a certificate
+//! it signed (`--tls-client-ca`).
 //!
 //! Nothing it asserts depends on which worker wins a race: the worker on the bad link runs
 //! alone until it has finished a job, and the cut worker is cut while it holds a job that
@@ -27,6 +29,7 @@ use std::time::{Duration, Instant};
 use la3d_api::{Client, DatasetState, SubmitDataset};
 use la3d_store::{JobKind, JobState, Reports, SqlStore};
 use la3d_testkit::process::{hold_job, jobs_in, Proc};
+use la3d_testkit::tls::TestCa;
 use la3d_testkit::{synth_into, temp_dir};
 use serde_json::Value;
 
@@ -339,14 +342,22 @@ fn start(mut cmd: Command, log: &Path) -> (Proc, String, BufReader<ChildStdout>)
     (child, line.trim().to_string(), out)
 }
 
-/// `la3d work` on worker host `k` (1-based), taking `kinds`.
+/// `la3d work` on worker host `k` (1-based), taking `kinds`, over HTTPS with the test's CA
+/// and a client certificate.
 fn start_worker(hosts: &Hosts, k: usize, kinds: &str, dir: &Path) -> Worker {
+    let ca = TestCa::at(&dir.join("ca"));
     let mut cmd = Hosts::on(&hosts.workers[k - 1], &la3d());
     cmd.args([
         "work",
         "--coordinator",
-        &format!("http://10.201.{k}.1:{PORT}"),
+        &format!("https://10.201.{k}.1:{PORT}"),
     ])
+    .arg("--ca-cert")
+    .arg(&ca.ca)
+    .arg("--client-cert")
+    .arg(&ca.client_cert)
+    .arg("--client-key")
+    .arg(&ca.client_key)
     .args(["--token", WORKER, "--slots", "2", "--grace-seconds", "5"])
     .args(["--kinds", kinds]);
     let log = dir.join(format!("worker{k}.log"));
@@ -512,14 +523,21 @@ fn heal_impairment(impairment: Impairment, hub: &str, worker_ns: &str, hub_end: 
 
 /// Median seconds, over `n` tries from `ns`, to fetch `url` (the API document, some tens of
 /// kilobytes: what a result or a claim costs on a slow link).
-fn fetch_seconds(ns: &str, url: &str, n: usize) -> f64 {
-    let script = "import sys, time, urllib.request as u\n\
-                  t = time.monotonic(); u.urlopen(sys.argv[1], timeout=30).read()\n\
+/// Seconds of one GET over HTTPS from host `ns` (the test's CA and client certificate),
+/// median of `n`.
+fn fetch_seconds(ns: &str, url: &str, ca: &TestCa, n: usize) -> f64 {
+    let script = "import ssl, sys, time, urllib.request as u\n\
+                  c = ssl.create_default_context(cafile=sys.argv[2])\n\
+                  c.load_cert_chain(sys.argv[3], sys.argv[4])\n\
+                  t = time.monotonic(); u.urlopen(sys.argv[1], timeout=30, context=c).read()\n\
                   print(time.monotonic() - t)";
     let mut times: Vec<f64> = (0..n)
         .map(|_| {
             let out = Hosts::on(ns, Path::new("python3"))
                 .args(["-c", script, url])
+                .arg(&ca.ca)
+                .arg(&ca.client_cert)
+                .arg(&ca.client_key)
                 .output()
                 .unwrap();
             String::from_utf8_lossy(&out.stdout)
@@ -555,6 +573,12 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     let data = dir.join("data");
     synth_into(&data, 30, 17, la3d_synth::Profile::Realistic);
     let _postgres = Postgres::start(&hosts.hub, &dir.join("pg"));
+    // HTTPS throughout, with client certificates: the coordinator's certificate names the
+    // hub's address on every link.
+    let ca = TestCa::create(
+        &dir.join("ca"),
+        &["10.201.0.2", "10.201.1.1", "10.201.2.1", "10.201.3.1"],
+    );
 
     let mut serve = Hosts::on(&hosts.hub, &la3d());
     serve
@@ -563,14 +587,28 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         .arg(&dir)
         .args(["--admin-token", ADMIN, "--worker-token", WORKER])
         .args(["--lease-seconds", &LEASE_SECONDS.to_string()])
-        .args(["--retry-base-ms", "50"]);
+        .args(["--retry-base-ms", "50"])
+        .arg("--tls-cert")
+        .arg(&ca.server_cert)
+        .arg("--tls-key")
+        .arg(&ca.server_key)
+        .arg("--tls-client-ca")
+        .arg(&ca.ca);
     let (mut server, line, _) = start(serve, &dir.join("serve.log"));
-    assert!(line.starts_with("listening on "), "{line}");
-    let base = format!("http://10.201.0.2:{PORT}");
+    assert!(line.starts_with("listening on https://"), "{line}");
+    let base = format!("https://10.201.0.2:{PORT}");
+    let read = TestCa::read;
+    let identity = [read(&ca.client_cert), read(&ca.client_key)].join(&b'\n');
+    let tls = la3d_api::client::ClientTls {
+        ca_pem: Some(read(&ca.ca)),
+        identity_pem: Some(identity.clone()),
+    };
     let api = Api {
-        client: Client::new(&base, Some(ADMIN.into())).unwrap(),
+        client: Client::with_tls(&base, Some(ADMIN.into()), Duration::from_secs(30), &tls).unwrap(),
         http: reqwest::Client::builder()
             .timeout(Duration::from_secs(30))
+            .tls_certs_only(reqwest::Certificate::from_pem_bundle(&read(&ca.ca)).unwrap())
+            .identity(reqwest::Identity::from_pem(&identity).unwrap())
             .build()
             .unwrap(),
         base,
@@ -584,13 +622,15 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     // The impaired link's cost, measured before any work runs.
     let clean = fetch_seconds(
         &hosts.workers[2],
-        &format!("http://10.201.3.1:{PORT}/v1/openapi.json"),
+        &format!("https://10.201.3.1:{PORT}/v1/openapi.json"),
+        &ca,
         5,
     );
     let impairment = impair(&hosts.hub, &hosts.workers[1], "w2");
     let impaired = fetch_seconds(
         &hosts.workers[1],
-        &format!("http://10.201.2.1:{PORT}/v1/openapi.json"),
+        &format!("https://10.201.2.1:{PORT}/v1/openapi.json"),
+        &ca,
         5,
     );
     println!(

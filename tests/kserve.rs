@@ -288,6 +288,7 @@ fn remote_model(port: u16, model: &str, binary: bool) -> RemoteModel {
         backoff_ms: 10,
         factor: 4,
         binary_data: binary,
+        ca_cert: None,
     })
     .unwrap()
 }

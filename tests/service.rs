@@ -795,3 +795,180 @@ async fn the_authors_annotator_round_trip() {
     eprintln!("{table}");
     server.terminate();
 }
+
+/// Every line of a JSON log, parsed (a line that is not JSON fails the test).
+fn json_lines(path: &Path) -> Vec<Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("not JSON ({e}): {l}")))
+        .collect()
+}
+
+/// The value of `field` in any span of a JSON log line.
+fn span_field<'a>(line: &'a Value, span: &str, field: &str) -> Option<&'a Value> {
+    line["spans"]
+        .as_array()?
+        .iter()
+        .find(|s| s["name"] == span)?
+        .get(field)
+}
+
+/// `la3d serve` over HTTPS, requiring client certificates, and a `la3d work` with the
+/// test's CA and a client certificate, label a dataset to the same boxes as `la3d label`;
+/// both log JSON lines carrying the request id, dataset, job and worker. A coordinator
+/// on plain HTTP beyond loopback warns.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn https_with_client_certificates_and_json_logs_end_to_end() {
+    use la3d_testkit::tls::TestCa;
+    let dir = temp_dir("https");
+    let data = dir.join("data");
+    synth(&data, 3, 23);
+    let ca = TestCa::create(&dir.join("ca"), &["127.0.0.1"]);
+    let serve_log = dir.join("serve.log");
+    let mut server = Proc(
+        la3d()
+            .args(["--log-format", "json", "serve", "--listen", "127.0.0.1:0"])
+            .arg("--db")
+            .arg(format!("sqlite://{}", dir.join("store.sqlite").display()))
+            .arg("--data-root")
+            .arg(&dir)
+            .arg("--tls-cert")
+            .arg(&ca.server_cert)
+            .arg("--tls-key")
+            .arg(&ca.server_key)
+            .arg("--tls-client-ca")
+            .arg(&ca.ca)
+            .env("LA3D_LOG", "info,la3d_coordinator=debug")
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&serve_log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    let mut line = String::new();
+    BufReader::new(server.0.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let base = line
+        .trim()
+        .strip_prefix("listening on ")
+        .unwrap()
+        .to_string();
+    assert!(base.starts_with("https://127.0.0.1:"), "{base}");
+
+    let read = TestCa::read;
+    let tls = la3d_api::client::ClientTls {
+        ca_pem: Some(read(&ca.ca)),
+        identity_pem: Some([read(&ca.client_cert), read(&ca.client_key)].join(&b'\n')),
+    };
+    let api = Client::with_tls(&base, None, Duration::from_secs(30), &tls).unwrap();
+    let id = api
+        .submit(&SubmitDataset {
+            artifacts: Some(data.join("artifacts").display().to_string()),
+            ..SubmitDataset::new(
+                "https-3",
+                data.join("instances.json").display().to_string(),
+                data.join("images").display().to_string(),
+            )
+        })
+        .await
+        .unwrap()
+        .id;
+    let work_log = dir.join("work.log");
+    let mut worker = Proc(
+        la3d()
+            .args(["--log-format", "json", "work", "--coordinator", &base])
+            .arg("--ca-cert")
+            .arg(&ca.ca)
+            .arg("--client-cert")
+            .arg(&ca.client_cert)
+            .arg("--client-key")
+            .arg(&ca.client_key)
+            .env("LA3D_LOG", "info,la3d_worker=debug")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&work_log).unwrap())
+            .spawn()
+            .unwrap(),
+    );
+    wait_for(
+        "the dataset to finish",
+        Duration::from_secs(120),
+        || async { api.progress(id).await.unwrap().state == DatasetState::Done },
+    )
+    .await;
+    let exported: Value = serde_json::from_slice(&api.export_bytes(id).await.unwrap()).unwrap();
+    let labelled = label_into(&data, &dir.join("label.json"));
+    assert_eq!(without_timings(exported), without_timings(labelled));
+    worker.terminate();
+    server.terminate();
+
+    let served = json_lines(&serve_log);
+    let requests: Vec<&Value> = served
+        .iter()
+        .filter(|l| span_field(l, "request", "id").is_some())
+        .collect();
+    assert!(!requests.is_empty(), "no request lines in {served:?}");
+    for (field, what) in [
+        ("dataset", "a dataset route"),
+        ("job", "a job route"),
+        ("worker", "a claim"),
+    ] {
+        assert!(
+            requests
+                .iter()
+                .any(|l| span_field(l, "request", field).is_some()),
+            "no request line names its {field} ({what})"
+        );
+    }
+    let worked = json_lines(&work_log);
+    let posted = worked
+        .iter()
+        .find(|l| l["message"] == "job posted")
+        .unwrap_or_else(|| panic!("no job line in {worked:?}"));
+    assert!(span_field(posted, "worker", "worker").is_some(), "{posted}");
+    assert_eq!(span_field(posted, "job", "dataset"), Some(&Value::from(id)));
+    assert!(span_field(posted, "job", "id").is_some(), "{posted}");
+
+    // Plain HTTP beyond loopback: said at start; with a certificate, not.
+    for with_tls in [false, true] {
+        let log = dir.join("exposed.log");
+        let mut cmd = la3d();
+        cmd.args([
+            "serve",
+            "--listen",
+            "0.0.0.0:0",
+            "--admin-token",
+            "a",
+            "--worker-token",
+            "w",
+        ])
+        .arg("--db")
+        .arg(format!("sqlite://{}", dir.join("exposed.sqlite").display()))
+        .arg("--data-root")
+        .arg(&dir);
+        if with_tls {
+            cmd.arg("--tls-cert")
+                .arg(&ca.server_cert)
+                .arg("--tls-key")
+                .arg(&ca.server_key);
+        }
+        let mut exposed = Proc(
+            cmd.stdout(Stdio::piped())
+                .stderr(std::fs::File::create(&log).unwrap())
+                .spawn()
+                .unwrap(),
+        );
+        let mut line = String::new();
+        BufReader::new(exposed.0.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        assert!(line.starts_with("listening on "), "{line}");
+        exposed.terminate();
+        let said = std::fs::read_to_string(&log).unwrap();
+        assert_eq!(
+            said.contains("plain HTTP on 0.0.0.0:0 (beyond loopback)"),
+            !with_tls,
+            "{said}"
+        );
+    }
+}

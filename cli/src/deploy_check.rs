@@ -150,15 +150,12 @@ fn docker_compose_runs_postgres_a_coordinator_and_three_workers_with_valid_comma
         &BTreeMap::new(),
     )
     .unwrap_or_else(|e| panic!("{e}"));
+    // ... on the probe listener, which answers when clients hold every other connection.
     let listen = strings(&services["coordinator"]["command"]);
-    let port = &listen[listen.iter().position(|a| a == "--listen").unwrap() + 1];
-    let port = port.rsplit(':').next().unwrap();
+    let probes = &listen[listen.iter().position(|a| a == "--probe-listen").unwrap() + 1];
     assert_eq!(
         check[2..],
-        [
-            "probe".to_string(),
-            format!("http://127.0.0.1:{port}/readyz")
-        ],
+        ["probe".to_string(), format!("http://{probes}/readyz")],
         "{check:?}"
     );
     assert_eq!(services["worker"]["deploy"]["replicas"].as_u64(), Some(3));
@@ -276,6 +273,25 @@ fn kubernetes_manifests_match_the_cli_and_each_other() {
         worker_env["LA3D_COORDINATOR"],
         format!("http://{}:8080", service.1),
         "workers reach the coordinator's Service"
+    );
+    // The coordinator's probes and metrics go to its probe listener's port.
+    let coordinator = &deployments["la3d-coordinator"].2;
+    let args = strings(&coordinator["args"]);
+    let probes = &args[args.iter().position(|a| a == "--probe-listen").unwrap() + 1];
+    let probe_port: u64 = probes.rsplit(':').next().unwrap().parse().unwrap();
+    let ports = coordinator["ports"].as_sequence().unwrap();
+    let named = ports
+        .iter()
+        .find(|p| p["containerPort"].as_u64() == Some(probe_port))
+        .and_then(|p| p["name"].as_str())
+        .unwrap();
+    for probe in ["readinessProbe", "livenessProbe"] {
+        assert_eq!(coordinator[probe]["httpGet"]["port"], named, "{probe}");
+    }
+    assert_eq!(
+        deployments["la3d-coordinator"].1["spec"]["template"]["metadata"]["annotations"]
+            ["prometheus.io/port"],
+        probe_port.to_string()
     );
     let scaler = others.iter().find(|(k, _, _)| k == "ScaledObject").unwrap();
     assert_eq!(scaler.2["spec"]["scaleTargetRef"]["name"], "la3d-worker");

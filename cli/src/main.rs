@@ -8,6 +8,7 @@
 mod bench;
 mod bench_models;
 mod bench_queue;
+mod connect;
 mod demo;
 #[cfg(test)]
 mod deploy_check;
@@ -34,9 +35,22 @@ use clap::{Parser, Subcommand};
     about = "3D bounding boxes for objects in ordinary photos"
 )]
 struct Cli {
+    /// Log lines on stderr: `text` for people, `json` for collectors (one object per line,
+    /// with the fields of the request or job it belongs to: request id, dataset, job,
+    /// worker).
+    #[arg(long, global = true, env = "LA3D_LOG_FORMAT", default_value = "text")]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
 }
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    Text,
+    Json,
+}
+
+static LOG_FORMAT: std::sync::OnceLock<LogFormat> = std::sync::OnceLock::new();
 
 #[derive(Subcommand)]
 enum Command {
@@ -81,11 +95,19 @@ enum Command {
 pub fn init_logging(default: &str) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("LA3D_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    // A second call (la3d demo runs several subcommands) keeps the first subscriber.
-    let _ = tracing_subscriber::fmt()
+    let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .try_init();
+        .with_writer(std::io::stderr);
+    // A second call (la3d demo runs several subcommands) keeps the first subscriber.
+    let _ = match LOG_FORMAT.get().copied().unwrap_or(LogFormat::Text) {
+        LogFormat::Text => builder.try_init(),
+        LogFormat::Json => builder
+            .json()
+            .flatten_event(true)
+            .with_current_span(false)
+            .with_span_list(true)
+            .try_init(),
+    };
 }
 
 /// Parses a command line and runs the subcommand.
@@ -98,6 +120,8 @@ fn main() -> Result<()> {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    let _ = LOG_FORMAT.set(cli.log_format);
+    la3d_api::client::install_tls_provider();
     match cli.command {
         Command::Serve(args) => serve::run(&args),
         Command::BenchQueue(args) => bench_queue::run(&args),

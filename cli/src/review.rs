@@ -29,6 +29,8 @@ struct Target {
     /// The dataset's id.
     #[arg(long)]
     dataset: i64,
+    #[command(flatten)]
+    tls: crate::connect::TlsArgs,
 }
 
 #[derive(clap::Subcommand)]
@@ -160,7 +162,12 @@ pub fn run(args: &Args) -> Result<()> {
 }
 
 fn client(t: &Target) -> Result<Client> {
-    Ok(Client::new(&t.coordinator, t.token.clone())?)
+    Ok(Client::with_tls(
+        &t.coordinator,
+        t.token.clone(),
+        std::time::Duration::from_secs(30),
+        &t.tls.load()?,
+    )?)
 }
 
 fn print_report(r: &la3d_api::ReviewReport) {

@@ -66,6 +66,47 @@ pub struct Args {
     /// services/coordinator/web` makes one; default: that folder of this build's source).
     #[arg(long, env = "LA3D_WEB_ASSETS")]
     web_assets: Option<PathBuf>,
+    /// A second address serving only /healthz, /readyz and /metrics (plain HTTP), with
+    /// connection slots of its own: an orchestrator's probes are answered even when
+    /// clients hold every slot of --listen.
+    #[arg(long, env = "LA3D_PROBE_LISTEN")]
+    probe_listen: Option<SocketAddr>,
+    /// HTTPS: the server's certificate chain, PEM (with --tls-key). Without it the
+    /// coordinator speaks plain HTTP, and warns when it listens beyond loopback.
+    #[arg(long, env = "LA3D_TLS_CERT", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// HTTPS: the certificate's private key, PEM (PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, env = "LA3D_TLS_KEY", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// HTTPS with client certificates: every client (workers, the CLI, browsers) must show
+    /// a certificate this CA (PEM) signed, besides its token.
+    #[arg(long, env = "LA3D_TLS_CLIENT_CA", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
+}
+
+fn read_pem(flag: &str, path: &std::path::Path) -> Result<Vec<u8>> {
+    std::fs::read(path).with_context(|| format!("{flag} {}", path.display()))
+}
+
+fn tls_from(args: &Args) -> Result<Option<Arc<rustls::ServerConfig>>> {
+    let (Some(cert), Some(key)) = (&args.tls_cert, &args.tls_key) else {
+        return Ok(None);
+    };
+    let cert_pem = read_pem("--tls-cert", cert)?;
+    let key_pem = read_pem("--tls-key", key)?;
+    let client_ca = match &args.tls_client_ca {
+        Some(ca) => Some(read_pem("--tls-client-ca", ca)?),
+        None => None,
+    };
+    let config = la3d_coordinator::tls::server_config(&cert_pem, &key_pem, client_ca.as_deref())
+        .with_context(|| {
+            format!(
+                "the TLS certificate {} and key {}",
+                cert.display(),
+                key.display()
+            )
+        })?;
+    Ok(Some(config))
 }
 
 pub fn config_from(args: &Args) -> Result<Config> {
@@ -99,6 +140,7 @@ pub fn config_from(args: &Args) -> Result<Config> {
             max_connections: args.max_connections.max(1),
         },
         web_assets: args.web_assets.clone(),
+        tls: tls_from(args)?,
         ..Config::default()
     };
     config
@@ -106,20 +148,27 @@ pub fn config_from(args: &Args) -> Result<Config> {
         .map_err(anyhow::Error::msg)?;
     // Half a configuration is legal on loopback, but what it leaves open is said loudly.
     match (&config.admin_token, &config.worker_token) {
-        (None, Some(_)) => eprintln!(
-            "WARNING: no --admin-token: submitting, reading, cancelling and retrying datasets \
+        (None, Some(_)) => tracing::warn!(
+            "no --admin-token: submitting, reading, cancelling and retrying datasets \
              is open to anyone who reaches {}; only the workers' routes need a token",
             args.listen
         ),
-        (Some(_), None) => eprintln!(
-            "note: no --worker-token: workers must present the admin token on {}",
+        (Some(_), None) => tracing::info!(
+            "no --worker-token: workers must present the admin token on {}",
             args.listen
         ),
-        (None, None) => eprintln!(
-            "note: no tokens: every route is open on {} (loopback only)",
+        (None, None) => tracing::info!(
+            "no tokens: every route is open on {} (loopback only)",
             args.listen
         ),
         (Some(_), Some(_)) => {}
+    }
+    if config.tls.is_none() && !args.listen.ip().is_loopback() {
+        tracing::warn!(
+            "plain HTTP on {} (beyond loopback): tokens and data cross the network in \
+             clear; give --tls-cert and --tls-key",
+            args.listen
+        );
     }
     Ok(config)
 }
@@ -179,15 +228,37 @@ pub fn run(args: &Args) -> Result<()> {
             .await
             .with_context(|| format!("listening on {}", args.listen))?;
         let addr = listener.local_addr()?;
+        let probes = match args.probe_listen {
+            Some(at) => Some(
+                tokio::net::TcpListener::bind(at)
+                    .await
+                    .with_context(|| format!("listening for probes on {at}"))?,
+            ),
+            None => None,
+        };
+        let scheme = if config.tls.is_some() {
+            "https"
+        } else {
+            "http"
+        };
         // Tests and scripts read this line to find a port chosen by the system.
-        println!("listening on http://{addr}");
+        println!("listening on {scheme}://{addr}");
         tracing::info!(
-            "coordinator on http://{addr}, store {:?}, roots {:?}",
+            "coordinator on {scheme}://{addr}, store {:?}, roots {:?}",
             store.backend(),
             config.data_roots
         );
-        la3d_coordinator::serve(Arc::new(store), config, listener, termination())
-            .await
-            .context("serving")
+        if let Some(probes) = &probes {
+            println!("probes on http://{}", probes.local_addr()?);
+        }
+        la3d_coordinator::serve_with_probes(
+            Arc::new(store),
+            config,
+            listener,
+            probes,
+            termination(),
+        )
+        .await
+        .context("serving")
     })
 }

@@ -36,6 +36,8 @@ pub struct Args {
     /// `timed_out` and goes back to the queue, seconds.
     #[arg(long, env = "LA3D_JOB_TIMEOUT_SECONDS", default_value_t = 1800.0)]
     job_timeout_seconds: f64,
+    #[command(flatten)]
+    tls: crate::connect::TlsArgs,
 }
 
 fn job_kind(text: &str) -> Result<la3d_api::JobKind, String> {
@@ -58,6 +60,7 @@ pub fn run(args: &Args) -> Result<()> {
         grace,
         models: std::sync::Arc::new(la3d_models::ModelCatalogue::from_entries(&args.models)?),
         job_timeout,
+        tls: args.tls.load()?,
         ..WorkerConfig::new(&args.coordinator)
     };
     la3d_worker::execute::preload(&config.models)
@@ -68,7 +71,10 @@ pub fn run(args: &Args) -> Result<()> {
     println!("worker {id}");
     let runtime = tokio::runtime::Runtime::new()?;
     let tally = runtime
-        .block_on(la3d_worker::run(config, crate::serve::termination()))
+        .block_on(tracing::Instrument::instrument(
+            la3d_worker::run(config, crate::serve::termination()),
+            tracing::info_span!("worker", worker = %id),
+        ))
         .with_context(|| format!("worker {id}"))?;
     println!(
         "worker {id}: {} completed, {} failed, {} lost, {} cancelled, {} handed back",

@@ -17,13 +17,16 @@ spec:
       labels: {app: la3d, component: coordinator}
       annotations:
         prometheus.io/scrape: "true"
-        prometheus.io/port: "8080"
+        prometheus.io/port: "8081"
         prometheus.io/path: /metrics
     spec:
       containers:
         - name: coordinator
           image: la3d:latest
-          args: ["serve", "--listen", "0.0.0.0:8080", "--data-root", "/data"]
+          # Probes and metrics on a listener of their own (plain HTTP, slots of its own):
+          # answered even when clients hold every connection of the API's.
+          args: ["serve", "--listen", "0.0.0.0:8080", "--probe-listen", "0.0.0.0:8081",
+                 "--data-root", "/data"]
           env:
             - name: LA3D_DB
               valueFrom: {secretKeyRef: {name: la3d, key: db}}
@@ -35,10 +38,11 @@ spec:
               value: "30"
           ports:
             - {name: http, containerPort: 8080}
+            - {name: probes, containerPort: 8081}
           readinessProbe:
-            httpGet: {path: /readyz, port: http}
+            httpGet: {path: /readyz, port: probes}
           livenessProbe:
-            httpGet: {path: /healthz, port: http}
+            httpGet: {path: /healthz, port: probes}
           resources:
             requests: {cpu: 250m, memory: 64Mi}
             limits: {memory: 256Mi}

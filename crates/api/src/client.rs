@@ -15,8 +15,10 @@ use crate::ErrorDetail;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    #[error("coordinator unreachable: {0}")]
+    #[error("coordinator unreachable: {}", with_causes(.0))]
     Unreachable(#[from] reqwest::Error),
+    #[error("the client's TLS settings: {0}")]
+    Tls(String),
     #[error("coordinator answered {status} {}: {}", error.code, error.message)]
     Api { status: u16, error: ErrorDetail },
     #[error("coordinator answered {status} with a body that is not the API's: {body}")]
@@ -38,7 +40,7 @@ impl ClientError {
                 Some(*status)
             }
             ClientError::Unreachable(e) => e.status().map(|s| s.as_u16()),
-            ClientError::Io(_) => None,
+            ClientError::Io(_) | ClientError::Tls(_) => None,
         }
     }
 
@@ -52,6 +54,42 @@ impl ClientError {
 }
 
 pub type Result<T> = std::result::Result<T, ClientError>;
+
+/// reqwest's own message names only the URL; why the connection failed (a certificate of
+/// an unknown issuer, a refused connection) is in its sources.
+fn with_causes(e: &reqwest::Error) -> String {
+    let mut out = e.to_string();
+    let mut source = std::error::Error::source(e);
+    while let Some(cause) = source {
+        let text = cause.to_string();
+        if !out.contains(&text) {
+            out.push_str(": ");
+            out.push_str(&text);
+        }
+        source = cause.source();
+    }
+    out
+}
+
+/// Makes ring the process's TLS crypto provider, which every HTTPS client here needs
+/// (reqwest is built without one, to keep aws-lc's cmake build out). Calling it again, or
+/// after another provider was installed, does nothing. (ring though rustls deprecated it for
+/// its lack of post-quantum key exchange: see `la3d_coordinator::tls::provider`.)
+#[allow(deprecated)]
+pub fn install_tls_provider() {
+    let _ = rustls::crypto::ring::default_provider().install_default();
+}
+
+/// How a client reaches an `https://` coordinator.
+#[derive(Debug, Clone, Default)]
+pub struct ClientTls {
+    /// PEM bundle of the certificate authorities to trust instead of the system's (a
+    /// private CA, as `curl --cacert`).
+    pub ca_pem: Option<Vec<u8>>,
+    /// PEM of this client's certificate chain and its private key, for a coordinator that
+    /// asks every client for one.
+    pub identity_pem: Option<Vec<u8>>,
+}
 
 /// The body of a POST that carries nothing: the API takes only JSON where state changes.
 #[derive(Serialize)]
@@ -81,11 +119,40 @@ impl Client {
     }
 
     pub fn with_timeout(base: &str, token: Option<String>, timeout: Duration) -> Result<Self> {
+        Self::with_tls(base, token, timeout, &ClientTls::default())
+    }
+
+    pub fn with_tls(
+        base: &str,
+        token: Option<String>,
+        timeout: Duration,
+        tls: &ClientTls,
+    ) -> Result<Self> {
+        install_tls_provider();
+        let mut http = reqwest::Client::builder()
+            .timeout(timeout)
+            .connect_timeout(Duration::from_secs(5).min(timeout));
+        if let Some(pem) = &tls.ca_pem {
+            let certs = reqwest::Certificate::from_pem_bundle(pem)
+                .map_err(|e| ClientError::Tls(format!("the CA file: {}", with_causes(&e))))?;
+            if certs.is_empty() {
+                return Err(ClientError::Tls(
+                    "the CA file has no CERTIFICATE block".into(),
+                ));
+            }
+            http = http.tls_certs_only(certs);
+        }
+        if let Some(pem) = &tls.identity_pem {
+            let identity = reqwest::Identity::from_pem(pem).map_err(|e| {
+                ClientError::Tls(format!(
+                    "the client certificate and key: {}",
+                    with_causes(&e)
+                ))
+            })?;
+            http = http.identity(identity);
+        }
         Ok(Self {
-            http: reqwest::Client::builder()
-                .timeout(timeout)
-                .connect_timeout(Duration::from_secs(5).min(timeout))
-                .build()?,
+            http: http.build()?,
             base: base.trim_end_matches('/').to_string(),
             token: token.filter(|t| !t.is_empty()),
             tag: format!("client-{}", std::process::id()),

@@ -175,6 +175,42 @@ impl ModelsConfig {
             fix(&mut c.encoder);
             fix(&mut c.decoder);
         }
+        for remote in self.remotes_mut() {
+            if let Some(p) = &mut remote.ca_cert {
+                fix(p);
+            }
+        }
+    }
+
+    /// Every remote model of the file.
+    fn remotes_mut(&mut self) -> Vec<&mut RemoteConfig> {
+        let mut out = Vec::new();
+        for d in [&mut self.relative_geometry, &mut self.metric_depth] {
+            if let DepthBackend::Remote(c) = d {
+                out.push(c);
+            }
+        }
+        if let SuperResolutionBackend::Remote(c) = &mut self.super_resolution {
+            out.push(c);
+        }
+        for o in [
+            &mut self.amodal_completion,
+            &mut self.matcher,
+            &mut self.detection,
+        ] {
+            if let OptionalBackend::Remote(c) = o {
+                out.push(c);
+            }
+        }
+        for a in [&mut self.elevation, &mut self.image_to_3d] {
+            if let ArtifactOrRemote::Remote(c) = a {
+                out.push(c);
+            }
+        }
+        if let SegmentationBackend::Remote(c) = &mut self.segmentation {
+            out.push(c);
+        }
+        out
     }
 
     /// `true` when the scene stage reads its depth from the artifacts folder.

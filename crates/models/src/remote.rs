@@ -23,6 +23,7 @@
 
 use std::collections::HashMap;
 use std::io::Cursor;
+use std::sync::Arc;
 use std::time::Duration;
 
 use base64::engine::general_purpose::STANDARD as BASE64;
@@ -75,6 +76,10 @@ pub struct RemoteConfig {
     /// numbers in JSON. A server that does not speak it answers in JSON, which is read.
     #[serde(default = "default_binary")]
     pub binary_data: bool,
+    /// HTTPS: trust only the certificate authorities in this PEM file (relative to the
+    /// models file) for the server's certificate; absent: the system's roots.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ca_cert: Option<std::path::PathBuf>,
 }
 
 fn default_binary() -> bool {
@@ -121,6 +126,31 @@ pub enum Input<'a> {
     },
 }
 
+/// The certificates of a `ca_cert` file.
+fn read_ca(
+    name: &str,
+    path: &std::path::Path,
+) -> Result<Vec<ureq::tls::Certificate<'static>>, ModelError> {
+    let shown = path.display();
+    let pem = std::fs::read(path)
+        .map_err(|e| ModelError::config(name, format!("ca_cert {shown}: {e}")))?;
+    let mut certs = Vec::new();
+    for item in ureq::tls::parse_pem(&pem) {
+        match item {
+            Ok(ureq::tls::PemItem::Certificate(cert)) => certs.push(cert),
+            Ok(_) => {}
+            Err(e) => return Err(ModelError::config(name, format!("ca_cert {shown}: {e}"))),
+        }
+    }
+    if certs.is_empty() {
+        return Err(ModelError::config(
+            name,
+            format!("ca_cert {shown}: no CERTIFICATE block"),
+        ));
+    }
+    Ok(certs)
+}
+
 impl RemoteModel {
     pub fn new(config: RemoteConfig) -> Result<Self, ModelError> {
         let name = format!("{} at {}", config.model, config.url);
@@ -130,8 +160,23 @@ impl RemoteModel {
             .ok_or_else(|| {
                 ModelError::config(&name, "timeout_s must be a positive number of seconds")
             })?;
+        let roots = match &config.ca_cert {
+            None => ureq::tls::RootCerts::PlatformVerifier,
+            Some(path) => ureq::tls::RootCerts::new_with_certs(&read_ca(&name, path)?),
+        };
+        let tls = ureq::tls::TlsConfig::builder()
+            .provider(ureq::tls::TlsProvider::Rustls)
+            .root_certs(roots)
+            // ring, as everywhere in la3d: ureq's own default would be aws-lc (a cmake
+            // build; see `la3d_coordinator::tls::provider`).
+            .unversioned_rustls_crypto_provider(Arc::new(
+                #[allow(deprecated)]
+                rustls::crypto::ring::default_provider(),
+            ))
+            .build();
         let agent = ureq::Agent::config_builder()
             .timeout_global(Some(timeout))
+            .tls_config(tls)
             .http_status_as_error(false)
             .build()
             .into();

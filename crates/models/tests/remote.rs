@@ -229,6 +229,7 @@ fn model(url: &str, name: &str) -> RemoteModel {
         backoff_ms: 20,
         factor: 4,
         binary_data: true,
+        ca_cert: None,
     })
     .unwrap()
 }
@@ -298,6 +299,7 @@ fn every_capability_round_trips_through_the_protocol() {
         backoff_ms: 1,
         factor: 4,
         binary_data: true,
+        ca_cert: None,
     };
     assert!(RemoteModel::new(versioned)
         .unwrap()
@@ -381,6 +383,7 @@ fn a_slow_server_times_out() {
         backoff_ms: 10,
         factor: 4,
         binary_data: true,
+        ca_cert: None,
     })
     .unwrap();
     let started = std::time::Instant::now();
@@ -555,4 +558,63 @@ fn a_binary_answer_is_split_into_its_tensors() {
         missing.to_string().contains("no output `points`"),
         "{missing}"
     );
+}
+
+/// An `https://` model server with a certificate of a private CA: reached with the models
+/// file's `ca_cert` (relative to the file), refused with another CA's, and a `ca_cert`
+/// that is missing or holds no certificate is a configuration error naming the file.
+#[test]
+fn an_https_server_is_reached_with_the_models_files_ca() {
+    use la3d_models::config::{DepthBackend, ModelsConfig};
+    let dir = la3d_testkit::temp_dir("remote-tls");
+    let ca = la3d_testkit::tls::TestCa::create(&dir.join("ca"), &["127.0.0.1"]);
+    let memory = Arc::new(Memory::default());
+    let m = memory.clone();
+    let server = la3d_testkit::kserve::spawn_kserve_tls(
+        Arc::new(move |model: &str, body: &Value| answer(&m, model, body)),
+        &ca.server_cert,
+        &ca.server_key,
+    );
+    assert!(server.url.starts_with("https://"), "{}", server.url);
+    let load = |ca_file: &str| {
+        let file = dir.join("models.toml");
+        std::fs::write(
+            &file,
+            format!(
+                "[metric_depth]\nbackend = \"remote\"\nurl = \"{}\"\nmodel = \"metric\"\n\
+                 retries = 0\nca_cert = \"{ca_file}\"\n",
+                server.url
+            ),
+        )
+        .unwrap();
+        match ModelsConfig::load(&file).unwrap().metric_depth {
+            DepthBackend::Remote(c) => c,
+            other => panic!("{other:?}"),
+        }
+    };
+    let config = load("ca/ca.pem");
+    assert_eq!(config.ca_cert.as_deref(), Some(ca.ca.as_path()));
+    let img = noise_image(13, 9);
+    let met = RemoteModel::new(config)
+        .unwrap()
+        .metric_depth(&img, None)
+        .unwrap();
+    assert_eq!(met.depth.values_m.len(), 13 * 9);
+
+    let refused = RemoteModel::new(load("ca/other-ca.pem"))
+        .unwrap()
+        .metric_depth(&img, None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        refused.to_lowercase().contains("certificate") && refused.contains("metric"),
+        "{refused}"
+    );
+    for bad in ["ca/missing.pem", "models.toml"] {
+        let message = match RemoteModel::new(load(bad)) {
+            Ok(_) => panic!("{bad} was taken as a CA"),
+            Err(e) => e.to_string(),
+        };
+        assert!(message.contains(bad), "{bad}: {message}");
+    }
 }

@@ -93,6 +93,37 @@ async fn infer(
 /// Starts the server on a random loopback port, in its own runtime thread (the models'
 /// client is blocking, so tests call it from plain threads).
 pub fn spawn_kserve(handler: Arc<Handler>) -> KserveServer {
+    spawn_kserve_with(handler, None)
+}
+
+/// [`spawn_kserve`] over HTTPS with a certificate of [`crate::tls::TestCa`] (`cert`, `key`).
+pub fn spawn_kserve_tls(
+    handler: Arc<Handler>,
+    cert: &std::path::Path,
+    key: &std::path::Path,
+) -> KserveServer {
+    use rustls::pki_types::pem::PemObject;
+    let chain = rustls::pki_types::CertificateDer::pem_file_iter(cert)
+        .unwrap()
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap();
+    let key = rustls::pki_types::PrivateKeyDer::from_pem_file(key).unwrap();
+    #[allow(deprecated)]
+    let provider = Arc::new(rustls::crypto::ring::default_provider());
+    let config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_no_client_auth()
+        .with_single_cert(chain, key)
+        .unwrap();
+    spawn_kserve_with(handler, Some(Arc::new(config)))
+}
+
+fn spawn_kserve_with(
+    handler: Arc<Handler>,
+    tls: Option<Arc<rustls::ServerConfig>>,
+) -> KserveServer {
+    let scheme = if tls.is_some() { "https" } else { "http" };
     let shared = Arc::new(Shared {
         handler,
         calls: Mutex::new(HashMap::new()),
@@ -132,13 +163,39 @@ pub fn spawn_kserve(handler: Arc<Handler>) -> KserveServer {
                     ),
                 )
                 .with_state(state);
-            let _ = axum::serve(listener, app).await;
+            match tls {
+                None => {
+                    let _ = axum::serve(listener, app).await;
+                }
+                Some(config) => serve_tls(listener, app, config).await,
+            }
         });
     });
     let addr = rx.recv().expect("the test server's address");
     KserveServer {
-        url: format!("http://{addr}"),
+        url: format!("{scheme}://{addr}"),
         shared,
+    }
+}
+
+async fn serve_tls(
+    listener: tokio::net::TcpListener,
+    app: Router,
+    config: Arc<rustls::ServerConfig>,
+) {
+    let acceptor = tokio_rustls::TlsAcceptor::from(config);
+    while let Ok((stream, _)) = listener.accept().await {
+        let acceptor = acceptor.clone();
+        let service = hyper_util::service::TowerToHyperService::new(app.clone());
+        tokio::spawn(async move {
+            // A client that refuses the certificate ends its handshake here.
+            let Ok(stream) = acceptor.accept(stream).await else {
+                return;
+            };
+            let _ = hyper::server::conn::http1::Builder::new()
+                .serve_connection(hyper_util::rt::TokioIo::new(stream), service)
+                .await;
+        });
     }
 }
 

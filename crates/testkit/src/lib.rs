@@ -5,6 +5,7 @@
 pub mod cuboid;
 pub mod kserve;
 pub mod process;
+pub mod tls;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};

@@ -85,6 +85,14 @@ pub enum Audience {
     Jobs,
 }
 
+/// The probe listener's routes (`la3d serve --probe-listen`): health, readiness, metrics.
+pub fn probe_router() -> axum::Router<SharedState> {
+    axum::Router::new()
+        .route("/healthz", axum::routing::get(healthz))
+        .route("/readyz", axum::routing::get(readyz))
+        .route("/metrics", axum::routing::get(crate::metrics::metrics))
+}
+
 /// Every documented route, by audience. The router and the OpenAPI document are both made
 /// from this one list, so a route cannot be served undocumented or documented unserved.
 pub fn groups() -> Vec<(Audience, OpenApiRouter<SharedState>)> {
@@ -603,6 +611,7 @@ pub async fn claim(
     ApiJson(body): ApiJson<ClaimBody>,
 ) -> Result<Json<Claimed>, ApiError> {
     crate::check_text("worker", &body.worker, la3d_api::MAX_NAME_CHARS, true)?;
+    tracing::Span::current().record("worker", body.worker.as_str());
     let jobs = state
         .store
         .claim(&ClaimRequest {

@@ -84,7 +84,7 @@ pub async fn check_browser_rules(
 /// Why a state-changing request looks like it came from another site: its `Origin` is not
 /// this host, or the browser says so (`Sec-Fetch-Site`). Clients that are not browsers send
 /// neither header.
-fn cross_site(headers: &HeaderMap, host: Option<&str>) -> Option<String> {
+pub fn cross_site(headers: &HeaderMap, host: Option<&str>) -> Option<String> {
     if let Some(site) = headers.get("sec-fetch-site").and_then(|v| v.to_str().ok()) {
         if !matches!(site, "same-origin" | "none") {
             return Some(format!("a {site} request may not change anything here"));
@@ -154,42 +154,5 @@ pub async fn read_body_in_time(
             );
             answer
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn host_names_lose_their_port_and_brackets() {
-        assert_eq!(host_name("127.0.0.1:8080"), "127.0.0.1");
-        assert_eq!(host_name("[::1]:8080"), "::1");
-        assert_eq!(host_name("LocalHost"), "localhost");
-        assert_eq!(host_name("evil.example.:80"), "evil.example");
-        assert_eq!(host_name(""), "");
-    }
-
-    #[test]
-    fn cross_site_requests_are_told_apart_from_same_origin_ones() {
-        let with = |pairs: &[(&'static str, &'static str)]| {
-            let mut h = HeaderMap::new();
-            for (k, v) in pairs {
-                h.insert(*k, axum::http::HeaderValue::from_static(v));
-            }
-            h
-        };
-        let host = Some("127.0.0.1:8080");
-        assert!(
-            cross_site(&with(&[]), host).is_none(),
-            "curl sends no Origin"
-        );
-        assert!(cross_site(&with(&[("origin", "http://127.0.0.1:8080")]), host).is_none());
-        assert!(cross_site(&with(&[("origin", "http://evil.example")]), host).is_some());
-        assert!(cross_site(&with(&[("origin", "null")]), host).is_some());
-        assert!(cross_site(&with(&[("origin", "http://127.0.0.1:9999")]), host).is_some());
-        assert!(cross_site(&with(&[("sec-fetch-site", "cross-site")]), host).is_some());
-        assert!(cross_site(&with(&[("sec-fetch-site", "same-site")]), host).is_some());
-        assert!(cross_site(&with(&[("sec-fetch-site", "same-origin")]), host).is_none());
     }
 }

@@ -21,6 +21,7 @@ pub mod submit;
 pub mod telemetry;
 #[cfg(feature = "testing")]
 pub mod testing;
+pub mod tls;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -71,6 +72,9 @@ pub struct Config {
     /// The folder of the review page's npm install (`web/`: its `node_modules`); `None`:
     /// [`review_page::DEFAULT_WEB_ASSETS`].
     pub web_assets: Option<PathBuf>,
+    /// HTTPS: the server's certificate, key and optional client CA ([`tls::server_config`]);
+    /// `None`: plain HTTP.
+    pub tls: Option<Arc<rustls::ServerConfig>>,
 }
 
 /// Limits on connections, so that slow or idle clients cannot hold the server.
@@ -113,6 +117,7 @@ impl Default for Config {
             limits: ConnectionLimits::default(),
             progress_cache_ms: 1_000,
             web_assets: None,
+            tls: None,
         }
     }
 }
@@ -448,14 +453,71 @@ pub async fn serve(
     listener: tokio::net::TcpListener,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
+    serve_with_probes(store, config, listener, None, shutdown).await
+}
+
+/// Connections the probe listener serves at once.
+pub const PROBE_CONNECTIONS: usize = 32;
+
+/// [`serve`], and on `probes` (plain HTTP) only `/healthz`, `/readyz` and `/metrics`, with
+/// slots of their own: a server whose every connection is taken still answers its
+/// orchestrator's probes.
+pub async fn serve_with_probes(
+    store: Arc<dyn Store>,
+    config: Config,
+    listener: tokio::net::TcpListener,
+    probes: Option<tokio::net::TcpListener>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
     let limits = config.limits.clone();
+    let tls = config.tls.clone().map(tokio_rustls::TlsAcceptor::from);
     let state = Arc::new(AppState::new(store, config));
     let reaper = spawn_reaper(state.clone());
-    let router = app(state);
-    let slots = Arc::new(tokio::sync::Semaphore::new(limits.max_connections.max(1)));
     let (closing, closing_seen) = tokio::sync::watch::channel(false);
+    let main = accept_loop(
+        listener,
+        app(state.clone()),
+        limits.max_connections,
+        limits.header_timeout,
+        tls,
+        closing_seen.clone(),
+    );
+    let probe = async {
+        if let Some(probes) = probes {
+            let router = api::probe_router().with_state(state.clone());
+            accept_loop(
+                probes,
+                router,
+                PROBE_CONNECTIONS,
+                limits.header_timeout,
+                None,
+                closing_seen,
+            )
+            .await;
+        }
+    };
+    let stop = async move {
+        shutdown.await;
+        let _ = closing.send(true);
+    };
+    tokio::join!(main, probe, stop);
+    reaper.abort();
+    Ok(())
+}
+
+/// Accepts connections until `closing` turns true, then waits for those open to finish
+/// (each closes gracefully).
+async fn accept_loop(
+    listener: tokio::net::TcpListener,
+    router: axum::Router,
+    max_connections: usize,
+    header_timeout: Duration,
+    tls: Option<tokio_rustls::TlsAcceptor>,
+    mut closing: tokio::sync::watch::Receiver<bool>,
+) {
+    let slots = Arc::new(tokio::sync::Semaphore::new(max_connections.max(1)));
     let mut connections = tokio::task::JoinSet::new();
-    let mut shutdown = std::pin::pin!(shutdown);
+    let closing_seen = closing.clone();
     loop {
         let stream = tokio::select! {
             accepted = listener.accept() => match accepted {
@@ -467,7 +529,8 @@ pub async fn serve(
                     continue;
                 }
             },
-            () = &mut shutdown => break,
+            // The guard `wait_for` returns is dropped inside: it may not cross an await.
+            () = async { let _ = closing.wait_for(|closed| *closed).await; } => break,
         };
         while connections.try_join_next().is_some() {}
         let Ok(slot) = slots.clone().try_acquire_owned() else {
@@ -476,39 +539,64 @@ pub async fn serve(
             continue;
         };
         let service = hyper_util::service::TowerToHyperService::new(router.clone());
-        let mut closing_seen = closing_seen.clone();
-        let header_timeout = limits.header_timeout;
+        let closing_seen = closing_seen.clone();
+        let tls = tls.clone();
         connections.spawn(async move {
             let _slot = slot;
-            let mut builder = hyper::server::conn::http1::Builder::new();
-            builder
-                .timer(hyper_util::rt::TokioTimer::new())
-                .header_read_timeout(header_timeout);
-            let connection =
-                builder.serve_connection(hyper_util::rt::TokioIo::new(stream), service);
-            let mut connection = std::pin::pin!(connection);
-            let closed = async move {
-                while !*closing_seen.borrow_and_update() {
-                    if closing_seen.changed().await.is_err() {
-                        break;
-                    }
-                }
+            let Some(acceptor) = tls else {
+                return serve_connection(stream, service, header_timeout, closing_seen).await;
             };
-            tokio::select! {
-                result = connection.as_mut() => {
-                    if let Err(e) = result {
-                        tracing::debug!("connection: {e}");
-                    }
+            // The handshake must finish within the header timeout: a client that connects
+            // and sends nothing holds a slot no longer over TLS than without.
+            match tokio::time::timeout(header_timeout, acceptor.accept(stream)).await {
+                Ok(Ok(stream)) => {
+                    serve_connection(stream, service, header_timeout, closing_seen).await
                 }
-                () = closed => {
-                    connection.as_mut().graceful_shutdown();
-                    let _ = connection.await;
+                Ok(Err(e)) => {
+                    metrics::tls_handshake_failed();
+                    tracing::debug!("TLS handshake: {e}");
+                }
+                Err(_) => {
+                    metrics::tls_handshake_failed();
+                    tracing::debug!("TLS handshake: not finished in {header_timeout:?}");
                 }
             }
         });
     }
-    let _ = closing.send(true);
     while connections.join_next().await.is_some() {}
-    reaper.abort();
-    Ok(())
+}
+
+/// One connection, plain or TLS, until it ends or the server closes (then gracefully).
+async fn serve_connection<S>(
+    stream: S,
+    service: hyper_util::service::TowerToHyperService<axum::Router>,
+    header_timeout: Duration,
+    mut closing_seen: tokio::sync::watch::Receiver<bool>,
+) where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    let mut builder = hyper::server::conn::http1::Builder::new();
+    builder
+        .timer(hyper_util::rt::TokioTimer::new())
+        .header_read_timeout(header_timeout);
+    let connection = builder.serve_connection(hyper_util::rt::TokioIo::new(stream), service);
+    let mut connection = std::pin::pin!(connection);
+    let closed = async move {
+        while !*closing_seen.borrow_and_update() {
+            if closing_seen.changed().await.is_err() {
+                break;
+            }
+        }
+    };
+    tokio::select! {
+        result = connection.as_mut() => {
+            if let Err(e) = result {
+                tracing::debug!("connection: {e}");
+            }
+        }
+        () = closed => {
+            connection.as_mut().graceful_shutdown();
+            let _ = connection.await;
+        }
+    }
 }

@@ -21,6 +21,13 @@ pub fn connection_refused() {
     CONNECTIONS_REFUSED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
 }
 
+/// TLS handshakes that failed or did not finish in the header timeout.
+static TLS_HANDSHAKES_FAILED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+pub fn tls_handshake_failed() {
+    TLS_HANDSHAKES_FAILED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+}
+
 #[utoipa::path(get, path = "/metrics", responses(
     (status = 200, description = "Prometheus text format", content_type = "text/plain")))]
 pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiError> {
@@ -95,6 +102,11 @@ pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiEr
         out,
         "# HELP la3d_connections_refused_total Connections this coordinator closed at the connection limit.\n# TYPE la3d_connections_refused_total counter\nla3d_connections_refused_total {}",
         CONNECTIONS_REFUSED.load(std::sync::atomic::Ordering::Relaxed)
+    );
+    let _ = writeln!(
+        out,
+        "# HELP la3d_tls_handshakes_failed_total TLS handshakes this coordinator saw fail or time out (a client without the CA, a plain-HTTP client, a missing client certificate).\n# TYPE la3d_tls_handshakes_failed_total counter\nla3d_tls_handshakes_failed_total {}",
+        TLS_HANDSHAKES_FAILED.load(std::sync::atomic::Ordering::Relaxed)
     );
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
 }

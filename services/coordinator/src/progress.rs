@@ -192,20 +192,3 @@ impl ProgressCache {
         self.one.lock().await.clear();
     }
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn nearest_rank_percentiles() {
-        let mut v: Vec<f64> = (1..=100).rev().map(f64::from).collect();
-        let p = percentiles(&mut v).unwrap();
-        assert_eq!(
-            (p.count, p.p50, p.p90, p.p99, p.max),
-            (100, 50.0, 90.0, 99.0, 100.0)
-        );
-        assert_eq!(percentiles(&mut [7.0]).unwrap().p50, 7.0);
-        assert!(percentiles(&mut []).is_none());
-    }
-}

@@ -13,7 +13,7 @@ use tracing::Instrument;
 pub const REQUEST_ID: &str = "x-request-id";
 
 /// A client's id is kept when it is short and plain (it goes into logs).
-fn sane(id: &str) -> bool {
+pub fn sane(id: &str) -> bool {
     !id.is_empty()
         && id.len() <= 64
         && id
@@ -21,7 +21,8 @@ fn sane(id: &str) -> bool {
             .all(|b| b.is_ascii_alphanumeric() || b"-_.:/".contains(&b))
 }
 
-fn fresh_id() -> String {
+/// A request id for a request that brought none (or one not [`sane`]).
+pub fn fresh_id() -> String {
     format!("{:016x}", rand::random::<u64>())
 }
 
@@ -32,12 +33,31 @@ pub async fn trace_requests(request: Request<Body>, next: Next) -> Response {
         .and_then(|v| v.to_str().ok())
         .filter(|v| sane(v))
         .map_or_else(fresh_id, str::to_string);
+    let path = request.uri().path();
     let span = tracing::info_span!(
         "request",
         id = %id,
         method = %request.method(),
-        path = %request.uri().path(),
+        path = %path,
+        dataset = tracing::field::Empty,
+        job = tracing::field::Empty,
+        worker = tracing::field::Empty,
     );
+    // The dataset or job a route names, as fields of its own for log collectors.
+    let mut parts = path.split('/').skip(1);
+    if let (Some("v1"), Some(kind), Some(n)) = (parts.next(), parts.next(), parts.next()) {
+        if let Ok(n) = n.parse::<i64>() {
+            match kind {
+                "datasets" => {
+                    span.record("dataset", n);
+                }
+                "jobs" => {
+                    span.record("job", n);
+                }
+                _ => {}
+            }
+        }
+    }
     let started = Instant::now();
     let mut response = next.run(request).instrument(span.clone()).await;
     let status = response.status().as_u16();
@@ -51,20 +71,4 @@ pub async fn trace_requests(request: Request<Body>, next: Next) -> Response {
         response.headers_mut().insert(REQUEST_ID, value);
     }
     response
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn only_plain_short_ids_are_kept() {
-        assert!(sane("worker-1/job-42"));
-        assert!(sane("0123456789abcdef"));
-        assert!(!sane(""));
-        assert!(!sane(&"a".repeat(65)));
-        assert!(!sane("id with spaces"));
-        assert!(!sane("line\nbreak"));
-        assert_eq!(fresh_id().len(), 16);
-    }
 }

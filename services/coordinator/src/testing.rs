@@ -10,7 +10,7 @@ use la3d_store::{Backend, SqlStore};
 use crate::{serve, Config};
 
 pub struct TestApp {
-    /// `http://127.0.0.1:PORT`.
+    /// `http://127.0.0.1:PORT`, or `https://` with [`Config::tls`].
     pub base: String,
     pub store: Arc<SqlStore>,
     pub database_url: String,
@@ -67,12 +67,19 @@ pub async fn spawn_app_on(
         .local_addr()
         .unwrap_or_else(|e| panic!("local address: {e}"))
         .port();
+    // Tests build reqwest clients directly; reqwest here has no provider of its own.
+    let _ = crate::tls::provider().as_ref().clone().install_default();
+    let scheme = if config.tls.is_some() {
+        "https"
+    } else {
+        "http"
+    };
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(serve(store.clone(), config, listener, async {
         let _ = rx.await;
     }));
     TestApp {
-        base: format!("http://127.0.0.1:{port}"),
+        base: format!("{scheme}://127.0.0.1:{port}"),
         store,
         database_url,
         stop: Some(tx),

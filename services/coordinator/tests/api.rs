@@ -3,6 +3,7 @@
 
 use std::path::Path;
 
+use la3d_api::Client;
 use la3d_coordinator::testing::{spawn_app, TestApp};
 use la3d_coordinator::Config;
 use la3d_store::Backend;
@@ -1061,4 +1062,269 @@ fn the_committed_openapi_document_is_the_generated_one() {
         committed.lines().nth(first_difference),
         generated.lines().nth(first_difference),
     );
+}
+
+// The pure helpers' known answers (here rather than in the library: a unit-test build of
+// the library compiles all of it a second time, a minute of a cold CI run).
+
+#[test]
+fn nearest_rank_percentiles() {
+    let mut v: Vec<f64> = (1..=100).rev().map(f64::from).collect();
+    let p = la3d_coordinator::progress::percentiles(&mut v).unwrap();
+    assert_eq!(
+        (p.count, p.p50, p.p90, p.p99, p.max),
+        (100, 50.0, 90.0, 99.0, 100.0)
+    );
+    assert_eq!(
+        la3d_coordinator::progress::percentiles(&mut [7.0])
+            .unwrap()
+            .p50,
+        7.0
+    );
+    assert!(la3d_coordinator::progress::percentiles(&mut []).is_none());
+}
+
+#[test]
+fn host_names_lose_their_port_and_brackets() {
+    assert_eq!(
+        la3d_coordinator::guard::host_name("127.0.0.1:8080"),
+        "127.0.0.1"
+    );
+    assert_eq!(la3d_coordinator::guard::host_name("[::1]:8080"), "::1");
+    assert_eq!(la3d_coordinator::guard::host_name("LocalHost"), "localhost");
+    assert_eq!(
+        la3d_coordinator::guard::host_name("evil.example.:80"),
+        "evil.example"
+    );
+    assert_eq!(la3d_coordinator::guard::host_name(""), "");
+}
+
+#[test]
+fn cross_site_requests_are_told_apart_from_same_origin_ones() {
+    let with = |pairs: &[(&'static str, &'static str)]| {
+        let mut h = axum::http::HeaderMap::new();
+        for (k, v) in pairs {
+            h.insert(*k, axum::http::HeaderValue::from_static(v));
+        }
+        h
+    };
+    let host = Some("127.0.0.1:8080");
+    assert!(
+        la3d_coordinator::guard::cross_site(&with(&[]), host).is_none(),
+        "curl sends no Origin"
+    );
+    assert!(la3d_coordinator::guard::cross_site(
+        &with(&[("origin", "http://127.0.0.1:8080")]),
+        host
+    )
+    .is_none());
+    assert!(
+        la3d_coordinator::guard::cross_site(&with(&[("origin", "http://evil.example")]), host)
+            .is_some()
+    );
+    assert!(la3d_coordinator::guard::cross_site(&with(&[("origin", "null")]), host).is_some());
+    assert!(la3d_coordinator::guard::cross_site(
+        &with(&[("origin", "http://127.0.0.1:9999")]),
+        host
+    )
+    .is_some());
+    assert!(
+        la3d_coordinator::guard::cross_site(&with(&[("sec-fetch-site", "cross-site")]), host)
+            .is_some()
+    );
+    assert!(
+        la3d_coordinator::guard::cross_site(&with(&[("sec-fetch-site", "same-site")]), host)
+            .is_some()
+    );
+    assert!(
+        la3d_coordinator::guard::cross_site(&with(&[("sec-fetch-site", "same-origin")]), host)
+            .is_none()
+    );
+}
+
+#[test]
+fn only_plain_short_ids_are_kept() {
+    assert!(la3d_coordinator::telemetry::sane("worker-1/job-42"));
+    assert!(la3d_coordinator::telemetry::sane("0123456789abcdef"));
+    assert!(!la3d_coordinator::telemetry::sane(""));
+    assert!(!la3d_coordinator::telemetry::sane(&"a".repeat(65)));
+    assert!(!la3d_coordinator::telemetry::sane("id with spaces"));
+    assert!(!la3d_coordinator::telemetry::sane("line\nbreak"));
+    assert_eq!(la3d_coordinator::telemetry::fresh_id().len(), 16);
+}
+
+// HTTPS: the coordinator with a certificate of a test CA (`la3d_testkit::tls`).
+
+fn tls_config(ca: &la3d_testkit::tls::TestCa, client_ca: bool) -> Config {
+    let read = la3d_testkit::tls::TestCa::read;
+    let client_ca = client_ca.then(|| read(&ca.ca));
+    Config {
+        tls: Some(
+            la3d_coordinator::tls::server_config(
+                &read(&ca.server_cert),
+                &read(&ca.server_key),
+                client_ca.as_deref(),
+            )
+            .unwrap(),
+        ),
+        limits: la3d_coordinator::ConnectionLimits {
+            header_timeout: Duration::from_millis(500),
+            max_connections: 2,
+            ..Default::default()
+        },
+        ..Config::default()
+    }
+}
+
+fn tls_client(app: &TestApp, ca: Option<&Path>, identity: Option<(&Path, &Path)>) -> Client {
+    let read = la3d_testkit::tls::TestCa::read;
+    let identity_pem = identity.map(|(cert, key)| [read(cert), read(key)].join(&b'\n'));
+    Client::with_tls(
+        &app.base,
+        None,
+        Duration::from_secs(5),
+        &la3d_api::client::ClientTls {
+            ca_pem: ca.map(read),
+            identity_pem,
+        },
+    )
+    .unwrap()
+}
+
+/// A client that trusts the test CA is served; one that trusts another CA, or the system's
+/// roots, is refused at the handshake and told why; a plain-HTTP request gets no answer; a
+/// connection that never starts its handshake is closed after the header timeout, so at a
+/// limit of two connections such clients cannot hold the server.
+#[tokio::test]
+async fn https_serves_clients_that_trust_its_ca_and_refuses_the_rest() {
+    let dir = temp_dir("tls");
+    let ca = la3d_testkit::tls::TestCa::create(dir.path(), &["127.0.0.1", "localhost"]);
+    let app = app_with(tls_config(&ca, false)).await;
+    assert!(app.base.starts_with("https://127.0.0.1:"), "{}", app.base);
+
+    let trusted = tls_client(&app, Some(&ca.ca), None);
+    assert_eq!(trusted.datasets().await.unwrap().datasets.len(), 0);
+
+    for (what, client) in [
+        ("another CA", tls_client(&app, Some(&ca.other_ca), None)),
+        ("the system's roots", tls_client(&app, None, None)),
+    ] {
+        let err = client.datasets().await.unwrap_err().to_string();
+        assert!(
+            err.to_lowercase().contains("certificate"),
+            "trusting {what}: {err}"
+        );
+    }
+    let plain = app.base.replace("https://", "http://");
+    assert!(reqwest::get(format!("{plain}/healthz")).await.is_err());
+
+    // Two connections that send nothing hold both slots, until the header timeout.
+    let addr = app.base.trim_start_matches("https://").to_string();
+    let silent: Vec<_> = [0, 1]
+        .iter()
+        .map(|_| std::net::TcpStream::connect(&addr).unwrap())
+        .collect();
+    tokio::time::sleep(Duration::from_millis(1_500)).await;
+    assert_eq!(trusted.datasets().await.unwrap().datasets.len(), 0);
+    drop(silent);
+
+    let metrics = reqwest::Client::builder()
+        .tls_certs_only(
+            reqwest::Certificate::from_pem_bundle(&la3d_testkit::tls::TestCa::read(&ca.ca))
+                .unwrap(),
+        )
+        .build()
+        .unwrap()
+        .get(app.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    let failed = metrics
+        .lines()
+        .find_map(|l| l.strip_prefix("la3d_tls_handshakes_failed_total "))
+        .and_then(|n| n.parse::<u64>().ok());
+    assert!(failed.is_some_and(|n| n >= 5), "{metrics}");
+}
+
+/// With a client CA, only clients that show a certificate it signed get an answer.
+#[tokio::test]
+async fn client_certificates_are_required_when_a_client_ca_is_given() {
+    let dir = temp_dir("mtls");
+    let ca = la3d_testkit::tls::TestCa::create(dir.path(), &["127.0.0.1"]);
+    let app = app_with(tls_config(&ca, true)).await;
+    let without = tls_client(&app, Some(&ca.ca), None);
+    assert!(without.datasets().await.is_err());
+    let with = tls_client(&app, Some(&ca.ca), Some((&ca.client_cert, &ca.client_key)));
+    assert_eq!(with.datasets().await.unwrap().datasets.len(), 0);
+    // A server certificate is not a client's: signed by the CA, but for the other purpose.
+    let wrong = tls_client(&app, Some(&ca.ca), Some((&ca.server_cert, &ca.server_key)));
+    assert!(wrong.datasets().await.is_err());
+}
+
+/// With every connection slot of the API held by idle clients, the probe listener still
+/// answers liveness, readiness and metrics; the API's port refuses meanwhile.
+#[tokio::test]
+async fn probes_are_answered_on_their_own_listener_when_clients_hold_every_slot() {
+    let url = la3d_store::testing::fresh_url(Backend::Sqlite)
+        .await
+        .unwrap();
+    let store = std::sync::Arc::new(la3d_store::SqlStore::connect(&url).await.unwrap());
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let probes = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let (api, probe) = (listener.local_addr().unwrap(), probes.local_addr().unwrap());
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let config = Config {
+        limits: la3d_coordinator::ConnectionLimits {
+            header_timeout: Duration::from_secs(20),
+            max_connections: 3,
+            ..Default::default()
+        },
+        ..Config::default()
+    };
+    let server = tokio::spawn(la3d_coordinator::serve_with_probes(
+        store,
+        config,
+        listener,
+        Some(probes),
+        async {
+            let _ = stopped.await;
+        },
+    ));
+    let held: Vec<_> = (0..3)
+        .map(|_| std::net::TcpStream::connect(api).unwrap())
+        .collect();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let client = reqwest::Client::builder()
+        .timeout(Duration::from_secs(5))
+        .build()
+        .unwrap();
+    assert!(
+        client
+            .get(format!("http://{api}/healthz"))
+            .send()
+            .await
+            .is_err(),
+        "the API answered beyond its limit"
+    );
+    for path in ["/healthz", "/readyz", "/metrics"] {
+        let answer = client
+            .get(format!("http://{probe}{path}"))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(answer.status(), 200, "{path}");
+    }
+    // Only those: the probe port serves no dataset route.
+    let answer = client
+        .get(format!("http://{probe}/v1/datasets"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(answer.status(), 404);
+    drop(held);
+    let _ = stop.send(());
+    server.await.unwrap().unwrap();
 }

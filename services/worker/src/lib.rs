@@ -40,6 +40,8 @@ pub struct WorkerConfig {
     /// How long one job (a scene or an object stage) may run; past it the job fails as
     /// `timed_out` (transient: it runs again, and dies after its attempts).
     pub job_timeout: Duration,
+    /// How to reach an `https://` coordinator (its CA, this worker's certificate).
+    pub tls: la3d_api::client::ClientTls,
 }
 
 impl WorkerConfig {
@@ -54,6 +56,7 @@ impl WorkerConfig {
             idle_poll: Duration::from_millis(250),
             models: Default::default(),
             job_timeout: Duration::from_secs(30 * 60),
+            tls: Default::default(),
         }
     }
 }
@@ -84,6 +87,7 @@ pub struct Tally {
     pub released: u64,
 }
 
+#[derive(Debug)]
 enum JobEnd {
     Completed,
     Failed,
@@ -184,7 +188,10 @@ async fn run_job(
                     Err(error) => fail_with(error).await.map(|_| JobEnd::Failed),
                 };
                 return match sent {
-                    Ok(end) => end,
+                    Ok(end) => {
+                        tracing::debug!(end = ?end, "job posted");
+                        end
+                    }
                     Err(e) if e.is_lease_lost() => {
                         tracing::warn!("job {id}: lease lost, result discarded");
                         JobEnd::Lost
@@ -245,8 +252,13 @@ pub async fn run(
     config: WorkerConfig,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<Tally, ClientError> {
-    let client = Client::new(&config.coordinator, config.token.clone())?
-        .tagged(format!("worker-{}", std::process::id()));
+    let client = Client::with_tls(
+        &config.coordinator,
+        config.token.clone(),
+        Duration::from_secs(30),
+        &config.tls,
+    )?
+    .tagged(format!("worker-{}", std::process::id()));
     let (release_tx, release_rx) = watch::channel(false);
     let mut running: JoinSet<JobEnd> = JoinSet::new();
     let mut tally = Tally::default();

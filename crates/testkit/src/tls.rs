@@ -1,0 +1,79 @@
+//! A certificate authority of a test's own: a CA, a server certificate for given names
+//! and addresses, and a client certificate, as PEM files in a folder (rcgen).
+
+use std::path::{Path, PathBuf};
+
+use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair, KeyUsagePurpose};
+
+/// The files of a [`TestCa`].
+pub struct TestCa {
+    /// The CA's certificate: what clients trust.
+    pub ca: PathBuf,
+    pub server_cert: PathBuf,
+    pub server_key: PathBuf,
+    pub client_cert: PathBuf,
+    pub client_key: PathBuf,
+    /// A second CA that signed nothing here: trusting it must fail.
+    pub other_ca: PathBuf,
+}
+
+fn ca(name: &str) -> CertifiedIssuer<'static, KeyPair> {
+    let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    params
+        .distinguished_name
+        .push(rcgen::DnType::CommonName, name);
+    params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign];
+    CertifiedIssuer::self_signed(params, KeyPair::generate().unwrap()).unwrap()
+}
+
+impl TestCa {
+    /// A CA in `dir`, its server certificate valid for `names` (DNS names or IP addresses).
+    pub fn create(dir: &Path, names: &[&str]) -> Self {
+        std::fs::create_dir_all(dir).unwrap();
+        let issuer = ca("la3d test CA");
+        let write = |name: &str, text: &str| {
+            let path = dir.join(name);
+            std::fs::write(&path, text).unwrap();
+            path
+        };
+        let leaf = |names: Vec<String>, purpose: rcgen::ExtendedKeyUsagePurpose| {
+            let mut params = CertificateParams::new(names).unwrap();
+            params.extended_key_usages = vec![purpose];
+            let key = KeyPair::generate().unwrap();
+            let cert = params.signed_by(&key, &issuer).unwrap();
+            (cert.pem(), key.serialize_pem())
+        };
+        let (server_cert, server_key) = leaf(
+            names.iter().map(|n| n.to_string()).collect(),
+            rcgen::ExtendedKeyUsagePurpose::ServerAuth,
+        );
+        let (client_cert, client_key) = leaf(
+            vec!["la3d-worker".into()],
+            rcgen::ExtendedKeyUsagePurpose::ClientAuth,
+        );
+        write("ca.pem", &issuer.pem());
+        write("server.pem", &server_cert);
+        write("server.key", &server_key);
+        write("client.pem", &client_cert);
+        write("client.key", &client_key);
+        write("other-ca.pem", &ca("another CA").pem());
+        Self::at(dir)
+    }
+
+    /// The files of a CA [`TestCa::create`] made in `dir`.
+    pub fn at(dir: &Path) -> Self {
+        Self {
+            ca: dir.join("ca.pem"),
+            server_cert: dir.join("server.pem"),
+            server_key: dir.join("server.key"),
+            client_cert: dir.join("client.pem"),
+            client_key: dir.join("client.key"),
+            other_ca: dir.join("other-ca.pem"),
+        }
+    }
+
+    pub fn read(path: &Path) -> Vec<u8> {
+        std::fs::read(path).unwrap()
+    }
+}
