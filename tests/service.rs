@@ -972,3 +972,102 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
         );
     }
 }
+
+/// A dataset that lives only in a bucket of a real S3 server (moto): `la3d serve` reads
+/// its COCO file from the bucket and `la3d work` its images and artifacts, with nothing on
+/// a shared disk, and the export equals `la3d label`'s on the same files read locally.
+/// A submission outside the bucket's root is refused; the worker's cache fetched each
+/// object once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
+    let Some(moto) = la3d_testkit::s3::Moto::start() else {
+        return;
+    };
+    let dir = temp_dir("bucket");
+    let data = dir.join("data");
+    synth(&data, 4, 29);
+    moto.create_bucket("la3d");
+    moto.create_bucket("elsewhere");
+    let uploaded = moto.upload_dir("la3d", "coco/val", &data);
+    assert!(uploaded > 10, "{uploaded} objects");
+    let labelled = label_into(&data, &dir.join("label.json"));
+    // From here on no process can read the dataset from disk.
+    std::fs::rename(&data, dir.join("gone")).unwrap();
+
+    let with_env = |cmd: &mut Command| {
+        for (k, v) in moto.env() {
+            cmd.env(k, v);
+        }
+    };
+    let mut serve = la3d();
+    serve
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--data-root",
+            "s3://la3d/coco",
+        ])
+        .arg("--db")
+        .arg(format!("sqlite://{}", dir.join("store.sqlite").display()));
+    with_env(&mut serve);
+    let (_server, line) = start(&mut serve);
+    let base = line.strip_prefix("listening on ").unwrap().to_string();
+    let api = Client::new(&base, None).unwrap();
+    let outside = api
+        .submit(&SubmitDataset::new(
+            "outside",
+            "s3://elsewhere/coco/instances.json",
+            "s3://elsewhere/coco/images",
+        ))
+        .await
+        .unwrap_err();
+    assert_eq!(outside.code(), Some("path_outside_roots"), "{outside}");
+    let id = api
+        .submit(&SubmitDataset {
+            artifacts: Some("s3://la3d/coco/val/artifacts".into()),
+            ..SubmitDataset::new(
+                "bucket-4",
+                "s3://la3d/coco/val/instances.json",
+                "s3://la3d/coco/val/images",
+            )
+        })
+        .await
+        .unwrap()
+        .id;
+    let mut work = la3d();
+    work.args(["work", "--coordinator", &base, "--slots", "2"])
+        .arg("--object-cache-dir")
+        .arg(dir.join("object-cache"));
+    with_env(&mut work);
+    let (mut worker, _) = start(&mut work);
+    wait_for(
+        "the dataset to finish",
+        Duration::from_secs(120),
+        || async { api.progress(id).await.unwrap().state == DatasetState::Done },
+    )
+    .await;
+    worker.terminate();
+    let exported: Value = serde_json::from_slice(&api.export_bytes(id).await.unwrap()).unwrap();
+    assert!(
+        !exported["annotations"].as_array().unwrap().is_empty(),
+        "no boxes"
+    );
+    // The coordinator draws an image of the bucket.
+    let image = exported["images"][0]["coco_image_id"].as_i64().unwrap();
+    let overlay = reqwest::get(format!(
+        "{base}/v1/datasets/{id}/images/{image}/overlay.png"
+    ))
+    .await
+    .unwrap();
+    assert_eq!(overlay.status(), 200);
+    assert!(overlay.bytes().await.unwrap().starts_with(b"\x89PNG"));
+    assert_eq!(without_timings(exported), without_timings(labelled));
+    // Each object read once from the bucket: the cache holds one file per object fetched,
+    // and an image's camera file, read by its scene and each of its objects, is among them.
+    let cached = std::fs::read_dir(dir.join("object-cache")).unwrap().count();
+    assert!(
+        cached > 0 && cached <= uploaded,
+        "{cached} cached of {uploaded}"
+    );
+}

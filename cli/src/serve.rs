@@ -16,8 +16,10 @@ pub struct Args {
     /// Address to listen on; port 0 picks a free one (the address is printed).
     #[arg(long, env = "LA3D_LISTEN", default_value = "127.0.0.1:8080")]
     listen: SocketAddr,
-    /// Dataset paths must lie under one of these folders (repeatable; default: the
-    /// current folder).
+    /// Dataset paths must lie under one of these folders or object-store prefixes
+    /// (`s3://bucket/coco`, `gs://...`, `az://...`; repeatable; default: the current
+    /// folder). An object store's endpoint and credentials come from the environment
+    /// (`AWS_*`, `GOOGLE_*`, `AZURE_*`), the same on the coordinator and the workers.
     #[arg(long = "data-root", env = "LA3D_DATA_ROOTS", value_delimiter = ',')]
     data_roots: Vec<PathBuf>,
     /// Bearer token of submitters and admins (required beyond loopback).
@@ -117,7 +119,13 @@ pub fn config_from(args: &Args) -> Result<Config> {
     };
     let data_roots = roots
         .iter()
-        .map(|r| std::fs::canonicalize(r).with_context(|| format!("data root {}", r.display())))
+        .map(|r| match r.to_str().filter(|r| la3d_data::is_url(r)) {
+            // A bucket's prefix: kept in its normal form, checked by prefix.
+            Some(url) => la3d_data::ObjectUrl::parse(url)
+                .map(|u| PathBuf::from(u.normal()))
+                .map_err(|e| anyhow::anyhow!("data root: {e}")),
+            None => std::fs::canonicalize(r).with_context(|| format!("data root {}", r.display())),
+        })
         .collect::<Result<Vec<_>>>()?;
     if !args.lease_seconds.is_finite() || args.lease_seconds <= 0.0 {
         bail!("--lease-seconds must be positive");

@@ -38,6 +38,26 @@ pub struct Args {
     job_timeout_seconds: f64,
     #[command(flatten)]
     tls: crate::connect::TlsArgs,
+    /// Where objects read from an object store are kept (a dataset in a bucket), so an
+    /// image's object jobs fetch its depth map once.
+    #[arg(long, env = "LA3D_OBJECT_CACHE_DIR")]
+    object_cache_dir: Option<std::path::PathBuf>,
+    /// The object cache's bound, MiB (least recently used out first); 0: no cache.
+    #[arg(long, env = "LA3D_OBJECT_CACHE_MIB", default_value_t = 2048)]
+    object_cache_mib: u64,
+}
+
+/// The process's data plane: object stores from the environment, and the cache.
+pub fn install_data_plane(dir: Option<&std::path::Path>, mib: u64) -> Result<()> {
+    let cache = (mib > 0).then(|| la3d_data::CacheConfig {
+        dir: dir.map_or_else(
+            || std::env::temp_dir().join("la3d-object-cache"),
+            std::path::Path::to_path_buf,
+        ),
+        max_bytes: mib.saturating_mul(1 << 20),
+    });
+    la3d_data::install(la3d_data::DataPlane::new(cache)?)?;
+    Ok(())
 }
 
 fn job_kind(text: &str) -> Result<la3d_api::JobKind, String> {
@@ -63,6 +83,7 @@ pub fn run(args: &Args) -> Result<()> {
         tls: args.tls.load()?,
         ..WorkerConfig::new(&args.coordinator)
     };
+    install_data_plane(args.object_cache_dir.as_deref(), args.object_cache_mib)?;
     la3d_worker::execute::preload(&config.models)
         .map_err(anyhow::Error::msg)
         .context("loading this worker's --models")?;

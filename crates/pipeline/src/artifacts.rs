@@ -36,14 +36,53 @@ pub fn read(path: &Path) -> Result<Vec<u8>, String> {
     read_file(path).map_err(|e| e.to_string())
 }
 
+/// The object-store URL a path holds (`s3://...`: datasets in a bucket), if it is one.
+pub fn object_url(path: &Path) -> Option<&str> {
+    path.to_str().filter(|p| la3d_data::is_url(p))
+}
+
+fn data_error(e: la3d_data::DataError) -> ArtifactError {
+    match e {
+        la3d_data::DataError::NotFound(_) => ArtifactError::Missing(e.to_string()),
+        la3d_data::DataError::Unavailable { .. } => ArtifactError::Io(e.to_string()),
+        // A bucket that is not there or credentials refused: waiting will not bring it.
+        la3d_data::DataError::Refused { .. } => ArtifactError::Missing(e.to_string()),
+    }
+}
+
 /// Whether anything is at `path` (a file, a FIFO, a folder, a dangling link): an optional
-/// artifact that is there but is not a regular file is an error, not an absence.
+/// artifact that is there but is not a regular file is an error, not an absence. An object
+/// that cannot be asked about counts as present, so that reading it names the trouble.
 fn present(path: &Path) -> bool {
+    if let Some(url) = object_url(path) {
+        return la3d_data::global()
+            .and_then(|d| d.exists(url))
+            .unwrap_or(true);
+    }
     std::fs::symlink_metadata(path).is_ok()
+}
+
+/// Writes a whole file or object (the scene cache); a store that is away is
+/// [`ArtifactError::Io`].
+pub fn write(path: &Path, bytes: Vec<u8>) -> Result<(), ArtifactError> {
+    if let Some(url) = object_url(path) {
+        return la3d_data::global()
+            .and_then(|d| d.write(url, bytes))
+            .map_err(data_error);
+    }
+    path.parent()
+        .map_or(Ok(()), std::fs::create_dir_all)
+        .and_then(|()| std::fs::write(path, bytes))
+        .map_err(|e| ArtifactError::Io(format!("{}: {e}", path.display())))
 }
 
 /// [`read`], telling a missing file and one that cannot be read from a wrong one.
 pub fn read_file(path: &Path) -> Result<Vec<u8>, ArtifactError> {
+    if let Some(url) = object_url(path) {
+        return la3d_data::global()
+            .and_then(|d| d.read(url))
+            .map_err(data_error);
+    }
     let io = |e: std::io::Error| {
         let message = format!("{}: {e}", path.display());
         if e.kind() == std::io::ErrorKind::NotFound {
@@ -78,6 +117,17 @@ pub fn file_under(folder: &Path, relative: &str) -> Result<PathBuf, String> {
             "{relative:?}: only a file name under {} is allowed",
             folder.display()
         ));
+    }
+    if object_url(folder).is_some() {
+        // A bucket has no links to follow: the checked components are the whole story.
+        let mut joined = folder.to_string_lossy().trim_end_matches('/').to_string();
+        for c in given.components() {
+            if let Component::Normal(part) = c {
+                joined.push('/');
+                joined.push_str(&part.to_string_lossy());
+            }
+        }
+        return Ok(PathBuf::from(joined));
     }
     let joined = folder.join(given);
     let real = joined

@@ -5,6 +5,7 @@
 pub mod cuboid;
 pub mod kserve;
 pub mod process;
+pub mod s3;
 pub mod tls;
 
 use std::path::{Path, PathBuf};

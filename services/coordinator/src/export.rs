@@ -361,7 +361,7 @@ async fn coco_bboxes(
     let spec: la3d_pipeline::jobs::DatasetSpec = serde_json::from_value(spec)
         .map_err(|e| ApiError::internal(format!("dataset spec: {e}")))?;
     tokio::task::spawn_blocking(move || {
-        let bytes = std::fs::read(&spec.coco).map_err(|e| format!("{}: {e}", spec.coco))?;
+        let bytes = la3d_pipeline::artifacts::read(std::path::Path::new(&spec.coco))?;
         let coco =
             la3d_formats::coco::parse_instances(&spec.coco, &bytes).map_err(|e| e.to_string())?;
         Ok(coco

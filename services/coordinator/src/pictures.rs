@@ -167,7 +167,24 @@ async fn png_of(
     let images = std::path::PathBuf::from(&shown.spec.images);
     let path = images.join(&shown.scene.image.file_path);
     let k = shown.scene.image.k;
+    let file_path = shown.scene.image.file_path.clone();
     let png = tokio::task::spawn_blocking(move || {
+        if la3d_pipeline::artifacts::object_url(&images).is_some() {
+            // In a bucket: the name's components are checked, then the object read.
+            let bytes = la3d_pipeline::artifacts::file_under(&images, &file_path)
+                .map_err(|e| ApiError::new(StatusCode::FORBIDDEN, "path_outside_roots", e))
+                .and_then(|url| {
+                    la3d_pipeline::artifacts::read(&url)
+                        .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, "not_found", e))
+                })?;
+            return la3d_render::overlay::overlay_png(&bytes, k, &annotations).map_err(|e| {
+                ApiError::new(
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "bad_image",
+                    format!("{}: {e}", path.display()),
+                )
+            });
+        }
         // The file name comes from the COCO file: it must not lead out of the images folder.
         let resolved = std::fs::canonicalize(&path).map_err(|e| {
             ApiError::new(

@@ -131,7 +131,7 @@ pub async fn open(
     // Every annotation of the COCO file, so that a person can add the box the pipeline
     // did not make (skipped by the rules or without one).
     let coco = tokio::task::spawn_blocking(move || {
-        let bytes = std::fs::read(&spec.coco).map_err(|e| format!("{}: {e}", spec.coco))?;
+        let bytes = la3d_pipeline::artifacts::read(std::path::Path::new(&spec.coco))?;
         la3d_formats::coco::parse_instances(&spec.coco, &bytes).map_err(|e| e.to_string())
     })
     .await

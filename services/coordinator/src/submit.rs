@@ -20,6 +20,9 @@ pub fn resolve_under_roots(
     given: &str,
     roots: &[PathBuf],
 ) -> Result<PathBuf, ApiError> {
+    if la3d_data::is_url(given) {
+        return object_under_roots(field, given, roots);
+    }
     let raw = given.strip_prefix("file://").unwrap_or(given);
     if raw.contains("://") {
         return Err(ApiError::bad_request(format!(
@@ -53,6 +56,34 @@ pub fn resolve_under_roots(
             ),
         ))
     }
+}
+
+/// An object-store URL under one of the roots that are URLs (a prefix on a `/` boundary),
+/// in its normal form. Nothing is fetched: a bucket has no folders to check.
+fn object_under_roots(field: &str, given: &str, roots: &[PathBuf]) -> Result<PathBuf, ApiError> {
+    let url = la3d_data::ObjectUrl::parse(given).map_err(|e| {
+        ApiError::new(
+            axum::http::StatusCode::FORBIDDEN,
+            "path_outside_roots",
+            format!("field `{field}`: {e}"),
+        )
+    })?;
+    let under = roots.iter().any(|r| {
+        r.to_str()
+            .and_then(|r| la3d_data::ObjectUrl::parse(r).ok())
+            .is_some_and(|root| url.is_under(&root))
+    });
+    if !under {
+        return Err(ApiError::new(
+            axum::http::StatusCode::FORBIDDEN,
+            "path_outside_roots",
+            format!(
+                "field `{field}`: {} is not under a data root of this coordinator",
+                url.normal()
+            ),
+        ));
+    }
+    Ok(PathBuf::from(url.normal()))
 }
 
 fn overrides<T: serde::de::DeserializeOwned>(

@@ -75,16 +75,15 @@ pub fn run_scene(
             message: format!("image {}: {m}", image.id),
         })
     })?;
-    let dir = sources.scene_cache_dir(image)?;
-    let path = dir.join(SCENE_DEPTH_FILE);
-    std::fs::create_dir_all(&dir)
-        .and_then(|()| {
-            std::fs::write(
-                &path,
-                write_npy_f32(&[h as usize, w as usize], &scene.depth.values_m),
-            )
-        })
-        .map_err(|e| artifact_error(format!("{}: {e}", path.display())))?;
+    let path = sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE);
+    crate::artifacts::write(
+        &path,
+        write_npy_f32(&[h as usize, w as usize], &scene.depth.values_m),
+    )
+    .map_err(|e| match e {
+        crate::artifacts::ArtifactError::Io(m) => ErrorDetail::transient("artifact_io", m),
+        other => artifact_error(other.to_string()),
+    })?;
     let summary = summary_of(&scene, DepthSource::SceneCache);
     Ok((scene, summary))
 }

@@ -1,0 +1,382 @@
+//! Where datasets live. A dataset's paths (its COCO file, images, artifacts and scene
+//! cache) are local paths or object-store URLs: `s3://bucket/key`, `gs://bucket/key`,
+//! `az://container/key` (the `object_store` crate, Apache Arrow's). Credentials and
+//! endpoints come from the deployment's environment (`AWS_*`, `GOOGLE_*`, `AZURE_*`: keys,
+//! web identity, instance metadata), never from a submission.
+//!
+//! The pipeline's stages are synchronous, so this is a blocking interface: each call runs
+//! on a small runtime of its own (call it from plain or blocking threads, never from an
+//! async task). Objects read are kept in a bounded local cache when one is configured
+//! (least recently used out first), so an image's object jobs on one worker fetch its
+//! depth map once.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, OnceLock};
+
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt};
+
+/// The URL schemes of object stores.
+pub const SCHEMES: [&str; 3] = ["s3://", "gs://", "az://"];
+
+/// Whether `location` is an object-store URL (else a local path).
+pub fn is_url(location: &str) -> bool {
+    SCHEMES.iter().any(|s| location.starts_with(s))
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DataError {
+    /// Nothing at that location.
+    #[error("{0}: not found")]
+    NotFound(String),
+    /// The store could not be reached or answered with an error after its retries
+    /// (throttling, a dropped connection): worth trying again later.
+    #[error("{url}: {message}")]
+    Unavailable { url: String, message: String },
+    /// The location or the store's configuration is wrong (a malformed URL, a bucket that
+    /// does not exist, credentials refused): trying again will not help.
+    #[error("{url}: {message}")]
+    Refused { url: String, message: String },
+}
+
+impl DataError {
+    pub fn is_transient(&self) -> bool {
+        matches!(self, DataError::Unavailable { .. })
+    }
+}
+
+/// A URL split into its store (`s3://bucket`) and the key inside it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ObjectUrl {
+    pub store: String,
+    pub key: String,
+}
+
+impl ObjectUrl {
+    /// Parses `scheme://bucket/key`, refusing empty buckets and `.` or `..` segments (a key
+    /// naming a parent could step outside a data root).
+    pub fn parse(url: &str) -> Result<Self, DataError> {
+        let refused = |message: &str| DataError::Refused {
+            url: url.to_string(),
+            message: message.to_string(),
+        };
+        let scheme = SCHEMES
+            .iter()
+            .find(|s| url.starts_with(**s))
+            .ok_or_else(|| refused("not an object-store URL (s3://, gs://, az://)"))?;
+        let rest = &url[scheme.len()..];
+        let (bucket, key) = rest.split_once('/').unwrap_or((rest, ""));
+        if bucket.is_empty() {
+            return Err(refused("no bucket"));
+        }
+        let segments: Vec<&str> = key.split('/').filter(|s| !s.is_empty()).collect();
+        if segments.iter().any(|s| *s == "." || *s == "..") {
+            return Err(refused("`.` and `..` are not allowed in a key"));
+        }
+        Ok(Self {
+            store: format!("{scheme}{bucket}"),
+            key: segments.join("/"),
+        })
+    }
+
+    /// The URL in its normal form: no trailing or doubled slashes.
+    pub fn normal(&self) -> String {
+        if self.key.is_empty() {
+            self.store.clone()
+        } else {
+            format!("{}/{}", self.store, self.key)
+        }
+    }
+
+    /// Whether this location is `root` or lies under it (on a `/` boundary).
+    pub fn is_under(&self, root: &ObjectUrl) -> bool {
+        self.store == root.store
+            && (root.key.is_empty()
+                || self.key == root.key
+                || self.key.starts_with(&format!("{}/", root.key)))
+    }
+}
+
+/// The local cache of objects read: a folder and its size bound.
+#[derive(Debug, Clone)]
+pub struct CacheConfig {
+    pub dir: PathBuf,
+    pub max_bytes: u64,
+}
+
+/// What a process fetched, for benchmarks and logs.
+#[derive(Debug, Default)]
+pub struct Traffic {
+    pub fetches: AtomicU64,
+    pub fetched_bytes: AtomicU64,
+    pub cache_hits: AtomicU64,
+    pub writes: AtomicU64,
+}
+
+/// Object stores by their `scheme://bucket`, built on first use from the environment.
+pub struct DataPlane {
+    runtime: tokio::runtime::Runtime,
+    stores: Mutex<HashMap<String, Arc<dyn ObjectStore>>>,
+    cache: Option<CacheConfig>,
+    cache_lock: Mutex<()>,
+    /// S3 settings over the environment's (`aws_endpoint`, ...): tests point a plane at
+    /// their own server without touching the process's environment.
+    s3_options: Vec<(String, String)>,
+    pub traffic: Traffic,
+}
+
+fn unavailable(url: &str, e: impl std::fmt::Display) -> DataError {
+    DataError::Unavailable {
+        url: url.to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// An `object_store` error as la3d's: a missing object, a store that refused for good
+/// (credentials, a missing bucket, a malformed key), or one that may answer later.
+fn classify(url: &str, e: object_store::Error) -> DataError {
+    match e {
+        object_store::Error::NotFound { .. } => DataError::NotFound(url.to_string()),
+        object_store::Error::InvalidPath { .. }
+        | object_store::Error::NotSupported { .. }
+        | object_store::Error::PermissionDenied { .. }
+        | object_store::Error::Unauthenticated { .. }
+        | object_store::Error::UnknownConfigurationKey { .. } => DataError::Refused {
+            url: url.to_string(),
+            message: e.to_string(),
+        },
+        other => {
+            let text = other.to_string();
+            // S3 names a missing bucket and a refused key in its answer's body; neither
+            // comes right by waiting.
+            let permanent = [
+                "NoSuchBucket",
+                "InvalidAccessKeyId",
+                "SignatureDoesNotMatch",
+                "AccessDenied",
+            ]
+            .iter()
+            .any(|code| text.contains(code));
+            if permanent {
+                DataError::Refused {
+                    url: url.to_string(),
+                    message: text,
+                }
+            } else {
+                unavailable(url, text)
+            }
+        }
+    }
+}
+
+impl DataPlane {
+    /// A data plane; `cache`: where objects read are kept, and how much of them.
+    pub fn new(cache: Option<CacheConfig>) -> Result<Self, DataError> {
+        // object_store's HTTP client is reqwest without a provider of its own (ring, as
+        // everywhere here: see `la3d_coordinator::tls::provider`).
+        #[allow(deprecated)]
+        let _ = rustls::crypto::ring::default_provider().install_default();
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .thread_name("la3d-data")
+            .enable_all()
+            .build()
+            .map_err(|e| unavailable("the object-store runtime", e))?;
+        if let Some(c) = &cache {
+            std::fs::create_dir_all(&c.dir).map_err(|e| DataError::Refused {
+                url: c.dir.display().to_string(),
+                message: format!("the object cache folder: {e}"),
+            })?;
+        }
+        Ok(Self {
+            runtime,
+            stores: Mutex::new(HashMap::new()),
+            cache,
+            cache_lock: Mutex::new(()),
+            s3_options: Vec::new(),
+            traffic: Traffic::default(),
+        })
+    }
+
+    /// S3 settings applied over the environment's, by `object_store`'s names for them
+    /// (`aws_endpoint`, `aws_access_key_id`, ... or the `AWS_*` variables' names).
+    pub fn with_s3_options(mut self, options: Vec<(String, String)>) -> Self {
+        self.s3_options = options;
+        self
+    }
+
+    fn store(&self, url: &ObjectUrl) -> Result<Arc<dyn ObjectStore>, DataError> {
+        let mut stores = self.stores.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(s) = stores.get(&url.store) {
+            return Ok(s.clone());
+        }
+        let refused = |e: object_store::Error| DataError::Refused {
+            url: url.store.clone(),
+            message: format!("the store's configuration: {e}"),
+        };
+        let store: Arc<dyn ObjectStore> = match &url.store[..5] {
+            "s3://" => {
+                let mut builder = object_store::aws::AmazonS3Builder::from_env();
+                for (key, value) in &self.s3_options {
+                    let key: object_store::aws::AmazonS3ConfigKey =
+                        key.to_ascii_lowercase().parse().map_err(refused)?;
+                    builder = builder.with_config(key, value);
+                }
+                Arc::new(builder.with_url(&url.store).build().map_err(refused)?)
+            }
+            "gs://" => Arc::new(
+                object_store::gcp::GoogleCloudStorageBuilder::from_env()
+                    .with_url(&url.store)
+                    .build()
+                    .map_err(refused)?,
+            ),
+            _ => Arc::new(
+                object_store::azure::MicrosoftAzureBuilder::from_env()
+                    .with_url(&url.store)
+                    .build()
+                    .map_err(refused)?,
+            ),
+        };
+        stores.insert(url.store.clone(), store.clone());
+        Ok(store)
+    }
+
+    /// The file of the cache that holds `url` once it was read (`None` without a cache).
+    pub fn cached_path(&self, url: &str) -> Option<PathBuf> {
+        let url = ObjectUrl::parse(url).ok()?.normal();
+        self.cache.as_ref().map(|c| {
+            // FNV-1a of the URL: a file name of fixed length whatever the key holds.
+            let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+            for b in url.bytes() {
+                h ^= u64::from(b);
+                h = h.wrapping_mul(0x0100_0000_01b3);
+            }
+            c.dir.join(format!("{h:016x}.{}", url.len()))
+        })
+    }
+
+    /// The whole object at `url`.
+    pub fn read(&self, url: &str) -> Result<Vec<u8>, DataError> {
+        let parsed = ObjectUrl::parse(url)?;
+        let url = parsed.normal();
+        let cached = self.cached_path(&url);
+        if let Some(path) = &cached {
+            if let Ok(bytes) = std::fs::read(path) {
+                self.traffic.cache_hits.fetch_add(1, Ordering::Relaxed);
+                // The modification time is the recency the eviction orders by.
+                let _ = std::fs::File::options()
+                    .append(true)
+                    .open(path)
+                    .and_then(|f| f.set_modified(std::time::SystemTime::now()));
+                return Ok(bytes);
+            }
+        }
+        let store = self.store(&parsed)?;
+        let key = ObjectPath::from(parsed.key.as_str());
+        let bytes = self.runtime.block_on(async {
+            let got = store.get(&key).await.map_err(|e| classify(&url, e))?;
+            got.bytes().await.map_err(|e| classify(&url, e))
+        })?;
+        self.traffic.fetches.fetch_add(1, Ordering::Relaxed);
+        self.traffic
+            .fetched_bytes
+            .fetch_add(bytes.len() as u64, Ordering::Relaxed);
+        if let Some(path) = &cached {
+            self.keep(path, &bytes);
+        }
+        Ok(bytes.to_vec())
+    }
+
+    /// Whether an object is at `url`.
+    pub fn exists(&self, url: &str) -> Result<bool, DataError> {
+        let parsed = ObjectUrl::parse(url)?;
+        let url = parsed.normal();
+        if self.cached_path(&url).is_some_and(|p| p.is_file()) {
+            return Ok(true);
+        }
+        let store = self.store(&parsed)?;
+        let key = ObjectPath::from(parsed.key.as_str());
+        match self.runtime.block_on(store.head(&key)) {
+            Ok(_) => Ok(true),
+            Err(object_store::Error::NotFound { .. }) => Ok(false),
+            Err(e) => Err(classify(&url, e)),
+        }
+    }
+
+    /// Writes `bytes` as the object at `url` (whole: readers see the old object or the new).
+    pub fn write(&self, url: &str, bytes: Vec<u8>) -> Result<(), DataError> {
+        let parsed = ObjectUrl::parse(url)?;
+        let url = parsed.normal();
+        let store = self.store(&parsed)?;
+        let key = ObjectPath::from(parsed.key.as_str());
+        if let Some(path) = self.cached_path(&url) {
+            // A stale copy must not outlive the object it copied.
+            let _ = std::fs::remove_file(path);
+        }
+        self.runtime
+            .block_on(store.put(&key, bytes.into()))
+            .map_err(|e| classify(&url, e))?;
+        self.traffic.writes.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// Puts a fetched object into the cache, then drops the least recently used files
+    /// until the cache fits its bound. A cache that cannot be written is skipped: it only
+    /// saves fetches.
+    fn keep(&self, path: &std::path::Path, bytes: &[u8]) {
+        let Some(config) = &self.cache else {
+            return;
+        };
+        if bytes.len() as u64 > config.max_bytes {
+            return;
+        }
+        let _guard = self.cache_lock.lock().unwrap_or_else(|p| p.into_inner());
+        let partial = path.with_extension("partial");
+        if std::fs::write(&partial, bytes).is_err() || std::fs::rename(&partial, path).is_err() {
+            let _ = std::fs::remove_file(&partial);
+            return;
+        }
+        let Ok(entries) = std::fs::read_dir(&config.dir) else {
+            return;
+        };
+        let mut files: Vec<(std::time::SystemTime, u64, PathBuf)> = entries
+            .filter_map(|e| {
+                let e = e.ok()?;
+                let meta = e.metadata().ok().filter(|m| m.is_file())?;
+                Some((meta.modified().ok()?, meta.len(), e.path()))
+            })
+            .collect();
+        let mut total: u64 = files.iter().map(|f| f.1).sum();
+        files.sort();
+        for (_, len, file) in files {
+            if total <= config.max_bytes {
+                break;
+            }
+            if file != path && std::fs::remove_file(&file).is_ok() {
+                total = total.saturating_sub(len);
+            }
+        }
+    }
+}
+
+static GLOBAL: OnceLock<DataPlane> = OnceLock::new();
+
+/// Makes `plane` the process's data plane (the CLI does, from its flags, before any job
+/// runs). A second call is refused: the first plane is kept.
+pub fn install(plane: DataPlane) -> Result<(), DataError> {
+    GLOBAL.set(plane).map_err(|_| DataError::Refused {
+        url: "the data plane".into(),
+        message: "installed twice".into(),
+    })
+}
+
+/// The process's data plane: the installed one, else one without a cache.
+pub fn global() -> Result<&'static DataPlane, DataError> {
+    if let Some(plane) = GLOBAL.get() {
+        return Ok(plane);
+    }
+    let plane = DataPlane::new(None)?;
+    Ok(GLOBAL.get_or_init(|| plane))
+}

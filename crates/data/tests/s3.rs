@@ -1,0 +1,133 @@
+//! The data plane against a real S3 server (moto): objects another client put are read
+//! back exactly, a missing key and a missing bucket are told apart, writes round-trip,
+//! and the local cache serves repeated reads and stays within its bound.
+
+use std::sync::atomic::Ordering;
+
+use la3d_data::{CacheConfig, DataError, DataPlane, ObjectUrl};
+use la3d_testkit::s3::Moto;
+
+fn plane(moto: &Moto, cache: Option<CacheConfig>) -> DataPlane {
+    DataPlane::new(cache).unwrap().with_s3_options(
+        moto.env()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
+    )
+}
+
+#[test]
+fn objects_put_by_another_client_read_back_and_errors_are_named() {
+    let Some(moto) = Moto::start() else { return };
+    moto.create_bucket("coco");
+    let bytes: Vec<u8> = (0..70_000u32).map(|i| (i * 7 % 251) as u8).collect();
+    moto.put("coco", "val/images/000001.png", &bytes);
+    let data = plane(&moto, None);
+    assert_eq!(data.read("s3://coco/val/images/000001.png").unwrap(), bytes);
+    // Doubled and trailing slashes name the same object.
+    assert_eq!(
+        data.read("s3://coco//val/images/000001.png").unwrap(),
+        bytes
+    );
+    assert!(data.exists("s3://coco/val/images/000001.png").unwrap());
+    assert!(!data.exists("s3://coco/val/images/none.png").unwrap());
+    assert_eq!(
+        data.read("s3://coco/val/images/none.png"),
+        Err(DataError::NotFound("s3://coco/val/images/none.png".into()))
+    );
+    let no_bucket = data.read("s3://no-such-bucket/x").unwrap_err();
+    assert!(
+        matches!(
+            &no_bucket,
+            DataError::Refused { .. } | DataError::NotFound(_)
+        ),
+        "{no_bucket:?}"
+    );
+    assert!(!no_bucket.is_transient(), "{no_bucket:?}");
+    let parent = data.read("s3://coco/val/../secrets").unwrap_err();
+    assert!(matches!(parent, DataError::Refused { .. }), "{parent:?}");
+
+    data.write("s3://coco/cache/a/scene_depth.npy", b"depth".to_vec())
+        .unwrap();
+    assert_eq!(
+        data.read("s3://coco/cache/a/scene_depth.npy").unwrap(),
+        b"depth"
+    );
+}
+
+#[test]
+fn a_store_that_is_not_there_is_transient() {
+    let data = DataPlane::new(None).unwrap().with_s3_options(vec![
+        (
+            "aws_endpoint".into(),
+            format!("http://127.0.0.1:{}", la3d_testkit::process::free_port()),
+        ),
+        ("aws_allow_http".into(), "true".into()),
+        ("aws_access_key_id".into(), "x".into()),
+        ("aws_secret_access_key".into(), "y".into()),
+        ("aws_region".into(), "us-east-1".into()),
+    ]);
+    let err = data.read("s3://coco/x").unwrap_err();
+    assert!(err.is_transient(), "{err:?}");
+}
+
+#[test]
+fn the_cache_serves_repeated_reads_and_keeps_to_its_bound() {
+    let Some(moto) = Moto::start() else { return };
+    moto.create_bucket("data");
+    for i in 0..4 {
+        moto.put("data", &format!("o{i}"), &[i as u8; 40]);
+    }
+    let dir = la3d_testkit::temp_dir("object-cache");
+    let data = plane(
+        &moto,
+        Some(CacheConfig {
+            dir: dir.join("cache"),
+            max_bytes: 100,
+        }),
+    );
+    for _ in 0..3 {
+        assert_eq!(data.read("s3://data/o0").unwrap(), vec![0u8; 40]);
+    }
+    assert_eq!(data.traffic.fetches.load(Ordering::Relaxed), 1);
+    assert_eq!(data.traffic.cache_hits.load(Ordering::Relaxed), 2);
+    for i in 1..4 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        data.read(&format!("s3://data/o{i}")).unwrap();
+    }
+    let total: u64 = std::fs::read_dir(dir.join("cache"))
+        .unwrap()
+        .map(|e| e.unwrap().metadata().unwrap().len())
+        .sum();
+    assert!(total <= 100, "{total} bytes cached, bound 100");
+    // The most recent stays; the least recently used went first.
+    assert!(data.cached_path("s3://data/o3").unwrap().is_file());
+    assert!(!data.cached_path("s3://data/o0").unwrap().is_file());
+    // A write replaces the cached copy.
+    data.write("s3://data/o3", vec![9; 10]).unwrap();
+    assert_eq!(data.read("s3://data/o3").unwrap(), vec![9; 10]);
+}
+
+#[test]
+fn urls_are_split_normalised_and_kept_under_their_roots() {
+    let u = ObjectUrl::parse("s3://bucket/a//b/").unwrap();
+    assert_eq!((u.store.as_str(), u.key.as_str()), ("s3://bucket", "a/b"));
+    assert_eq!(u.normal(), "s3://bucket/a/b");
+    let root = ObjectUrl::parse("s3://bucket/a").unwrap();
+    assert!(u.is_under(&root));
+    assert!(!ObjectUrl::parse("s3://bucket/ab").unwrap().is_under(&root));
+    assert!(!ObjectUrl::parse("s3://other/a/b").unwrap().is_under(&root));
+    assert!(!ObjectUrl::parse("gs://bucket/a/b").unwrap().is_under(&root));
+    assert!(ObjectUrl::parse("s3://bucket/x")
+        .unwrap()
+        .is_under(&ObjectUrl::parse("s3://bucket").unwrap()));
+    for bad in [
+        "s3://",
+        "s3:///key",
+        "s3://b/./k",
+        "s3://b/k/..",
+        "http://b/k",
+    ] {
+        assert!(ObjectUrl::parse(bad).is_err(), "{bad}");
+    }
+}
