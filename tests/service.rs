@@ -973,6 +973,21 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
     }
 }
 
+/// Submits the dataset `la3d synth` wrote, uploaded under `prefix` (a bucket's URL).
+async fn submit_bucket(api: &Client, name: &str, prefix: &str) -> i64 {
+    api.submit(&SubmitDataset {
+        artifacts: Some(format!("{prefix}/artifacts")),
+        ..SubmitDataset::new(
+            name,
+            format!("{prefix}/instances.json"),
+            format!("{prefix}/images"),
+        )
+    })
+    .await
+    .unwrap()
+    .id
+}
+
 /// A dataset that lives only in a bucket of a real S3 server (moto): `la3d serve` reads
 /// its COCO file from the bucket and `la3d work` its images and artifacts, with nothing on
 /// a shared disk, and the export equals `la3d label`'s on the same files read locally.
@@ -986,6 +1001,22 @@ async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
     let dir = temp_dir("bucket");
     let data = dir.join("data");
     synth(&data, 4, 29);
+    // One object's mesh is missing, in the bucket as on disk: that object alone is named.
+    let mesh = std::fs::read_dir(data.join("artifacts"))
+        .unwrap()
+        .filter_map(|e| std::fs::read_dir(e.unwrap().path().join("objects")).ok())
+        .flatten()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|x| x == "glb" || x == "obj"))
+        .unwrap();
+    std::fs::remove_file(&mesh).unwrap();
+    let mesh_folder = mesh
+        .parent()
+        .unwrap()
+        .strip_prefix(&data)
+        .unwrap()
+        .display()
+        .to_string();
     moto.create_bucket("la3d");
     moto.create_bucket("elsewhere");
     let uploaded = moto.upload_dir("la3d", "coco/val", &data);
@@ -1023,18 +1054,7 @@ async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
         .await
         .unwrap_err();
     assert_eq!(outside.code(), Some("path_outside_roots"), "{outside}");
-    let id = api
-        .submit(&SubmitDataset {
-            artifacts: Some("s3://la3d/coco/val/artifacts".into()),
-            ..SubmitDataset::new(
-                "bucket-4",
-                "s3://la3d/coco/val/instances.json",
-                "s3://la3d/coco/val/images",
-            )
-        })
-        .await
-        .unwrap()
-        .id;
+    let id = submit_bucket(&api, "bucket-4", "s3://la3d/coco/val").await;
     let mut work = la3d();
     work.args(["work", "--coordinator", &base, "--slots", "2"])
         .arg("--object-cache-dir")
@@ -1063,6 +1083,18 @@ async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
     assert_eq!(overlay.status(), 200);
     assert!(overlay.bytes().await.unwrap().starts_with(b"\x89PNG"));
     assert_eq!(without_timings(exported), without_timings(labelled));
+    let unlabelled = api.unlabelled(id).await.unwrap().objects;
+    let named: Vec<_> = unlabelled
+        .iter()
+        .filter(|o| {
+            let folder = format!("s3://la3d/coco/val/{mesh_folder}: ");
+            o.code == "no_mesh"
+                && o.detail["message"]
+                    .as_str()
+                    .is_some_and(|m| m.starts_with(&folder))
+        })
+        .collect();
+    assert_eq!(named.len(), 1, "{unlabelled:?}");
     // Each object read once from the bucket: the cache holds one file per object fetched,
     // and an image's camera file, read by its scene and each of its objects, is among them.
     let cached = std::fs::read_dir(dir.join("object-cache")).unwrap().count();
@@ -1070,4 +1102,113 @@ async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
         cached > 0 && cached <= uploaded,
         "{cached} cached of {uploaded}"
     );
+}
+
+/// The worker reaches the bucket through a proxy that throttles (503 SlowDown) and cuts
+/// answers halfway, and then answers `NoSuchBucket` to everything, as if the bucket were
+/// deleted mid-run. Throttled and cut requests are retried; once the bucket is "gone" the
+/// jobs die naming it (no object is recorded as answered: its files are not "missing",
+/// even where a HEAD's bodiless 404 cannot say why); when it is back, retrying the dead
+/// jobs labels the rest, and the export is `la3d label`'s: nothing lost, nothing doubled.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bucket_that_throttles_cuts_and_vanishes_loses_nothing() {
+    use la3d_testkit::s3::{Fault, FaultProxy, Moto};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    let Some(moto) = Moto::start() else {
+        return;
+    };
+    let dir = temp_dir("flaky-bucket");
+    let data = dir.join("data");
+    synth(&data, 6, 31);
+    moto.create_bucket("la3d");
+    moto.upload_dir("la3d", "val", &data);
+    let labelled = label_into(&data, &dir.join("label.json"));
+    let gone = Arc::new(AtomicBool::new(false));
+    let vanish = gone.clone();
+    // Once the bucket is back the proxy passes everything: a scene stage's failed read is
+    // permanent today (see the note of #24), so faults while the dead jobs are retried
+    // could kill a scene again.
+    let calm = Arc::new(AtomicBool::new(false));
+    let calmed = calm.clone();
+    let proxy = FaultProxy::start(
+        &moto,
+        Arc::new(move |_: &str, n: usize| {
+            // From request 40 on (some jobs done by then) the bucket is gone, until the
+            // test brings it back.
+            if n == 40 {
+                vanish.store(true, Ordering::SeqCst);
+            }
+            if calmed.load(Ordering::SeqCst) {
+                Fault::Pass
+            } else if vanish.load(Ordering::SeqCst) {
+                Fault::NoSuchBucket
+            } else if n % 5 == 2 {
+                Fault::SlowDown
+            } else if n % 7 == 4 {
+                Fault::Cut
+            } else {
+                Fault::Pass
+            }
+        }),
+    );
+    let mut serve = la3d();
+    serve
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--data-root",
+            "s3://la3d",
+        ])
+        .args(["--max-attempts", "2", "--retry-base-ms", "50"])
+        .arg("--db")
+        .arg(format!("sqlite://{}", dir.join("store.sqlite").display()));
+    for (k, v) in moto.env() {
+        serve.env(k, v);
+    }
+    let (_server, line) = start(&mut serve);
+    let base = line.strip_prefix("listening on ").unwrap().to_string();
+    let api = Client::new(&base, None).unwrap();
+    let id = submit_bucket(&api, "flaky-6", "s3://la3d/val").await;
+    let mut work = la3d();
+    work.args(["work", "--coordinator", &base, "--slots", "2"])
+        .args(["--object-cache-mib", "0"]);
+    for (k, v) in proxy.env(&moto) {
+        work.env(k, v);
+    }
+    let (mut worker, _) = start(&mut work);
+    wait_for(
+        "jobs to die on the gone bucket",
+        Duration::from_secs(180),
+        || async {
+            let p = api.progress(id).await.unwrap();
+            gone.load(Ordering::SeqCst) && p.state == DatasetState::Done
+        },
+    )
+    .await;
+    let failures = api.failures(id).await.unwrap();
+    assert!(failures.total > 0, "no job died while the bucket was gone");
+    let text = serde_json::to_string(&failures).unwrap();
+    assert!(
+        text.contains("NoSuchBucket") && text.contains("s3://la3d/val/"),
+        "{text}"
+    );
+    // Past request 40 the flag is the test's: the bucket is back.
+    calm.store(true, Ordering::SeqCst);
+    gone.store(false, Ordering::SeqCst);
+    api.retry_failed(id, None).await.unwrap();
+    let boxes = labelled["annotations"].as_array().unwrap().len();
+    // Progress answers may be cached for a second: done is read off the export itself.
+    wait_for("the retried jobs", Duration::from_secs(180), || async {
+        let export: Value = serde_json::from_slice(&api.export_bytes(id).await.unwrap()).unwrap();
+        api.failures(id).await.unwrap().total == 0
+            && export["annotations"].as_array().map_or(0, Vec::len) == boxes
+    })
+    .await;
+    worker.terminate();
+    assert_eq!(api.failures(id).await.unwrap().total, 0);
+    let exported: Value = serde_json::from_slice(&api.export_bytes(id).await.unwrap()).unwrap();
+    assert_eq!(without_timings(exported), without_timings(labelled));
+    assert!(proxy.faults.load(Ordering::SeqCst) > 10);
 }

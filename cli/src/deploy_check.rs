@@ -293,6 +293,45 @@ fn kubernetes_manifests_match_the_cli_and_each_other() {
             ["prometheus.io/port"],
         probe_port.to_string()
     );
+    // No shared volume: data from a bucket, with the store's settings from one Secret.
+    for (name, (_, doc, container)) in &deployments {
+        let volumes = &doc["spec"]["template"]["spec"]["volumes"];
+        assert!(
+            volumes
+                .as_sequence()
+                .into_iter()
+                .flatten()
+                .all(|v| v.get("persistentVolumeClaim").is_none()),
+            "{name} mounts a volume claim"
+        );
+        assert_eq!(
+            container["envFrom"][0]["secretRef"]["name"], "la3d-object-store",
+            "{name}"
+        );
+        // Each Deployment has a disruption budget over its own pods.
+        let selector = &doc["spec"]["selector"]["matchLabels"];
+        assert!(
+            others.iter().any(|(k, _, d)| k == "PodDisruptionBudget"
+                && &d["spec"]["selector"]["matchLabels"] == selector),
+            "{name} has no PodDisruptionBudget"
+        );
+    }
+    let root = &args[args.iter().position(|a| a == "--data-root").unwrap() + 1];
+    assert!(root.starts_with("s3://"), "{root}");
+    // The worker's pod outlives its drain, and its cache fits its volume.
+    let worker = &deployments["la3d-worker"];
+    let grace: f64 = worker_env["LA3D_GRACE_SECONDS"].parse().unwrap();
+    let pod = &worker.1["spec"]["template"]["spec"];
+    assert!(pod["terminationGracePeriodSeconds"].as_f64().unwrap() > grace);
+    let cache_mib: u64 = worker_env["LA3D_OBJECT_CACHE_MIB"].parse().unwrap();
+    let limit = pod["volumes"][0]["emptyDir"]["sizeLimit"].as_str().unwrap();
+    let limit_mib: u64 = limit.strip_suffix("Gi").unwrap().parse::<u64>().unwrap() * 1024;
+    assert!(
+        cache_mib <= limit_mib,
+        "{cache_mib} MiB of cache in {limit}"
+    );
+    assert_eq!(pod["volumes"][0]["name"], "cache");
+    assert_eq!(worker_env["LA3D_OBJECT_CACHE_DIR"], "/cache");
     let scaler = others.iter().find(|(k, _, _)| k == "ScaledObject").unwrap();
     assert_eq!(scaler.2["spec"]["scaleTargetRef"]["name"], "la3d-worker");
     let query = scaler.2["spec"]["triggers"][0]["metadata"]["query"]

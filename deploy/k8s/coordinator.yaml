@@ -2,7 +2,11 @@
 # Tokens and the database URL come from the `la3d` Secret:
 #   kubectl create secret generic la3d --from-literal=db=postgres://... \
 #     --from-literal=admin-token=... --from-literal=worker-token=...
-# Datasets are read from the `la3d-data` volume claim, mounted at /data everywhere.
+# Datasets live in a bucket (no shared volume): the data root is its prefix, and the object
+# store's endpoint and credentials come from the optional `la3d-object-store` Secret
+#   kubectl create secret generic la3d-object-store --from-literal=AWS_REGION=... \
+#     --from-literal=AWS_ACCESS_KEY_ID=... --from-literal=AWS_SECRET_ACCESS_KEY=...
+# or from the service account's web identity (IRSA, workload identity) instead.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -26,7 +30,9 @@ spec:
           # Probes and metrics on a listener of their own (plain HTTP, slots of its own):
           # answered even when clients hold every connection of the API's.
           args: ["serve", "--listen", "0.0.0.0:8080", "--probe-listen", "0.0.0.0:8081",
-                 "--data-root", "/data"]
+                 "--data-root", "s3://la3d-datasets", "--log-format", "json"]
+          envFrom:
+            - secretRef: {name: la3d-object-store, optional: true}
           env:
             - name: LA3D_DB
               valueFrom: {secretKeyRef: {name: la3d, key: db}}
@@ -46,11 +52,16 @@ spec:
           resources:
             requests: {cpu: 250m, memory: 64Mi}
             limits: {memory: 256Mi}
-          volumeMounts:
-            - {name: data, mountPath: /data, readOnly: true}
-      volumes:
-        - name: data
-          persistentVolumeClaim: {claimName: la3d-data}
+---
+# One coordinator stays up through a node drain.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: la3d-coordinator
+spec:
+  minAvailable: 1
+  selector:
+    matchLabels: {app: la3d, component: coordinator}
 ---
 apiVersion: v1
 kind: Service

@@ -13,12 +13,16 @@ spec:
     metadata:
       labels: {app: la3d, component: worker}
     spec:
-      # Longer than the worker's drain, so SIGTERM lets running jobs finish or hand them back.
+      # Longer than the worker's drain (LA3D_GRACE_SECONDS), so SIGTERM lets running jobs
+      # finish or hand them back.
       terminationGracePeriodSeconds: 40
       containers:
         - name: worker
           image: la3d:latest
-          args: ["work", "--slots", "2", "--kinds", "scene,object"]
+          args: ["work", "--slots", "2", "--kinds", "scene,object", "--log-format", "json"]
+          # The object store's endpoint and credentials (see coordinator.yaml).
+          envFrom:
+            - secretRef: {name: la3d-object-store, optional: true}
           env:
             - name: LA3D_COORDINATOR
               value: http://la3d-coordinator:8080
@@ -26,14 +30,29 @@ spec:
               valueFrom: {secretKeyRef: {name: la3d, key: worker-token}}
             - name: LA3D_GRACE_SECONDS
               value: "30"
+            # What the worker fetched from the bucket, within the volume's limit.
+            - name: LA3D_OBJECT_CACHE_DIR
+              value: /cache
+            - name: LA3D_OBJECT_CACHE_MIB
+              value: "4096"
           resources:
-            requests: {cpu: "2", memory: 2Gi}
-            limits: {memory: 8Gi}
+            requests: {cpu: "2", memory: 2Gi, ephemeral-storage: 5Gi}
+            limits: {memory: 8Gi, ephemeral-storage: 6Gi}
           volumeMounts:
-            - {name: data, mountPath: /data, readOnly: true}
+            - {name: cache, mountPath: /cache}
       volumes:
-        - name: data
-          persistentVolumeClaim: {claimName: la3d-data}
+        - name: cache
+          emptyDir: {sizeLimit: 5Gi}
+---
+# A drain takes at most a quarter of the workers at once; each hands its jobs back.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: la3d-worker
+spec:
+  maxUnavailable: 25%
+  selector:
+    matchLabels: {app: la3d, component: worker}
 ---
 apiVersion: keda.sh/v1alpha1
 kind: ScaledObject

@@ -137,6 +137,14 @@ fn unavailable(url: &str, e: impl std::fmt::Display) -> DataError {
 /// An `object_store` error as la3d's: a missing object, a store that refused for good
 /// (credentials, a missing bucket, a malformed key), or one that may answer later.
 fn classify(url: &str, e: object_store::Error) -> DataError {
+    // A bucket that is not there answers 404 too: it is not the object's absence (an
+    // object "missing" from a deleted bucket would be recorded as the object's answer).
+    if e.to_string().contains("NoSuchBucket") {
+        return DataError::Refused {
+            url: url.to_string(),
+            message: e.to_string(),
+        };
+    }
     match e {
         object_store::Error::NotFound { .. } => DataError::NotFound(url.to_string()),
         object_store::Error::InvalidPath { .. }
@@ -275,10 +283,17 @@ impl DataPlane {
         }
         let store = self.store(&parsed)?;
         let key = ObjectPath::from(parsed.key.as_str());
-        let bytes = self.runtime.block_on(async {
+        let fetched = self.runtime.block_on(async {
             let got = store.get(&key).await.map_err(|e| classify(&url, e))?;
             got.bytes().await.map_err(|e| classify(&url, e))
-        })?;
+        });
+        let bytes = match fetched {
+            Err(DataError::NotFound(_)) => {
+                self.confirm_missing(&store, &parsed, &url)?;
+                return Err(DataError::NotFound(url));
+            }
+            other => other?,
+        };
         self.traffic.fetches.fetch_add(1, Ordering::Relaxed);
         self.traffic
             .fetched_bytes
@@ -300,9 +315,38 @@ impl DataPlane {
         let key = ObjectPath::from(parsed.key.as_str());
         match self.runtime.block_on(store.head(&key)) {
             Ok(_) => Ok(true),
-            Err(object_store::Error::NotFound { .. }) => Ok(false),
-            Err(e) => Err(classify(&url, e)),
+            Err(e) => match classify(&url, e) {
+                DataError::NotFound(_) => {
+                    self.confirm_missing(&store, &parsed, &url).map(|()| false)
+                }
+                other => Err(other),
+            },
         }
+    }
+
+    /// A 404 is a missing key only while the bucket is there: a HEAD answer has no body,
+    /// and a deleted bucket's 404 may come without its code, so a listing of the key's
+    /// folder says which it is (`Ok`: the key is missing).
+    fn confirm_missing(
+        &self,
+        store: &Arc<dyn ObjectStore>,
+        parsed: &ObjectUrl,
+        url: &str,
+    ) -> Result<(), DataError> {
+        let folder = parsed
+            .key
+            .rsplit_once('/')
+            .map(|(f, _)| ObjectPath::from(f));
+        self.runtime
+            .block_on(store.list_with_delimiter(folder.as_ref()))
+            .map(|_| ())
+            .map_err(|e| match classify(url, e) {
+                DataError::NotFound(_) => DataError::Refused {
+                    url: url.to_string(),
+                    message: "the bucket is not there".into(),
+                },
+                other => other,
+            })
     }
 
     /// Writes `bytes` as the object at `url` (whole: readers see the old object or the new).

@@ -131,3 +131,41 @@ fn urls_are_split_normalised_and_kept_under_their_roots() {
         assert!(ObjectUrl::parse(bad).is_err(), "{bad}");
     }
 }
+
+/// Throttling (503 SlowDown) and connections cut halfway through an answer are retried:
+/// every object reads back whole.
+#[test]
+fn throttled_and_cut_requests_are_retried() {
+    use la3d_testkit::s3::{Fault, FaultProxy};
+    let Some(moto) = Moto::start() else { return };
+    moto.create_bucket("flaky");
+    let objects: Vec<Vec<u8>> = (0..12u32)
+        .map(|i| {
+            (0..5_000 + i * 100)
+                .map(|j| (j * (i + 3) % 251) as u8)
+                .collect()
+        })
+        .collect();
+    for (i, o) in objects.iter().enumerate() {
+        moto.put("flaky", &format!("o{i}"), o);
+    }
+    let proxy = FaultProxy::start(
+        &moto,
+        std::sync::Arc::new(|_: &str, n: usize| match n % 4 {
+            1 => Fault::SlowDown,
+            3 => Fault::Cut,
+            _ => Fault::Pass,
+        }),
+    );
+    let data = DataPlane::new(None).unwrap().with_s3_options(
+        proxy
+            .env(&moto)
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
+    );
+    for (i, o) in objects.iter().enumerate() {
+        assert_eq!(&data.read(&format!("s3://flaky/o{i}")).unwrap(), o, "o{i}");
+    }
+    assert!(proxy.faults.load(Ordering::SeqCst) >= 6, "faults made");
+}

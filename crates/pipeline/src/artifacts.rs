@@ -44,9 +44,12 @@ pub fn object_url(path: &Path) -> Option<&str> {
 fn data_error(e: la3d_data::DataError) -> ArtifactError {
     match e {
         la3d_data::DataError::NotFound(_) => ArtifactError::Missing(e.to_string()),
-        la3d_data::DataError::Unavailable { .. } => ArtifactError::Io(e.to_string()),
-        // A bucket that is not there or credentials refused: waiting will not bring it.
-        la3d_data::DataError::Refused { .. } => ArtifactError::Missing(e.to_string()),
+        // A store away, a bucket gone or credentials refused: the storage's trouble, not
+        // the object's answer. The job fails (and is retried); once the store is back,
+        // retrying its dead jobs labels what it could not.
+        la3d_data::DataError::Unavailable { .. } | la3d_data::DataError::Refused { .. } => {
+            ArtifactError::Io(e.to_string())
+        }
     }
 }
 

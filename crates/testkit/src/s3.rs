@@ -130,3 +130,152 @@ impl Moto {
         count
     }
 }
+
+/// What [`FaultProxy`] does with one request.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// Forwarded, and the answer passed back whole.
+    Pass,
+    /// Answered 503 `SlowDown`, as S3 throttles.
+    SlowDown,
+    /// Forwarded, and the connection cut halfway through the answer.
+    Cut,
+    /// Answered 404 `NoSuchBucket`, as for a bucket deleted mid-run.
+    NoSuchBucket,
+}
+
+pub type FaultRule = dyn Fn(&str, usize) -> Fault + Send + Sync;
+
+/// An HTTP proxy in front of [`Moto`] that throttles or cuts the requests its rule picks
+/// (the rule sees the request line and the request's number, from 0).
+pub struct FaultProxy {
+    pub port: u16,
+    /// Requests seen, and faults made.
+    pub requests: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    pub faults: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+fn read_request(stream: &mut std::net::TcpStream) -> Option<(String, Vec<u8>)> {
+    let mut head = Vec::new();
+    let mut byte = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        if stream.read(&mut byte).ok()? == 0 {
+            return None;
+        }
+        head.push(byte[0]);
+    }
+    let text = String::from_utf8_lossy(&head).to_string();
+    let length = text
+        .lines()
+        .find_map(|l| {
+            let (k, v) = l.split_once(':')?;
+            k.eq_ignore_ascii_case("content-length")
+                .then(|| v.trim().parse::<usize>().ok())
+                .flatten()
+        })
+        .unwrap_or(0);
+    let mut body = vec![0u8; length];
+    stream.read_exact(&mut body).ok()?;
+    // The upstream closes after its answer, so the answer ends where the stream does.
+    let head: String = text
+        .split("\r\n")
+        .filter(|l| !l.to_ascii_lowercase().starts_with("connection:"))
+        .filter(|l| !l.is_empty())
+        .map(|l| format!("{l}\r\n"))
+        .collect::<String>()
+        + "Connection: close\r\n\r\n";
+    let mut request = head.into_bytes();
+    request.extend(body);
+    Some((text.lines().next().unwrap_or("").to_string(), request))
+}
+
+impl FaultProxy {
+    pub fn start(upstream: &Moto, rule: std::sync::Arc<FaultRule>) -> Self {
+        use std::sync::atomic::Ordering;
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let upstream = upstream.port;
+        let requests = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let faults = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let (seen, made) = (requests.clone(), faults.clone());
+        std::thread::spawn(move || {
+            for stream in listener.incoming() {
+                let Ok(mut client) = stream else { continue };
+                let (rule, seen, made) = (rule.clone(), seen.clone(), made.clone());
+                std::thread::spawn(move || loop {
+                    let Some((line, request)) = read_request(&mut client) else {
+                        return;
+                    };
+                    let fault = rule(&line, seen.fetch_add(1, Ordering::SeqCst));
+                    if fault != Fault::Pass {
+                        made.fetch_add(1, Ordering::SeqCst);
+                    }
+                    let refusal = match fault {
+                        Fault::SlowDown => Some((
+                            "503 Slow Down",
+                            "SlowDown",
+                            "Please reduce your request rate.",
+                        )),
+                        Fault::NoSuchBucket => Some((
+                            "404 Not Found",
+                            "NoSuchBucket",
+                            "The specified bucket does not exist",
+                        )),
+                        Fault::Pass | Fault::Cut => None,
+                    };
+                    if let Some((status, code, message)) = refusal {
+                        let body = format!("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<Error><Code>{code}</Code><Message>{message}</Message></Error>");
+                        // A HEAD answer has headers only, as S3's.
+                        let shown = if line.starts_with("HEAD ") {
+                            ""
+                        } else {
+                            body.as_str()
+                        };
+                        let answer = format!(
+                            "HTTP/1.1 {status}\r\nContent-Type: application/xml\r\nContent-Length: {}\r\n\r\n{shown}",
+                            body.len()
+                        );
+                        if client.write_all(answer.as_bytes()).is_err() {
+                            return;
+                        }
+                        continue;
+                    }
+                    let Ok(mut up) = std::net::TcpStream::connect(("127.0.0.1", upstream)) else {
+                        return;
+                    };
+                    let mut answer = Vec::new();
+                    if up.write_all(&request).is_err() || up.read_to_end(&mut answer).is_err() {
+                        return;
+                    }
+                    let end = if fault == Fault::Cut {
+                        answer.len() / 2
+                    } else {
+                        answer.len()
+                    };
+                    let _ = client.write_all(&answer[..end]);
+                    // The answer said `Connection: close`: this connection is done.
+                    return;
+                });
+            }
+        });
+        Self {
+            port,
+            requests,
+            faults,
+        }
+    }
+
+    /// [`Moto::env`] with this proxy as the endpoint.
+    pub fn env(&self, moto: &Moto) -> Vec<(&'static str, String)> {
+        moto.env()
+            .into_iter()
+            .map(|(k, v)| {
+                if k == "AWS_ENDPOINT" {
+                    (k, format!("http://127.0.0.1:{}", self.port))
+                } else {
+                    (k, v)
+                }
+            })
+            .collect()
+    }
+}

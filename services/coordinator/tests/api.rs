@@ -136,9 +136,15 @@ async fn bad_submissions_get_json_errors_with_stable_codes() {
             "path_outside_roots",
         ),
         (
-            json!({"name": "x", "coco": "s3://bucket/instances.json", "images": dir.join("images")}),
+            json!({"name": "x", "coco": "https://example.com/instances.json", "images": dir.join("images")}),
             400,
             "bad_request",
+        ),
+        (
+            // An object store the coordinator has no root in.
+            json!({"name": "x", "coco": "s3://bucket/instances.json", "images": dir.join("images")}),
+            403,
+            "path_outside_roots",
         ),
         (
             json!({"name": "x", "coco": dir.join("missing.json"), "images": dir.join("images")}),
