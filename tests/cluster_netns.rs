@@ -598,7 +598,7 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     assert!(line.starts_with("listening on https://"), "{line}");
     let base = format!("https://10.201.0.2:{PORT}");
     let read = TestCa::read;
-    let identity = [read(&ca.client_cert), read(&ca.client_key)].join(&b'\n');
+    let identity = ca.client_identity();
     let tls = la3d_api::client::ClientTls {
         ca_pem: Some(read(&ca.ca)),
         identity_pem: Some(identity.clone()),

@@ -46,16 +46,22 @@ fn synth(out: &Path, images: u32, seed: u64) {
 
 /// Starts a process and returns it with the first line it prints (its address or id).
 fn start(cmd: &mut Command) -> (Proc, String) {
-    let mut child = Proc(
-        cmd.stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
+    start_logging(cmd, Stdio::null())
+}
+
+/// [`start`], its log (stderr) going to `log`.
+fn start_logged(cmd: &mut Command, log: &Path) -> (Proc, String) {
+    start_logging(cmd, std::fs::File::create(log).unwrap().into())
+}
+
+fn start_logging(cmd: &mut Command, stderr: Stdio) -> (Proc, String) {
+    let mut child = Proc(cmd.stdout(Stdio::piped()).stderr(stderr).spawn().unwrap());
     let mut line = String::new();
-    BufReader::new(child.0.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
+    let mut out = BufReader::new(child.0.stdout.take().unwrap());
+    out.read_line(&mut line).unwrap();
+    // Kept open: a process whose stdout is closed fails its last line (a broken pipe),
+    // and its log would end with the panic.
+    child.0.stdout = Some(out.into_inner());
     (child, line.trim().to_string())
 }
 
@@ -826,7 +832,7 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
     synth(&data, 3, 23);
     let ca = TestCa::create(&dir.join("ca"), &["127.0.0.1"]);
     let serve_log = dir.join("serve.log");
-    let mut server = Proc(
+    let (mut server, line) = start_logged(
         la3d()
             .args(["--log-format", "json", "serve", "--listen", "127.0.0.1:0"])
             .arg("--db")
@@ -839,27 +845,16 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
             .arg(&ca.server_key)
             .arg("--tls-client-ca")
             .arg(&ca.ca)
-            .env("LA3D_LOG", "info,la3d_coordinator=debug")
-            .stdout(Stdio::piped())
-            .stderr(std::fs::File::create(&serve_log).unwrap())
-            .spawn()
-            .unwrap(),
+            .env("LA3D_LOG", "info,la3d_coordinator=debug"),
+        &serve_log,
     );
-    let mut line = String::new();
-    BufReader::new(server.0.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let base = line
-        .trim()
-        .strip_prefix("listening on ")
-        .unwrap()
-        .to_string();
+    let base = line.strip_prefix("listening on ").unwrap().to_string();
     assert!(base.starts_with("https://127.0.0.1:"), "{base}");
 
     let read = TestCa::read;
     let tls = la3d_api::client::ClientTls {
         ca_pem: Some(read(&ca.ca)),
-        identity_pem: Some([read(&ca.client_cert), read(&ca.client_key)].join(&b'\n')),
+        identity_pem: Some(ca.client_identity()),
     };
     let api = Client::with_tls(&base, None, Duration::from_secs(30), &tls).unwrap();
     let id = api
@@ -875,7 +870,7 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
         .unwrap()
         .id;
     let work_log = dir.join("work.log");
-    let mut worker = Proc(
+    let (mut worker, _) = start_logged(
         la3d()
             .args(["--log-format", "json", "work", "--coordinator", &base])
             .arg("--ca-cert")
@@ -884,11 +879,8 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
             .arg(&ca.client_cert)
             .arg("--client-key")
             .arg(&ca.client_key)
-            .env("LA3D_LOG", "info,la3d_worker=debug")
-            .stdout(Stdio::null())
-            .stderr(std::fs::File::create(&work_log).unwrap())
-            .spawn()
-            .unwrap(),
+            .env("LA3D_LOG", "info,la3d_worker=debug"),
+        &work_log,
     );
     wait_for(
         "the dataset to finish",
@@ -952,16 +944,7 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
                 .arg("--tls-key")
                 .arg(&ca.server_key);
         }
-        let mut exposed = Proc(
-            cmd.stdout(Stdio::piped())
-                .stderr(std::fs::File::create(&log).unwrap())
-                .spawn()
-                .unwrap(),
-        );
-        let mut line = String::new();
-        BufReader::new(exposed.0.stdout.take().unwrap())
-            .read_line(&mut line)
-            .unwrap();
+        let (mut exposed, line) = start_logged(&mut cmd, &log);
         assert!(line.starts_with("listening on "), "{line}");
         exposed.terminate();
         let said = std::fs::read_to_string(&log).unwrap();

@@ -189,7 +189,28 @@ pub fn annotator_refined(data: &[u8]) {
 pub type Target = fn(&[u8]);
 
 /// Every target by the name `cargo fuzz` knows it by.
-pub const TARGETS: [(&str, Target); 12] = [
+/// Object-store URLs a submission names (`coco`, `images`, ...), and a COCO `file_name`
+/// under a bucket's folder: a URL in normal form parses to itself and lies under itself;
+/// a name joined under a folder stays under it.
+pub fn object_url(data: &[u8]) {
+    let text = String::from_utf8_lossy(data);
+    let (url, name) = text.split_once('\n').unwrap_or((&text, "x"));
+    let Ok(parsed) = la3d_data::ObjectUrl::parse(url) else {
+        return;
+    };
+    let normal = parsed.normal();
+    let again = la3d_data::ObjectUrl::parse(&normal).expect("a normal URL parses");
+    assert_eq!(again, parsed, "{url:?}");
+    assert!(parsed.is_under(&again));
+    let folder = std::path::PathBuf::from(&normal);
+    if let Ok(joined) = la3d_pipeline::artifacts::file_under(&folder, name) {
+        let joined = joined.to_string_lossy().to_string();
+        let inside = la3d_data::ObjectUrl::parse(&joined).expect("a joined URL parses");
+        assert!(inside.is_under(&parsed), "{joined:?} left {normal:?}");
+    }
+}
+
+pub const TARGETS: [(&str, Target); 13] = [
     ("coco_instances", coco_instances),
     ("segmentation", segmentation),
     ("npy", npy),
@@ -202,4 +223,5 @@ pub const TARGETS: [(&str, Target); 12] = [
     ("review_change", review_change),
     ("point_cloud", point_cloud),
     ("annotator_refined", annotator_refined),
+    ("object_url", object_url),
 ];

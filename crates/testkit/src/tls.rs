@@ -73,6 +73,11 @@ impl TestCa {
         }
     }
 
+    /// The client certificate and its key in one PEM, as a client presents them.
+    pub fn client_identity(&self) -> Vec<u8> {
+        [Self::read(&self.client_cert), Self::read(&self.client_key)].join(&b'\n')
+    }
+
     pub fn read(path: &Path) -> Vec<u8> {
         std::fs::read(path).unwrap()
     }
