@@ -1109,11 +1109,6 @@ async fn a_bucket_that_throttles_cuts_and_vanishes_loses_nothing() {
     let labelled = label_into(&data, &dir.join("label.json"));
     let gone = Arc::new(AtomicBool::new(false));
     let vanish = gone.clone();
-    // Once the bucket is back the proxy passes everything: a scene stage's failed read is
-    // permanent today (see the note of #24), so faults while the dead jobs are retried
-    // could kill a scene again.
-    let calm = Arc::new(AtomicBool::new(false));
-    let calmed = calm.clone();
     let proxy = FaultProxy::start(
         &moto,
         Arc::new(move |_: &str, n: usize| {
@@ -1122,9 +1117,7 @@ async fn a_bucket_that_throttles_cuts_and_vanishes_loses_nothing() {
             if n == 40 {
                 vanish.store(true, Ordering::SeqCst);
             }
-            if calmed.load(Ordering::SeqCst) {
-                Fault::Pass
-            } else if vanish.load(Ordering::SeqCst) {
+            if vanish.load(Ordering::SeqCst) {
                 Fault::NoSuchBucket
             } else if n % 5 == 2 {
                 Fault::SlowDown
@@ -1177,8 +1170,8 @@ async fn a_bucket_that_throttles_cuts_and_vanishes_loses_nothing() {
         text.contains("NoSuchBucket") && text.contains("s3://la3d/val/"),
         "{text}"
     );
-    // Past request 40 the flag is the test's: the bucket is back.
-    calm.store(true, Ordering::SeqCst);
+    // Past request 40 the flag is the test's: the bucket is back, still throttling and
+    // cutting (a scene that meets them fails transiently and runs again).
     gone.store(false, Ordering::SeqCst);
     api.retry_failed(id, None).await.unwrap();
     let boxes = labelled["annotations"].as_array().unwrap().len();

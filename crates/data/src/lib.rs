@@ -113,7 +113,15 @@ pub struct Traffic {
     pub fetched_bytes: AtomicU64,
     pub cache_hits: AtomicU64,
     pub writes: AtomicU64,
+    /// Requests the data plane tried again after object_store had given up on them.
+    pub retries: AtomicU64,
 }
+
+/// Attempts of one operation, beyond object_store's own retries: it does not retry a
+/// transport error of an unknown kind, nor an error answer whose body is cut short (a 404
+/// cut mid-body would read as "unavailable" and fail a job that should have found the
+/// object absent).
+const ATTEMPTS: u32 = 4;
 
 /// Object stores by their `scheme://bucket`, built on first use from the environment.
 pub struct DataPlane {
@@ -283,9 +291,11 @@ impl DataPlane {
         }
         let store = self.store(&parsed)?;
         let key = ObjectPath::from(parsed.key.as_str());
-        let fetched = self.runtime.block_on(async {
-            let got = store.get(&key).await.map_err(|e| classify(&url, e))?;
-            got.bytes().await.map_err(|e| classify(&url, e))
+        let fetched = self.again(|| {
+            self.runtime.block_on(async {
+                let got = store.get(&key).await.map_err(|e| classify(&url, e))?;
+                got.bytes().await.map_err(|e| classify(&url, e))
+            })
         });
         let bytes = match fetched {
             Err(DataError::NotFound(_)) => {
@@ -313,14 +323,16 @@ impl DataPlane {
         }
         let store = self.store(&parsed)?;
         let key = ObjectPath::from(parsed.key.as_str());
-        match self.runtime.block_on(store.head(&key)) {
+        match self.again(|| {
+            self.runtime
+                .block_on(store.head(&key))
+                .map_err(|e| classify(&url, e))
+        }) {
             Ok(_) => Ok(true),
-            Err(e) => match classify(&url, e) {
-                DataError::NotFound(_) => {
-                    self.confirm_missing(&store, &parsed, &url).map(|()| false)
-                }
-                other => Err(other),
-            },
+            Err(DataError::NotFound(_)) => {
+                self.confirm_missing(&store, &parsed, &url).map(|()| false)
+            }
+            Err(other) => Err(other),
         }
     }
 
@@ -337,16 +349,19 @@ impl DataPlane {
             .key
             .rsplit_once('/')
             .map(|(f, _)| ObjectPath::from(f));
-        self.runtime
-            .block_on(store.list_with_delimiter(folder.as_ref()))
-            .map(|_| ())
-            .map_err(|e| match classify(url, e) {
-                DataError::NotFound(_) => DataError::Refused {
-                    url: url.to_string(),
-                    message: "the bucket is not there".into(),
-                },
-                other => other,
-            })
+        self.again(|| {
+            self.runtime
+                .block_on(store.list_with_delimiter(folder.as_ref()))
+                .map(|_| ())
+                .map_err(|e| classify(url, e))
+        })
+        .map_err(|e| match e {
+            DataError::NotFound(_) => DataError::Refused {
+                url: url.to_string(),
+                message: "the bucket is not there".into(),
+            },
+            other => other,
+        })
     }
 
     /// Writes `bytes` as the object at `url` (whole: readers see the old object or the new).
@@ -359,11 +374,33 @@ impl DataPlane {
             // A stale copy must not outlive the object it copied.
             let _ = std::fs::remove_file(path);
         }
-        self.runtime
-            .block_on(store.put(&key, bytes.into()))
-            .map_err(|e| classify(&url, e))?;
+        let payload = object_store::PutPayload::from(bytes);
+        self.again(|| {
+            self.runtime
+                .block_on(store.put(&key, payload.clone()))
+                .map_err(|e| classify(&url, e))
+        })?;
         self.traffic.writes.fetch_add(1, Ordering::Relaxed);
         Ok(())
+    }
+
+    /// `op` until it answers other than [`DataError::Unavailable`], [`ATTEMPTS`] times at
+    /// most, 0.1 s, 0.4 s and 1.6 s apart. Every operation here is idempotent: a whole
+    /// object read, asked about, listed or put.
+    fn again<T>(&self, op: impl Fn() -> Result<T, DataError>) -> Result<T, DataError> {
+        let mut wait = std::time::Duration::from_millis(100);
+        let mut attempt = 1;
+        loop {
+            match op() {
+                Err(e) if e.is_transient() && attempt < ATTEMPTS => {
+                    self.traffic.retries.fetch_add(1, Ordering::Relaxed);
+                    std::thread::sleep(wait);
+                    wait *= 4;
+                    attempt += 1;
+                }
+                other => return other,
+            }
+        }
     }
 
     /// Puts a fetched object into the cache, then drops the least recently used files

@@ -169,3 +169,40 @@ fn throttled_and_cut_requests_are_retried() {
     }
     assert!(proxy.faults.load(Ordering::SeqCst) >= 6, "faults made");
 }
+
+/// A cut answer that object_store does not retry (the body of a 404 cut short: it retries
+/// only server errors, and reads an error's body once) is tried again by the data plane:
+/// a missing object read through such a cut is still missing, not "unavailable", and one
+/// that is there reads back whole.
+#[test]
+fn a_cut_error_answer_is_tried_again() {
+    use la3d_testkit::s3::{Fault, FaultProxy};
+    let Some(moto) = Moto::start() else { return };
+    moto.create_bucket("cut");
+    moto.put("cut", "there.npy", b"present");
+    let proxy = FaultProxy::start(
+        &moto,
+        std::sync::Arc::new(|line: &str, n: usize| {
+            // The first GET of each key is cut; a listing passes.
+            if line.starts_with("GET /cut/") && !line.contains('?') && n < 2 {
+                Fault::Cut
+            } else {
+                Fault::Pass
+            }
+        }),
+    );
+    let data = DataPlane::new(None).unwrap().with_s3_options(
+        proxy
+            .env(&moto)
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect(),
+    );
+    assert_eq!(
+        data.read("s3://cut/none.npy"),
+        Err(DataError::NotFound("s3://cut/none.npy".into()))
+    );
+    assert_eq!(data.read("s3://cut/there.npy").unwrap(), b"present");
+    assert_eq!(proxy.faults.load(Ordering::SeqCst), 2);
+    assert!(data.traffic.retries.load(Ordering::SeqCst) >= 1);
+}

@@ -53,16 +53,19 @@ fn data_error(e: la3d_data::DataError) -> ArtifactError {
     }
 }
 
-/// Whether anything is at `path` (a file, a FIFO, a folder, a dangling link): an optional
-/// artifact that is there but is not a regular file is an error, not an absence. An object
-/// that cannot be asked about counts as present, so that reading it names the trouble.
-fn present(path: &Path) -> bool {
-    if let Some(url) = object_url(path) {
-        return la3d_data::global()
-            .and_then(|d| d.exists(url))
-            .unwrap_or(true);
+/// An optional artifact: `None` when nothing is at `path`. Anything there that is not a
+/// regular file (a FIFO, a folder, a dangling link) is an error, not an absence. An object
+/// is fetched once, its 404 (confirmed by a listing) being the absence: a separate "is it
+/// there?" question could fail where the fetch would not, and cost a request more.
+fn read_optional(path: &Path) -> Result<Option<Vec<u8>>, ArtifactError> {
+    if object_url(path).is_none() && std::fs::symlink_metadata(path).is_err() {
+        return Ok(None);
     }
-    std::fs::symlink_metadata(path).is_ok()
+    match read_file(path) {
+        Ok(bytes) => Ok(Some(bytes)),
+        Err(ArtifactError::Missing(_)) if object_url(path).is_some() => Ok(None),
+        Err(e) => Err(e),
+    }
 }
 
 /// Writes a whole file or object (the scene cache); a store that is away is
@@ -154,9 +157,11 @@ pub fn image_dir(root: &Path, stem: &str) -> PathBuf {
     root.join(stem)
 }
 
-pub fn read_camera(dir: &Path) -> Result<PinholeCamera, String> {
+/// `cam_params.json` of an image's folder: missing, unreadable now (the storage's trouble)
+/// or wrong.
+pub fn read_camera(dir: &Path) -> Result<PinholeCamera, ArtifactError> {
     let path = dir.join("cam_params.json");
-    parse_camera(&path.display().to_string(), &read(&path)?)
+    parse_camera(&path.display().to_string(), &read_file(&path)?).map_err(ArtifactError::Corrupt)
 }
 
 /// `cam_params.json`'s text: `{"K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "W": w, "H": h}`;
@@ -175,22 +180,22 @@ pub fn parse_camera(file: &str, bytes: &[u8]) -> Result<PinholeCamera, String> {
 }
 
 /// A depth map file, or `None` when it does not exist.
-pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Option<DepthMap>, String> {
-    if !present(path) {
+pub fn read_depth(path: &Path, width: u32, height: u32) -> Result<Option<DepthMap>, ArtifactError> {
+    let Some(bytes) = read_optional(path)? else {
         return Ok(None);
-    }
-    let a = read_npy(&read(path)?).map_err(|e| format!("{}: {e}", path.display()))?;
+    };
+    let corrupt = |m: String| ArtifactError::Corrupt(format!("{}: {m}", path.display()));
+    let a = read_npy(&bytes).map_err(|e| corrupt(e.to_string()))?;
     if a.shape != [height as usize, width as usize] {
-        return Err(format!(
-            "{}: shape {:?}, expected [{height}, {width}]",
-            path.display(),
+        return Err(corrupt(format!(
+            "shape {:?}, expected [{height}, {width}]",
             a.shape
-        ));
+        )));
     }
     let values: Vec<f32> = a.data.iter().map(|v| *v as f32).collect();
     DepthMap::with_invalid_marker(width, height, values, REFERENCE_INVALID_DEPTH)
         .map(Some)
-        .map_err(|e| format!("{}: {e}", path.display()))
+        .map_err(|e| corrupt(e.to_string()))
 }
 
 /// The object's mesh: `<id>.glb`, else `<id>.gltf`, else `<id>.obj`.
@@ -198,11 +203,10 @@ pub fn read_mesh(dir: &Path, annotation_id: u64) -> Result<TriangleMesh, Artifac
     let objects = dir.join("objects");
     for ext in ["glb", "gltf", "obj"] {
         let path = objects.join(format!("{annotation_id}.{ext}"));
-        // Present at all (a FIFO too, which read_file then refuses as not a regular file).
-        if !present(&path) {
+        // Present at all (a FIFO too, which is refused as not a regular file).
+        let Some(bytes) = read_optional(&path)? else {
             continue;
-        }
-        let bytes = read_file(&path)?;
+        };
         // A mesh's external files live beside it; nothing it names is read from elsewhere.
         let resolver = |uri: &str| read(&file_under(&objects, uri)?);
         let mesh = if ext == "obj" {
@@ -226,11 +230,11 @@ pub fn read_matches(
     let path = dir
         .join("objects")
         .join(format!("{annotation_id}.matches.npy"));
-    if !present(&path) {
+    let Some(bytes) = read_optional(&path)? else {
         return Ok(None);
-    }
+    };
     let corrupt = |m: String| ArtifactError::Corrupt(format!("{}: {m}", path.display()));
-    let a = read_npy(&read_file(&path)?).map_err(|e| corrupt(e.to_string()))?;
+    let a = read_npy(&bytes).map_err(|e| corrupt(e.to_string()))?;
     if a.shape.len() != 2 || a.shape[1] != 5 {
         return Err(corrupt(format!("shape {:?}, expected [N, 5]", a.shape)));
     }
@@ -255,10 +259,10 @@ pub fn read_elevation(dir: &Path, annotation_id: u64) -> Result<Option<f64>, Art
     let path = dir
         .join("objects")
         .join(format!("{annotation_id}.elevation.json"));
-    if !present(&path) {
+    let Some(bytes) = read_optional(&path)? else {
         return Ok(None);
-    }
-    parse_elevation(&path.display().to_string(), &read_file(&path)?)
+    };
+    parse_elevation(&path.display().to_string(), &bytes)
         .map(Some)
         .map_err(ArtifactError::Corrupt)
 }

@@ -1,7 +1,7 @@
 //! What a job carries and returns: the dataset's settings, each kind's payload, the scene
 //! stage's summary and result, an object's outcome, and where the inputs are read from.
 
-use super::errors::{artifact_error, image_error};
+use super::errors::{artifact_error, image_error, image_file_error, scene_file_error};
 use std::path::{Path, PathBuf};
 
 use la3d_api::ErrorDetail;
@@ -99,7 +99,7 @@ impl Sources {
     ) -> Result<la3d_geometry::DepthMap, ErrorDetail> {
         let path = self.artifact_dir(image, file)?.join(file);
         read_depth(&path, width, height)
-            .map_err(artifact_error)?
+            .map_err(scene_file_error)?
             .ok_or_else(|| artifact_error(format!("{}: missing", path.display())))
     }
 
@@ -127,7 +127,7 @@ impl Sources {
         })?;
         let path = crate::artifacts::file_under(root, &image.file_name)
             .map_err(|e| image_error(format!("image {}: field `file_name`: {e}", image.id)))?;
-        let bytes = crate::artifacts::read(&path).map_err(image_error)?;
+        let bytes = crate::artifacts::read_file(&path).map_err(image_file_error)?;
         let img = image::load_from_memory(&bytes)
             .map_err(|e| image_error(format!("{}: {e}", path.display())))?
             .to_rgb8();

@@ -14,6 +14,27 @@ pub(super) fn artifact_error(message: String) -> ErrorDetail {
     ErrorDetail::permanent("artifact_error", message)
 }
 
+/// A scene's input file: one that cannot be read now (a store away, a throttled or cut
+/// answer) is transient, so the queue runs the scene again; missing or wrong is not.
+pub(super) fn scene_file_error(e: crate::artifacts::ArtifactError) -> ErrorDetail {
+    use crate::artifacts::ArtifactError;
+    match e {
+        ArtifactError::Io(message) => ErrorDetail::transient("artifact_io", message),
+        ArtifactError::Missing(message) | ArtifactError::Corrupt(message) => {
+            artifact_error(message)
+        }
+    }
+}
+
+/// The photo itself, by the same rule as [`scene_file_error`].
+pub(super) fn image_file_error(e: crate::artifacts::ArtifactError) -> ErrorDetail {
+    use crate::artifacts::ArtifactError;
+    match e {
+        ArtifactError::Io(message) => ErrorDetail::transient("artifact_io", message),
+        ArtifactError::Missing(message) | ArtifactError::Corrupt(message) => image_error(message),
+    }
+}
+
 pub(super) fn image_error(message: String) -> ErrorDetail {
     ErrorDetail::permanent("image_error", message)
 }

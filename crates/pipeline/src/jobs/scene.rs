@@ -43,7 +43,7 @@ pub fn run_scene(
             })
         })?,
         (None, None) => {
-            read_camera(&sources.artifact_dir(image, "the camera")?).map_err(artifact_error)?
+            read_camera(&sources.artifact_dir(image, "the camera")?).map_err(scene_file_error)?
         }
     };
     let (relative_depth, relative_kind) = match relative {
@@ -80,10 +80,7 @@ pub fn run_scene(
         &path,
         write_npy_f32(&[h as usize, w as usize], &scene.depth.values_m),
     )
-    .map_err(|e| match e {
-        crate::artifacts::ArtifactError::Io(m) => ErrorDetail::transient("artifact_io", m),
-        other => artifact_error(other.to_string()),
-    })?;
+    .map_err(scene_file_error)?;
     let summary = summary_of(&scene, DepthSource::SceneCache);
     Ok((scene, summary))
 }
@@ -122,7 +119,7 @@ pub(super) fn scene_from_artifacts(
     let dir = sources.artifact_dir(image, "the scene")?;
     let camera = match known_camera(image)? {
         Some(camera) => camera,
-        None => read_camera(&dir).map_err(artifact_error)?,
+        None => read_camera(&dir).map_err(scene_file_error)?,
     };
     let (w, h) = (camera.width, camera.height);
     if (w, h) != (image.width, image.height) {
@@ -134,7 +131,7 @@ pub(super) fn scene_from_artifacts(
             image.height
         )));
     }
-    let read = |file: &str| read_depth(&dir.join(file), w, h).map_err(artifact_error);
+    let read = |file: &str| read_depth(&dir.join(file), w, h).map_err(scene_file_error);
     let aligned = read("depth_map.npy")?;
     let source = if aligned.is_some() {
         DepthSource::DepthMap
@@ -174,7 +171,7 @@ pub fn load_scene(
         DepthSource::SceneCache => sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE),
     };
     let read = read_depth(&path, summary.width, summary.height)
-        .map_err(artifact_error)?
+        .map_err(scene_file_error)?
         .ok_or_else(|| match summary.depth_source {
             // The scene stage's own output is gone (a cleaned or lost cache): the scene
             // job can make it again, and the queue sends it back for that.
