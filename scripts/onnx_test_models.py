@@ -11,6 +11,8 @@ Each model computes something simple that a test can predict exactly:
   sr_nearest.onnx     lr [1,3,32,32] -> hr [1,3,128,128] = nearest x4 of lr
   sr_blur.onnx        lr [1,3,16,16] -> hr [1,3,64,64] = nearest x4 of a 3x3 box blur (zero padding)
   sr_x2.onnx          lr [1,3,16,16] -> hr [1,3,32,32] (a wrong factor, for the error test)
+  depth_f16.onnx      depth.onnx with a float16 image input (a half-precision export's input)
+  depth_static.onnx   depth.onnx with a static image input [1,3,32,24] (W 24, H 32)
 """
 import sys
 from pathlib import Path
@@ -53,6 +55,22 @@ def inverse_depth(out_dir):
     g = helper.make_graph(nodes, "inverse_depth", [image_input()],
                           [helper.make_tensor_value_info("inverse", TensorProto.FLOAT, [1, 1, "H", "W"])], init)
     save(g, out_dir / "inverse_depth.onnx")
+
+
+def depth_f16(out_dir):
+    nodes, init = linear_depth_nodes("depth")
+    nodes.insert(0, helper.make_node("Cast", ["image16"], ["image"], to=TensorProto.FLOAT))
+    g = helper.make_graph(nodes, "depth_f16",
+                          [helper.make_tensor_value_info("image16", TensorProto.FLOAT16, [1, 3, "H", "W"])],
+                          [helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1, 1, "H", "W"])], init)
+    save(g, out_dir / "depth_f16.onnx")
+
+
+def depth_static(out_dir):
+    nodes, init = linear_depth_nodes("depth")
+    g = helper.make_graph(nodes, "depth_static", [image_input(h=32, w=24)],
+                          [helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1, 1, 32, 24])], init)
+    save(g, out_dir / "depth_static.onnx")
 
 
 def points(out_dir):
@@ -128,6 +146,8 @@ def main():
     out_dir.mkdir(parents=True, exist_ok=True)
     depth(out_dir)
     inverse_depth(out_dir)
+    depth_f16(out_dir)
+    depth_static(out_dir)
     points(out_dir)
     metric_focal(out_dir)
     sr(out_dir, "sr_invert", invert_body)

@@ -238,6 +238,45 @@ fn label_checks_every_model_before_the_first_job() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// A model whose static input size is not the one la3d would feed stops `la3d label` at
+/// load, naming the input and both shapes, before any job (it used to fail every object).
+#[test]
+fn label_refuses_a_static_input_of_another_size_before_the_first_job() {
+    let Some(onnx) = la3d_testkit::onnx_setup() else {
+        return;
+    };
+    let dir = la3d_testkit::temp_dir("cli-models-static");
+    write_cuboid_scene(&dir, &cuboid_pose(30.0, 15.0, Vector3::new(0.3, 0.4, 5.0)));
+    let models = format!(
+        "onnxruntime = \"{}\"\n[relative_geometry]\nbackend = \"onnx\"\nmodel = \"{}/depth_static.onnx\"\ninput = \"image\"\noutput = \"depth\"\noutput_kind = \"depth\"\nsize = [32, 24]\n",
+        onnx.library.display(),
+        onnx.models.display()
+    );
+    std::fs::write(dir.join("models.toml"), models).unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args(["label", "--quiet", "--coco"])
+        .arg(dir.join("instances.json"))
+        .arg("--images")
+        .arg(dir.join("images"))
+        .arg("--artifacts")
+        .arg(dir.join("artifacts"))
+        .arg("--models")
+        .arg(dir.join("models.toml"))
+        .arg("--out")
+        .arg(dir.join("labels.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "{err}");
+    assert!(
+        err.contains("[relative_geometry]")
+            && err.contains("depth_static.onnx")
+            && err.contains("input `image`: the model takes [1, 3, 32, 24]"),
+        "{err}"
+    );
+    assert!(!dir.join("labels.json.la3d.sqlite").exists());
+}
+
 /// A run in which every object failed on its models exits non-zero with the models' error,
 /// instead of writing zero boxes and succeeding.
 #[test]

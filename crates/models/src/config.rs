@@ -151,7 +151,7 @@ impl ModelsConfig {
 
     /// Parses TOML text; errors give the line and the key.
     pub fn parse(text: &str) -> Result<Self, String> {
-        toml::from_str(text).map_err(|e| e.to_string())
+        toml::from_str(text).map_err(|e| placed(text, &e))
     }
 
     fn resolve_paths(&mut self, base: &Path) {
@@ -482,6 +482,60 @@ impl MetricDepthModel for OnnxOrRemote {
     }
 }
 
+/// A parse error with its place. A section read through a tagged enum (`backend = ...`) is
+/// buffered before it is read, and serde then reports its unknown names at the section's
+/// header (or at line 1, column 1); such an error is placed again at the key or value it
+/// names.
+fn placed(text: &str, e: &toml::de::Error) -> String {
+    let message = e.message();
+    let token = ["unknown variant `", "unknown field `"]
+        .iter()
+        .find_map(|lead| message.split_once(lead)?.1.split_once('`').map(|(t, _)| t));
+    let Some(token) = token else {
+        return e.to_string();
+    };
+    let Ok(doc) = toml::de::DeTable::parse(text) else {
+        return e.to_string();
+    };
+    let Some((key, offset)) = find_token(doc.get_ref(), token, "") else {
+        return e.to_string();
+    };
+    if e.span().is_some_and(|s| s.contains(&offset)) {
+        return e.to_string();
+    }
+    let before = &text[..offset.min(text.len())];
+    let line = before.matches('\n').count() + 1;
+    let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
+    format!("TOML parse error at line {line}, column {column}, key `{key}`: {message}")
+}
+
+/// Where `token` is a key or a string value in `table`: its dotted key and byte offset.
+fn find_token(table: &toml::de::DeTable<'_>, token: &str, path: &str) -> Option<(String, usize)> {
+    for (key, value) in table.iter() {
+        let name = key.get_ref().as_ref();
+        let dotted = if path.is_empty() {
+            name.to_string()
+        } else {
+            format!("{path}.{name}")
+        };
+        if name == token {
+            return Some((dotted, key.span().start));
+        }
+        match value.get_ref() {
+            toml::de::DeValue::String(v) if v.as_ref() == token => {
+                return Some((dotted, value.span().start));
+            }
+            toml::de::DeValue::Table(inner) => {
+                if let Some(found) = find_token(inner, token, &dotted) {
+                    return Some(found);
+                }
+            }
+            _ => {}
+        }
+    }
+    None
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -598,5 +652,21 @@ mod tests {
         );
         let section = ModelsConfig::parse("[depth]\nbackend = \"remote\"\n").unwrap_err();
         assert!(section.contains("depth"), "{section}");
+        // Inside a section read by its `backend` tag, serde alone says line 1, column 1.
+        let preset = ModelsConfig::parse(
+            "onnxruntime = \"x.so\"\n\n[metric_depth]\nbackend = \"onnx\"\npreset = \"moge-3\"\nmodel = \"a.onnx\"\n",
+        )
+        .unwrap_err();
+        assert!(
+            preset.contains("line 5, column 10")
+                && preset.contains("metric_depth.preset")
+                && preset.contains("moge-3"),
+            "{preset}"
+        );
+        let field = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"a.onnx\"\nmeen = [0, 0, 0]\n").unwrap_err();
+        assert!(
+            field.contains("line 5, column 1") && field.contains("meen"),
+            "{field}"
+        );
     }
 }

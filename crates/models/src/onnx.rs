@@ -13,7 +13,7 @@ use std::sync::{Mutex, OnceLock};
 
 use ort::environment::Environment;
 use ort::session::Session;
-use ort::value::Tensor;
+use ort::value::{Tensor, TensorElementType};
 use serde::{Deserialize, Serialize};
 
 use crate::resample::{
@@ -258,6 +258,10 @@ pub struct DenseConfig {
     pub fov_output: Option<String>,
     /// Inputs fed the same value on every run.
     pub constants: BTreeMap<String, Constant>,
+    /// Whether `constants` are the preset's: then one the model lacks is left out (MoGe's
+    /// static exports have no `num_tokens`), where a constant the file names must exist.
+    #[serde(skip)]
+    pub constants_optional: bool,
     /// `[W, H]` the model takes; the image is resized to it and the output resized back.
     /// Absent: the image's own size (models with dynamic axes).
     pub size: Option<[u32; 2]>,
@@ -332,6 +336,7 @@ impl TryFrom<DenseSpec> for DenseConfig {
             mask_threshold: given.mask_threshold.unwrap_or(0.5),
             metric_scale_output: given.metric_scale_output.or(base.metric_scale_output),
             fov_output: given.fov_output.or(base.fov_output),
+            constants_optional: given.constants.is_none() && base.constants.is_some(),
             constants: given.constants.or(base.constants).unwrap_or_default(),
             size: given.size.or(base.size),
             resize: given.resize.or(base.resize).unwrap_or_default(),
@@ -378,6 +383,15 @@ struct LoadedModel {
     name: String,
     // `Session::run` takes `&mut`; one run at a time per loaded model.
     session: Mutex<Session>,
+    /// Each input's element type and dimensions (-1 where dynamic), as the model declares.
+    inputs: BTreeMap<String, (TensorElementType, Vec<i64>)>,
+}
+
+/// A side of a tensor la3d feeds: known at load, or set per image.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Side {
+    Fixed(i64),
+    PerImage,
 }
 
 /// One output tensor, copied out of the session: its shape and float32 values.
@@ -393,6 +407,7 @@ impl LoadedModel {
         providers: &[Provider],
         library: Option<&Path>,
         inputs: &[&str],
+        optional: &[&str],
         outputs: &[&str],
     ) -> Result<Self, ModelError> {
         use ort::ep::{ExecutionProvider, TensorRT, CPU, CUDA};
@@ -440,7 +455,10 @@ impl LoadedModel {
                 ));
             }
         }
-        if let Some(unfed) = have_in.iter().find(|i| !inputs.contains(i)) {
+        if let Some(unfed) = have_in
+            .iter()
+            .find(|i| !inputs.contains(i) && !optional.contains(i))
+        {
             return Err(ModelError::config(
                 &name,
                 format!(
@@ -457,13 +475,105 @@ impl LoadedModel {
                 ));
             }
         }
+        let mut specs = BTreeMap::new();
+        for i in session.inputs() {
+            let (Some(ty), Some(shape)) = (i.dtype().tensor_type(), i.dtype().tensor_shape())
+            else {
+                return Err(ModelError::config(
+                    &name,
+                    format!("input `{}` is not a tensor ({})", i.name(), i.dtype()),
+                ));
+            };
+            specs.insert(i.name().to_string(), (ty, shape.iter().copied().collect()));
+        }
         Ok(Self {
             name,
             session: Mutex::new(session),
+            inputs: specs,
         })
     }
 
-    /// A float32 tensor input.
+    /// Refuses at load an input tensor la3d could not feed, instead of failing every object
+    /// at run time: an element type other than float32 or float16 (fed converted), or a
+    /// static side that differs from a side la3d feeds the same for every image. `why` says
+    /// where the sides come from, for the message.
+    fn check_tensor(&self, input: &str, fed: &[Side], why: &str) -> Result<(), ModelError> {
+        let Some((ty, dims)) = self.inputs.get(input) else {
+            return Ok(());
+        };
+        if !matches!(ty, TensorElementType::Float32 | TensorElementType::Float16) {
+            return Err(ModelError::config(
+                &self.name,
+                format!("input `{input}`: element type {ty}; la3d feeds float32 or float16"),
+            ));
+        }
+        let show = |sides: &[Side]| {
+            let parts: Vec<String> = sides
+                .iter()
+                .map(|s| match s {
+                    Side::Fixed(v) => v.to_string(),
+                    Side::PerImage => "per image".into(),
+                })
+                .collect();
+            format!("[{}]", parts.join(", "))
+        };
+        // A side set per image can only be checked per image (`tensor` does): a static
+        // export serves the images whose size it was made for.
+        let wrong = dims.len() != fed.len()
+            || dims.iter().zip(fed).any(|(d, f)| match f {
+                Side::Fixed(v) => *d >= 0 && d != v,
+                Side::PerImage => false,
+            });
+        if wrong {
+            return Err(ModelError::config(
+                &self.name,
+                format!(
+                    "input `{input}`: the model takes {dims:?} (-1: any), la3d feeds {} \
+                     ({why}); export it with dynamic sides or configure the size it takes",
+                    show(fed)
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Refuses a constant input of a type la3d cannot make from a number.
+    fn check_constant(&self, input: &str, value: Constant) -> Result<(), ModelError> {
+        let Some((ty, _)) = self.inputs.get(input) else {
+            return Ok(());
+        };
+        let fits = match value {
+            Constant::Int(_) => matches!(
+                ty,
+                TensorElementType::Int64
+                    | TensorElementType::Int32
+                    | TensorElementType::Float32
+                    | TensorElementType::Float16
+            ),
+            Constant::Float(_) => {
+                matches!(ty, TensorElementType::Float32 | TensorElementType::Float16)
+            }
+        };
+        if fits {
+            Ok(())
+        } else {
+            Err(ModelError::config(
+                &self.name,
+                format!(
+                    "constant input `{input}`: the model takes {ty}, the configuration gives \
+                     {value:?}"
+                ),
+            ))
+        }
+    }
+
+    fn input_type(&self, input: &str) -> TensorElementType {
+        self.inputs
+            .get(input)
+            .map_or(TensorElementType::Float32, |(ty, _)| *ty)
+    }
+
+    /// A tensor input from float32 values, narrowed to float16 for a half-precision input.
     fn tensor(
         &self,
         name: &str,
@@ -476,9 +586,29 @@ impl LoadedModel {
         ),
         ModelError,
     > {
-        let t =
-            Tensor::from_array((shape, data)).map_err(|e| ModelError::runtime(&self.name, e))?;
-        Ok((name.to_string().into(), t.into()))
+        let runtime = |e| ModelError::runtime(&self.name, e);
+        if let Some((_, dims)) = self.inputs.get(name) {
+            let fits =
+                dims.len() == shape.len() && dims.iter().zip(&shape).all(|(d, s)| *d < 0 || d == s);
+            if !fits {
+                return Err(ModelError::config(
+                    &self.name,
+                    format!(
+                        "input `{name}`: the model takes {dims:?} (-1: any), this image is fed \
+                         as {shape:?}; export it with dynamic sides or configure the size it \
+                         takes"
+                    ),
+                ));
+            }
+        }
+        let t: ort::session::SessionInputValue<'static> =
+            if self.input_type(name) == TensorElementType::Float16 {
+                let half: Vec<half::f16> = data.into_iter().map(half::f16::from_f32).collect();
+                Tensor::from_array((shape, half)).map_err(runtime)?.into()
+            } else {
+                Tensor::from_array((shape, data)).map_err(runtime)?.into()
+            };
+        Ok((name.to_string().into(), t))
     }
 
     /// A scalar constant input: int64 for an integer, float32 otherwise.
@@ -494,12 +624,33 @@ impl LoadedModel {
         ModelError,
     > {
         let shape: Vec<i64> = Vec::new();
-        let t: ort::session::SessionInputValue<'static> = match value {
-            Constant::Int(v) => Tensor::from_array((shape, vec![v]))
-                .map_err(|e| ModelError::runtime(&self.name, e))?
+        let runtime = |e| ModelError::runtime(&self.name, e);
+        let float = match value {
+            Constant::Int(v) => v as f64,
+            Constant::Float(v) => v,
+        };
+        let t: ort::session::SessionInputValue<'static> = match (value, self.input_type(name)) {
+            (Constant::Int(v), TensorElementType::Int32) => {
+                let v = i32::try_from(v).map_err(|_| {
+                    ModelError::config(
+                        &self.name,
+                        format!("constant input `{name}`: {v} does not fit the model's int32"),
+                    )
+                })?;
+                Tensor::from_array((shape, vec![v]))
+                    .map_err(runtime)?
+                    .into()
+            }
+            (Constant::Int(v), TensorElementType::Int64) => Tensor::from_array((shape, vec![v]))
+                .map_err(runtime)?
                 .into(),
-            Constant::Float(v) => Tensor::from_array((shape, vec![v as f32]))
-                .map_err(|e| ModelError::runtime(&self.name, e))?
+            (_, TensorElementType::Float16) => {
+                Tensor::from_array((shape, vec![half::f16::from_f64(float)]))
+                    .map_err(runtime)?
+                    .into()
+            }
+            _ => Tensor::from_array((shape, vec![float as f32]))
+                .map_err(runtime)?
                 .into(),
         };
         Ok((name.to_string().into(), t))
@@ -551,22 +702,57 @@ pub struct OnnxDense {
 }
 
 impl OnnxDense {
-    pub fn load(config: DenseConfig, library: Option<&Path>) -> Result<Self, ModelError> {
+    pub fn load(mut config: DenseConfig, library: Option<&Path>) -> Result<Self, ModelError> {
         let mut inputs = vec![config.input.as_str()];
         inputs.extend(config.focal_input.as_deref());
-        inputs.extend(config.constants.keys().map(String::as_str));
+        let constants: Vec<&str> = config.constants.keys().map(String::as_str).collect();
+        let optional = if config.constants_optional {
+            constants
+        } else {
+            inputs.extend(constants);
+            Vec::new()
+        };
         let model = LoadedModel::load(
             &config.model,
             config.threads,
             &config.execution_providers,
             library,
             &inputs,
+            &optional,
             &config
                 .output_names()
                 .iter()
                 .map(String::as_str)
                 .collect::<Vec<_>>(),
         )?;
+        let (sides, why) = match (config.size, config.resize) {
+            (Some([w, h]), ResizeRule::Stretch) => (
+                [Side::Fixed(i64::from(h)), Side::Fixed(i64::from(w))],
+                format!("size = [{w}, {h}]"),
+            ),
+            (Some(_), ResizeRule::KeepAspectLowerBound) => (
+                [Side::PerImage; 2],
+                "resize = \"keep_aspect_lower_bound\" gives each image its own size".into(),
+            ),
+            (None, _) => (
+                [Side::PerImage; 2],
+                "no `size`: each image is fed at its own size".into(),
+            ),
+        };
+        model.check_tensor(
+            &config.input,
+            &[Side::Fixed(1), Side::Fixed(3), sides[0], sides[1]],
+            &why,
+        )?;
+        if let Some(focal) = &config.focal_input {
+            model.check_tensor(focal, &[Side::Fixed(1)], "the focal length in pixels")?;
+        }
+        config
+            .constants
+            .retain(|input, _| model.inputs.contains_key(input));
+        for (input, value) in &config.constants {
+            model.check_constant(input, *value)?;
+        }
         Ok(Self { config, model })
     }
 
@@ -1056,7 +1242,14 @@ impl OnnxTiled {
             &config.execution_providers,
             library,
             &[&config.input],
+            &[],
             &[&config.output],
+        )?;
+        let t = Side::Fixed(i64::from(config.tile));
+        model.check_tensor(
+            &config.input,
+            &[Side::Fixed(1), Side::Fixed(3), t, t],
+            &format!("tile = {}", config.tile),
         )?;
         Ok(Self { config, model })
     }
@@ -1339,7 +1532,14 @@ impl OnnxSam {
             &config.execution_providers,
             library,
             &["image"],
+            &[],
             &["image_embeddings"],
+        )?;
+        let side = Side::Fixed(i64::from(config.side));
+        encoder.check_tensor(
+            "image",
+            &[Side::Fixed(1), Side::Fixed(3), side, side],
+            &format!("side = {}", config.side),
         )?;
         let decoder = LoadedModel::load(
             &config.decoder,
@@ -1347,6 +1547,7 @@ impl OnnxSam {
             &config.execution_providers,
             library,
             &SAM_DECODER_INPUTS,
+            &[],
             &["masks", "iou_predictions"],
         )?;
         Ok(Self {

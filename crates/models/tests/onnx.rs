@@ -36,6 +36,7 @@ fn dense(setup: &OnnxSetup, file: &str, output: &str, kind: DenseOutput) -> Dens
         metric_scale_output: None,
         fov_output: None,
         constants: Default::default(),
+        constants_optional: false,
         size: None,
         resize: Default::default(),
         multiple_of: 1,
@@ -283,4 +284,98 @@ fn a_models_file_wires_onnx_depth_and_tiled_super_resolution() {
     );
     let up = models.super_resolution.upscale(&img).unwrap();
     assert_eq!(up.get_pixel(5, 5).0, img.get_pixel(1, 1).0.map(|v| 255 - v));
+}
+
+/// A half-precision input is fed float16 (the values rounded as the export would round
+/// them), and the answer is the float32 model's to float16's precision.
+#[test]
+fn a_float16_input_is_fed_half_precision() {
+    let Some(setup) = onnx_setup() else { return };
+    let seed = 12;
+    eprintln!("seed {seed}");
+    let img = noise_image(19, 13, seed);
+    let lib = Some(setup.library.as_path());
+    let full = OnnxDense::load(
+        dense(&setup, "depth.onnx", "depth", DenseOutput::Depth),
+        lib,
+    )
+    .unwrap();
+    let mut config = dense(&setup, "depth_f16.onnx", "depth", DenseOutput::Depth);
+    config.input = "image16".into();
+    let half = OnnxDense::load(config, lib).unwrap();
+    let a = full.relative_geometry(&img).unwrap().depth;
+    let b = half.relative_geometry(&img).unwrap().depth;
+    let worst = a
+        .values_m
+        .iter()
+        .zip(&b.values_m)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    // Inputs in [0, 1] carry float16's 2^-11 relative error; depth = 0.5 + 2 R + G.
+    assert!(worst > 0.0 && worst < 3.0 * 2f32.powi(-11), "worst {worst}");
+}
+
+/// A static input whose sides differ from the size la3d feeds every image is refused at
+/// load, naming the input, both shapes and where la3d's come from; the size it takes loads.
+/// Without a size (each image at its own), an image of another size is refused by name.
+#[test]
+fn a_static_input_of_another_size_is_refused_at_load() {
+    let Some(setup) = onnx_setup() else { return };
+    let lib = Some(setup.library.as_path());
+    let config = dense(&setup, "depth_static.onnx", "depth", DenseOutput::Depth);
+    let mut wrong = config.clone();
+    wrong.size = Some([32, 24]);
+    let Err(err) = OnnxDense::load(wrong, lib) else {
+        panic!("a 24 x 32 model loaded for 32 x 24 inputs");
+    };
+    let text = err.to_string();
+    assert!(
+        text.contains("depth_static.onnx")
+            && text.contains("input `image`")
+            && text.contains("[1, 3, 32, 24]")
+            && text.contains("size = [32, 24]"),
+        "{text}"
+    );
+    let mut right = config.clone();
+    right.size = Some([24, 32]);
+    let model = OnnxDense::load(right, lib).unwrap();
+    let depth = model
+        .relative_geometry(&noise_image(40, 30, 3))
+        .unwrap()
+        .depth;
+    assert_eq!((depth.width, depth.height), (40, 30));
+    let native = OnnxDense::load(config, lib).unwrap();
+    assert!(native.relative_geometry(&noise_image(24, 32, 3)).is_ok());
+    let Err(err) = native.relative_geometry(&noise_image(40, 30, 3)) else {
+        panic!("a 40 x 30 image fed to a 24 x 32 model");
+    };
+    assert!(
+        matches!(err, ModelError::Config { .. }) && err.to_string().contains("[1, 3, 30, 40]"),
+        "{err}"
+    );
+}
+
+/// A preset's constants are fed only to a model that has them (MoGe's static export has no
+/// `num_tokens`), while a constant the file names must be an input.
+#[test]
+fn a_presets_constant_the_model_lacks_is_left_out() {
+    let Some(setup) = onnx_setup() else { return };
+    let lib = setup.library.display().to_string();
+    let file = |constants: &str| {
+        format!(
+            "onnxruntime = \"{lib}\"\n[relative_geometry]\nbackend = \"onnx\"\npreset = \"moge-1\"\nmodel = \"{}\"\ninput = \"image\"\noutput = \"depth\"\noutput_kind = \"depth\"\nmask_output = \"depth\"\n{constants}",
+            setup.models.join("depth.onnx").display()
+        )
+    };
+    let config = ModelsConfig::parse(&file("")).unwrap();
+    let models = Models::load(&config).unwrap();
+    let geometry = models.relative_geometry.as_ref().unwrap();
+    let depth = geometry
+        .relative_geometry(&noise_image(9, 7, 4))
+        .unwrap()
+        .depth;
+    assert_eq!((depth.width, depth.height), (9, 7));
+    let named = ModelsConfig::parse(&file("constants = { num_tokens = 2500 }\n")).unwrap();
+    let text = Models::load(&named).err().unwrap().to_string();
+    assert!(text.contains("no input `num_tokens`"), "{text}");
 }
