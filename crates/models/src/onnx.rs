@@ -1579,7 +1579,12 @@ impl crate::SegmentationModel for OnnxSam {
             mean: c.pixel_mean,
             std: c.pixel_std,
         };
-        let (resized, _, _) = image_to_nchw(image, Some((rw, rh)), &norm);
+        // Resized as SamPredictor does (PIL's bilinear), then normalised.
+        let (resized, _, _) = image_to_nchw(
+            &crate::resample::resize_pil_bilinear(image, rw, rh),
+            None,
+            &norm,
+        );
         // Zero-padded at the bottom and right to side x side, after normalising.
         let side = c.side as usize;
         let mut input = vec![0.0f32; 3 * side * side];

@@ -51,6 +51,90 @@ pub fn image_to_nchw(
     (out, w, h)
 }
 
+/// Pillow's `Image.resize(size, Image.BILINEAR)` on an 8-bit RGB image, bit for bit: the
+/// triangle filter widened by the scale when shrinking, coefficients in 22-bit fixed point,
+/// the horizontal pass first and rounded to 8 bits before the vertical one (Pillow's
+/// `Resample.c`). SAM's predictor resizes this way (torchvision's `resize` on a PIL image);
+/// the `image` crate's triangle filter works in float, vertical pass first, and differs
+/// by a unit here and there, which moves a mask's edge.
+pub fn resize_pil_bilinear(image: &RgbImage, width: u32, height: u32) -> RgbImage {
+    let (iw, ih) = image.dimensions();
+    if (iw, ih) == (width, height) || width == 0 || height == 0 || iw == 0 || ih == 0 {
+        return image::imageops::resize(image, width, height, FilterType::Triangle);
+    }
+    let horizontal = pil_coefficients(iw as usize, width as usize);
+    let vertical = pil_coefficients(ih as usize, height as usize);
+    let (iw, ow, oh) = (iw as usize, width as usize, height as usize);
+    let src = image.as_raw();
+    // Horizontal pass: every input row to `ow` pixels.
+    let mut rows = vec![0u8; ow * ih as usize * 3];
+    for y in 0..ih as usize {
+        for (x, (start, weights)) in horizontal.iter().enumerate() {
+            for c in 0..3 {
+                let mut acc: i32 = 1 << (PIL_PRECISION - 1);
+                for (k, w) in weights.iter().enumerate() {
+                    acc += i32::from(src[(y * iw + start + k) * 3 + c]) * w;
+                }
+                rows[(y * ow + x) * 3 + c] = pil_clip8(acc);
+            }
+        }
+    }
+    let mut out = vec![0u8; ow * oh * 3];
+    for (y, (start, weights)) in vertical.iter().enumerate() {
+        for x in 0..ow {
+            for c in 0..3 {
+                let mut acc: i32 = 1 << (PIL_PRECISION - 1);
+                for (k, w) in weights.iter().enumerate() {
+                    acc += i32::from(rows[((start + k) * ow + x) * 3 + c]) * w;
+                }
+                out[(y * ow + x) * 3 + c] = pil_clip8(acc);
+            }
+        }
+    }
+    RgbImage::from_raw(width, height, out).unwrap_or_else(|| RgbImage::new(width, height))
+}
+
+/// Pillow's `PRECISION_BITS` for 8-bit images: 32 - 8 - 2.
+const PIL_PRECISION: u32 = 22;
+
+fn pil_clip8(acc: i32) -> u8 {
+    (acc >> PIL_PRECISION).clamp(0, 255) as u8
+}
+
+/// Pillow's `precompute_coeffs` for the bilinear filter and `normalize_coeffs_8bpc`: for
+/// each output pixel, its first input pixel and fixed-point weights.
+fn pil_coefficients(input: usize, output: usize) -> Vec<(usize, Vec<i32>)> {
+    let scale = input as f64 / output as f64;
+    let filter_scale = scale.max(1.0);
+    let support = filter_scale; // the triangle's support, 1, widened
+    let triangle = |x: f64| (1.0 - x.abs()).max(0.0);
+    (0..output)
+        .map(|xx| {
+            let center = (xx as f64 + 0.5) * scale;
+            // C's `(int)` truncates toward zero.
+            let xmin = ((center - support + 0.5) as i64).max(0) as usize;
+            let xmax = ((center + support + 0.5) as i64).min(input as i64) as usize;
+            let weights: Vec<f64> = (xmin..xmax.max(xmin))
+                .map(|x| triangle((x as f64 - center + 0.5) / filter_scale))
+                .collect();
+            let total: f64 = weights.iter().sum();
+            let fixed = weights
+                .iter()
+                .map(|w| {
+                    let w = if total == 0.0 { *w } else { w / total };
+                    let v = w * f64::from(1u32 << PIL_PRECISION);
+                    if v < 0.0 {
+                        (v - 0.5) as i32
+                    } else {
+                        (v + 0.5) as i32
+                    }
+                })
+                .collect();
+            (xmin, fixed)
+        })
+        .collect()
+}
+
 /// The image as a `[1, 3, H, W]` tensor resized in float, as Python pipelines do it:
 /// normalised at full resolution, then each plane resized by OpenCV's `INTER_CUBIC`
 /// (`cv2.resize` on a float image; normalising first is the same, the weights summing to 1).

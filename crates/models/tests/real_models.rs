@@ -447,11 +447,11 @@ fn a_sam_export_gives_the_masks_of_sam_predictor_for_box_prompts() {
                 case["box"],
                 want.len()
             );
-            // The encoder's input is resized here by a bilinear filter, by PIL in SAM's
-            // predictor: a handful of pixels on the mask's edge may differ.
-            assert!(differ * 200 <= want.len(), "{differ} pixels differ");
+            // The encoder's input is resized as SamPredictor resizes it (PIL's bilinear,
+            // bit for bit): the masks are its masks.
+            assert_eq!(differ, 0, "{differ} pixels differ");
             assert!(
-                (score - want_score).abs() < 1e-3,
+                (score - want_score).abs() < 1e-6,
                 "score {score} against {want_score}"
             );
         }
