@@ -26,7 +26,7 @@ pub mod config;
 pub mod onnx;
 pub mod remote;
 mod resample;
-pub use resample::resize_pil_bilinear;
+pub use resample::{resample_map, resize_pil_bilinear};
 
 pub use config::{ModelCatalogue, Models, ModelsConfig};
 pub use image::{RgbImage, RgbaImage};

@@ -258,6 +258,12 @@ pub fn nchw_to_image(values: &[f32], width: u32, height: u32, norm: &Normalisati
 /// neighbours are `valid`, nearest otherwise, so invalid pixels never bleed into valid
 /// ones. Pixel centres are aligned (`align_corners=False`), or with `align_corners` the
 /// corner pixels (PyTorch's `align_corners=True`).
+///
+/// The arithmetic is PyTorch's `interpolate(mode="bilinear")` on float32, step for step
+/// (`area_pixel_compute_source_index`, the index and weight guards, the width pass inside
+/// the height pass): the models' own post-processing resizes so, and float64 here differed
+/// by up to 5e-3 relative where a tiny inverse depth (far depth) sits beside a steep edge
+/// (`tests/torch_resize.rs`).
 pub fn resample_map(
     values: &[f32],
     (w, h): (u32, u32),
@@ -265,42 +271,29 @@ pub fn resample_map(
     align_corners: bool,
     valid: fn(f32) -> bool,
 ) -> DepthMap {
-    if (w, h) == (out_w, out_h) {
+    if (w, h) == (out_w, out_h) || w == 0 || h == 0 {
         return DepthMap {
             width: w,
             height: h,
             values_m: values.to_vec(),
         };
     }
-    let source = |o: u32, input: u32, output: u32| -> f64 {
-        if align_corners {
-            if output > 1 {
-                o as f64 * (input as f64 - 1.0) / (output as f64 - 1.0)
-            } else {
-                0.0
-            }
-        } else {
-            ((o as f64 + 0.5) * input as f64 / output as f64 - 0.5).clamp(0.0, (input - 1) as f64)
-        }
-    };
-    let at = |x: usize, y: usize| values[y * w as usize + x];
+    let xs = torch_linear_taps(w as usize, out_w as usize, align_corners);
+    let ys = torch_linear_taps(h as usize, out_h as usize, align_corners);
+    let at = |x: usize, y: usize| values.get(y * w as usize + x).copied().unwrap_or(f32::NAN);
     let mut out = Vec::with_capacity(out_w as usize * out_h as usize);
-    for oy in 0..out_h {
-        let fy = source(oy, h, out_h);
-        let (y0, ty) = (fy.floor() as usize, fy - fy.floor());
-        let y1 = (y0 + 1).min(h as usize - 1);
-        for ox in 0..out_w {
-            let fx = source(ox, w, out_w);
-            let (x0, tx) = (fx.floor() as usize, fx - fx.floor());
-            let x1 = (x0 + 1).min(w as usize - 1);
+    for &(y0, y1, ly0, ly1) in &ys {
+        for &(x0, x1, lx0, lx1) in &xs {
             let q = [at(x0, y0), at(x1, y0), at(x0, y1), at(x1, y1)];
             let v = if q.iter().all(|v| valid(*v)) {
-                let top = q[0] as f64 * (1.0 - tx) + q[1] as f64 * tx;
-                let bottom = q[2] as f64 * (1.0 - tx) + q[3] as f64 * tx;
-                (top * (1.0 - ty) + bottom * ty) as f32
+                // Fused as PyTorch's vectorised CPU kernels are compiled (bit for bit here;
+                // a build without FMA differs by an ulp).
+                let top = q[0].mul_add(lx0, q[1] * lx1);
+                let bottom = q[2].mul_add(lx0, q[3] * lx1);
+                top.mul_add(ly0, bottom * ly1)
             } else {
-                let nx = if tx < 0.5 { x0 } else { x1 };
-                let ny = if ty < 0.5 { y0 } else { y1 };
+                let nx = if lx1 < 0.5 { x0 } else { x1 };
+                let ny = if ly1 < 0.5 { y0 } else { y1 };
                 at(nx, ny)
             };
             out.push(v);
@@ -311,6 +304,37 @@ pub fn resample_map(
         height: out_h,
         values_m: out,
     }
+}
+
+/// For each output index: the two input indices and their weights, in float32 as PyTorch's
+/// `compute_indices_weights_linear` makes them.
+fn torch_linear_taps(
+    input: usize,
+    output: usize,
+    align_corners: bool,
+) -> Vec<(usize, usize, f32, f32)> {
+    let scale: f32 = if align_corners {
+        if output > 1 {
+            (input - 1) as f32 / (output - 1) as f32
+        } else {
+            0.0
+        }
+    } else {
+        input as f32 / output as f32
+    };
+    (0..output)
+        .map(|o| {
+            let real = if align_corners {
+                scale * o as f32
+            } else {
+                (scale * (o as f32 + 0.5) - 0.5).max(0.0)
+            };
+            let index = (real.floor() as usize).min(input - 1);
+            let lambda = (real - index as f32).clamp(0.0, 1.0);
+            let next = if index + 1 < input { index + 1 } else { index };
+            (index, next, 1.0 - lambda, lambda)
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -365,7 +365,7 @@ fn a_depth_pro_export_gives_the_metric_depth_and_focal_of_its_post_processing() 
         eprintln!(
             "Depth Pro image {i}: depth {worst:e} relative, focal {focal} px against {want_focal}"
         );
-        assert!(worst < 1e-4, "image {i}: depth off by {worst:e} relative");
+        assert!(worst < 1e-5, "image {i}: depth off by {worst:e} relative");
         assert!(
             (focal - want_focal).abs() / want_focal < 1e-5,
             "image {i}: focal {focal} against {want_focal}"
@@ -377,7 +377,7 @@ fn a_depth_pro_export_gives_the_metric_depth_and_focal_of_its_post_processing() 
         let worst = worst_relative(&with_focal.depth.values_m, &want);
         eprintln!("Depth Pro image {i}: depth with focal {given} px {worst:e} relative");
         assert!(
-            worst < 1e-4,
+            worst < 1e-5,
             "image {i}: depth with a focal off by {worst:e} relative"
         );
     }
