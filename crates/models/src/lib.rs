@@ -26,7 +26,9 @@ pub mod config;
 pub mod onnx;
 pub mod remote;
 mod resample;
-pub use resample::{resample_map, resize_pil_bilinear};
+pub use resample::{
+    resample_map, resample_map_bicubic, resize_pil, resize_pil_bilinear, resize_torch_u8, PilFilter,
+};
 
 pub use config::{ModelCatalogue, Models, ModelsConfig};
 pub use image::{RgbImage, RgbaImage};

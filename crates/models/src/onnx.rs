@@ -18,7 +18,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::resample::{
     image_to_nchw, image_to_nchw_bilinear, image_to_nchw_cubic, keep_aspect_lower_bound,
-    nchw_to_image, resample_map, Normalisation,
+    keep_aspect_nearest, nchw_to_image, resample_map, resample_map_bicubic, resize_torch_u8,
+    Normalisation, PilFilter,
 };
 use crate::{
     DepthMap, MetricDepth, MetricDepthModel, ModelError, RelativeGeometry, RelativeGeometryModel,
@@ -87,6 +88,9 @@ pub enum ResizeRule {
     /// The aspect kept, both sides at least `size`'s, each a multiple of `multiple_of`
     /// (Depth Anything's `Resize(keep_aspect_ratio=True, resize_method='lower_bound')`).
     KeepAspectLowerBound,
+    /// The aspect kept by the side whose scale is nearer 1, each side the nearest multiple
+    /// of `multiple_of` (transformers' `DPTImageProcessor` with `keep_aspect_ratio=True`).
+    KeepAspectNearest,
 }
 
 /// The filter the image is resized with.
@@ -101,6 +105,10 @@ pub enum InputFilter {
     /// PyTorch's `interpolate(mode="bilinear", align_corners=False)` on the normalised float
     /// image, without antialiasing (Depth Pro's image processor).
     Bilinear,
+    /// torchvision's antialiased bicubic on the 8-bit image (transformers'
+    /// `DPTImageProcessor`; PyTorch's native 8-bit CPU kernel: Pillow's weights in 16-bit
+    /// fixed point).
+    TorchvisionBicubic,
 }
 
 /// How the output is resampled to the image's size.
@@ -112,6 +120,9 @@ pub enum OutputResize {
     HalfPixel,
     /// Bilinear with corner pixels aligned (`align_corners=True`, Depth Anything's).
     AlignCorners,
+    /// PyTorch's bicubic with pixel centres aligned (transformers'
+    /// `post_process_depth_estimation` for Depth Anything and DPT).
+    Bicubic,
 }
 
 /// A constant input fed on every run (MoGe's `num_tokens`): an integer is a scalar int64
@@ -162,6 +173,13 @@ pub enum Preset {
     /// `depth` [1, H, W] holding affine-invariant disparity.
     #[serde(rename = "depth-anything-v2")]
     DepthAnythingV2,
+    /// Depth Anything V2 as transformers runs it (`DepthAnythingForDepthEstimation`,
+    /// `DPTImageProcessor` and `post_process_depth_estimation`): `pixel_values` at the size
+    /// nearest 518 on multiples of 14 (the side whose scale is nearer 1 kept), torchvision's
+    /// 8-bit bicubic, ImageNet normalisation; `predicted_depth` [1, H, W] (affine-invariant
+    /// disparity) resized back bicubically.
+    #[serde(rename = "depth-anything-v2-transformers")]
+    DepthAnythingV2Transformers,
     /// Depth Pro as transformers' `DepthProForDepthEstimation` exports:
     /// `pixel_values` [1, 3, 1536, 1536] normalised to [-1, 1] after a bilinear resize;
     /// `predicted_depth` (canonical inverse depth) and `field_of_view` (degrees). Metric,
@@ -200,6 +218,20 @@ impl Preset {
                 mean: Some(IMAGENET_MEAN),
                 std: Some(IMAGENET_STD),
                 ..names("image", "depth", DenseOutput::AffineDisparity)
+            },
+            Preset::DepthAnythingV2Transformers => DenseSpec {
+                size: Some([518, 518]),
+                resize: Some(ResizeRule::KeepAspectNearest),
+                multiple_of: Some(14),
+                input_filter: Some(InputFilter::TorchvisionBicubic),
+                output_resize: Some(OutputResize::Bicubic),
+                mean: Some(IMAGENET_MEAN),
+                std: Some(IMAGENET_STD),
+                ..names(
+                    "pixel_values",
+                    "predicted_depth",
+                    DenseOutput::AffineDisparity,
+                )
             },
             Preset::DepthPro => DenseSpec {
                 size: Some([1536, 1536]),
@@ -317,7 +349,8 @@ impl TryFrom<DenseSpec> for DenseConfig {
         let hint = if given.preset.is_some() {
             ""
         } else {
-            " (or name a `preset`: moge-1, moge-2, depth-anything-v2, depth-pro)"
+            " (or name a `preset`: moge-1, moge-2, depth-anything-v2, \
+             depth-anything-v2-transformers, depth-pro)"
         };
         let required = |field: &str, v: Option<String>| {
             v.ok_or_else(|| format!("missing field `{field}`{hint}"))
@@ -730,9 +763,9 @@ impl OnnxDense {
                 [Side::Fixed(i64::from(h)), Side::Fixed(i64::from(w))],
                 format!("size = [{w}, {h}]"),
             ),
-            (Some(_), ResizeRule::KeepAspectLowerBound) => (
+            (Some(_), ResizeRule::KeepAspectLowerBound | ResizeRule::KeepAspectNearest) => (
                 [Side::PerImage; 2],
-                "resize = \"keep_aspect_lower_bound\" gives each image its own size".into(),
+                "a keep-aspect `resize` gives each image its own size".into(),
             ),
             (None, _) => (
                 [Side::PerImage; 2],
@@ -771,6 +804,9 @@ impl OnnxDense {
             ResizeRule::KeepAspectLowerBound => {
                 keep_aspect_lower_bound(image.width(), image.height(), (w, h), c.multiple_of)
             }
+            ResizeRule::KeepAspectNearest => {
+                keep_aspect_nearest(image.width(), image.height(), (w, h), c.multiple_of)
+            }
         });
         let (data, w, h) = match (c.input_filter, target) {
             (InputFilter::Cubic, Some(size)) => {
@@ -779,6 +815,11 @@ impl OnnxDense {
             (InputFilter::Bilinear, Some(size)) => {
                 image_to_nchw_bilinear(image, size, &c.normalisation())
             }
+            (InputFilter::TorchvisionBicubic, Some((tw, th))) => image_to_nchw(
+                &resize_torch_u8(image, tw, th, PilFilter::Bicubic),
+                None,
+                &c.normalisation(),
+            ),
             (_, target) => image_to_nchw(image, target, &c.normalisation()),
         };
         let mut inputs =
@@ -897,17 +938,22 @@ impl OnnxDense {
                 *d = DepthMap::INVALID;
             }
         }
-        let depth = resample_map(
-            &map.values,
-            (mw, mh),
-            (image.width(), image.height()),
-            c.output_resize == OutputResize::AlignCorners,
-            if affine {
-                f32::is_finite
-            } else {
-                DepthMap::is_valid_value
-            },
-        );
+        let valid = if affine {
+            f32::is_finite
+        } else {
+            DepthMap::is_valid_value
+        };
+        let size = (image.width(), image.height());
+        let depth = match c.output_resize {
+            OutputResize::Bicubic => resample_map_bicubic(&map.values, (mw, mh), size, valid),
+            corners => resample_map(
+                &map.values,
+                (mw, mh),
+                size,
+                corners == OutputResize::AlignCorners,
+                valid,
+            ),
+        };
         if let (Some(k_name), Some(k)) = (&c.intrinsics_output, output(&c.intrinsics_output)) {
             k_normalised = Some(crate::k_from_row_major(&k.values).ok_or_else(|| {
                 bad(

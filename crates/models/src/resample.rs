@@ -58,24 +58,93 @@ pub fn image_to_nchw(
 /// the `image` crate's triangle filter works in float, vertical pass first, and differs
 /// by a unit here and there, which moves a mask's edge.
 pub fn resize_pil_bilinear(image: &RgbImage, width: u32, height: u32) -> RgbImage {
+    resize_pil(image, width, height, PilFilter::Bilinear)
+}
+
+/// Pillow's resampling filters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PilFilter {
+    Bilinear,
+    /// Keys' cubic with a = -0.5 (torchvision's native 8-bit antialiased bicubic, which
+    /// transformers' image processors use on the CPU, follows Pillow's).
+    Bicubic,
+}
+
+impl PilFilter {
+    fn support(self) -> f64 {
+        match self {
+            PilFilter::Bilinear => 1.0,
+            PilFilter::Bicubic => 2.0,
+        }
+    }
+
+    fn weight(self, x: f64) -> f64 {
+        let x = x.abs();
+        match self {
+            PilFilter::Bilinear => (1.0 - x).max(0.0),
+            PilFilter::Bicubic => {
+                const A: f64 = -0.5;
+                if x < 1.0 {
+                    ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0
+                } else if x < 2.0 {
+                    (((x - 5.0) * x + 8.0) * x - 4.0) * A
+                } else {
+                    0.0
+                }
+            }
+        }
+    }
+}
+
+/// Pillow's `Image.resize` on an 8-bit RGB image with `filter`, bit for bit.
+pub fn resize_pil(image: &RgbImage, width: u32, height: u32, filter: PilFilter) -> RgbImage {
+    resize_fixed_point(image, width, height, filter, Precision::Pillow)
+}
+
+/// torchvision's `resize(antialias=True)` of an 8-bit image on the CPU (PyTorch's native
+/// 8-bit kernel, which transformers' image processors reach): Pillow's weights, but in
+/// 16-bit fixed point with as many fraction bits as the largest weight allows, so it
+/// differs from Pillow by up to 2 units on a few pixels.
+pub fn resize_torch_u8(image: &RgbImage, width: u32, height: u32, filter: PilFilter) -> RgbImage {
+    resize_fixed_point(image, width, height, filter, Precision::Torch)
+}
+
+/// How the filters' weights are made integers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Precision {
+    /// `PRECISION_BITS` (22) fraction bits in an `int32` (Pillow's `normalize_coeffs_8bpc`).
+    Pillow,
+    /// An `int16` with the most fraction bits, below 22, that the axis's largest weight
+    /// fits (PyTorch's `_compute_index_ranges_int16_weights`).
+    Torch,
+}
+
+fn resize_fixed_point(
+    image: &RgbImage,
+    width: u32,
+    height: u32,
+    filter: PilFilter,
+    precision: Precision,
+) -> RgbImage {
     let (iw, ih) = image.dimensions();
     if (iw, ih) == (width, height) || width == 0 || height == 0 || iw == 0 || ih == 0 {
         return image::imageops::resize(image, width, height, FilterType::Triangle);
     }
-    let horizontal = pil_coefficients(iw as usize, width as usize);
-    let vertical = pil_coefficients(ih as usize, height as usize);
+    let (horizontal, hbits) = fixed_coefficients(iw as usize, width as usize, filter, precision);
+    let (vertical, vbits) = fixed_coefficients(ih as usize, height as usize, filter, precision);
     let (iw, ow, oh) = (iw as usize, width as usize, height as usize);
+    let clip = |acc: i32, bits: u32| (acc >> bits).clamp(0, 255) as u8;
     let src = image.as_raw();
-    // Horizontal pass: every input row to `ow` pixels.
+    // Horizontal pass first (both libraries), rounded to 8 bits.
     let mut rows = vec![0u8; ow * ih as usize * 3];
     for y in 0..ih as usize {
         for (x, (start, weights)) in horizontal.iter().enumerate() {
             for c in 0..3 {
-                let mut acc: i32 = 1 << (PIL_PRECISION - 1);
+                let mut acc: i32 = 1 << (hbits - 1);
                 for (k, w) in weights.iter().enumerate() {
                     acc += i32::from(src[(y * iw + start + k) * 3 + c]) * w;
                 }
-                rows[(y * ow + x) * 3 + c] = pil_clip8(acc);
+                rows[(y * ow + x) * 3 + c] = clip(acc, hbits);
             }
         }
     }
@@ -83,11 +152,11 @@ pub fn resize_pil_bilinear(image: &RgbImage, width: u32, height: u32) -> RgbImag
     for (y, (start, weights)) in vertical.iter().enumerate() {
         for x in 0..ow {
             for c in 0..3 {
-                let mut acc: i32 = 1 << (PIL_PRECISION - 1);
+                let mut acc: i32 = 1 << (vbits - 1);
                 for (k, w) in weights.iter().enumerate() {
                     acc += i32::from(rows[((start + k) * ow + x) * 3 + c]) * w;
                 }
-                out[(y * ow + x) * 3 + c] = pil_clip8(acc);
+                out[(y * ow + x) * 3 + c] = clip(acc, vbits);
             }
         }
     }
@@ -97,42 +166,66 @@ pub fn resize_pil_bilinear(image: &RgbImage, width: u32, height: u32) -> RgbImag
 /// Pillow's `PRECISION_BITS` for 8-bit images: 32 - 8 - 2.
 const PIL_PRECISION: u32 = 22;
 
-fn pil_clip8(acc: i32) -> u8 {
-    (acc >> PIL_PRECISION).clamp(0, 255) as u8
-}
-
-/// Pillow's `precompute_coeffs` for the bilinear filter and `normalize_coeffs_8bpc`: for
-/// each output pixel, its first input pixel and fixed-point weights.
-fn pil_coefficients(input: usize, output: usize) -> Vec<(usize, Vec<i32>)> {
+/// Pillow's `precompute_coeffs` (PyTorch's `_compute_weights_aa` computes the same): for
+/// each output pixel its first input pixel and normalised weights, made integers by
+/// `precision`; and the number of fraction bits.
+fn fixed_coefficients(
+    input: usize,
+    output: usize,
+    filter: PilFilter,
+    precision: Precision,
+) -> (Vec<(usize, Vec<i32>)>, u32) {
     let scale = input as f64 / output as f64;
     let filter_scale = scale.max(1.0);
-    let support = filter_scale; // the triangle's support, 1, widened
-    let triangle = |x: f64| (1.0 - x.abs()).max(0.0);
-    (0..output)
+    let support = filter.support() * filter_scale;
+    let float: Vec<(usize, Vec<f64>)> = (0..output)
         .map(|xx| {
             let center = (xx as f64 + 0.5) * scale;
             // C's `(int)` truncates toward zero.
             let xmin = ((center - support + 0.5) as i64).max(0) as usize;
             let xmax = ((center + support + 0.5) as i64).min(input as i64) as usize;
             let weights: Vec<f64> = (xmin..xmax.max(xmin))
-                .map(|x| triangle((x as f64 - center + 0.5) / filter_scale))
+                .map(|x| filter.weight((x as f64 - center + 0.5) / filter_scale))
                 .collect();
             let total: f64 = weights.iter().sum();
-            let fixed = weights
+            let weights = if total == 0.0 {
+                weights
+            } else {
+                weights.iter().map(|w| w / total).collect()
+            };
+            (xmin, weights)
+        })
+        .collect();
+    let bits = match precision {
+        Precision::Pillow => PIL_PRECISION,
+        Precision::Torch => {
+            let max = float
+                .iter()
+                .flat_map(|(_, w)| w.iter().copied())
+                .fold(0.0f64, f64::max);
+            (0..22)
+                .find(|b| (0.5 + max * f64::from(1u32 << (b + 1))) as i64 >= 1 << 15)
+                .unwrap_or(22)
+        }
+    };
+    let fixed = float
+        .into_iter()
+        .map(|(start, weights)| {
+            let ints = weights
                 .iter()
                 .map(|w| {
-                    let w = if total == 0.0 { *w } else { w / total };
-                    let v = w * f64::from(1u32 << PIL_PRECISION);
-                    if v < 0.0 {
-                        (v - 0.5) as i32
-                    } else {
-                        (v + 0.5) as i32
+                    let v = w * f64::from(1u32 << bits);
+                    let v = if v < 0.0 { v - 0.5 } else { v + 0.5 };
+                    match precision {
+                        Precision::Pillow => v as i32,
+                        Precision::Torch => i32::from(v as i16),
                     }
                 })
                 .collect();
-            (xmin, fixed)
+            (start, ints)
         })
-        .collect()
+        .collect();
+    (fixed, bits)
 }
 
 /// The image as a `[1, 3, H, W]` tensor resized in float, as Python pipelines do it:
@@ -224,6 +317,28 @@ pub fn resize_cubic(plane: &[f64], w: usize, h: usize, ow: usize, oh: usize) -> 
     out
 }
 
+/// transformers' `DPTImageProcessor` input size for a `w x h` image with
+/// `keep_aspect_ratio=True` (`get_resize_output_image_size`): the aspect kept by the side
+/// whose scale is nearer 1 ("scale as little as possible"), each side rounded to the
+/// nearest multiple of `multiple` (Python's `round`: half to even).
+pub fn keep_aspect_nearest(w: u32, h: u32, target: (u32, u32), multiple: u32) -> (u32, u32) {
+    let (sw, sh) = (
+        f64::from(target.0) / f64::from(w),
+        f64::from(target.1) / f64::from(h),
+    );
+    let scale = if (1.0 - sw).abs() < (1.0 - sh).abs() {
+        sw
+    } else {
+        sh
+    };
+    let m = f64::from(multiple.max(1));
+    let constrain = |x: f64| ((x / m).round_ties_even() * m).max(0.0) as u32;
+    (
+        constrain(scale * f64::from(w)),
+        constrain(scale * f64::from(h)),
+    )
+}
+
 /// Depth Anything's input size for a `w x h` image (its `Resize` with
 /// `keep_aspect_ratio=True, resize_method='lower_bound'`): the aspect kept, both sides at
 /// least the target's, each a multiple of `multiple` (rounded half to even, as NumPy).
@@ -306,6 +421,84 @@ pub fn resample_map(
     }
 }
 
+/// A dense map resized as PyTorch's `interpolate(mode="bicubic", align_corners=False)`
+/// (transformers' `post_process_depth_estimation` for DPT and Depth Anything): Keys' cubic
+/// with A = -0.75 on the four taps around each source point, edges replicated, in float32.
+/// Where a tap is not `valid`, the nearest tap's value is taken, so invalid pixels never
+/// bleed into valid ones.
+pub fn resample_map_bicubic(
+    values: &[f32],
+    (w, h): (u32, u32),
+    (out_w, out_h): (u32, u32),
+    valid: fn(f32) -> bool,
+) -> DepthMap {
+    if (w, h) == (out_w, out_h) || w == 0 || h == 0 {
+        return DepthMap {
+            width: w,
+            height: h,
+            values_m: values.to_vec(),
+        };
+    }
+    let xs = torch_cubic_taps(w as usize, out_w as usize);
+    let ys = torch_cubic_taps(h as usize, out_h as usize);
+    let at = |x: usize, y: usize| values.get(y * w as usize + x).copied().unwrap_or(f32::NAN);
+    let mut out = Vec::with_capacity(out_w as usize * out_h as usize);
+    for (ty, wy, ny) in &ys {
+        for (tx, wx, nx) in &xs {
+            let mut all_valid = true;
+            // PyTorch's loop order, a product then fused multiply-adds; its own kernel still
+            // differs by a few float32 ulps (1.4e-6 of the range at worst, `tests/torch_resize.rs`).
+            let mut sum = 0.0f32;
+            for j in 0..4 {
+                let mut row = 0.0f32;
+                for i in 0..4 {
+                    let v = at(tx[i], ty[j]);
+                    all_valid &= valid(v);
+                    row = if i == 0 {
+                        v * wx[i]
+                    } else {
+                        v.mul_add(wx[i], row)
+                    };
+                }
+                sum = if j == 0 {
+                    row * wy[j]
+                } else {
+                    row.mul_add(wy[j], sum)
+                };
+            }
+            out.push(if all_valid { sum } else { at(*nx, *ny) });
+        }
+    }
+    DepthMap {
+        width: out_w,
+        height: out_h,
+        values_m: out,
+    }
+}
+
+/// PyTorch's bicubic taps along one axis: the four clamped indices, their weights
+/// (`get_cubic_upsample_coefficients`, float32) and the nearest index.
+fn torch_cubic_taps(input: usize, output: usize) -> Vec<([usize; 4], [f32; 4], usize)> {
+    const A: f32 = -0.75;
+    let near = |x: f32| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
+    let far = |x: f32| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
+    let scale = input as f32 / output as f32;
+    let last = input as i64 - 1;
+    (0..output)
+        .map(|o| {
+            let real = scale * (o as f32 + 0.5) - 0.5;
+            let floor = real.floor();
+            let t = real - floor;
+            let base = floor as i64;
+            let taps = [-1i64, 0, 1, 2].map(|k| (base + k).clamp(0, last) as usize);
+            let x2 = 1.0 - t;
+            let weights = [far(t + 1.0), near(t), near(x2), far(x2 + 1.0)];
+            let nearest = (real.round() as i64).clamp(0, last) as usize;
+            (taps, weights, nearest)
+        })
+        .collect()
+}
+
 /// For each output index: the two input indices and their weights, in float32 as PyTorch's
 /// `compute_indices_weights_linear` makes them.
 fn torch_linear_taps(
@@ -360,6 +553,24 @@ mod tests {
                 want,
                 "{w} x {h}"
             );
+        }
+    }
+
+    /// transformers' `DPTImageProcessor` sizes for these images (keep_aspect_ratio,
+    /// ensure_multiple_of 14, 518; recorded by `scripts/fixtures/real_models.py`).
+    #[test]
+    fn the_nearest_keep_aspect_rule_gives_transformers_input_sizes() {
+        for (w, h, want) in [
+            (140, 105, (518, 392)),
+            (96, 128, (392, 518)),
+            (154, 98, (518, 336)),
+            (640, 480, (686, 518)),
+            (480, 640, (518, 686)),
+            (1000, 750, (686, 518)),
+            (333, 517, (336, 518)),
+            (518, 350, (518, 350)),
+        ] {
+            assert_eq!(keep_aspect_nearest(w, h, (518, 518), 14), want, "{w} x {h}");
         }
     }
 

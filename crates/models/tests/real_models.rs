@@ -325,6 +325,55 @@ fn a_depth_anything_v2_export_gives_the_disparity_of_infer_image() {
     }
 }
 
+/// Depth Anything V2 as transformers runs it, through the `depth-anything-v2-transformers`
+/// preset: the processor's input size for each shape (it keeps the side whose scale is
+/// nearer 1, where the original package's rule takes the lower bound), its input tensor
+/// (Pillow's bicubic, ImageNet statistics), and the disparity `post_process_depth_estimation`
+/// resizes back bicubically, on a static export at the size the processor picked.
+#[test]
+fn a_transformers_depth_anything_v2_export_gives_the_disparity_of_its_post_processing() {
+    let Some(onnx) = onnx_setup() else {
+        return;
+    };
+    let reference = reference();
+    let r = &reference["depth_anything_v2_transformers"];
+    let models = load_models(
+        &onnx.library,
+        &format!(
+            "[relative_geometry]\nbackend = \"onnx\"\npreset = \"depth-anything-v2-transformers\"\nmodel = \"{}\"\n",
+            fixtures().join("depth_anything_v2_transformers.onnx").display()
+        ),
+    );
+    let img = image(r["image"].as_str().unwrap());
+    let g = models
+        .relative_geometry
+        .as_ref()
+        .unwrap()
+        .relative_geometry(&img)
+        .unwrap();
+    assert_eq!(g.kind, RelativeKind::AffineDisparity);
+    let (_, want) = npy("depth_anything_v2_transformers_0_disparity.npy");
+    assert_eq!(want.len(), g.depth.values_m.len());
+    let (lo, hi) = want
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+    let span = hi - lo;
+    let mut worst = 0.0f64;
+    let mut errors: Vec<f64> = Vec::with_capacity(want.len());
+    for (ours, theirs) in g.depth.values_m.iter().zip(&want) {
+        let e = (f64::from(*ours) - theirs).abs() / span;
+        worst = worst.max(e);
+        errors.push(e);
+    }
+    errors.sort_by(f64::total_cmp);
+    let median = errors[errors.len() / 2];
+    eprintln!(
+        "Depth Anything (transformers): disparity {median:e} median, {worst:e} worst, of its span {span}"
+    );
+    assert!(worst < 1e-4, "disparity off by {worst:e} of its span");
+    assert!(median < 1e-6, "median {median:e} of its span");
+}
+
 /// Depth Pro (transformers' port) through the `depth-pro` preset as metric depth: with no
 /// focal length the depth of `post_process_depth_estimation` and its focal length from the
 /// field of view; with one given, the depth ml-depth-pro's `infer(f_px=...)` makes.
