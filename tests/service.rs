@@ -1087,6 +1087,66 @@ async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
     );
 }
 
+/// `la3d label` on a dataset that lives only in a bucket (its COCO file, images and
+/// artifacts given as s3:// URLs) writes the boxes it writes from the local copy, reads
+/// each image's files once into its cache, and says what it fetched.
+#[test]
+fn label_reads_a_dataset_in_a_bucket() {
+    use la3d_testkit::s3::Moto;
+    let Some(moto) = Moto::start() else {
+        return;
+    };
+    let dir = temp_dir("label-bucket");
+    let data = dir.join("data");
+    synth(&data, 4, 43);
+    moto.create_bucket("la3d");
+    moto.upload_dir("la3d", "val", &data);
+    let local = label_into(&data, &dir.join("local.json"));
+    let out = dir.join("bucket.json");
+    let mut label = la3d();
+    label
+        .args(["label", "--coco", "s3://la3d/val/instances.json"])
+        .args(["--images", "s3://la3d/val/images"])
+        .args(["--artifacts", "s3://la3d/val/artifacts"])
+        .arg("--object-cache-dir")
+        .arg(dir.join("cache"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--quiet", "--workers", "2"]);
+    for (k, v) in moto.env() {
+        label.env(k, v);
+    }
+    let run = label.output().unwrap();
+    let text = String::from_utf8_lossy(&run.stdout);
+    assert!(
+        run.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let bucket: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    assert!(!local["annotations"].as_array().unwrap().is_empty());
+    assert_eq!(without_timings(bucket), without_timings(local));
+    let row = |name: &str| -> f64 {
+        text.lines()
+            .find(|l| l.trim_start().starts_with(name))
+            .and_then(|l| l.split_whitespace().last())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no row {name:?} in {text}"))
+    };
+    // Each image's depth and camera are read by its scene and by each of its objects:
+    // from the bucket once, then from the cache.
+    assert!(row("object store fetches") > 0.0, "{text}");
+    assert!(row("object cache hits") > 0.0, "{text}");
+    // The Omni3D file is read before any job, from the local file system: a URL is named.
+    let refused = la3d()
+        .args(["label", "--omni3d", "s3://la3d/val/omni3d.json", "--out"])
+        .arg(dir.join("x.json"))
+        .output()
+        .unwrap();
+    assert!(!refused.status.success());
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("must be a local path"));
+}
+
 /// The worker reaches the bucket through a proxy that throttles (503 SlowDown) and cuts
 /// answers halfway, and then answers `NoSuchBucket` to everything, as if the bucket were
 /// deleted mid-run. Throttled and cut requests are retried; once the bucket is "gone" the

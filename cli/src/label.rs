@@ -91,6 +91,13 @@ pub struct Args {
     /// for objects whose estimated visibility is low).
     #[arg(long, value_enum, default_value = "labelany3d")]
     method: MethodArg,
+    /// Where objects read from an object store are kept (inputs in a bucket), so an
+    /// image's object jobs fetch its depth map once.
+    #[arg(long, env = "LA3D_OBJECT_CACHE_DIR")]
+    object_cache_dir: Option<PathBuf>,
+    /// The object cache's bound, MiB (least recently used out first); 0: no cache.
+    #[arg(long, env = "LA3D_OBJECT_CACHE_MIB", default_value_t = 2048)]
+    object_cache_mib: u64,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -148,8 +155,27 @@ fn what_changed(before: &serde_json::Value, now: &serde_json::Value) -> String {
     }
 }
 
+/// A local path made absolute, or an object-store URL (`s3://...`) in its normal form.
 fn canonical(path: &Path, what: &str) -> Result<PathBuf> {
+    if let Some(url) = la3d_pipeline::artifacts::object_url(path) {
+        return la3d_data::ObjectUrl::parse(url)
+            .map(|u| PathBuf::from(u.normal()))
+            .map_err(|e| anyhow::anyhow!("{what}: {e}"));
+    }
     std::fs::canonicalize(path).with_context(|| format!("{what} {}", path.display()))
+}
+
+/// A path that must be on this machine (the Omni3D file and the photos folder are read
+/// before any job, with the local file system).
+fn local(path: &Path, what: &str) -> Result<PathBuf> {
+    if la3d_pipeline::artifacts::object_url(path).is_some() {
+        bail!(
+            "{what} {}: must be a local path (--coco, --images, --artifacts and --scene-cache \
+             may be object-store URLs)",
+            path.display()
+        );
+    }
+    canonical(path, what)
 }
 
 fn bar(p: &Progress, started: Instant) -> String {
@@ -195,6 +221,24 @@ fn summary_table(p: &Progress, seconds: f64) -> String {
             format!("{:.1} / {:.1} / {:.1}", s.p50, s.p90, s.max),
         ));
     }
+    if let Ok(plane) = la3d_data::global() {
+        let t = &plane.traffic;
+        let fetches = t.fetches.load(std::sync::atomic::Ordering::Relaxed);
+        let bytes = t.fetched_bytes.load(std::sync::atomic::Ordering::Relaxed);
+        let hits = t.cache_hits.load(std::sync::atomic::Ordering::Relaxed);
+        if fetches + hits > 0 {
+            rows.push(("object store fetches".into(), fetches.to_string()));
+            rows.push((
+                "object store MB fetched".into(),
+                format!("{:.2}", bytes as f64 / 1e6),
+            ));
+            rows.push(("object cache hits".into(), hits.to_string()));
+            rows.push((
+                "object store kB per object".into(),
+                format!("{:.1}", bytes as f64 / 1e3 / (p.selected.max(1) as f64)),
+            ));
+        }
+    }
     rows.push(("wall time".into(), format!("{seconds:.1} s")));
     let width = rows.iter().map(|(k, _)| k.len()).max().unwrap_or(0);
     rows.iter()
@@ -208,6 +252,7 @@ pub fn run(args: &Args) -> Result<()> {
         bail!("--workers must be at least 1");
     }
     let job_timeout = crate::seconds("job-timeout-seconds", args.job_timeout_seconds)?;
+    crate::work::install_data_plane(args.object_cache_dir.as_deref(), args.object_cache_mib)?;
     // Before any work: an output folder that is not there would fail only at the end.
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {
@@ -220,8 +265,8 @@ pub fn run(args: &Args) -> Result<()> {
     }
     let input = match (&args.coco, &args.omni3d, &args.photos) {
         (Some(file), _, _) => canonical(file, "COCO file")?,
-        (None, Some(file), _) => canonical(file, "Omni3D file")?,
-        (None, None, Some(dir)) => canonical(dir, "photos folder")?,
+        (None, Some(file), _) => local(file, "Omni3D file")?,
+        (None, None, Some(dir)) => local(dir, "photos folder")?,
         (None, None, None) => bail!("give --coco, --omni3d or --photos"),
     };
     let images = match (&args.images, &args.photos) {
@@ -251,7 +296,10 @@ pub fn run(args: &Args) -> Result<()> {
             .scene_cache
             .clone()
             .unwrap_or_else(|| PathBuf::from(format!("{}.scenes", args.out.display())));
-        std::fs::create_dir_all(&dir).with_context(|| format!("scene cache {}", dir.display()))?;
+        if la3d_pipeline::artifacts::object_url(&dir).is_none() {
+            std::fs::create_dir_all(&dir)
+                .with_context(|| format!("scene cache {}", dir.display()))?;
+        }
         Some(canonical(&dir, "scene cache")?)
     };
     let models_json = serde_json::to_value(&models)?;
@@ -317,16 +365,19 @@ pub fn run(args: &Args) -> Result<()> {
         stable_hash(&record.to_string())
     );
     let record_path = PathBuf::from(format!("{}.la3d.run.json", args.out.display()));
+    // The folders are roots themselves (a bucket's prefix cannot be asked whether it is a
+    // folder); the COCO file's folder is.
     let mut roots: Vec<PathBuf> = [
-        Some(&coco),
-        Some(&images),
-        artifacts.as_ref(),
-        scene_cache.as_ref(),
+        (Some(&coco), false),
+        (Some(&images), true),
+        (artifacts.as_ref(), true),
+        (scene_cache.as_ref(), true),
     ]
     .into_iter()
-    .flatten()
-    .filter_map(|p| {
-        if p.is_dir() {
+    .filter_map(|(p, folder)| p.map(|p| (p, folder)))
+    .filter_map(|(p, folder)| {
+        let url = la3d_pipeline::artifacts::object_url(p).is_some();
+        if (url && folder) || p.is_dir() {
             Some(p.clone())
         } else {
             p.parent().map(Path::to_path_buf)

@@ -115,6 +115,8 @@ pub struct Traffic {
     pub writes: AtomicU64,
     /// Requests the data plane tried again after object_store had given up on them.
     pub retries: AtomicU64,
+    /// Objects fetched ahead of their reads (counted in `fetches` too).
+    pub prefetched: AtomicU64,
 }
 
 /// Attempts of one operation, beyond object_store's own retries: it does not retry a
@@ -293,16 +295,28 @@ impl DataPlane {
         let key = ObjectPath::from(parsed.key.as_str());
         let fetched = self.again(|| {
             self.runtime.block_on(async {
-                let got = store.get(&key).await.map_err(|e| classify(&url, e))?;
-                got.bytes().await.map_err(|e| classify(&url, e))
+                let got = match store.get(&key).await {
+                    Ok(got) => got,
+                    // A GET's 404 names its cause in the body (S3's `NoSuchKey`): the key
+                    // is missing and the bucket there, so no listing is needed to tell.
+                    Err(e @ object_store::Error::NotFound { .. })
+                        if e.to_string().contains("<Code>NoSuchKey</Code>") =>
+                    {
+                        return Ok(None);
+                    }
+                    Err(e) => return Err(classify(&url, e)),
+                };
+                got.bytes().await.map(Some).map_err(|e| classify(&url, e))
             })
         });
         let bytes = match fetched {
+            Ok(None) => return Err(DataError::NotFound(url)),
+            Ok(Some(bytes)) => bytes,
             Err(DataError::NotFound(_)) => {
                 self.confirm_missing(&store, &parsed, &url)?;
                 return Err(DataError::NotFound(url));
             }
-            other => other?,
+            Err(other) => return Err(other),
         };
         self.traffic.fetches.fetch_add(1, Ordering::Relaxed);
         self.traffic
@@ -312,6 +326,46 @@ impl DataPlane {
             self.keep(path, &bytes);
         }
         Ok(bytes.to_vec())
+    }
+
+    /// Fetches into the cache, at once, the objects of `urls` it does not hold yet: a job
+    /// that will read several small files (a mesh, its matches, its elevation) waits for
+    /// one round trip instead of one per file. Without a cache it does nothing; failures
+    /// are left for the reads themselves to meet, retry and name.
+    pub fn prefetch(&self, urls: &[&str]) {
+        if self.cache.is_none() {
+            return;
+        }
+        let mut tasks = tokio::task::JoinSet::new();
+        for url in urls {
+            let Ok(parsed) = ObjectUrl::parse(url) else {
+                continue;
+            };
+            let normal = parsed.normal();
+            let Some(path) = self.cached_path(&normal).filter(|p| !p.is_file()) else {
+                continue;
+            };
+            let Ok(store) = self.store(&parsed) else {
+                continue;
+            };
+            let key = ObjectPath::from(parsed.key.as_str());
+            tasks.spawn_on(
+                async move {
+                    let got = store.get(&key).await.ok()?;
+                    got.bytes().await.ok().map(|b| (path, b))
+                },
+                self.runtime.handle(),
+            );
+        }
+        let fetched = self.runtime.block_on(tasks.join_all());
+        for (path, bytes) in fetched.into_iter().flatten() {
+            self.traffic.fetches.fetch_add(1, Ordering::Relaxed);
+            self.traffic.prefetched.fetch_add(1, Ordering::Relaxed);
+            self.traffic
+                .fetched_bytes
+                .fetch_add(bytes.len() as u64, Ordering::Relaxed);
+            self.keep(&path, &bytes);
+        }
     }
 
     /// Whether an object is at `url`.

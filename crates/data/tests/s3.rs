@@ -204,5 +204,52 @@ fn a_cut_error_answer_is_tried_again() {
     );
     assert_eq!(data.read("s3://cut/there.npy").unwrap(), b"present");
     assert_eq!(proxy.faults.load(Ordering::SeqCst), 2);
+    // Two GETs each: a 404 whose body says NoSuchKey needs no listing to confirm it.
+    assert_eq!(proxy.requests.load(Ordering::SeqCst), 4);
     assert!(data.traffic.retries.load(Ordering::SeqCst) >= 1);
+}
+
+/// Credentials are the deployment's, and a wrong one is named at once: against s3s-fs,
+/// which checks every request's signature, a wrong secret or an unknown access key is
+/// `Refused` (not worth retrying, so no attempt beyond the first), naming S3's code; the
+/// right ones write and read back.
+#[test]
+fn a_wrong_credential_is_refused_at_once_and_named() {
+    use la3d_testkit::s3::S3sFs;
+    let Some(server) = S3sFs::start() else { return };
+    server.create_bucket("signed");
+    let right = DataPlane::new(None)
+        .unwrap()
+        .with_s3_options(server.options(&server.access_key, &server.secret_key));
+    right
+        .write("s3://signed/val/a.json", b"{\"ok\": true}".to_vec())
+        .unwrap();
+    assert_eq!(
+        right.read("s3://signed/val/a.json").unwrap(),
+        b"{\"ok\": true}"
+    );
+    for (access, secret, code) in [
+        (
+            server.access_key.as_str(),
+            "not-the-secret",
+            "SignatureDoesNotMatch",
+        ),
+        // S3 says InvalidAccessKeyId; s3s-fs, NotSignedUp.
+        ("nobody", server.secret_key.as_str(), "NotSignedUp"),
+    ] {
+        let wrong = DataPlane::new(None)
+            .unwrap()
+            .with_s3_options(server.options(access, secret));
+        let started = std::time::Instant::now();
+        let err = wrong.read("s3://signed/val/a.json").unwrap_err();
+        assert!(
+            matches!(&err, DataError::Refused { message, .. } if message.contains(code)),
+            "{access}: {err}"
+        );
+        assert!(!err.is_transient());
+        assert_eq!(wrong.traffic.retries.load(Ordering::SeqCst), 0);
+        assert!(started.elapsed() < std::time::Duration::from_secs(5));
+        let err = wrong.write("s3://signed/val/b.json", vec![1]).unwrap_err();
+        assert!(matches!(err, DataError::Refused { .. }), "{err}");
+    }
 }

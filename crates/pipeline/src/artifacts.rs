@@ -68,6 +68,29 @@ fn read_optional(path: &Path) -> Result<Option<Vec<u8>>, ArtifactError> {
     }
 }
 
+/// Fetches the object-store files among `paths` into the process's cache at once, ahead of
+/// their reads (local paths and a process without a cache: nothing). Reads that follow
+/// are served from the cache, or meet and name whatever went wrong.
+pub fn prefetch(paths: &[PathBuf]) {
+    let urls: Vec<&str> = paths.iter().filter_map(|p| object_url(p)).collect();
+    if urls.is_empty() {
+        return;
+    }
+    if let Ok(plane) = la3d_data::global() {
+        plane.prefetch(&urls);
+    }
+}
+
+/// The files an object's artifacts stage reads first, for [`prefetch`]: its GLB mesh (the
+/// usual export) and its matches (the elevation is read only without them).
+pub fn object_files(dir: &Path, annotation_id: u64) -> Vec<PathBuf> {
+    let objects = dir.join("objects");
+    ["glb", "matches.npy"]
+        .iter()
+        .map(|ext| objects.join(format!("{annotation_id}.{ext}")))
+        .collect()
+}
+
 /// Writes a whole file or object (the scene cache); a store that is away is
 /// [`ArtifactError::Io`].
 pub fn write(path: &Path, bytes: Vec<u8>) -> Result<(), ArtifactError> {

@@ -131,6 +131,89 @@ impl Moto {
     }
 }
 
+/// s3s-fs (crates.io), an S3 server over a folder that checks every request's signature
+/// (moto accepts any credentials), on a free loopback port, with one access key.
+pub struct S3sFs {
+    pub port: u16,
+    pub access_key: String,
+    pub secret_key: String,
+    _server: Proc,
+    _root: crate::TempDir,
+}
+
+impl S3sFs {
+    /// Starts a server; `None` when `LA3D_SKIP_S3=1` and no s3s-fs is installed
+    /// (`scripts/setup-s3s`, or `LA3D_S3S_FS` naming the binary).
+    pub fn start() -> Option<Self> {
+        let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let bin = std::env::var_os("LA3D_S3S_FS").map_or_else(
+            || repo.join(".cache/s3s-fs/bin/s3s-fs"),
+            std::path::PathBuf::from,
+        );
+        if !bin.is_file() {
+            if std::env::var("LA3D_SKIP_S3").as_deref() == Ok("1") {
+                eprintln!(
+                    "LA3D_SKIP_S3=1: skipping a test that needs {}",
+                    bin.display()
+                );
+                return None;
+            }
+            panic!(
+                "no s3s-fs at {} (scripts/setup-s3s installs it; set LA3D_S3S_FS, or \
+                 LA3D_SKIP_S3=1 to skip)",
+                bin.display()
+            );
+        }
+        let root = crate::temp_dir("s3s-fs");
+        let port = free_port();
+        let (access_key, secret_key) = ("la3d-test".to_string(), "la3d-test-secret".to_string());
+        let server = Proc(
+            Command::new(&bin)
+                .args(["--host", "127.0.0.1", "--port", &port.to_string()])
+                .args(["--access-key", &access_key, "--secret-key", &secret_key])
+                .arg(&*root)
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap_or_else(|e| panic!("starting {}: {e}", bin.display())),
+        );
+        let started = Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(
+                started.elapsed() < Duration::from_secs(30),
+                "s3s-fs did not listen on port {port} within 30 s"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        Some(Self {
+            port,
+            access_key,
+            secret_key,
+            _server: server,
+            _root: root,
+        })
+    }
+
+    /// A bucket is a folder under the server's root.
+    pub fn create_bucket(&self, bucket: &str) {
+        std::fs::create_dir_all(self._root.join(bucket)).unwrap();
+    }
+
+    /// The data plane's S3 settings for this server with `secret` as the secret key.
+    pub fn options(&self, access_key: &str, secret: &str) -> Vec<(String, String)> {
+        vec![
+            (
+                "aws_endpoint".into(),
+                format!("http://127.0.0.1:{}", self.port),
+            ),
+            ("aws_allow_http".into(), "true".into()),
+            ("aws_access_key_id".into(), access_key.into()),
+            ("aws_secret_access_key".into(), secret.into()),
+            ("aws_region".into(), "us-east-1".into()),
+        ]
+    }
+}
+
 /// What [`FaultProxy`] does with one request.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Fault {

@@ -147,6 +147,7 @@ fn pose_from_artifacts(
 ) -> Result<(crate::ObjectResult, Option<f64>), ObjectError> {
     let id = task.annotation.id;
     let dir = sources.artifact_dir(task.image, "the mesh")?;
+    crate::artifacts::prefetch(&crate::artifacts::object_files(&dir, id));
     let mesh = read_mesh(&dir, id).map_err(mesh_error)?;
     let r = match read_matches(&dir, id).map_err(side_file_error)? {
         Some(m) if !config.model_free_pose => {

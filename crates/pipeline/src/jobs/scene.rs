@@ -117,6 +117,7 @@ pub(super) fn scene_from_artifacts(
     config: &PipelineConfig,
 ) -> Result<(SceneGeometry, SceneSummary), ErrorDetail> {
     let dir = sources.artifact_dir(image, "the scene")?;
+    crate::artifacts::prefetch(&[dir.join("cam_params.json"), dir.join("depth_map.npy")]);
     let camera = match known_camera(image)? {
         Some(camera) => camera,
         None => read_camera(&dir).map_err(scene_file_error)?,
