@@ -357,8 +357,15 @@ impl DataPlane {
                 self.runtime.handle(),
             );
         }
-        let fetched = self.runtime.block_on(tasks.join_all());
-        for (path, bytes) in fetched.into_iter().flatten() {
+        // A task that failed in any way (a panic included) only leaves its file unfetched.
+        let fetched = self.runtime.block_on(async {
+            let mut done = Vec::new();
+            while let Some(result) = tasks.join_next().await {
+                done.extend(result.ok().flatten());
+            }
+            done
+        });
+        for (path, bytes) in fetched {
             self.traffic.fetches.fetch_add(1, Ordering::Relaxed);
             self.traffic.prefetched.fetch_add(1, Ordering::Relaxed);
             self.traffic
