@@ -210,7 +210,16 @@ pub fn object_url(data: &[u8]) {
     }
 }
 
-pub const TARGETS: [(&str, Target); 13] = [
+/// A models file's text: parsed or refused, never a panic, and a refusal that names a
+/// place (the error placement walks the document's spans).
+pub fn models_config(data: &[u8]) {
+    let text = String::from_utf8_lossy(data);
+    if let Err(e) = la3d_models::ModelsConfig::parse(&text) {
+        assert!(!e.is_empty());
+    }
+}
+
+pub const TARGETS: [(&str, Target); 14] = [
     ("coco_instances", coco_instances),
     ("segmentation", segmentation),
     ("npy", npy),
@@ -224,4 +233,5 @@ pub const TARGETS: [(&str, Target); 13] = [
     ("point_cloud", point_cloud),
     ("annotator_refined", annotator_refined),
     ("object_url", object_url),
+    ("models_config", models_config),
 ];
