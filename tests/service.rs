@@ -1088,8 +1088,8 @@ async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
 }
 
 /// `la3d label` on a dataset that lives only in a bucket (its COCO file, images and
-/// artifacts given as s3:// URLs) writes the boxes it writes from the local copy, reads
-/// each image's files once into its cache, and says what it fetched.
+/// artifacts given as s3:// URLs) writes the boxes it writes from the local copy, serves
+/// repeated reads from its cache, and says what it fetched.
 #[test]
 fn label_reads_a_dataset_in_a_bucket() {
     use la3d_testkit::s3::Moto;
@@ -1133,8 +1133,8 @@ fn label_reads_a_dataset_in_a_bucket() {
             .and_then(|v| v.parse().ok())
             .unwrap_or_else(|| panic!("no row {name:?} in {text}"))
     };
-    // Each image's depth and camera are read by its scene and by each of its objects:
-    // from the bucket once, then from the cache.
+    // An image's depth is read by its scene and by each of its objects: the later reads
+    // come from the cache.
     assert!(row("object store fetches") > 0.0, "{text}");
     assert!(row("object cache hits") > 0.0, "{text}");
     // The Omni3D file is read before any job, from the local file system: a URL is named.
