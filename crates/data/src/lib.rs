@@ -8,9 +8,13 @@
 //! on a small runtime of its own (call it from plain or blocking threads, never from an
 //! async task). Objects read are kept in a bounded local cache when one is configured
 //! (least recently used out first), so an image's object jobs on one worker fetch its
-//! depth map once.
+//! depth map once. The cache outlives the process; each copy keeps the object's version
+//! (its ETag), and a copy an earlier process left is checked against the store (one HEAD)
+//! before it is served, so an object overwritten between runs is fetched again. Within
+//! one process a copy checked or fetched is trusted: a dataset's objects do not change
+//! under a run.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
@@ -117,6 +121,34 @@ pub struct Traffic {
     pub retries: AtomicU64,
     /// Objects fetched ahead of their reads (counted in `fetches` too).
     pub prefetched: AtomicU64,
+    /// Copies an earlier process cached, checked against the store's version (a HEAD).
+    pub revalidations: AtomicU64,
+}
+
+/// The first line of a cached copy; the object's version follows on the second.
+const CACHE_MAGIC: &[u8] = b"la3d-object-cache 1\n";
+
+/// The version a store gives an object: its ETag, else its modification time and size
+/// (a store without ETags). `None` when it cannot be kept on one line.
+fn version_of(meta: &object_store::ObjectMeta) -> Option<String> {
+    let v = match &meta.e_tag {
+        Some(tag) => format!("etag {tag}"),
+        None => format!(
+            "modified {} size {}",
+            meta.last_modified.to_rfc3339(),
+            meta.size
+        ),
+    };
+    (!v.contains('\n') && !v.contains('\r')).then_some(v)
+}
+
+/// A cached copy's version and bytes; `None` for a file that is not one (an older
+/// layout, a torn write).
+fn parse_cached(file: &[u8]) -> Option<(&str, &[u8])> {
+    let rest = file.strip_prefix(CACHE_MAGIC)?;
+    let end = rest.iter().position(|b| *b == b'\n')?;
+    let version = std::str::from_utf8(&rest[..end]).ok()?;
+    Some((version, &rest[end + 1..]))
 }
 
 /// Attempts of one operation, beyond object_store's own retries: it does not retry a
@@ -131,6 +163,8 @@ pub struct DataPlane {
     stores: Mutex<HashMap<String, Arc<dyn ObjectStore>>>,
     cache: Option<CacheConfig>,
     cache_lock: Mutex<()>,
+    /// URLs whose cached copy this process fetched or checked against the store.
+    current: Mutex<HashSet<String>>,
     /// S3 settings over the environment's (`aws_endpoint`, ...): tests point a plane at
     /// their own server without touching the process's environment.
     s3_options: Vec<(String, String)>,
@@ -213,6 +247,7 @@ impl DataPlane {
             stores: Mutex::new(HashMap::new()),
             cache,
             cache_lock: Mutex::new(()),
+            current: Mutex::new(HashSet::new()),
             s3_options: Vec::new(),
             traffic: Traffic::default(),
         })
@@ -281,7 +316,7 @@ impl DataPlane {
         let url = parsed.normal();
         let cached = self.cached_path(&url);
         if let Some(path) = &cached {
-            if let Ok(bytes) = std::fs::read(path) {
+            if let Some(bytes) = self.cached_copy(&parsed, &url, path) {
                 self.traffic.cache_hits.fetch_add(1, Ordering::Relaxed);
                 // The modification time is the recency the eviction orders by.
                 let _ = std::fs::File::options()
@@ -306,12 +341,14 @@ impl DataPlane {
                     }
                     Err(e) => return Err(classify(&url, e)),
                 };
-                got.bytes().await.map(Some).map_err(|e| classify(&url, e))
+                let version = version_of(&got.meta);
+                let bytes = got.bytes().await.map_err(|e| classify(&url, e))?;
+                Ok(Some((version, bytes)))
             })
         });
-        let bytes = match fetched {
+        let (version, bytes) = match fetched {
             Ok(None) => return Err(DataError::NotFound(url)),
-            Ok(Some(bytes)) => bytes,
+            Ok(Some(got)) => got,
             Err(DataError::NotFound(_)) => {
                 self.confirm_missing(&store, &parsed, &url)?;
                 return Err(DataError::NotFound(url));
@@ -322,10 +359,47 @@ impl DataPlane {
         self.traffic
             .fetched_bytes
             .fetch_add(bytes.len() as u64, Ordering::Relaxed);
-        if let Some(path) = &cached {
-            self.keep(path, &bytes);
+        if let (Some(path), Some(version)) = (&cached, version) {
+            self.keep(&url, path, &version, &bytes);
         }
         Ok(bytes.to_vec())
+    }
+
+    /// The cached copy of `url`, when it is current: fetched or checked by this process,
+    /// or of the version the store has now (one HEAD). A copy found stale is removed.
+    fn cached_copy(
+        &self,
+        parsed: &ObjectUrl,
+        url: &str,
+        path: &std::path::Path,
+    ) -> Option<Vec<u8>> {
+        let file = std::fs::read(path).ok()?;
+        let (version, bytes) = parse_cached(&file)?;
+        let mut current = self.current.lock().unwrap_or_else(|p| p.into_inner());
+        if current.contains(url) {
+            return Some(bytes.to_vec());
+        }
+        drop(current);
+        let store = self.store(parsed).ok()?;
+        let key = ObjectPath::from(parsed.key.as_str());
+        self.traffic.revalidations.fetch_add(1, Ordering::Relaxed);
+        // Any failure of the check (a missing object, a store away) leaves the read to the
+        // GET, which retries, confirms a 404 and names what went wrong.
+        let now = self
+            .again(|| {
+                self.runtime
+                    .block_on(store.head(&key))
+                    .map_err(|e| classify(url, e))
+            })
+            .ok()
+            .and_then(|meta| version_of(&meta));
+        if now.as_deref() == Some(version) {
+            current = self.current.lock().unwrap_or_else(|p| p.into_inner());
+            current.insert(url.to_string());
+            return Some(bytes.to_vec());
+        }
+        let _ = std::fs::remove_file(path);
+        None
     }
 
     /// Fetches into the cache, at once, the objects of `urls` it does not hold yet: a job
@@ -352,7 +426,8 @@ impl DataPlane {
             tasks.spawn_on(
                 async move {
                     let got = store.get(&key).await.ok()?;
-                    got.bytes().await.ok().map(|b| (path, b))
+                    let version = version_of(&got.meta)?;
+                    got.bytes().await.ok().map(|b| (normal, path, version, b))
                 },
                 self.runtime.handle(),
             );
@@ -365,13 +440,13 @@ impl DataPlane {
             }
             done
         });
-        for (path, bytes) in fetched {
+        for (url, path, version, bytes) in fetched {
             self.traffic.fetches.fetch_add(1, Ordering::Relaxed);
             self.traffic.prefetched.fetch_add(1, Ordering::Relaxed);
             self.traffic
                 .fetched_bytes
                 .fetch_add(bytes.len() as u64, Ordering::Relaxed);
-            self.keep(&path, &bytes);
+            self.keep(&url, &path, &version, &bytes);
         }
     }
 
@@ -379,7 +454,12 @@ impl DataPlane {
     pub fn exists(&self, url: &str) -> Result<bool, DataError> {
         let parsed = ObjectUrl::parse(url)?;
         let url = parsed.normal();
-        if self.cached_path(&url).is_some_and(|p| p.is_file()) {
+        let current = self
+            .current
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .contains(&url);
+        if current && self.cached_path(&url).is_some_and(|p| p.is_file()) {
             return Ok(true);
         }
         let store = self.store(&parsed)?;
@@ -435,6 +515,10 @@ impl DataPlane {
             // A stale copy must not outlive the object it copied.
             let _ = std::fs::remove_file(path);
         }
+        self.current
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(&url);
         let payload = object_store::PutPayload::from(bytes);
         self.again(|| {
             self.runtime
@@ -467,19 +551,28 @@ impl DataPlane {
     /// Puts a fetched object into the cache, then drops the least recently used files
     /// until the cache fits its bound. A cache that cannot be written is skipped: it only
     /// saves fetches.
-    fn keep(&self, path: &std::path::Path, bytes: &[u8]) {
+    fn keep(&self, url: &str, path: &std::path::Path, version: &str, bytes: &[u8]) {
         let Some(config) = &self.cache else {
             return;
         };
-        if bytes.len() as u64 > config.max_bytes {
+        let mut file = Vec::with_capacity(CACHE_MAGIC.len() + version.len() + 1 + bytes.len());
+        file.extend_from_slice(CACHE_MAGIC);
+        file.extend_from_slice(version.as_bytes());
+        file.push(b'\n');
+        file.extend_from_slice(bytes);
+        if file.len() as u64 > config.max_bytes {
             return;
         }
         let _guard = self.cache_lock.lock().unwrap_or_else(|p| p.into_inner());
         let partial = path.with_extension("partial");
-        if std::fs::write(&partial, bytes).is_err() || std::fs::rename(&partial, path).is_err() {
+        if std::fs::write(&partial, &file).is_err() || std::fs::rename(&partial, path).is_err() {
             let _ = std::fs::remove_file(&partial);
             return;
         }
+        self.current
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(url.to_string());
         let Ok(entries) = std::fs::read_dir(&config.dir) else {
             return;
         };

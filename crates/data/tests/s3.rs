@@ -108,6 +108,53 @@ fn the_cache_serves_repeated_reads_and_keeps_to_its_bound() {
     assert_eq!(data.read("s3://data/o3").unwrap(), vec![9; 10]);
 }
 
+/// The cache's folder outlives a process: a copy an earlier process left is served only
+/// when the store still has that version of the object (one HEAD), and an object
+/// overwritten since is fetched again. A copy this process fetched is trusted.
+#[test]
+fn a_copy_an_earlier_process_cached_is_checked_against_the_store() {
+    let Some(moto) = Moto::start() else { return };
+    moto.create_bucket("data");
+    moto.put("data", "changed", b"first");
+    moto.put("data", "kept", b"same");
+    moto.put("data", "older-layout", b"fresh");
+    let dir = la3d_testkit::temp_dir("object-cache-versions");
+    let cache = || {
+        Some(CacheConfig {
+            dir: dir.join("cache"),
+            max_bytes: 1 << 20,
+        })
+    };
+    let first = plane(&moto, cache());
+    assert_eq!(first.read("s3://data/changed").unwrap(), b"first");
+    assert_eq!(first.read("s3://data/kept").unwrap(), b"same");
+    // Another process overwrites it (moto lets an unsigned PUT make a key, not replace it).
+    plane(&moto, None)
+        .write("s3://data/changed", b"second".to_vec())
+        .unwrap();
+    // Within one process the copy stands: a run's objects do not change under it.
+    assert_eq!(first.read("s3://data/changed").unwrap(), b"first");
+    assert_eq!(first.traffic.revalidations.load(Ordering::Relaxed), 0);
+    // A copy in a layout without a version (an older la3d's) is never served.
+    std::fs::write(
+        first.cached_path("s3://data/older-layout").unwrap(),
+        b"stale bytes",
+    )
+    .unwrap();
+
+    let next = plane(&moto, cache());
+    assert_eq!(next.read("s3://data/changed").unwrap(), b"second");
+    assert_eq!(next.read("s3://data/kept").unwrap(), b"same");
+    assert_eq!(next.read("s3://data/older-layout").unwrap(), b"fresh");
+    assert_eq!(next.read("s3://data/kept").unwrap(), b"same");
+    assert_eq!(next.read("s3://data/changed").unwrap(), b"second");
+    let count = |c: &std::sync::atomic::AtomicU64| c.load(Ordering::Relaxed);
+    // `changed` and `kept` were checked once each; `kept` alone was current.
+    assert_eq!(count(&next.traffic.revalidations), 2);
+    assert_eq!(count(&next.traffic.fetches), 2, "changed and older-layout");
+    assert_eq!(count(&next.traffic.cache_hits), 3);
+}
+
 #[test]
 fn urls_are_split_normalised_and_kept_under_their_roots() {
     let u = ObjectUrl::parse("s3://bucket/a//b/").unwrap();
