@@ -1,12 +1,20 @@
-//! A real cluster on one machine: network namespaces as hosts. PostgreSQL and `la3d serve`
-//! run on one namespace ("hub"), three `la3d work` processes on three others, each joined to
-//! the hub by its own veth link, and the test itself talks to the hub over a fourth link.
-//! While a synthetic dataset is labelled, one worker's link is cut for longer than a lease
-//! (its job goes to another worker; its late result is refused with 409 and never applied),
-//! another worker's link is impaired (latency and loss), and everything heals: every object
-//! is exported exactly once and the export equals `la3d label`'s. Every connection to the
-//! coordinator is HTTPS with a CA of the test's own, and every client shows a certificate
-//! it signed (`--tls-client-ca`).
+//! A real cluster on one machine: network namespaces as hosts. PostgreSQL, an S3 server
+//! (s3s-fs, which checks every request's signature) and `la3d serve` run on one namespace
+//! ("hub"), three `la3d work` processes on three others, each joined to the hub by a veth
+//! link to the coordinator and one to the bucket (an object store is a service apart,
+//! reached by a path of its own), and the test itself talks to the hub over a link of its
+//! own. The dataset lives only in the bucket (its local copy is renamed away before it is
+//! submitted): the coordinator reads its COCO file there, the workers its images and
+//! artifacts, each into a cache of its own, and the scene jobs compute metric depth with an
+//! ONNX model and write it to a scene cache in the bucket, which the image's object jobs
+//! read back on whichever worker takes them. No folder is shared between the hosts' work.
+//!
+//! While the dataset is labelled, one worker's link is cut for longer than a lease (its job
+//! goes to another worker; its late result is refused with 409 and never applied), another
+//! worker's link to the coordinator is impaired (latency and loss), and everything
+//! heals: every object is exported exactly once and the export equals `la3d label`'s on the
+//! local copy. Every connection to the coordinator is HTTPS with a CA of the test's own,
+//! and every client shows a certificate it signed (`--tls-client-ca`).
 //!
 //! Nothing it asserts depends on which worker wins a race: the worker on the bad link runs
 //! alone until it has finished a job, and the cut worker is cut while it holds a job that
@@ -29,6 +37,7 @@ use std::time::{Duration, Instant};
 use la3d_api::{Client, DatasetState, SubmitDataset};
 use la3d_store::{JobKind, JobState, Reports, SqlStore};
 use la3d_testkit::process::{hold_job, jobs_in, Proc};
+use la3d_testkit::s3::{S3sFs, S3S_ACCESS_KEY, S3S_SECRET_KEY};
 use la3d_testkit::tls::TestCa;
 use la3d_testkit::{synth_into, temp_dir};
 use serde_json::Value;
@@ -36,6 +45,11 @@ use serde_json::Value;
 const ADMIN: &str = "cluster-admin-token";
 const WORKER: &str = "cluster-worker-token";
 const PORT: u16 = 8080;
+/// The hub's S3 server.
+const S3_PORT: u16 = 9000;
+const BUCKET: &str = "la3d";
+/// The models configuration the coordinator and the workers know, by this name.
+const MODELS: &str = "onnx-depth";
 const LEASE_SECONDS: u64 = 2;
 /// How long the cut worker's held job sleeps: longer than the test takes to see it running.
 const HOLD: Duration = Duration::from_secs(3);
@@ -149,6 +163,35 @@ impl Hosts {
                 "eth0",
             ])?;
             ip(&["-n", ns, "link", "set", "eth0", "up"])?;
+            // The bucket's link: 10.202.k.1 on the hub (sk), 10.202.k.2 on the worker
+            // (eth1). An object store is a service apart from the coordinator, reached
+            // by its own path: the cut and the impairment are of the worker's link to the
+            // coordinator (the bucket's own faults are tests/service.rs's).
+            let store_end = format!("s{k}");
+            ip(&[
+                "-n", &hosts.hub, "link", "add", &store_end, "type", "veth", "peer", "name",
+                "eth1", "netns", ns,
+            ])?;
+            ip(&[
+                "-n",
+                &hosts.hub,
+                "addr",
+                "add",
+                &format!("10.202.{k}.1/24"),
+                "dev",
+                &store_end,
+            ])?;
+            ip(&["-n", &hosts.hub, "link", "set", &store_end, "up"])?;
+            ip(&[
+                "-n",
+                ns,
+                "addr",
+                "add",
+                &format!("10.202.{k}.2/24"),
+                "dev",
+                "eth1",
+            ])?;
+            ip(&["-n", ns, "link", "set", "eth1", "up"])?;
         }
         Ok(hosts)
     }
@@ -359,7 +402,12 @@ fn start_worker(hosts: &Hosts, k: usize, kinds: &str, dir: &Path) -> Worker {
     .arg("--client-key")
     .arg(&ca.client_key)
     .args(["--token", WORKER, "--slots", "2", "--grace-seconds", "5"])
-    .args(["--kinds", kinds]);
+    .args(["--kinds", kinds])
+    .arg("--models")
+    .arg(format!("{MODELS}={}", dir.join("models.toml").display()))
+    .arg("--object-cache-dir")
+    .arg(dir.join(format!("object-cache-{k}")));
+    s3_env(&mut cmd, &format!("10.202.{k}.1"));
     let log = dir.join(format!("worker{k}.log"));
     let (child, line, out) = start(cmd, &log);
     let id = line.strip_prefix("worker ").unwrap_or(&line).to_string();
@@ -369,6 +417,73 @@ fn start_worker(hosts: &Hosts, k: usize, kinds: &str, dir: &Path) -> Worker {
         out,
         log,
     }
+}
+
+/// The hub's S3 server as `host` reaches it, and the keys it takes.
+fn s3_env(cmd: &mut Command, host: &str) {
+    cmd.env("AWS_ENDPOINT", format!("http://{host}:{S3_PORT}"))
+        .env("AWS_ALLOW_HTTP", "true")
+        .env("AWS_ACCESS_KEY_ID", S3S_ACCESS_KEY)
+        .env("AWS_SECRET_ACCESS_KEY", S3S_SECRET_KEY)
+        .env("AWS_REGION", "us-east-1");
+}
+
+/// The data plane of the test itself, reaching the hub's S3 server over its own link.
+fn test_plane() -> la3d_data::DataPlane {
+    la3d_data::DataPlane::new(None)
+        .unwrap()
+        .with_s3_options(vec![
+            (
+                "aws_endpoint".into(),
+                format!("http://10.201.0.2:{S3_PORT}"),
+            ),
+            ("aws_allow_http".into(), "true".into()),
+            ("aws_access_key_id".into(), S3S_ACCESS_KEY.into()),
+            ("aws_secret_access_key".into(), S3S_SECRET_KEY.into()),
+            ("aws_region".into(), "us-east-1".into()),
+        ])
+}
+
+/// Every file under `dir` put as an object under `prefix` (signed, as any S3 client puts
+/// it), on a thread of its own: the data plane blocks on a runtime of its own.
+fn upload(dir: &Path, prefix: &str) -> usize {
+    let (dir, prefix) = (dir.to_path_buf(), prefix.to_string());
+    std::thread::spawn(move || {
+        let plane = test_plane();
+        let mut count = 0;
+        let mut stack = vec![dir.clone()];
+        while let Some(folder) = stack.pop() {
+            for entry in std::fs::read_dir(&folder).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    stack.push(path);
+                    continue;
+                }
+                let key = path
+                    .strip_prefix(&dir)
+                    .unwrap()
+                    .to_string_lossy()
+                    .to_string();
+                plane
+                    .write(&format!("{prefix}/{key}"), std::fs::read(&path).unwrap())
+                    .unwrap();
+                count += 1;
+            }
+        }
+        count
+    })
+    .join()
+    .unwrap()
+}
+
+/// Whether each of `urls` is an object of the bucket.
+fn in_bucket(urls: Vec<String>) -> Vec<bool> {
+    std::thread::spawn(move || {
+        let plane = test_plane();
+        urls.iter().map(|u| plane.exists(u).unwrap()).collect()
+    })
+    .join()
+    .unwrap()
 }
 
 struct Worker {
@@ -567,12 +682,81 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         println!("SKIPPED: the multi-host cluster test cannot run here: {why}");
         return;
     }
+    // Both skip only when told to (LA3D_SKIP_S3=1, LA3D_SKIP_ONNX=1); else they are there.
+    let (Some(s3s_fs), Some(onnx)) = (S3sFs::binary(), la3d_testkit::onnx_setup()) else {
+        println!("SKIPPED: the multi-host cluster test needs s3s-fs and ONNX Runtime");
+        return;
+    };
     let hosts = Hosts::create(&tag).unwrap_or_else(|e| panic!("setting up the hosts: {e}"));
     let dir = temp_dir("netns");
     std::fs::set_permissions(&dir, std::os::unix::fs::PermissionsExt::from_mode(0o755)).unwrap();
     let data = dir.join("data");
     synth_into(&data, 30, 17, la3d_synth::Profile::Realistic);
+    // Metric depth from an ONNX model (a linear function of the pixels, in metres): the
+    // scene jobs compute it and keep it in the scene cache for the object jobs.
+    let models = dir.join("models.toml");
+    std::fs::write(
+        &models,
+        format!(
+            "onnxruntime = \"{}\"\n[metric_depth]\nbackend = \"onnx\"\nmodel = \"{}\"\n\
+             input = \"image\"\noutput = \"depth\"\noutput_kind = \"depth\"\n\
+             scale = 0.00392156862745098\nmean = [0.0, 0.0, 0.0]\nstd = [1.0, 1.0, 1.0]\n",
+            onnx.library.display(),
+            onnx.models.join("depth.onnx").display()
+        ),
+    )
+    .unwrap();
+    // What `la3d label` makes of the local copy, before that copy goes.
+    let out = dir.join("label.json");
+    let labelled = Command::new(la3d())
+        .arg("label")
+        .arg("--coco")
+        .arg(data.join("instances.json"))
+        .arg("--images")
+        .arg(data.join("images"))
+        .arg("--artifacts")
+        .arg(data.join("artifacts"))
+        .arg("--models")
+        .arg(&models)
+        .arg("--scene-cache")
+        .arg(dir.join("label-scenes"))
+        .arg("--out")
+        .arg(&out)
+        .args(["--quiet", "--workers", "2"])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(labelled.success());
+    let labelled: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+
     let _postgres = Postgres::start(&hosts.hub, &dir.join("pg"));
+    // The bucket: s3s-fs on the hub, reached by every host over its own link.
+    std::fs::create_dir_all(dir.join("s3").join(BUCKET)).unwrap();
+    let mut s3 = Hosts::on(&hosts.hub, &s3s_fs);
+    s3.args(["--host", "0.0.0.0", "--port", &S3_PORT.to_string()])
+        .args([
+            "--access-key",
+            S3S_ACCESS_KEY,
+            "--secret-key",
+            S3S_SECRET_KEY,
+        ])
+        .arg(dir.join("s3"))
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(dir.join("s3.log")).unwrap());
+    let _s3 = Proc(s3.spawn().unwrap());
+    let listening = Instant::now();
+    while std::net::TcpStream::connect(("10.201.0.2", S3_PORT)).is_err() {
+        assert!(
+            listening.elapsed() < Duration::from_secs(30),
+            "s3s-fs did not listen on the hub within 30 s"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let prefix = format!("s3://{BUCKET}/netns-30");
+    let uploaded = upload(&data, &prefix);
+    // From here on no process can read the dataset from disk.
+    let gone = dir.join("gone");
+    std::fs::rename(&data, &gone).unwrap();
     // HTTPS throughout, with client certificates: the coordinator's certificate names the
     // hub's address on every link.
     let ca = TestCa::create(
@@ -583,8 +767,14 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     let mut serve = Hosts::on(&hosts.hub, &la3d());
     serve
         .args(["serve", "--db", "postgres://la3d@127.0.0.1:5432/postgres"])
-        .args(["--listen", &format!("0.0.0.0:{PORT}"), "--data-root"])
-        .arg(&dir)
+        .args([
+            "--listen",
+            &format!("0.0.0.0:{PORT}"),
+            "--data-root",
+            &prefix,
+        ])
+        .arg("--models")
+        .arg(format!("{MODELS}={}", models.display()))
         .args(["--admin-token", ADMIN, "--worker-token", WORKER])
         .args(["--lease-seconds", &LEASE_SECONDS.to_string()])
         .args(["--retry-base-ms", "50"])
@@ -594,6 +784,7 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         .arg(&ca.server_key)
         .arg("--tls-client-ca")
         .arg(&ca.ca);
+    s3_env(&mut serve, "127.0.0.1");
     let (mut server, line, _) = start(serve, &dir.join("serve.log"));
     assert!(line.starts_with("listening on https://"), "{line}");
     let base = format!("https://10.201.0.2:{PORT}");
@@ -642,11 +833,13 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     let id = api
         .client
         .submit(&SubmitDataset {
-            artifacts: Some(data.join("artifacts").display().to_string()),
+            artifacts: Some(format!("{prefix}/artifacts")),
+            scene_cache: Some(format!("{prefix}/scenes")),
+            models: Some(MODELS.into()),
             ..SubmitDataset::new(
                 "netns-30",
-                data.join("instances.json").display().to_string(),
-                data.join("images").display().to_string(),
+                format!("{prefix}/instances.json"),
+                format!("{prefix}/images"),
             )
         })
         .await
@@ -797,7 +990,7 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
         .collect();
     accounted.sort_unstable();
     let coco: Value =
-        serde_json::from_slice(&std::fs::read(data.join("instances.json")).unwrap()).unwrap();
+        serde_json::from_slice(&std::fs::read(gone.join("instances.json")).unwrap()).unwrap();
     let all: Vec<i64> = coco["annotations"]
         .as_array()
         .unwrap()
@@ -818,26 +1011,27 @@ async fn a_cluster_of_namespaces_survives_a_partition_past_the_lease_and_a_bad_l
     let total: i64 = progress.jobs.values().flat_map(|s| s.values()).sum();
     assert_eq!(jobs.len() as i64, total);
 
-    let out = dir.join("label.json");
-    let labelled = Command::new(la3d())
-        .arg("label")
-        .arg("--coco")
-        .arg(data.join("instances.json"))
-        .arg("--images")
-        .arg(data.join("images"))
-        .arg("--artifacts")
-        .arg(data.join("artifacts"))
-        .arg("--out")
-        .arg(&out)
-        .args(["--quiet", "--workers", "2"])
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(labelled.success());
-    let labelled: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    // Each image's depth, computed by whichever worker ran its scene, is in the bucket's
+    // scene cache, where its objects' workers read it.
+    let scenes: Vec<String> = coco["images"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|i| {
+            let file = Path::new(i["file_name"].as_str().unwrap());
+            format!(
+                "{prefix}/scenes/{}/{}",
+                file.file_stem().unwrap().to_string_lossy(),
+                la3d_pipeline::jobs::SCENE_DEPTH_FILE
+            )
+        })
+        .collect();
+    let count = scenes.len();
+    assert_eq!(in_bucket(scenes), vec![true; count]);
     assert_eq!(without_timings(exported), without_timings(labelled));
     println!(
-        "exported {} boxes, each object once; stale results refused: {}, leases reaped: {}",
+        "exported {} boxes, each object once, from {uploaded} objects in the bucket and {count} \
+         scenes written there; stale results refused: {}, leases reaped: {}",
         progress.boxes,
         api.metric("la3d_stale_results_total").await,
         api.metric("la3d_lease_expiries_total").await

@@ -975,7 +975,7 @@ async fn submit_bucket(api: &Client, name: &str, prefix: &str) -> i64 {
 /// its COCO file from the bucket and `la3d work` its images and artifacts, with nothing on
 /// a shared disk, and the export equals `la3d label`'s on the same files read locally.
 /// A submission outside the bucket's root is refused; the worker's cache fetched each
-/// object once.
+/// object once; `la3d review export --out s3://...` writes the export into the bucket.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
     let Some(moto) = la3d_testkit::s3::Moto::start() else {
@@ -1078,6 +1078,39 @@ async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
         })
         .collect();
     assert_eq!(named.len(), 1, "{unlabelled:?}");
+    // The export written into the bucket by `la3d review export`, streamed up as it comes,
+    // is the coordinator's export.
+    let mut export = la3d();
+    export
+        .args(["review", "export", "--pseudo", "--coordinator", &base])
+        .args(["--dataset", &id.to_string()])
+        .args(["--out", "s3://la3d/exports/bucket-4.json"]);
+    with_env(&mut export);
+    let done = export.output().unwrap();
+    assert!(
+        done.status.success(),
+        "{}",
+        String::from_utf8_lossy(&done.stderr)
+    );
+    let mut expected = Vec::new();
+    api.export_labels_into(id, false, &mut expected)
+        .await
+        .unwrap();
+    let options: Vec<(String, String)> = moto
+        .env()
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v))
+        .collect();
+    let written = std::thread::spawn(move || {
+        la3d_data::DataPlane::new(None)
+            .unwrap()
+            .with_s3_options(options)
+            .read("s3://la3d/exports/bucket-4.json")
+            .unwrap()
+    })
+    .join()
+    .unwrap();
+    assert!(written == expected, "the bucket's export differs");
     // Each object read once from the bucket: the cache holds one file per object fetched,
     // and an image's camera file, read by its scene and each of its objects, is among them.
     let cached = std::fs::read_dir(dir.join("object-cache")).unwrap().count();
@@ -1145,6 +1178,20 @@ fn label_reads_a_dataset_in_a_bucket() {
         .unwrap();
     assert!(!refused.status.success());
     assert!(String::from_utf8_lossy(&refused.stderr).contains("must be a local path"));
+    // So is --out, which has the run's state beside it: the refusal says where to go.
+    let refused = la3d()
+        .args(["label", "--coco", "s3://la3d/val/instances.json"])
+        .args(["--images", "s3://la3d/val/images"])
+        .args(["--out", "s3://la3d/val/boxes.json"])
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(
+        said.contains("--out s3://la3d/val/boxes.json: must be a local path")
+            && said.contains("la3d review export"),
+        "{said}"
+    );
 }
 
 /// The worker reaches the bucket through a proxy that throttles (503 SlowDown) and cuts

@@ -344,3 +344,63 @@ fn kubernetes_manifests_match_the_cli_and_each_other() {
         "the gauge the scaler reads"
     );
 }
+
+/// A value under a compose tag (`!reset`, `!override`) as the value it carries.
+fn untagged(v: &Value) -> &Value {
+    match v {
+        Value::Tagged(t) => &t.value,
+        other => other,
+    }
+}
+
+/// `deploy/compose.s3.yml`, laid over the main compose file: the coordinator and the
+/// workers read every dataset from the overlay's own S3 server, mount no shared folder,
+/// and their commands parse with the environment they end up with.
+#[test]
+fn the_compose_bucket_overlay_takes_the_datasets_from_its_s3_server() {
+    let read = |path: &str| -> Value {
+        serde_yaml_ng::from_str(&std::fs::read_to_string(repo(path)).unwrap()).unwrap()
+    };
+    let (base, overlay) = (read("docker-compose.yml"), read("deploy/compose.s3.yml"));
+    let s3 = &overlay["services"]["s3"];
+    let address = strings(&s3["command"]);
+    let port = &address[address.iter().position(|a| a == "--address").unwrap() + 1];
+    let user = s3["environment"]["MINIO_ROOT_USER"].as_str().unwrap();
+    let bucket = overlay["services"]["s3-bucket"]["entrypoint"][2]
+        .as_str()
+        .unwrap()
+        .to_string();
+    for name in ["coordinator", "worker"] {
+        let over = &overlay["services"][name];
+        let mut env = compose_env(&base["services"][name]);
+        env.extend(compose_env(over));
+        let argv = strings(&over["command"]);
+        check_command(&format!("deploy/compose.s3.yml: {name}"), &argv, &env)
+            .unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(env["AWS_ENDPOINT"], format!("http://s3{port}"), "{name}");
+        assert_eq!(env["AWS_ACCESS_KEY_ID"], user, "{name}");
+        // The main file's ./data mount is replaced, not merged into.
+        assert!(
+            matches!(&over["volumes"], Value::Tagged(_)),
+            "{name}: its volumes must be tagged !reset or !override"
+        );
+        let volumes = untagged(&over["volumes"]).as_sequence().unwrap();
+        assert!(
+            volumes.iter().all(|v| v["type"].as_str() == Some("tmpfs")),
+            "{name}: {volumes:?}"
+        );
+    }
+    let serve = strings(&overlay["services"]["coordinator"]["command"]);
+    let root = &serve[serve.iter().position(|a| a == "--data-root").unwrap() + 1];
+    let made = root.strip_prefix("s3://").unwrap();
+    assert!(bucket.contains(&format!("s3/{made}")), "{bucket}");
+    // The worker's cache fits in its tmpfs.
+    let work = strings(&overlay["services"]["worker"]["command"]);
+    let mib: u64 = work[work.iter().position(|a| a == "--object-cache-mib").unwrap() + 1]
+        .parse()
+        .unwrap();
+    let tmpfs = untagged(&overlay["services"]["worker"]["volumes"])[0]["tmpfs"]["size"]
+        .as_u64()
+        .unwrap();
+    assert!(mib << 20 < tmpfs, "{mib} MiB in {tmpfs} bytes");
+}

@@ -254,6 +254,14 @@ pub fn run(args: &Args) -> Result<()> {
     let job_timeout = crate::seconds("job-timeout-seconds", args.job_timeout_seconds)?;
     crate::work::install_data_plane(args.object_cache_dir.as_deref(), args.object_cache_mib)?;
     // Before any work: an output folder that is not there would fail only at the end.
+    if la3d_pipeline::artifacts::object_url(&args.out).is_some() {
+        bail!(
+            "--out {}: must be a local path (la3d label keeps its run state beside it); to \
+             put the labels in a bucket, submit the dataset to `la3d serve` and write them \
+             with `la3d review export --out`",
+            args.out.display()
+        );
+    }
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         if !parent.is_dir() {
             bail!(

@@ -42,7 +42,8 @@ enum Command {
     Export {
         #[command(flatten)]
         target: Target,
-        /// Where to write the JSON.
+        /// Where to write the JSON: a file, or an object-store URL (`s3://bucket/key`, with
+        /// the endpoint and credentials of the environment, as `la3d work` reads).
         #[arg(long)]
         out: PathBuf,
         /// The pipeline's labels instead, untouched by the review.
@@ -117,15 +118,29 @@ pub fn run(args: &Args) -> Result<()> {
                 out,
                 pseudo,
             } => {
-                let mut file = std::io::BufWriter::new(
-                    std::fs::File::create(out)
-                        .with_context(|| format!("creating {}", out.display()))?,
-                );
-                let bytes = client(target)?
-                    .export_labels_into(target.dataset, !pseudo, &mut file)
-                    .await?;
-                std::io::Write::flush(&mut file)
-                    .with_context(|| format!("writing {}", out.display()))?;
+                let client = client(target)?;
+                let destination = out.to_string_lossy();
+                let bytes = if la3d_data::is_url(&destination) {
+                    // Streamed up in parts as it comes: memory stays flat whatever the size,
+                    // and a failed export leaves no object behind.
+                    let mut object = la3d_data::global()?.writer(&destination)?;
+                    let bytes = client
+                        .export_labels_into(target.dataset, !pseudo, &mut object)
+                        .await?;
+                    object.finish()?;
+                    bytes
+                } else {
+                    let mut file = std::io::BufWriter::new(
+                        std::fs::File::create(out)
+                            .with_context(|| format!("creating {}", out.display()))?,
+                    );
+                    let bytes = client
+                        .export_labels_into(target.dataset, !pseudo, &mut file)
+                        .await?;
+                    std::io::Write::flush(&mut file)
+                        .with_context(|| format!("writing {}", out.display()))?;
+                    bytes
+                };
                 eprintln!(
                     "{} labels of dataset {}: {bytes} bytes to {}",
                     if *pseudo { "pseudo" } else { "refined" },

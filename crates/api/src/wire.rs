@@ -15,8 +15,9 @@ pub struct SubmitDataset {
     /// Submitting the same name again returns the existing dataset. At most 200
     /// characters, no NUL.
     pub name: String,
-    /// COCO instances JSON: a path (or `file://` URI) under one of the coordinator's data
-    /// roots, readable by the workers at the same path.
+    /// COCO instances JSON: a path (or `file://` URI) or an object-store URL (`s3://`,
+    /// `gs://`, `az://`) under one of the coordinator's data roots, readable by the workers
+    /// at the same location.
     pub coco: String,
     /// The images folder.
     pub images: String,
@@ -24,7 +25,8 @@ pub struct SubmitDataset {
     #[serde(default)]
     pub artifacts: Option<String>,
     /// Where depth computed by models is kept for the object jobs (default: the artifacts
-    /// folder); a folder under a data root that every worker sees.
+    /// folder); a folder or an object-store prefix under a data root that every worker
+    /// reaches.
     #[serde(default)]
     pub scene_cache: Option<String>,
     /// The name of one of the deployment's models configurations (`la3d serve --models

@@ -511,14 +511,7 @@ impl DataPlane {
         let url = parsed.normal();
         let store = self.store(&parsed)?;
         let key = ObjectPath::from(parsed.key.as_str());
-        if let Some(path) = self.cached_path(&url) {
-            // A stale copy must not outlive the object it copied.
-            let _ = std::fs::remove_file(path);
-        }
-        self.current
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .remove(&url);
+        self.forget(&url);
         let payload = object_store::PutPayload::from(bytes);
         self.again(|| {
             self.runtime
@@ -527,6 +520,53 @@ impl DataPlane {
         })?;
         self.traffic.writes.fetch_add(1, Ordering::Relaxed);
         Ok(())
+    }
+
+    /// A streamed write of the object at `url`, in parts of [`PART_BYTES`] (see
+    /// [`ObjectWriter`]).
+    pub fn writer(&self, url: &str) -> Result<ObjectWriter, DataError> {
+        self.writer_with_parts(url, PART_BYTES)
+    }
+
+    /// [`Self::writer`] with parts of `part_bytes` (5 MiB at least, as S3 requires).
+    pub fn writer_with_parts(
+        &self,
+        url: &str,
+        part_bytes: usize,
+    ) -> Result<ObjectWriter, DataError> {
+        let parsed = ObjectUrl::parse(url)?;
+        let url = parsed.normal();
+        let store = self.store(&parsed)?;
+        let key = ObjectPath::from(parsed.key.as_str());
+        self.forget(&url);
+        let (parts, queue) = std::sync::mpsc::sync_channel(1);
+        let runtime = self.runtime.handle().clone();
+        let name = url.clone();
+        let uploader = std::thread::Builder::new()
+            .name("la3d-upload".into())
+            .spawn(move || upload_parts(&name, &store, &key, &runtime, &queue))
+            .map_err(|e| unavailable(&url, format!("starting the upload: {e}")))?;
+        let part_bytes = part_bytes.max(MIN_PART_BYTES);
+        Ok(ObjectWriter {
+            url,
+            part_bytes,
+            buffer: Vec::new(),
+            parts: Some(parts),
+            uploader: Some(uploader),
+            written: 0,
+        })
+    }
+
+    /// Drops what the cache and this process know of `url` (it is being written).
+    fn forget(&self, url: &str) {
+        if let Some(path) = self.cached_path(url) {
+            // A stale copy must not outlive the object it copied.
+            let _ = std::fs::remove_file(path);
+        }
+        self.current
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(url);
     }
 
     /// `op` until it answers other than [`DataError::Unavailable`], [`ATTEMPTS`] times at
@@ -592,6 +632,163 @@ impl DataPlane {
             if file != path && std::fs::remove_file(&file).is_ok() {
                 total = total.saturating_sub(len);
             }
+        }
+    }
+}
+
+/// The size of each part of a streamed write: S3 takes parts of 5 MiB and more (the last
+/// may be smaller) and at most 10,000 of them, so 8 MiB parts carry objects to 78 GiB.
+pub const PART_BYTES: usize = 8 << 20;
+const MIN_PART_BYTES: usize = 5 << 20;
+
+enum Upload {
+    Part(Vec<u8>),
+    Finish(Vec<u8>),
+}
+
+/// A streamed write of one object (an export of any size): each full part goes up as one
+/// part of a multipart upload while the caller writes on, so memory holds about three
+/// parts whatever the object's size; an object smaller than a part is one PUT. Nothing is
+/// visible at the URL until [`ObjectWriter::finish`]; dropped unfinished (an error on the
+/// caller's side), the upload is aborted and no object is left. The parts go up from a
+/// thread of the writer's own, so it may be written from async code.
+pub struct ObjectWriter {
+    url: String,
+    part_bytes: usize,
+    buffer: Vec<u8>,
+    parts: Option<std::sync::mpsc::SyncSender<Upload>>,
+    uploader: Option<std::thread::JoinHandle<Result<usize, DataError>>>,
+    written: u64,
+}
+
+/// What a finished [`ObjectWriter`] put.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Written {
+    pub bytes: u64,
+    /// Parts of a multipart upload; 0 for an object put whole.
+    pub parts: usize,
+}
+
+fn upload_parts(
+    url: &str,
+    store: &Arc<dyn ObjectStore>,
+    key: &ObjectPath,
+    runtime: &tokio::runtime::Handle,
+    parts: &std::sync::mpsc::Receiver<Upload>,
+) -> Result<usize, DataError> {
+    let mut upload: Option<Box<dyn object_store::MultipartUpload>> = None;
+    let mut sent = 0usize;
+    let outcome = loop {
+        let Ok(next) = parts.recv() else {
+            break Err(DataError::Refused {
+                url: url.to_string(),
+                message: "the write was abandoned before it finished; nothing was written".into(),
+            });
+        };
+        let (bytes, last) = match next {
+            Upload::Part(bytes) => (bytes, false),
+            Upload::Finish(bytes) => (bytes, true),
+        };
+        if last && upload.is_none() {
+            let payload = object_store::PutPayload::from(bytes);
+            break runtime
+                .block_on(store.put(key, payload))
+                .map(|_| 0)
+                .map_err(|e| classify(url, e));
+        }
+        let current = match &mut upload {
+            Some(u) => u,
+            None => match runtime.block_on(store.put_multipart(key)) {
+                Ok(u) => upload.insert(u),
+                Err(e) => break Err(classify(url, e)),
+            },
+        };
+        // A part is not tried again here: a second `put_part` would be another part.
+        // object_store retries each part's request itself.
+        if !bytes.is_empty() {
+            if let Err(e) =
+                runtime.block_on(current.put_part(object_store::PutPayload::from(bytes)))
+            {
+                break Err(classify(url, e));
+            }
+            sent += 1;
+        }
+        if last {
+            break runtime
+                .block_on(current.complete())
+                .map(|_| sent)
+                .map_err(|e| classify(url, e));
+        }
+    };
+    if outcome.is_err() {
+        if let Some(mut u) = upload {
+            let _ = runtime.block_on(u.abort());
+        }
+    }
+    outcome
+}
+
+impl ObjectWriter {
+    fn send(&mut self, upload: Upload) -> std::io::Result<()> {
+        let sent = self.parts.as_ref().map(|p| p.send(upload));
+        match sent {
+            Some(Ok(())) => Ok(()),
+            // The uploader stopped: its error says why.
+            _ => Err(std::io::Error::other(self.stop())),
+        }
+    }
+
+    /// Joins the uploader after the channel closed, giving its error.
+    fn stop(&mut self) -> DataError {
+        self.parts = None;
+        match self.uploader.take().map(std::thread::JoinHandle::join) {
+            Some(Ok(Err(e))) => e,
+            _ => unavailable(&self.url, "the upload stopped"),
+        }
+    }
+
+    /// Puts what is left and makes the object visible at its URL.
+    pub fn finish(mut self) -> Result<Written, DataError> {
+        let rest = std::mem::take(&mut self.buffer);
+        // A send that fails means the uploader stopped on an error, which its result gives.
+        if let Some(parts) = self.parts.take() {
+            let _ = parts.send(Upload::Finish(rest));
+        }
+        let parts = match self.uploader.take().map(std::thread::JoinHandle::join) {
+            Some(Ok(result)) => result?,
+            _ => return Err(unavailable(&self.url, "the upload's thread failed")),
+        };
+        Ok(Written {
+            bytes: self.written,
+            parts,
+        })
+    }
+}
+
+impl std::io::Write for ObjectWriter {
+    fn write(&mut self, bytes: &[u8]) -> std::io::Result<usize> {
+        self.buffer.extend_from_slice(bytes);
+        self.written = self.written.saturating_add(bytes.len() as u64);
+        while self.buffer.len() >= self.part_bytes {
+            let rest = self.buffer.split_off(self.part_bytes);
+            let part = std::mem::replace(&mut self.buffer, rest);
+            self.send(Upload::Part(part))?;
+        }
+        Ok(bytes.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl Drop for ObjectWriter {
+    fn drop(&mut self) {
+        // Closing the channel without `Finish` aborts the upload; wait for it, so no
+        // part outlives the writer.
+        self.parts = None;
+        if let Some(u) = self.uploader.take() {
+            let _ = u.join();
         }
     }
 }

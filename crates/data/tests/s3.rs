@@ -155,6 +155,60 @@ fn a_copy_an_earlier_process_cached_is_checked_against_the_store() {
     assert_eq!(count(&next.traffic.cache_hits), 3);
 }
 
+/// A streamed write (an export): 13 MiB written in 64 KiB pieces with 5 MiB parts goes up
+/// as a multipart upload of 3 parts and reads back whole, and nothing is at the URL before
+/// it finished; a small object is one PUT; a writer dropped before it finished (its caller
+/// failed) leaves no object; a bucket that is not there is named.
+#[test]
+fn a_streamed_write_goes_up_in_parts_and_an_abandoned_one_leaves_nothing() {
+    use std::io::Write;
+    let Some(moto) = Moto::start() else { return };
+    moto.create_bucket("out");
+    let data = plane(&moto, None);
+    let body: Vec<u8> = (0..13u32 << 20).map(|i| (i % 251) as u8).collect();
+    let mut big = data
+        .writer_with_parts("s3://out/big.json", 5 << 20)
+        .unwrap();
+    for chunk in body.chunks(64 << 10) {
+        big.write_all(chunk).unwrap();
+    }
+    assert!(matches!(
+        data.read("s3://out/big.json"),
+        Err(DataError::NotFound(_))
+    ));
+    assert_eq!(
+        big.finish().unwrap(),
+        la3d_data::Written {
+            bytes: body.len() as u64,
+            parts: 3
+        }
+    );
+    assert!(data.read("s3://out/big.json").unwrap() == body);
+
+    let mut small = data.writer("s3://out/small.json").unwrap();
+    small.write_all(b"{}").unwrap();
+    assert_eq!(small.finish().unwrap().parts, 0);
+    assert_eq!(data.read("s3://out/small.json").unwrap(), b"{}");
+
+    let mut dropped = data
+        .writer_with_parts("s3://out/dropped.json", 5 << 20)
+        .unwrap();
+    dropped.write_all(&body[..11 << 20]).unwrap();
+    drop(dropped);
+    assert!(matches!(
+        data.read("s3://out/dropped.json"),
+        Err(DataError::NotFound(_))
+    ));
+
+    let mut nowhere = data.writer("s3://no-such-bucket/x.json").unwrap();
+    nowhere.write_all(b"{}").unwrap();
+    let err = nowhere.finish().unwrap_err();
+    assert!(
+        matches!(&err, DataError::Refused { message, .. } if message.contains("NoSuchBucket")),
+        "{err:?}"
+    );
+}
+
 #[test]
 fn urls_are_split_normalised_and_kept_under_their_roots() {
     let u = ObjectUrl::parse("s3://bucket/a//b/").unwrap();

@@ -141,32 +141,43 @@ pub struct S3sFs {
     _root: crate::TempDir,
 }
 
+/// The keys every s3s-fs of the tests is started with.
+pub const S3S_ACCESS_KEY: &str = "la3d-test";
+pub const S3S_SECRET_KEY: &str = "la3d-test-secret";
+
 impl S3sFs {
-    /// Starts a server; `None` when `LA3D_SKIP_S3=1` and no s3s-fs is installed
-    /// (`scripts/setup-s3s`, or `LA3D_S3S_FS` naming the binary).
-    pub fn start() -> Option<Self> {
+    /// The s3s-fs binary (`scripts/setup-s3s`, or `LA3D_S3S_FS`); `None` when
+    /// `LA3D_SKIP_S3=1` and there is none.
+    pub fn binary() -> Option<std::path::PathBuf> {
         let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
         let bin = std::env::var_os("LA3D_S3S_FS").map_or_else(
             || repo.join(".cache/s3s-fs/bin/s3s-fs"),
             std::path::PathBuf::from,
         );
-        if !bin.is_file() {
-            if std::env::var("LA3D_SKIP_S3").as_deref() == Ok("1") {
-                eprintln!(
-                    "LA3D_SKIP_S3=1: skipping a test that needs {}",
-                    bin.display()
-                );
-                return None;
-            }
-            panic!(
-                "no s3s-fs at {} (scripts/setup-s3s installs it; set LA3D_S3S_FS, or \
-                 LA3D_SKIP_S3=1 to skip)",
+        if bin.is_file() {
+            return Some(bin);
+        }
+        if std::env::var("LA3D_SKIP_S3").as_deref() == Ok("1") {
+            eprintln!(
+                "LA3D_SKIP_S3=1: skipping a test that needs {}",
                 bin.display()
             );
+            return None;
         }
+        panic!(
+            "no s3s-fs at {} (scripts/setup-s3s installs it; set LA3D_S3S_FS, or \
+             LA3D_SKIP_S3=1 to skip)",
+            bin.display()
+        );
+    }
+
+    /// Starts a server; `None` when `LA3D_SKIP_S3=1` and no s3s-fs is installed
+    /// (`scripts/setup-s3s`, or `LA3D_S3S_FS` naming the binary).
+    pub fn start() -> Option<Self> {
+        let bin = Self::binary()?;
         let root = crate::temp_dir("s3s-fs");
         let port = free_port();
-        let (access_key, secret_key) = ("la3d-test".to_string(), "la3d-test-secret".to_string());
+        let (access_key, secret_key) = (S3S_ACCESS_KEY.to_string(), S3S_SECRET_KEY.to_string());
         let server = Proc(
             Command::new(&bin)
                 .args(["--host", "127.0.0.1", "--port", &port.to_string()])
