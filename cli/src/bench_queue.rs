@@ -1,7 +1,7 @@
 //! `la3d bench-queue`: the job queue's throughput. No-op jobs go straight into the store;
 //! a real `la3d serve` process serves them; concurrent HTTP workers on loopback run each
-//! job's lifecycle (claim, heartbeat, complete). Prints lifecycles per second and the
-//! coordinator's peak resident memory.
+//! job's lifecycle (claim, heartbeat, complete). Prints lifecycles per second, the
+//! coordinator's peak resident memory and, on PostgreSQL, lifecycles per WAL fsync.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
@@ -28,6 +28,10 @@ pub struct Args {
     /// Jobs per claim.
     #[arg(long, default_value_t = 4)]
     batch: usize,
+    /// The coordinator's `--write-batch` (1: every completion and heartbeat its own
+    /// transaction, as before batching).
+    #[arg(long, default_value_t = la3d_coordinator::batch::DEFAULT_BATCH)]
+    write_batch: usize,
     /// Append the result as one JSON line to this file.
     #[arg(long)]
     json: Option<std::path::PathBuf>,
@@ -75,6 +79,7 @@ pub fn run(args: &Args) -> Result<()> {
 
         let mut server = Command::new(std::env::current_exe()?)
             .args(["serve", "--db", &args.db, "--listen", "127.0.0.1:0", "--lease-seconds", "60"])
+            .args(["--write-batch", &args.write_batch.to_string()])
             .env("LA3D_LOG", "warn")
             .stdout(Stdio::piped())
             .spawn()
@@ -87,6 +92,7 @@ pub fn run(args: &Args) -> Result<()> {
             .with_context(|| format!("unexpected first line from la3d serve: {line:?}"))?
             .to_string();
         let rss_before = peak_rss_kib(server.id());
+        let syncs_before = store.wal_syncs().await?;
         let done = Arc::new(AtomicU64::new(0));
         let started = Instant::now();
         let mut tasks = Vec::new();
@@ -130,6 +136,12 @@ pub fn run(args: &Args) -> Result<()> {
             .args(["-TERM", &server.id().to_string()])
             .status();
         let _ = server.wait();
+        // The server's sessions report their WAL statistics as they end.
+        tokio::time::sleep(std::time::Duration::from_millis(500)).await;
+        let syncs = match (syncs_before, store.wal_syncs().await?) {
+            (Some(before), Some(after)) => Some(after - before),
+            _ => None,
+        };
         let completed = done.load(Ordering::Relaxed);
         let counts = store.dataset_counts(dataset, 0, 0).await?;
         let succeeded: i64 = counts
@@ -143,11 +155,24 @@ pub fn run(args: &Args) -> Result<()> {
         }
         let rate = completed as f64 / seconds;
         let backend = format!("{:?}", store.backend()).to_lowercase();
+        // Lifecycles per WAL flush: what batching completions and heartbeats buys on a
+        // durable PostgreSQL (each flush is an fsync; compare with the disk's own rate).
+        let per_sync = syncs
+            .filter(|n| *n > 0)
+            .map(|n| completed as f64 / n as f64);
+        let fsync_text = match (syncs, per_sync) {
+            (Some(n), Some(per)) => format!(
+                "  WAL fsyncs {n} ({:.0}/s), {per:.2} lifecycles per fsync (goal >= 2)",
+                n as f64 / seconds
+            ),
+            _ => String::new(),
+        };
         println!(
-            "{backend:<9} {:>8} jobs  {:>3} workers  batch {:>2}  {:>8.0} lifecycles/s  {:>6.1} s  coordinator peak RSS {:>7.1} MiB (at start {:.1} MiB)  load {:.1} s  (goal >= 2000/s)",
+            "{backend:<9} {:>8} jobs  {:>3} workers  batch {:>2}  write batch {:>3}  {:>8.0} lifecycles/s  {:>6.1} s  coordinator peak RSS {:>7.1} MiB (at start {:.1} MiB)  load {:.1} s  (goal >= 2000/s){fsync_text}",
             args.jobs,
             args.workers,
             args.batch,
+            args.write_batch,
             rate,
             seconds,
             peak.unwrap_or(0) as f64 / 1024.0,
@@ -162,8 +187,9 @@ pub fn run(args: &Args) -> Result<()> {
                 "{}",
                 serde_json::json!({
                     "backend": backend, "jobs": args.jobs, "workers": args.workers,
-                    "batch": args.batch, "lifecycles_per_s": rate, "seconds": seconds,
+                    "batch": args.batch, "write_batch": args.write_batch, "lifecycles_per_s": rate, "seconds": seconds,
                     "peak_rss_kib": peak, "start_rss_kib": rss_before,
+                    "wal_fsyncs": syncs, "lifecycles_per_fsync": per_sync,
                 })
             )?;
         }

@@ -38,6 +38,10 @@ pub struct Args {
     /// Attempts before a job is dead.
     #[arg(long, env = "LA3D_MAX_ATTEMPTS", default_value_t = 5)]
     max_attempts: i64,
+    /// At most this many job completions (and, apart, heartbeats) that arrive together
+    /// are written in one transaction; 1 writes each on its own.
+    #[arg(long, env = "LA3D_WRITE_BATCH", default_value_t = la3d_coordinator::batch::DEFAULT_BATCH)]
+    write_batch: usize,
     /// First retry delay, milliseconds (doubling up to five minutes).
     #[arg(long, env = "LA3D_RETRY_BASE_MS", default_value_t = 1000)]
     retry_base_ms: i64,
@@ -134,6 +138,7 @@ pub fn config_from(args: &Args) -> Result<Config> {
     let config = Config {
         lease_ms,
         max_attempts: args.max_attempts.max(1),
+        write_batch: args.write_batch,
         retry_base_ms: args.retry_base_ms.max(1),
         data_roots,
         admin_token: args.admin_token.clone().filter(|t| !t.is_empty()),

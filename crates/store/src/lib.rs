@@ -61,6 +61,9 @@ pub enum StoreError {
     Cancelled { dataset: i64 },
     #[error("stored {what} is not valid JSON: {message}")]
     Corrupt { what: &'static str, message: String },
+    /// The process is shutting down and takes no more writes: try again (elsewhere).
+    #[error("the coordinator is shutting down")]
+    Closing,
     /// The URL is kept redacted ([`redact_url`]).
     #[error("unsupported database URL {0:?}: expected sqlite://FILE or postgres://...")]
     BadUrl(String),
@@ -253,6 +256,21 @@ pub struct WorkerRow {
     pub last_seen_ms: i64,
 }
 
+/// One result of a batch of completions ([`Queue::complete_batch`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Completion<'a> {
+    pub job: i64,
+    pub token: &'a str,
+    pub success: &'a JobSuccess,
+}
+
+/// One heartbeat of a batch ([`Queue::heartbeat_batch`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Beat<'a> {
+    pub job: i64,
+    pub token: &'a str,
+}
+
 /// The queue: what changes jobs. Every state change is guarded by the job's state and lease
 /// token in the same statement.
 #[async_trait]
@@ -270,7 +288,12 @@ pub trait Queue: Send + Sync {
         token: &str,
         lease_ms: i64,
         now_ms: i64,
-    ) -> Result<HeartbeatReply>;
+    ) -> Result<HeartbeatReply> {
+        self.heartbeat_batch(&[Beat { job, token }], lease_ms, now_ms)
+            .await
+            .pop()
+            .unwrap_or(Err(StoreError::LeaseLost { job }))
+    }
 
     async fn complete(
         &self,
@@ -278,7 +301,33 @@ pub trait Queue: Send + Sync {
         token: &str,
         success: &JobSuccess,
         now_ms: i64,
-    ) -> Result<()>;
+    ) -> Result<()> {
+        let one = [Completion {
+            job,
+            token,
+            success,
+        }];
+        self.complete_batch(&one, now_ms)
+            .await
+            .pop()
+            .unwrap_or(Err(StoreError::LeaseLost { job }))
+    }
+
+    /// Completions that arrived together, in one transaction (one commit, one fsync),
+    /// each guarded by its own lease as [`Queue::complete`] is: the answer has one result
+    /// per completion, in order. A batch the store refuses as a whole (one completion's
+    /// text the database cannot hold) is done again one by one, so no completion fails for
+    /// another's.
+    async fn complete_batch(&self, batch: &[Completion<'_>], now_ms: i64) -> Vec<Result<()>>;
+
+    /// Heartbeats that arrived together, in one transaction, each answered as
+    /// [`Queue::heartbeat`] answers it, in order.
+    async fn heartbeat_batch(
+        &self,
+        batch: &[Beat<'_>],
+        lease_ms: i64,
+        now_ms: i64,
+    ) -> Vec<Result<HeartbeatReply>>;
 
     async fn fail(
         &self,
@@ -384,6 +433,11 @@ pub trait Reports: Send + Sync {
 
     /// Recent stage durations over every dataset, newest first.
     async fn recent_stage_ms(&self, limit: i64) -> Result<Vec<(String, f64)>>;
+
+    /// The WAL flushes to disk the database server has made since its statistics were
+    /// reset (PostgreSQL's `pg_stat_wal.wal_sync`): what a benchmark divides commits by.
+    /// `None` where the store has no such count (SQLite).
+    async fn wal_syncs(&self) -> Result<Option<i64>>;
 }
 
 /// The store as it was at one moment, for a read of many pages (the export): every page

@@ -10,8 +10,9 @@ use la3d_store::review::{
 };
 use la3d_store::testing::fresh_url;
 use la3d_store::{
-    Backend, ClaimRequest, ErrorDetail, FailOutcome, HeartbeatReply, JobKind, JobSuccess,
-    NewDataset, NewJob, Queue, Reports, RetryPolicy, SkippedObject, SqlStore, StoreError,
+    Backend, Beat, ClaimRequest, Completion, ErrorDetail, FailOutcome, HeartbeatReply, JobKind,
+    JobSuccess, NewDataset, NewJob, Queue, Reports, RetryPolicy, SkippedObject, SqlStore,
+    StoreError,
 };
 use serde_json::json;
 
@@ -1264,6 +1265,108 @@ async fn concurrent_changes_at_one_version_apply_once(store: SqlStore) {
     }
 }
 
+/// Completions and heartbeats that arrived together are written in one transaction, each
+/// under its own lease: heartbeats extended or refused one by one; completions stored with
+/// their stage times, a late one refused and counted, one sent twice (its answer lost)
+/// stored once. One the database cannot hold (PostgreSQL has no NUL in text) fails alone:
+/// the rest of its batch is written.
+async fn a_batch_answers_each_request_on_its_own_lease(store: SqlStore) {
+    store.create_dataset(&noops("batch", 4), 0).await.unwrap();
+    let k = [JobKind::Noop];
+    let jobs = store.claim(&claim("w", &k, 4, 0)).await.unwrap();
+    assert_eq!(jobs.len(), 4);
+    let beats = [
+        Beat {
+            job: jobs[0].id,
+            token: &jobs[0].lease_token,
+        },
+        Beat {
+            job: jobs[1].id,
+            token: "not-its-token",
+        },
+        Beat {
+            job: jobs[2].id,
+            token: &jobs[2].lease_token,
+        },
+    ];
+    let replies = store.heartbeat_batch(&beats, 1000, 100).await;
+    let extended = HeartbeatReply::Extended {
+        lease_expires_ms: 1100,
+    };
+    assert!(
+        matches!(&replies[0], Ok(r) if *r == extended),
+        "{replies:?}"
+    );
+    assert!(matches!(replies[1], Err(StoreError::LeaseLost { .. })));
+    assert!(
+        matches!(&replies[2], Ok(r) if *r == extended),
+        "{replies:?}"
+    );
+    assert_eq!(replies.len(), 3);
+
+    let mut timed = ok("first");
+    timed.stage_ms.insert("pose".into(), 2.5);
+    let (late, nul, fourth) = (ok("late"), ok("no\0nul"), ok("fourth"));
+    let batch = [
+        Completion {
+            job: jobs[0].id,
+            token: &jobs[0].lease_token,
+            success: &timed,
+        },
+        Completion {
+            job: jobs[1].id,
+            token: "not-its-token",
+            success: &late,
+        },
+        Completion {
+            job: jobs[0].id,
+            token: &jobs[0].lease_token,
+            success: &timed,
+        },
+        Completion {
+            job: jobs[2].id,
+            token: &jobs[2].lease_token,
+            success: &nul,
+        },
+        Completion {
+            job: jobs[3].id,
+            token: &jobs[3].lease_token,
+            success: &fourth,
+        },
+    ];
+    let results = store.complete_batch(&batch, 200).await;
+    assert_eq!(results.len(), 5);
+    assert!(results[0].is_ok(), "{results:?}");
+    assert!(matches!(results[1], Err(StoreError::LeaseLost { .. })));
+    assert!(results[2].is_ok(), "the same result again: {results:?}");
+    match store.backend() {
+        Backend::Postgres => assert!(
+            matches!(results[3], Err(StoreError::Database(_))),
+            "{results:?}"
+        ),
+        Backend::Sqlite => assert!(results[3].is_ok(), "{results:?}"),
+    }
+    assert!(results[4].is_ok(), "{results:?}");
+    let page = store.results_page(1, JobKind::Noop, 0, 10).await.unwrap();
+    let stored: Vec<_> = page
+        .iter()
+        .map(|r| (r.job_id, r.outcome.as_str()))
+        .filter(|(_, o)| !o.contains('\0'))
+        .collect();
+    assert_eq!(stored, vec![(jobs[0].id, "first"), (jobs[3].id, "fourth")]);
+    // `ok` times one stage, `object`; the first result a second one. Each result stored
+    // once has its stage times once (the NUL one too, where SQLite holds it).
+    let mut times = store.recent_stage_ms(10).await.unwrap();
+    times.sort_by(|a, b| a.0.cmp(&b.0));
+    let stored_results = page.len();
+    let mut expected = vec![("object".to_string(), 2.5); stored_results];
+    expected.push(("pose".to_string(), 2.5));
+    assert_eq!(times, expected);
+    let counters: std::collections::BTreeMap<_, _> =
+        store.counters().await.unwrap().into_iter().collect();
+    assert_eq!(counters["stale_results"], 1);
+}
+
 macro_rules! conformance {
     ($($case:ident),* $(,)?) => {
         mod sqlite {
@@ -1302,6 +1405,7 @@ macro_rules! conformance {
 
 conformance!(
     submission_is_idempotent_by_name,
+    a_batch_answers_each_request_on_its_own_lease,
     object_jobs_wait_for_their_scene_and_carry_its_result,
     concurrent_claims_never_hand_out_a_job_twice,
     heartbeats_keep_a_long_job_and_a_reaped_lease_refuses_its_late_result,

@@ -653,8 +653,14 @@ pub async fn heartbeat(
     ApiJson(body): ApiJson<HeartbeatBody>,
 ) -> Result<Json<HeartbeatAnswer>, ApiError> {
     let reply = state
-        .store
-        .heartbeat(id, &body.token, state.config.lease_ms, now_ms())
+        .batcher
+        .heartbeat(
+            &state.store,
+            id,
+            body.token,
+            state.config.lease_ms,
+            now_ms(),
+        )
         .await?;
     Ok(Json(match reply {
         HeartbeatReply::Extended { lease_expires_ms } => HeartbeatAnswer {
@@ -681,8 +687,8 @@ pub async fn complete(
     let mut success = body.success;
     success.score = success.score.filter(|s| s.is_finite());
     state
-        .store
-        .complete(id, &body.token, &success, now_ms())
+        .batcher
+        .complete(&state.store, id, body.token, success, now_ms())
         .await?;
     Ok(StatusCode::NO_CONTENT)
 }

@@ -9,6 +9,7 @@
 )]
 
 pub mod api;
+pub mod batch;
 pub mod export;
 pub mod guard;
 pub mod metrics;
@@ -75,6 +76,9 @@ pub struct Config {
     /// HTTPS: the server's certificate, key and optional client CA ([`tls::server_config`]);
     /// `None`: plain HTTP.
     pub tls: Option<Arc<rustls::ServerConfig>>,
+    /// At most this many completions (and, apart, heartbeats) a transaction
+    /// ([`batch::Batcher`]); 1 writes each on its own.
+    pub write_batch: usize,
 }
 
 /// Limits on connections, so that slow or idle clients cannot hold the server.
@@ -116,6 +120,7 @@ impl Default for Config {
             allowed_hosts: None,
             limits: ConnectionLimits::default(),
             progress_cache_ms: 1_000,
+            write_batch: batch::DEFAULT_BATCH,
             web_assets: None,
             tls: None,
         }
@@ -148,16 +153,20 @@ pub struct AppState {
     pub store: Arc<dyn Store>,
     pub config: Config,
     pub progress: progress::ProgressCache,
+    /// Completions and heartbeats written a batch a transaction.
+    pub batcher: batch::Batcher,
 }
 
 impl AppState {
     pub fn new(store: Arc<dyn Store>, config: Config) -> Self {
         let progress =
             progress::ProgressCache::new(Duration::from_millis(config.progress_cache_ms));
+        let batcher = batch::Batcher::new(config.write_batch);
         Self {
             store,
             config,
             progress,
+            batcher,
         }
     }
 }
@@ -208,6 +217,11 @@ impl From<StoreError> for ApiError {
             StoreError::ChangeRefused(refused) => {
                 Self::new(StatusCode::CONFLICT, refused.code, refused.message)
             }
+            StoreError::Closing => Self::new(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "store_unavailable",
+                e.to_string(),
+            ),
             StoreError::Database(_) => {
                 tracing::error!("store: {e}");
                 Self::new(

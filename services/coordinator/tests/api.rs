@@ -684,6 +684,97 @@ async fn metrics_report_jobs_by_state_and_counters() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Heartbeats and completions posted at once are written in batches (one transaction each)
+/// and still answered one by one under their own leases: good ones 200 / 204, those of a
+/// wrong token 409, the late ones counted stale. `/metrics` counts the requests written
+/// and the transactions they took; `write_batch: 1` writes each on its own.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn requests_posted_at_once_are_batched_and_answered_each_on_its_lease() {
+    for write_batch in [la3d_coordinator::batch::DEFAULT_BATCH, 1] {
+        let dir = temp_dir("batched");
+        synth(&dir, 4, 11);
+        let app = app_with(Config {
+            write_batch,
+            ..rooted(&dir)
+        })
+        .await;
+        post(&app, "/v1/datasets", &submission(&dir, "d"), None).await;
+        let (_, claimed) = post(
+            &app,
+            "/v1/jobs/claim",
+            &json!({"worker": "w", "kinds": ["scene"], "max": 4}),
+            None,
+        )
+        .await;
+        let jobs: Vec<(i64, String)> = claimed["jobs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|j| {
+                (
+                    j["id"].as_i64().unwrap(),
+                    j["lease_token"].as_str().unwrap().to_string(),
+                )
+            })
+            .collect();
+        assert_eq!(jobs.len(), 4);
+        let send = |path: String, body: Value| {
+            let app = &app;
+            async move { post(app, &path, &body, None).await.0 }
+        };
+        let beats = jobs.iter().flat_map(|(id, token)| {
+            [
+                send(format!("/v1/jobs/{id}/heartbeat"), json!({"token": token})),
+                send(
+                    format!("/v1/jobs/{id}/heartbeat"),
+                    json!({"token": "not-its-token"}),
+                ),
+            ]
+        });
+        let statuses = futures_util::future::join_all(beats).await;
+        assert_eq!(statuses, [200, 409].repeat(4), "heartbeats");
+        let completes = jobs.iter().flat_map(|(id, token)| {
+            let success = json!({"outcome": "ok", "result": {"image": id}});
+            [
+                send(
+                    format!("/v1/jobs/{id}/complete"),
+                    json!({"token": token, "success": success}),
+                ),
+                send(
+                    format!("/v1/jobs/{id}/complete"),
+                    json!({"token": "not-its-token", "success": success}),
+                ),
+            ]
+        });
+        let statuses = futures_util::future::join_all(completes).await;
+        assert_eq!(statuses, [204, 409].repeat(4), "completions");
+        let text = reqwest::get(app.url("/metrics"))
+            .await
+            .unwrap()
+            .text()
+            .await
+            .unwrap();
+        let metric = |name: &str| -> u64 {
+            text.lines()
+                .find_map(|l| l.strip_prefix(&format!("{name} ")))
+                .and_then(|v| v.parse().ok())
+                .unwrap_or_else(|| panic!("no {name} in\n{text}"))
+        };
+        assert_eq!(metric("la3d_completions_written_total"), 8);
+        assert_eq!(metric("la3d_heartbeats_written_total"), 8);
+        assert_eq!(metric("la3d_stale_results_total"), 4);
+        let batches = metric("la3d_completions_batches_total");
+        if write_batch == 1 {
+            assert_eq!(batches, 8);
+            assert_eq!(metric("la3d_heartbeats_batches_total"), 8);
+        } else {
+            assert!((1..=8).contains(&batches), "{batches}");
+        }
+        let (_, progress) = get(&app, "/v1/datasets/1", None).await;
+        assert_eq!(progress["jobs"]["scene"]["succeeded"], 4, "{progress}");
+    }
+}
+
 /// A raw HTTP/1.1 exchange: what was sent, and what came back before the server closed the
 /// connection or `wait` passed (the status line's code, or `None` if nothing came back).
 async fn raw_exchange(app: &TestApp, request: &[u8], wait: Duration) -> (Option<u16>, Duration) {

@@ -8,8 +8,8 @@ use sqlx::Row;
 
 use super::*;
 use crate::{
-    ClaimRequest, ClaimedJob, Created, ErrorDetail, FailOutcome, HeartbeatReply, JobKind,
-    JobSuccess, NewDataset, Queue, Result, RetryPolicy, StoreError,
+    Beat, ClaimRequest, ClaimedJob, Completion, Created, ErrorDetail, FailOutcome, HeartbeatReply,
+    JobKind, NewDataset, Queue, Result, RetryPolicy, StoreError,
 };
 
 /// Job rows are inserted this many at a time when a dataset is created.
@@ -124,6 +124,143 @@ async fn record_attempt<'e, E: sqlx::Executor<'e, Database = sqlx::Any>>(
     .execute(executor)
     .await?;
     Ok(())
+}
+
+impl SqlStore {
+    /// A batch of heartbeats in one transaction; an error of the database fails it whole.
+    async fn heartbeats_in_one(
+        &self,
+        batch: &[Beat<'_>],
+        lease_ms: i64,
+        now_ms: i64,
+    ) -> Result<Vec<Result<HeartbeatReply>>> {
+        let expires = now_ms + lease_ms;
+        let mut tx = self.begin_write().await?;
+        if self.backend == Backend::Postgres {
+            // Not waited to disk: a heartbeat a database crash loses only ends its lease
+            // sooner (the job runs again, its late result refused), while waiting would
+            // cost a WAL fsync for every batch of heartbeats.
+            sqlx::query("SET LOCAL synchronous_commit = off")
+                .execute(&mut *tx)
+                .await?;
+        }
+        let mut replies = Vec::with_capacity(batch.len());
+        for beat in batch {
+            let extended = sqlx::query(
+                "UPDATE jobs SET lease_expires_ms = $1 WHERE id = $2 AND lease_token = $3 \
+                 AND state = 'running'",
+            )
+            .bind(expires)
+            .bind(beat.job)
+            .bind(beat.token)
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+            if extended > 0 {
+                replies.push(Ok(HeartbeatReply::Extended {
+                    lease_expires_ms: expires,
+                }));
+                continue;
+            }
+            let state = sqlx::query("SELECT state FROM jobs WHERE id = $1 AND lease_token = $2")
+                .bind(beat.job)
+                .bind(beat.token)
+                .fetch_optional(&mut *tx)
+                .await?;
+            replies.push(match state {
+                Some(r) if r.try_get::<String, _>(0)? == "cancelled" => {
+                    Ok(HeartbeatReply::Cancelled)
+                }
+                _ => Err(StoreError::LeaseLost { job: beat.job }),
+            });
+        }
+        tx.commit().await?;
+        Ok(replies)
+    }
+
+    /// A batch of completions in one transaction, with the stage times of those that
+    /// succeeded; the results, and how many came after their lease. An error of the
+    /// database fails it whole.
+    async fn completions_in_one(
+        &self,
+        batch: &[Completion<'_>],
+        now_ms: i64,
+    ) -> Result<(Vec<Result<()>>, i64)> {
+        let mut tx = self.begin_write().await?;
+        let mut results = Vec::with_capacity(batch.len());
+        let mut stale = 0;
+        let mut stages: Vec<(i64, &str, f64)> = Vec::new();
+        for one in batch {
+            // One guarded statement; when a scene job succeeds, the schema's `jobs_unblock`
+            // trigger makes its object jobs runnable in the same statement. The lease
+            // token stays on the succeeded job, so that a complete retried after a lost
+            // answer is recognised as the one already stored.
+            let result = json_text(&one.success.result);
+            let row = sqlx::query(
+                "UPDATE jobs SET state = 'succeeded', result = $1, outcome = $2, \
+                 finished_ms = $3, lease_expires_ms = NULL, score = $6 WHERE id = $4 \
+                 AND lease_token = $5 AND state = 'running' RETURNING dataset_id",
+            )
+            .bind(&result)
+            .bind(&one.success.outcome)
+            .bind(now_ms)
+            .bind(one.job)
+            .bind(one.token)
+            .bind(one.success.score)
+            .fetch_optional(&mut *tx)
+            .await?;
+            if let Some(row) = row {
+                let dataset: i64 = row.try_get(0)?;
+                stages.extend(
+                    one.success
+                        .stage_ms
+                        .iter()
+                        .map(|(stage, ms)| (dataset, stage.as_str(), *ms)),
+                );
+                results.push(Ok(()));
+                continue;
+            }
+            let stored = sqlx::query(
+                "SELECT result, outcome FROM jobs WHERE id = $1 AND lease_token = $2 \
+                 AND state = 'succeeded'",
+            )
+            .bind(one.job)
+            .bind(one.token)
+            .fetch_optional(&mut *tx)
+            .await?;
+            let same = match stored {
+                Some(stored) => {
+                    stored.try_get::<Option<String>, _>(0)?.as_deref() == Some(&result)
+                        && stored.try_get::<Option<String>, _>(1)?.as_deref()
+                            == Some(one.success.outcome.as_str())
+                }
+                None => false,
+            };
+            if same {
+                results.push(Ok(()));
+            } else {
+                stale += 1;
+                results.push(Err(StoreError::LeaseLost { job: one.job }));
+            }
+        }
+        // Three parameters a row, within SQLite's 32,766 of a statement.
+        for chunk in stages.chunks(1_000) {
+            let rows: Vec<String> = (0..chunk.len())
+                .map(|i| format!("({})", placeholders(i * 3 + 1, 3)))
+                .collect();
+            let text = format!(
+                "INSERT INTO stage_times (dataset_id, stage, ms) VALUES {}",
+                rows.join(", ")
+            );
+            let mut q = sqlx::query(sqlx::AssertSqlSafe(text));
+            for (dataset, stage, ms) in chunk {
+                q = q.bind(*dataset).bind(*stage).bind(*ms);
+            }
+            q.execute(&mut *tx).await?;
+        }
+        tx.commit().await?;
+        Ok((results, stale))
+    }
 }
 
 #[async_trait]
@@ -306,101 +443,46 @@ impl Queue for SqlStore {
             .collect())
     }
 
-    async fn heartbeat(
+    async fn heartbeat_batch(
         &self,
-        job: i64,
-        token: &str,
+        batch: &[Beat<'_>],
         lease_ms: i64,
         now_ms: i64,
-    ) -> Result<HeartbeatReply> {
-        let expires = now_ms + lease_ms;
-        let extended = sqlx::query(
-            "UPDATE jobs SET lease_expires_ms = $1 WHERE id = $2 AND lease_token = $3 \
-             AND state = 'running'",
-        )
-        .bind(expires)
-        .bind(job)
-        .bind(token)
-        .execute(&self.pool)
-        .await?
-        .rows_affected();
-        if extended > 0 {
-            return Ok(HeartbeatReply::Extended {
-                lease_expires_ms: expires,
-            });
-        }
-        let state = sqlx::query("SELECT state FROM jobs WHERE id = $1 AND lease_token = $2")
-            .bind(job)
-            .bind(token)
-            .fetch_optional(&self.pool)
-            .await?;
-        match state {
-            Some(r) if r.try_get::<String, _>(0)? == "cancelled" => Ok(HeartbeatReply::Cancelled),
-            _ => Err(StoreError::LeaseLost { job }),
+    ) -> Vec<Result<HeartbeatReply>> {
+        match self.heartbeats_in_one(batch, lease_ms, now_ms).await {
+            Ok(replies) => replies,
+            Err(e) if batch.len() == 1 => vec![Err(e)],
+            Err(_) => {
+                let mut replies = Vec::with_capacity(batch.len());
+                for beat in batch {
+                    replies.extend(self.heartbeat_batch(&[*beat], lease_ms, now_ms).await);
+                }
+                replies
+            }
         }
     }
 
-    async fn complete(
-        &self,
-        job: i64,
-        token: &str,
-        success: &JobSuccess,
-        now_ms: i64,
-    ) -> Result<()> {
-        // One guarded statement; when a scene job succeeds, the schema's `jobs_unblock`
-        // trigger makes its object jobs runnable in the same statement. The lease token
-        // stays on the succeeded job, so that a complete retried after a lost answer is
-        // recognised as the one already stored.
-        let result = json_text(&success.result);
-        let row = sqlx::query(
-            "UPDATE jobs SET state = 'succeeded', result = $1, outcome = $2, finished_ms = $3, \
-             lease_expires_ms = NULL, score = $6 WHERE id = $4 \
-             AND lease_token = $5 AND state = 'running' RETURNING dataset_id",
-        )
-        .bind(&result)
-        .bind(&success.outcome)
-        .bind(now_ms)
-        .bind(job)
-        .bind(token)
-        .bind(success.score)
-        .fetch_optional(&self.pool)
-        .await?;
-        let Some(row) = row else {
-            let stored = sqlx::query(
-                "SELECT result, outcome FROM jobs WHERE id = $1 AND lease_token = $2 \
-                 AND state = 'succeeded'",
-            )
-            .bind(job)
-            .bind(token)
-            .fetch_optional(&self.pool)
-            .await?;
-            if let Some(stored) = stored {
-                let same = stored.try_get::<Option<String>, _>(0)?.as_deref() == Some(&result)
-                    && stored.try_get::<Option<String>, _>(1)?.as_deref()
-                        == Some(success.outcome.as_str());
-                if same {
-                    return Ok(());
+    async fn complete_batch(&self, batch: &[Completion<'_>], now_ms: i64) -> Vec<Result<()>> {
+        match self.completions_in_one(batch, now_ms).await {
+            Ok((results, stale)) => {
+                // Counted after the commit, as `fail` counts: the counter is not worth a
+                // batch's rollback.
+                if stale > 0 {
+                    if let Err(e) = self.bump_counter("stale_results", stale).await {
+                        tracing::warn!("counting {stale} stale results: {e}");
+                    }
                 }
+                results
             }
-            self.bump_counter("stale_results", 1).await?;
-            return Err(StoreError::LeaseLost { job });
-        };
-        let dataset: i64 = row.try_get(0)?;
-        if !success.stage_ms.is_empty() {
-            let rows: Vec<String> = (0..success.stage_ms.len())
-                .map(|i| format!("({})", placeholders(i * 3 + 1, 3)))
-                .collect();
-            let text = format!(
-                "INSERT INTO stage_times (dataset_id, stage, ms) VALUES {}",
-                rows.join(", ")
-            );
-            let mut q = sqlx::query(sqlx::AssertSqlSafe(text));
-            for (stage, ms) in &success.stage_ms {
-                q = q.bind(dataset).bind(stage.clone()).bind(*ms);
+            Err(e) if batch.len() == 1 => vec![Err(e)],
+            Err(_) => {
+                let mut results = Vec::with_capacity(batch.len());
+                for one in batch {
+                    results.extend(self.complete_batch(&[*one], now_ms).await);
+                }
+                results
             }
-            q.execute(&self.pool).await?;
         }
-        Ok(())
     }
 
     async fn fail(

@@ -290,6 +290,18 @@ impl Reports for SqlStore {
         .collect()
     }
 
+    async fn wal_syncs(&self) -> Result<Option<i64>> {
+        match self.backend {
+            Backend::Sqlite => Ok(None),
+            Backend::Postgres => {
+                let row = sqlx::query("SELECT wal_sync FROM pg_stat_wal")
+                    .fetch_one(&self.reads)
+                    .await?;
+                Ok(Some(row.try_get(0)?))
+            }
+        }
+    }
+
     async fn counters(&self) -> Result<Vec<(String, i64)>> {
         let mut out: Vec<(String, i64)> =
             sqlx::query("SELECT name, value FROM counters ORDER BY name")
