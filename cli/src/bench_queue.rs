@@ -1,7 +1,10 @@
 //! `la3d bench-queue`: the job queue's throughput. No-op jobs go straight into the store;
 //! a real `la3d serve` process serves them; concurrent HTTP workers on loopback run each
 //! job's lifecycle (claim, heartbeat, complete). Prints lifecycles per second, the
-//! coordinator's peak resident memory and, on PostgreSQL, lifecycles per WAL fsync.
+//! coordinator's peak resident memory, each call's rate and latency (p50, p99) and, on
+//! PostgreSQL, lifecycles per WAL fsync. Every job must be completed exactly once (a job
+//! handed to two leases would be completed twice, or refused to one of them, and fail the
+//! run). `--workers 1000` is the load test of a thousand workers in one process.
 
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
@@ -35,6 +38,14 @@ pub struct Args {
     /// Append the result as one JSON line to this file.
     #[arg(long)]
     json: Option<std::path::PathBuf>,
+}
+
+/// Seconds each call of a worker's lifecycles waited for its answer.
+#[derive(Default)]
+struct Latencies {
+    claim: Vec<f64>,
+    heartbeat: Vec<f64>,
+    complete: Vec<f64>,
 }
 
 /// Peak resident set size of a process, KiB (Linux).
@@ -106,13 +117,19 @@ pub fn run(args: &Args) -> Result<()> {
                     kinds: vec![JobKind::Noop],
                     max: batch,
                 };
+                let mut took = Latencies::default();
                 loop {
+                    let asked = Instant::now();
                     let claimed = client.claim(&claim).await?;
+                    took.claim.push(asked.elapsed().as_secs_f64());
                     if claimed.jobs.is_empty() {
-                        return Ok::<_, la3d_worker::ClientError>(());
+                        return Ok::<_, la3d_worker::ClientError>(took);
                     }
                     for job in claimed.jobs {
+                        let asked = Instant::now();
                         client.heartbeat(job.id, &job.lease_token).await?;
+                        took.heartbeat.push(asked.elapsed().as_secs_f64());
+                        let asked = Instant::now();
                         client
                             .complete(
                                 job.id,
@@ -122,13 +139,18 @@ pub fn run(args: &Args) -> Result<()> {
                                 },
                             )
                             .await?;
+                        took.complete.push(asked.elapsed().as_secs_f64());
                         done.fetch_add(1, Ordering::Relaxed);
                     }
                 }
             }));
         }
+        let mut took = Latencies::default();
         for t in tasks {
-            t.await??;
+            let one = t.await??;
+            took.claim.extend(one.claim);
+            took.heartbeat.extend(one.heartbeat);
+            took.complete.extend(one.complete);
         }
         let seconds = started.elapsed().as_secs_f64();
         let peak = peak_rss_kib(server.id());
@@ -179,6 +201,32 @@ pub fn run(args: &Args) -> Result<()> {
             rss_before.unwrap_or(0) as f64 / 1024.0,
             load_s,
         );
+        // Each call of the lifecycle: how many a second the coordinator answered, and how
+        // long a worker waited for the answer.
+        let mut calls = serde_json::Map::new();
+        for (name, times) in [
+            ("claim", &mut took.claim),
+            ("heartbeat", &mut took.heartbeat),
+            ("complete", &mut took.complete),
+        ] {
+            times.sort_by(f64::total_cmp);
+            let at = |q: f64| {
+                let i = ((times.len() as f64 - 1.0) * q).round() as usize;
+                times.get(i).copied().unwrap_or(0.0) * 1e3
+            };
+            println!(
+                "          {name:<9} {:>8.0} /s  p50 {:>7.2} ms  p99 {:>7.2} ms  max {:>7.2} ms",
+                times.len() as f64 / seconds,
+                at(0.5),
+                at(0.99),
+                at(1.0)
+            );
+            calls.insert(
+                name.into(),
+                serde_json::json!({"per_s": times.len() as f64 / seconds,
+                    "p50_ms": at(0.5), "p99_ms": at(0.99), "max_ms": at(1.0)}),
+            );
+        }
         if let Some(path) = &args.json {
             use std::io::Write;
             let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
@@ -189,7 +237,7 @@ pub fn run(args: &Args) -> Result<()> {
                     "backend": backend, "jobs": args.jobs, "workers": args.workers,
                     "batch": args.batch, "write_batch": args.write_batch, "lifecycles_per_s": rate, "seconds": seconds,
                     "peak_rss_kib": peak, "start_rss_kib": rss_before,
-                    "wal_fsyncs": syncs, "lifecycles_per_fsync": per_sync,
+                    "wal_fsyncs": syncs, "lifecycles_per_fsync": per_sync, "calls": calls,
                 })
             )?;
         }
