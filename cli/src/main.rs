@@ -8,6 +8,7 @@
 mod bench;
 mod bench_models;
 mod bench_queue;
+mod bench_submit;
 mod connect;
 mod demo;
 #[cfg(test)]
@@ -59,6 +60,8 @@ enum Command {
     /// Measure the job queue: no-op job lifecycles per second over HTTP, and the
     /// coordinator's peak memory.
     BenchQueue(bench_queue::Args),
+    /// Measure a COCO-train-sized submission: its time and the coordinator's memory.
+    BenchSubmit(bench_submit::Args),
     /// Measure each configured model's latency and throughput on real images, and the
     /// scene and object stages end to end.
     BenchModels(bench_models::Args),
@@ -125,6 +128,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Serve(args) => serve::run(&args),
         Command::BenchQueue(args) => bench_queue::run(&args),
+        Command::BenchSubmit(args) => bench_submit::run(&args),
         Command::BenchModels(args) => bench_models::run(&args),
         Command::Work(args) => work::run(&args),
         Command::Demo(args) => demo::run(&args),
