@@ -450,27 +450,13 @@ fn upload(dir: &Path, prefix: &str) -> usize {
     let (dir, prefix) = (dir.to_path_buf(), prefix.to_string());
     std::thread::spawn(move || {
         let plane = test_plane();
-        let mut count = 0;
-        let mut stack = vec![dir.clone()];
-        while let Some(folder) = stack.pop() {
-            for entry in std::fs::read_dir(&folder).unwrap() {
-                let path = entry.unwrap().path();
-                if path.is_dir() {
-                    stack.push(path);
-                    continue;
-                }
-                let key = path
-                    .strip_prefix(&dir)
-                    .unwrap()
-                    .to_string_lossy()
-                    .to_string();
-                plane
-                    .write(&format!("{prefix}/{key}"), std::fs::read(&path).unwrap())
-                    .unwrap();
-                count += 1;
-            }
+        let files = la3d_testkit::s3::files_under(&dir);
+        for (key, path) in &files {
+            plane
+                .write(&format!("{prefix}/{key}"), std::fs::read(path).unwrap())
+                .unwrap();
         }
-        count
+        files.len()
     })
     .join()
     .unwrap()

@@ -142,13 +142,13 @@ fn version_of(meta: &object_store::ObjectMeta) -> Option<String> {
     (!v.contains('\n') && !v.contains('\r')).then_some(v)
 }
 
-/// A cached copy's version and bytes; `None` for a file that is not one (an older
-/// layout, a torn write).
-fn parse_cached(file: &[u8]) -> Option<(&str, &[u8])> {
+/// A cached copy's version and where its bytes start; `None` for a file that is not one
+/// (an older layout, a torn write).
+fn parse_cached(file: &[u8]) -> Option<(&str, usize)> {
     let rest = file.strip_prefix(CACHE_MAGIC)?;
     let end = rest.iter().position(|b| *b == b'\n')?;
     let version = std::str::from_utf8(&rest[..end]).ok()?;
-    Some((version, &rest[end + 1..]))
+    Some((version, CACHE_MAGIC.len() + end + 1))
 }
 
 /// Attempts of one operation, beyond object_store's own retries: it does not retry a
@@ -374,10 +374,17 @@ impl DataPlane {
         path: &std::path::Path,
     ) -> Option<Vec<u8>> {
         let file = std::fs::read(path).ok()?;
-        let (version, bytes) = parse_cached(&file)?;
+        let (version, start) = parse_cached(&file)?;
+        let version = version.to_string();
+        // The file's own buffer, its header moved out: no second allocation of a depth
+        // map's megabytes on every hit.
+        let bytes = |mut file: Vec<u8>| {
+            file.drain(..start);
+            file
+        };
         let mut current = self.current.lock().unwrap_or_else(|p| p.into_inner());
         if current.contains(url) {
-            return Some(bytes.to_vec());
+            return Some(bytes(file));
         }
         drop(current);
         let store = self.store(parsed).ok()?;
@@ -393,10 +400,10 @@ impl DataPlane {
             })
             .ok()
             .and_then(|meta| version_of(&meta));
-        if now.as_deref() == Some(version) {
+        if now == Some(version) {
             current = self.current.lock().unwrap_or_else(|p| p.into_inner());
             current.insert(url.to_string());
-            return Some(bytes.to_vec());
+            return Some(bytes(file));
         }
         let _ = std::fs::remove_file(path);
         None

@@ -105,30 +105,38 @@ impl Moto {
 
     /// Every file under `dir`, as objects under `prefix` (keys with `/` separators).
     pub fn upload_dir(&self, bucket: &str, prefix: &str, dir: &Path) -> usize {
-        let mut count = 0;
-        let mut stack = vec![dir.to_path_buf()];
-        while let Some(folder) = stack.pop() {
-            for entry in std::fs::read_dir(&folder).unwrap() {
-                let path = entry.unwrap().path();
-                if path.is_dir() {
-                    stack.push(path);
-                    continue;
-                }
-                let relative = path
-                    .strip_prefix(dir)
-                    .unwrap()
-                    .to_string_lossy()
-                    .replace('\\', "/");
-                self.put(
-                    bucket,
-                    &format!("{prefix}/{relative}"),
-                    &std::fs::read(&path).unwrap(),
-                );
-                count += 1;
-            }
+        let files = files_under(dir);
+        for (key, path) in &files {
+            self.put(
+                bucket,
+                &format!("{prefix}/{key}"),
+                &std::fs::read(path).unwrap(),
+            );
         }
-        count
+        files.len()
     }
+}
+
+/// Every file under `dir` with its key: its path below `dir`, `/`-separated.
+pub fn files_under(dir: &Path) -> Vec<(String, std::path::PathBuf)> {
+    let mut files = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(folder) = stack.pop() {
+        for entry in std::fs::read_dir(&folder).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+                continue;
+            }
+            let key = path
+                .strip_prefix(dir)
+                .unwrap()
+                .to_string_lossy()
+                .replace('\\', "/");
+            files.push((key, path));
+        }
+    }
+    files
 }
 
 /// s3s-fs (crates.io), an S3 server over a folder that checks every request's signature

@@ -3,6 +3,8 @@
 //! written (River's batch completer, without its wait: a lone request is written at once,
 //! and batches grow only with the load). Each request still gets its own answer.
 
+use std::future::Future;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, OnceLock};
 
 use la3d_api::JobSuccess;
@@ -32,13 +34,24 @@ struct HeartbeatRequest {
     answer: oneshot::Sender<Result<HeartbeatReply, StoreError>>,
 }
 
-/// Sizes of the batches written, for `/metrics`.
+/// Requests written and the transactions they took, for `/metrics`.
+#[derive(Debug, Default)]
+pub struct Tally {
+    pub requests: AtomicU64,
+    pub batches: AtomicU64,
+}
+
+impl Tally {
+    fn count(&self, requests: usize) {
+        self.batches.fetch_add(1, Ordering::Relaxed);
+        self.requests.fetch_add(requests as u64, Ordering::Relaxed);
+    }
+}
+
 #[derive(Debug, Default)]
 pub struct BatchCounts {
-    pub completion_batches: std::sync::atomic::AtomicU64,
-    pub completions: std::sync::atomic::AtomicU64,
-    pub heartbeat_batches: std::sync::atomic::AtomicU64,
-    pub heartbeats: std::sync::atomic::AtomicU64,
+    pub completions: Tally,
+    pub heartbeats: Tally,
 }
 
 /// The coordinator's batchers; their tasks start with the first request (inside the
@@ -64,8 +77,38 @@ async fn gather<T>(queue: &Mutex<mpsc::Receiver<T>>, max: usize) -> Option<Vec<T
     Some(batch)
 }
 
-fn gone() -> StoreError {
-    StoreError::Closing
+/// [`WRITERS`] tasks that write what the returned queue gathers, a batch of at most `max`
+/// at a time, with `write`.
+fn start_writers<R, W, F>(max: usize, write: W) -> mpsc::Sender<R>
+where
+    R: Send + 'static,
+    W: Fn(Vec<R>) -> F + Clone + Send + 'static,
+    F: Future<Output = ()> + Send,
+{
+    let (send, receive) = mpsc::channel::<R>(QUEUE);
+    let receive = Arc::new(Mutex::new(receive));
+    for _ in 0..WRITERS {
+        let (receive, write) = (receive.clone(), write.clone());
+        tokio::spawn(async move {
+            while let Some(batch) = gather(&receive, max).await {
+                write(batch).await;
+            }
+        });
+    }
+    send
+}
+
+/// Queues the request `make` builds around its answer's sender, and waits for the answer.
+async fn ask<R, T>(
+    queue: &mpsc::Sender<R>,
+    make: impl FnOnce(oneshot::Sender<Result<T, StoreError>>) -> R,
+) -> Result<T, StoreError> {
+    let (answer, answered) = oneshot::channel();
+    queue
+        .send(make(answer))
+        .await
+        .map_err(|_| StoreError::Closing)?;
+    answered.await.map_err(|_| StoreError::Closing)?
 }
 
 impl Batcher {
@@ -81,68 +124,56 @@ impl Batcher {
 
     fn completes(&self, store: &Arc<dyn Store>) -> &mpsc::Sender<CompleteRequest> {
         self.completes.get_or_init(|| {
-            let (send, receive) = mpsc::channel::<CompleteRequest>(QUEUE);
-            let receive = Arc::new(Mutex::new(receive));
-            for _ in 0..WRITERS {
-                let (store, receive, counts) =
-                    (store.clone(), receive.clone(), self.counts.clone());
-                let max = self.max;
-                tokio::spawn(async move {
-                    while let Some(batch) = gather(&receive, max).await {
-                        // One clock for the batch: its requests are written at one moment.
-                        let now = batch.iter().map(|r| r.now_ms).max().unwrap_or_default();
-                        let items: Vec<Completion> = batch
-                            .iter()
-                            .map(|r| Completion {
-                                job: r.job,
-                                token: &r.token,
-                                success: &r.success,
-                            })
-                            .collect();
-                        let results = store.complete_batch(&items, now).await;
-                        drop(items);
-                        counts.count_completions(batch.len());
-                        for (request, result) in batch.into_iter().zip(results) {
-                            // A request whose client went away has no one to answer.
-                            let _ = request.answer.send(result);
-                        }
+            let (store, counts) = (store.clone(), self.counts.clone());
+            start_writers(self.max, move |batch: Vec<CompleteRequest>| {
+                let (store, counts) = (store.clone(), counts.clone());
+                async move {
+                    // One clock for the batch: its requests are written at one moment.
+                    let now = batch.iter().map(|r| r.now_ms).max().unwrap_or_default();
+                    let items: Vec<Completion> = batch
+                        .iter()
+                        .map(|r| Completion {
+                            job: r.job,
+                            token: &r.token,
+                            success: &r.success,
+                        })
+                        .collect();
+                    let results = store.complete_batch(&items, now).await;
+                    drop(items);
+                    counts.completions.count(batch.len());
+                    for (request, result) in batch.into_iter().zip(results) {
+                        // A request whose client went away has no one to answer.
+                        let _ = request.answer.send(result);
                     }
-                });
-            }
-            send
+                }
+            })
         })
     }
 
     fn heartbeats(&self, store: &Arc<dyn Store>) -> &mpsc::Sender<HeartbeatRequest> {
         self.heartbeats.get_or_init(|| {
-            let (send, receive) = mpsc::channel::<HeartbeatRequest>(QUEUE);
-            let receive = Arc::new(Mutex::new(receive));
-            for _ in 0..WRITERS {
-                let (store, receive, counts) =
-                    (store.clone(), receive.clone(), self.counts.clone());
-                let max = self.max;
-                tokio::spawn(async move {
-                    while let Some(batch) = gather(&receive, max).await {
-                        let now = batch.iter().map(|r| r.now_ms).max().unwrap_or_default();
-                        // Every request of the coordinator has the same lease length.
-                        let lease = batch.iter().map(|r| r.lease_ms).max().unwrap_or_default();
-                        let items: Vec<Beat> = batch
-                            .iter()
-                            .map(|r| Beat {
-                                job: r.job,
-                                token: &r.token,
-                            })
-                            .collect();
-                        let replies = store.heartbeat_batch(&items, lease, now).await;
-                        drop(items);
-                        counts.count_heartbeats(batch.len());
-                        for (request, reply) in batch.into_iter().zip(replies) {
-                            let _ = request.answer.send(reply);
-                        }
+            let (store, counts) = (store.clone(), self.counts.clone());
+            start_writers(self.max, move |batch: Vec<HeartbeatRequest>| {
+                let (store, counts) = (store.clone(), counts.clone());
+                async move {
+                    let now = batch.iter().map(|r| r.now_ms).max().unwrap_or_default();
+                    // Every request of the coordinator has the same lease length.
+                    let lease = batch.iter().map(|r| r.lease_ms).max().unwrap_or_default();
+                    let items: Vec<Beat> = batch
+                        .iter()
+                        .map(|r| Beat {
+                            job: r.job,
+                            token: &r.token,
+                        })
+                        .collect();
+                    let replies = store.heartbeat_batch(&items, lease, now).await;
+                    drop(items);
+                    counts.heartbeats.count(batch.len());
+                    for (request, reply) in batch.into_iter().zip(replies) {
+                        let _ = request.answer.send(reply);
                     }
-                });
-            }
-            send
+                }
+            })
         })
     }
 
@@ -155,19 +186,14 @@ impl Batcher {
         success: JobSuccess,
         now_ms: i64,
     ) -> Result<(), StoreError> {
-        let (answer, answered) = oneshot::channel();
-        let request = CompleteRequest {
+        ask(self.completes(store), |answer| CompleteRequest {
             job,
             token,
             success,
             now_ms,
             answer,
-        };
-        self.completes(store)
-            .send(request)
-            .await
-            .map_err(|_| gone())?;
-        answered.await.map_err(|_| gone())?
+        })
+        .await
     }
 
     /// [`la3d_store::Queue::heartbeat`], written with whatever else is beating now.
@@ -179,32 +205,13 @@ impl Batcher {
         lease_ms: i64,
         now_ms: i64,
     ) -> Result<HeartbeatReply, StoreError> {
-        let (answer, answered) = oneshot::channel();
-        let request = HeartbeatRequest {
+        ask(self.heartbeats(store), |answer| HeartbeatRequest {
             job,
             token,
             lease_ms,
             now_ms,
             answer,
-        };
-        self.heartbeats(store)
-            .send(request)
-            .await
-            .map_err(|_| gone())?;
-        answered.await.map_err(|_| gone())?
-    }
-}
-
-impl BatchCounts {
-    fn count_completions(&self, n: usize) {
-        use std::sync::atomic::Ordering::Relaxed;
-        self.completion_batches.fetch_add(1, Relaxed);
-        self.completions.fetch_add(n as u64, Relaxed);
-    }
-
-    fn count_heartbeats(&self, n: usize) {
-        use std::sync::atomic::Ordering::Relaxed;
-        self.heartbeat_batches.fetch_add(1, Relaxed);
-        self.heartbeats.fetch_add(n as u64, Relaxed);
+        })
+        .await
     }
 }

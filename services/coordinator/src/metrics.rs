@@ -108,27 +108,17 @@ pub async fn metrics(State(state): State<SharedState>) -> Result<Response, ApiEr
         "# HELP la3d_tls_handshakes_failed_total TLS handshakes this coordinator saw fail or time out (a client without the CA, a plain-HTTP client, a missing client certificate).\n# TYPE la3d_tls_handshakes_failed_total counter\nla3d_tls_handshakes_failed_total {}",
         TLS_HANDSHAKES_FAILED.load(std::sync::atomic::Ordering::Relaxed)
     );
-    let batches = &state.batcher.counts;
-    let load = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
-    for (name, what, requests, written) in [
-        (
-            "completions",
-            "Completions",
-            &batches.completions,
-            &batches.completion_batches,
-        ),
-        (
-            "heartbeats",
-            "Heartbeats",
-            &batches.heartbeats,
-            &batches.heartbeat_batches,
-        ),
+    let counts = &state.batcher.counts;
+    for (name, what, tally) in [
+        ("completions", "Completions", &counts.completions),
+        ("heartbeats", "Heartbeats", &counts.heartbeats),
     ] {
+        let load = |c: &std::sync::atomic::AtomicU64| c.load(std::sync::atomic::Ordering::Relaxed);
         let _ = writeln!(
             out,
             "# HELP la3d_{name}_written_total {what} this coordinator wrote to the store.\n# TYPE la3d_{name}_written_total counter\nla3d_{name}_written_total {}\n# HELP la3d_{name}_batches_total Transactions those were written in (a batch each).\n# TYPE la3d_{name}_batches_total counter\nla3d_{name}_batches_total {}",
-            load(requests),
-            load(written)
+            load(&tally.requests),
+            load(&tally.batches)
         );
     }
     Ok(([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response())
