@@ -78,7 +78,7 @@ pub fn run(args: &Args) -> Result<()> {
                     image_key: i as i64,
                     image_id: 0,
                     annotation_id: None,
-                    payload: serde_json::Value::Null,
+                    payload: serde_json::Value::Null.into(),
                 })
                 .collect(),
             skipped: Vec::new(),

@@ -116,6 +116,9 @@ pub fn run(args: &Args) -> Result<()> {
     let seconds = started.elapsed().as_secs_f64();
     let peak = rss_kib(pid, "VmHWM:");
     let after = rss_kib(pid, "VmRSS:");
+    // What a long-running coordinator keeps: the allocator may give memory back late.
+    std::thread::sleep(Duration::from_secs(15));
+    let settled = rss_kib(pid, "VmRSS:");
     let progress = runtime.block_on(async {
         Client::with_timeout(&base, None, Duration::from_secs(600))?
             .progress(submitted.id)
@@ -127,7 +130,7 @@ pub fn run(args: &Args) -> Result<()> {
     println!(
         "submitted {} objects ({} selected) of {} images as {jobs} jobs in {seconds:.1} s \
          ({:.0} objects/s); coordinator RSS {:.1} MiB at start, {:.1} MiB at its peak \
-         ({:.2}x the file), {:.1} MiB after",
+         ({:.2}x the file), {:.1} MiB after, {:.1} MiB 15 s later",
         progress.objects_total,
         progress.selected,
         args.images,
@@ -136,6 +139,7 @@ pub fn run(args: &Args) -> Result<()> {
         mib(peak),
         mib(peak) * 1024.0 * 1024.0 / (file_mb * 1e6),
         mib(after),
+        mib(settled),
     );
     Ok(())
 }

@@ -118,7 +118,16 @@ pub fn dispatch(args: impl IntoIterator<Item = String>) -> Result<()> {
     run(Cli::try_parse_from(args)?)
 }
 
+/// jemalloc, with a thread that returns freed pages within seconds: under glibc's malloc a
+/// coordinator kept 1.2 GB of a COCO-train submission resident after it (`la3d
+/// bench-submit`: 1,216 MiB 15 s after, 55 MiB with this).
+#[global_allocator]
+static GLOBAL: tikv_jemallocator::Jemalloc = tikv_jemallocator::Jemalloc;
+
 fn main() -> Result<()> {
+    if let Err(e) = tikv_jemalloc_ctl::background_thread::write(true) {
+        eprintln!("warning: freed memory is returned only as memory is used again: {e}");
+    }
     run(Cli::parse())
 }
 

@@ -109,6 +109,78 @@ impl RunLength {
         rle_codec::to_bbox(&self.to_hotcoco())
     }
 
+    /// Calls `f(col, first_row, end_row)` for every column piece of every set run, in
+    /// order. Selection measures masks this way: a full-image bitmap per object cost a
+    /// COCO-train submission most of its 1.25 ms per object. Runs past `height * width`
+    /// (counts not validated) are cut there.
+    pub fn for_each_set_segment(&self, mut f: impl FnMut(u32, u32, u32)) {
+        let h = u64::from(self.height);
+        let total = h * u64::from(self.width);
+        let mut pos = 0u64;
+        for (i, &c) in self.counts.iter().enumerate() {
+            let (mut start, end) = (pos, (pos + u64::from(c)).min(total));
+            pos += u64::from(c);
+            if i % 2 == 1 {
+                while start < end {
+                    let col = start / h;
+                    let seg_end = end.min((col + 1) * h);
+                    // Each value is below `height` or `width`, both u32.
+                    f(
+                        col as u32,
+                        (start - col * h) as u32,
+                        (seg_end - col * h) as u32,
+                    );
+                    start = seg_end;
+                }
+            }
+            if pos >= total {
+                break;
+            }
+        }
+    }
+
+    /// Inclusive bounds of the set pixels, without decoding the mask.
+    pub fn bounds(&self) -> Option<PixelBounds> {
+        let mut b: Option<PixelBounds> = None;
+        self.for_each_set_segment(|col, r0, r1| {
+            let last = r1 - 1;
+            b = Some(match b {
+                None => PixelBounds {
+                    min_col: col,
+                    max_col: col,
+                    min_row: r0,
+                    max_row: last,
+                },
+                Some(p) => PixelBounds {
+                    min_col: p.min_col.min(col),
+                    max_col: p.max_col.max(col),
+                    min_row: p.min_row.min(r0),
+                    max_row: p.max_row.max(last),
+                },
+            });
+        });
+        b
+    }
+
+    /// Rows spanned by the set pixels (0 for an empty mask), as [`Mask::vertical_extent`].
+    pub fn vertical_extent(&self) -> u32 {
+        self.bounds().map_or(0, |b| b.max_row - b.min_row + 1)
+    }
+
+    /// [`Mask::border_band_count`] on the runs.
+    pub fn border_band_count(&self, band: u32) -> u64 {
+        let (h, w) = (self.height, self.width);
+        let overlap =
+            |a0: u32, a1: u32, b0: u32, b1: u32| u64::from(a1.min(b1).saturating_sub(a0.max(b0)));
+        let mut n = 0u64;
+        self.for_each_set_segment(|col, r0, r1| {
+            let len = u64::from(r1 - r0);
+            n += overlap(r0, r1, 0, band) + overlap(r0, r1, h.saturating_sub(band), h);
+            n += u64::from(col < band) * len + u64::from(col >= w.saturating_sub(band)) * len;
+        });
+        n
+    }
+
     pub fn to_mask(&self) -> Mask {
         let col_major = rle_codec::decode(&self.to_hotcoco());
         let (h, w) = (self.height as usize, self.width as usize);

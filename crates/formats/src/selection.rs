@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::coco::{Annotation, Image};
-use crate::mask::{decode_segmentation, Mask, RunLength};
+use crate::mask::{decode_segmentation, Mask, PixelBounds, RunLength};
 
 /// The reference code's selection rules; every number is a setting.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -109,30 +109,30 @@ pub fn select(annotation: &Annotation, image: &Image, rules: &SelectionRules) ->
             })
         }
     };
-    let mask = rle.to_mask();
+    // Measured on the runs: the object's window is the only bitmap built.
     let needed = rules.min_vertical_fraction * f64::from(image.height);
-    let extent = mask.vertical_extent();
+    let extent = rle.vertical_extent();
     if f64::from(extent) <= needed {
         return Selection::Skipped(SkipReason::TooShort {
             vertical_extent_px: extent,
             needed_more_than_px: needed,
         });
     }
-    let area = mask.area();
+    let area = rle.area();
     if area < rules.min_area_px {
         return Selection::Skipped(SkipReason::TooSmall {
             area_px: area,
             needed_px: rules.min_area_px,
         });
     }
-    let border = mask.border_band_count(rules.border_band_px);
+    let border = rle.border_band_count(rules.border_band_px);
     if border >= rules.max_border_pixels {
         return Selection::Skipped(SkipReason::Truncated {
             border_pixels: border,
             limit: rules.max_border_pixels,
         });
     }
-    let opened_area = opened_area(&mask, rules.upscale, rules.opening_px);
+    let opened_area = opened_area_of_runs(&rle, rules.upscale, rules.opening_px);
     if opened_area < rules.min_opened_area_px {
         return Selection::Skipped(SkipReason::TooSmallAfterOpening {
             opened_area_px: opened_area,
@@ -147,25 +147,212 @@ pub fn select(annotation: &Annotation, image: &Image, rules: &SelectionRules) ->
 /// is local, and the margin keeps crop edges from acting like image borders).
 pub fn opened_area(mask: &Mask, upscale: u32, opening_px: u32) -> u64 {
     let Some(b) = mask.bounds() else { return 0 };
-    let margin = opening_px.div_ceil(upscale.max(1)) + 1;
-    let (r0, c0) = (
-        b.min_row.saturating_sub(margin),
-        b.min_col.saturating_sub(margin),
+    let window = opening_window(b, mask.height, mask.width, upscale, opening_px);
+    let (h, w) = (
+        window.max_row - window.min_row + 1,
+        window.max_col - window.min_col + 1,
     );
-    let r1 = (b.max_row + margin).min(mask.height - 1);
-    let c1 = (b.max_col + margin).min(mask.width - 1);
-    let (h, w) = (r1 - r0 + 1, c1 - c0 + 1);
     let mut bits = Vec::with_capacity(h as usize * w as usize);
-    for row in r0..=r1 {
-        for col in c0..=c1 {
+    for row in window.min_row..=window.max_row {
+        for col in window.min_col..=window.max_col {
             bits.push(mask.get(row, col));
         }
     }
-    let crop = Mask {
-        height: h,
-        width: w,
-        bits,
+    open_crop(
+        &Mask {
+            height: h,
+            width: w,
+            bits,
+        },
+        upscale,
+        opening_px,
+    )
+}
+
+/// [`opened_area`] of a run-length mask, on the runs of each column of the window: no
+/// bitmap. At x4 a bitmap of a large object's window is millions of pixels; its columns
+/// are a few runs each. Equal to [`opened_area`] (the tests compare them).
+pub fn opened_area_of_runs(rle: &RunLength, upscale: u32, opening_px: u32) -> u64 {
+    let Some(b) = rle.bounds() else { return 0 };
+    let window = opening_window(b, rle.height, rle.width, upscale, opening_px);
+    let f = upscale.max(1);
+    let k = opening_px.max(1);
+    let width = window.max_col - window.min_col + 1;
+    let height = (window.max_row - window.min_row + 1).saturating_mul(f);
+    // The window's columns at the original resolution, rows already upscaled.
+    let mut base: Vec<Vec<Run>> = vec![Vec::new(); width as usize];
+    rle.for_each_set_segment(|col, r0, r1| {
+        if col < window.min_col || col > window.max_col {
+            return;
+        }
+        let (r0, r1) = (r0.max(window.min_row), r1.min(window.max_row + 1));
+        if r0 >= r1 {
+            return;
+        }
+        let run = Run(
+            (r0 - window.min_row).saturating_mul(f),
+            (r1 - window.min_row).saturating_mul(f),
+        );
+        let column = &mut base[(col - window.min_col) as usize];
+        // Runs of one column arrive in order; a zero-length gap in the counts joins two.
+        match column.last_mut() {
+            Some(last) if last.1 == run.0 => last.1 = run.1,
+            _ => column.push(run),
+        }
+    });
+    let (before, after) = ((k - 1) / 2, k - 1 - (k - 1) / 2);
+    // The square's min and max filters are separable: along columns on the runs, then
+    // across columns. Upscaled column u is original column u / f, so neighbouring columns
+    // whose windows cover the same original ones are equal: each such group is one run
+    // list with a count.
+    let eroded: Vec<Vec<Run>> = base
+        .iter()
+        .map(|c| erode_column(c, height, before, after))
+        .collect();
+    let full_width = width as usize * f as usize;
+    let window_of = |u: usize| {
+        (
+            u.saturating_sub(before as usize),
+            (u + after as usize).min(full_width - 1),
+        )
     };
+    let f = f as usize;
+    let across_eroded = groups(full_width, |u| {
+        let (a, b) = window_of(u);
+        (a / f, b / f)
+    });
+    let dilated: Vec<(usize, Vec<Run>)> = across_eroded
+        .iter()
+        .map(|&(count, (first, last))| {
+            let runs = (first + 1..=last)
+                .fold(eroded[first].clone(), |acc, c| intersect(&acc, &eroded[c]));
+            (count, dilate_column(&runs, height, before, after))
+        })
+        .collect();
+    // The group of each upscaled column, then the groups each window covers.
+    let group_of: Vec<usize> = dilated
+        .iter()
+        .enumerate()
+        .flat_map(|(g, &(count, _))| std::iter::repeat_n(g, count))
+        .collect();
+    groups(full_width, |u| {
+        let (a, b) = window_of(u);
+        (group_of[a], group_of[b])
+    })
+    .into_iter()
+    .map(|(count, (first, last))| {
+        count as u64
+            * union_length(
+                dilated[first..=last]
+                    .iter()
+                    .flat_map(|(_, r)| r.iter().copied()),
+            )
+    })
+    .sum()
+}
+
+/// Consecutive indices `0..n` with equal keys, as (how many, key).
+fn groups(n: usize, key: impl Fn(usize) -> (usize, usize)) -> Vec<(usize, (usize, usize))> {
+    let mut out: Vec<(usize, (usize, usize))> = Vec::new();
+    for u in 0..n {
+        let k = key(u);
+        match out.last_mut() {
+            Some((count, last)) if *last == k => *count += 1,
+            _ => out.push((1, k)),
+        }
+    }
+    out
+}
+
+/// Set rows `[.0, .1)` of one column.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Run(u32, u32);
+
+/// A row survives when every row of its window inside the column is set (OpenCV's rule:
+/// beyond the edge counts as set, so a run touching an edge keeps that end).
+fn erode_column(runs: &[Run], height: u32, before: u32, after: u32) -> Vec<Run> {
+    runs.iter()
+        .filter_map(|&Run(a, b)| {
+            let start = if a == 0 { 0 } else { a.saturating_add(before) };
+            let end = if b == height {
+                height
+            } else {
+                b.saturating_sub(after)
+            };
+            (start < end).then_some(Run(start, end))
+        })
+        .collect()
+}
+
+/// A row is set when any row of its window is (beyond the edge counts as unset).
+fn dilate_column(runs: &[Run], height: u32, before: u32, after: u32) -> Vec<Run> {
+    let mut out: Vec<Run> = Vec::with_capacity(runs.len());
+    for &Run(a, b) in runs {
+        let run = Run(
+            a.saturating_sub(after),
+            b.saturating_add(before).min(height),
+        );
+        match out.last_mut() {
+            Some(last) if last.1 >= run.0 => last.1 = last.1.max(run.1),
+            _ => out.push(run),
+        }
+    }
+    out
+}
+
+fn intersect(x: &[Run], y: &[Run]) -> Vec<Run> {
+    let (mut i, mut j) = (0, 0);
+    let mut out = Vec::new();
+    while i < x.len() && j < y.len() {
+        let (start, end) = (x[i].0.max(y[j].0), x[i].1.min(y[j].1));
+        if start < end {
+            out.push(Run(start, end));
+        }
+        if x[i].1 < y[j].1 {
+            i += 1;
+        } else {
+            j += 1;
+        }
+    }
+    out
+}
+
+/// Rows covered by the union of runs.
+fn union_length(runs: impl Iterator<Item = Run>) -> u64 {
+    let mut all: Vec<Run> = runs.collect();
+    all.sort_unstable_by_key(|r| r.0);
+    let mut total = 0u64;
+    let mut current: Option<Run> = None;
+    for r in all {
+        current = match current {
+            Some(c) if r.0 <= c.1 => Some(Run(c.0, c.1.max(r.1))),
+            Some(c) => {
+                total += u64::from(c.1 - c.0);
+                Some(r)
+            }
+            None => Some(r),
+        };
+    }
+    total + current.map_or(0, |c| u64::from(c.1 - c.0))
+}
+
+fn opening_window(
+    b: PixelBounds,
+    height: u32,
+    width: u32,
+    upscale: u32,
+    opening_px: u32,
+) -> PixelBounds {
+    let margin = opening_px.div_ceil(upscale.max(1)) + 1;
+    PixelBounds {
+        min_row: b.min_row.saturating_sub(margin),
+        min_col: b.min_col.saturating_sub(margin),
+        max_row: b.max_row.saturating_add(margin).min(height - 1),
+        max_col: b.max_col.saturating_add(margin).min(width - 1),
+    }
+}
+
+fn open_crop(crop: &Mask, upscale: u32, opening_px: u32) -> u64 {
     crop.upscale_nearest(upscale.max(1))
         .open_square(opening_px.max(1))
         .area()
@@ -269,6 +456,90 @@ mod tests {
         assert_eq!(
             opened_area(&mask, 4, 7),
             mask.upscale_nearest(4).open_square(7).area()
+        );
+    }
+
+    /// The run-length measurements equal the bitmap's on seeded random masks: polygons
+    /// through pycocotools' rasteriser (touching borders, split into pieces) and raw runs
+    /// (whole columns, one-pixel runs, a mask that is all set).
+    #[test]
+    fn measures_on_runs_equal_the_bitmaps() {
+        use rand::{Rng, SeedableRng};
+        const SEED: u64 = 20261224;
+        eprintln!("seed {SEED}");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(SEED);
+        let (mut checked, mut partly_opened) = (0, 0);
+        for case in 0..400 {
+            let (h, w) = (rng.gen_range(1..60u32), rng.gen_range(1..60u32));
+            let rle = if case % 2 == 0 {
+                let polygons = (0..rng.gen_range(1..3))
+                    .map(|_| {
+                        (0..rng.gen_range(3..8))
+                            .flat_map(|_| {
+                                [
+                                    rng.gen_range(-5.0..f64::from(w) + 5.0),
+                                    rng.gen_range(-5.0..f64::from(h) + 5.0),
+                                ]
+                            })
+                            .collect()
+                    })
+                    .collect();
+                decode_segmentation(&Segmentation::Polygons(polygons), h, w).unwrap()
+            } else {
+                let total = h * w;
+                let mut counts = Vec::new();
+                let mut left = total;
+                while left > 0 {
+                    let run = match rng.gen_range(0..4) {
+                        0 => 0,
+                        1 => 1,
+                        2 => h.min(left),
+                        _ => rng.gen_range(1..=left.min(3 * h)),
+                    }
+                    .min(left);
+                    counts.push(run);
+                    left -= run;
+                }
+                if case % 10 == 1 {
+                    counts = vec![0, total];
+                }
+                RunLength {
+                    height: h,
+                    width: w,
+                    counts,
+                }
+            };
+            let mask = rle.to_mask();
+            assert_eq!(rle.bounds(), mask.bounds(), "case {case}");
+            assert_eq!(rle.vertical_extent(), mask.vertical_extent(), "case {case}");
+            assert_eq!(rle.area(), mask.area(), "case {case}");
+            for band in [0, 1, 3, 10, 70] {
+                assert_eq!(
+                    rle.border_band_count(band),
+                    mask.border_band_count(band),
+                    "case {case}, band {band}"
+                );
+            }
+            for (up, k) in [(4, 7), (1, 3), (2, 1), (3, 10), (1, 1), (4, 8)] {
+                let opened = opened_area_of_runs(&rle, up, k);
+                assert_eq!(
+                    opened,
+                    opened_area(&mask, up, k),
+                    "case {case}, x{up}, {k}x{k}"
+                );
+                // Openings that remove some but not all of the mask, or the test is idle.
+                partly_opened +=
+                    usize::from(opened > 0 && opened < mask.area() * u64::from(up * up));
+            }
+            if mask.bounds().is_some() {
+                checked += 1;
+            }
+        }
+        // Most cases have set pixels: the comparisons above are not of empty masks.
+        assert!(checked > 300, "only {checked} non-empty masks");
+        assert!(
+            partly_opened > 500,
+            "only {partly_opened} openings that changed a mask"
         );
     }
 }

@@ -107,7 +107,29 @@ pub struct NewJob {
     /// The COCO image id (0 for jobs without an image).
     pub image_id: i64,
     pub annotation_id: Option<i64>,
-    pub payload: serde_json::Value,
+    pub payload: Payload,
+}
+
+/// A job's payload as the JSON text the store keeps, serialised once when the job is made.
+/// A COCO-train submission held its 600,000 payloads as `serde_json::Value` trees, about
+/// four times their text.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Payload(String);
+
+impl Payload {
+    pub fn of<T: Serialize + ?Sized>(value: &T) -> std::result::Result<Self, serde_json::Error> {
+        serde_json::to_string(value).map(Self)
+    }
+
+    pub fn as_str(&self) -> &str {
+        &self.0
+    }
+}
+
+impl From<serde_json::Value> for Payload {
+    fn from(value: serde_json::Value) -> Self {
+        Self(value.to_string())
+    }
 }
 
 #[derive(Debug, Clone, PartialEq)]

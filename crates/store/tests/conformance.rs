@@ -31,7 +31,7 @@ fn dataset(name: &str, images: i64, per_image: i64) -> NewDataset {
             image_key: image,
             image_id: image + 1000,
             annotation_id: None,
-            payload: json!({"image": image}),
+            payload: json!({"image": image}).into(),
         });
         for k in 0..per_image {
             jobs.push(NewJob {
@@ -39,7 +39,7 @@ fn dataset(name: &str, images: i64, per_image: i64) -> NewDataset {
                 image_key: image,
                 image_id: image + 1000,
                 annotation_id: Some(image * 100 + k),
-                payload: json!({"image": image, "annotation": image * 100 + k}),
+                payload: json!({"image": image, "annotation": image * 100 + k}).into(),
             });
         }
     }
@@ -71,7 +71,7 @@ fn noops(name: &str, n: i64) -> NewDataset {
                 image_key: i,
                 image_id: 0,
                 annotation_id: None,
-                payload: json!(null),
+                payload: json!(null).into(),
             })
             .collect(),
         skipped: Vec::new(),

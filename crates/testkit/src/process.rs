@@ -54,7 +54,7 @@ pub async fn hold_job(store: &SqlStore, name: &str, hold: Duration) -> i64 {
             image_key: 0,
             image_id: 0,
             annotation_id: None,
-            payload: serde_json::json!({ "sleep_ms": millis }),
+            payload: serde_json::json!({ "sleep_ms": millis }).into(),
         }],
         skipped: Vec::new(),
         max_attempts: 5,

@@ -8,7 +8,7 @@ use la3d_formats::coco::{parse_instances, DatasetIndex};
 use la3d_formats::selection::{select, Selection, SelectionRules};
 use la3d_pipeline::jobs::{DatasetSpec, ObjectPayload, ScenePayload};
 use la3d_pipeline::PipelineConfig;
-use la3d_store::{JobKind, NewDataset, NewJob, SkippedObject};
+use la3d_store::{JobKind, NewDataset, NewJob, Payload, SkippedObject};
 
 use crate::{ApiError, Config};
 use la3d_api::SubmitDataset;
@@ -144,6 +144,8 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
             e.to_string(),
         )
     })?;
+    // The parsed file is all that is needed from here on (the text of COCO train is 443 MB).
+    drop(bytes);
     if coco.annotations.is_empty() {
         return Err(ApiError::new(
             axum::http::StatusCode::BAD_REQUEST,
@@ -175,7 +177,7 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
             image_key: key,
             image_id: image.id as i64,
             annotation_id: None,
-            payload: serde_json::to_value(ScenePayload {
+            payload: Payload::of(&ScenePayload {
                 position,
                 image: image.clone(),
             })
@@ -219,7 +221,7 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
                     image_key: key,
                     image_id: image.id as i64,
                     annotation_id: Some(a.id as i64),
-                    payload: serde_json::to_value(ObjectPayload {
+                    payload: Payload::of(&ObjectPayload {
                         position,
                         image: image.clone(),
                         annotation: a.clone(),

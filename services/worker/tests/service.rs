@@ -119,7 +119,7 @@ async fn noop_dataset_named(app: &TestApp, name: &str, jobs: &[Value], attempts:
                 image_key: i as i64,
                 image_id: 0,
                 annotation_id: None,
-                payload: payload.clone(),
+                payload: payload.clone().into(),
             })
             .collect(),
         skipped: Vec::new(),

@@ -311,7 +311,7 @@ impl Queue for SqlStore {
                     .bind(job.image_key)
                     .bind(job.image_id)
                     .bind(job.annotation_id)
-                    .bind(json_text(&job.payload))
+                    .bind(job.payload.as_str())
                     .bind(state)
                     .bind(new.max_attempts)
                     .bind(now_ms);
