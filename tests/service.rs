@@ -1194,6 +1194,68 @@ fn label_reads_a_dataset_in_a_bucket() {
     );
 }
 
+/// A bucket behind a CA of the deployment's own (`LA3D_OBJECT_STORE_CA`): `la3d label`
+/// reads it over HTTPS, and without the CA it stops before any job, naming the certificate.
+#[test]
+fn label_trusts_the_object_store_ca_the_deployment_names() {
+    use la3d_testkit::s3::Moto;
+    use la3d_testkit::tls::{TestCa, TlsFront};
+    let Some(moto) = Moto::start() else {
+        return;
+    };
+    let dir = temp_dir("label-bucket-ca");
+    let data = dir.join("data");
+    synth(&data, 2, 44);
+    moto.create_bucket("la3d");
+    moto.upload_dir("la3d", "val", &data);
+    let ca = TestCa::create(&dir.join("ca"), &["localhost"]);
+    let front = TlsFront::start(moto.port, &ca);
+    let label = |ca_file: Option<&std::path::Path>, out: &std::path::Path| {
+        let mut label = la3d();
+        label
+            .args(["label", "--coco", "s3://la3d/val/instances.json"])
+            .args(["--images", "s3://la3d/val/images"])
+            .args(["--artifacts", "s3://la3d/val/artifacts"])
+            .arg("--out")
+            .arg(out)
+            .args(["--quiet", "--workers", "1"])
+            .env_remove("AWS_CA_BUNDLE")
+            .env_remove("LA3D_OBJECT_STORE_CA");
+        for (k, v) in moto.env() {
+            label.env(k, v);
+        }
+        label
+            .env("AWS_ENDPOINT", format!("https://localhost:{}", front.port))
+            .env("AWS_ALLOW_HTTP", "false");
+        if let Some(file) = ca_file {
+            label.env("LA3D_OBJECT_STORE_CA", file);
+        }
+        label.output().unwrap()
+    };
+    let out = dir.join("over-tls.json");
+    let run = label(Some(&ca.ca), &out);
+    assert!(
+        run.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let local = label_into(&data, &dir.join("local.json"));
+    let over_tls: Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
+    assert_eq!(without_timings(over_tls), without_timings(local));
+    let refused = label(None, &dir.join("refused.json"));
+    let said = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(said.contains("invalid peer certificate"), "{said}");
+    let refused = label(Some(&dir.join("no-such-ca.pem")), &dir.join("refused.json"));
+    let said = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success());
+    assert!(
+        said.contains("LA3D_OBJECT_STORE_CA") && said.contains("no-such-ca.pem"),
+        "{said}"
+    );
+}
+
 /// The worker reaches the bucket through a proxy that throttles (503 SlowDown) and cuts
 /// answers halfway, and then answers `NoSuchBucket` to everything, as if the bucket were
 /// deleted mid-run. Throttled and cut requests are retried; once the bucket is "gone" the

@@ -168,7 +168,54 @@ pub struct DataPlane {
     /// S3 settings over the environment's (`aws_endpoint`, ...): tests point a plane at
     /// their own server without touching the process's environment.
     s3_options: Vec<(String, String)>,
+    /// Certificate authorities trusted beside the system's: every store's
+    /// (`LA3D_OBJECT_STORE_CA`), and S3's own (`AWS_CA_BUNDLE`, the AWS tools' variable).
+    roots: Vec<object_store::Certificate>,
+    s3_roots: Vec<object_store::Certificate>,
     pub traffic: Traffic,
+}
+
+/// The certificates of a PEM file a variable names; `None` when it is unset.
+fn roots_from_env(variable: &str) -> Result<Vec<object_store::Certificate>, DataError> {
+    match std::env::var_os(variable) {
+        Some(path) if !path.is_empty() => {
+            read_roots(std::path::Path::new(&path)).map_err(|message| DataError::Refused {
+                url: std::path::Path::new(&path).display().to_string(),
+                message: format!("{variable}: {message}"),
+            })
+        }
+        _ => Ok(Vec::new()),
+    }
+}
+
+/// The certificates of a PEM bundle (one or more `CERTIFICATE` blocks).
+fn read_roots(path: &std::path::Path) -> Result<Vec<object_store::Certificate>, String> {
+    let pem = std::fs::read(path).map_err(|e| format!("reading the certificates: {e}"))?;
+    let roots = object_store::Certificate::from_pem_bundle(&pem)
+        .map_err(|e| format!("not a PEM bundle of certificates: {e}"))?;
+    if roots.is_empty() {
+        return Err("holds no PEM certificate".into());
+    }
+    Ok(roots)
+}
+
+/// The HTTP client's own settings among a store's (`aws_allow_http`, timeouts, proxies:
+/// the builder's `from_env` took them, and replacing its client options would drop them),
+/// with `roots` trusted too.
+fn client_options<'a>(
+    prefix: &str,
+    extra: &[(String, String)],
+    client_key: impl Fn(&str) -> Option<object_store::ClientConfigKey>,
+    roots: impl Iterator<Item = &'a object_store::Certificate>,
+) -> object_store::ClientOptions {
+    let from_env = std::env::vars().filter(|(k, _)| k.starts_with(prefix));
+    let mut options = object_store::ClientOptions::new();
+    for (key, value) in from_env.chain(extra.iter().cloned()) {
+        if let Some(key) = client_key(&key.to_ascii_lowercase()) {
+            options = options.with_config(key, value);
+        }
+    }
+    roots.fold(options, |o, c| o.with_root_certificate(c.clone()))
 }
 
 fn unavailable(url: &str, e: impl std::fmt::Display) -> DataError {
@@ -200,7 +247,17 @@ fn classify(url: &str, e: object_store::Error) -> DataError {
             message: e.to_string(),
         },
         other => {
-            let text = other.to_string();
+            // The causes too: object_store's own text ends at "error sending request" and
+            // leaves out why (a certificate no trusted authority signed, say).
+            let mut text = other.to_string();
+            let mut cause = std::error::Error::source(&other);
+            while let Some(c) = cause {
+                let more = c.to_string();
+                if !text.contains(&more) {
+                    text = format!("{text}: {more}");
+                }
+                cause = c.source();
+            }
             // S3 names a missing bucket and a refused key in its answer's body; neither
             // comes right by waiting.
             let permanent = [
@@ -208,6 +265,8 @@ fn classify(url: &str, e: object_store::Error) -> DataError {
                 "InvalidAccessKeyId",
                 "SignatureDoesNotMatch",
                 "AccessDenied",
+                // A server certificate no trusted authority signed (rustls' words).
+                "invalid peer certificate",
             ]
             .iter()
             .any(|code| text.contains(code));
@@ -249,8 +308,21 @@ impl DataPlane {
             cache_lock: Mutex::new(()),
             current: Mutex::new(HashSet::new()),
             s3_options: Vec::new(),
+            roots: roots_from_env("LA3D_OBJECT_STORE_CA")?,
+            s3_roots: roots_from_env("AWS_CA_BUNDLE")?,
             traffic: Traffic::default(),
         })
+    }
+
+    /// Trusts the certificate authorities of a PEM bundle for every store, beside the
+    /// system's and `LA3D_OBJECT_STORE_CA`'s (an S3 endpoint with a company CA).
+    pub fn with_root_certificates(mut self, pem_file: &std::path::Path) -> Result<Self, DataError> {
+        let roots = read_roots(pem_file).map_err(|message| DataError::Refused {
+            url: pem_file.display().to_string(),
+            message,
+        })?;
+        self.roots.extend(roots);
+        Ok(self)
     }
 
     /// S3 settings applied over the environment's, by `object_store`'s names for them
@@ -271,26 +343,57 @@ impl DataPlane {
         };
         let store: Arc<dyn ObjectStore> = match &url.store[..5] {
             "s3://" => {
+                use object_store::aws::AmazonS3ConfigKey as Key;
                 let mut builder = object_store::aws::AmazonS3Builder::from_env();
                 for (key, value) in &self.s3_options {
-                    let key: object_store::aws::AmazonS3ConfigKey =
-                        key.to_ascii_lowercase().parse().map_err(refused)?;
+                    let key: Key = key.to_ascii_lowercase().parse().map_err(refused)?;
                     builder = builder.with_config(key, value);
+                }
+                if !self.roots.is_empty() || !self.s3_roots.is_empty() {
+                    builder = builder.with_client_options(client_options(
+                        "AWS_",
+                        &self.s3_options,
+                        |k| match k.parse() {
+                            Ok(Key::Client(c)) => Some(c),
+                            _ => None,
+                        },
+                        self.roots.iter().chain(&self.s3_roots),
+                    ));
                 }
                 Arc::new(builder.with_url(&url.store).build().map_err(refused)?)
             }
-            "gs://" => Arc::new(
-                object_store::gcp::GoogleCloudStorageBuilder::from_env()
-                    .with_url(&url.store)
-                    .build()
-                    .map_err(refused)?,
-            ),
-            _ => Arc::new(
-                object_store::azure::MicrosoftAzureBuilder::from_env()
-                    .with_url(&url.store)
-                    .build()
-                    .map_err(refused)?,
-            ),
+            "gs://" => {
+                use object_store::gcp::GoogleConfigKey as Key;
+                let mut builder = object_store::gcp::GoogleCloudStorageBuilder::from_env();
+                if !self.roots.is_empty() {
+                    builder = builder.with_client_options(client_options(
+                        "GOOGLE_",
+                        &[],
+                        |k| match k.parse() {
+                            Ok(Key::Client(c)) => Some(c),
+                            _ => None,
+                        },
+                        self.roots.iter(),
+                    ));
+                }
+                Arc::new(builder.with_url(&url.store).build().map_err(refused)?)
+            }
+            _ => {
+                use object_store::azure::AzureConfigKey as Key;
+                let mut builder = object_store::azure::MicrosoftAzureBuilder::from_env();
+                if !self.roots.is_empty() {
+                    builder = builder.with_client_options(client_options(
+                        "AZURE_",
+                        &[],
+                        |k| match k.parse() {
+                            Ok(Key::Client(c)) => Some(c),
+                            _ => None,
+                        },
+                        self.roots.iter(),
+                    ));
+                }
+                Arc::new(builder.with_url(&url.store).build().map_err(refused)?)
+            }
         };
         stores.insert(url.store.clone(), store.clone());
         Ok(store)

@@ -354,3 +354,75 @@ fn a_wrong_credential_is_refused_at_once_and_named() {
         assert!(matches!(err, DataError::Refused { .. }), "{err}");
     }
 }
+
+/// An S3 endpoint behind a CA of its own (a company's MinIO): trusted once the CA is given,
+/// refused for good without it or with another CA, and a CA file that is not
+/// one is named.
+#[test]
+fn an_endpoint_with_a_ca_of_its_own_is_trusted_only_with_that_ca() {
+    use la3d_testkit::s3::S3sFs;
+    use la3d_testkit::tls::{TestCa, TlsFront};
+    let Some(server) = S3sFs::start() else { return };
+    server.create_bucket("private");
+    let dir = la3d_testkit::temp_dir("s3-ca");
+    let ca = TestCa::create(&dir, &["localhost", "127.0.0.1"]);
+    let front = TlsFront::start(server.port, &ca);
+    let options: Vec<(String, String)> = server
+        .options(&server.access_key, &server.secret_key)
+        .into_iter()
+        .map(|(k, v)| match k.as_str() {
+            "aws_endpoint" => (k, format!("https://localhost:{}", front.port)),
+            "aws_allow_http" => (k, "false".into()),
+            _ => (k, v),
+        })
+        .collect();
+    let trusted = DataPlane::new(None)
+        .unwrap()
+        .with_s3_options(options.clone())
+        .with_root_certificates(&ca.ca)
+        .unwrap();
+    trusted
+        .write("s3://private/val/a.json", b"{\"over\": \"tls\"}".to_vec())
+        .unwrap();
+    assert_eq!(
+        trusted.read("s3://private/val/a.json").unwrap(),
+        b"{\"over\": \"tls\"}"
+    );
+    let untrusted = [
+        DataPlane::new(None)
+            .unwrap()
+            .with_s3_options(options.clone()),
+        DataPlane::new(None)
+            .unwrap()
+            .with_s3_options(options.clone())
+            .with_root_certificates(&ca.other_ca)
+            .unwrap(),
+    ];
+    for plane in untrusted {
+        let started = std::time::Instant::now();
+        let err = plane.read("s3://private/val/a.json").unwrap_err();
+        assert!(
+            matches!(&err, DataError::Refused { message, .. } if message.contains("certificate")),
+            "{err}"
+        );
+        assert!(!err.is_transient(), "{err}");
+        // Refused for good: la3d does not try it again (object_store's own retries of a
+        // failed connection are its retry policy's, a few seconds).
+        assert_eq!(plane.traffic.retries.load(Ordering::SeqCst), 0);
+        eprintln!("refused in {:?}: {err}", started.elapsed());
+    }
+    let not_pem = dir.join("not-a-ca.pem");
+    std::fs::write(&not_pem, b"hello").unwrap();
+    let err = DataPlane::new(None)
+        .unwrap()
+        .with_root_certificates(&not_pem)
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("not-a-ca.pem"), "{err}");
+    let err = DataPlane::new(None)
+        .unwrap()
+        .with_root_certificates(&dir.join("missing.pem"))
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("missing.pem"), "{err}");
+}

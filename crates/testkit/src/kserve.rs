@@ -102,21 +102,8 @@ pub fn spawn_kserve_tls(
     cert: &std::path::Path,
     key: &std::path::Path,
 ) -> KserveServer {
-    use rustls::pki_types::pem::PemObject;
-    let chain = rustls::pki_types::CertificateDer::pem_file_iter(cert)
-        .unwrap()
-        .collect::<Result<Vec<_>, _>>()
-        .unwrap();
-    let key = rustls::pki_types::PrivateKeyDer::from_pem_file(key).unwrap();
-    #[allow(deprecated)]
-    let provider = Arc::new(rustls::crypto::ring::default_provider());
-    let config = rustls::ServerConfig::builder_with_provider(provider)
-        .with_safe_default_protocol_versions()
-        .unwrap()
-        .with_no_client_auth()
-        .with_single_cert(chain, key)
-        .unwrap();
-    spawn_kserve_with(handler, Some(Arc::new(config)))
+    let config = crate::tls::server_config(cert, key);
+    spawn_kserve_with(handler, Some(config))
 }
 
 fn spawn_kserve_with(

@@ -82,3 +82,67 @@ impl TestCa {
         std::fs::read(path).unwrap()
     }
 }
+
+/// A rustls server configuration from a certificate chain and key in PEM files.
+pub fn server_config(cert: &Path, key: &Path) -> std::sync::Arc<rustls::ServerConfig> {
+    use rustls::pki_types::pem::PemObject;
+    let chain = rustls::pki_types::CertificateDer::pem_file_iter(cert)
+        .unwrap()
+        .collect::<Result<Vec<_>, _>>()
+        .unwrap();
+    let key = rustls::pki_types::PrivateKeyDer::from_pem_file(key).unwrap();
+    #[allow(deprecated)]
+    let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
+    let config = rustls::ServerConfig::builder_with_provider(provider)
+        .with_safe_default_protocol_versions()
+        .unwrap()
+        .with_no_client_auth()
+        .with_single_cert(chain, key)
+        .unwrap();
+    std::sync::Arc::new(config)
+}
+
+/// HTTPS in front of a plain-HTTP server on loopback (an S3 server that speaks no TLS, as
+/// a private endpoint behind a company CA would be reached): each connection's TLS ends
+/// here and its bytes go on to `upstream_port`, unchanged.
+pub struct TlsFront {
+    pub port: u16,
+}
+
+impl TlsFront {
+    pub fn start(upstream_port: u16, ca: &TestCa) -> Self {
+        let config = server_config(&ca.server_cert, &ca.server_key);
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .expect("a tokio runtime for the TLS front");
+            rt.block_on(async move {
+                let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+                    .await
+                    .expect("a loopback port");
+                let _ = tx.send(listener.local_addr().expect("the bound address").port());
+                let acceptor = tokio_rustls::TlsAcceptor::from(config);
+                while let Ok((stream, _)) = listener.accept().await {
+                    let acceptor = acceptor.clone();
+                    tokio::spawn(async move {
+                        // A client that refuses the certificate ends here; nothing to do.
+                        let Ok(mut tls) = acceptor.accept(stream).await else {
+                            return;
+                        };
+                        let Ok(mut upstream) =
+                            tokio::net::TcpStream::connect(("127.0.0.1", upstream_port)).await
+                        else {
+                            return;
+                        };
+                        let _ = tokio::io::copy_bidirectional(&mut tls, &mut upstream).await;
+                    });
+                }
+            });
+        });
+        Self {
+            port: rx.recv().expect("the TLS front's port"),
+        }
+    }
+}
