@@ -220,11 +220,8 @@ pub async fn readyz(State(state): State<SharedState>) -> Result<&'static str, Ap
 
 /// The dashboard: one static page that reads the JSON API.
 async fn dashboard() -> Response {
-    (
-        [(axum::http::header::CONTENT_TYPE, "text/html; charset=utf-8")],
-        include_str!("dashboard.html"),
-    )
-        .into_response()
+    static POLICY: std::sync::OnceLock<axum::http::HeaderValue> = std::sync::OnceLock::new();
+    crate::page_policy::html_page(include_str!("dashboard.html"), &POLICY)
 }
 
 /// A query parameter as an integer within bounds, or a JSON error naming it.

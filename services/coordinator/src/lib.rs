@@ -14,6 +14,7 @@ pub mod export;
 pub mod guard;
 pub mod metrics;
 pub mod openapi;
+pub mod page_policy;
 pub mod pictures;
 pub mod progress;
 pub mod review;

@@ -33,11 +33,8 @@ const LIBRARIES: [(&str, &str); 3] = [
 ];
 
 pub async fn page() -> Response {
-    (
-        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
-        include_str!("../web/review.html"),
-    )
-        .into_response()
+    static POLICY: std::sync::OnceLock<axum::http::HeaderValue> = std::sync::OnceLock::new();
+    crate::page_policy::html_page(include_str!("../web/review.html"), &POLICY)
 }
 
 pub async fn script() -> Response {

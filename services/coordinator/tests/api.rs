@@ -1425,3 +1425,39 @@ async fn probes_are_answered_on_their_own_listener_when_clients_hold_every_slot(
     let _ = stop.send(());
     server.await.unwrap().unwrap();
 }
+
+/// The pages cannot be framed by another site, run only their own scripts (inline blocks
+/// by hash, never `'unsafe-inline'`), and are not sniffed as another type.
+#[tokio::test]
+async fn the_pages_refuse_framing_and_foreign_scripts() {
+    let dir = temp_dir("page-policy");
+    let app = app_with(rooted(&dir)).await;
+    for path in ["/", "/review"] {
+        let resp = reqwest::get(app.url(path)).await.unwrap();
+        assert_eq!(resp.status(), 200, "{path}");
+        let header = |name: &str| {
+            resp.headers()
+                .get(name)
+                .and_then(|v| v.to_str().ok())
+                .unwrap_or_default()
+                .to_string()
+        };
+        assert_eq!(header("x-frame-options"), "DENY", "{path}");
+        assert_eq!(header("x-content-type-options"), "nosniff", "{path}");
+        let csp = header("content-security-policy");
+        assert!(csp.contains("frame-ancestors 'none'"), "{path}: {csp}");
+        let scripts = csp
+            .split(';')
+            .find(|d| d.trim_start().starts_with("script-src"))
+            .unwrap_or_default()
+            .to_string();
+        assert!(scripts.contains("'self'"), "{path}: {csp}");
+        assert!(!scripts.contains("unsafe"), "{path}: {csp}");
+        let body = resp.text().await.unwrap();
+        // One hash per inline block of the page served.
+        let inline =
+            body.matches("<script>").count() + body.matches("<script type=\"importmap\">").count();
+        assert!(inline > 0, "{path}");
+        assert_eq!(scripts.matches("'sha256-").count(), inline, "{path}: {csp}");
+    }
+}
