@@ -357,13 +357,19 @@ pub async fn export(
 async fn coco_bboxes(
     spec: serde_json::Value,
     wanted: BTreeSet<i64>,
+    roots: Vec<std::path::PathBuf>,
 ) -> Result<BTreeMap<i64, [f64; 4]>, ApiError> {
     let spec: la3d_pipeline::jobs::DatasetSpec = serde_json::from_value(spec)
         .map_err(|e| ApiError::internal(format!("dataset spec: {e}")))?;
     tokio::task::spawn_blocking(move || {
-        let bytes = la3d_pipeline::artifacts::read(std::path::Path::new(&spec.coco))?;
-        let coco =
-            la3d_formats::coco::parse_instances(&spec.coco, &bytes).map_err(|e| e.to_string())?;
+        let bytes = crate::submit::read_under_roots("coco", &spec.coco, &roots)?;
+        let coco = la3d_formats::coco::parse_instances(&spec.coco, &bytes).map_err(|e| {
+            ApiError::new(
+                axum::http::StatusCode::CONFLICT,
+                "bad_dataset",
+                e.to_string(),
+            )
+        })?;
         Ok(coco
             .annotations
             .iter()
@@ -376,7 +382,6 @@ async fn coco_bboxes(
     })
     .await
     .map_err(|e| ApiError::internal(format!("reading the COCO file: {e}")))?
-    .map_err(|e: String| ApiError::new(axum::http::StatusCode::CONFLICT, "bad_dataset", e))
 }
 
 /// A cursor over the dataset's export: `labels` `None` or `pseudo`, or `refined`.
@@ -394,7 +399,7 @@ async fn cursor(state: &SharedState, id: i64, labels: Option<&str>) -> Result<Cu
             let added_bboxes = if added.is_empty() {
                 BTreeMap::new()
             } else {
-                coco_bboxes(dataset.spec.clone(), added).await?
+                coco_bboxes(dataset.spec.clone(), added, state.config.data_roots.clone()).await?
             };
             Some(Refined {
                 added_bboxes,

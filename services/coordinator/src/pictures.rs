@@ -197,10 +197,8 @@ async fn png_of(
             return Err(ApiError::new(
                 StatusCode::FORBIDDEN,
                 "path_outside_roots",
-                format!(
-                    "{} is outside the dataset's images folder",
-                    resolved.display()
-                ),
+                // The path given, not where a link leads.
+                format!("{} is outside the dataset's images folder", path.display()),
             ));
         }
         let bytes = std::fs::read(&resolved).map_err(|e| {

@@ -130,13 +130,14 @@ pub async fn open(
     let pipeline = spec.pipeline;
     // Every annotation of the COCO file, so that a person can add the box the pipeline
     // did not make (skipped by the rules or without one).
+    let roots = state.config.data_roots.clone();
     let coco = tokio::task::spawn_blocking(move || {
-        let bytes = la3d_pipeline::artifacts::read(std::path::Path::new(&spec.coco))?;
-        la3d_formats::coco::parse_instances(&spec.coco, &bytes).map_err(|e| e.to_string())
+        let bytes = crate::submit::read_under_roots("coco", &spec.coco, &roots)?;
+        la3d_formats::coco::parse_instances(&spec.coco, &bytes)
+            .map_err(|e| ApiError::new(StatusCode::CONFLICT, "bad_dataset", e.to_string()))
     })
     .await
-    .map_err(|e| ApiError::internal(format!("reading the COCO file: {e}")))?
-    .map_err(|e| ApiError::new(StatusCode::CONFLICT, "bad_dataset", e))?;
+    .map_err(|e| ApiError::internal(format!("reading the COCO file: {e}")))??;
     let names: std::collections::BTreeMap<u64, &str> = coco
         .categories
         .iter()

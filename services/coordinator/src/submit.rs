@@ -37,25 +37,67 @@ pub fn resolve_under_roots(
             format!("field `{field}`: {given:?}: `..` is not allowed"),
         ));
     }
-    let resolved = std::fs::canonicalize(path).map_err(|e| {
+    // Outside the roots every answer is the same 403, whether the path exists or not and
+    // wherever a link leads: the roots cannot be used to probe the machine. The message
+    // names what was given, never what a link resolves to.
+    let outside = || {
         ApiError::new(
-            axum::http::StatusCode::BAD_REQUEST,
-            "bad_dataset",
-            format!("field `{field}`: {given}: {e}"),
+            axum::http::StatusCode::FORBIDDEN,
+            "path_outside_roots",
+            format!("field `{field}`: {given:?} is not under a data root of this coordinator"),
         )
-    })?;
+    };
+    let resolved = match std::fs::canonicalize(path) {
+        Ok(resolved) => resolved,
+        Err(e) if would_be_under(path, roots) => {
+            return Err(ApiError::new(
+                axum::http::StatusCode::BAD_REQUEST,
+                "bad_dataset",
+                format!("field `{field}`: {given}: {e}"),
+            ))
+        }
+        Err(_) => return Err(outside()),
+    };
     if roots.iter().any(|r| resolved.starts_with(r)) {
         Ok(resolved)
     } else {
-        Err(ApiError::new(
-            axum::http::StatusCode::FORBIDDEN,
-            "path_outside_roots",
-            format!(
-                "field `{field}`: {} is not under a data root of this coordinator",
-                resolved.display()
-            ),
-        ))
+        Err(outside())
     }
+}
+
+/// Whether a path that does not resolve would lie under a root: its deepest folder that
+/// exists, resolved, with the rest of the path after it.
+fn would_be_under(path: &Path, roots: &[PathBuf]) -> bool {
+    let Ok(mut existing) = std::path::absolute(path) else {
+        return false;
+    };
+    let mut rest = Vec::new();
+    loop {
+        if let Ok(folder) = std::fs::canonicalize(&existing) {
+            let full = rest.iter().rev().fold(folder, |p: PathBuf, s| p.join(s));
+            return roots.iter().any(|r| full.starts_with(r));
+        }
+        match (existing.file_name(), existing.parent()) {
+            (Some(name), Some(parent)) => {
+                rest.push(name.to_owned());
+                existing = parent.to_path_buf();
+            }
+            _ => return false,
+        }
+    }
+}
+
+/// Reads a dataset's file again after its submission (the review and the refined export
+/// reread the COCO file), checking it against the roots once more: the file may have been
+/// replaced by a link that leads out of them since.
+pub fn read_under_roots(
+    field: &str,
+    location: &str,
+    roots: &[PathBuf],
+) -> Result<Vec<u8>, ApiError> {
+    let resolved = resolve_under_roots(field, location, roots)?;
+    la3d_pipeline::artifacts::read(&resolved)
+        .map_err(|e| ApiError::new(axum::http::StatusCode::CONFLICT, "bad_dataset", e))
 }
 
 /// An object-store URL under one of the roots that are URLs (a prefix on a `/` boundary),

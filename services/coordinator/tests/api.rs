@@ -174,6 +174,36 @@ async fn bad_submissions_get_json_errors_with_stable_codes() {
             .as_str()
             .is_some_and(|m| !m.is_empty()));
     }
+    // Outside the roots, a file that exists and one that does not get the same answer, and
+    // a link inside them that leads out is refused without saying where it leads.
+    std::os::unix::fs::symlink(outside.join("instances.json"), dir.join("link.json")).unwrap();
+    let outside_answers: Vec<(u16, Value)> = futures_util::future::join_all(
+        [
+            outside.join("instances.json"),
+            outside.join("no-such.json"),
+            outside.join("no-such-folder/instances.json"),
+            dir.join("link.json"),
+        ]
+        .map(|coco| {
+            let body = json!({"name": "x", "coco": coco, "images": dir.join("images")});
+            let app = &app;
+            async move { post(app, "/v1/datasets", &body, None).await }
+        }),
+    )
+    .await;
+    for (status, answer) in &outside_answers {
+        assert_eq!(
+            (*status, answer["error"]["code"].as_str()),
+            (403, Some("path_outside_roots")),
+            "{answer}"
+        );
+    }
+    let link_message = outside_answers[3].1["error"]["message"].as_str().unwrap();
+    assert!(
+        link_message.contains("link.json")
+            && !link_message.contains(&*outside.display().to_string()),
+        "{link_message}"
+    );
     // A broken COCO file: the error names the file, the record and the field.
     let broken = dir.join("broken.json");
     std::fs::write(

@@ -1118,6 +1118,30 @@ async fn hostile_text_and_time_are_refused_and_discards_leave_the_counts(backend
     assert_eq!(report.images_discarded, 1);
 }
 
+/// The COCO file replaced after the submission by a link out of the data roots: opening
+/// the review refuses to read it (the roots are checked at every read, not only at submit).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_coco_file_turned_into_a_link_out_of_the_roots_is_not_read() {
+    let Some((_app, admin, id, dir)) = labelled(Backend::Sqlite, Config::default()).await else {
+        return;
+    };
+    let elsewhere = la3d_testkit::temp_dir("review-elsewhere");
+    let coco = dir.join("instances.json");
+    std::fs::copy(&coco, elsewhere.join("instances.json")).unwrap();
+    std::fs::remove_file(&coco).unwrap();
+    std::os::unix::fs::symlink(elsewhere.join("instances.json"), &coco).unwrap();
+    let err = admin.open_review(id).await.unwrap_err();
+    assert_eq!(err.code(), Some("path_outside_roots"), "{err}");
+    assert!(
+        !err.to_string().contains(&*elsewhere.display().to_string()),
+        "{err}"
+    );
+    // Put back, the same request reads it.
+    std::fs::remove_file(&coco).unwrap();
+    std::fs::copy(elsewhere.join("instances.json"), &coco).unwrap();
+    admin.open_review(id).await.unwrap();
+}
+
 macro_rules! on_both_backends {
     ($($case:ident),* $(,)?) => {
         mod sqlite {
