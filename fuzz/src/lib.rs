@@ -14,14 +14,18 @@ pub fn coco_instances(data: &[u8]) {
         let Some(image) = dataset.images.iter().find(|i| i.id == a.image_id) else {
             continue;
         };
-        if let Some(seg) = &a.segmentation {
-            let _ = la3d_formats::mask::decode_segmentation(seg, image.height, image.width);
-        }
+        // What submission does with each annotation: the selection rules, on its runs.
+        let _ = la3d_formats::selection::select(
+            a,
+            image,
+            &la3d_formats::selection::SelectionRules::default(),
+        );
     }
 }
 
 /// One segmentation (polygons, uncompressed or compressed RLE) decoded and rasterised at a
-/// size from the input (its first four bytes), as the pipeline does.
+/// size from the input (its first four bytes), as the pipeline does; selection's measures
+/// on its runs checked against the bitmap's.
 pub fn segmentation(data: &[u8]) {
     let [h0, h1, w0, w1, rest @ ..] = data else {
         return;
@@ -39,7 +43,16 @@ pub fn segmentation(data: &[u8]) {
     for a in &dataset.annotations {
         if let Some(seg) = &a.segmentation {
             if let Ok(rle) = la3d_formats::mask::decode_segmentation(seg, height, width) {
-                let _ = rle.to_mask();
+                let mask = rle.to_mask();
+                // Selection's measures on the runs are the bitmap's, on every input.
+                assert_eq!(rle.bounds(), mask.bounds());
+                assert_eq!(rle.area(), mask.area());
+                assert_eq!(rle.border_band_count(10), mask.border_band_count(10));
+                // The bitmap opening at x4 is slow on big masks: compared on small ones.
+                if u64::from(rle.height) * u64::from(rle.width) <= 256 * 256 {
+                    use la3d_formats::selection::{opened_area, opened_area_of_runs};
+                    assert_eq!(opened_area_of_runs(&rle, 4, 7), opened_area(&mask, 4, 7));
+                }
             }
         }
     }
