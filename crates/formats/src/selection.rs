@@ -44,6 +44,37 @@ impl Default for SelectionRules {
     }
 }
 
+/// The largest upscaling and opening a submission may ask for: the opening's cost grows
+/// with both, and the reference's are 4 and 7.
+pub const MAX_UPSCALE: u32 = 16;
+pub const MAX_OPENING_PX: u32 = 255;
+
+impl SelectionRules {
+    /// A setting no object could be selected under, or one whose opening would run
+    /// without end, named by its field.
+    pub fn check(&self) -> Result<(), String> {
+        if !(1..=MAX_UPSCALE).contains(&self.upscale) {
+            return Err(format!(
+                "`upscale` is {}; it must be 1 to {MAX_UPSCALE}",
+                self.upscale
+            ));
+        }
+        if !(1..=MAX_OPENING_PX).contains(&self.opening_px) {
+            return Err(format!(
+                "`opening_px` is {}; it must be 1 to {MAX_OPENING_PX}",
+                self.opening_px
+            ));
+        }
+        if !(0.0..=1.0).contains(&self.min_vertical_fraction) {
+            return Err(format!(
+                "`min_vertical_fraction` is {}; it must be 0 to 1",
+                self.min_vertical_fraction
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// Why an annotation got no 3D box at selection.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "reason", rename_all = "snake_case")]
@@ -109,7 +140,7 @@ pub fn select(annotation: &Annotation, image: &Image, rules: &SelectionRules) ->
             })
         }
     };
-    // Measured on the runs: the object's window is the only bitmap built.
+    // Measured on the runs: no bitmap of the image, nor of the upscaled window.
     let needed = rules.min_vertical_fraction * f64::from(image.height);
     let extent = rle.vertical_extent();
     if f64::from(extent) <= needed {

@@ -175,6 +175,9 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
     }
     let pipeline: PipelineConfig = overrides("pipeline", &body.pipeline)?;
     let selection: SelectionRules = overrides("selection", &body.selection)?;
+    selection
+        .check()
+        .map_err(|e| ApiError::bad_request(format!("field `selection`: {e}")))?;
     // Only a regular file: reading a FIFO would hang the request until a writer came.
     let bytes = la3d_pipeline::artifacts::read(&coco_path)
         .map_err(|e| ApiError::new(axum::http::StatusCode::BAD_REQUEST, "bad_dataset", e))?;

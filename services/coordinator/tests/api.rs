@@ -153,6 +153,17 @@ async fn bad_submissions_get_json_errors_with_stable_codes() {
         ),
         (json!({"name": "x", "coco": 3}), 400, "bad_request"),
         (
+            // An opening at x4,000,000,000 would run without end.
+            json!({"name": "x", "coco": dir.join("instances.json"), "images": dir.join("images"), "selection": {"upscale": 4_000_000_000u32}}),
+            400,
+            "bad_request",
+        ),
+        (
+            json!({"name": "x", "coco": dir.join("instances.json"), "images": dir.join("images"), "selection": {"opening_px": 0}}),
+            400,
+            "bad_request",
+        ),
+        (
             json!({"name": "x", "coco": dir.join("instances.json"), "images": dir.join("images"), "colour": 1}),
             400,
             "bad_request",
