@@ -159,22 +159,16 @@ pub fn config_from(args: &Args) -> Result<Config> {
     config
         .check_exposure(&args.listen)
         .map_err(anyhow::Error::msg)?;
-    // Half a configuration is legal on loopback, but what it leaves open is said loudly.
-    match (&config.admin_token, &config.worker_token) {
-        (None, Some(_)) => tracing::warn!(
-            "no --admin-token: submitting, reading, cancelling and retrying datasets \
-             is open to anyone who reaches {}; only the workers' routes need a token",
-            args.listen
-        ),
-        (Some(_), None) => tracing::info!(
-            "no --worker-token: workers must present the admin token on {}",
-            args.listen
-        ),
-        (None, None) => tracing::info!(
-            "no tokens: every route is open on {} (loopback only)",
-            args.listen
-        ),
-        (Some(_), Some(_)) => {}
+    // What each group of routes takes, exactly; routes no token opens are said loudly.
+    use la3d_coordinator::{Access, Needs};
+    let note = config.access_note();
+    if [Needs::Admin, Needs::Reader, Needs::Worker]
+        .into_iter()
+        .any(|n| config.access(n) == Access::Closed)
+    {
+        tracing::warn!("on {}: {note}", args.listen);
+    } else {
+        tracing::info!("on {}: {note}", args.listen);
     }
     if config.tls.is_none() && !args.listen.ip().is_loopback() {
         tracing::warn!(

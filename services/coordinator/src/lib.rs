@@ -310,8 +310,8 @@ enum Role {
 }
 
 /// What a route needs.
-#[derive(Clone, Copy, PartialEq, Eq)]
-enum Needs {
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Needs {
     /// The admin token.
     Admin,
     /// The worker token (or the admin's).
@@ -348,8 +348,64 @@ pub async fn workers_only(
     authorize(&state, Needs::Worker, request, next).await
 }
 
-/// Bearer-token check for a route that needs `needed`. Each role is enforced on its own: a
-/// route is open only when its role has no token.
+/// Who may use a group of routes under a configuration's tokens: with no token at all,
+/// anyone (loopback only); with any, a role's own token or the admin token, and nobody when
+/// neither is set (a worker token alone used to leave submitting and cancelling open).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Access {
+    Open,
+    /// The role's token or the admin token.
+    Token,
+    /// The admin token only (the role has no token of its own).
+    AdminToken,
+    /// No token set opens it.
+    Closed,
+}
+
+impl Config {
+    /// What `needed` routes take under this configuration's tokens.
+    pub fn access(&self, needed: Needs) -> Access {
+        let (admin, worker, annotator) = (
+            self.admin_token.is_some(),
+            self.worker_token.is_some(),
+            self.annotator_token.is_some(),
+        );
+        if !(admin || worker || annotator) {
+            return Access::Open;
+        }
+        let own = match needed {
+            Needs::Admin => false,
+            Needs::Worker => worker,
+            Needs::Reader => annotator,
+        };
+        match (own, admin) {
+            (true, _) => Access::Token,
+            (false, true) => Access::AdminToken,
+            (false, false) => Access::Closed,
+        }
+    }
+
+    /// One line that says what each group of routes takes, for the start-up log.
+    pub fn access_note(&self) -> String {
+        let say = |needed: Needs, role: &str| match self.access(needed) {
+            Access::Open => "open to anyone who reaches it".to_string(),
+            Access::Token if needed == Needs::Admin => "the admin token".to_string(),
+            Access::Token => format!("the {role} or the admin token"),
+            Access::AdminToken => "the admin token".to_string(),
+            Access::Closed if needed == Needs::Admin => "closed: no --admin-token is set".into(),
+            Access::Closed => format!("closed: no --admin-token nor --{role}-token is set"),
+        };
+        format!(
+            "submitting, cancelling, retrying, opening reviews and listing workers: {}; \
+             reading datasets and reviewing: {}; the workers' job routes: {}",
+            say(Needs::Admin, "admin"),
+            say(Needs::Reader, "annotator"),
+            say(Needs::Worker, "worker"),
+        )
+    }
+}
+
+/// Bearer-token check for a route that needs `needed` ([`Config::access`]).
 async fn authorize(
     state: &AppState,
     needed: Needs,
@@ -361,13 +417,17 @@ async fn authorize(
         state.config.worker_token.as_deref(),
         state.config.annotator_token.as_deref(),
     );
-    let open = match needed {
-        Needs::Admin => admin.is_none(),
-        Needs::Worker => worker.is_none() && admin.is_none(),
-        Needs::Reader => annotator.is_none() && admin.is_none(),
-    };
-    if open {
-        return next.run(request).await;
+    match state.config.access(needed) {
+        Access::Open => return next.run(request).await,
+        Access::Closed => {
+            return ApiError::new(
+                StatusCode::FORBIDDEN,
+                "forbidden",
+                "closed on this coordinator: it was given no token for these routes".into(),
+            )
+            .into_response()
+        }
+        Access::Token | Access::AdminToken => {}
     }
     let given = request
         .headers()

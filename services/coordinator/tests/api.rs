@@ -386,6 +386,54 @@ async fn a_worker_token_alone_still_guards_the_workers_routes() {
     assert_eq!(status, 401);
     let (status, _) = post(&app, "/v1/jobs/claim", &claim, Some("worker-secret")).await;
     assert_eq!(status, 200);
+    // Any token closes every other role's routes to its own token: with no admin token,
+    // submitting is closed to everyone (it used to be open to anyone).
+    for token in [None, Some("worker-secret")] {
+        let (status, answer) = post(&app, "/v1/datasets", &submission(&dir, "d"), token).await;
+        assert_eq!(status, 403, "{token:?}: {answer}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// An annotator token alone: submitting, cancelling, opening a review and listing workers
+/// are closed (they needed no token), and the start-up note says exactly that.
+#[tokio::test]
+async fn an_annotator_token_alone_opens_only_the_review() {
+    let dir = temp_dir("auth-annotator-only");
+    synth(&dir, 1, 5);
+    let config = Config {
+        annotator_token: Some("annotator-secret".into()),
+        ..rooted(&dir)
+    };
+    let note = config.access_note();
+    assert_eq!(
+        note,
+        "submitting, cancelling, retrying, opening reviews and listing workers: closed: no \
+         --admin-token is set; reading datasets and reviewing: the \
+         annotator or the admin token; the workers' job routes: closed: no --admin-token nor \
+         --worker-token is set"
+    );
+    let app = app_with(config).await;
+    for token in [None, Some("annotator-secret")] {
+        for (path, body) in [
+            ("/v1/datasets", submission(&dir, "d")),
+            ("/v1/datasets/1/cancel", json!({})),
+            ("/v1/datasets/1/review", json!({})),
+            (
+                "/v1/jobs/claim",
+                json!({"worker": "w", "kinds": ["scene"], "max": 1}),
+            ),
+        ] {
+            let (status, answer) = post(&app, path, &body, token).await;
+            assert_eq!(status, 403, "{path} {token:?}: {answer}");
+        }
+        let (status, answer) = get(&app, "/v1/workers", token).await;
+        assert_eq!(status, 403, "workers {token:?}: {answer}");
+    }
+    let (status, _) = get(&app, "/v1/datasets", None).await;
+    assert_eq!(status, 401);
+    let (status, answer) = get(&app, "/v1/datasets", Some("annotator-secret")).await;
+    assert_eq!(status, 200, "{answer}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
