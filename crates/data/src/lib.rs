@@ -201,17 +201,21 @@ fn read_roots(path: &std::path::Path) -> Result<Vec<object_store::Certificate>, 
 
 /// The HTTP client's own settings among a store's (`aws_allow_http`, timeouts, proxies:
 /// the builder's `from_env` took them, and replacing its client options would drop them),
-/// with `roots` trusted too.
+/// with `roots` trusted too. `store` is the settings' prefix (`aws`, `google`, `azure`);
+/// each store's parser takes a client setting as the prefix and the client's own name.
 fn client_options<'a>(
-    prefix: &str,
+    store: &str,
     extra: &[(String, String)],
-    client_key: impl Fn(&str) -> Option<object_store::ClientConfigKey>,
     roots: impl Iterator<Item = &'a object_store::Certificate>,
 ) -> object_store::ClientOptions {
-    let from_env = std::env::vars().filter(|(k, _)| k.starts_with(prefix));
+    let prefix = format!("{store}_");
+    // As `from_env` reads them: upper case.
+    let env_prefix = prefix.to_ascii_uppercase();
+    let from_env = std::env::vars().filter(|(k, _)| k.starts_with(&env_prefix));
     let mut options = object_store::ClientOptions::new();
     for (key, value) in from_env.chain(extra.iter().cloned()) {
-        if let Some(key) = client_key(&key.to_ascii_lowercase()) {
+        let key = key.to_ascii_lowercase();
+        if let Ok(key) = key.strip_prefix(&prefix).unwrap_or(&key).parse() {
             options = options.with_config(key, value);
         }
     }
@@ -351,44 +355,30 @@ impl DataPlane {
                 }
                 if !self.roots.is_empty() || !self.s3_roots.is_empty() {
                     builder = builder.with_client_options(client_options(
-                        "AWS_",
+                        "aws",
                         &self.s3_options,
-                        |k| match k.parse() {
-                            Ok(Key::Client(c)) => Some(c),
-                            _ => None,
-                        },
                         self.roots.iter().chain(&self.s3_roots),
                     ));
                 }
                 Arc::new(builder.with_url(&url.store).build().map_err(refused)?)
             }
             "gs://" => {
-                use object_store::gcp::GoogleConfigKey as Key;
                 let mut builder = object_store::gcp::GoogleCloudStorageBuilder::from_env();
                 if !self.roots.is_empty() {
                     builder = builder.with_client_options(client_options(
-                        "GOOGLE_",
+                        "google",
                         &[],
-                        |k| match k.parse() {
-                            Ok(Key::Client(c)) => Some(c),
-                            _ => None,
-                        },
                         self.roots.iter(),
                     ));
                 }
                 Arc::new(builder.with_url(&url.store).build().map_err(refused)?)
             }
             _ => {
-                use object_store::azure::AzureConfigKey as Key;
                 let mut builder = object_store::azure::MicrosoftAzureBuilder::from_env();
                 if !self.roots.is_empty() {
                     builder = builder.with_client_options(client_options(
-                        "AZURE_",
+                        "azure",
                         &[],
-                        |k| match k.parse() {
-                            Ok(Key::Client(c)) => Some(c),
-                            _ => None,
-                        },
                         self.roots.iter(),
                     ));
                 }

@@ -142,29 +142,13 @@ impl RunLength {
     /// Inclusive bounds of the set pixels, without decoding the mask.
     pub fn bounds(&self) -> Option<PixelBounds> {
         let mut b: Option<PixelBounds> = None;
-        self.for_each_set_segment(|col, r0, r1| {
-            let last = r1 - 1;
-            b = Some(match b {
-                None => PixelBounds {
-                    min_col: col,
-                    max_col: col,
-                    min_row: r0,
-                    max_row: last,
-                },
-                Some(p) => PixelBounds {
-                    min_col: p.min_col.min(col),
-                    max_col: p.max_col.max(col),
-                    min_row: p.min_row.min(r0),
-                    max_row: p.max_row.max(last),
-                },
-            });
-        });
+        self.for_each_set_segment(|col, r0, r1| b = Some(PixelBounds::grow(b, col, r0, r1 - 1)));
         b
     }
 
     /// Rows spanned by the set pixels (0 for an empty mask), as [`Mask::vertical_extent`].
     pub fn vertical_extent(&self) -> u32 {
-        self.bounds().map_or(0, |b| b.max_row - b.min_row + 1)
+        PixelBounds::rows(self.bounds())
     }
 
     /// [`Mask::border_band_count`] on the runs.
@@ -263,6 +247,31 @@ pub struct PixelBounds {
     pub max_row: u32,
 }
 
+impl PixelBounds {
+    /// `b` grown to hold rows `min_row..=max_row` of column `col`.
+    fn grow(b: Option<Self>, col: u32, min_row: u32, max_row: u32) -> Self {
+        match b {
+            None => Self {
+                min_col: col,
+                max_col: col,
+                min_row,
+                max_row,
+            },
+            Some(p) => Self {
+                min_col: p.min_col.min(col),
+                max_col: p.max_col.max(col),
+                min_row: p.min_row.min(min_row),
+                max_row: p.max_row.max(max_row),
+            },
+        }
+    }
+
+    /// Rows the bounds span, 0 for none.
+    fn rows(b: Option<Self>) -> u32 {
+        b.map_or(0, |b| b.max_row - b.min_row + 1)
+    }
+}
+
 impl Mask {
     pub fn new(height: u32, width: u32, bits: Vec<bool>) -> Result<Self, MaskError> {
         if bits.len() != height as usize * width as usize {
@@ -293,27 +302,14 @@ impl Mask {
         let mut b: Option<PixelBounds> = None;
         for (i, _) in self.bits.iter().enumerate().filter(|(_, v)| **v) {
             let (row, col) = ((i / w) as u32, (i % w) as u32);
-            b = Some(match b {
-                None => PixelBounds {
-                    min_col: col,
-                    max_col: col,
-                    min_row: row,
-                    max_row: row,
-                },
-                Some(p) => PixelBounds {
-                    min_col: p.min_col.min(col),
-                    max_col: p.max_col.max(col),
-                    min_row: p.min_row.min(row),
-                    max_row: p.max_row.max(row),
-                },
-            });
+            b = Some(PixelBounds::grow(b, col, row, row));
         }
         b
     }
 
     /// Rows spanned by set pixels (`max_row - min_row + 1`), 0 for an empty mask.
     pub fn vertical_extent(&self) -> u32 {
-        self.bounds().map_or(0, |b| b.max_row - b.min_row + 1)
+        PixelBounds::rows(self.bounds())
     }
 
     /// Set pixels in the four `band`-pixel strips along the border, summed (corner pixels

@@ -389,7 +389,6 @@ impl Config {
     pub fn access_note(&self) -> String {
         let say = |needed: Needs, role: &str| match self.access(needed) {
             Access::Open => "open to anyone who reaches it".to_string(),
-            Access::Token if needed == Needs::Admin => "the admin token".to_string(),
             Access::Token => format!("the {role} or the admin token"),
             Access::AdminToken => "the admin token".to_string(),
             Access::Closed if needed == Needs::Admin => "closed: no --admin-token is set".into(),
