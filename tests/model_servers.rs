@@ -239,6 +239,45 @@ fn label_runs_on_moge_served_by_la3ds_model_server() {
             "an answer la3d could not read: {reason}"
         );
     }
+    // `la3d bench-models` against the server, three calls in flight (the server batches
+    // them): every call of both models answered; the scene stage timed, its refusals of
+    // random weights counted rather than ending the run.
+    let bench = Command::new(env!("CARGO_BIN_EXE_la3d"))
+        .args([
+            "bench-models",
+            "--repeat",
+            "2",
+            "--concurrency",
+            "3",
+            "--models",
+        ])
+        .arg(&models)
+        .arg("--images")
+        .arg(dir.join("images"))
+        .output()
+        .unwrap();
+    let table = String::from_utf8_lossy(&bench.stdout);
+    println!("{table}");
+    assert!(
+        bench.status.success(),
+        "{}",
+        String::from_utf8_lossy(&bench.stderr)
+    );
+    for (row, calls) in [
+        ("relative_geometry", 6),
+        ("metric_depth", 6),
+        ("scene stage", 3),
+    ] {
+        let line = table
+            .lines()
+            .find(|l| l.starts_with(row))
+            .unwrap_or_else(|| panic!("no {row} row in:\n{table}"));
+        let fields: Vec<&str> = line[row.len()..].split_whitespace().collect();
+        assert_eq!(fields[0], calls.to_string(), "{line}");
+        if row != "scene stage" {
+            assert_eq!(fields[1], "0", "{line}");
+        }
+    }
     let calls = std::fs::read_to_string(&log).unwrap_or_default()
         + &std::fs::read_to_string(dir.join("server.err")).unwrap_or_default();
     for model in ["relative", "metric"] {

@@ -372,9 +372,11 @@ fn label_fails_a_stage_past_its_time_limit() {
 }
 
 /// `la3d bench-models` measures every configured model on real images and the scene stage
-/// end to end: here the MoGe-2 and SAM exports of the model fixtures.
+/// end to end (here the MoGe-2 and SAM exports of the model fixtures), two calls in flight
+/// at once; a model that fails every call (metric depth from a server that is not there)
+/// is counted in its row, with the first failure's message, and the run goes on.
 #[test]
-fn bench_models_prints_each_models_latency_and_the_scene_stage() {
+fn bench_models_prints_each_models_latency_and_counts_failures() {
     let Some(onnx) = la3d_testkit::onnx_setup() else {
         return;
     };
@@ -386,23 +388,31 @@ fn bench_models_prints_each_models_latency_and_the_scene_stage() {
         let name = format!("image_{i}.png");
         std::fs::copy(fixtures.join(&name), dir.join("images").join(&name)).unwrap();
     }
-    let moge = |section: &str| {
-        format!(
-            "[{section}]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"{}\"\nconstants = {{ num_tokens = 300 }}\n",
-            fixtures.join("moge2.onnx").display()
-        )
-    };
+    // A port nothing listens on: bound, then let go.
+    let gone = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let text = format!(
-        "onnxruntime = \"{}\"\n{}{}[segmentation]\nbackend = \"onnx\"\nencoder = \"{}\"\ndecoder = \"{}\"\n",
+        "onnxruntime = \"{}\"\n[relative_geometry]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"{}\"\n\
+         constants = {{ num_tokens = 300 }}\n[metric_depth]\nbackend = \"remote\"\nurl = \"http://127.0.0.1:{gone}\"\n\
+         model = \"depth\"\nretries = 0\n[segmentation]\nbackend = \"onnx\"\nencoder = \"{}\"\ndecoder = \"{}\"\n",
         onnx.library.display(),
-        moge("relative_geometry"),
-        moge("metric_depth"),
+        fixtures.join("moge2.onnx").display(),
         fixtures.join("sam_encoder.onnx").display(),
         fixtures.join("sam_decoder.onnx").display()
     );
     std::fs::write(dir.join("models.toml"), text).unwrap();
     let run = Command::new(env!("CARGO_BIN_EXE_la3d"))
-        .args(["bench-models", "--repeat", "2", "--models"])
+        .args([
+            "bench-models",
+            "--repeat",
+            "2",
+            "--concurrency",
+            "2",
+            "--models",
+        ])
         .arg(dir.join("models.toml"))
         .arg("--images")
         .arg(dir.join("images"))
@@ -411,15 +421,15 @@ fn bench_models_prints_each_models_latency_and_the_scene_stage() {
     let out = String::from_utf8_lossy(&run.stdout);
     assert!(
         run.status.success(),
-        "{}",
+        "{}\n{out}",
         String::from_utf8_lossy(&run.stderr)
     );
-    for (row, calls) in [
-        ("relative_geometry", 4),
-        ("metric_depth", 4),
-        ("segmentation (1 box)", 4),
-        ("super_resolution (128 px crop)", 4),
-        ("scene stage", 2),
+    for (row, calls, errors) in [
+        ("relative_geometry", 4, 0),
+        ("metric_depth", 4, 4),
+        ("segmentation (1 box)", 4, 0),
+        ("super_resolution (128 px crop)", 4, 0),
+        ("scene stage", 2, 2),
     ] {
         let line = out
             .lines()
@@ -427,9 +437,17 @@ fn bench_models_prints_each_models_latency_and_the_scene_stage() {
             .unwrap_or_else(|| panic!("no {row} row in:\n{out}"));
         let fields: Vec<&str> = line[row.len()..].split_whitespace().collect();
         assert_eq!(fields[0], calls.to_string(), "{line}");
-        let p50: f64 = fields[1].parse().unwrap();
-        assert!(p50 > 0.0, "{line}");
+        assert_eq!(fields[1], errors.to_string(), "{line}");
+        if errors < calls {
+            let p50: f64 = fields[2].parse().unwrap();
+            assert!(p50 > 0.0, "{line}");
+        }
     }
+    let failed = out
+        .lines()
+        .find(|l| l.starts_with("metric_depth: 4 failed; the first: "))
+        .unwrap_or_else(|| panic!("no failure line in:\n{out}"));
+    assert!(failed.contains(&format!("127.0.0.1:{gone}")), "{failed}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

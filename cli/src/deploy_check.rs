@@ -120,9 +120,11 @@ fn docker_compose_runs_postgres_a_coordinator_and_three_workers_with_valid_comma
     for (name, service) in services {
         let name = name.as_str().unwrap();
         let argv = strings(&service["command"]);
+        // PostgreSQL and the model servers are not la3d commands (the servers are checked
+        // by the test of the gpu profile).
         if service["image"]
             .as_str()
-            .is_some_and(|i| i.starts_with("postgres"))
+            .is_some_and(|i| i.starts_with("postgres") || i.starts_with("la3d-models"))
         {
             continue;
         }
@@ -187,6 +189,156 @@ fn docker_compose_runs_postgres_a_coordinator_and_three_workers_with_valid_comma
     assert_eq!(
         compose_env(&services["worker"])["LA3D_COORDINATOR"],
         format!("http://coordinator:{port}")
+    );
+}
+
+/// A container path of `service` as the host file its volumes mount there.
+fn mounted(service: &Value, container: &str) -> std::path::PathBuf {
+    for volume in service["volumes"].as_sequence().into_iter().flatten() {
+        let Some(spec) = volume.as_str() else {
+            continue;
+        };
+        let mut parts = spec.split(':');
+        let (Some(host), Some(inside)) = (parts.next(), parts.next()) else {
+            continue;
+        };
+        if let Some(rest) = container.strip_prefix(inside) {
+            return repo(host.trim_start_matches("./")).join(rest.trim_start_matches('/'));
+        }
+    }
+    panic!("{container} is mounted from no host folder: {service:?}")
+}
+
+/// The path a `NAME=PATH` value of `--models` in `argv` gives `name`.
+fn models_flag(argv: &[String], name: &str) -> String {
+    let at = argv.iter().position(|a| a == "--models").expect("--models");
+    let value = &argv[at + 1];
+    value
+        .strip_prefix(&format!("{name}="))
+        .unwrap_or_else(|| panic!("--models {value} is not {name}=PATH"))
+        .to_string()
+}
+
+/// The model servers' file (`deploy/models/compose/servers.toml`) as a table.
+fn model_servers() -> toml::Table {
+    let path = repo("deploy/models/compose/servers.toml");
+    std::fs::read_to_string(&path)
+        .unwrap()
+        .parse()
+        .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// `file` is a models file la3d reads, every stage of the method remote at `url`, each
+/// naming a model the servers' file hosts for that capability.
+fn served_from(file: &Path, servers: &toml::Table, url: &str) {
+    la3d_models::ModelsConfig::load(file).unwrap_or_else(|e| panic!("{e}"));
+    let hosted: BTreeMap<&str, &str> = servers["models"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| {
+            let capability = m
+                .get("capability")
+                .and_then(|c| c.as_str())
+                .unwrap_or_else(|| panic!("{m}: the file gives each model's capability"));
+            (m["name"].as_str().unwrap(), capability)
+        })
+        .collect();
+    let served: toml::Table = std::fs::read_to_string(file).unwrap().parse().unwrap();
+    for capability in [
+        "relative_geometry",
+        "metric_depth",
+        "segmentation",
+        "super_resolution",
+        "amodal_completion",
+        "image_to_3d",
+        "matcher",
+        "detection",
+    ] {
+        let section = served
+            .get(capability)
+            .unwrap_or_else(|| panic!("{}: no [{capability}]", file.display()));
+        assert_eq!(section["backend"].as_str(), Some("remote"), "{capability}");
+        assert_eq!(section["url"].as_str(), Some(url), "{capability}");
+        let model = section["model"].as_str().unwrap();
+        assert_eq!(
+            hosted.get(model).copied(),
+            Some(capability),
+            "{}: [{capability}] names {model}, which the servers' file hosts as {:?}",
+            file.display(),
+            hosted.get(model)
+        );
+    }
+}
+
+/// `docker compose --profile gpu up`: la3d's model servers on the host's GPUs, and workers
+/// whose models file takes every capability from them by the names the servers' file
+/// gives, at the port it serves; the coordinator offers that file under the same name.
+#[test]
+fn the_gpu_profile_serves_every_capability_from_la3ds_model_servers() {
+    let text = std::fs::read_to_string(repo("docker-compose.yml")).unwrap();
+    let doc: Value = serde_yaml_ng::from_str(&text).unwrap();
+    let services = &doc["services"];
+    let (models, worker) = (&services["models"], &services["worker-gpu"]);
+    for service in [models, worker] {
+        assert_eq!(strings(&service["profiles"]), ["gpu"]);
+    }
+    assert!(
+        services["worker"]["profiles"].is_null(),
+        "the CPU workers run without it"
+    );
+    let dockerfile = models["build"]["dockerfile"].as_str().unwrap();
+    assert_eq!(dockerfile, "deploy/models/Dockerfile");
+    let docker = std::fs::read_to_string(repo(dockerfile)).unwrap();
+    for line in [
+        "COPY deploy/models/requirements.txt deploy/models/requirements-nodeps.txt ./",
+        "RUN pip install -r requirements.txt \\",
+        "    && pip install --no-deps -r requirements-nodeps.txt",
+        "COPY deploy/models/la3d_models ./la3d_models",
+        "ENTRYPOINT [\"python\", \"-m\", \"la3d_models\"]",
+        "    HF_HUB_OFFLINE=1",
+    ] {
+        assert!(
+            docker.lines().any(|l| l == line),
+            "{dockerfile}: no line {line:?}"
+        );
+    }
+    let devices = &models["deploy"]["resources"]["reservations"]["devices"][0];
+    assert_eq!(devices["driver"].as_str(), Some("nvidia"));
+    assert_eq!(strings(&devices["capabilities"]), ["gpu"]);
+
+    let command = strings(&models["command"]);
+    assert_eq!(command[0], "--config");
+    assert_eq!(
+        mounted(models, &command[1]),
+        repo("deploy/models/compose/servers.toml")
+    );
+    let servers = model_servers();
+    let port = servers["server"]["http_port"].as_integer().unwrap();
+    let argv = strings(&worker["command"]);
+    assert_eq!(
+        check_command(
+            "docker-compose.yml: worker-gpu",
+            &argv,
+            &compose_env(worker)
+        )
+        .unwrap(),
+        "work"
+    );
+    let served_in = models_flag(&argv, "served");
+    let coordinator = strings(&services["coordinator"]["command"]);
+    assert_eq!(models_flag(&coordinator, "served"), served_in);
+    let file = mounted(worker, &served_in);
+    assert_eq!(file, mounted(&services["coordinator"], &served_in));
+    served_from(&file, &servers, &format!("http://models:{port}"));
+    assert_eq!(
+        worker["depends_on"]["models"]["condition"].as_str(),
+        Some("service_healthy")
+    );
+    let ready = strings(&models["healthcheck"]["test"]).join(" ");
+    assert!(
+        ready.contains(&format!("127.0.0.1:{port}/v2/health/ready")),
+        "{ready}"
     );
 }
 
@@ -403,4 +555,115 @@ fn the_compose_bucket_overlay_takes_the_datasets_from_its_s3_server() {
         .as_u64()
         .unwrap();
     assert!(mib << 20 < tmpfs, "{mib} MiB in {tmpfs} bytes");
+}
+
+/// `deploy/k8s/models.yaml`: the InferenceService runs the model servers' image on a GPU
+/// with the servers' file from its ConfigMap, at the port that file serves; the coordinator
+/// and the workers mount the `served` models file from theirs, and that file takes every
+/// stage from the Service KServe makes for the InferenceService.
+#[test]
+fn the_kserve_inference_service_serves_what_the_workers_ask() {
+    let docs = |file: &str| -> Vec<Value> {
+        let text = std::fs::read_to_string(repo(file)).unwrap();
+        serde_yaml_ng::Deserializer::from_str(&text)
+            .map(|d| Value::deserialize(d).unwrap())
+            .collect()
+    };
+    let models = docs("deploy/k8s/models.yaml");
+    let isvc = models
+        .iter()
+        .find(|d| d["kind"] == "InferenceService")
+        .unwrap();
+    let name = isvc["metadata"]["name"].as_str().unwrap();
+    let predictor = &isvc["spec"]["predictor"];
+    let container = &predictor["containers"][0];
+    let args = strings(&container["args"]);
+    assert_eq!(args, ["--config", "/etc/la3d/servers.toml"]);
+    let servers = model_servers();
+    let port = servers["server"]["http_port"]
+        .as_integer()
+        .and_then(|p| u64::try_from(p).ok());
+    assert_eq!(container["ports"][0]["containerPort"].as_u64(), port);
+    assert_eq!(
+        container["readinessProbe"]["httpGet"]["port"].as_u64(),
+        port
+    );
+    assert_eq!(
+        container["readinessProbe"]["httpGet"]["path"].as_str(),
+        Some("/v2/health/ready")
+    );
+    assert_eq!(
+        container["resources"]["limits"]["nvidia.com/gpu"].as_str(),
+        Some("1")
+    );
+    // The volumes hold what servers.toml names: its weights under /weights, itself at
+    // /etc/la3d from the ConfigMap the header's `kubectl create configmap` makes.
+    let header = std::fs::read_to_string(repo("deploy/k8s/models.yaml")).unwrap();
+    let mounts = container["volumeMounts"].as_sequence().unwrap();
+    let volume_at = |path: &str| {
+        let mount = mounts.iter().find(|m| m["mountPath"] == path).unwrap();
+        predictor["volumes"]
+            .as_sequence()
+            .unwrap()
+            .iter()
+            .find(|v| v["name"] == mount["name"])
+            .unwrap()
+            .clone()
+    };
+    let config_map = volume_at("/etc/la3d")["configMap"]["name"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert!(header.contains(&format!(
+        "kubectl create configmap {config_map} --from-file=deploy/models/compose/servers.toml"
+    )));
+    let claim = volume_at("/weights")["persistentVolumeClaim"]["claimName"].clone();
+    assert!(models
+        .iter()
+        .any(|d| d["kind"] == "PersistentVolumeClaim" && d["metadata"]["name"] == claim));
+    for m in servers["models"].as_array().unwrap() {
+        let weights = m["weights"].as_str().unwrap();
+        assert!(weights.starts_with("/weights/"), "{weights}");
+    }
+
+    // The coordinator and the workers: `--models served=...` from the la3d-served-models
+    // ConfigMap, made from deploy/k8s/served.toml, which names KServe's Service.
+    for file in ["deploy/k8s/coordinator.yaml", "deploy/k8s/worker.yaml"] {
+        let text = std::fs::read_to_string(repo(file)).unwrap();
+        let deployment = docs(file)
+            .into_iter()
+            .find(|d| d["kind"] == "Deployment")
+            .unwrap();
+        let pod = &deployment["spec"]["template"]["spec"];
+        let container = &pod["containers"][0];
+        let path = models_flag(&strings(&container["args"]), "served");
+        let mount = container["volumeMounts"]
+            .as_sequence()
+            .unwrap()
+            .iter()
+            .find(|m| path.starts_with(m["mountPath"].as_str().unwrap()))
+            .unwrap_or_else(|| panic!("{file}: nothing mounted at {path}"));
+        let volume = pod["volumes"]
+            .as_sequence()
+            .unwrap()
+            .iter()
+            .find(|v| v["name"] == mount["name"])
+            .unwrap();
+        let map = volume["configMap"]["name"].as_str().unwrap();
+        let key = Path::new(&path).file_name().unwrap().to_string_lossy();
+        assert_eq!(key, "served.toml");
+        let made = format!("kubectl create configmap {map} --from-file=deploy/k8s/{key}");
+        assert!(
+            text.contains(&made)
+                || std::fs::read_to_string(repo("deploy/k8s/coordinator.yaml"))
+                    .unwrap()
+                    .contains(&made),
+            "{file}: say how {map} is made"
+        );
+    }
+    served_from(
+        &repo("deploy/k8s/served.toml"),
+        &servers,
+        &format!("http://{name}-predictor"),
+    );
 }

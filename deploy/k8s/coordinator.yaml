@@ -7,6 +7,9 @@
 #   kubectl create secret generic la3d-object-store --from-literal=AWS_REGION=... \
 #     --from-literal=AWS_ACCESS_KEY_ID=... --from-literal=AWS_SECRET_ACCESS_KEY=...
 # or from the service account's web identity (IRSA, workload identity) instead.
+# The models submissions may name come from the `la3d-served-models` ConfigMap
+#   kubectl create configmap la3d-served-models --from-file=deploy/k8s/served.toml
+# (every stage from la3d's model servers, models.yaml).
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -30,7 +33,8 @@ spec:
           # Probes and metrics on a listener of their own (plain HTTP, slots of its own):
           # answered even when clients hold every connection of the API's.
           args: ["serve", "--listen", "0.0.0.0:8080", "--probe-listen", "0.0.0.0:8081",
-                 "--data-root", "s3://la3d-datasets", "--log-format", "json"]
+                 "--data-root", "s3://la3d-datasets", "--log-format", "json",
+                 "--models", "served=/etc/la3d/served.toml"]
           envFrom:
             - secretRef: {name: la3d-object-store, optional: true}
           env:
@@ -52,6 +56,12 @@ spec:
           resources:
             requests: {cpu: 250m, memory: 64Mi}
             limits: {memory: 256Mi}
+          # The models submissions may name (models.yaml's servers; see served.toml).
+          volumeMounts:
+            - {name: served, mountPath: /etc/la3d, readOnly: true}
+      volumes:
+        - name: served
+          configMap: {name: la3d-served-models}
 ---
 # One coordinator stays up through a node drain.
 apiVersion: policy/v1

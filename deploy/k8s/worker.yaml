@@ -19,7 +19,8 @@ spec:
       containers:
         - name: worker
           image: la3d:latest
-          args: ["work", "--slots", "2", "--kinds", "scene,object", "--log-format", "json"]
+          args: ["work", "--slots", "2", "--kinds", "scene,object", "--log-format", "json",
+                 "--models", "served=/etc/la3d/served.toml"]
           # The object store's endpoint and credentials (see coordinator.yaml).
           envFrom:
             - secretRef: {name: la3d-object-store, optional: true}
@@ -40,9 +41,13 @@ spec:
             limits: {memory: 8Gi, ephemeral-storage: 6Gi}
           volumeMounts:
             - {name: cache, mountPath: /cache}
+            # The models the coordinator offers as `served` (see coordinator.yaml).
+            - {name: served, mountPath: /etc/la3d, readOnly: true}
       volumes:
         - name: cache
           emptyDir: {sizeLimit: 5Gi}
+        - name: served
+          configMap: {name: la3d-served-models}
 ---
 # A drain takes at most a quarter of the workers at once; each hands its jobs back.
 apiVersion: policy/v1

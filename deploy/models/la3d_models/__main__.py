@@ -38,12 +38,16 @@ def build(spec):
     raise config.ConfigError(f"model {spec.name!r}: no server for {spec.architecture}")
 
 
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="la3d_models", description=__doc__)
+    p.add_argument("--config", required=True, help="the models file (TOML)")
+    p.add_argument("--check", action="store_true", help="load every model, then exit")
+    p.add_argument("--http-port", type=int, help="overrides [server] http_port")
+    return p
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="la3d_models", description=__doc__)
-    parser.add_argument("--config", required=True, help="the models file (TOML)")
-    parser.add_argument("--check", action="store_true", help="load every model, then exit")
-    parser.add_argument("--http-port", type=int, help="overrides [server] http_port")
-    args = parser.parse_args(argv)
+    args = parser().parse_args(argv)
     # KServe parses the command line of its own when it is imported (and takes `--config`
     # for its `--configure_logging`): it gets none of ours.
     sys.argv = sys.argv[:1]

@@ -54,6 +54,10 @@ ARCHITECTURES: dict[str, tuple[tuple[str, ...], frozenset[str]]] = {
 }
 
 
+# Every server batches concurrent requests (protocol.Batcher): how many, gathered how long.
+BATCH_OPTIONS = {"max_batch": (int, 1, 64), "batch_wait_ms": ((int, float), 0, 10000)}
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelSpec:
     name: str
@@ -109,11 +113,16 @@ def parse(text: str, source: str = "models.toml") -> ServerConfig:
         if capability not in capabilities:
             raise ConfigError(f"{where}: {arch} serves {list(capabilities)}, not {capability!r}")
         options = entry.get("options", {})
+        option_names = option_names | set(BATCH_OPTIONS)
         if not isinstance(options, dict) or set(options) - option_names:
             raise ConfigError(
                 f"{where}: [models.options] {sorted(set(options) - option_names)} are not options of "
                 f"{arch} ({sorted(option_names)})"
             )
+        for key, (kind, low, high) in BATCH_OPTIONS.items():
+            value = options.get(key, low)
+            if isinstance(value, bool) or not isinstance(value, kind) or not low <= value <= high:
+                raise ConfigError(f"{where}: [models.options] {key} = {value!r} is not a number from {low} to {high}")
         device = entry.get("device", "cpu")
         if not isinstance(device, str) or not (device == "cpu" or device.startswith("cuda")):
             raise ConfigError(f"{where}: device {device!r} is not cpu or cuda[:N]")

@@ -29,18 +29,22 @@ def load(weights: str, device: str):
     return processor, model
 
 
-def estimate(processor, model, rgb: np.ndarray, focal_px: float | None, device: str):
-    height, width = rgb.shape[:2]
-    inputs = processor(images=rgb, return_tensors="pt").to(torch.device(device))
+def estimate(processor, model, items: list[tuple[np.ndarray, float | None]], device: str):
+    """The package's call on a batch of images (any sizes: the processor resizes each to the
+    model's square), a known focal put in as that image's field of view."""
+    inputs = processor(images=[rgb for rgb, _ in items], return_tensors="pt").to(torch.device(device))
     with torch.inference_mode():
         outputs = model(**inputs)
-    if focal_px is not None:
-        fov = math.degrees(2.0 * math.atan(0.5 * width / focal_px))
-        outputs.field_of_view = torch.full_like(outputs.field_of_view, fov)
-    post = processor.post_process_depth_estimation(outputs, target_sizes=[(height, width)])[0]
-    depth = post["predicted_depth"].detach().float().cpu().numpy()
-    focal = post["focal_length"]
-    return depth, None if focal is None else float(focal)
+        for i, (rgb, focal_px) in enumerate(items):
+            if focal_px is not None:
+                outputs.field_of_view[i] = math.degrees(2.0 * math.atan(0.5 * rgb.shape[1] / focal_px))
+    sizes = [rgb.shape[:2] for rgb, _ in items]
+    answers = []
+    for post in processor.post_process_depth_estimation(outputs, target_sizes=sizes):
+        focal = post["focal_length"]
+        answers.append((post["predicted_depth"].detach().float().cpu().numpy(),
+                        None if focal is None else float(focal)))
+    return answers
 
 
 class DepthProServed(Model):
@@ -49,6 +53,7 @@ class DepthProServed(Model):
         self.spec = spec
         self.processor = None
         self.model = None
+        self.batcher = protocol.Batcher(spec.name, spec.device, self._estimate, spec.options)
 
     def load(self) -> bool:
         self.processor, self.model = load(self.spec.weights, self.spec.device)
@@ -57,17 +62,19 @@ class DepthProServed(Model):
         self.ready = True
         return self.ready
 
+    def _estimate(self, items):
+        return estimate(self.processor, self.model, items, self.spec.device)
+
     async def predict(self, payload: InferRequest, headers=None, response_headers=None) -> InferResponse:
         rgb = protocol.image_input(payload)
         focal = protocol.float_input(payload, "focal_px")
         if focal is not None and (focal.size != 1 or focal[0] <= 0):
             raise protocol.InvalidInput("input `focal_px`: one positive focal length, pixels")
         known = None if focal is None else float(focal[0])
-        depth, focal_px = await protocol.run_model(self.name, self.spec.device, None, estimate, self.processor,
-                                                   self.model, rgb, known, self.spec.device)
+        (depth, focal_px), batch = await self.batcher.submit(None, (rgb, known))
         if not np.isfinite(depth).any() or focal_px is None or not math.isfinite(focal_px):
             raise protocol.model_error(self.name, "the depth or the focal came out NaN (are the weights right?)")
         names = protocol.requested(payload, ("depth",), ("depth", "focal_px"))
         values = {"depth": depth.astype(np.float32), "focal_px": np.array([focal_px], dtype=np.float32)}
         outputs = [protocol.tensor_output(n, values[n], payload) for n in names]
-        return protocol.respond(self.name, payload, outputs)
+        return protocol.respond(self.name, payload, outputs, {"batch_size": batch})

@@ -26,7 +26,6 @@ the pipeline's own `from_pretrained`.
 
 from __future__ import annotations
 
-import asyncio
 import io
 
 import numpy as np
@@ -101,41 +100,55 @@ def padded(pixels: np.ndarray, multiple: int) -> np.ndarray:
     return np.pad(pixels, ((0, -h % multiple), (0, -w % multiple), (0, 0)), mode="edge")
 
 
-def upscale(pipe, rgb: np.ndarray, o: dict) -> np.ndarray:
-    h, w = rgb.shape[:2]
-    out = pipe(prompt=o["prompt"], image=Image.fromarray(padded(rgb, pipe.vae_scale_factor)),
+def upscale(pipe, images: list[np.ndarray], o: dict) -> list[np.ndarray]:
+    """The pipeline's call on a batch of images of one size, each with its own generator
+    seeded as a single call's is."""
+    out = pipe(prompt=[o["prompt"]] * len(images),
+               image=[Image.fromarray(padded(rgb, pipe.vae_scale_factor)) for rgb in images],
                num_inference_steps=int(o["num_inference_steps"]), guidance_scale=float(o["guidance_scale"]),
-               noise_level=int(o["noise_level"]), generator=generator(pipe, o["seed"]), output_type="np")
-    return to_uint8(out.images)[: 4 * h, : 4 * w]
+               noise_level=int(o["noise_level"]), generator=[generator(pipe, o["seed"]) for _ in images],
+               output_type="np")
+    return [to_uint8(out.images[i : i + 1])[: 4 * rgb.shape[0], : 4 * rgb.shape[1]] for i, rgb in enumerate(images)]
 
 
-def complete(pipe, rgba: np.ndarray, prompt: str, o: dict) -> np.ndarray:
-    h, w = rgba.shape[:2]
-    out = pipe(prompt, image=Image.fromarray(padded(on_white(rgba), pipe.vae_scale_factor)),
+def complete(pipe, items: list[tuple[np.ndarray, str]], o: dict) -> list[np.ndarray]:
+    """The pipeline's call on a batch of crops of one size, each with its own prompt and
+    generator."""
+    out = pipe([prompt for _, prompt in items],
+               image=[Image.fromarray(padded(on_white(rgba), pipe.vae_scale_factor)) for rgba, _ in items],
                num_inference_steps=int(o["num_inference_steps"]), image_guidance_scale=float(o["image_guidance_scale"]),
-               guidance_scale=float(o["guidance_scale"]), generator=generator(pipe, o["seed"]), output_type="np")
-    rgb = to_uint8(out.images)[:h, :w]
-    filled = (255 - rgb.astype(np.int16)).max(axis=2) > int(o["background_tolerance"])
-    alpha = np.where(filled | (rgba[..., 3] == 255), 255, 0).astype(np.uint8)
-    return np.concatenate([rgb, alpha[..., None]], axis=2)
+               guidance_scale=float(o["guidance_scale"]), generator=[generator(pipe, o["seed"]) for _ in items],
+               output_type="np")
+    answers = []
+    for i, (rgba, _) in enumerate(items):
+        h, w = rgba.shape[:2]
+        rgb = to_uint8(out.images[i : i + 1])[:h, :w]
+        filled = (255 - rgb.astype(np.int16)).max(axis=2) > int(o["background_tolerance"])
+        alpha = np.where(filled | (rgba[..., 3] == 255), 255, 0).astype(np.uint8)
+        answers.append(np.concatenate([rgb, alpha[..., None]], axis=2))
+    return answers
 
 
-def shap_e_mesh(pipe, rgba: np.ndarray, o: dict):
-    """Shap-E's own mesh: vertices, faces and vertex colours in [0, 1]."""
+def shap_e_mesh(pipe, crops: list[np.ndarray], o: dict):
+    """Shap-E's own mesh for each crop (any sizes: its processor resizes them): vertices,
+    faces and vertex colours in [0, 1]."""
     try:
-        out = pipe(Image.fromarray(on_white(rgba)), num_inference_steps=int(o["num_inference_steps"]),
-                   guidance_scale=float(o["guidance_scale"]), frame_size=int(o["frame_size"]), output_type="mesh",
-                   generator=generator(pipe, o["seed"]))
+        out = pipe([Image.fromarray(on_white(rgba)) for rgba in crops],
+                   num_inference_steps=int(o["num_inference_steps"]), guidance_scale=float(o["guidance_scale"]),
+                   frame_size=int(o["frame_size"]), output_type="mesh",
+                   generator=[generator(pipe, o["seed"]) for _ in crops])
     except ValueError as e:
         # diffusers' texture step concatenates nothing when marching cubes found no vertex.
         if "non-empty list" in str(e):
             raise NoSurface("Shap-E found no surface in the image (are the weights right?)") from e
         raise
-    mesh = out.images[0]
-    verts = mesh.verts.detach().cpu().numpy().astype(np.float64)
-    faces = mesh.faces.detach().cpu().numpy().astype(np.int64)
-    colours = np.stack([mesh.vertex_channels[c].detach().cpu().numpy() for c in "RGB"], axis=1)
-    return verts, faces, colours
+    meshes = []
+    for mesh in out.images:
+        verts = mesh.verts.detach().cpu().numpy().astype(np.float64)
+        faces = mesh.faces.detach().cpu().numpy().astype(np.int64)
+        colours = np.stack([mesh.vertex_channels[c].detach().cpu().numpy() for c in "RGB"], axis=1)
+        meshes.append((verts, faces, colours))
+    return meshes
 
 
 def glb(verts: np.ndarray, faces: np.ndarray, colours: np.ndarray) -> bytes:
@@ -157,30 +170,44 @@ class DiffusionServed(Model):
         self.spec = spec
         self.options = settings(spec.architecture, spec.options)
         self.pipe = None
-        self.lock = asyncio.Lock()
+        options = dict(spec.options)
+        if spec.architecture == "shap-e":
+            # diffusers 0.43's ShapEImg2ImgPipeline fails on a batch of images (the prior's
+            # `torch.cat`: "Expected size 2 but got size 6"): one crop at a time.
+            options["max_batch"] = 1
+        self.batcher = protocol.Batcher(spec.name, spec.device, self._run, options)
 
     def load(self) -> bool:
         self.pipe = load_pipeline(self.spec.architecture, self.spec.weights, self.spec.device)
         self.ready = True
         return self.ready
 
-    def answer(self, payload: InferRequest):
-        arch, o = self.spec.architecture, self.options
+    def request(self, payload: InferRequest):
+        """The request's batch key (what the pipeline can stack) and its inputs."""
+        arch = self.spec.architecture
         if arch == "sd-x4-upscaler":
             rgb = protocol.image_input(payload)
             if max(rgb.shape[:2]) * 4 > MAX_SIDE:
                 raise protocol.InvalidInput(f"input `image`: {rgb.shape[1]}x{rgb.shape[0]} would upscale past "
                                             f"{MAX_SIDE} px a side")
-            return ("image", self.checked(upscale(self.pipe, rgb, o)))
-        if arch == "instruct-pix2pix":
-            rgba = protocol.image_input(payload, mode="RGBA")
-            prompt = protocol.text_input(payload, "prompt")
-            return ("image", self.checked(complete(self.pipe, rgba, prompt, o)))
+            return rgb.shape, rgb
         rgba = protocol.image_input(payload, mode="RGBA")
-        verts, faces, colours = shap_e_mesh(self.pipe, rgba, o)
-        if len(faces) == 0 or not np.all(np.isfinite(verts)):
-            raise NoSurface("Shap-E found no surface in the image (are the weights right?)")
-        return ("mesh", glb(verts, faces, colours))
+        if arch == "instruct-pix2pix":
+            return rgba.shape, (rgba, protocol.text_input(payload, "prompt"))
+        return None, rgba
+
+    def _run(self, items: list) -> list[tuple[str, bytes]]:
+        arch, o = self.spec.architecture, self.options
+        if arch == "sd-x4-upscaler":
+            return [("image", self.checked(p)) for p in upscale(self.pipe, items, o)]
+        if arch == "instruct-pix2pix":
+            return [("image", self.checked(p)) for p in complete(self.pipe, items, o)]
+        answers = []
+        for verts, faces, colours in shap_e_mesh(self.pipe, items, o):
+            if len(faces) == 0 or not np.all(np.isfinite(verts)):
+                raise NoSurface("Shap-E found no surface in the image (are the weights right?)")
+            answers.append(("mesh", glb(verts, faces, colours)))
+        return answers
 
     def checked(self, pixels: np.ndarray) -> bytes:
         if pixels.size == 0:
@@ -188,5 +215,7 @@ class DiffusionServed(Model):
         return protocol.png_bytes(pixels)
 
     async def predict(self, payload: InferRequest, headers=None, response_headers=None) -> InferResponse:
-        name, data = await protocol.run_model(self.name, self.spec.device, self.lock, self.answer, payload)
-        return protocol.respond(self.name, payload, [protocol.bytes_output(name, data, payload)])
+        key, item = self.request(payload)
+        (name, data), batch = await self.batcher.submit(key, item)
+        return protocol.respond(self.name, payload, [protocol.bytes_output(name, data, payload)],
+                                {"batch_size": batch})

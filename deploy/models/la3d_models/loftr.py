@@ -18,7 +18,6 @@ as LoFTR's own demos run at 640-840 px.
 
 from __future__ import annotations
 
-import asyncio
 import copy
 
 import numpy as np
@@ -64,13 +63,24 @@ def fitted(rgb: np.ndarray, max_side: int | None):
     return np.asarray(Image.fromarray(rgb).resize(size, Image.BOX)), w / size[0]
 
 
-def match(model, query: np.ndarray, reference: np.ndarray, max_side: int | None = None):
+def match(model, pairs: list[tuple[np.ndarray, np.ndarray]], max_side: int | None = None):
+    """kornia's call on a batch of pairs (every query of one size, every reference of one
+    size, once fitted), the matches split back by kornia's `batch_indexes`."""
     device = next(model.parameters()).device
-    (q, q_back), (r, r_back) = fitted(query, max_side), fitted(reference, max_side)
+    fits = [(fitted(q, max_side), fitted(r, max_side)) for q, r in pairs]
+    image0 = torch.cat([grey(q, device) for (q, _), _ in fits])
+    image1 = torch.cat([grey(r, device) for _, (r, _) in fits])
     with torch.inference_mode():
-        out = model({"image0": grey(q, device), "image1": grey(r, device)})
-    k0, k1 = out["keypoints0"].cpu().numpy() * q_back, out["keypoints1"].cpu().numpy() * r_back
-    return np.concatenate([k0, k1], axis=1).astype(np.float32).reshape(-1, 4), out["confidence"].cpu().numpy()
+        out = model({"image0": image0, "image1": image1})
+    which = out["batch_indexes"].cpu().numpy()
+    k0, k1 = out["keypoints0"].cpu().numpy(), out["keypoints1"].cpu().numpy()
+    confidence = out["confidence"].cpu().numpy()
+    answers = []
+    for i, ((_, q_back), (_, r_back)) in enumerate(fits):
+        rows = which == i
+        matches = np.concatenate([k0[rows] * q_back, k1[rows] * r_back], axis=1)
+        answers.append((matches.astype(np.float32).reshape(-1, 4), confidence[rows]))
+    return answers
 
 
 class LoftrServed(Model):
@@ -78,21 +88,25 @@ class LoftrServed(Model):
         super().__init__(spec.name)
         self.spec = spec
         self.model = None
-        self.lock = asyncio.Lock()
+        self.batcher = protocol.Batcher(spec.name, spec.device, self._match, spec.options)
 
     def load(self) -> bool:
         self.model = load_matcher(self.spec.weights, self.spec.device, self.spec.options.get("threshold"))
         self.ready = True
         return self.ready
 
+    def _match(self, items):
+        return match(self.model, items, self.spec.options.get("max_side"))
+
     async def predict(self, payload: InferRequest, headers=None, response_headers=None) -> InferResponse:
         query = protocol.image_input(payload, "query")
         reference = protocol.image_input(payload, "reference")
         names = protocol.requested(payload, ("matches", "confidence"), ("matches", "confidence"))
-        matches, confidence = await protocol.run_model(self.name, self.spec.device, self.lock, match, self.model,
-                                                       query, reference, self.spec.options.get("max_side"))
+        max_side = self.spec.options.get("max_side")
+        shapes = (fitted(query, max_side)[0].shape, fitted(reference, max_side)[0].shape)
+        (matches, confidence), batch = await self.batcher.submit(shapes, (query, reference))
         if not np.all(np.isfinite(matches)):
             raise protocol.model_error(self.name, "the matches came out NaN (are the weights right?)")
         tensors = {"matches": matches, "confidence": confidence}
         outputs = [protocol.tensor_output(n, tensors[n], payload) for n in names]
-        return protocol.respond(self.name, payload, outputs)
+        return protocol.respond(self.name, payload, outputs, {"batch_size": batch})

@@ -18,7 +18,6 @@ for images of one size are run as one batch (`max_batch`, within `batch_wait_ms`
 
 from __future__ import annotations
 
-import asyncio
 import math
 from typing import Any
 
@@ -59,63 +58,25 @@ def infer_batch(network, images: torch.Tensor, fov_x: list[float] | None, option
 class MoGeServed(Model):
     """One MoGe network under one name, serving one capability."""
 
-    def __init__(self, spec, max_batch: int = 4, batch_wait_ms: float = 5.0):
+    def __init__(self, spec):
         super().__init__(spec.name)
         self.spec = spec
-        self.max_batch = max_batch
-        self.batch_wait = batch_wait_ms / 1000.0
         self.network = None
-        self.queue: asyncio.Queue | None = None
+        self.batcher = protocol.Batcher(spec.name, spec.device, self._infer, spec.options)
 
     def load(self) -> bool:
         self.network = load_network(self.spec.architecture, self.spec.weights, self.spec.device)
         self.ready = True
         return self.ready
 
-    async def _batcher(self):
-        """Gathers requests of one image size (and whether the field of view is known)
-        for up to `batch_wait`, then runs them as one `infer()` off the event loop."""
-        assert self.queue is not None
-        while True:
-            first = await self.queue.get()
-            group = [first]
-            deadline = asyncio.get_running_loop().time() + self.batch_wait
-            pending = []
-            while len(group) < self.max_batch:
-                timeout = deadline - asyncio.get_running_loop().time()
-                if timeout <= 0:
-                    break
-                try:
-                    item = await asyncio.wait_for(self.queue.get(), timeout)
-                except asyncio.TimeoutError:
-                    break
-                same = item[0].shape == first[0].shape and (item[1] is None) == (first[1] is None)
-                (group if same else pending).append(item)
-            for item in pending:
-                self.queue.put_nowait(item)
-            try:
-                images = np.stack([g[0] for g in group])
-                fovs = None if first[1] is None else [g[1] for g in group]
-                tensor = torch.tensor(images / 255.0, dtype=torch.float32).permute(0, 3, 1, 2)
-                tensor = tensor.to(torch.device(self.spec.device))
-                out = await asyncio.to_thread(
-                    infer_batch, self.network, tensor, fovs, self.spec.options, self.spec.device
-                )
-                for i, (_, _, future) in enumerate(group):
-                    if not future.done():
-                        future.set_result(({k: v[i] for k, v in out.items()}, len(group)))
-            except Exception as e:  # every waiting request learns why, none hangs
-                for _, _, future in group:
-                    if not future.done():
-                        future.set_exception(e)
-
-    async def _run(self, rgb: np.ndarray, fov_x: float | None) -> tuple[dict[str, np.ndarray], int]:
-        if self.queue is None:
-            self.queue = asyncio.Queue()
-            asyncio.get_running_loop().create_task(self._batcher())
-        future = asyncio.get_running_loop().create_future()
-        await self.queue.put((rgb, fov_x, future))
-        return await future
+    def _infer(self, items: list[tuple[np.ndarray, float | None]]) -> list[dict[str, np.ndarray]]:
+        """One `infer()` on images of one size (all with a known field of view, or none)."""
+        images = np.stack([rgb for rgb, _ in items])
+        fovs = None if items[0][1] is None else [fov for _, fov in items]
+        tensor = torch.tensor(images / 255.0, dtype=torch.float32).permute(0, 3, 1, 2)
+        tensor = tensor.to(torch.device(self.spec.device))
+        out = infer_batch(self.network, tensor, fovs, self.spec.options, self.spec.device)
+        return [{k: v[i] for k, v in out.items()} for i in range(len(items))]
 
     async def predict(self, payload: InferRequest, headers=None, response_headers=None) -> InferResponse:
         rgb = protocol.image_input(payload)
@@ -126,12 +87,7 @@ class MoGeServed(Model):
             if self.spec.capability != "metric_depth" or focal.size != 1 or focal[0] <= 0:
                 raise protocol.InvalidInput("input `focal_px`: one positive focal length, for metric depth")
             fov_x = math.degrees(2.0 * math.atan(width / (2.0 * float(focal[0]))))
-        try:
-            out, batch = await self._run(rgb, fov_x)
-        except torch.OutOfMemoryError as e:
-            raise protocol.model_error(self.name, f"out of memory on {self.spec.device}: {e}") from e
-        except (RuntimeError, ValueError) as e:
-            raise protocol.model_error(self.name, f"{type(e).__name__}: {e}") from e
+        out, batch = await self.batcher.submit((rgb.shape, fov_x is None), (rgb, fov_x))
         if self.spec.capability == "metric_depth":
             names = protocol.requested(payload, ("depth",), ("depth",))
         else:

@@ -15,8 +15,6 @@ hub id (`google/owlv2-base-patch16-ensemble`). Options `threshold` (0.1),
 
 from __future__ import annotations
 
-import asyncio
-
 import numpy as np
 import torch
 from PIL import Image
@@ -40,19 +38,23 @@ def queries(names: list[str]) -> list[str]:
     return [f"a photo of a {name}" for name in names]
 
 
-def detect(processor, model, rgb: np.ndarray, names: list[str], threshold: float, limit: int):
-    image = Image.fromarray(rgb)
-    inputs = processor(text=[queries(names)], images=image, return_tensors="pt").to(model.device)
+def detect(processor, model, images: list[np.ndarray], names: list[str], threshold: float, limit: int):
+    """The package's call on a batch of photos (any sizes: each is padded to a square and
+    resized) asked for the same names; per photo its boxes, scores and labels."""
+    photos = [Image.fromarray(rgb) for rgb in images]
+    inputs = processor(text=[queries(names)] * len(photos), images=photos, return_tensors="pt").to(model.device)
     with torch.inference_mode():
         outputs = model(**inputs)
-    side = max(image.size)
-    (found,) = processor.post_process_grounded_object_detection(
-        outputs=outputs, threshold=threshold, target_sizes=torch.tensor([[side, side]]))
-    boxes = found["boxes"].cpu().numpy().astype(np.float32).reshape(-1, 4)
-    scores = found["scores"].cpu().numpy().astype(np.float32)
-    labels = found["labels"].cpu().numpy().astype(np.float32)
-    keep = np.argsort(-scores, kind="stable")[:limit]
-    return boxes[keep], scores[keep], labels[keep]
+    sides = torch.tensor([[max(p.size), max(p.size)] for p in photos])
+    answers = []
+    for found in processor.post_process_grounded_object_detection(
+            outputs=outputs, threshold=threshold, target_sizes=sides):
+        boxes = found["boxes"].cpu().numpy().astype(np.float32).reshape(-1, 4)
+        scores = found["scores"].cpu().numpy().astype(np.float32)
+        labels = found["labels"].cpu().numpy().astype(np.float32)
+        keep = np.argsort(-scores, kind="stable")[:limit]
+        answers.append((boxes[keep], scores[keep], labels[keep]))
+    return answers
 
 
 class Owlv2Served(Model):
@@ -62,12 +64,16 @@ class Owlv2Served(Model):
         self.threshold = float(spec.options.get("threshold", 0.1))
         self.limit = int(spec.options.get("max_detections", 100))
         self.processor = self.model = None
-        self.lock = asyncio.Lock()
+        self.batcher = protocol.Batcher(spec.name, spec.device, self._detect, spec.options)
 
     def load(self) -> bool:
         self.processor, self.model = load_detector(self.spec.weights, self.spec.device)
         self.ready = True
         return self.ready
+
+    def _detect(self, items):
+        return detect(self.processor, self.model, [rgb for rgb, _ in items], items[0][1], self.threshold,
+                      self.limit)
 
     async def predict(self, payload: InferRequest, headers=None, response_headers=None) -> InferResponse:
         rgb = protocol.image_input(payload)
@@ -77,11 +83,10 @@ class Owlv2Served(Model):
         names = [v if isinstance(v, str) else bytes(v).decode("utf-8", "replace") for v in tensor.data]
         if any(not n.strip() or len(n) > 200 or "\0" in n for n in names):
             raise protocol.InvalidInput("input `categories`: each name 1 to 200 characters, no NUL")
-        boxes, scores, labels = await protocol.run_model(self.name, self.spec.device, self.lock, detect,
-                                                         self.processor, self.model, rgb, names, self.threshold,
-                                                         self.limit)
+        # Photos asked for the same names run as one batch.
+        (boxes, scores, labels), batch = await self.batcher.submit(tuple(names), (rgb, names))
         if not (np.all(np.isfinite(boxes)) and np.all(np.isfinite(scores))):
             raise protocol.model_error(self.name, "the boxes came out NaN (are the weights right?)")
         outputs = [protocol.tensor_output(n, a, payload)
                    for n, a in (("boxes", boxes), ("scores", scores), ("labels", labels))]
-        return protocol.respond(self.name, payload, outputs)
+        return protocol.respond(self.name, payload, outputs, {"batch_size": batch})

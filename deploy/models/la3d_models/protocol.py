@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import base64
 import binascii
-import contextlib
 import io
 
 import numpy as np
@@ -140,13 +139,88 @@ class Unusable(ValueError):
     """The model ran but its answer is unusable (NaN, empty): weights that are wrong."""
 
 
-async def run_model(model: str, device: str, lock, fn, *args):
-    """`fn(*args)` on a thread (one at a time under `lock`, when given), its failures as
+BATCH_DEFAULTS = {"max_batch": 4, "batch_wait_ms": 5.0}
+
+
+class Batcher:
+    """Gathers concurrent requests of one model whose `key` is equal (what the model can
+    stack: an image size, a category list) for up to `batch_wait_ms` after the first, at
+    most `max_batch`, then runs `run(items)` once off the event loop. `run` answers a list,
+    one per item, in order; each request gets its own answer and the batch's size. One
+    batch runs at a time, so the model is never called from two threads. When a batch of
+    several fails, each of its requests is run alone, so an input the model cannot take (or
+    a batch too large for the device's memory) fails only its own request, with the error
+    `run_model` names."""
+
+    def __init__(self, model: str, device: str, run, options: dict | None = None):
+        options = {**BATCH_DEFAULTS, **(options or {})}
+        self.model, self.device, self.run = model, device, run
+        self.max_batch = int(options["max_batch"])
+        self.wait = float(options["batch_wait_ms"]) / 1000.0
+        self.queue: asyncio.Queue | None = None
+
+    async def submit(self, key, item):
+        """The answer to `item` and how many requests ran in its batch."""
+        if self.queue is None:
+            self.queue = asyncio.Queue()
+            asyncio.get_running_loop().create_task(self._loop())
+        future = asyncio.get_running_loop().create_future()
+        await self.queue.put((key, item, future))
+        return await future
+
+    async def _gather(self):
+        assert self.queue is not None
+        loop = asyncio.get_running_loop()
+        first = await self.queue.get()
+        group, others = [first], []
+        deadline = loop.time() + self.wait
+        while len(group) < self.max_batch:
+            timeout = deadline - loop.time()
+            if timeout <= 0:
+                break
+            try:
+                entry = await asyncio.wait_for(self.queue.get(), timeout)
+            except asyncio.TimeoutError:
+                break
+            (group if entry[0] == first[0] else others).append(entry)
+        for entry in others:
+            self.queue.put_nowait(entry)
+        return group
+
+    async def _answer(self, group) -> None:
+        answers = await run_model(self.model, self.device, self.run, [g[1] for g in group])
+        if len(answers) != len(group):
+            raise model_error(self.model, f"{len(answers)} answers to a batch of {len(group)}")
+        for (_, _, future), answer in zip(group, answers):
+            if not future.done():
+                future.set_result((answer, len(group)))
+
+    async def _loop(self):
+        while True:
+            group = await self._gather()
+            try:
+                await self._answer(group)
+            except Exception as e:
+                if len(group) == 1:
+                    if not group[0][2].done():
+                        group[0][2].set_exception(e)
+                    continue
+                # One input the model cannot take (a crop with no surface) must not fail the
+                # requests batched with it: each runs alone and gets its own answer or error.
+                for entry in group:
+                    try:
+                        await self._answer([entry])
+                    except Exception as alone:  # this request learns why, none hangs
+                        if not entry[2].done():
+                            entry[2].set_exception(alone)
+
+
+async def run_model(model: str, device: str, fn, *args):
+    """`fn(*args)` on a thread, its failures as
     named errors la3d records: bad input and named errors as they are, an unusable answer
     by its message, out of memory, and any other error of the model's code by its type."""
     try:
-        async with lock if lock is not None else contextlib.nullcontext():
-            return await asyncio.to_thread(fn, *args)
+        return await asyncio.to_thread(fn, *args)
     except (InvalidInput, InferenceError):
         raise
     except Unusable as e:

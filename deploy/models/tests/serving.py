@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -21,6 +22,22 @@ from PIL import Image
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[2]
 PHOTO = REPO / "testdata" / "coco_examples" / "000000044260.jpg"
+
+
+# A model's options that make its batcher wait (up to 5 s) until three requests are in, so
+# that three requests sent at once run as one batch on any machine, however loaded.
+BATCHED = {"max_batch": 3, "batch_wait_ms": 5000}
+
+
+def at_once(calls):
+    """Each call on a thread of its own, all started together; their results in order."""
+    with ThreadPoolExecutor(len(calls)) as pool:
+        return list(pool.map(lambda call: call(), calls))
+
+
+def batch_sizes(answers) -> list:
+    """What each answer says of the batch it ran in (`parameters.batch_size`)."""
+    return [a.get("parameters", {}).get("batch_size") for a in answers]
 
 
 def photo(width: int, height: int) -> np.ndarray:

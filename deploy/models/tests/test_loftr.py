@@ -12,7 +12,7 @@ import pytest
 import torch
 
 import tiny
-from serving import image_tensor, infer, photo, server as serve
+from serving import BATCHED, at_once, batch_sizes, image_tensor, infer, photo, server as serve
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,9 @@ def loftr(tmp_path_factory):
     print(f"LoFTR seeded 31 at {weights}")
     models = [{"name": "matcher", "architecture": "loftr", "weights": str(weights), "options": {"threshold": 0.0}},
               {"name": "small", "architecture": "loftr", "weights": str(weights),
-               "options": {"threshold": 0.0, "max_side": 80}}]
+               "options": {"threshold": 0.0, "max_side": 80}},
+              {"name": "batched", "architecture": "loftr", "weights": str(weights),
+               "options": {"threshold": 0.0, **BATCHED}}]
     with serve(models, d) as base:
         yield base, weights
 
@@ -56,6 +58,20 @@ def test_matches_are_kornias_own(loftr):
     # Query pixels in the query, reference pixels in the reference.
     assert (ours["matches"][:, :2] >= 0).all() and (ours["matches"][:, 0] < 160).all()
     assert (ours["matches"][:, 3] < 120).all()
+
+
+def test_pairs_of_one_size_run_as_one_batch_each_its_own_matches(loftr):
+    base, weights = loftr
+    pairs = [(photo(160, 120), np.ascontiguousarray(photo(200, 150)[k * 10:120 + k * 10, 30:190])) for k in range(3)]
+    answers = at_once([lambda p=p: infer(base, "batched", [image_tensor(p[0], "query"),
+                                                            image_tensor(p[1], "reference")]) for p in pairs])
+    assert batch_sizes([a for _, a in answers]) == [3, 3, 3]
+    for (query, reference), (ours, _) in zip(pairs, answers):
+        own = kornias_own(weights, query, reference)
+        expected = torch.cat([own["keypoints0"], own["keypoints1"]], dim=1).numpy()
+        assert len(expected) > 0 and ours["matches"].shape == expected.shape, (ours["matches"].shape, expected.shape)
+        assert np.abs(ours["matches"] - expected).max() <= 1e-3
+        assert np.abs(ours["confidence"] - own["confidence"].numpy()).max() <= 1e-6
 
 
 def test_max_side_matches_the_shrunk_views_in_the_full_ones_pixels(loftr):

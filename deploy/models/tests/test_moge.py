@@ -11,14 +11,14 @@ import math
 import urllib.error
 import urllib.request
 import json
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
 import torch
 
 import tiny
-from serving import image_tensor, infer as infer_raw, photo, run_module, server as serve, write_config
+from serving import (BATCHED, at_once, batch_sizes, image_tensor, infer as infer_raw, photo, run_module,
+                     server as serve, write_config)
 
 TOKENS = 300
 OPTIONS = {"num_tokens": TOKENS}
@@ -43,6 +43,8 @@ def server(weights, tmp_path_factory):
          "weights": str(weights["moge-2"]), "options": OPTIONS},
         {"name": "relative1", "architecture": "moge-1", "weights": str(weights["moge-1"]), "options": OPTIONS},
         {"name": "poisoned", "architecture": "moge-2", "weights": str(weights["poisoned"]), "options": OPTIONS},
+        {"name": "batched2", "architecture": "moge-2", "weights": str(weights["moge-2"]),
+         "options": {**OPTIONS, **BATCHED}},
     ]
     with serve(models, tmp_path_factory.mktemp("moge-server")) as base:
         yield base
@@ -111,13 +113,10 @@ def test_metric_depth_takes_the_known_focal_as_moges_fov(server, weights):
 
 
 def test_concurrent_requests_of_one_size_run_as_one_batch(server, weights):
-    images = [photo(251, 187)[:, ::-1].copy() if k % 2 else photo(251, 187) for k in range(4)]
+    images = [photo(251, 187)[:, ::-1].copy() if k % 2 else photo(251, 187) for k in range(3)]
     images = [np.clip(im.astype(int) + 7 * k, 0, 255).astype(np.uint8) for k, im in enumerate(images)]
-    with ThreadPoolExecutor(4) as pool:
-        answers = list(pool.map(lambda im: infer(server, "relative2", im), images))
-    sizes = [a[1].get("parameters", {}).get("batch_size") for a in answers]
-    print(f"batch sizes seen by 4 concurrent requests: {sizes}")
-    assert max(sizes) > 1, sizes
+    answers = at_once([lambda im=im: infer(server, "batched2", im) for im in images])
+    assert batch_sizes([a for _, a in answers]) == [3, 3, 3]
     for im, (ours, _) in zip(images, answers):
         theirs = reference(weights["moge-2"], "moge-2", im)
         assert_same(ours["depth"], theirs["depth"], "depth", 1e-4)
