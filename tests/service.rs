@@ -956,6 +956,161 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
     }
 }
 
+/// With `--otlp-endpoint`, a coordinator and a worker send their spans to a real
+/// OpenTelemetry collector (rotel's): the coordinator's requests with their id, method,
+/// path and dataset; the worker's jobs, each the root of a trace that holds the
+/// coordinator's spans of the calls the job made (W3C trace context from worker to
+/// coordinator). The spans still held when SIGTERM comes are sent before exit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_coordinator_and_a_worker_export_their_traces_to_a_real_collector() {
+    use la3d_testkit::otel::Collector;
+    let collector = Collector::start();
+    let dir = temp_dir("otel");
+    let data = dir.join("data");
+    synth(&data, 2, 29);
+    let (mut server, line) = start(
+        la3d()
+            .args(["serve", "--listen", "127.0.0.1:0", "--otlp-endpoint"])
+            .arg(collector.endpoint())
+            .arg("--db")
+            .arg(format!("sqlite://{}", dir.join("store.sqlite").display()))
+            .arg("--data-root")
+            .arg(&dir),
+    );
+    let base = line.strip_prefix("listening on ").unwrap().to_string();
+    let api = Client::new(&base, None).unwrap();
+    let id = api
+        .submit(&SubmitDataset {
+            artifacts: Some(data.join("artifacts").display().to_string()),
+            ..SubmitDataset::new(
+                "otel-2",
+                data.join("instances.json").display().to_string(),
+                data.join("images").display().to_string(),
+            )
+        })
+        .await
+        .unwrap()
+        .id;
+    // The SDK's own variable, as every OpenTelemetry SDK reads it.
+    let (mut work, _) = start(
+        la3d()
+            .args(["work", "--coordinator", &base])
+            .env("OTEL_EXPORTER_OTLP_ENDPOINT", collector.endpoint()),
+    );
+    wait_for(
+        "the dataset to finish",
+        Duration::from_secs(120),
+        || async { api.progress(id).await.unwrap().state == DatasetState::Done },
+    )
+    .await;
+    let jobs: i64 = api
+        .progress(id)
+        .await
+        .unwrap()
+        .jobs
+        .values()
+        .flat_map(|states| states.values())
+        .sum();
+    work.terminate();
+    server.terminate();
+
+    // Both processes sent their spans before they exited; the collector logs what it
+    // received a little after it answered, so the log is read until it holds them all.
+    let started = Instant::now();
+    loop {
+        match traced(&collector.spans(), id, jobs) {
+            Ok(()) => break,
+            Err(e) if started.elapsed() > Duration::from_secs(30) => panic!("{e}"),
+            Err(_) => tokio::time::sleep(Duration::from_millis(100)).await,
+        }
+    }
+}
+
+/// A collector that is not there costs a warning, not the run: `la3d label` writes its
+/// boxes, says the spans were lost, and exits within the exporter's retries.
+#[test]
+fn a_missing_collector_is_a_warning_and_the_labels_are_written() {
+    let dir = temp_dir("otel-missing");
+    let data = dir.join("data");
+    synth(&data, 2, 31);
+    let dead = format!("http://127.0.0.1:{}", la3d_testkit::process::free_port());
+    let started = Instant::now();
+    let out = la3d()
+        .args(["--otlp-endpoint", &dead, "label", "--quiet"])
+        .arg("--coco")
+        .arg(data.join("instances.json"))
+        .arg("--images")
+        .arg(data.join("images"))
+        .arg("--artifacts")
+        .arg(data.join("artifacts"))
+        .arg("--out")
+        .arg(dir.join("labels.json"))
+        .env("NO_COLOR", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(dir.join("labels.json").is_file());
+    assert!(
+        stderr.contains("OTLP export"),
+        "no word of the lost spans: {stderr}"
+    );
+    assert!(started.elapsed() < Duration::from_secs(60));
+}
+
+/// What [`a_coordinator_and_a_worker_export_their_traces_to_a_real_collector`] expects of
+/// the spans received: the submission's request span; one span per job, each a trace's
+/// root holding the coordinator's span of its completion under one of the job's spans.
+fn traced(spans: &[la3d_testkit::otel::Span], dataset: i64, jobs: i64) -> Result<(), String> {
+    let of = |service: &str, name: &str| -> Vec<&la3d_testkit::otel::Span> {
+        spans
+            .iter()
+            .filter(|s| s.service == service && s.name == name)
+            .collect()
+    };
+    let requests = of("la3d-serve", "request");
+    let job_spans = of("la3d-work", "job");
+    if !requests.iter().any(|r| {
+        r.attribute("path") == Some("/v1/datasets")
+            && r.attribute("method") == Some("POST")
+            && r.attribute("id").is_some_and(|i| i.starts_with("client-"))
+    }) {
+        return Err(format!("no span of the submission in {spans:#?}"));
+    }
+    if job_spans.len() as i64 != jobs {
+        return Err(format!("{jobs} jobs, these job spans: {job_spans:#?}"));
+    }
+    let dataset = dataset.to_string();
+    for job in &job_spans {
+        if !job.parent_id.is_empty() || job.attribute("dataset") != Some(dataset.as_str()) {
+            return Err(format!(
+                "a job of dataset {dataset} starts its trace: {job:?}"
+            ));
+        }
+        let job_id = job.attribute("id").ok_or(format!("no id: {job:?}"))?;
+        let ids: BTreeSet<&str> = spans
+            .iter()
+            .filter(|s| s.service == "la3d-work" && s.trace_id == job.trace_id)
+            .map(|s| s.id.as_str())
+            .collect();
+        let path = format!("/v1/jobs/{job_id}/complete");
+        let completed = requests
+            .iter()
+            .find(|r| r.attribute("path") == Some(path.as_str()))
+            .ok_or(format!("no span of job {job_id}'s completion"))?;
+        if completed.trace_id != job.trace_id
+            || !ids.contains(completed.parent_id.as_str())
+            || completed.attribute("job") != Some(job_id)
+        {
+            return Err(format!(
+                "the completion is not in the job's trace under one of its spans: \
+                 {completed:?} {job:?}"
+            ));
+        }
+    }
+    Ok(())
+}
+
 /// Submits the dataset `la3d synth` wrote, uploaded under `prefix` (a bucket's URL).
 async fn submit_bucket(api: &Client, name: &str, prefix: &str) -> i64 {
     api.submit(&SubmitDataset {

@@ -15,6 +15,7 @@ mod demo;
 mod deploy_check;
 mod eval;
 mod label;
+mod otel;
 mod photos;
 mod pnp_trials;
 mod probe;
@@ -41,6 +42,10 @@ struct Cli {
     /// worker).
     #[arg(long, global = true, env = "LA3D_LOG_FORMAT", default_value = "text")]
     log_format: LogFormat,
+    /// Export traces (a coordinator's requests, a worker's jobs and the calls they made) to
+    /// an OpenTelemetry collector's OTLP/HTTP base URL, e.g. `http://collector:4318`.
+    #[arg(long, global = true, env = "OTEL_EXPORTER_OTLP_ENDPOINT", value_parser = otel::endpoint)]
+    otlp_endpoint: Option<reqwest::Url>,
     #[command(subcommand)]
     command: Command,
 }
@@ -95,22 +100,37 @@ enum Command {
 }
 
 /// Logs to stderr; `LA3D_LOG` (e.g. `debug`, `la3d_worker=debug`) overrides `default`.
+/// Spans at `info` and above also go to the OpenTelemetry collector when one was named,
+/// whatever the log's level.
 pub fn init_logging(default: &str) {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    use tracing_subscriber::Layer;
     let filter = tracing_subscriber::EnvFilter::try_from_env("LA3D_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let builder = tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr);
-    // A second call (la3d demo runs several subcommands) keeps the first subscriber.
-    let _ = match LOG_FORMAT.get().copied().unwrap_or(LogFormat::Text) {
-        LogFormat::Text => builder.try_init(),
-        LogFormat::Json => builder
+    let fmt = tracing_subscriber::fmt::layer().with_writer(std::io::stderr);
+    let fmt = match LOG_FORMAT.get().copied().unwrap_or(LogFormat::Text) {
+        LogFormat::Text => fmt.with_filter(filter).boxed(),
+        LogFormat::Json => fmt
             .json()
             .flatten_event(true)
             .with_current_span(false)
             .with_span_list(true)
-            .try_init(),
+            .with_filter(filter)
+            .boxed(),
     };
+    let traces = otel::layer().map(|l| {
+        l.with_filter(
+            tracing_subscriber::filter::Targets::new()
+                .with_default(tracing::Level::INFO)
+                .with_target(otel::LIFETIME, tracing_subscriber::filter::LevelFilter::OFF),
+        )
+    });
+    // A second call (la3d demo runs several subcommands) keeps the first subscriber.
+    let _ = tracing_subscriber::registry()
+        .with(fmt)
+        .with(traces)
+        .try_init();
 }
 
 /// Parses a command line and runs the subcommand.
@@ -134,7 +154,41 @@ fn main() -> Result<()> {
 fn run(cli: Cli) -> Result<()> {
     let _ = LOG_FORMAT.set(cli.log_format);
     la3d_api::client::install_tls_provider();
-    match cli.command {
+    if let Some(endpoint) = cli.otlp_endpoint {
+        otel::configure(otel::Settings {
+            endpoint,
+            service: format!("la3d-{}", command_name(&cli.command)),
+        });
+    }
+    let result = run_command(cli.command);
+    otel::shutdown();
+    result
+}
+
+/// The subcommand as typed (`serve`, `work`): the service's name in traces.
+fn command_name(command: &Command) -> &'static str {
+    match command {
+        Command::Bench(_) => "bench",
+        Command::BenchQueue(_) => "bench-queue",
+        Command::BenchSubmit(_) => "bench-submit",
+        Command::BenchModels(_) => "bench-models",
+        Command::Label(_) => "label",
+        Command::Serve(_) => "serve",
+        Command::Work(_) => "work",
+        Command::Demo(_) => "demo",
+        Command::Eval(_) => "eval",
+        Command::PnpTrials(_) => "pnp-trials",
+        Command::Synth(_) => "synth",
+        Command::Render(_) => "render",
+        Command::Quality(_) => "quality",
+        Command::Review(_) => "review",
+        Command::ScoreStudy(_) => "score-study",
+        Command::Probe(_) => "probe",
+    }
+}
+
+fn run_command(command: Command) -> Result<()> {
+    match command {
         Command::Serve(args) => serve::run(&args),
         Command::BenchQueue(args) => bench_queue::run(&args),
         Command::BenchSubmit(args) => bench_submit::run(&args),

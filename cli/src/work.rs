@@ -94,7 +94,7 @@ pub fn run(args: &Args) -> Result<()> {
     let tally = runtime
         .block_on(tracing::Instrument::instrument(
             la3d_worker::run(config, crate::serve::termination()),
-            tracing::info_span!("worker", worker = %id),
+            tracing::info_span!(target: crate::otel::LIFETIME, "worker", worker = %id),
         ))
         .with_context(|| format!("worker {id}"))?;
     println!(

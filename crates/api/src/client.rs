@@ -80,6 +80,24 @@ pub fn install_tls_provider() {
     let _ = rustls::crypto::ring::default_provider().install_default();
 }
 
+/// The current span's trace context as headers (W3C `traceparent`, `tracestate`), by the
+/// process's propagator: a worker's calls then appear in the coordinator's trace under the
+/// job's span. Nothing unless a propagator was installed (`la3d --otlp-endpoint`).
+pub fn trace_context() -> Vec<(String, String)> {
+    use opentelemetry::propagation::Injector;
+    use tracing_opentelemetry::OpenTelemetrySpanExt;
+    struct Headers(Vec<(String, String)>);
+    impl Injector for Headers {
+        fn set(&mut self, key: &str, value: String) {
+            self.0.push((key.to_string(), value));
+        }
+    }
+    let context = tracing::Span::current().context();
+    let mut headers = Headers(Vec::new());
+    opentelemetry::global::get_text_map_propagator(|p| p.inject_context(&context, &mut headers));
+    headers.0
+}
+
 /// How a client reaches an `https://` coordinator.
 #[derive(Debug, Clone, Default)]
 pub struct ClientTls {
@@ -188,6 +206,9 @@ impl Client {
         }
         if let Some(t) = &self.token {
             request = request.bearer_auth(t);
+        }
+        for (name, value) in trace_context() {
+            request = request.header(name, value);
         }
         let response = request.send().await?;
         let status = response.status().as_u16();

@@ -4,6 +4,7 @@
 
 pub mod cuboid;
 pub mod kserve;
+pub mod otel;
 pub mod process;
 pub mod s3;
 pub mod tls;

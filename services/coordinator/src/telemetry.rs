@@ -26,6 +26,19 @@ pub fn fresh_id() -> String {
     format!("{:016x}", rand::random::<u64>())
 }
 
+/// The request's headers as the propagator reads them.
+struct HeaderExtractor<'a>(&'a axum::http::HeaderMap);
+
+impl opentelemetry::propagation::Extractor for HeaderExtractor<'_> {
+    fn get(&self, key: &str) -> Option<&str> {
+        self.0.get(key).and_then(|v| v.to_str().ok())
+    }
+
+    fn keys(&self) -> Vec<&str> {
+        self.0.keys().map(axum::http::HeaderName::as_str).collect()
+    }
+}
+
 pub async fn trace_requests(request: Request<Body>, next: Next) -> Response {
     let id = request
         .headers()
@@ -43,6 +56,17 @@ pub async fn trace_requests(request: Request<Body>, next: Next) -> Response {
         job = tracing::field::Empty,
         worker = tracing::field::Empty,
     );
+    // A client's trace context (a worker's job span) makes this request part of its trace.
+    // A context that is not valid leaves the span a root.
+    {
+        use tracing_opentelemetry::OpenTelemetrySpanExt;
+        let parent = opentelemetry::global::get_text_map_propagator(|p| {
+            p.extract(&HeaderExtractor(request.headers()))
+        });
+        if opentelemetry::trace::TraceContextExt::has_active_span(&parent) {
+            let _ = span.set_parent(parent);
+        }
+    }
     // The dataset or job a route names, as fields of its own for log collectors.
     let mut parts = path.split('/').skip(1);
     if let (Some("v1"), Some(kind), Some(n)) = (parts.next(), parts.next(), parts.next()) {
