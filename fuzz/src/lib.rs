@@ -163,7 +163,17 @@ pub fn review_change(data: &[u8]) {
             by_in_cam: la3d_geometry::Vector3::new(by, by, by),
         },
         _ => {
-            let _ = fit_to_points(&b, &b.corners());
+            // With a ground through the box and a camera, so every guard runs.
+            let camera = la3d_geometry::PinholeCamera::new(500.0, 500.0, 320.0, 240.0, 640, 480);
+            let context = la3d_geometry::box_edit::FitContext {
+                ground: Some(la3d_geometry::plane::Plane {
+                    normal: la3d_geometry::Vector3::new(0.0, 1.0, 0.0),
+                    offset_m: -b.center_in_cam.y,
+                }),
+                camera: camera.as_ref().ok(),
+                mask_box_xyxy: Some([0.0, 0.0, by.abs().min(640.0), 480.0]),
+            };
+            let _ = fit_to_points(&b, &b.corners(), &context);
             return;
         }
     };

@@ -12,7 +12,9 @@ use nalgebra::{Point3, Rotation3, Unit, Vector3};
 use thiserror::Error;
 
 use crate::box3d::{Box3D, BoxError};
+use crate::camera::PinholeCamera;
 use crate::frames::nearest_rotation;
+use crate::plane::Plane;
 
 /// The smallest extent an edit leaves a box with: 1 cm.
 pub const MIN_DIMENSION_M: f64 = 0.01;
@@ -95,6 +97,9 @@ pub enum EditError {
     NoSuchCorner(usize),
     #[error("no points inside the box to fit to")]
     NoPoints,
+    /// The box is kept: why a fit would not be trusted.
+    #[error("the box is kept: {0}")]
+    FitRefused(String),
     #[error(transparent)]
     Box(#[from] BoxError),
 }
@@ -189,21 +194,73 @@ pub fn apply(b: &Box3D, edit: &BoxEdit) -> Result<Box3D, EditError> {
     }
 }
 
-/// The box shrunk to the points inside it, robustly, keeping its rotation. In the box's
-/// frame, along each axis, the points are sorted and the cluster around the median is kept
-/// up to the first gap wider than [`FIT_GAP_FACTOR`] times the median gap: a stray depth
-/// sample, a neighbour's points across empty space, stay out, because they lie beyond a
-/// gap the object's own dense points never leave. The points inside on every axis span
-/// the new box, so the points of a known box (its corners among them) give that box.
-pub fn fit_to_points(b: &Box3D, points_in_cam: &[Point3<f64>]) -> Result<Box3D, EditError> {
+/// What the fit knows of the scene beyond its points.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FitContext<'a> {
+    /// The ground the scene stage found: its points are the floor's, not the object's.
+    pub ground: Option<Plane>,
+    /// The camera and the object's 2D box from its mask (`[x0, y0, x1, y1]`, pixels): a fit
+    /// whose image falls well short of the mask is refused.
+    pub camera: Option<&'a PinholeCamera>,
+    pub mask_box_xyxy: Option<[f64; 4]>,
+}
+
+/// The box is grown by this share of each extent (and [`FIT_MARGIN_M`]) before its points
+/// are gathered, so that a box too small reaches its object's edges.
+pub const FIT_MARGIN: f64 = 0.25;
+pub const FIT_MARGIN_M: f64 = 0.05;
+/// Points this close to the ground (or under it) are the floor's.
+pub const FIT_GROUND_BAND_M: f64 = 0.04;
+/// Fewer points than this near the box are no evidence to move it on.
+pub const FIT_MIN_POINTS: usize = 30;
+/// A face whose outward normal is within about 78 degrees of the line of sight is turned
+/// away: only faces the camera sees, or sees edge on, are fitted.
+pub const FIT_HIDDEN_COS: f64 = 0.2;
+/// The face whose normal is within about 45 degrees of down is the bottom.
+pub const FIT_FLOOR_COS: f64 = 0.7;
+/// A fit may not shrink a side below this share of it in one go.
+pub const FIT_MIN_SIDE_SHARE: f64 = 0.6;
+/// A fit's projection must span this share of the mask's 2D box on both axes.
+pub const FIT_MIN_MASK_SHARE: f64 = 0.8;
+
+/// The box fitted to the scene's points near it, keeping its rotation; refused
+/// ([`EditError::FitRefused`], the box kept) when the points cannot carry a fit.
+///
+/// The points are those inside the box grown by [`FIT_MARGIN`], less the ground's. In the
+/// box's frame, along each axis, the points are sorted and the cluster around the median is
+/// kept up to the first gap wider than [`FIT_GAP_FACTOR`] times the median gap: a stray
+/// depth sample or a neighbour's points across empty space stay out. A depth map sees only
+/// the surfaces turned to the camera, so along an axis near the line of sight the far face
+/// (and the bottom face, where the floor's points were taken out) keeps its place unless
+/// points lie beyond it: the points are one-sided there and say nothing of where the
+/// object ends. A fit whose image falls short of the mask's 2D box is refused.
+pub fn fit_to_points(
+    b: &Box3D,
+    points_in_cam: &[Point3<f64>],
+    context: &FitContext<'_>,
+) -> Result<Box3D, EditError> {
     let to_obj = b.cam_from_obj.inverse();
+    let half = b.half_extents_local();
+    let grown = half * (1.0 + FIT_MARGIN) + Vector3::repeat(FIT_MARGIN_M);
+    // The ground's side the box stands on: its centre's.
+    let above = context
+        .ground
+        .map(|g| (g, g.signed_distance(&b.center_in_cam).signum()));
     let local: Vec<Vector3<f64>> = points_in_cam
         .iter()
-        .filter(|p| p.iter().all(|c| c.is_finite()) && b.contains(p))
+        .filter(|p| p.iter().all(|c| c.is_finite()))
+        .filter(|p| above.is_none_or(|(g, side)| g.signed_distance(p) * side > FIT_GROUND_BAND_M))
         .map(|p| to_obj * (p - b.center_in_cam))
+        .filter(|l| (0..3).all(|k| l[k].abs() <= grown[k]))
         .collect();
     if local.is_empty() {
         return Err(EditError::NoPoints);
+    }
+    if local.len() < FIT_MIN_POINTS {
+        return Err(EditError::FitRefused(format!(
+            "only {} scene points near the box (at least {FIT_MIN_POINTS} are needed)",
+            local.len()
+        )));
     }
     // Axis by axis on the points still kept, so that the median point of each pass stays
     // and the kept set is never empty (three runs found independently may not overlap on
@@ -212,7 +269,7 @@ pub fn fit_to_points(b: &Box3D, points_in_cam: &[Point3<f64>]) -> Result<Box3D, 
     for axis in 0..3 {
         let mut v: Vec<f64> = kept.iter().map(|p| p[axis]).collect();
         v.sort_by(f64::total_cmp);
-        let (lo, hi) = dense_run(&v);
+        let (lo, hi) = dense_run(&v, FIT_MIN_GAP_SHARE * 2.0 * half[axis]);
         kept.retain(|p| p[axis] >= lo && p[axis] <= hi);
     }
     if kept.is_empty() {
@@ -224,28 +281,110 @@ pub fn fit_to_points(b: &Box3D, points_in_cam: &[Point3<f64>]) -> Result<Box3D, 
         lo = lo.inf(p);
         hi = hi.sup(p);
     }
+    // A face turned away from the camera is hidden: the points end before it wherever the
+    // object does, so it keeps its place unless points pass it. So does the bottom face,
+    // whose points went with the floor's.
+    let view = b.center_in_cam.coords.normalize();
+    let down = above.map(|(g, side)| to_obj * (-g.normal * side));
+    for k in 0..3 {
+        let along = (b.cam_from_obj * Vector3::ith(k, 1.0)).dot(&view);
+        for sign in [-1.0, 1.0] {
+            // Past the image's edge the points stop where the picture does.
+            let outside = context.camera.is_some_and(|camera| {
+                let face = b.center_in_cam + b.cam_from_obj * Vector3::ith(k, sign * half[k]);
+                camera.project(&face).is_none_or(|p| {
+                    p.x < 0.0
+                        || p.y < 0.0
+                        || p.x > f64::from(camera.width)
+                        || p.y > f64::from(camera.height)
+                })
+            });
+            let hidden = along * sign > FIT_HIDDEN_COS || outside;
+            let floor = down.is_some_and(|d| d[k] * sign > FIT_FLOOR_COS);
+            if hidden || floor {
+                if sign > 0.0 {
+                    hi[k] = hi[k].max(half[k]);
+                } else {
+                    lo[k] = lo[k].min(-half[k]);
+                }
+            }
+        }
+    }
     let mid = (lo + hi) / 2.0;
     let size = hi - lo;
-    rebuilt(
+    let fit = rebuilt(
         b.center_in_cam + b.cam_from_obj * mid,
         [size.z, size.y, size.x],
         &b.cam_from_obj,
-    )
+    )?;
+    if let (Some(camera), Some(mask)) = (context.camera, context.mask_box_xyxy) {
+        check_against_mask(&fit, camera, mask)?;
+    }
+    // A fit that cuts a side this much has met an object whose points leave gaps (a backrest and
+    // its seat, a table's top and legs) or hide a side: it would lose the object.
+    for k in 0..3 {
+        let (old, new) = (b.dimensions_whl_m[k], fit.dimensions_whl_m[k]);
+        if new < FIT_MIN_SIDE_SHARE * old {
+            return Err(EditError::FitRefused(format!(
+                "the fit would shrink the box's {} from {old:.2} m to {new:.2} m, below {:.0} \
+                 %: its points cover only part of the object",
+                ["width", "height", "length"][k],
+                FIT_MIN_SIDE_SHARE * 100.0
+            )));
+        }
+    }
+    Ok(fit)
+}
+
+/// Refuses a fit whose image is much smaller than the object's mask: its points then
+/// missed part of the object (a backrest without its seat), and the box would lose it.
+fn check_against_mask(
+    fit: &Box3D,
+    camera: &PinholeCamera,
+    mask: [f64; 4],
+) -> Result<(), EditError> {
+    let (mut x0, mut y0) = (f64::INFINITY, f64::INFINITY);
+    let (mut x1, mut y1) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+    for corner in fit.corners() {
+        let Some(p) = camera.project(&corner) else {
+            // A corner behind the camera: the image is unbounded, never too small.
+            return Ok(());
+        };
+        (x0, y0, x1, y1) = (x0.min(p.x), y0.min(p.y), x1.max(p.x), y1.max(p.y));
+    }
+    let (w, h) = (f64::from(camera.width), f64::from(camera.height));
+    let span = |a: f64, b: f64, limit: f64| (b.min(limit) - a.max(0.0)).max(0.0);
+    let (fit_w, fit_h) = (span(x0, x1, w), span(y0, y1, h));
+    let (mask_w, mask_h) = (span(mask[0], mask[2], w), span(mask[1], mask[3], h));
+    if fit_w < FIT_MIN_MASK_SHARE * mask_w || fit_h < FIT_MIN_MASK_SHARE * mask_h {
+        return Err(EditError::FitRefused(format!(
+            "the fitted box would span {fit_w:.0} x {fit_h:.0} px of the image, less than \
+             {:.0} % of its mask's {mask_w:.0} x {mask_h:.0} px: its points miss part of \
+             the object",
+            FIT_MIN_MASK_SHARE * 100.0
+        )));
+    }
+    Ok(())
 }
 
 /// A gap this many times the median gap between sorted neighbours ends a cluster.
 pub const FIT_GAP_FACTOR: f64 = 20.0;
 
+/// A gap shorter than this share of the box's extent never ends a cluster: on a dense depth
+/// map the median gap is a fraction of a millimetre, and a seat and its backrest, or a
+/// table's top and its legs, are apart by more than twenty of those.
+pub const FIT_MIN_GAP_SHARE: f64 = 0.1;
+
 /// The run of sorted values around the median with no gap over [`FIT_GAP_FACTOR`] times
-/// the median positive gap.
-fn dense_run(sorted: &[f64]) -> (f64, f64) {
+/// the median positive gap, nor over `min_gap`.
+fn dense_run(sorted: &[f64], min_gap: f64) -> (f64, f64) {
     let n = sorted.len();
     let mut gaps: Vec<f64> = sorted
         .windows(2)
         .map(|w| w[1] - w[0])
         .filter(|g| *g > 0.0)
         .collect();
-    let limit = FIT_GAP_FACTOR * median(&mut gaps);
+    let limit = (FIT_GAP_FACTOR * median(&mut gaps)).max(min_gap);
     let mid = n / 2;
     let (mut lo, mut hi) = (mid, mid);
     while hi + 1 < n && sorted[hi + 1] - sorted[hi] <= limit {
@@ -477,17 +616,23 @@ mod tests {
         )
         .unwrap();
         let mut points = Vec::new();
-        for i in 0..10 {
-            for j in 0..10 {
-                let (u, v) = (f64::from(i) * 0.01, f64::from(j) * 0.01);
-                points.push(Point3::new(-0.4 + u, 0.3 + v, 5.0));
-                points.push(Point3::new(0.3 + u, -0.4 + v, 5.0));
+        for i in 0..=60 {
+            for j in 0..=60 {
+                let (u, v) = (f64::from(i) / 60.0, f64::from(j) / 60.0);
+                points.push(Point3::new(-0.65 + 0.4 * u, 0.25 + 0.4 * v, 4.5));
+                points.push(Point3::new(0.05 + 0.6 * u, -0.65 + 0.6 * v, 4.5));
             }
         }
-        let fit = fit_to_points(&b, &points).unwrap();
-        assert!((fit.center_in_cam - Point3::new(0.345, -0.355, 5.0)).norm() < 1e-9);
-        assert!((fit.dimensions_whl_m[2] - 0.09).abs() < 1e-9);
-        assert!((fit.dimensions_whl_m[1] - 0.09).abs() < 1e-9);
+        let fit = fit_to_points(&b, &points, &FitContext::default()).unwrap();
+        // The second cluster (past the box, within its margin); along the line of sight
+        // the far face stays, the points being one-sided there.
+        assert!(
+            (fit.center_in_cam - Point3::new(0.35, -0.35, 5.0)).norm() < 1e-9,
+            "{fit:?}"
+        );
+        assert!((fit.dimensions_whl_m[2] - 0.6).abs() < 1e-9);
+        assert!((fit.dimensions_whl_m[1] - 0.6).abs() < 1e-9);
+        assert!((fit.dimensions_whl_m[0] - 1.0).abs() < 1e-9);
     }
 
     #[test]
@@ -495,9 +640,12 @@ mod tests {
         let seed = 7;
         println!("seed {seed}");
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        let r = Rotation3::from_euler_angles(0.1, -0.7, 0.05);
-        let known = Box3D::new(Point3::new(0.4, 0.9, 6.0), [0.8, 1.1, 1.9], r).unwrap();
-        let loose = Box3D::new(Point3::new(0.5, 0.8, 6.1), [1.6, 2.0, 3.0], r).unwrap();
+        // Turned so that each axis points away from the camera at 54.7 degrees to the
+        // line of sight.
+        let centre = Point3::new(0.4, 0.9, 6.0);
+        let r = Rotation3::rotation_between(&Vector3::repeat(1.0), &centre.coords).unwrap();
+        let known = Box3D::new(centre, [0.8, 1.1, 1.9], r).unwrap();
+        let loose = Box3D::new(Point3::new(0.5, 0.8, 6.1), [1.25, 1.75, 3.0], r).unwrap();
         let half = known.half_extents_local();
         let mut points: Vec<Point3<f64>> = known.corners().to_vec();
         for _ in 0..3000 {
@@ -519,19 +667,30 @@ mod tests {
             );
             let p = loose.center_in_cam + r * local;
             let in_known = r.inverse() * (p - known.center_in_cam);
-            if (0..3).any(|a| in_known[a].abs() > half[a] + 0.15) {
+            if (0..3).any(|a| in_known[a].abs() > half[a] + 0.35) {
                 points.push(p);
                 strays += 1;
             }
         }
         points.push(Point3::new(50.0, 0.0, 6.0));
-        let fitted = fit_to_points(&loose, &points).unwrap();
+        let fitted = fit_to_points(&loose, &points, &FitContext::default()).unwrap();
+        // The faces the camera sees (each axis's negative one: every axis points away from
+        // it) move to the known box's; the three turned away keep the loose box's place.
+        let offset = r.inverse() * (known.center_in_cam - loose.center_in_cam);
+        let lo = offset - half;
+        let hi = (offset + half).sup(&loose.half_extents_local());
+        let expected = Box3D::new(
+            loose.center_in_cam + r * ((lo + hi) / 2.0),
+            [hi.z - lo.z, hi.y - lo.y, hi.x - lo.x],
+            r,
+        )
+        .unwrap();
         assert!(
-            (fitted.center_in_cam - known.center_in_cam).norm() < 1e-12,
+            (fitted.center_in_cam - expected.center_in_cam).norm() < 1e-12,
             "{fitted:?}"
         );
         for k in 0..3 {
-            assert!((fitted.dimensions_whl_m[k] - known.dimensions_whl_m[k]).abs() < 1e-12);
+            assert!((fitted.dimensions_whl_m[k] - expected.dimensions_whl_m[k]).abs() < 1e-12);
         }
         // Without the gap rule the strays would have widened it.
         let naive = points
@@ -543,9 +702,123 @@ mod tests {
             naive > (r.inverse() * (known.center_in_cam - loose.center_in_cam)).x + half.x + 0.1
         );
         assert!((fitted.cam_from_obj.matrix() - r.matrix()).norm() < 1e-12);
+        let none = FitContext::default();
         assert_eq!(
-            fit_to_points(&known, &[Point3::new(99.0, 0.0, 0.0)]),
+            fit_to_points(&known, &[Point3::new(99.0, 0.0, 0.0)], &none),
             Err(EditError::NoPoints)
         );
+        assert!(matches!(
+            fit_to_points(&known, &points[..8], &none),
+            Err(EditError::FitRefused(_))
+        ));
+    }
+
+    fn cube_ahead() -> Box3D {
+        Box3D::new(
+            Point3::new(0.0, 0.0, 5.0),
+            [1.0, 1.0, 1.0],
+            Rotation3::identity(),
+        )
+        .unwrap()
+    }
+
+    /// A grid of points on `z`, over `x` and `y` in the ranges given, 1 cm apart.
+    fn sheet(x: (f64, f64), y: (f64, f64), z: f64) -> Vec<Point3<f64>> {
+        let steps = |(a, b): (f64, f64)| ((b - a) / 0.01).round() as i32;
+        let mut out = Vec::new();
+        for i in 0..=steps(x) {
+            for j in 0..=steps(y) {
+                out.push(Point3::new(
+                    x.0 + f64::from(i) * 0.01,
+                    y.0 + f64::from(j) * 0.01,
+                    z,
+                ));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_face_the_camera_cannot_see_keeps_its_place() {
+        // Only the front surface is seen, narrower than the box: the sides move in, the
+        // back stays (it used to collapse the box to the front surface, 1 cm deep).
+        let points = sheet((-0.3, 0.3), (-0.2, 0.4), 4.6);
+        let fit = fit_to_points(&cube_ahead(), &points, &FitContext::default()).unwrap();
+        assert!((fit.dimensions_whl_m[2] - 0.6).abs() < 1e-9, "{fit:?}");
+        assert!((fit.dimensions_whl_m[1] - 0.6).abs() < 1e-9, "{fit:?}");
+        assert!((fit.dimensions_whl_m[0] - 0.9).abs() < 1e-9, "{fit:?}");
+        assert!((fit.center_in_cam - Point3::new(0.0, 0.1, 5.05)).norm() < 1e-9);
+    }
+
+    #[test]
+    fn the_floors_points_are_not_the_objects() {
+        // y points down: the ground at y = 0.5 under a box too wide for its object.
+        let ground = Plane {
+            normal: Vector3::new(0.0, 1.0, 0.0),
+            offset_m: -0.5,
+        };
+        let wide = Box3D::new(
+            Point3::new(0.0, 0.0, 5.0),
+            [1.0, 1.0, 1.2],
+            Rotation3::identity(),
+        )
+        .unwrap();
+        let mut points = sheet((-0.4, 0.4), (-0.3, 0.5), 4.5);
+        let mut floor = Vec::new();
+        for i in 0..=100 {
+            let z = 4.0 + f64::from(i) * 0.02;
+            floor.extend(
+                sheet((-1.2, 1.2), (0.0, 0.0), z)
+                    .into_iter()
+                    .map(|p| Point3::new(p.x, 0.5, p.z)),
+            );
+        }
+        points.extend(floor);
+        let on_floor = fit_to_points(&wide, &points, &FitContext::default()).unwrap();
+        assert!(
+            on_floor.dimensions_whl_m[2] > 1.5,
+            "the floor widened it: {on_floor:?}"
+        );
+        let with_ground = FitContext {
+            ground: Some(ground),
+            ..FitContext::default()
+        };
+        let fit = fit_to_points(&wide, &points, &with_ground).unwrap();
+        assert!((fit.dimensions_whl_m[2] - 0.8).abs() < 1e-9, "{fit:?}");
+        // The bottom stays on the ground; the top comes down to the points.
+        let bottom = fit.center_in_cam.y + fit.dimensions_whl_m[1] / 2.0;
+        let top = fit.center_in_cam.y - fit.dimensions_whl_m[1] / 2.0;
+        assert!(
+            (bottom - 0.5).abs() < 1e-9 && (top + 0.3).abs() < 1e-9,
+            "{fit:?}"
+        );
+    }
+
+    #[test]
+    fn a_fit_much_smaller_than_the_mask_is_refused() {
+        let camera = PinholeCamera::new(500.0, 500.0, 320.0, 240.0, 640, 480).unwrap();
+        let b = cube_ahead();
+        // The mask: the cube's front face, 0.5 m either side at 4.5 m.
+        let half_px = 500.0 * 0.5 / 4.5;
+        let mask = [
+            320.0 - half_px,
+            240.0 - half_px,
+            320.0 + half_px,
+            240.0 + half_px,
+        ];
+        let context = FitContext {
+            camera: Some(&camera),
+            mask_box_xyxy: Some(mask),
+            ..FitContext::default()
+        };
+        // Points on the top fifth of it only (a backrest without its seat).
+        let top = sheet((-0.5, 0.5), (-0.5, -0.3), 4.5);
+        match fit_to_points(&b, &top, &context) {
+            Err(EditError::FitRefused(why)) => assert!(why.contains("mask"), "{why}"),
+            other => panic!("{other:?}"),
+        }
+        // The whole front face fits.
+        let whole = sheet((-0.5, 0.5), (-0.5, 0.5), 4.5);
+        assert!(fit_to_points(&b, &whole, &context).is_ok());
     }
 }

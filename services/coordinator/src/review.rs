@@ -339,6 +339,7 @@ async fn fitted(
     state: &SharedState,
     id: i64,
     image: i64,
+    annotation_id: i64,
     before: &BoxState,
 ) -> Result<CameraBox, ApiError> {
     let current: CameraBox = decode("box", &before.current)?.ok_or_else(|| {
@@ -350,13 +351,40 @@ async fn fitted(
     })?;
     let b = checked_box(&current)?;
     let shown = crate::pictures::finished_scene(state, id, image).await?;
+    // What the scene stage found besides the points: the ground, the camera, and the
+    // object's mask box from its pseudo label (a box added by hand has none).
+    let summary = &shown.scene.summary;
+    let camera =
+        la3d_geometry::PinholeCamera::from_k(summary.k, summary.width, summary.height).ok();
+    let ground = summary.ground.and_then(|[a, b_, c, d]| {
+        let normal = la3d_geometry::Vector3::new(a, b_, c);
+        let norm = normal.norm();
+        (norm.is_finite() && norm > 1e-9 && d.is_finite()).then(|| la3d_geometry::plane::Plane {
+            normal: normal / norm,
+            offset_m: d / norm,
+        })
+    });
+    let mask_box = shown
+        .rows
+        .iter()
+        .filter(|r| r.kind == JobKind::Object && r.annotation_id == Some(annotation_id))
+        .find_map(|r| match serde_json::from_value(r.result.clone()) {
+            Ok(ObjectOutcome::Labelled { annotation }) => Some(annotation.bbox2D_tight),
+            _ => None,
+        })
+        .filter(|m| m[0] >= 0.0 && m.iter().all(|v| v.is_finite()));
     let cloud = crate::pictures::scene_cloud(&shown, image, usize::MAX, false).await?;
     let points: Vec<la3d_geometry::Point3<f64>> = cloud
         .positions
         .iter()
         .map(|p| la3d_geometry::Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
         .collect();
-    let fit = la3d_geometry::box_edit::fit_to_points(&b, &points).map_err(|e| {
+    let context = la3d_geometry::box_edit::FitContext {
+        ground,
+        camera: camera.as_ref(),
+        mask_box_xyxy: mask_box,
+    };
+    let fit = la3d_geometry::box_edit::fit_to_points(&b, &points, &context).map_err(|e| {
         ApiError::new(
             StatusCode::CONFLICT,
             "cannot_fit",
@@ -448,7 +476,7 @@ pub async fn change(
                         })?;
                     let change = ReviewChange::Edit {
                         annotation_id: *annotation_id,
-                        new_box: fitted(&state, id, image, &b.state).await?,
+                        new_box: fitted(&state, id, image, *annotation_id, &b.state).await?,
                     };
                     (change, Some(b.state.current.clone()))
                 }

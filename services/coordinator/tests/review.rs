@@ -679,13 +679,46 @@ async fn the_scene_as_points_the_page_and_the_fit() {
         .iter()
         .map(|p| Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])))
         .collect();
-    let expected =
-        la3d_geometry::box_edit::fit_to_points(&to_box(b.current.as_ref().unwrap()), &points)
-            .unwrap();
+    // The fit knows the scene's ground and camera and the object's mask box, as the
+    // scene and object jobs stored them.
+    let rows = la3d_store::Reports::image_results(&*app.store, id, image)
+        .await
+        .unwrap();
+    let scene: la3d_pipeline::jobs::SceneResult = serde_json::from_value(
+        rows.iter()
+            .find(|r| r.kind == la3d_store::JobKind::Scene)
+            .unwrap()
+            .result
+            .clone(),
+    )
+    .unwrap();
+    let ground = scene.summary.ground.map(|[a, b, c, d]| {
+        let n = la3d_geometry::Vector3::new(a, b, c);
+        la3d_geometry::plane::Plane {
+            normal: n / n.norm(),
+            offset_m: d / n.norm(),
+        }
+    });
+    let camera = la3d_geometry::PinholeCamera::from_k(k, w, h).unwrap();
+    let annotation = export["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["coco_annotation_id"] == b.annotation_id)
+        .unwrap();
+    let mask: [f64; 4] = serde_json::from_value(annotation["bbox2D_tight"].clone()).unwrap();
+    let context = la3d_geometry::box_edit::FitContext {
+        ground,
+        camera: Some(&camera),
+        mask_box_xyxy: Some(mask),
+    };
+    let expected = la3d_geometry::box_edit::fit_to_points(
+        &to_box(b.current.as_ref().unwrap()),
+        &points,
+        &context,
+    )
+    .unwrap();
     assert_eq!(fitted.current.unwrap(), from_box(&expected));
-    for i in 0..3 {
-        assert!(expected.dimensions_whl_m[i] <= b.current.unwrap().dimensions[i] + 1e-12);
-    }
 
     // A box added for an annotation the pipeline gave none is in the refined export, with
     // the annotation's COCO box as its 2D box and a fresh id.
