@@ -310,6 +310,43 @@ pub fn fit_to_points(
             }
         }
     }
+    // A face moves in only over space the camera is seen to look through: where a nearer
+    // object covers the space it would give up, the object may go on behind it.
+    if let Some(camera) = context.camera {
+        let nearest = NearestDepth::of(points_in_cam, camera);
+        for k in 0..3 {
+            let (j, l) = ((k + 1) % 3, (k + 2) % 3);
+            for sign in [-1.0, 1.0] {
+                let (new, old) = (if sign > 0.0 { hi[k] } else { -lo[k] }, half[k]);
+                if new >= old - 1e-9 {
+                    continue;
+                }
+                let mut seen = 0usize;
+                let mut free = 0usize;
+                for t in [0.5, 1.0] {
+                    for a in FIT_FREE_SAMPLES {
+                        for c in FIT_FREE_SAMPLES {
+                            let mut q = Vector3::zeros();
+                            q[k] = sign * (new + (old - new) * t);
+                            q[j] = lo[j] + (hi[j] - lo[j]) * a;
+                            q[l] = lo[l] + (hi[l] - lo[l]) * c;
+                            seen += 1;
+                            if nearest.sees_past(&(b.center_in_cam + b.cam_from_obj * q)) {
+                                free += 1;
+                            }
+                        }
+                    }
+                }
+                if (free as f64) < FIT_MIN_FREE_SHARE * seen as f64 {
+                    if sign > 0.0 {
+                        hi[k] = old;
+                    } else {
+                        lo[k] = -old;
+                    }
+                }
+            }
+        }
+    }
     let mid = (lo + hi) / 2.0;
     let size = hi - lo;
     let fit = rebuilt(
@@ -365,6 +402,62 @@ fn check_against_mask(
         )));
     }
     Ok(())
+}
+
+/// Where on the face's two other axes the space a face gives up is sampled.
+const FIT_FREE_SAMPLES: [f64; 5] = [0.1, 0.3, 0.5, 0.7, 0.9];
+/// A face moves in when the camera sees past at least this share of those samples.
+pub const FIT_MIN_FREE_SHARE: f64 = 0.5;
+/// The nearest-depth grid's cell, pixels.
+const NEAREST_CELL_PX: u32 = 4;
+
+/// The nearest point's depth over a grid of image cells: what the depth map saw first
+/// along each ray.
+struct NearestDepth<'a> {
+    camera: &'a PinholeCamera,
+    columns: usize,
+    rows: usize,
+    z: Vec<f64>,
+}
+
+impl<'a> NearestDepth<'a> {
+    fn of(points_in_cam: &[Point3<f64>], camera: &'a PinholeCamera) -> Self {
+        let columns = camera.width.div_ceil(NEAREST_CELL_PX) as usize;
+        let rows = camera.height.div_ceil(NEAREST_CELL_PX) as usize;
+        let mut grid = Self {
+            camera,
+            columns,
+            rows,
+            z: vec![f64::INFINITY; columns.saturating_mul(rows)],
+        };
+        for p in points_in_cam {
+            if let Some(cell) = grid.cell(p) {
+                grid.z[cell] = grid.z[cell].min(p.z);
+            }
+        }
+        grid
+    }
+
+    fn cell(&self, p: &Point3<f64>) -> Option<usize> {
+        if !p.iter().all(|c| c.is_finite()) {
+            return None;
+        }
+        let px = self.camera.project(p)?;
+        if !(px.x >= 0.0 && px.y >= 0.0) {
+            return None;
+        }
+        let (c, r) = (
+            (px.x / f64::from(NEAREST_CELL_PX)) as usize,
+            (px.y / f64::from(NEAREST_CELL_PX)) as usize,
+        );
+        (c < self.columns && r < self.rows).then_some(r * self.columns + c)
+    }
+
+    /// The camera saw something beyond `q` along its ray: the space at `q` is empty.
+    fn sees_past(&self, q: &Point3<f64>) -> bool {
+        self.cell(q)
+            .is_some_and(|cell| self.z[cell].is_finite() && self.z[cell] > q.z * 1.01 + 0.02)
+    }
 }
 
 /// A gap this many times the median gap between sorted neighbours ends a cluster.
@@ -811,8 +904,15 @@ mod tests {
             mask_box_xyxy: Some(mask),
             ..FitContext::default()
         };
-        // Points on the top fifth of it only (a backrest without its seat).
-        let top = sheet((-0.5, 0.5), (-0.5, -0.3), 4.5);
+        // Points on the top fifth of it only (a backrest without its seat), and a wall
+        // behind, seen through the rest of the box.
+        let wall = sheet((-1.0, 1.0), (-1.0, 1.0), 8.0);
+        let mut top = sheet((-0.5, 0.5), (-0.5, -0.3), 4.5);
+        top.extend(wall.iter().copied());
+        // Without the wall the space under the points is not seen empty: the box stays.
+        let unseen = sheet((-0.5, 0.5), (-0.5, -0.3), 4.5);
+        let kept = fit_to_points(&b, &unseen, &context).unwrap();
+        assert!((kept.dimensions_whl_m[1] - 1.0).abs() < 1e-9, "{kept:?}");
         match fit_to_points(&b, &top, &context) {
             Err(EditError::FitRefused(why)) => assert!(why.contains("mask"), "{why}"),
             other => panic!("{other:?}"),
