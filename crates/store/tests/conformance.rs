@@ -1210,6 +1210,27 @@ async fn a_box_change_is_built_from_the_row_it_checks(store: SqlStore) {
         store.change_box(&write(v2), 1, &edit).await,
         Err(StoreError::NotFound { .. })
     ));
+    // A discarded image's boxes do not change until it is taken back.
+    let v3 = store
+        .change_review(
+            &write(v2),
+            &ReviewTarget::Image {
+                discarded: Some("wrong_geometry".into()),
+            },
+        )
+        .await
+        .unwrap();
+    let on_discarded = store.change_box(&write(v3), 2, &edit).await;
+    assert!(
+        matches!(&on_discarded, Err(StoreError::ChangeRefused(r)) if r.code == "discarded"),
+        "{on_discarded:?}"
+    );
+    assert_eq!(store.review_image(id, 1001).await.unwrap().boxes, r.boxes);
+    let v4 = store
+        .change_review(&write(v3), &ReviewTarget::Image { discarded: None })
+        .await
+        .unwrap();
+    store.change_box(&write(v4), 2, &edit).await.unwrap();
     let events = store.review_events(id).await.unwrap();
     assert!(events.iter().all(|e| e.annotator == "ann"), "{events:?}");
 }

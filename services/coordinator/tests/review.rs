@@ -283,6 +283,23 @@ async fn a_review_round_trip(backend: Backend) {
     .await
     .unwrap();
     assert_eq!(d.discarded, Some(DiscardReason::WrongGeometry));
+    // A discarded image's boxes stay as they are until it is taken back.
+    let e = change(
+        &alice,
+        id,
+        &d,
+        &token,
+        ReviewChange::Accept {
+            annotation_id: first.annotation_id,
+        },
+    )
+    .await
+    .unwrap_err();
+    assert_eq!(
+        (e.status(), e.code()),
+        (Some(409), Some("discarded")),
+        "{e}"
+    );
     let u1 = change(&alice, id, &d, &token, ReviewChange::Undo)
         .await
         .unwrap();

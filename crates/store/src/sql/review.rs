@@ -475,6 +475,23 @@ impl Review for SqlStore {
     ) -> Result<i64> {
         let mut tx = self.begin_write().await?;
         let holder = check_lease(&mut tx, self.backend, write).await?;
+        // A discarded image leaves the export whole: its boxes change only once it is back.
+        let discarded: Option<String> = sqlx::query_scalar(
+            "SELECT discarded FROM review_images WHERE dataset_id = $1 AND image_id = $2",
+        )
+        .bind(write.dataset)
+        .bind(write.image)
+        .fetch_one(&mut *tx)
+        .await?;
+        if let Some(reason) = discarded {
+            return Err(StoreError::ChangeRefused(ChangeRefused {
+                code: "discarded",
+                message: format!(
+                    "image {} is discarded ({reason}): take it back before changing its boxes",
+                    write.image
+                ),
+            }));
+        }
         let row = sqlx::query(sqlx::AssertSqlSafe(format!(
             "SELECT {BOX_COLUMNS} FROM review_boxes WHERE dataset_id = $1 AND image_id = $2 \
              AND annotation_id = $3"
