@@ -390,6 +390,7 @@ async fn a_killed_coordinator_loses_no_acknowledged_edit() {
                 annotator: "kim".into(),
                 order: ReviewOrder::Image,
                 image: None,
+                reopen: false,
             },
         )
         .await

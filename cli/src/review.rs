@@ -270,6 +270,7 @@ async fn bench(client: &Client, dataset: i64, edits: usize, loads: usize) -> Res
                 annotator: "la3d-review-bench".into(),
                 order: ReviewOrder::Score,
                 image: None,
+                reopen: false,
             },
         )
         .await?;
@@ -625,6 +626,7 @@ async fn import_folder(
                 annotator: annotator.clone(),
                 order: ReviewOrder::Image,
                 image: Some(image),
+                reopen: false,
             },
         )
         .await?;

@@ -193,6 +193,10 @@ pub struct ReviewClaimBody {
     /// an annotator going back to one. The answer has no image when it is not free.
     #[serde(default)]
     pub image: Option<i64>,
+    /// With `image`: that image even when it was submitted (to correct it), if nobody
+    /// holds it. It is done again when submitted again.
+    #[serde(default)]
+    pub reopen: bool,
 }
 
 /// What a lease on an image needs to name.

@@ -137,6 +137,9 @@ pub enum ClaimOrder {
     /// This image only, if it is free (a tool importing its edits, an annotator going
     /// back to one).
     Only(i64),
+    /// This image only, if nobody holds it, submitted or not: an annotator correcting an
+    /// image already submitted. It is done again when submitted again.
+    Reopen(i64),
 }
 
 /// The review's side of the store. Every change is durable before it returns, and names

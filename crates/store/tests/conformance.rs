@@ -1235,6 +1235,69 @@ async fn a_box_change_is_built_from_the_row_it_checks(store: SqlStore) {
     assert!(events.iter().all(|e| e.annotator == "ann"), "{events:?}");
 }
 
+/// A submitted image is reopened only on purpose (`Reopen`), by one annotator at a time:
+/// an ordinary claim, or a claim of that image, never hands it out again; reopened it takes
+/// changes and is done again when submitted again, its time added up.
+async fn a_submitted_image_is_reopened_on_purpose_by_one(store: SqlStore) {
+    let id = reviewed_dataset(&store).await;
+    let store = &store;
+    let claim = |who: &'static str, order: ClaimOrder, now: i64| async move {
+        store
+            .claim_review(id, who, order, 60_000, now)
+            .await
+            .unwrap()
+    };
+    let held = claim("ann", ClaimOrder::Only(1001), 10).await.unwrap();
+    let token = held.lease_token.unwrap();
+    fn write(dataset: i64, token: &str, version: i64, now_ms: i64) -> ReviewWrite<'_> {
+        ReviewWrite {
+            dataset,
+            image: 1001,
+            token,
+            version,
+            now_ms,
+        }
+    }
+    store
+        .submit_review(&write(id, &token, 0, 20), 500)
+        .await
+        .unwrap();
+    assert!(claim("bob", ClaimOrder::Only(1001), 30).await.is_none());
+    assert!(
+        claim("bob", ClaimOrder::Image, 30)
+            .await
+            .map(|r| r.image_id)
+            != Some(1001)
+    );
+    // Image 1000, which bob's claim just took: held, so nobody reopens it.
+    assert!(claim("bob", ClaimOrder::Reopen(1000), 40).await.is_none());
+    let again = claim("ann", ClaimOrder::Reopen(1001), 50).await.unwrap();
+    assert_eq!((again.state.as_str(), again.version), ("held", 1));
+    assert!(claim("carl", ClaimOrder::Reopen(1001), 60).await.is_none());
+    let token = again.lease_token.unwrap();
+    let accept = |row: &ReviewBoxRow, holder: &str| {
+        Ok(BoxState {
+            status: "accepted".into(),
+            annotator: Some(holder.to_string()),
+            ..row.state.clone()
+        })
+    };
+    let v = store
+        .change_box(&write(id, &token, 1, 70), 2, &accept)
+        .await
+        .unwrap();
+    store
+        .submit_review(&write(id, &token, v, 80), 300)
+        .await
+        .unwrap();
+    let done = store.review_image(id, 1001).await.unwrap();
+    assert_eq!(
+        (done.image.state.as_str(), done.image.time_ms),
+        ("done", 800)
+    );
+    assert_eq!(done.boxes[0].state.status, "accepted");
+}
+
 /// Two changes of one image at one version, at once: exactly one is applied and the other
 /// is refused as stale, every time (PostgreSQL's default isolation let both pass the
 /// version check before; the image's row is now locked by it).
@@ -1425,6 +1488,7 @@ macro_rules! conformance {
 }
 
 conformance!(
+    a_submitted_image_is_reopened_on_purpose_by_one,
     submission_is_idempotent_by_name,
     a_batch_answers_each_request_on_its_own_lease,
     object_jobs_wait_for_their_scene_and_carry_its_result,

@@ -213,6 +213,14 @@ pub async fn claim(
 ) -> Result<Json<ReviewClaimed>, ApiError> {
     crate::check_text("annotator", &body.annotator, la3d_api::MAX_NAME_CHARS, true)?;
     let order = match (body.image, body.order) {
+        (Some(image), _) if body.reopen => ClaimOrder::Reopen(image),
+        (None, _) if body.reopen => {
+            return Err(ApiError::new(
+                StatusCode::BAD_REQUEST,
+                "bad_request",
+                "reopen: name the image to reopen (image)".into(),
+            ))
+        }
         (Some(image), _) => ClaimOrder::Only(image),
         (None, ReviewOrder::Score) => ClaimOrder::Score,
         (None, ReviewOrder::Category) => ClaimOrder::Category,

@@ -140,6 +140,7 @@ async fn a_review_round_trip(backend: Backend) {
         annotator: who.into(),
         order: ReviewOrder::Score,
         image: None,
+        reopen: false,
     };
     let mine = alice
         .claim_review(id, &claim("alice"))
@@ -348,6 +349,49 @@ async fn a_review_round_trip(backend: Backend) {
         .await
         .unwrap_err();
     assert_eq!(e.code(), Some("lease_lost"));
+    // A submitted image comes back only when asked for by name with `reopen`.
+    let named = |reopen: bool| ReviewClaimBody {
+        annotator: "alice".into(),
+        order: ReviewOrder::Score,
+        image: Some(mine.image_id),
+        reopen,
+    };
+    assert!(alice
+        .claim_review(id, &named(false))
+        .await
+        .unwrap()
+        .image
+        .is_none());
+    let e = alice
+        .claim_review(
+            id,
+            &ReviewClaimBody {
+                image: None,
+                ..named(true)
+            },
+        )
+        .await
+        .unwrap_err();
+    assert_eq!(e.status(), Some(400));
+    let reopened = alice
+        .claim_review(id, &named(true))
+        .await
+        .unwrap()
+        .image
+        .expect("the submitted image, reopened");
+    assert_eq!(reopened.version, re.version + 1);
+    alice
+        .submit_review(
+            id,
+            mine.image_id,
+            &ReviewSubmitBody {
+                token: reopened.lease_token.clone().unwrap(),
+                version: reopened.version,
+                time_ms: 800,
+            },
+        )
+        .await
+        .unwrap();
     let mut seen = vec![bobs.image_id];
     while let Some(next) = alice.claim_review(id, &claim("carl")).await.unwrap().image {
         assert_ne!(next.image_id, mine.image_id);
@@ -469,7 +513,8 @@ async fn a_review_round_trip(backend: Backend) {
         untouched + 2,
         pseudo["annotations"].as_array().unwrap().len()
     );
-    // The report: one rejected (a reflection), one refined, one image done in 4.2 s.
+    // The report: one rejected (a reflection), one refined, one image done in 4.2 s and
+    // then 0.8 s more, reopened.
     let report = alice.review_report(id).await.unwrap();
     let all = report.boxes.last().unwrap();
     assert_eq!(all.category, "all");
@@ -482,9 +527,9 @@ async fn a_review_round_trip(backend: Backend) {
     assert_eq!(report.reject_reasons.get("reflection"), Some(&1));
     assert_eq!(
         (report.images, report.images_done, report.time_ms),
-        (4, 1, 4200)
+        (4, 1, 5000)
     );
-    assert_eq!(report.ms_per_image, Some(4200.0));
+    assert_eq!(report.ms_per_image, Some(5000.0));
 
     // The pseudo labels scored against the review on the one submitted image: its kept
     // boxes are the pipeline's own (IoU 1), the rejected one a false positive. The same
@@ -552,6 +597,7 @@ async fn claim_by_image_id(client: &Client, id: i64, who: &str) -> Option<ImageR
                 annotator: who.into(),
                 order: ReviewOrder::Image,
                 image: None,
+                reopen: false,
             },
         )
         .await
@@ -1059,6 +1105,7 @@ async fn hostile_text_and_time_are_refused_and_discards_leave_the_counts(backend
         annotator: who,
         order: ReviewOrder::Image,
         image: None,
+        reopen: false,
     };
     for (who, why) in [
         ("a\0b".to_string(), "NUL"),

@@ -140,7 +140,9 @@ const S = {
   draft: null,          // a box being dragged, not yet sent
   cloud: null,          // { k, width, height, positions, colours, count }
   picture: null,        // ImageBitmap of the source image
-  history: [],          // images submitted in this session
+  history: [],          // images submitted in this session, oldest first
+  back: null,           // while going back through them: the index shown, else null
+  held: null,           // while going back: { image, lease } of the image this tab holds
   readOnly: false,
   openedAt: 0,
   pending: 0,
@@ -163,6 +165,10 @@ const shownBox = (b) => (S.draft && b.annotation_id === S.selected ? S.draft : b
 
 function send(change, optimistic) {
   if (!S.image || S.readOnly || !S.lease) return Promise.resolve();
+  if (S.image.discarded && change.annotation_id !== undefined) {
+    banner("this image is discarded: restore it to change its boxes");
+    return Promise.resolve();
+  }
   const image = S.image.image_id;
   const generation = S.generation;
   if (optimistic) {
@@ -211,17 +217,25 @@ function stopRenewing() {
   if (renewTimer) clearInterval(renewTimer);
   renewTimer = null;
 }
+// Every lease this tab has: the image shown, and the one it went back from (still its own).
 function startRenewing() {
   stopRenewing();
   renewTimer = setInterval(async () => {
-    if (!S.image || !S.lease) return;
-    try {
-      await apiJson(`/v1/datasets/${S.dataset}/review/images/${S.image.image_id}/renew`, { json: { token: S.lease } });
-    } catch (e) {
-      if (e.code === "lease_lost") {
-        stopRenewing();
-        banner("the lease on this image was lost (it may be another annotator's now): press n for another");
-        S.lease = null;
+    const leases = [];
+    if (S.image && S.lease) leases.push({ id: S.image.image_id, token: S.lease, shown: true });
+    if (S.held) leases.push({ id: S.held.image.image_id, token: S.held.lease, shown: false });
+    for (const lease of leases) {
+      try {
+        await apiJson(`/v1/datasets/${S.dataset}/review/images/${lease.id}/renew`, { json: { token: lease.token } });
+      } catch (e) {
+        if (e.code !== "lease_lost") continue;
+        if (lease.shown) {
+          banner("the lease on this image was lost (it may be another annotator's now): press n for another");
+          S.lease = null;
+        } else {
+          banner(`the lease on image ${lease.id} was lost while you looked back: n takes another`);
+          S.held = null;
+        }
       }
     }
   }, RENEW_MS);
@@ -276,6 +290,7 @@ async function show(imageReview, lease, readOnly = false) {
   body.dataset.version = String(imageReview.version);
   body.dataset.pointsMs = loadedMs.toFixed(1);
   body.dataset.points = String(S.cloud.count);
+  body.dataset.readOnly = String(readOnly);
   body.dataset.ready = "true";
   setStatus(`image ${id}${readOnly ? " (read only)" : ""}: ${imageReview.boxes.length} boxes, ` +
     `${S.cloud.count.toLocaleString()} points in ${loadedMs.toFixed(0)} ms`);
@@ -336,7 +351,11 @@ async function start() {
 }
 
 async function submitAndNext() {
-  if (S.readOnly || !S.image || !S.lease) {
+  if (S.readOnly) {
+    await forward();
+    return;
+  }
+  if (!S.image || !S.lease) {
     await claimNext();
     return;
   }
@@ -350,19 +369,70 @@ async function submitAndNext() {
     banner("submit refused: " + e.message);
     return;
   }
+  S.history = S.history.filter((id) => id !== image.image_id);
   S.history.push(image.image_id);
-  await claimNext();
+  S.lease = null;
+  // A reopened image was corrected: back to the image this tab held, if it still does.
+  if (S.held) await backToHeld();
+  else await claimNext();
 }
 
+// The image this tab held before it went back, shown again with its lease.
+async function backToHeld() {
+  const held = S.held;
+  S.held = null;
+  S.back = null;
+  try {
+    await apiJson(`/v1/datasets/${S.dataset}/review/images/${held.image.image_id}/renew`, { json: { token: held.lease } });
+    const r = await apiJson(`/v1/datasets/${S.dataset}/review/images/${held.image.image_id}`);
+    await show(r, held.lease);
+  } catch (_) {
+    banner(`image ${held.image.image_id} was no longer yours; the next one instead`);
+    await claimNext();
+  }
+}
+
+// `p`: the image submitted before the one shown, read only. The image this tab holds stays
+// its own (its lease is renewed) until `n` comes back to it.
 async function previousImage() {
-  const id = S.history.pop();
-  if (id === undefined) return;
   await chain;
-  // The image stays with this tab's lease, if any; the one submitted is shown read only.
-  if (S.image && S.lease) S.history.push(id);
-  const r = await apiJson(`/v1/datasets/${S.dataset}/review/images/${id}`);
-  stopRenewing();
+  const at = S.back === null ? S.history.length : S.back;
+  if (at === 0) return;
+  if (S.back === null && S.image && S.lease && !S.readOnly) S.held = { image: S.image, lease: S.lease };
+  S.back = at - 1;
+  const r = await apiJson(`/v1/datasets/${S.dataset}/review/images/${S.history[S.back]}`);
   await show(r, null, true);
+  startRenewing();
+}
+
+// `n` while going back: the next submitted image, then the one this tab holds.
+async function forward() {
+  if (S.back !== null && S.back + 1 < S.history.length) {
+    S.back += 1;
+    const r = await apiJson(`/v1/datasets/${S.dataset}/review/images/${S.history[S.back]}`);
+    await show(r, null, true);
+    startRenewing();
+  } else if (S.held) {
+    await backToHeld();
+  } else {
+    S.back = null;
+    await claimNext();
+  }
+}
+
+// `o` on a submitted image shown read only: take it again to correct it.
+async function reopen() {
+  if (!S.readOnly || !S.image) return;
+  const id = S.image.image_id;
+  const answer = await apiJson(`/v1/datasets/${S.dataset}/review/claim`, {
+    json: { annotator: S.annotator, order: S.order, image: id, reopen: true },
+  });
+  if (!answer.image) {
+    banner(`image ${id} is held by someone else: it cannot be reopened now`);
+    return;
+  }
+  S.back = null;
+  await show(answer.image, answer.image.lease_token);
 }
 
 // ---- panel 1: the scene's points with every box (three.js) ------------------------------
@@ -700,13 +770,16 @@ function drawSide() {
     input.disabled = !box || S.readOnly;
   });
   const holding = Boolean(S.image && S.lease && !S.readOnly);
-  for (const id of ["accept", "fit", "flip", "reject"]) $(id).disabled = !holding || !box;
-  $("add").disabled = !holding || !b || Boolean(b.box) || Boolean(b.pseudo);
+  // A discarded image's boxes stay as they are (the store refuses changes) until restored.
+  const editable = holding && !S.image.discarded;
+  for (const id of ["accept", "fit", "flip", "reject"]) $(id).disabled = !editable || !box;
+  $("add").disabled = !editable || !b || Boolean(b.box) || Boolean(b.pseudo);
   $("undo").disabled = !holding || !S.image.can_undo;
   $("redo").disabled = !holding || !S.image.can_redo;
   $("discard").disabled = !holding || Boolean(S.image.discarded);
   $("restore").disabled = !holding || !S.image.discarded;
-  $("prev-image").disabled = S.history.length === 0;
+  $("prev-image").disabled = (S.back === null ? S.history.length : S.back) === 0;
+  $("reopen").disabled = !S.readOnly || !S.image;
   $("submit").textContent = holding ? "Submit & next" : "Next image";
   body.dataset.selected = S.selected == null ? "" : String(S.selected);
 }
@@ -776,6 +849,7 @@ $("discard").addEventListener("click", () => send({ action: "discard", reason: $
 $("restore").addEventListener("click", () => send({ action: "restore" }));
 $("submit").addEventListener("click", () => submitAndNext().catch(failed));
 $("prev-image").addEventListener("click", () => previousImage().catch(failed));
+$("reopen").addEventListener("click", () => reopen().catch(failed));
 
 // ---- keys ------------------------------------------------------------------------------
 
@@ -806,6 +880,7 @@ window.addEventListener("keydown", (e) => {
   else if (e.code === "Digit0") scene3d.viewBox();
   else if (e.code === "KeyN") submitAndNext().catch(failed);
   else if (e.code === "KeyP") previousImage().catch(failed);
+  else if (e.code === "KeyO") reopen().catch(failed);
   else handled = false;
   if (handled) e.preventDefault();
 });

@@ -359,18 +359,23 @@ impl Review for SqlStore {
             ClaimOrder::Category => {
                 "category, CASE WHEN min_score IS NULL THEN 1 ELSE 0 END, min_score, image_id"
             }
-            ClaimOrder::Image | ClaimOrder::Only(_) => "image_id",
+            ClaimOrder::Image | ClaimOrder::Only(_) | ClaimOrder::Reopen(_) => "image_id",
         };
         // Which image, when one is named; `$6` is bound to it (and to -1 otherwise, unused).
         let (only, only_id) = match order {
-            ClaimOrder::Only(image) => (" AND image_id = $6", image),
+            ClaimOrder::Only(image) | ClaimOrder::Reopen(image) => (" AND image_id = $6", image),
             _ => (" AND $6 = $6", -1),
         };
         let lock = match self.backend {
             Backend::Postgres => " FOR UPDATE SKIP LOCKED",
             Backend::Sqlite => "",
         };
-        let free = "(state = 'open' OR (state = 'held' AND lease_expires_ms < $5))";
+        let free = match order {
+            ClaimOrder::Reopen(_) => {
+                "(state IN ('open', 'done') OR (state = 'held' AND lease_expires_ms < $5))"
+            }
+            _ => "(state = 'open' OR (state = 'held' AND lease_expires_ms < $5))",
+        };
         let text = format!(
             "UPDATE review_images SET state = 'held', holder = $1, lease_token = $2, \
              lease_expires_ms = $3 WHERE dataset_id = $4 AND {free} AND image_id = \
