@@ -130,6 +130,21 @@ try {
     before = after;
   }
 
+  // One numeric field: its quantity is what was typed, the other eight keep the stored
+  // box's full precision (the fields show them rounded).
+  {
+    const typed = Number((before.box.dimensions[2] + 0.1234).toFixed(4));
+    await a.locator('[data-f="l"]').fill(String(typed));
+    await a.evaluate(() => document.activeElement.blur());
+    await settled(a, ++version);
+    const after = await stored(imageA, first);
+    close(after.box.dimensions[2], typed, 1e-12, "the typed length");
+    for (let i = 0; i < 2; i++) close(after.box.dimensions[i], before.box.dimensions[i], 1e-12, `dimension ${i} kept`);
+    for (let i = 0; i < 3; i++) close(after.box.center_cam[i], before.box.center_cam[i], 1e-12, `centre ${i} kept`);
+    for (let i = 0; i < 3; i++) for (let j = 0; j < 3; j++) close(after.box.R_cam[i][j], before.box.R_cam[i][j], 1e-12, `R ${i}${j} kept`);
+    before = after;
+  }
+
   // Drag the front view's (+x, +y) corner by (30, 20) px: l and h grow by 30 and 20 px at
   // the view's scale, w stays, the centre moves half of it along the box's x and y.
   const view = a.locator("#view-front");
@@ -165,11 +180,18 @@ try {
   const [second, third] = withBoxes.filter((x) => x.annotation_id !== first).map((x) => x.annotation_id);
   await pick(second);
   await a.selectOption("#reject-reason", "depiction");
+  await a.fill("#reject-text", "a poster");
   await a.evaluate(() => document.activeElement.blur());
   await a.keyboard.press("x");
   await settled(a, ++version);
   let s2 = await stored(imageA, second);
-  expect(s2.status === "rejected" && s2.reason === "depiction", `rejected as a depiction: ${s2.status} ${s2.reason}`);
+  expect(s2.status === "rejected" && s2.reason === "depiction: a poster", `rejected as a depiction: ${s2.status} ${s2.reason}`);
+  // The reason and the note were that box's: the next box starts from none.
+  await a.keyboard.press("Tab");
+  expect(await a.inputValue("#reject-reason") === "reflection" && await a.inputValue("#reject-text") === "",
+    "the reject's reason and note do not stick to the next box");
+  await a.keyboard.press("Shift+Tab");
+  expect(Number((await shown(a)).selected) === second, "Shift+Tab goes back to the rejected box");
   await a.keyboard.press("Control+z");
   await settled(a, ++version);
   s2 = await stored(imageA, second);

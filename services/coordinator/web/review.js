@@ -268,6 +268,7 @@ async function show(imageReview, lease, readOnly = false) {
   const first = imageReview.boxes.filter((b) => b.box && b.status !== "rejected")
     .sort((a, b) => (a.score ?? 1) - (b.score ?? 1))[0] || imageReview.boxes[0];
   S.selected = first ? first.annotation_id : null;
+  clearReject();
   body.dataset.ready = "loading";
   const id = imageReview.image_id;
   const started = performance.now();
@@ -784,20 +785,37 @@ function drawSide() {
   body.dataset.selected = S.selected == null ? "" : String(S.selected);
 }
 
-function fieldChanged() {
+// One field changed: only its quantity changes; the other eight keep the stored box's
+// full precision (the fields show them rounded).
+function fieldChanged(event) {
   const b = selectedBox();
   if (!b || !b.box) return;
-  const v = FIELDS.map((f) => Number(document.querySelector(`[data-f="${f}"]`).value));
-  if (v.some((x) => !Number.isFinite(x)) || v[3] <= 0 || v[4] <= 0 || v[5] <= 0) {
+  const i = FIELDS.indexOf(event.target.dataset.f);
+  const value = Number(event.target.value);
+  if (i < 0 || event.target.value.trim() === "" || !Number.isFinite(value) || (i >= 3 && i < 6 && value <= 0)) {
     banner("every field must be a number, and sizes positive");
     return draw();
   }
-  const rad = (d) => (d * Math.PI) / 180;
-  edit({ center_cam: v.slice(0, 3), dimensions: v.slice(3, 6), R_cam: fromEuler(rad(v[6]), rad(v[7]), rad(v[8])) });
+  const box = { center_cam: [...b.box.center_cam], dimensions: [...b.box.dimensions], R_cam: b.box.R_cam };
+  if (i < 3) box.center_cam[i] = value;
+  else if (i < 6) box.dimensions[i - 3] = value;
+  else {
+    const angles = euler(b.box.R_cam);
+    angles[i - 6] = (value * Math.PI) / 180;
+    box.R_cam = fromEuler(...angles);
+  }
+  edit(box);
 }
 for (const f of FIELDS) document.querySelector(`[data-f="${f}"]`).addEventListener("change", fieldChanged);
 
+// A reject's reason and note are for the box they were chosen for.
+function clearReject() {
+  $("reject-reason").selectedIndex = 0;
+  $("reject-text").value = "";
+}
+
 function select(annotationId) {
+  if (annotationId !== S.selected) clearReject();
   S.selected = annotationId;
   draw();
   scene3d.viewBox();
@@ -820,6 +838,7 @@ function reject() {
   const text = $("reject-text").value.trim();
   const change = { action: "reject", annotation_id: b.annotation_id, reason: $("reject-reason").value };
   if (text) change.text = text;
+  clearReject();
   send(change);
 }
 function fit() {
