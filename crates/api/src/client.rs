@@ -380,6 +380,19 @@ impl Client {
             .await
     }
 
+    /// A box to start from for an annotation without one (its 2D box at its mask's depth).
+    pub async fn review_start_box(
+        &self,
+        dataset: i64,
+        image: i64,
+        annotation: i64,
+    ) -> Result<CameraBox> {
+        self.get(&format!(
+            "/v1/datasets/{dataset}/review/images/{image}/boxes/{annotation}/start"
+        ))
+        .await
+    }
+
     pub async fn renew_review(
         &self,
         dataset: i64,

@@ -194,6 +194,37 @@ pub fn apply(b: &Box3D, edit: &BoxEdit) -> Result<Box3D, EditError> {
     }
 }
 
+/// A box to start from for an object that has none: its 2D box (`[x, y, w, h]`, pixels)
+/// at the median depth of the scene's points inside its mask, as deep as it is wide, its
+/// front at that depth, axes along the camera's. Edits and the fit take it from there.
+pub fn start_box(
+    camera: &PinholeCamera,
+    bbox_xywh: [f64; 4],
+    depths_in_mask_m: &mut [f64],
+) -> Result<Box3D, EditError> {
+    let [x, y, w, h] = bbox_xywh;
+    if !bbox_xywh.iter().all(|v| v.is_finite()) || w <= 0.0 || h <= 0.0 {
+        return Err(EditError::NotFinite { what: "2D box" });
+    }
+    let mut depths: Vec<f64> = depths_in_mask_m
+        .iter()
+        .copied()
+        .filter(|z| z.is_finite() && *z > 0.0)
+        .collect();
+    if depths.is_empty() {
+        return Err(EditError::NoPoints);
+    }
+    let z = median(&mut depths);
+    let k = camera.k();
+    let (width_m, height_m) = (w * z / k[(0, 0)], h * z / k[(1, 1)]);
+    let front = camera.unproject(&nalgebra::Point2::new(x + w / 2.0, y + h / 2.0), z);
+    rebuilt(
+        front + Vector3::new(0.0, 0.0, width_m / 2.0),
+        [width_m, height_m, width_m],
+        &Rotation3::identity(),
+    )
+}
+
 /// What the fit knows of the scene beyond its points.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct FitContext<'a> {
@@ -804,6 +835,30 @@ mod tests {
             fit_to_points(&known, &points[..8], &none),
             Err(EditError::FitRefused(_))
         ));
+    }
+
+    #[test]
+    fn a_start_box_spans_the_2d_box_at_the_masks_median_depth() {
+        let camera = PinholeCamera::new(500.0, 400.0, 320.0, 240.0, 640, 480).unwrap();
+        let mut depths = vec![4.0, 4.1, 3.9, 40.0, 4.0];
+        let b = start_box(&camera, [300.0, 200.0, 100.0, 80.0], &mut depths).unwrap();
+        // 100 px at 4 m and 500 px focal: 0.8 m wide, as deep; 80 px at 400 px: 0.8 m high.
+        assert!((b.dimensions_whl_m[2] - 0.8).abs() < 1e-12, "{b:?}");
+        assert!((b.dimensions_whl_m[1] - 0.8).abs() < 1e-12, "{b:?}");
+        assert!((b.dimensions_whl_m[0] - 0.8).abs() < 1e-12, "{b:?}");
+        // Its front face's centre is the 2D box's centre at 4 m.
+        let front = b.center_in_cam - Vector3::new(0.0, 0.0, 0.4);
+        let px = camera.project(&front).unwrap();
+        assert!(
+            (px.x - 350.0).abs() < 1e-9 && (px.y - 240.0).abs() < 1e-9,
+            "{px:?}"
+        );
+        assert!((front.z - 4.0).abs() < 1e-12);
+        assert_eq!(
+            start_box(&camera, [0.0, 0.0, 10.0, 10.0], &mut []),
+            Err(EditError::NoPoints)
+        );
+        assert!(start_box(&camera, [0.0, 0.0, 0.0, 10.0], &mut [4.0]).is_err());
     }
 
     fn cube_ahead() -> Box3D {

@@ -135,6 +135,7 @@ pub fn groups() -> Vec<(Audience, OpenApiRouter<SharedState>)> {
                 .routes(routes!(crate::review::image))
                 .routes(routes!(crate::review::renew))
                 .routes(routes!(crate::review::change))
+                .routes(routes!(crate::review::start_box))
                 .routes(routes!(crate::review::submit))
                 .routes(routes!(crate::review::report)),
         ),

@@ -131,7 +131,7 @@ fn coco_image(image: &la3d_formats::coco3d::Image, image_id: i64) -> la3d_format
 
 /// An image whose scene job finished, with its dataset's settings and every result row.
 pub(crate) struct FinishedScene {
-    spec: DatasetSpec,
+    pub(crate) spec: DatasetSpec,
     pub(crate) scene: SceneResult,
     pub(crate) rows: Vec<la3d_store::ResultRow>,
 }

@@ -402,6 +402,86 @@ async fn fitted(
     Ok(omni3d_box(&fit))
 }
 
+/// A box to start from for an annotation that has none (the page's "add box"): its COCO
+/// box at the median depth of the scene's points inside its mask, as deep as it is wide,
+/// axes along the camera's (la3d-geometry's `start_box`). Reads the COCO file, as opening
+/// the review does.
+#[utoipa::path(get, path = "/v1/datasets/{id}/review/images/{image}/boxes/{annotation}/start",
+    params(("id" = i64, Path), ("image" = i64, Path), ("annotation" = i64, Path)), responses(
+    (status = 200, body = CameraBox), (status = 404, body = la3d_api::ErrorBody),
+    (status = 409, description = "no scene points inside the annotation's mask", body = la3d_api::ErrorBody)))]
+pub async fn start_box(
+    State(state): State<SharedState>,
+    ApiPath((id, image, annotation)): ApiPath<(i64, i64, i64)>,
+) -> Result<Json<CameraBox>, ApiError> {
+    let shown = crate::pictures::finished_scene(&state, id, image).await?;
+    let spec = shown.spec.clone();
+    let roots = state.config.data_roots.clone();
+    let (height, width) = (shown.scene.summary.height, shown.scene.summary.width);
+    let found = tokio::task::spawn_blocking(move || {
+        let bytes = crate::submit::read_under_roots("coco", &spec.coco, &roots)?;
+        let coco = la3d_formats::coco::parse_instances(&spec.coco, &bytes)
+            .map_err(|e| ApiError::new(StatusCode::CONFLICT, "bad_dataset", e.to_string()))?;
+        Ok::<_, ApiError>(coco.annotations.into_iter().find(|a| {
+            i64::try_from(a.id).ok() == Some(annotation)
+                && i64::try_from(a.image_id).ok() == Some(image)
+        }))
+    })
+    .await
+    .map_err(|e| ApiError::internal(format!("reading the COCO file: {e}")))??;
+    let not_found = || {
+        ApiError::new(
+            StatusCode::NOT_FOUND,
+            "not_found",
+            format!("annotation {annotation} is not in image {image}"),
+        )
+    };
+    let a = found.ok_or_else(not_found)?;
+    let bbox: [f64; 4] = a.bbox.as_slice().try_into().map_err(|_| not_found())?;
+    let mask = match &a.segmentation {
+        Some(seg) => Some(
+            la3d_formats::mask::decode_segmentation(seg, height, width)
+                .map_err(|e| {
+                    ApiError::new(
+                        StatusCode::CONFLICT,
+                        "bad_dataset",
+                        format!("annotation {annotation}: segmentation: {e}"),
+                    )
+                })?
+                .to_mask(),
+        ),
+        None => None,
+    };
+    let camera = la3d_geometry::PinholeCamera::from_k(shown.scene.summary.k, width, height)
+        .map_err(|e| ApiError::internal(format!("image {image}'s camera: {e}")))?;
+    let cloud = crate::pictures::scene_cloud(&shown, image, usize::MAX, false).await?;
+    // Each point back to its pixel; without a mask, the 2D box is the mask.
+    let inside = |col: f64, row: f64| match &mask {
+        Some(m) => col >= 0.0 && row >= 0.0 && m.get(row as u32, col as u32),
+        None => {
+            col >= bbox[0] && row >= bbox[1] && col < bbox[0] + bbox[2] && row < bbox[1] + bbox[3]
+        }
+    };
+    let mut depths: Vec<f64> = cloud
+        .positions
+        .iter()
+        .filter_map(|p| {
+            let q = la3d_geometry::Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            let px = camera.project(&q)?;
+            let (col, row) = (px.x.round(), px.y.round());
+            (col < f64::from(width) && row < f64::from(height) && inside(col, row)).then_some(q.z)
+        })
+        .collect();
+    let b = la3d_geometry::box_edit::start_box(&camera, bbox, &mut depths).map_err(|e| {
+        ApiError::new(
+            StatusCode::CONFLICT,
+            "cannot_start",
+            format!("a box for annotation {annotation}: {e} (no scene points inside its mask)"),
+        )
+    })?;
+    Ok(Json(omni3d_box(&b)))
+}
+
 /// A box in Omni3D's fields.
 pub fn omni3d_box(b: &Box3D) -> CameraBox {
     CameraBox {

@@ -605,7 +605,7 @@ async fn the_openapi_document_covers_every_route_and_answers_match_it() {
                 .map(move |method| (method.clone(), path.clone()))
         })
         .collect();
-    assert_eq!(served.len(), 30, "{served:?}");
+    assert_eq!(served.len(), 31, "{served:?}");
     for (method, path) in &served {
         // Every documented route is served (no 404 or 405 from the router itself).
         let url = app.url(&path.replace("{id}", "1").replace("{image}", "1"));

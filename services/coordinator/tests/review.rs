@@ -589,6 +589,13 @@ async fn postgres_review_round_trip() {
 
 /// A GET with the annotator's token: status, content type, body.
 /// The next image to review in image-id order, leased to `who`.
+/// The pseudo export's image records.
+async fn export_images(base: &str, id: i64) -> Vec<serde_json::Value> {
+    let bytes = get(base, &format!("/v1/datasets/{id}/export")).await.2;
+    let export: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+    export["images"].as_array().unwrap().clone()
+}
+
 async fn claim_by_image_id(client: &Client, id: i64, who: &str) -> Option<ImageReview> {
     client
         .claim_review(
@@ -797,11 +804,57 @@ async fn the_scene_as_points_the_page_and_the_fit() {
         held_token = next.lease_token.clone().unwrap();
         held = next;
     };
-    let drawn = CameraBox {
-        center_cam: [0.2, 0.1, 4.0],
-        dimensions: [0.5, 0.4, 0.6],
-        r_cam: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+    // The box to start from: the annotation's COCO box at the depth of the scene's points
+    // inside its mask. Its front face projects onto the COCO box.
+    let coco: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("instances.json")).unwrap()).unwrap();
+    let record = coco["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["id"] == missing)
+        .unwrap()
+        .clone();
+    let [x, y, bw, bh]: [f64; 4] = serde_json::from_value(record["bbox"].clone()).unwrap();
+    let start = alice
+        .review_start_box(id, held.image_id, missing)
+        .await
+        .unwrap();
+    let image_record = export_images(&app.base, id)
+        .await
+        .into_iter()
+        .find(|i| i["coco_image_id"] == held.image_id)
+        .unwrap();
+    let k: [[f64; 3]; 3] = serde_json::from_value(image_record["K"].clone()).unwrap();
+    let [cx, cy, cz] = start.center_cam;
+    let [d, h_m, w_m] = start.dimensions;
+    let front = cz - d / 2.0;
+    let project = |px: f64, py: f64| {
+        (
+            k[0][0] * px / front + k[0][2],
+            k[1][1] * py / front + k[1][2],
+        )
     };
+    let (u0, v0) = project(cx - w_m / 2.0, cy - h_m / 2.0);
+    let (u1, v1) = project(cx + w_m / 2.0, cy + h_m / 2.0);
+    for (got, want) in [(u0, x), (v0, y), (u1, x + bw), (v1, y + bh)] {
+        assert!((got - want).abs() < 1e-6, "{got} vs {want}: {start:?}");
+    }
+    assert!(front > 0.5 && front < 100.0, "{start:?}");
+    assert_eq!(
+        start.r_cam,
+        [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    );
+    let e = alice
+        .review_start_box(id, held.image_id, 999_999)
+        .await
+        .unwrap_err();
+    assert_eq!(
+        (e.status(), e.code()),
+        (Some(404), Some("not_found")),
+        "{e}"
+    );
+    let drawn = start;
     change(
         &alice,
         id,
@@ -830,16 +883,6 @@ async fn the_scene_as_points_the_page_and_the_fit() {
         .expect("the added box is exported");
     assert_eq!(added["diagnostics"]["review"]["status"], "added");
     assert_eq!(added["center_cam"], serde_json::json!(drawn.center_cam));
-    let coco: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(dir.join("instances.json")).unwrap()).unwrap();
-    let bbox = coco["annotations"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|a| a["id"] == missing)
-        .unwrap()["bbox"]
-        .clone();
-    let [x, y, bw, bh]: [f64; 4] = serde_json::from_value(bbox).unwrap();
     assert_eq!(
         added["bbox2D_tight"],
         serde_json::json!([x, y, x + bw, y + bh])

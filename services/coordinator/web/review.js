@@ -845,15 +845,14 @@ function fit() {
   const b = selectedBox();
   if (b && b.box) send({ action: "fit", annotation_id: b.annotation_id });
 }
-function addBox() {
+// A box for an annotation without one: the coordinator's start (its COCO box at the depth
+// of the scene's points inside its mask), then edited as any box.
+async function addBox() {
   const b = selectedBox();
-  if (!b || b.box || b.pseudo || !S.cloud || S.cloud.count === 0) return;
-  // Half a metre on a side at the scene's median depth, straight ahead: a start to edit.
-  const z = [];
-  for (let i = 2; i < S.cloud.positions.length; i += 3 * 97) z.push(S.cloud.positions[i]);
-  z.sort((p, q) => p - q);
-  const box = { center_cam: [0, 0, z[z.length >> 1] || 3], dimensions: [0.5, 0.5, 0.5], R_cam: [[1, 0, 0], [0, 1, 0], [0, 0, 1]] };
-  send({ action: "add", annotation_id: b.annotation_id, box }, box);
+  if (!b || b.box || b.pseudo || !S.image) return;
+  const id = b.annotation_id;
+  const box = await apiJson(`/v1/datasets/${S.dataset}/review/images/${S.image.image_id}/boxes/${id}/start`);
+  send({ action: "add", annotation_id: id, box }, box);
 }
 
 $("accept").addEventListener("click", accept);
@@ -861,7 +860,7 @@ $("reject").addEventListener("click", reject);
 $("fit").addEventListener("click", fit);
 $("flip").addEventListener("click", () => selectedBox() && selectedBox().box && edit(flipHeading(selectedBox().box)));
 $("reset-view").addEventListener("click", () => scene3d.viewBox());
-$("add").addEventListener("click", addBox);
+$("add").addEventListener("click", () => addBox().catch(failed));
 $("undo").addEventListener("click", () => send({ action: "undo" }));
 $("redo").addEventListener("click", () => send({ action: "redo" }));
 $("discard").addEventListener("click", () => send({ action: "discard", reason: $("discard-reason").value }));
@@ -895,7 +894,7 @@ window.addEventListener("keydown", (e) => {
   else if (e.code === "Enter") accept();
   else if (e.code === "KeyX") reject();
   else if (e.code === "KeyG") fit();
-  else if (e.code === "KeyB") addBox();
+  else if (e.code === "KeyB") addBox().catch(failed);
   else if (e.code === "Digit0") scene3d.viewBox();
   else if (e.code === "KeyN") submitAndNext().catch(failed);
   else if (e.code === "KeyP") previousImage().catch(failed);
