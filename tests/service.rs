@@ -1249,7 +1249,7 @@ async fn a_dataset_that_lives_only_in_a_bucket_is_labelled() {
         String::from_utf8_lossy(&done.stderr)
     );
     let mut expected = Vec::new();
-    api.export_labels_into(id, false, &mut expected)
+    api.export_labels_into(id, la3d_api::client::Labels::Pseudo, &mut expected)
         .await
         .unwrap();
     let options: Vec<(String, String)> = moto

@@ -47,8 +47,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// The pipeline's labels instead, untouched by the review.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "reviewed_only")]
         pseudo: bool,
+        /// The images submitted in the review alone (others are left out, not exported
+        /// with their pseudo labels).
+        #[arg(long)]
+        reviewed_only: bool,
     },
     /// The review's report: boxes by category and status, reasons, time spent.
     Report {
@@ -117,15 +121,21 @@ pub fn run(args: &Args) -> Result<()> {
                 target,
                 out,
                 pseudo,
+                reviewed_only,
             } => {
                 let client = client(target)?;
+                let labels = match (pseudo, reviewed_only) {
+                    (true, _) => la3d_api::client::Labels::Pseudo,
+                    (false, true) => la3d_api::client::Labels::ReviewedOnly,
+                    (false, false) => la3d_api::client::Labels::Refined,
+                };
                 let destination = out.to_string_lossy();
                 let bytes = if la3d_data::is_url(&destination) {
                     // Streamed up in parts as it comes: memory stays flat whatever the size,
                     // and a failed export leaves no object behind.
                     let mut object = la3d_data::global()?.writer(&destination)?;
                     let bytes = client
-                        .export_labels_into(target.dataset, !pseudo, &mut object)
+                        .export_labels_into(target.dataset, labels, &mut object)
                         .await?;
                     object.finish()?;
                     bytes
@@ -135,7 +145,7 @@ pub fn run(args: &Args) -> Result<()> {
                             .with_context(|| format!("creating {}", out.display()))?,
                     );
                     let bytes = client
-                        .export_labels_into(target.dataset, !pseudo, &mut file)
+                        .export_labels_into(target.dataset, labels, &mut file)
                         .await?;
                     std::io::Write::flush(&mut file)
                         .with_context(|| format!("writing {}", out.display()))?;

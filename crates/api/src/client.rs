@@ -115,6 +115,17 @@ struct Empty {}
 
 const EMPTY: Empty = Empty {};
 
+/// Which labels an export writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Labels {
+    /// The pipeline's, untouched by the review.
+    Pseudo,
+    /// As the review left them (every image not discarded).
+    Refined,
+    /// As the review left them, of the images submitted in it alone.
+    ReviewedOnly,
+}
+
 /// The coordinator at one base URL, with one bearer token (admin or worker).
 #[derive(Clone)]
 pub struct Client {
@@ -318,21 +329,25 @@ impl Client {
 
     /// The COCO3D file written into `out` as it streams (it may be large); its size.
     pub async fn export_into(&self, dataset: i64, out: &mut impl std::io::Write) -> Result<u64> {
-        self.export_labels_into(dataset, false, out).await
+        self.export_labels_into(dataset, Labels::Pseudo, out).await
     }
 
-    /// [`Self::export_into`], of the pseudo labels or (`refined`) of the review's outcome.
+    /// [`Self::export_into`], of the pseudo labels or of the review's outcome.
     pub async fn export_labels_into(
         &self,
         dataset: i64,
-        refined: bool,
+        labels: Labels,
         out: &mut impl std::io::Write,
     ) -> Result<u64> {
-        let labels = if refined { "refined" } else { "pseudo" };
+        let query = match labels {
+            Labels::Pseudo => "labels=pseudo",
+            Labels::Refined => "labels=refined",
+            Labels::ReviewedOnly => "labels=refined&reviewed=only",
+        };
         let mut response = self
             .start::<()>(
                 Method::GET,
-                &format!("/v1/datasets/{dataset}/export?labels={labels}"),
+                &format!("/v1/datasets/{dataset}/export?{query}"),
                 None,
             )
             .await?;

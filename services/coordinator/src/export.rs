@@ -53,6 +53,8 @@ struct Cursor {
 /// What the review made of the pseudo labels.
 struct Refined {
     discarded: BTreeSet<i64>,
+    /// `reviewed=only`: the images submitted in the review, the only ones written.
+    reviewed: Option<BTreeSet<i64>>,
     boxes: BTreeMap<i64, ReviewBoxRow>,
     /// The export's images so far, for rebuilding a changed box's projected fields.
     images: BTreeMap<i64, Image>,
@@ -61,6 +63,12 @@ struct Refined {
 }
 
 impl Refined {
+    /// The image is not in this export: discarded, or not reviewed when only those are.
+    fn leaves_out(&self, image: i64) -> bool {
+        self.discarded.contains(&image)
+            || self.reviewed.as_ref().is_some_and(|r| !r.contains(&image))
+    }
+
     /// The boxes people added (for annotations the pipeline gave none), as COCO3D records
     /// numbered from `next_id`, in annotation order; none of a discarded image. One the
     /// export cannot write (a box stored before edits were bounded) is left out and logged:
@@ -68,7 +76,7 @@ impl Refined {
     fn added(&self, mut next_id: u64) -> Vec<Annotation> {
         let mut out = Vec::new();
         for row in self.boxes.values() {
-            if row.state.status != "added" || self.discarded.contains(&row.image_id) {
+            if row.state.status != "added" || self.leaves_out(row.image_id) {
                 continue;
             }
             let (Some(image), Some(current)) = (self.images.get(&row.image_id), &row.state.current)
@@ -122,7 +130,7 @@ impl Refined {
             // Not in the review (it finished after the review was opened): as it came.
             return Ok(Some(provenance(a, "pseudo", None, 0)));
         };
-        if self.discarded.contains(&row.image_id) {
+        if self.leaves_out(row.image_id) {
             return Ok(None);
         }
         let status = row.state.status.as_str();
@@ -243,7 +251,7 @@ impl Cursor {
                     let scene: SceneResult = serde_json::from_value(row.result.clone())
                         .map_err(|e| std::io::Error::other(format!("job {}: {e}", row.job_id)))?;
                     if let Some(r) = &mut self.refined {
-                        if r.discarded.contains(&row.image_id) {
+                        if r.leaves_out(row.image_id) {
                             continue;
                         }
                         r.images.insert(row.image_id, scene.image.clone());
@@ -330,10 +338,12 @@ impl Cursor {
 
 /// The COCO3D labels of a dataset so far, with each box's diagnostics. With
 /// `labels=refined`, as the review left them: rejected boxes and discarded images left out,
-/// refined boxes as people made them, each box's provenance in `diagnostics.review`.
+/// refined boxes as people made them, each box's provenance in `diagnostics.review`; with
+/// `reviewed=only` too, the images submitted in the review alone.
 #[utoipa::path(get, path = "/v1/datasets/{id}/export",
     params(("id" = i64, Path),
-        ("labels" = Option<String>, Query, description = "`pseudo` (the default) or `refined`")),
+        ("labels" = Option<String>, Query, description = "`pseudo` (the default) or `refined`"),
+        ("reviewed" = Option<String>, Query, description = "`only`: with `labels=refined`, the images submitted in the review alone")),
     responses(
     (status = 200, description = "COCO3D JSON (streamed)", content_type = "application/json"),
     (status = 400, body = la3d_api::ErrorBody), (status = 404, body = la3d_api::ErrorBody)))]
@@ -342,7 +352,28 @@ pub async fn export(
     ApiPath(id): ApiPath<i64>,
     axum::extract::Query(query): axum::extract::Query<BTreeMap<String, String>>,
 ) -> Result<Response, ApiError> {
-    let cursor = cursor(&state, id, query.get("labels").map(String::as_str)).await?;
+    let only_reviewed = match query.get("reviewed").map(String::as_str) {
+        None => false,
+        Some("only") if query.get("labels").map(String::as_str) == Some("refined") => true,
+        Some(other) => {
+            return Err(ApiError::bad_request(format!(
+                "query `reviewed`: {other:?}: only `only`, with `labels=refined`"
+            )))
+        }
+    };
+    let mut cursor = cursor(&state, id, query.get("labels").map(String::as_str)).await?;
+    if only_reviewed {
+        let (images, _) = state.store.review_rows(id).await?;
+        if let Some(r) = &mut cursor.refined {
+            r.reviewed = Some(
+                images
+                    .iter()
+                    .filter(|i| i.state == "done")
+                    .map(|i| i.image_id)
+                    .collect(),
+            );
+        }
+    }
     let stream = futures_util::stream::try_unfold(cursor, |mut c| async move {
         Ok::<_, std::io::Error>(c.next_chunk().await?.map(|chunk| (chunk, c)))
     });
@@ -402,6 +433,7 @@ async fn cursor(state: &SharedState, id: i64, labels: Option<&str>) -> Result<Cu
                 coco_bboxes(dataset.spec.clone(), added, state.config.data_roots.clone()).await?
             };
             Some(Refined {
+                reviewed: None,
                 added_bboxes,
                 discarded: images
                     .iter()

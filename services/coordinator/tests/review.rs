@@ -477,6 +477,28 @@ async fn a_review_round_trip(backend: Backend) {
             .await
             .unwrap()
     };
+    // Only the images submitted in the review: alice's (bob's is still held).
+    let (status, _, only) = get(
+        &app.base,
+        &format!("/v1/datasets/{id}/export?labels=refined&reviewed=only"),
+    )
+    .await;
+    assert_eq!(status, 200);
+    let only: serde_json::Value = serde_json::from_slice(&only).unwrap();
+    let kept: Vec<&serde_json::Value> = only["images"].as_array().unwrap().iter().collect();
+    assert_eq!(kept.len(), 1, "{kept:?}");
+    assert_eq!(kept[0]["coco_image_id"], mine.image_id);
+    let kept_id = kept[0]["id"].clone();
+    assert!(!only["annotations"].as_array().unwrap().is_empty());
+    assert!(only["annotations"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|a| a["image_id"] == kept_id));
+    for bad in ["reviewed=all&labels=refined", "reviewed=only"] {
+        let (status, _, _) = get(&app.base, &format!("/v1/datasets/{id}/export?{bad}")).await;
+        assert_eq!(status, 400, "{bad}");
+    }
     let by_coco = |doc: &serde_json::Value, ann: i64| {
         doc["annotations"]
             .as_array()
@@ -1105,7 +1127,7 @@ async fn boxes_are_bounded_and_the_export_and_report_stay_whole(backend: Backend
         .unwrap();
     let mut refined = Vec::new();
     admin
-        .export_labels_into(id, true, &mut refined)
+        .export_labels_into(id, la3d_api::client::Labels::Refined, &mut refined)
         .await
         .unwrap();
     let refined: serde_json::Value = serde_json::from_slice(&refined).unwrap();
