@@ -1,8 +1,10 @@
 // The review page in a real browser, checked against the store through the JSON API: a key
 // nudges the stored box by exactly the step, a corner dragged in a view changes exactly the
 // dimensions it should, reject / undo / redo / accept / fit / discard land as events, two
-// browser contexts (two annotators) never hold one image, and the refined export reflects
-// all of it. Saves screenshots.
+// browser contexts (two annotators) never hold one image, a click selects a box, one typed
+// field changes one quantity, a reject's reason does not stick, unseen boxes are said
+// before a submit, going back keeps the held image's lease and a submitted image can be
+// reopened, and the refined export reflects all of it. Saves screenshots.
 //   node review.mjs BASE_URL ADMIN_TOKEN ANNOTATOR_TOKEN DATASET_ID ARTIFACTS_DIR
 import { chromium } from "playwright-core";
 
@@ -214,8 +216,32 @@ try {
   expect((await stored(imageA, third)).status === "refined", "accepting a refined box keeps it refined");
   let finalA = await review(imageA);
 
-  // Submit and take the next image; discard it (undo once on the way), submit.
+  // A click on a box in the image panel selects it (the smallest box under the pointer).
+  const drawn = await shown(a);
+  const onImage = JSON.parse(drawn.onImage);
+  const target = onImage.filter((o) => o.id !== Number(drawn.selected))
+    .sort((p, q) => (p.rect[2] - p.rect[0]) * (p.rect[3] - p.rect[1]) - (q.rect[2] - q.rect[0]) * (q.rect[3] - q.rect[1]))[0];
+  expect(target, "another box is drawn on the image");
+  const canvasAt = await a.locator("#image").boundingBox();
+  await a.mouse.click(canvasAt.x + (target.rect[0] + target.rect[2]) / 2, canvasAt.y + (target.rect[1] + target.rect[3]) / 2);
+  expect(Number((await shown(a)).selected) === target.id, `a click on box ${target.id} in the image selects it`);
+  // Point size and colour by depth.
+  await a.locator("#point-size").fill("5");
+  await a.locator("#depth-colour").check();
+  const styled = await shown(a);
+  expect(styled.pointSize === "5" && styled.depthColour === "true", `point size and depth colours: ${styled.pointSize} ${styled.depthColour}`);
+  await a.screenshot({ path: `${artifacts}/review-depth-colours.png` });
+  await a.evaluate(() => document.activeElement.blur());
+
+  // Submit and take the next image (said first if boxes were never looked at); discard it
+  // (undo once on the way), submit.
   await a.keyboard.press("n");
+  await a.waitForFunction((old) => document.body.dataset.ready === "true" &&
+    (document.body.dataset.image !== old || Number(document.body.dataset.unseen) > 0), String(imageA), { timeout: 30000 });
+  if (Number((await shown(a)).unseen) > 0) {
+    expect((await review(imageA)).state === "held", "a warning about unseen boxes submits nothing");
+    await a.keyboard.press("n");
+  }
   await a.waitForFunction((old) => document.body.dataset.ready === "true" && document.body.dataset.image !== old,
     String(imageA), { timeout: 30000 });
   const imageA2 = Number((await shown(a)).image);
@@ -248,6 +274,11 @@ try {
   const afterFix = await stored(imageA, corrected);
   close(afterFix.box.center_cam[0], beforeFix.box.center_cam[0] + 0.05 * col(beforeFix.box.R_cam, 0)[0], 1e-12,
     "the reopened image takes a nudge");
+  // Only one of its boxes was looked at since it was reopened: said, and nothing submitted.
+  await a.keyboard.press("n");
+  await a.waitForFunction(() => Number(document.body.dataset.unseen) > 0, null, { timeout: 20000 });
+  expect((await a.textContent("#banner")).includes("never looked at"), "the page says which boxes were never looked at");
+  expect((await review(imageA)).state === "held", "nothing is submitted on the warning");
   await a.keyboard.press("n");
   await showing(imageA2, false);
   expect((await review(imageA)).state === "done", `image ${imageA} is done again once submitted`);

@@ -82,6 +82,10 @@ function corners(b) {
   }
   return out;
 }
+// The front (+x) face, the box's heading: corners 1, 3, 7, 5 in order around it.
+const FRONT = [1, 3, 7, 5];
+const FRONT_3D = 0xff5252;
+const frontCentre = (b) => add(b.center_cam, scale(col(b.R_cam, 0), b.dimensions[2] / 2));
 const EDGES = [];
 for (let i = 0; i < 8; i++) for (const bit of [1, 2, 4]) if (!(i & bit)) EDGES.push([i, i | bit]);
 
@@ -147,6 +151,8 @@ const S = {
   openedAt: 0,
   pending: 0,
   generation: 0,
+  seen: new Set(),      // boxes selected while this image is shown
+  warned: null,         // the version at which unseen boxes were pointed out
 };
 let chain = Promise.resolve();
 
@@ -268,6 +274,9 @@ async function show(imageReview, lease, readOnly = false) {
   const first = imageReview.boxes.filter((b) => b.box && b.status !== "rejected")
     .sort((a, b) => (a.score ?? 1) - (b.score ?? 1))[0] || imageReview.boxes[0];
   S.selected = first ? first.annotation_id : null;
+  S.seen = new Set(S.selected == null ? [] : [S.selected]);
+  S.warned = null;
+  body.dataset.unseen = "";
   clearReject();
   body.dataset.ready = "loading";
   const id = imageReview.image_id;
@@ -362,6 +371,15 @@ async function submitAndNext() {
   }
   await chain;
   const image = S.image;
+  // Boxes never selected on this image: said once (per version), the next n submits.
+  const unseen = image.discarded ? [] : image.boxes.filter((b) => b.box && !S.seen.has(b.annotation_id));
+  body.dataset.unseen = String(unseen.length);
+  if (unseen.length && S.warned !== image.version) {
+    S.warned = image.version;
+    banner(`${unseen.length} box${unseen.length > 1 ? "es were" : " was"} never looked at ` +
+      `(${unseen.map((b) => b.annotation_id).join(", ")}): n again submits anyway`);
+    return;
+  }
   try {
     await apiJson(`/v1/datasets/${S.dataset}/review/images/${image.image_id}/submit`, {
       json: { token: S.lease, version: image.version, time_ms: Date.now() - S.openedAt },
@@ -456,6 +474,7 @@ const scene3d = (() => {
   const camera = new THREE.PerspectiveCamera(55, 1, 0.01, 500);
   let controls = null, points = null;
   const boxLines = new Map();
+  const arrows = [];
   if (renderer) {
     renderer.setPixelRatio(window.devicePixelRatio || 1);
     // The image's colours are shown as they are, not taken for linear light.
@@ -488,11 +507,37 @@ const scene3d = (() => {
       flipped[i + 2] = -cloud.positions[i + 2];
     }
     g.setAttribute("position", new THREE.BufferAttribute(flipped, 3));
-    g.setAttribute("color", new THREE.BufferAttribute(cloud.colours, 3, true));
-    points = new THREE.Points(g, new THREE.PointsMaterial({ size: 2, sizeAttenuation: false, vertexColors: true }));
+    g.setAttribute("color", new THREE.BufferAttribute(colours(cloud), 3, true));
+    points = new THREE.Points(g, new THREE.PointsMaterial({ size: pointSize(), sizeAttenuation: false, vertexColors: true }));
     scene.add(points);
     camera.fov = (2 * Math.atan(cloud.height / 2 / cloud.k[1][1]) * 180) / Math.PI;
     resize();
+  }
+  // The picture's colours, or depth as a ramp (near warm, far cool) over the 2nd to 98th
+  // percentile of the points' depths.
+  function colours(cloud) {
+    if (!$("depth-colour").checked) return cloud.colours;
+    const n = cloud.count, z = new Float32Array(n);
+    for (let i = 0; i < n; i++) z[i] = cloud.positions[3 * i + 2];
+    const sorted = Float32Array.from(z).sort();
+    const lo = sorted[Math.floor(0.02 * (n - 1))] || 0, hi = sorted[Math.floor(0.98 * (n - 1))] || 1;
+    const out = new Uint8Array(3 * n);
+    for (let i = 0; i < n; i++) {
+      const t = Math.min(1, Math.max(0, (z[i] - lo) / Math.max(1e-6, hi - lo)));
+      out[3 * i] = Math.round(255 * (1 - t));
+      out[3 * i + 1] = Math.round(255 * (1 - Math.abs(2 * t - 1)) * 0.8);
+      out[3 * i + 2] = Math.round(255 * t);
+    }
+    return out;
+  }
+  const pointSize = () => Number($("point-size").value) || 2;
+  function restyle() {
+    if (!points || !S.cloud) return;
+    points.material.size = pointSize();
+    points.geometry.setAttribute("color", new THREE.BufferAttribute(colours(S.cloud), 3, true));
+    body.dataset.pointSize = String(points.material.size);
+    body.dataset.depthColour = String($("depth-colour").checked);
+    render();
   }
   function setBoxes(image) {
     for (const line of boxLines.values()) {
@@ -500,6 +545,11 @@ const scene3d = (() => {
       line.geometry.dispose();
     }
     boxLines.clear();
+    for (const arrow of arrows) {
+      scene.remove(arrow);
+      arrow.dispose();
+    }
+    arrows.length = 0;
     if (!image) return render();
     for (const b of image.boxes) {
       const box = shownBox(b);
@@ -511,10 +561,32 @@ const scene3d = (() => {
       const selected = b.annotation_id === S.selected;
       const colour = b.status === "rejected" ? 0x777777 : selected ? 0xf0a020 : 0x4fc3f7;
       const line = new THREE.LineSegments(g, new THREE.LineBasicMaterial({ color: colour }));
+      line.userData.annotation = b.annotation_id;
       scene.add(line);
       boxLines.set(b.annotation_id, line);
+      // The heading: from the centre through the front (+x) face.
+      const from = toThree(box.center_cam), to = toThree(frontCentre(box));
+      const dir = to.clone().sub(from);
+      const arrow = new THREE.ArrowHelper(dir.clone().normalize(), from, dir.length() * 1.3, FRONT_3D);
+      scene.add(arrow);
+      arrows.push(arrow);
     }
     render();
+  }
+  // A click (not a drag of the view) on a box's edges selects it.
+  if (renderer) {
+    const caster = new THREE.Raycaster();
+    let downAt = null;
+    renderer.domElement.addEventListener("pointerdown", (e) => { downAt = [e.clientX, e.clientY]; });
+    renderer.domElement.addEventListener("pointerup", (e) => {
+      if (!downAt || Math.hypot(e.clientX - downAt[0], e.clientY - downAt[1]) > 4) return;
+      const r = renderer.domElement.getBoundingClientRect();
+      const ndc = new THREE.Vector2(((e.clientX - r.left) / r.width) * 2 - 1, -((e.clientY - r.top) / r.height) * 2 + 1);
+      caster.setFromCamera(ndc, camera);
+      caster.params.Line.threshold = 0.03 * camera.position.distanceTo(controls.target);
+      const hit = caster.intersectObjects([...boxLines.values()])[0];
+      if (hit) select(hit.object.userData.annotation);
+    });
   }
   function viewBox() {
     if (!controls) return;
@@ -535,7 +607,7 @@ const scene3d = (() => {
     render();
   }
   new ResizeObserver(resize).observe(host);
-  return { setCloud, setBoxes, viewBox, render, available: () => Boolean(renderer) };
+  return { setCloud, setBoxes, viewBox, render, restyle, available: () => Boolean(renderer) };
 })();
 
 // ---- panel 2: three orthographic views along the selected box's axes --------------------
@@ -607,6 +679,20 @@ function drawViews() {
     ctx.strokeStyle = "#f0a020";
     ctx.lineWidth = 2;
     ctx.strokeRect(Math.min(x1, x2), Math.min(y1, y2), Math.abs(x2 - x1), Math.abs(y2 - y1));
+    // The front (+x) side, where the view shows x: the box's heading.
+    if (v.a === 0) {
+      const [fx1, fy1] = toScreen(frame, v, a0 + half[0], b0 - half[v.b]);
+      const [fx2, fy2] = toScreen(frame, v, a0 + half[0], b0 + half[v.b]);
+      ctx.strokeStyle = "#ff5252";
+      ctx.lineWidth = 3;
+      ctx.beginPath();
+      ctx.moveTo(fx1, fy1);
+      ctx.lineTo(fx2, fy2);
+      ctx.stroke();
+      ctx.fillStyle = "#ff5252";
+      ctx.font = "11px sans-serif";
+      ctx.fillText("front", Math.max(fx1, fx2) + 4, (fy1 + fy2) / 2 + 4);
+    }
     ctx.fillStyle = "#f0a020";
     for (const [ka, kb] of handleSigns()) {
       const [x, y] = toScreen(frame, v, a0 + ka * half[v.a], b0 + kb * half[v.b]);
@@ -716,25 +802,69 @@ function drawImage() {
   const project = (p) => [ox + fit * ((k[0][0] * p[0] + k[0][1] * p[1] + k[0][2] * p[2]) / p[2]),
     oy + fit * ((k[1][1] * p[1] + k[1][2] * p[2]) / p[2])];
   const order = S.image.boxes.slice().sort((a, b) => (a.annotation_id === S.selected) - (b.annotation_id === S.selected));
+  // Boxes are drawn inside the picture only; each box's screen rectangle is kept for clicks.
+  ctx.save();
+  ctx.beginPath();
+  ctx.rect(ox, oy, fit * S.picture.width, fit * S.picture.height);
+  ctx.clip();
+  S.onImage = [];
   for (const b of order) {
     const box = shownBox(b);
     if (!box) continue;
     const c = corners(box);
     const selected = b.annotation_id === S.selected;
-    ctx.strokeStyle = b.status === "rejected" ? "#888" : selected ? "#f0a020" : "#29b6f6";
+    const colour = b.status === "rejected" ? "#888" : selected ? "#f0a020" : "#29b6f6";
+    ctx.strokeStyle = colour;
     ctx.lineWidth = selected ? 2.5 : 1.5;
     ctx.setLineDash(b.status === "rejected" ? [4, 4] : []);
     ctx.beginPath();
+    const seen = [];
     for (const [i, j] of EDGES) {
       if (c[i][2] < 0.05 || c[j][2] < 0.05) continue;
       const [x1, y1] = project(c[i]), [x2, y2] = project(c[j]);
       ctx.moveTo(x1, y1);
       ctx.lineTo(x2, y2);
+      seen.push([x1, y1], [x2, y2]);
     }
     ctx.stroke();
+    // The front face, shaded: which way the box faces.
+    if (FRONT.every((i) => c[i][2] >= 0.05)) {
+      ctx.fillStyle = "rgba(255, 82, 82, 0.25)";
+      ctx.beginPath();
+      FRONT.forEach((i, n) => (n ? ctx.lineTo : ctx.moveTo).apply(ctx, project(c[i])));
+      ctx.closePath();
+      ctx.fill();
+    }
+    if (seen.length) {
+      const xs = seen.map((p) => p[0]), ys = seen.map((p) => p[1]);
+      const rect = [Math.min(...xs), Math.min(...ys), Math.max(...xs), Math.max(...ys)];
+      S.onImage.push({ id: b.annotation_id, rect });
+      // The label at the box's top left, kept inside the picture.
+      const text = `${b.category_name}${b.status === "pseudo" ? "" : " · " + b.status}`;
+      ctx.font = "11px sans-serif";
+      const tw = ctx.measureText(text).width;
+      const lx = Math.min(Math.max(rect[0], ox), ox + fit * S.picture.width - tw - 4);
+      const ly = Math.max(rect[1], oy + 13);
+      ctx.fillStyle = "rgba(0, 0, 0, 0.55)";
+      ctx.fillRect(lx, ly - 12, tw + 4, 14);
+      ctx.fillStyle = colour;
+      ctx.fillText(text, lx + 2, ly - 1);
+    }
   }
+  ctx.restore();
   ctx.setLineDash([]);
+  body.dataset.onImage = JSON.stringify(S.onImage);
 }
+
+// A click on the image selects the smallest box whose drawn rectangle holds it.
+$("image").addEventListener("click", (e) => {
+  const r = $("image").getBoundingClientRect();
+  const x = e.clientX - r.left, y = e.clientY - r.top;
+  const area = (q) => (q[2] - q[0]) * (q[3] - q[1]);
+  const hit = (S.onImage || []).filter((o) => x >= o.rect[0] && x <= o.rect[2] && y >= o.rect[1] && y <= o.rect[3])
+    .sort((p, q) => area(p.rect) - area(q.rect))[0];
+  if (hit) select(hit.id);
+});
 
 // ---- panel 3: attributes, the box list, the buttons -------------------------------------
 
@@ -817,6 +947,7 @@ function clearReject() {
 function select(annotationId) {
   if (annotationId !== S.selected) clearReject();
   S.selected = annotationId;
+  if (S.seen) S.seen.add(annotationId);
   draw();
   scene3d.viewBox();
 }
@@ -861,6 +992,8 @@ $("fit").addEventListener("click", fit);
 $("flip").addEventListener("click", () => selectedBox() && selectedBox().box && edit(flipHeading(selectedBox().box)));
 $("reset-view").addEventListener("click", () => scene3d.viewBox());
 $("add").addEventListener("click", () => addBox().catch(failed));
+$("point-size").addEventListener("input", () => scene3d.restyle());
+$("depth-colour").addEventListener("change", () => scene3d.restyle());
 $("undo").addEventListener("click", () => send({ action: "undo" }));
 $("redo").addEventListener("click", () => send({ action: "redo" }));
 $("discard").addEventListener("click", () => send({ action: "discard", reason: $("discard-reason").value }));
