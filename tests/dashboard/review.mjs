@@ -225,6 +225,23 @@ try {
   const canvasAt = await a.locator("#image").boundingBox();
   await a.mouse.click(canvasAt.x + (target.rect[0] + target.rect[2]) / 2, canvasAt.y + (target.rect[1] + target.rect[3]) / 2);
   expect(Number((await shown(a)).selected) === target.id, `a click on box ${target.id} in the image selects it`);
+  // And on a box's edge in the scene: one of another box, far from every other box's edges.
+  {
+    const segments = JSON.parse(await a.locator("#scene3d").getAttribute("data-segments"));
+    const now = Number((await shown(a)).selected);
+    const dist = (p, g) => {
+      const [dx, dy] = [g[3] - g[1], g[4] - g[2]];
+      const t = Math.max(0, Math.min(1, ((p[0] - g[1]) * dx + (p[1] - g[2]) * dy) / Math.max(1e-9, dx * dx + dy * dy)));
+      return Math.hypot(p[0] - g[1] - t * dx, p[1] - g[2] - t * dy);
+    };
+    const host = await a.locator("#scene3d").boundingBox();
+    const inside = (p) => p[0] > 5 && p[1] > 25 && p[0] < host.width - 5 && p[1] < host.height - 5;
+    const pick = segments.map((g) => ({ id: g[0], at: [(g[1] + g[3]) / 2, (g[2] + g[4]) / 2] }))
+      .find((c) => c.id !== now && inside(c.at) && segments.every((g) => g[0] === c.id || dist(c.at, g) > 12));
+    expect(pick, "an edge of another box stands clear in the scene");
+    await a.mouse.click(host.x + pick.at[0], host.y + pick.at[1]);
+    expect(Number((await shown(a)).selected) === pick.id, `a click on box ${pick.id}'s edge in the scene selects it`);
+  }
   // Point size and colour by depth.
   await a.locator("#point-size").fill("5");
   await a.locator("#depth-colour").check();

@@ -84,8 +84,6 @@ function corners(b) {
 }
 // The front (+x) face, the box's heading: corners 1, 3, 7, 5 in order around it.
 const FRONT = [1, 3, 7, 5];
-const FRONT_3D = 0xff5252;
-const frontCentre = (b) => add(b.center_cam, scale(col(b.R_cam, 0), b.dimensions[2] / 2));
 const EDGES = [];
 for (let i = 0; i < 8; i++) for (const bit of [1, 2, 4]) if (!(i & bit)) EDGES.push([i, i | bit]);
 
@@ -177,6 +175,8 @@ function send(change, optimistic) {
   }
   const image = S.image.image_id;
   const generation = S.generation;
+  // From the key press (or the drag's end) to the store's answer drawn: the bench's figure.
+  const started = performance.now();
   if (optimistic) {
     const b = S.image.boxes.find((x) => x.annotation_id === change.annotation_id);
     if (b) b.box = optimistic;
@@ -186,11 +186,19 @@ function send(change, optimistic) {
   draw();
   chain = chain.then(async () => {
     if (generation !== S.generation || !S.image || S.image.image_id !== image) return;
+    let same = false;
     try {
+      const asked = performance.now();
       const answer = await apiJson(`/v1/datasets/${S.dataset}/review/images/${image}/changes`, {
         json: { token: S.lease, version: S.image.version, change },
       });
-      if (S.image && S.image.image_id === image) S.image = answer;
+      body.dataset.lastStoreMs = (performance.now() - asked).toFixed(2);
+      if (S.image && S.image.image_id === image) {
+        // The answer is what was drawn already when it carries the box sent: only the
+        // side panel and the box colours change, not the views' points.
+        same = Boolean(optimistic) && sameBox(answer, change.annotation_id, optimistic);
+        S.image = answer;
+      }
       banner("");
     } catch (e) {
       // Drop what was queued after the refused change, and show the store's state.
@@ -204,10 +212,18 @@ function send(change, optimistic) {
       S.pending -= 1;
       body.dataset.pending = String(S.pending);
       body.dataset.version = String(S.image ? S.image.version : "");
-      draw();
+      if (same) drawAnswered();
+      else draw();
+      body.dataset.lastEditMs = (performance.now() - started).toFixed(2);
+      body.dataset.edits = String(Number(body.dataset.edits || 0) + 1);
     }
   });
   return chain;
+}
+
+function sameBox(answer, annotationId, box) {
+  const b = answer.boxes.find((x) => x.annotation_id === annotationId);
+  return Boolean(b && b.box) && JSON.stringify(b.box) === JSON.stringify(box);
 }
 
 function edit(newBox) {
@@ -461,10 +477,17 @@ const toThree = (p) => new THREE.Vector3(p[0], -p[1], -p[2]);
 
 const scene3d = (() => {
   const host = $("scene3d");
+  // Two layers: the points (WebGL), drawn again only when the view or the cloud changes,
+  // and the boxes over them (a 2D canvas, projected by the same camera), drawn again on
+  // every edit. Any WebGL frame, even of a few lines, cost 40 to 160 ms in software WebGL:
+  // most of an edit's time.
   let renderer = null;
+  const overlay = document.createElement("canvas");
+  overlay.className = "overlay";
   try {
     renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
   } catch (e) {
+    renderer = null;
     const p = document.createElement("p");
     p.style.cssText = "color:#ccc;padding:2em";
     p.textContent = "WebGL is not available in this browser: " + e.message;
@@ -473,18 +496,76 @@ const scene3d = (() => {
   const scene = new THREE.Scene();
   const camera = new THREE.PerspectiveCamera(55, 1, 0.01, 500);
   let controls = null, points = null;
-  const boxLines = new Map();
-  const arrows = [];
+  // Each box as drawn: its id, colour, corners and front centre in the camera frame.
+  let shapes = [];
+  // Each edge as drawn on the overlay, in CSS pixels, for clicks.
+  let segments = [];
   if (renderer) {
     renderer.setPixelRatio(window.devicePixelRatio || 1);
     // The image's colours are shown as they are, not taken for linear light.
     renderer.outputColorSpace = THREE.LinearSRGBColorSpace;
     host.appendChild(renderer.domElement);
-    controls = new OrbitControls(camera, renderer.domElement);
+    host.appendChild(overlay);
+    controls = new OrbitControls(camera, overlay);
     controls.addEventListener("change", () => render());
   }
   function render() {
-    if (renderer) renderer.render(scene, camera);
+    if (!renderer) return;
+    renderer.render(scene, camera);
+    renderBoxes();
+  }
+  function renderBoxes() {
+    if (!renderer) return;
+    const dpr = window.devicePixelRatio || 1;
+    const w = host.clientWidth, h = host.clientHeight;
+    if (overlay.width !== Math.round(w * dpr) || overlay.height !== Math.round(h * dpr)) {
+      overlay.width = Math.round(w * dpr);
+      overlay.height = Math.round(h * dpr);
+    }
+    const ctx = overlay.getContext("2d");
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.clearRect(0, 0, w, h);
+    camera.updateMatrixWorld();
+    // A point of the camera frame on the overlay; none behind the viewer.
+    const screen = (p) => {
+      const v = toThree(p);
+      if (v.clone().applyMatrix4(camera.matrixWorldInverse).z > -camera.near) return null;
+      v.project(camera);
+      return [((v.x + 1) / 2) * w, ((1 - v.y) / 2) * h];
+    };
+    segments = [];
+    for (const shape of shapes) {
+      const c = shape.corners.map(screen);
+      ctx.strokeStyle = shape.colour;
+      ctx.lineWidth = shape.selected ? 2 : 1.2;
+      ctx.beginPath();
+      for (const [i, j] of EDGES) {
+        if (!c[i] || !c[j]) continue;
+        ctx.moveTo(...c[i]);
+        ctx.lineTo(...c[j]);
+        segments.push({ id: shape.id, a: c[i], b: c[j] });
+      }
+      ctx.stroke();
+      // The heading: from the centre through the front (+x) face, and a little beyond.
+      const from = screen(shape.center), to = screen(shape.beyondFront);
+      if (from && to) {
+        ctx.strokeStyle = "#ff5252";
+        ctx.fillStyle = "#ff5252";
+        ctx.lineWidth = 2;
+        ctx.beginPath();
+        ctx.moveTo(...from);
+        ctx.lineTo(...to);
+        ctx.stroke();
+        const angle = Math.atan2(to[1] - from[1], to[0] - from[0]);
+        ctx.beginPath();
+        ctx.moveTo(...to);
+        ctx.lineTo(to[0] - 8 * Math.cos(angle - 0.4), to[1] - 8 * Math.sin(angle - 0.4));
+        ctx.lineTo(to[0] - 8 * Math.cos(angle + 0.4), to[1] - 8 * Math.sin(angle + 0.4));
+        ctx.closePath();
+        ctx.fill();
+      }
+    }
+    host.dataset.segments = JSON.stringify(segments.map((g) => [g.id, ...g.a, ...g.b].map((x) => Math.round(x))));
   }
   function resize() {
     if (!renderer) return;
@@ -539,55 +620,44 @@ const scene3d = (() => {
     body.dataset.depthColour = String($("depth-colour").checked);
     render();
   }
+  let drawnBoxes = null;
   function setBoxes(image) {
-    for (const line of boxLines.values()) {
-      scene.remove(line);
-      line.geometry.dispose();
-    }
-    boxLines.clear();
-    for (const arrow of arrows) {
-      scene.remove(arrow);
-      arrow.dispose();
-    }
-    arrows.length = 0;
-    if (!image) return render();
-    for (const b of image.boxes) {
+    // Nothing to draw again when the boxes, their statuses and the selection are as drawn.
+    const signature = image ? JSON.stringify([S.selected, image.image_id,
+      image.boxes.map((b) => [b.annotation_id, b.status, shownBox(b)])]) : "";
+    if (signature === drawnBoxes) return;
+    drawnBoxes = signature;
+    shapes = [];
+    for (const b of image ? image.boxes : []) {
       const box = shownBox(b);
       if (!box) continue;
-      const c = corners(box);
-      const v = [];
-      for (const [i, j] of EDGES) v.push(toThree(c[i]), toThree(c[j]));
-      const g = new THREE.BufferGeometry().setFromPoints(v);
       const selected = b.annotation_id === S.selected;
-      const colour = b.status === "rejected" ? 0x777777 : selected ? 0xf0a020 : 0x4fc3f7;
-      const line = new THREE.LineSegments(g, new THREE.LineBasicMaterial({ color: colour }));
-      line.userData.annotation = b.annotation_id;
-      scene.add(line);
-      boxLines.set(b.annotation_id, line);
-      // The heading: from the centre through the front (+x) face.
-      const from = toThree(box.center_cam), to = toThree(frontCentre(box));
-      const dir = to.clone().sub(from);
-      const arrow = new THREE.ArrowHelper(dir.clone().normalize(), from, dir.length() * 1.3, FRONT_3D);
-      scene.add(arrow);
-      arrows.push(arrow);
+      shapes.push({
+        id: b.annotation_id,
+        selected,
+        colour: b.status === "rejected" ? "#777" : selected ? "#f0a020" : "#4fc3f7",
+        corners: corners(box),
+        center: box.center_cam,
+        beyondFront: add(box.center_cam, scale(col(box.R_cam, 0), 0.65 * box.dimensions[2])),
+      });
     }
-    render();
+    renderBoxes();
   }
-  // A click (not a drag of the view) on a box's edges selects it.
-  if (renderer) {
-    const caster = new THREE.Raycaster();
-    let downAt = null;
-    renderer.domElement.addEventListener("pointerdown", (e) => { downAt = [e.clientX, e.clientY]; });
-    renderer.domElement.addEventListener("pointerup", (e) => {
-      if (!downAt || Math.hypot(e.clientX - downAt[0], e.clientY - downAt[1]) > 4) return;
-      const r = renderer.domElement.getBoundingClientRect();
-      const ndc = new THREE.Vector2(((e.clientX - r.left) / r.width) * 2 - 1, -((e.clientY - r.top) / r.height) * 2 + 1);
-      caster.setFromCamera(ndc, camera);
-      caster.params.Line.threshold = 0.03 * camera.position.distanceTo(controls.target);
-      const hit = caster.intersectObjects([...boxLines.values()])[0];
-      if (hit) select(hit.object.userData.annotation);
-    });
-  }
+  // A click (not a drag of the view) on, or within 6 px of, a box's edge selects it.
+  const toSegment = (p, a, b) => {
+    const dx = b[0] - a[0], dy = b[1] - a[1];
+    const t = Math.max(0, Math.min(1, ((p[0] - a[0]) * dx + (p[1] - a[1]) * dy) / Math.max(1e-9, dx * dx + dy * dy)));
+    return Math.hypot(p[0] - a[0] - t * dx, p[1] - a[1] - t * dy);
+  };
+  let downAt = null;
+  overlay.addEventListener("pointerdown", (e) => { downAt = [e.clientX, e.clientY]; });
+  overlay.addEventListener("pointerup", (e) => {
+    if (!downAt || Math.hypot(e.clientX - downAt[0], e.clientY - downAt[1]) > 4) return;
+    const r = overlay.getBoundingClientRect();
+    const p = [e.clientX - r.left, e.clientY - r.top];
+    const near = segments.map((s) => [toSegment(p, s.a, s.b), s.id]).sort((x, y) => x[0] - y[0])[0];
+    if (near && near[0] <= 6) select(near[1]);
+  });
   function viewBox() {
     if (!controls) return;
     const b = selectedBox();
@@ -634,6 +704,34 @@ function toScreen(frame, v, a, b) {
   return [frame.cx + frame.s * a, v.down ? frame.cy + frame.s * b : frame.cy - frame.s * b];
 }
 
+// The points near a view's box, in its frame: one pass over the cloud for the three views
+// (and none while the frame is the same), not one pass per view per draw.
+const nearMemo = [];
+function nearPoints(frame, half) {
+  const key = JSON.stringify([frame.center, frame.R, half, S.generation, S.cloud.count]);
+  const hit = nearMemo.find((m) => m.key === key);
+  if (hit) return hit.value;
+  const p = S.cloud.positions;
+  const reach = half.map((x) => 1.5 * x + 0.1);
+  const radius2 = reach[0] ** 2 + reach[1] ** 2 + reach[2] ** 2;
+  const index = [], local = [];
+  const [c0, c1, c2] = frame.center, R = frame.R;
+  for (let i = 0; i < S.cloud.count; i++) {
+    const d0 = p[3 * i] - c0, d1 = p[3 * i + 1] - c1, d2 = p[3 * i + 2] - c2;
+    if (d0 * d0 + d1 * d1 + d2 * d2 > radius2) continue;
+    const q0 = R[0][0] * d0 + R[1][0] * d1 + R[2][0] * d2;
+    const q1 = R[0][1] * d0 + R[1][1] * d1 + R[2][1] * d2;
+    const q2 = R[0][2] * d0 + R[1][2] * d1 + R[2][2] * d2;
+    if (Math.abs(q0) > reach[0] || Math.abs(q1) > reach[1] || Math.abs(q2) > reach[2]) continue;
+    index.push(i);
+    local.push(q0, q1, q2);
+  }
+  const value = { index: Int32Array.from(index), local: Float64Array.from(local) };
+  nearMemo.unshift({ key, value });
+  nearMemo.length = Math.min(nearMemo.length, 2);
+  return value;
+}
+
 function drawViews() {
   const b = selectedBox();
   const box = b && shownBox(b);
@@ -661,13 +759,11 @@ function drawViews() {
     canvas.dataset.cy = String(frame.cy);
     const half = halfExtents(box);
     if (S.cloud) {
-      const p = S.cloud.positions, c = S.cloud.colours;
-      const reach = half.map((x) => 1.5 * x + 0.1);
-      for (let i = 0; i < S.cloud.count; i++) {
-        const d = [p[3 * i] - frame.center[0], p[3 * i + 1] - frame.center[1], p[3 * i + 2] - frame.center[2]];
-        const q = matTVec(frame.R, d);
-        if (Math.abs(q[0]) > reach[0] || Math.abs(q[1]) > reach[1] || Math.abs(q[2]) > reach[2]) continue;
-        const [x, y] = toScreen(frame, v, q[v.a], q[v.b]);
+      const near = nearPoints(frame, half);
+      const c = S.cloud.colours;
+      for (let n = 0; n < near.index.length; n++) {
+        const i = near.index[n];
+        const [x, y] = toScreen(frame, v, near.local[3 * n + v.a], near.local[3 * n + v.b]);
         ctx.fillStyle = `rgb(${c[3 * i]},${c[3 * i + 1]},${c[3 * i + 2]})`;
         ctx.fillRect(x - 1, y - 1, 2, 2);
       }
@@ -1042,6 +1138,13 @@ function draw() {
   drawSide();
   drawImage();
   drawViews();
+  scene3d.setBoxes(S.image);
+}
+
+// After an answer that changed no geometry on screen: statuses and colours only.
+function drawAnswered() {
+  drawSide();
+  drawImage();
   scene3d.setBoxes(S.image);
 }
 
