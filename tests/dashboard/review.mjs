@@ -203,6 +203,16 @@ try {
   s2 = await stored(imageA, second);
   expect(s2.status === "rejected", `redo puts it back: ${s2.status}`);
 
+  // The rejected box flagged unsure and back: the flag is stored, the status kept.
+  await a.keyboard.press("u");
+  await settled(a, ++version);
+  s2 = await stored(imageA, second);
+  expect(s2.unsure === true && s2.status === "rejected", `u flags it unsure: ${s2.unsure} ${s2.status}`);
+  expect((await a.textContent(`#boxes li[data-annotation="${second}"]`)).includes("unsure"), "the list says unsure");
+  await a.keyboard.press("u");
+  await settled(a, ++version);
+  expect((await stored(imageA, second)).unsure === false, "u again takes the flag off");
+
   // The third: fitted to its points, then accepted.
   await pick(third);
   const t0 = await stored(imageA, third);

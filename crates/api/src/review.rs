@@ -171,6 +171,9 @@ pub enum ReviewChange {
         #[serde(rename = "box")]
         new_box: CameraBox,
     },
+    /// Flag the box as one the annotator is unsure of (or take the flag off), for a second
+    /// look; its status stays.
+    Flag { annotation_id: i64, unsure: bool },
     /// Leave the whole image out.
     Discard { reason: DiscardReason },
     /// Take the image back in after a discard.
@@ -252,6 +255,9 @@ pub struct ReviewedBox {
     pub reason: Option<String>,
     pub annotator: Option<String>,
     pub edits: i64,
+    /// Flagged as unsure by an annotator, for a second look.
+    #[serde(default)]
+    pub unsure: bool,
 }
 
 /// An image under review, as the page shows it.
@@ -288,6 +294,9 @@ pub struct CategoryCounts {
     pub added: i64,
     /// Annotations without a box that nobody added one for.
     pub without_box: i64,
+    /// Boxes flagged unsure (whatever their status: counted there too).
+    #[serde(default)]
+    pub unsure: i64,
 }
 
 /// `GET /v1/datasets/{id}/review/report`: what the review made of the pseudo labels.

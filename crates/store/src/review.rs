@@ -38,6 +38,9 @@ pub struct BoxState {
     pub reason: Option<String>,
     pub annotator: Option<String>,
     pub edits: i64,
+    /// Flagged by an annotator as unsure, for a second look (any status).
+    #[serde(default)]
+    pub unsure: bool,
 }
 
 #[derive(Debug, Clone, PartialEq)]

@@ -930,6 +930,7 @@ fn edited(status: &str, x: f64) -> BoxState {
         reason: None,
         annotator: Some("ann".into()),
         edits: 1,
+        unsure: false,
     }
 }
 
@@ -1210,6 +1211,25 @@ async fn a_box_change_is_built_from_the_row_it_checks(store: SqlStore) {
         store.change_box(&write(v2), 1, &edit).await,
         Err(StoreError::NotFound { .. })
     ));
+    // A flag of unsure is kept with the box, and undone like any change.
+    let flag = |row: &ReviewBoxRow, _: &str| {
+        Ok(BoxState {
+            unsure: true,
+            ..row.state.clone()
+        })
+    };
+    let flagged = store.change_box(&write(v2), 2, &flag).await.unwrap();
+    assert!(
+        store.review_image(id, 1001).await.unwrap().boxes[0]
+            .state
+            .unsure
+    );
+    let v2 = store.undo_review(&write(flagged), false).await.unwrap();
+    assert!(
+        !store.review_image(id, 1001).await.unwrap().boxes[0]
+            .state
+            .unsure
+    );
     // A discarded image's boxes do not change until it is taken back.
     let v3 = store
         .change_review(

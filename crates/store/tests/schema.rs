@@ -359,7 +359,7 @@ async fn an_sqlite_store_from_before_the_checks_migrates_with_its_rows() {
         .iter()
         .map(|r| r.try_get(0).unwrap())
         .collect();
-    assert_eq!(versions, [1, 2, 3]);
+    assert_eq!(versions, [1, 2, 3, 4]);
     // The attempt still refers to its job, and a dangling one is refused.
     assert_eq!(all(&mut conn, "PRAGMA foreign_key_check").await.len(), 0);
     let dangling = sqlx::query(

@@ -118,6 +118,7 @@ impl Refined {
                 "added",
                 row.state.annotator.as_deref(),
                 row.state.edits,
+                row.state.unsure,
             ));
         }
         out
@@ -128,7 +129,7 @@ impl Refined {
         let coco_id = a.coco_annotation_id.and_then(|i| i64::try_from(i).ok());
         let Some(row) = coco_id.and_then(|i| self.boxes.get(&i)) else {
             // Not in the review (it finished after the review was opened): as it came.
-            return Ok(Some(provenance(a, "pseudo", None, 0)));
+            return Ok(Some(provenance(a, "pseudo", None, 0, false)));
         };
         if self.leaves_out(row.image_id) {
             return Ok(None);
@@ -167,6 +168,7 @@ impl Refined {
                             "invalid_edit",
                             row.state.annotator.as_deref(),
                             row.state.edits,
+                            row.state.unsure,
                         );
                         if let Some(review) = kept
                             .diagnostics
@@ -187,6 +189,7 @@ impl Refined {
             if status == "pseudo" { "pseudo" } else { status },
             row.state.annotator.as_deref(),
             row.state.edits,
+            row.state.unsure,
         )))
     }
 }
@@ -208,7 +211,13 @@ fn rebuilt(
 }
 
 /// The box's provenance, in its diagnostics: how the review left it, who, how many edits.
-fn provenance(mut a: Annotation, status: &str, annotator: Option<&str>, edits: i64) -> Annotation {
+fn provenance(
+    mut a: Annotation,
+    status: &str,
+    annotator: Option<&str>,
+    edits: i64,
+    unsure: bool,
+) -> Annotation {
     let mut d = a
         .diagnostics
         .take()
@@ -216,7 +225,8 @@ fn provenance(mut a: Annotation, status: &str, annotator: Option<&str>, edits: i
     if let Some(map) = d.as_object_mut() {
         map.insert(
             "review".into(),
-            serde_json::json!({"status": status, "annotator": annotator, "edits": edits}),
+            serde_json::json!({"status": status, "annotator": annotator, "edits": edits,
+                "unsure": unsure}),
         );
     }
     a.diagnostics = Some(d);

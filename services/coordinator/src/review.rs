@@ -97,6 +97,7 @@ fn view(dataset: i64, r: &ReviewImage, token: Option<String>) -> Result<ImageRev
                 reason: b.state.reason.clone(),
                 annotator: b.state.annotator.clone(),
                 edits: b.state.edits,
+                unsure: b.state.unsure,
             })
         })
         .collect::<Result<Vec<_>, ApiError>>()?;
@@ -288,6 +289,9 @@ fn box_after(
     let mut after = before.clone();
     after.annotator = Some(annotator.to_string());
     match change {
+        ReviewChange::Flag { unsure, .. } => {
+            after.unsure = *unsure;
+        }
         ReviewChange::Accept { .. } => {
             if before.current.is_none() {
                 return Err(refuse(
@@ -542,6 +546,7 @@ pub async fn change(
         | ReviewChange::Fit { annotation_id }
         | ReviewChange::Edit { annotation_id, .. }
         | ReviewChange::Reject { annotation_id, .. }
+        | ReviewChange::Flag { annotation_id, .. }
         | ReviewChange::Add { annotation_id, .. } => {
             // A fit reads the scene's points, which no transaction should wait on: it is
             // made from the box as read here and applies only if the store still has that
@@ -667,6 +672,9 @@ pub async fn report(
                 ..CategoryCounts::default()
             });
         for counts in [&mut *c, &mut total] {
+            if b.state.unsure {
+                counts.unsure += 1;
+            }
             match b.state.status.as_str() {
                 "accepted" => counts.accepted += 1,
                 "refined" => counts.refined += 1,

@@ -423,6 +423,26 @@ async fn a_review_round_trip(backend: Backend) {
     )
     .await
     .unwrap();
+    // Flagged unsure for a second look: its status stays, the flag goes with it.
+    let bobs_now = alice.review_image(id, bobs.image_id).await.unwrap();
+    let flagged = change(
+        &alice,
+        id,
+        &bobs_now,
+        &bob_token,
+        ReviewChange::Flag {
+            annotation_id: theirs.annotation_id,
+            unsure: true,
+        },
+    )
+    .await
+    .unwrap();
+    let f = flagged
+        .boxes
+        .iter()
+        .find(|b| b.annotation_id == theirs.annotation_id)
+        .unwrap();
+    assert!(f.unsure && f.status == BoxStatus::Refined, "{f:?}");
 
     // The refined export: the rejected box left out, the refined one as edited (its
     // corners rebuilt from it), every box with its provenance; the pseudo export unchanged.
@@ -516,6 +536,7 @@ async fn a_review_round_trip(backend: Backend) {
     assert_eq!(edited["diagnostics"]["review"]["status"], "refined");
     assert_eq!(edited["diagnostics"]["review"]["annotator"], "bob");
     assert_eq!(edited["diagnostics"]["review"]["edits"], 1);
+    assert_eq!(edited["diagnostics"]["review"]["unsure"], true);
     let dims = edited["dimensions"].as_array().unwrap();
     assert!((dims[1].as_f64().unwrap() - grown.dimensions_whl_m[1]).abs() < 1e-12);
     let corner0 = edited["bbox3D_cam"][0].as_array().unwrap();
@@ -541,6 +562,7 @@ async fn a_review_round_trip(backend: Backend) {
     let all = report.boxes.last().unwrap();
     assert_eq!(all.category, "all");
     assert_eq!((all.rejected, all.refined, all.added), (1, 1, 0));
+    assert_eq!(all.unsure, 1);
     let boxed_in_review = refined["annotations"].as_array().unwrap().len() as i64 + 1;
     assert_eq!(
         all.pseudo + all.accepted + all.refined + all.rejected,
@@ -1108,6 +1130,7 @@ async fn boxes_are_bounded_and_the_export_and_report_stay_whole(backend: Backend
                     reason: None,
                     annotator: Some("alice".into()),
                     edits: 1,
+                    unsure: false,
                 },
             },
         )

@@ -981,7 +981,8 @@ function drawSide() {
     name.textContent = `${b.annotation_id} ${b.category_name}`;
     const st = document.createElement("span");
     st.className = "st";
-    st.textContent = `${b.status}${b.score != null ? " · " + b.score.toFixed(2) : ""}${b.box ? "" : " · no box"}`;
+    st.textContent = `${b.unsure ? "unsure · " : ""}${b.status}${b.score != null ? " · " + b.score.toFixed(2) : ""}${b.box ? "" : " · no box"}`;
+    li.classList.toggle("unsure", Boolean(b.unsure));
     li.append(name, st);
     li.addEventListener("click", () => select(b.annotation_id));
     list.appendChild(li);
@@ -1000,6 +1001,8 @@ function drawSide() {
   // A discarded image's boxes stay as they are (the store refuses changes) until restored.
   const editable = holding && !S.image.discarded;
   for (const id of ["accept", "fit", "flip", "reject"]) $(id).disabled = !editable || !box;
+  $("unsure").disabled = !editable || !b;
+  $("unsure").textContent = b && b.unsure ? "Sure again" : "Unsure";
   $("add").disabled = !editable || !b || Boolean(b.box) || Boolean(b.pseudo);
   $("undo").disabled = !holding || !S.image.can_undo;
   $("redo").disabled = !holding || !S.image.can_redo;
@@ -1068,6 +1071,11 @@ function reject() {
   clearReject();
   send(change);
 }
+// `u`: the box is flagged as one the annotator is unsure of (or not any more).
+function flagUnsure() {
+  const b = selectedBox();
+  if (b) send({ action: "flag", annotation_id: b.annotation_id, unsure: !b.unsure });
+}
 function fit() {
   const b = selectedBox();
   if (b && b.box) send({ action: "fit", annotation_id: b.annotation_id });
@@ -1085,6 +1093,7 @@ async function addBox() {
 $("accept").addEventListener("click", accept);
 $("reject").addEventListener("click", reject);
 $("fit").addEventListener("click", fit);
+$("unsure").addEventListener("click", flagUnsure);
 $("flip").addEventListener("click", () => selectedBox() && selectedBox().box && edit(flipHeading(selectedBox().box)));
 $("reset-view").addEventListener("click", () => scene3d.viewBox());
 $("add").addEventListener("click", () => addBox().catch(failed));
@@ -1123,6 +1132,7 @@ window.addEventListener("keydown", (e) => {
   else if (e.code === "Enter") accept();
   else if (e.code === "KeyX") reject();
   else if (e.code === "KeyG") fit();
+  else if (e.code === "KeyU") flagUnsure();
   else if (e.code === "KeyB") addBox().catch(failed);
   else if (e.code === "Digit0") scene3d.viewBox();
   else if (e.code === "KeyN") submitAndNext().catch(failed);

@@ -35,6 +35,10 @@ const MIGRATIONS_SQLITE: &[(i64, &str)] = &[
         3,
         include_str!("../../../../migrations/sqlite/0003_review.sql"),
     ),
+    (
+        4,
+        include_str!("../../../../migrations/sqlite/0004_review_unsure.sql"),
+    ),
 ];
 const MIGRATIONS_POSTGRES: &[(i64, &str)] = &[
     (
@@ -48,6 +52,10 @@ const MIGRATIONS_POSTGRES: &[(i64, &str)] = &[
     (
         3,
         include_str!("../../../../migrations/postgres/0003_review.sql"),
+    ),
+    (
+        4,
+        include_str!("../../../../migrations/postgres/0004_review_unsure.sql"),
     ),
 ];
 

@@ -26,7 +26,8 @@ fn image_row(r: &AnyRow) -> Result<ReviewImageRow> {
 }
 
 const BOX_COLUMNS: &str =
-    "annotation_id, image_id, status, box, pseudo, reason, annotator, edits, score, category_name";
+    "annotation_id, image_id, status, box, pseudo, reason, annotator, edits, score, category_name, \
+     unsure";
 
 fn optional_json(what: &'static str, text: Option<String>) -> Result<Option<serde_json::Value>> {
     text.map(|t| parse_json(what, &t)).transpose()
@@ -42,6 +43,7 @@ fn box_row(r: &AnyRow) -> Result<ReviewBoxRow> {
             reason: r.try_get(5)?,
             annotator: r.try_get(6)?,
             edits: r.try_get(7)?,
+            unsure: r.try_get::<i64, _>(10)? != 0,
         },
         pseudo: optional_json("pseudo box", r.try_get(4)?)?,
         score: r.try_get(8)?,
@@ -106,7 +108,8 @@ async fn set_target(tx: &mut Tx, dataset: i64, image: i64, target: &ReviewTarget
         } => {
             let done = sqlx::query(
                 "UPDATE review_boxes SET status = $1, box = $2, reason = $3, annotator = $4, \
-                 edits = $5 WHERE dataset_id = $6 AND annotation_id = $7 AND image_id = $8",
+                 edits = $5, unsure = $9 WHERE dataset_id = $6 AND annotation_id = $7 \
+                 AND image_id = $8",
             )
             .bind(&after.status)
             .bind(after.current.as_ref().map(json_text))
@@ -116,6 +119,7 @@ async fn set_target(tx: &mut Tx, dataset: i64, image: i64, target: &ReviewTarget
             .bind(dataset)
             .bind(annotation_id)
             .bind(image)
+            .bind(i64::from(after.unsure))
             .execute(&mut **tx)
             .await?;
             if done.rows_affected() == 0 {
@@ -322,6 +326,7 @@ impl Review for SqlStore {
                     reason: None,
                     annotator: None,
                     edits: 0,
+                    unsure: false,
                 };
                 sqlx::query(
                     "INSERT INTO review_boxes (dataset_id, annotation_id, image_id, status, box, \
