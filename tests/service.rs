@@ -107,6 +107,21 @@ fn without_timings(mut labels: Value) -> Value {
     labels
 }
 
+/// Submits the dataset `la3d synth` wrote into `data`, with its artifacts; its id.
+async fn submit_synthetic(api: &Client, name: &str, data: &Path) -> i64 {
+    api.submit(&SubmitDataset {
+        artifacts: Some(data.join("artifacts").display().to_string()),
+        ..SubmitDataset::new(
+            name,
+            data.join("instances.json").display().to_string(),
+            data.join("images").display().to_string(),
+        )
+    })
+    .await
+    .unwrap()
+    .id
+}
+
 fn label_into(data: &Path, out: &Path) -> Value {
     let status = la3d()
         .arg("label")
@@ -858,18 +873,7 @@ async fn https_with_client_certificates_and_json_logs_end_to_end() {
         identity_pem: Some(ca.client_identity()),
     };
     let api = Client::with_tls(&base, None, Duration::from_secs(30), &tls).unwrap();
-    let id = api
-        .submit(&SubmitDataset {
-            artifacts: Some(data.join("artifacts").display().to_string()),
-            ..SubmitDataset::new(
-                "https-3",
-                data.join("instances.json").display().to_string(),
-                data.join("images").display().to_string(),
-            )
-        })
-        .await
-        .unwrap()
-        .id;
+    let id = submit_synthetic(&api, "https-3", &data).await;
     let work_log = dir.join("work.log");
     let (mut worker, _) = start_logged(
         la3d()
@@ -980,18 +984,7 @@ async fn a_coordinator_and_a_worker_export_their_traces_to_a_real_collector() {
     );
     let base = line.strip_prefix("listening on ").unwrap().to_string();
     let api = Client::new(&base, None).unwrap();
-    let id = api
-        .submit(&SubmitDataset {
-            artifacts: Some(data.join("artifacts").display().to_string()),
-            ..SubmitDataset::new(
-                "otel-2",
-                data.join("instances.json").display().to_string(),
-                data.join("images").display().to_string(),
-            )
-        })
-        .await
-        .unwrap()
-        .id;
+    let id = submit_synthetic(&api, "otel-2", &data).await;
     // The SDK's own variable, as every OpenTelemetry SDK reads it.
     let (mut work, _) = start(
         la3d()

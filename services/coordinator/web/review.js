@@ -84,6 +84,18 @@ function corners(b) {
 }
 // The front (+x) face, the box's heading: corners 1, 3, 7, 5 in order around it.
 const FRONT = [1, 3, 7, 5];
+// A canvas's 2D context drawn in CSS pixels: its backing store sized to `w` x `h` at the
+// device's pixel ratio (resized only when that changed, which clears it).
+function canvas2d(canvas, w, h) {
+  const dpr = window.devicePixelRatio || 1;
+  if (canvas.width !== Math.round(w * dpr) || canvas.height !== Math.round(h * dpr)) {
+    canvas.width = Math.round(w * dpr);
+    canvas.height = Math.round(h * dpr);
+  }
+  const ctx = canvas.getContext("2d");
+  ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+  return ctx;
+}
 const EDGES = [];
 for (let i = 0; i < 8; i++) for (const bit of [1, 2, 4]) if (!(i & bit)) EDGES.push([i, i | bit]);
 
@@ -516,14 +528,8 @@ const scene3d = (() => {
   }
   function renderBoxes() {
     if (!renderer) return;
-    const dpr = window.devicePixelRatio || 1;
     const w = host.clientWidth, h = host.clientHeight;
-    if (overlay.width !== Math.round(w * dpr) || overlay.height !== Math.round(h * dpr)) {
-      overlay.width = Math.round(w * dpr);
-      overlay.height = Math.round(h * dpr);
-    }
-    const ctx = overlay.getContext("2d");
-    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    const ctx = canvas2d(overlay, w, h);
     ctx.clearRect(0, 0, w, h);
     camera.updateMatrixWorld();
     // A point of the camera frame on the overlay; none behind the viewer.
@@ -736,14 +742,8 @@ function drawViews() {
   const b = selectedBox();
   const box = b && shownBox(b);
   for (const canvas of document.querySelectorAll("#views canvas")) {
-    const dpr = window.devicePixelRatio || 1;
     const w = canvas.clientWidth, h = canvas.clientHeight;
-    if (canvas.width !== Math.round(w * dpr) || canvas.height !== Math.round(h * dpr)) {
-      canvas.width = Math.round(w * dpr);
-      canvas.height = Math.round(h * dpr);
-    }
-    const ctx = canvas.getContext("2d");
-    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    const ctx = canvas2d(canvas, w, h);
     ctx.fillStyle = "#fafbfc";
     ctx.fillRect(0, 0, w, h);
     if (!box) {
