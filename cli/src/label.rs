@@ -98,6 +98,11 @@ pub struct Args {
     /// The object cache's bound, MiB (least recently used out first); 0: no cache.
     #[arg(long, env = "LA3D_OBJECT_CACHE_MIB", default_value_t = 2048)]
     object_cache_mib: u64,
+    /// At most this many jobs each worker claims ahead of its free slots while its jobs
+    /// read an object store, fetching their files while the jobs before them run: as many
+    /// as a fetch's time covers at the rate jobs run (local files: none ahead).
+    #[arg(long, env = "LA3D_PREFETCH_JOBS", default_value_t = 8)]
+    prefetch_jobs: usize,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -445,6 +450,9 @@ pub fn run(args: &Args) -> Result<()> {
             admin_token: Some(admin_token.clone()),
             worker_token: Some(worker_token.clone()),
             allowed_hosts: crate::serve::allowed_hosts(&listener.local_addr()?, &[]),
+            // This process is its only reader: a cached answer would only tell it late
+            // (up to the cache's second) that the run is done.
+            progress_cache_ms: 0,
             ..Config::default()
         };
         let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
@@ -495,6 +503,7 @@ pub fn run(args: &Args) -> Result<()> {
                 models: Arc::new(catalogue.clone()),
                 token: Some(worker_token.clone()),
                 job_timeout,
+                prefetch: args.prefetch_jobs,
                 ..WorkerConfig::new(&base)
             };
             workers.push((

@@ -45,6 +45,11 @@ pub struct Args {
     /// The object cache's bound, MiB (least recently used out first); 0: no cache.
     #[arg(long, env = "LA3D_OBJECT_CACHE_MIB", default_value_t = 2048)]
     object_cache_mib: u64,
+    /// At most this many jobs a worker claims ahead of its free slots while its jobs read
+    /// an object store, fetching their files while the jobs before them run: as many as
+    /// a fetch's time covers at the rate jobs run (local files: none ahead).
+    #[arg(long, env = "LA3D_PREFETCH_JOBS", default_value_t = 8)]
+    prefetch_jobs: usize,
 }
 
 /// The process's data plane: object stores from the environment, and the cache.
@@ -81,6 +86,7 @@ pub fn run(args: &Args) -> Result<()> {
         models: std::sync::Arc::new(la3d_models::ModelCatalogue::from_entries(&args.models)?),
         job_timeout,
         tls: args.tls.load()?,
+        prefetch: args.prefetch_jobs,
         ..WorkerConfig::new(&args.coordinator)
     };
     install_data_plane(args.object_cache_dir.as_deref(), args.object_cache_mib)?;

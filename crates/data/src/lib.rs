@@ -165,6 +165,11 @@ pub struct DataPlane {
     cache_lock: Mutex<()>,
     /// URLs whose cached copy this process fetched or checked against the store.
     current: Mutex<HashSet<String>>,
+    /// URLs a prefetch just found missing (`NoSuchKey`), and when: the read that follows
+    /// learns it without asking again (once, and within [`ABSENCE_KEPT`]).
+    absent: Mutex<HashMap<String, std::time::Instant>>,
+    /// The cache folder's size as this process counts it, between listings.
+    cache_estimate: Mutex<CacheEstimate>,
     /// S3 settings over the environment's (`aws_endpoint`, ...): tests point a plane at
     /// their own server without touching the process's environment.
     s3_options: Vec<(String, String)>,
@@ -286,6 +291,23 @@ fn classify(url: &str, e: object_store::Error) -> DataError {
     }
 }
 
+#[derive(Debug, Default)]
+struct CacheEstimate {
+    bytes: u64,
+    writes: u64,
+    /// Whether `bytes` started from a listing (the first write lists).
+    listed: bool,
+}
+
+/// Writes to the cache between listings of its folder when this process's count stays
+/// under the bound.
+const CACHE_RESCAN_WRITES: u64 = 64;
+
+/// How long a prefetch's "missing" stands in for the read's own GET: the read follows
+/// within the job (or the jobs claimed ahead of it), and a file that appears later (a
+/// scene's output) is asked for again.
+const ABSENCE_KEPT: std::time::Duration = std::time::Duration::from_secs(10);
+
 impl DataPlane {
     /// A data plane; `cache`: where objects read are kept, and how much of them.
     pub fn new(cache: Option<CacheConfig>) -> Result<Self, DataError> {
@@ -311,6 +333,8 @@ impl DataPlane {
             cache,
             cache_lock: Mutex::new(()),
             current: Mutex::new(HashSet::new()),
+            absent: Mutex::new(HashMap::new()),
+            cache_estimate: Mutex::new(CacheEstimate::default()),
             s3_options: Vec::new(),
             roots: roots_from_env("LA3D_OBJECT_STORE_CA")?,
             s3_roots: roots_from_env("AWS_CA_BUNDLE")?,
@@ -419,6 +443,9 @@ impl DataPlane {
                 return Ok(bytes);
             }
         }
+        if self.take_absence(&url) {
+            return Err(DataError::NotFound(url));
+        }
         let store = self.store(&parsed)?;
         let key = ObjectPath::from(parsed.key.as_str());
         let fetched = self.again(|| {
@@ -455,7 +482,16 @@ impl DataPlane {
         if let (Some(path), Some(version)) = (&cached, version) {
             self.keep(&url, path, &version, &bytes);
         }
-        Ok(bytes.to_vec())
+        // The body's own buffer where it is one (a copy only where it is shared).
+        Ok(Vec::from(bytes))
+    }
+
+    /// Whether a prefetch found `url` missing a moment ago; the answer is used once.
+    fn take_absence(&self, url: &str) -> bool {
+        let mut absent = self.absent.lock().unwrap_or_else(|p| p.into_inner());
+        let now = std::time::Instant::now();
+        absent.retain(|_, seen| now.duration_since(*seen) < ABSENCE_KEPT);
+        absent.remove(url).is_some()
     }
 
     /// The cached copy of `url`, when it is current: fetched or checked by this process,
@@ -519,27 +555,55 @@ impl DataPlane {
             let Some(path) = self.cached_path(&normal).filter(|p| !p.is_file()) else {
                 continue;
             };
+            if self.known_absent(&normal) {
+                continue;
+            }
             let Ok(store) = self.store(&parsed) else {
                 continue;
             };
             let key = ObjectPath::from(parsed.key.as_str());
             tasks.spawn_on(
                 async move {
-                    let got = store.get(&key).await.ok()?;
+                    let got = match store.get(&key).await {
+                        Ok(got) => got,
+                        // Only the key's own absence is kept (not a bucket's, or a store's
+                        // trouble: the read meets, retries and names those).
+                        Err(e @ object_store::Error::NotFound { .. })
+                            if e.to_string().contains("<Code>NoSuchKey</Code>") =>
+                        {
+                            return Some(Err(normal));
+                        }
+                        Err(_) => return None,
+                    };
                     let version = version_of(&got.meta)?;
-                    got.bytes().await.ok().map(|b| (normal, path, version, b))
+                    got.bytes()
+                        .await
+                        .ok()
+                        .map(|b| Ok((normal, path, version, b)))
                 },
                 self.runtime.handle(),
             );
         }
         // A task that failed in any way (a panic included) only leaves its file unfetched.
-        let fetched = self.runtime.block_on(async {
+        let answers = self.runtime.block_on(async {
             let mut done = Vec::new();
             while let Some(result) = tasks.join_next().await {
                 done.extend(result.ok().flatten());
             }
             done
         });
+        let mut fetched = Vec::new();
+        for answer in answers {
+            match answer {
+                Ok(got) => fetched.push(got),
+                Err(missing) => {
+                    self.absent
+                        .lock()
+                        .unwrap_or_else(|p| p.into_inner())
+                        .insert(missing, std::time::Instant::now());
+                }
+            }
+        }
         for (url, path, version, bytes) in fetched {
             self.traffic.fetches.fetch_add(1, Ordering::Relaxed);
             self.traffic.prefetched.fetch_add(1, Ordering::Relaxed);
@@ -548,6 +612,15 @@ impl DataPlane {
                 .fetch_add(bytes.len() as u64, Ordering::Relaxed);
             self.keep(&url, &path, &version, &bytes);
         }
+    }
+
+    /// Whether a prefetch found `url` missing a moment ago (the answer kept for the read).
+    fn known_absent(&self, url: &str) -> bool {
+        self.absent
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(url)
+            .is_some_and(|seen| seen.elapsed() < ABSENCE_KEPT)
     }
 
     /// Whether an object is at `url`.
@@ -695,17 +768,23 @@ impl DataPlane {
         let Some(config) = &self.cache else {
             return;
         };
-        let mut file = Vec::with_capacity(CACHE_MAGIC.len() + version.len() + 1 + bytes.len());
-        file.extend_from_slice(CACHE_MAGIC);
-        file.extend_from_slice(version.as_bytes());
-        file.push(b'\n');
-        file.extend_from_slice(bytes);
-        if file.len() as u64 > config.max_bytes {
+        let mut header = Vec::with_capacity(CACHE_MAGIC.len() + version.len() + 1);
+        header.extend_from_slice(CACHE_MAGIC);
+        header.extend_from_slice(version.as_bytes());
+        header.push(b'\n');
+        let length = (header.len() as u64).saturating_add(bytes.len() as u64);
+        if length > config.max_bytes {
             return;
         }
         let _guard = self.cache_lock.lock().unwrap_or_else(|p| p.into_inner());
         let partial = path.with_extension("partial");
-        if std::fs::write(&partial, &file).is_err() || std::fs::rename(&partial, path).is_err() {
+        // Header and body written apart: no copy of a depth map's megabytes to prefix it.
+        let written = std::fs::File::create(&partial).and_then(|mut f| {
+            use std::io::Write;
+            f.write_all(&header)?;
+            f.write_all(bytes)
+        });
+        if written.is_err() || std::fs::rename(&partial, path).is_err() {
             let _ = std::fs::remove_file(&partial);
             return;
         }
@@ -713,6 +792,22 @@ impl DataPlane {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .insert(url.to_string());
+        // The folder is listed (to learn its size and evict) when this process's count
+        // says it is over its bound, and every [`CACHE_RESCAN_WRITES`]th write for what
+        // other processes sharing it wrote: a listing per write costs a stat of every
+        // cached file, quadratic over a run.
+        let mut estimate = self
+            .cache_estimate
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        estimate.writes += 1;
+        estimate.bytes = estimate.bytes.saturating_add(length);
+        if estimate.listed
+            && estimate.bytes <= config.max_bytes
+            && !estimate.writes.is_multiple_of(CACHE_RESCAN_WRITES)
+        {
+            return;
+        }
         let Ok(entries) = std::fs::read_dir(&config.dir) else {
             return;
         };
@@ -733,6 +828,8 @@ impl DataPlane {
                 total = total.saturating_sub(len);
             }
         }
+        estimate.bytes = total;
+        estimate.listed = true;
     }
 }
 

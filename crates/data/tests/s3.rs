@@ -108,6 +108,33 @@ fn the_cache_serves_repeated_reads_and_keeps_to_its_bound() {
     assert_eq!(data.read("s3://data/o3").unwrap(), vec![9; 10]);
 }
 
+/// A key a prefetch found missing is missing to the read that follows, without asking the
+/// store again, and to that read only: the next asks again and finds what was put since.
+/// A missing bucket is not taken for a missing key.
+#[test]
+fn a_key_a_prefetch_found_missing_answers_the_next_read_once() {
+    let Some(moto) = Moto::start() else { return };
+    moto.create_bucket("data");
+    let dir = la3d_testkit::temp_dir("object-cache-absent");
+    let data = plane(
+        &moto,
+        Some(CacheConfig {
+            dir: dir.join("cache"),
+            max_bytes: 1 << 20,
+        }),
+    );
+    data.prefetch(&["s3://data/later", "s3://elsewhere/later"]);
+    moto.put("data", "later", b"now");
+    moto.create_bucket("elsewhere");
+    moto.put("elsewhere", "later", b"there");
+    assert!(
+        matches!(data.read("s3://data/later"), Err(DataError::NotFound(_))),
+        "the prefetch's answer stands for the read"
+    );
+    assert_eq!(data.read("s3://data/later").unwrap(), b"now");
+    assert_eq!(data.read("s3://elsewhere/later").unwrap(), b"there");
+}
+
 /// The cache's folder outlives a process: a copy an earlier process left is served only
 /// when the store still has that version of the object (one HEAD), and an object
 /// overwritten since is fetched again. A copy this process fetched is trusted.

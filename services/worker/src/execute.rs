@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 use la3d_api::{ErrorDetail, JobKind, JobSuccess, LeasedJob};
 use la3d_models::{ModelCatalogue, Models, ModelsConfig};
 use la3d_pipeline::jobs::{
-    coco3d_image, load_scene, run_object, run_scene, DatasetSpec, ObjectOutcome, ObjectPayload,
-    ObjectTask, ScenePayload, SceneResult, Sources,
+    coco3d_image, load_scene, object_inputs, run_object, run_scene, scene_inputs, DatasetSpec,
+    DepthSource, ObjectOutcome, ObjectPayload, ObjectTask, ScenePayload, SceneResult, Sources,
 };
 
 fn permanent(code: &str, message: String) -> ErrorDetail {
@@ -108,6 +108,65 @@ fn stopped(job: &LeasedJob, stop: &AtomicBool) -> Result<(), ErrorDetail> {
     Ok(())
 }
 
+/// Where the scenes of each dataset this process ran found their depth: the next scene's
+/// files are fetched ahead by it (an aligned depth map, or relative and metric depth).
+fn depth_sources() -> &'static Mutex<HashMap<i64, DepthSource>> {
+    static SEEN: OnceLock<Mutex<HashMap<i64, DepthSource>>> = OnceLock::new();
+    SEEN.get_or_init(Default::default)
+}
+
+fn seen_depth(dataset: i64) -> Option<DepthSource> {
+    depth_sources()
+        .lock()
+        .ok()
+        .and_then(|seen| seen.get(&dataset).copied())
+}
+
+/// Whether the job's dataset reads an object store (its images, artifacts or scene cache in
+/// a bucket). Decodes the dataset's settings only: no models are loaded.
+pub fn reads_object_store(job: &LeasedJob) -> bool {
+    serde_json::from_value::<DatasetSpec>(job.dataset_spec.clone()).is_ok_and(|spec| {
+        [
+            Some(&spec.images),
+            spec.artifacts.as_ref(),
+            spec.scene_cache.as_ref(),
+        ]
+        .into_iter()
+        .flatten()
+        .any(|p| la3d_pipeline::artifacts::object_url(std::path::Path::new(p)).is_some())
+    })
+}
+
+/// The object-store files a job reads first (none for local files, a no-op, or a job whose
+/// payload does not decode: running it names what is wrong). A worker fetches them while
+/// the jobs ahead of this one run.
+pub fn inputs(job: &LeasedJob, catalogue: &ModelCatalogue) -> Vec<std::path::PathBuf> {
+    let all = || -> Option<Vec<std::path::PathBuf>> {
+        let spec: DatasetSpec = serde_json::from_value(job.dataset_spec.clone()).ok()?;
+        let sources = sources(job, &spec, catalogue).ok()?;
+        Some(match job.kind {
+            JobKind::Noop => Vec::new(),
+            JobKind::Scene => {
+                let payload: ScenePayload = serde_json::from_value(job.payload.clone()).ok()?;
+                scene_inputs(&sources, &payload.image, seen_depth(job.dataset))
+            }
+            JobKind::Object => {
+                let payload: ObjectPayload = serde_json::from_value(job.payload.clone()).ok()?;
+                let scene: SceneResult = serde_json::from_value(job.scene.clone()?).ok()?;
+                object_inputs(
+                    &sources,
+                    &payload.image,
+                    payload.annotation.id,
+                    &scene.summary,
+                )
+            }
+        })
+    };
+    let mut paths = all().unwrap_or_default();
+    paths.retain(|p| la3d_pipeline::artifacts::object_url(p).is_some());
+    paths
+}
+
 pub fn execute(
     job: &LeasedJob,
     catalogue: &ModelCatalogue,
@@ -139,6 +198,9 @@ pub fn execute(
             let sources = sources(job, &spec, catalogue)?;
             stopped(job, stop)?;
             let (scene, summary) = run_scene(&sources, &payload.image, &spec.pipeline)?;
+            if let Ok(mut seen) = depth_sources().lock() {
+                seen.insert(job.dataset, summary.depth_source);
+            }
             let result = SceneResult {
                 image: coco3d_image(payload.position, &payload.image, &scene.camera),
                 summary,
@@ -163,6 +225,13 @@ pub fn execute(
             )?;
             let sources = sources(job, &spec, catalogue)?;
             stopped(job, stop)?;
+            // One round trip for the depth, the mesh and the matches, not one each.
+            la3d_pipeline::artifacts::prefetch(&object_inputs(
+                &sources,
+                &payload.image,
+                payload.annotation.id,
+                &scene_result.summary,
+            ));
             let scene = load_scene(&sources, &payload.image, &scene_result.summary)?;
             stopped(job, stop)?;
             let image = coco3d_image(payload.position, &payload.image, &scene.camera);

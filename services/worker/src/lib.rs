@@ -13,7 +13,7 @@ pub mod execute;
 
 use std::time::Duration;
 
-use la3d_api::{ClaimBody, CompleteBody, ErrorDetail, FailBody, JobKind, LeasedJob};
+use la3d_api::{ClaimBody, CompleteBody, ErrorDetail, FailBody, JobKind, JobSuccess, LeasedJob};
 pub use la3d_api::{Client, ClientError};
 use rand::Rng;
 use tokio::sync::watch;
@@ -42,6 +42,12 @@ pub struct WorkerConfig {
     pub job_timeout: Duration,
     /// How to reach an `https://` coordinator (its CA, this worker's certificate).
     pub tls: la3d_api::client::ClientTls,
+    /// At most this many jobs claimed ahead of the free slots while the jobs claimed read
+    /// an object store: their files are fetched while the jobs before them run, so a
+    /// bucket's round trips are not waited through; as many are held as a fetch's time
+    /// covers at the rate jobs run here ([`Pace`]). Local files claim none ahead (nothing
+    /// to gain, and a job held ahead is one another worker could be running).
+    pub prefetch: usize,
 }
 
 impl WorkerConfig {
@@ -57,6 +63,7 @@ impl WorkerConfig {
             models: Default::default(),
             job_timeout: Duration::from_secs(30 * 60),
             tls: Default::default(),
+            prefetch: 8,
         }
     }
 }
@@ -121,42 +128,156 @@ where
     }
 }
 
-/// Tells the work to stop and waits until it has.
+/// Tells the work to stop and waits until it has; work still waiting for its slot is
+/// dropped instead (it holds none).
 async fn stop_and_wait<T>(
     stop: &std::sync::atomic::AtomicBool,
     work: &mut tokio::task::JoinHandle<T>,
+    started: bool,
     end: JobEnd,
 ) -> JobEnd {
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if !started {
+        work.abort();
+    }
     let _ = work.await;
     end
 }
 
-/// Runs one job beside its heartbeats and posts how it ended. The job's slot is held until
+/// What a claimed job's work needs beside the job: its models, the slots it waits for,
+/// whether to fetch its files while it waits, and where to record how long both took.
+struct JobWork {
+    models: std::sync::Arc<la3d_models::ModelCatalogue>,
+    slots: std::sync::Arc<tokio::sync::Semaphore>,
+    prefetch: bool,
+    pace: std::sync::Arc<std::sync::Mutex<Pace>>,
+}
+
+/// How long fetching a job's files and running it take here, as moving averages: enough
+/// jobs are claimed ahead for their fetches to cover one fetch's time at the rate the
+/// slots run jobs (a bucket's 40 ms round trip against a 5 ms job: 8; against a model's
+/// 2 s: 1).
+#[derive(Debug, Default)]
+struct Pace {
+    fetch_ms: Option<f64>,
+    run_ms: Option<f64>,
+}
+
+impl Pace {
+    fn record(slot: &mut Option<f64>, ms: f64) {
+        *slot = Some(slot.map_or(ms, |m| 0.8 * m + 0.2 * ms));
+    }
+
+    /// Jobs to hold ahead of `slots` running ones, at most `cap`.
+    fn ahead(&self, slots: usize, cap: usize) -> usize {
+        let (Some(fetch), Some(run)) = (self.fetch_ms, self.run_ms) else {
+            return cap.min(1);
+        };
+        let wanted = (fetch * slots as f64 / run.max(0.1)).ceil();
+        (wanted.clamp(1.0, cap as f64)) as usize
+    }
+}
+
+/// The job's work: its inputs fetched, then a slot, then the pipeline on the blocking pool.
+/// The slot's permit goes into the blocking task, so a worker runs at most its slots at
+/// once even when the job's end is not waited for.
+fn spawn_work(
+    job: LeasedJob,
+    work: JobWork,
+    stop: StopFlag,
+    started: tokio::sync::oneshot::Sender<()>,
+) -> tokio::task::JoinHandle<Result<JobSuccess, ErrorDetail>> {
+    let span = tracing::Span::current();
+    tokio::spawn(async move {
+        let JobWork {
+            models,
+            slots,
+            prefetch,
+            pace,
+        } = work;
+        let ms = |since: std::time::Instant| since.elapsed().as_secs_f64() * 1e3;
+        if prefetch {
+            // A fetch that fails only leaves the file to the job's own read, which names it.
+            let (job, models) = (job.clone(), models.clone());
+            let fetching = std::time::Instant::now();
+            let _ = tokio::task::spawn_blocking(move || {
+                la3d_pipeline::artifacts::prefetch(&execute::inputs(&job, &models))
+            })
+            .await;
+            if let Ok(mut p) = pace.lock() {
+                Pace::record(&mut p.fetch_ms, ms(fetching));
+            }
+        }
+        let permit = slots.acquire_owned().await.map_err(|_| {
+            ErrorDetail::transient("worker_shutdown", "the worker stopped running jobs")
+        })?;
+        let _ = started.send(());
+        tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            let running = std::time::Instant::now();
+            let done = span.in_scope(|| execute(&job, &models, &stop));
+            if let Ok(mut p) = pace.lock() {
+                Pace::record(&mut p.run_ms, ms(running));
+            }
+            done
+        })
+        .await
+        .unwrap_or_else(|e| {
+            Err(ErrorDetail::permanent(
+                "worker_panic",
+                format!("the job's task ended abnormally: {e}"),
+            ))
+        })
+    })
+}
+
+/// Hands a job that has not started back to the queue, to run again at once elsewhere.
+async fn hand_back<T>(
+    client: &Client,
+    id: i64,
+    token: &str,
+    stop: &std::sync::atomic::AtomicBool,
+    work: &mut tokio::task::JoinHandle<T>,
+) -> JobEnd {
+    let end = stop_and_wait(stop, work, false, JobEnd::Released).await;
+    let body = FailBody {
+        token: token.to_string(),
+        error: ErrorDetail::transient(
+            "worker_shutdown",
+            "the worker shut down before the job started",
+        ),
+    };
+    let _ = client.fail(id, &body).await;
+    end
+}
+
+/// Runs one job beside its heartbeats and posts how it ended. A job claimed ahead waits
+/// for a slot (heartbeating, its time limit not yet running). The job's slot is held until
 /// its work has really ended: when the result is no longer wanted (cancelled, lease lost,
 /// time up, shutdown) the stop flag is set and the work is waited for, so a worker never
-/// runs more than its slots at once.
+/// runs more than its slots at once; a job still waiting is dropped at once.
 async fn run_job(
     client: Client,
     job: LeasedJob,
-    models: std::sync::Arc<la3d_models::ModelCatalogue>,
+    work: JobWork,
     heartbeat_every: Duration,
     time_limit: Duration,
     mut release: watch::Receiver<bool>,
+    mut draining: watch::Receiver<bool>,
 ) -> JobEnd {
     let id = job.id;
     let token = job.lease_token.clone();
     let stop = StopFlag::default();
-    let flag = stop.clone();
-    let span = tracing::Span::current();
-    let mut work =
-        tokio::task::spawn_blocking(move || span.in_scope(|| execute(&job, &models, &flag)));
+    let (started_tx, mut started_rx) = tokio::sync::oneshot::channel();
+    let mut work = spawn_work(job, work, stop.clone(), started_tx);
+    let mut started = false;
     let mut beat = tokio::time::interval(heartbeat_every);
     // After a heartbeat that waited out its limit, the next one is an interval away, not
     // a burst of the ticks it missed.
     beat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     beat.tick().await;
-    let deadline = tokio::time::sleep(time_limit);
+    // The time limit is the stage's: it starts with the job's slot.
+    let deadline = tokio::time::sleep(Duration::from_secs(365 * 24 * 3600));
     tokio::pin!(deadline);
     let fail_with = |error: ErrorDetail| {
         let client = client.clone();
@@ -207,12 +328,12 @@ async fn run_job(
                     Err(_) => tracing::warn!("job {id}: heartbeat: no answer within {beat_limit:?}"),
                     Ok(Ok(a)) if a.cancel => {
                         tracing::info!("job {id}: dataset cancelled, stopping");
-                        return stop_and_wait(&stop, &mut work, JobEnd::Cancelled).await;
+                        return stop_and_wait(&stop, &mut work, started, JobEnd::Cancelled).await;
                     }
                     Ok(Ok(_)) => {}
                     Ok(Err(e)) if e.is_lease_lost() => {
                         tracing::warn!("job {id}: lease lost, stopping");
-                        return stop_and_wait(&stop, &mut work, JobEnd::Lost).await;
+                        return stop_and_wait(&stop, &mut work, started, JobEnd::Lost).await;
                     }
                     // The coordinator may be back before the lease ends.
                     Ok(Err(e)) => tracing::warn!("job {id}: heartbeat: {e}"),
@@ -229,9 +350,21 @@ async fn run_job(
                     ),
                 );
                 let _ = fail_with(error).await;
-                return stop_and_wait(&stop, &mut work, JobEnd::Failed).await;
+                return stop_and_wait(&stop, &mut work, started, JobEnd::Failed).await;
+            }
+            Ok(()) = &mut started_rx, if !started => {
+                started = true;
+                deadline.as_mut().reset(tokio::time::Instant::now() + time_limit);
+            }
+            // A job claimed ahead that has not started when the worker begins to drain
+            // goes back at once: it could wait out the whole grace period for a slot.
+            _ = draining.changed(), if !started => {
+                return hand_back(&client, id, &token, &stop, &mut work).await;
             }
             _ = release.changed() => {
+                if !started {
+                    return hand_back(&client, id, &token, &stop, &mut work).await;
+                }
                 let body = FailBody {
                     token: token.clone(),
                     error: ErrorDetail::transient(
@@ -260,6 +393,11 @@ pub async fn run(
     )?
     .tagged(format!("worker-{}", std::process::id()));
     let (release_tx, release_rx) = watch::channel(false);
+    let (draining_tx, draining_rx) = watch::channel(false);
+    let slots = std::sync::Arc::new(tokio::sync::Semaphore::new(config.slots));
+    // Whether the jobs last claimed read an object store (then jobs are claimed ahead).
+    let mut remote = false;
+    let pace = std::sync::Arc::new(std::sync::Mutex::new(Pace::default()));
     let mut running: JoinSet<JobEnd> = JoinSet::new();
     let mut tally = Tally::default();
     let mut failures = 0u32;
@@ -276,7 +414,11 @@ pub async fn run(
         while let Some(end) = running.try_join_next() {
             record(&mut tally, end.unwrap_or(JobEnd::Lost));
         }
-        let free = config.slots.saturating_sub(running.len());
+        let ahead = match pace.lock() {
+            Ok(p) if remote => p.ahead(config.slots, config.prefetch),
+            _ => 0,
+        };
+        let free = (config.slots + ahead).saturating_sub(running.len());
         let mut pause = None;
         if free > 0 {
             let body = ClaimBody {
@@ -292,6 +434,13 @@ pub async fn run(
                     }
                     let every = Duration::from_millis(claimed.heartbeat_ms.max(1) as u64);
                     for job in claimed.jobs {
+                        remote = execute::reads_object_store(&job);
+                        let work = JobWork {
+                            models: config.models.clone(),
+                            slots: slots.clone(),
+                            prefetch: remote,
+                            pace: pace.clone(),
+                        };
                         let span = tracing::info_span!(
                             "job",
                             id = job.id,
@@ -302,10 +451,11 @@ pub async fn run(
                             run_job(
                                 client.clone(),
                                 job,
-                                config.models.clone(),
+                                work,
                                 every,
                                 config.job_timeout,
                                 release_rx.clone(),
+                                draining_rx.clone(),
                             ),
                             span,
                         ));
@@ -332,7 +482,9 @@ pub async fn run(
             _ = tokio::time::sleep(pause.unwrap_or(Duration::ZERO)), if pause.is_some() || free > 0 => {}
         }
     }
-    // Drain: no more claims; running jobs get the grace period, then are handed back.
+    // Drain: no more claims; jobs claimed ahead go back at once, running jobs get the
+    // grace period, then are handed back.
+    let _ = draining_tx.send(true);
     let deadline = tokio::time::sleep(config.grace);
     tokio::pin!(deadline);
     loop {
@@ -352,4 +504,32 @@ pub async fn run(
     }
     tracing::info!("worker {} stopped: {tally:?}", config.id);
     Ok(tally)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Pace;
+
+    #[test]
+    fn jobs_ahead_cover_a_fetch_at_the_rate_jobs_run() {
+        let unknown = Pace::default();
+        assert_eq!(unknown.ahead(1, 8), 1);
+        assert_eq!(unknown.ahead(1, 0), 0);
+        let bucket = Pace {
+            fetch_ms: Some(40.0),
+            run_ms: Some(5.0),
+        };
+        assert_eq!(bucket.ahead(1, 16), 8);
+        assert_eq!(bucket.ahead(2, 16), 16);
+        assert_eq!(bucket.ahead(2, 8), 8);
+        let model = Pace {
+            fetch_ms: Some(40.0),
+            run_ms: Some(2000.0),
+        };
+        assert_eq!(model.ahead(4, 8), 1);
+        let mut p = Pace::default();
+        Pace::record(&mut p.run_ms, 10.0);
+        Pace::record(&mut p.run_ms, 20.0);
+        assert_eq!(p.run_ms, Some(12.0));
+    }
 }

@@ -13,7 +13,7 @@ use la3d_formats::selection::SelectionRules;
 use la3d_models::ModelCatalogue;
 use la3d_pipeline::run::label_dataset;
 use la3d_pipeline::PipelineConfig;
-use la3d_store::{Backend, JobKind, NewDataset, NewJob, Queue, Reports};
+use la3d_store::{Backend, JobKind, JobState, NewDataset, NewJob, Queue, Reports};
 use la3d_synth::Profile;
 use la3d_worker::{Client, ClientError, Tally, WorkerConfig};
 use serde_json::{json, Value};
@@ -106,9 +106,34 @@ async fn noop_dataset(app: &TestApp, jobs: &[Value]) -> i64 {
 }
 
 async fn noop_dataset_named(app: &TestApp, name: &str, jobs: &[Value], attempts: i64) -> i64 {
+    noop_dataset_with_spec(app, name, json!({}), jobs, attempts).await
+}
+
+/// No-op jobs under a dataset whose inputs are in a bucket (nothing is read: a no-op has
+/// no files), so a worker treats them as it treats a bucket's jobs.
+async fn bucket_noop_dataset(app: &TestApp, name: &str, jobs: &[Value]) -> i64 {
+    let spec = la3d_pipeline::jobs::DatasetSpec {
+        coco: "s3://bucket/instances.json".into(),
+        images: "s3://bucket/images".into(),
+        artifacts: Some("s3://bucket/artifacts".into()),
+        scene_cache: None,
+        models: None,
+        pipeline: PipelineConfig::default(),
+        selection: SelectionRules::default(),
+    };
+    noop_dataset_with_spec(app, name, serde_json::to_value(spec).unwrap(), jobs, 5).await
+}
+
+async fn noop_dataset_with_spec(
+    app: &TestApp,
+    name: &str,
+    spec: Value,
+    jobs: &[Value],
+    attempts: i64,
+) -> i64 {
     let new = NewDataset {
         name: name.into(),
-        spec: json!({}),
+        spec,
         images_total: 0,
         objects_total: 0,
         jobs: jobs
@@ -571,6 +596,104 @@ async fn a_drained_worker_hands_back_what_it_could_not_finish(backend: Backend) 
     assert_eq!(handle.await.unwrap().unwrap().completed, 1);
 }
 
+/// The leases a worker holds now.
+async fn leases_of(app: &TestApp) -> i64 {
+    app.store
+        .running_by_worker()
+        .await
+        .unwrap()
+        .iter()
+        .map(|(_, n)| n)
+        .sum()
+}
+
+/// On a bucket's dataset a worker holds a job ahead of its one slot, whose files it would
+/// fetch meanwhile; the job ahead gets its time limit only once it runs (the limit of
+/// 0.6 s is shorter than its wait and run together), and at a drain it goes back at once
+/// while the running one has its grace. On local files it holds no more than its slots.
+async fn a_worker_holds_jobs_ahead_only_for_a_bucket(backend: Backend) {
+    let Some(app) = spawn_app(backend, quick_leases(5000)).await else {
+        return;
+    };
+    let run = |job_timeout: Duration| {
+        let (tx, rx) = oneshot::channel::<()>();
+        let config = WorkerConfig {
+            slots: 1,
+            kinds: vec![JobKind::Noop],
+            idle_poll: Duration::from_millis(20),
+            job_timeout,
+            grace: Duration::from_secs(10),
+            ..WorkerConfig::new(&app.base)
+        };
+        let handle = tokio::spawn(la3d_worker::run(config, async {
+            let _ = rx.await;
+        }));
+        (tx, handle)
+    };
+    let jobs = vec![json!({"sleep_ms": 400}); 3];
+    let limit = Duration::from_millis(600);
+    let bucket = bucket_noop_dataset(&app, "bucket", &jobs).await;
+    let (stop, handle) = run(limit);
+    wait_until("a job held ahead", Duration::from_secs(10), || async {
+        leases_of(&app).await == 2
+    })
+    .await;
+    wait_done(&app, bucket, "the bucket's jobs", Duration::from_secs(20)).await;
+    let _ = stop.send(());
+    let tally = handle.await.unwrap().unwrap();
+    assert_eq!((tally.completed, tally.failed), (3, 0), "{tally:?}");
+
+    let local = noop_dataset_named(&app, "local", &jobs, 5).await;
+    let (stop, handle) = run(limit);
+    let mut most = 0;
+    while progress(&app, local).await["state"] != "done" {
+        most = most.max(leases_of(&app).await);
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let _ = stop.send(());
+    assert_eq!(handle.await.unwrap().unwrap().completed, 3);
+    assert_eq!(
+        most, 1,
+        "a worker of one slot held {most} local jobs at once"
+    );
+
+    let drained = bucket_noop_dataset(&app, "drained", &vec![json!({"sleep_ms": 1500}); 2]).await;
+    let (stop, handle) = run(Duration::from_secs(60));
+    wait_until("a job held ahead", Duration::from_secs(10), || async {
+        leases_of(&app).await == 2
+    })
+    .await;
+    let _ = stop.send(());
+    // The job held ahead is back in the queue while the running one is still running.
+    wait_until(
+        "the job ahead handed back",
+        Duration::from_secs(10),
+        || async {
+            let counts = app.store.job_counts().await.unwrap();
+            let of = |state| {
+                counts
+                    .iter()
+                    .find(|(kind, s, _)| *kind == JobKind::Noop && *s == state)
+                    .map_or(0, |c| c.2)
+            };
+            (of(JobState::Available), of(JobState::Running)) == (1, 1)
+        },
+    )
+    .await;
+    let tally = handle.await.unwrap().unwrap();
+    assert_eq!((tally.completed, tally.released), (1, 1), "{tally:?}");
+    let (stop, handle) = run(Duration::from_secs(60));
+    wait_done(
+        &app,
+        drained,
+        "the job handed back",
+        Duration::from_secs(20),
+    )
+    .await;
+    let _ = stop.send(());
+    assert_eq!(handle.await.unwrap().unwrap().completed, 1);
+}
+
 async fn a_worker_reconnects_when_its_coordinator_comes_back(backend: Backend) {
     let Some(app) = spawn_app(backend, Config::default()).await else {
         return;
@@ -923,6 +1046,7 @@ on_both_backends!(
     a_cancel_stops_the_work_itself,
     a_job_past_its_time_limit_fails_with_the_reason,
     a_drained_worker_hands_back_what_it_could_not_finish,
+    a_worker_holds_jobs_ahead_only_for_a_bucket,
     a_worker_reconnects_when_its_coordinator_comes_back,
     two_coordinators_on_one_database_share_the_work,
     a_model_server_that_is_away_delays_objects_and_never_loses_them,

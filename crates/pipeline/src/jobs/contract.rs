@@ -117,6 +117,12 @@ impl Sources {
             })
     }
 
+    /// Where the image's file is, if the run names an images folder and the name is one
+    /// under it.
+    pub(super) fn image_path(&self, image: &coco::Image) -> Option<PathBuf> {
+        crate::artifacts::file_under(self.images.as_deref()?, &image.file_name).ok()
+    }
+
     /// The image's pixels, checked against its COCO record's size.
     pub(super) fn load_image(&self, image: &coco::Image) -> Result<RgbImage, ErrorDetail> {
         let root = self.images.as_deref().ok_or_else(|| {

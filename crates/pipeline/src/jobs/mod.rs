@@ -10,5 +10,7 @@ mod object;
 mod scene;
 
 pub use contract::*;
-pub use object::{run_object, visibility_estimates, ObjectTask, CROP_FILL, CROP_SIDE_PX};
-pub use scene::{load_scene, points_of, run_scene, scene_points};
+pub use object::{
+    object_inputs, run_object, visibility_estimates, ObjectTask, CROP_FILL, CROP_SIDE_PX,
+};
+pub use scene::{load_scene, points_of, run_scene, scene_inputs, scene_points};

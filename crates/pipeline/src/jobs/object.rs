@@ -67,6 +67,26 @@ pub fn visibility_estimates(
 pub const CROP_SIDE_PX: u32 = 512;
 pub const CROP_FILL: f64 = 0.7;
 
+/// The files an object job reads first: its scene's depth, then the mesh and matches (from
+/// the artifacts) or the image (for the image-to-3D model's crop). Pure; for fetching them
+/// at once and ahead of the job ([`crate::artifacts::prefetch`]).
+pub fn object_inputs(
+    sources: &Sources,
+    image: &coco::Image,
+    annotation_id: u64,
+    summary: &super::SceneSummary,
+) -> Vec<std::path::PathBuf> {
+    let mut paths: Vec<_> = super::scene::scene_depth_path(sources, image, summary)
+        .into_iter()
+        .collect();
+    if sources.models.image_to_3d.is_some() {
+        paths.extend(sources.image_path(image));
+    } else if let Ok(dir) = sources.artifact_dir(image, "the mesh") {
+        paths.extend(crate::artifacts::object_files(&dir, annotation_id));
+    }
+    paths
+}
+
 /// The object stage for one annotation: a box, or the reason it got none. `Err` only for
 /// a model that was away or overloaded: the job is worth running again later.
 pub fn run_object(

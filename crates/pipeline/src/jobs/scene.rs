@@ -117,7 +117,7 @@ pub(super) fn scene_from_artifacts(
     config: &PipelineConfig,
 ) -> Result<(SceneGeometry, SceneSummary), ErrorDetail> {
     let dir = sources.artifact_dir(image, "the scene")?;
-    crate::artifacts::prefetch(&[dir.join("cam_params.json"), dir.join("depth_map.npy")]);
+    crate::artifacts::prefetch(&scene_inputs(sources, image, None));
     let camera = match known_camera(image)? {
         Some(camera) => camera,
         None => read_camera(&dir).map_err(scene_file_error)?,
@@ -141,7 +141,13 @@ pub(super) fn scene_from_artifacts(
     };
     let (relative, metric) = match aligned {
         Some(_) => (None, None),
-        None => (read("relative_depth.npy")?, read("metric_depth.npy")?),
+        None => {
+            crate::artifacts::prefetch(&[
+                dir.join("relative_depth.npy"),
+                dir.join("metric_depth.npy"),
+            ]);
+            (read("relative_depth.npy")?, read("metric_depth.npy")?)
+        }
     };
     let scene = scene_stage(
         camera,
@@ -156,6 +162,45 @@ pub(super) fn scene_from_artifacts(
     Ok((scene, summary))
 }
 
+/// The files the scene stage reads first: the image when a model reads its pixels, else
+/// the artifacts' camera and aligned depth, and the relative and metric depth it falls
+/// back on where the dataset's scenes so far had no aligned depth (`seen`: the depth
+/// source of an earlier scene of the dataset). Pure; for fetching them at once, ahead of
+/// the stage ([`crate::artifacts::prefetch`]).
+pub fn scene_inputs(
+    sources: &Sources,
+    image: &coco::Image,
+    seen: Option<DepthSource>,
+) -> Vec<std::path::PathBuf> {
+    let models = &sources.models;
+    if models.relative_geometry.is_some() || models.metric_depth.is_some() {
+        return sources.image_path(image).into_iter().collect();
+    }
+    let Ok(dir) = sources.artifact_dir(image, "the scene") else {
+        return Vec::new();
+    };
+    let mut files = vec!["cam_params.json", "depth_map.npy"];
+    if seen == Some(DepthSource::RelativeDepth) {
+        files.extend(["relative_depth.npy", "metric_depth.npy"]);
+    }
+    files.into_iter().map(|f| dir.join(f)).collect()
+}
+
+/// The depth file [`load_scene`] reads for a scene of this summary.
+pub(super) fn scene_depth_path(
+    sources: &Sources,
+    image: &coco::Image,
+    summary: &SceneSummary,
+) -> Result<std::path::PathBuf, ErrorDetail> {
+    Ok(match summary.depth_source {
+        DepthSource::DepthMap => sources.artifact_dir(image, "depth")?.join("depth_map.npy"),
+        DepthSource::RelativeDepth => sources
+            .artifact_dir(image, "depth")?
+            .join("relative_depth.npy"),
+        DepthSource::SceneCache => sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE),
+    })
+}
+
 /// Rebuilds the scene stage's output from its summary, without fitting again.
 pub fn load_scene(
     sources: &Sources,
@@ -164,13 +209,7 @@ pub fn load_scene(
 ) -> Result<SceneGeometry, ErrorDetail> {
     let camera = PinholeCamera::from_k(summary.k, summary.width, summary.height)
         .map_err(|e| artifact_error(format!("scene summary of image {}: {e}", image.id)))?;
-    let path = match summary.depth_source {
-        DepthSource::DepthMap => sources.artifact_dir(image, "depth")?.join("depth_map.npy"),
-        DepthSource::RelativeDepth => sources
-            .artifact_dir(image, "depth")?
-            .join("relative_depth.npy"),
-        DepthSource::SceneCache => sources.scene_cache_dir(image)?.join(SCENE_DEPTH_FILE),
-    };
+    let path = scene_depth_path(sources, image, summary)?;
     let read = read_depth(&path, summary.width, summary.height)
         .map_err(scene_file_error)?
         .ok_or_else(|| match summary.depth_source {
@@ -265,5 +304,59 @@ pub fn points_of(
         k: scene.camera.k_rows(),
         positions,
         colours,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::{Path, PathBuf};
+
+    fn names(paths: &[PathBuf]) -> Vec<String> {
+        paths
+            .iter()
+            .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+            .collect()
+    }
+
+    #[test]
+    fn a_scene_fetches_ahead_what_the_datasets_scenes_so_far_read() {
+        let sources = Sources::artifacts(Path::new("s3://bucket/artifacts"));
+        let image = coco::Image {
+            id: 7,
+            file_name: "a/000007.jpg".into(),
+            width: 64,
+            height: 48,
+            k: None,
+        };
+        let first = scene_inputs(&sources, &image, None);
+        assert_eq!(names(&first), ["cam_params.json", "depth_map.npy"]);
+        assert!(first[0].starts_with("s3://bucket/artifacts/000007"));
+        assert_eq!(
+            names(&scene_inputs(
+                &sources,
+                &image,
+                Some(DepthSource::RelativeDepth)
+            )),
+            [
+                "cam_params.json",
+                "depth_map.npy",
+                "relative_depth.npy",
+                "metric_depth.npy"
+            ]
+        );
+        let summary = SceneSummary {
+            k: [[50.0, 0.0, 32.0], [0.0, 50.0, 24.0], [0.0, 0.0, 1.0]],
+            width: 64,
+            height: 48,
+            depth_source: DepthSource::RelativeDepth,
+            alignment_scale: 1.0,
+            alignment_shift: 0.0,
+            ground: None,
+        };
+        assert_eq!(
+            names(&super::super::object_inputs(&sources, &image, 3, &summary)),
+            ["relative_depth.npy", "3.glb", "3.matches.npy"]
+        );
     }
 }
