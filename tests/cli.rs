@@ -756,3 +756,52 @@ fn a_label_run_of_other_inputs_is_not_resumed_from_the_same_output() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `la3d label --calibrate-scale`: the export (through the coordinator) divides each box
+/// by its image's estimated factor, about the camera, and says so; without the flag the
+/// boxes keep the depth's scale.
+#[test]
+fn label_calibrates_the_scale_only_when_asked() {
+    let dir = temp_dir("calibrate-scale");
+    synth_into(&dir.join("data"), 30, 5, "hard");
+    let (plain, calibrated) = (dir.join("plain.json"), dir.join("calibrated.json"));
+    run_ok(&mut label_artifacts(&dir.join("data"), &plain));
+    run_ok(label_artifacts(&dir.join("data"), &calibrated).arg("--calibrate-scale"));
+    let read = |p: &std::path::Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+    };
+    let (plain, calibrated) = (read(&plain), read(&calibrated));
+    let boxes = |f: &serde_json::Value| f["annotations"].as_array().unwrap().clone();
+    let (plain, calibrated) = (boxes(&plain), boxes(&calibrated));
+    assert_eq!(plain.len(), calibrated.len());
+    let mut moved = 0;
+    for (p, c) in plain.iter().zip(&calibrated) {
+        let scale = &c["diagnostics"]["image_scale"];
+        assert_eq!(p["diagnostics"]["image_scale"]["calibrated"], false);
+        let factor = scale["factor"].as_f64().unwrap();
+        assert_eq!(scale["calibrated"], factor != 1.0, "{scale}");
+        for field in ["center_cam", "dimensions"] {
+            for (a, b) in p[field]
+                .as_array()
+                .unwrap()
+                .iter()
+                .zip(c[field].as_array().unwrap())
+            {
+                let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+                assert!(
+                    (a / factor - b).abs() <= 1e-9 * a.abs().max(1.0),
+                    "{field}: {a} {b}"
+                );
+            }
+        }
+        // Scaled about the camera, the box projects where it did.
+        assert_eq!(p["bbox2D_proj"], c["bbox2D_proj"]);
+        moved += usize::from(factor != 1.0);
+    }
+    assert!(
+        moved > plain.len() / 2,
+        "{moved} of {} boxes rescaled",
+        plain.len()
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -73,6 +73,12 @@ pub struct Args {
     /// Yaw from the minimum-area footprint instead of the reference's PCA.
     #[arg(long)]
     min_area_yaw: bool,
+    /// Rescale each image's boxes by the image's scale offset as all the dataset's boxes
+    /// estimate it (their sizes against their categories'): the metric AP gains where the
+    /// depth's scale is off per image, and loses where it is not (README, "Scale
+    /// calibration"); the relative metric cannot see it.
+    #[arg(long)]
+    calibrate_scale: bool,
     /// Align depth with the reference's scikit-learn RANSAC instead of one-point RANSAC.
     #[arg(long)]
     reference_alignment: bool,
@@ -350,6 +356,7 @@ pub fn run(args: &Args) -> Result<()> {
         MethodArg::Ensemble => "ensemble",
     };
     let pipeline = json!({
+        "calibrate_scale": args.calibrate_scale,
         "min_area_yaw": args.min_area_yaw,
         "reference_alignment": args.reference_alignment,
         "method": method,

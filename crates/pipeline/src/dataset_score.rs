@@ -257,20 +257,39 @@ pub fn rescore<'a>(
 }
 
 /// One record's dataset score, against a prior built over its dataset, into its
-/// diagnostics.
+/// diagnostics; with `calibrate_scale`, the box rescaled by its image's estimated scale.
 pub fn apply(a: &mut Annotation, facts: &BoxFacts, prior: &ScalePrior, config: &PipelineConfig) {
     let image = prior.image(facts.image_id);
     let score = dataset_score(facts, image, config);
+    let factor = image.log_offset.exp();
+    let calibrated = config.calibrate_scale && calibrate(a, factor);
     if let Some(serde_json::Value::Object(d)) = a.diagnostics.as_mut() {
         d.insert("dataset_score".into(), serde_json::json!(score));
         d.insert(
             "image_scale".into(),
             serde_json::json!({
-                "factor": image.log_offset.exp(),
+                "factor": factor,
                 "log_sd": image.variance.sqrt(),
+                "calibrated": calibrated,
             }),
         );
     }
+}
+
+/// Divides the box's size and distance by `factor` (its image's boxes look `factor` times
+/// their categories' sizes): every point scaled about the camera centre, so the box
+/// projects where it did. Whether it changed (a factor of 1, or one not finite and
+/// positive, leaves it).
+pub fn calibrate(a: &mut Annotation, factor: f64) -> bool {
+    if !(factor.is_finite() && factor > 0.0) || factor == 1.0 {
+        return false;
+    }
+    let s = 1.0 / factor;
+    let scaled = |v: [f64; 3]| v.map(|c| c * s);
+    a.center_cam = a.center_cam.map(scaled);
+    a.dimensions = a.dimensions.map(scaled);
+    a.bbox3D_cam = a.bbox3D_cam.map(scaled);
+    true
 }
 
 /// The record's dataset score, when `rescore` or `apply` gave it one.

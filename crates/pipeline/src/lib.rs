@@ -75,6 +75,14 @@ pub struct PipelineConfig {
     /// be trusted, whatever its fit.
     pub metric_depth_relative_error: f64,
     pub seed: u64,
+    /// Rescale each image's boxes by its scale offset as the dataset's boxes estimate it
+    /// (`dataset_score::ScalePrior`: sizes against their categories, shrunk by how much
+    /// the image's own boxes say), where the dataset is scored: the export, the review,
+    /// `run::label_dataset`. A box keeps its projection (the scaling is about the camera).
+    /// Off by default: it gains where images' scales are off (the synthetic realistic and
+    /// hard worlds) and loses where they are not and the estimate is noise (a small clean
+    /// world); README, "Scale calibration".
+    pub calibrate_scale: bool,
 }
 
 impl Default for PipelineConfig {
@@ -93,6 +101,7 @@ impl Default for PipelineConfig {
             min_area_yaw: false,
             metric_depth_relative_error: 0.1,
             seed: 0,
+            calibrate_scale: false,
         }
     }
 }

@@ -427,3 +427,109 @@ fn without_matches_the_heading_search_finds_the_pose_and_beats_the_baseline() {
         .all(|a| a.diagnostics.as_ref().unwrap()["pose"] == "model_free"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// Metric and relative AP3D (Omni3D's protocol, la3d-eval) of `labels` on the world in
+/// `dir`.
+fn ap3d(dir: &Path, labels: &la3d_formats::coco3d::Coco3dFile) -> (f64, f64) {
+    use la3d_eval::omni3d::{evaluate_3d, Options};
+    let gt = parse_coco3d("gt", &std::fs::read(dir.join("coco3d_gt.json")).unwrap()).unwrap();
+    let predictions = la3d_formats::coco3d::Predictions::Coco3d(labels.clone());
+    let metric = evaluate_3d(&gt, &predictions, &Options::default()).0;
+    let relative = Options {
+        relative: true,
+        ..Options::default()
+    };
+    let relative = evaluate_3d(&gt, &predictions, &relative).0;
+    (metric.summary.AP, relative.summary.AP)
+}
+
+/// What calibrating the scale should do to a world's metric AP3D.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Expect {
+    Gain,
+    /// No spread of scale between the images: no image is rescaled.
+    Same,
+    /// Images without scale errors, and few: the estimate is noise, and costs (why
+    /// calibration is off by default).
+    Loss,
+}
+
+/// Rescaling each image's boxes by the scale the dataset's boxes estimate for it raises
+/// the metric AP3D on every world with a scale error (realistic, hard and one beyond hard,
+/// whose error levels no profile has), leaves the clean world's boxes as they were, costs
+/// on a small clean world, and moves the relative AP3D only by its scale scan's grid
+/// (steps of 0.1), which a precise box notices.
+#[test]
+fn calibrating_the_scale_gains_where_images_scales_are_off() {
+    let beyond = la3d_synth::models::ErrorModel {
+        metric_scale_error: 0.45,
+        focal_error: 0.18,
+        outlier_fraction: 0.5,
+        ..la3d_synth::models::ErrorModel::of(Profile::Hard)
+    };
+    let worlds = [
+        ("clean", Profile::Clean, None, 200, 13, Expect::Same),
+        ("small clean", Profile::Clean, None, 60, 1, Expect::Loss),
+        ("realistic", Profile::Realistic, None, 200, 13, Expect::Gain),
+        ("hard", Profile::Hard, None, 200, 13, Expect::Gain),
+        (
+            "beyond hard",
+            Profile::Hard,
+            Some(beyond),
+            200,
+            13,
+            Expect::Gain,
+        ),
+    ];
+    for (name, profile, errors, images, seed, expect) in worlds {
+        let dir = std::env::temp_dir().join(format!(
+            "la3d-pipeline-calibrate-{}-{}",
+            name.replace([' ', ','], "-"),
+            std::process::id()
+        ));
+        la3d_testkit::synth_with_errors(&dir, images, seed, profile, errors);
+        let coco = parse_instances(
+            "instances.json",
+            &std::fs::read(dir.join("instances.json")).unwrap(),
+        )
+        .unwrap();
+        let (raw, _) = label_dataset(
+            &coco,
+            &la3d_pipeline::jobs::Sources::artifacts(&dir.join("artifacts")),
+            &SelectionRules::default(),
+            &PipelineConfig::default(),
+        );
+        let mut calibrated = raw.clone();
+        la3d_pipeline::dataset_score::rescore(
+            &mut calibrated.annotations,
+            &PipelineConfig {
+                calibrate_scale: true,
+                ..PipelineConfig::default()
+            },
+        );
+        let ((metric_raw, relative_raw), (metric_cal, relative_cal)) =
+            (ap3d(&dir, &raw), ap3d(&dir, &calibrated));
+        eprintln!(
+            "seed {seed}, {name} ({images} images): AP3D {metric_raw:.2} -> {metric_cal:.2} \
+             calibrated, relative {relative_raw:.2} -> {relative_cal:.2}"
+        );
+        match expect {
+            Expect::Same => assert_eq!(raw.annotations, calibrated.annotations, "{name}"),
+            Expect::Gain => assert!(
+                metric_cal > metric_raw,
+                "{name}: {metric_raw} -> {metric_cal}"
+            ),
+            Expect::Loss => assert!(
+                metric_cal < metric_raw,
+                "{name}: {metric_raw} -> {metric_cal}"
+            ),
+        }
+        // The relative metric scans scales in steps of 0.1: a rescaled box lands elsewhere
+        // on the grid, which only a precise box (the small clean world's) notices.
+        assert!(
+            expect == Expect::Loss || (relative_cal - relative_raw).abs() < 2.0,
+            "{name}: relative {relative_raw} -> {relative_cal}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
