@@ -1,5 +1,6 @@
-//! Every input the fuzz targets keep (`fuzz/seeds/`, the minimised corpus the runs grew in
-//! `fuzz/corpus/`, and the crashers found in `fuzz/regressions/`) run through the same
+//! Every input the fuzz targets keep (`fuzz/seeds/` and the crashers found in
+//! `fuzz/regressions/`, both committed, and the corpus a local `scripts/fuzz` run grew in
+//! `fuzz/corpus/`, out of git, where there is one) run through the same
 //! parsers on the stable toolchain, so that a fixed crash stays fixed in CI
 //! (`scripts/fuzz` runs the targets themselves, on nightly).
 
