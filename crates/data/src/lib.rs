@@ -291,6 +291,13 @@ fn classify(url: &str, e: object_store::Error) -> DataError {
     }
 }
 
+/// A GET's 404 that names its cause in the body as S3's `NoSuchKey`: the key is missing
+/// and the bucket there, so no listing is needed to tell.
+fn is_missing_key(e: &object_store::Error) -> bool {
+    matches!(e, object_store::Error::NotFound { .. })
+        && e.to_string().contains("<Code>NoSuchKey</Code>")
+}
+
 #[derive(Debug, Default)]
 struct CacheEstimate {
     bytes: u64,
@@ -452,13 +459,7 @@ impl DataPlane {
             self.runtime.block_on(async {
                 let got = match store.get(&key).await {
                     Ok(got) => got,
-                    // A GET's 404 names its cause in the body (S3's `NoSuchKey`): the key
-                    // is missing and the bucket there, so no listing is needed to tell.
-                    Err(e @ object_store::Error::NotFound { .. })
-                        if e.to_string().contains("<Code>NoSuchKey</Code>") =>
-                    {
-                        return Ok(None);
-                    }
+                    Err(e) if is_missing_key(&e) => return Ok(None),
                     Err(e) => return Err(classify(&url, e)),
                 };
                 let version = version_of(&got.meta);
@@ -568,11 +569,7 @@ impl DataPlane {
                         Ok(got) => got,
                         // Only the key's own absence is kept (not a bucket's, or a store's
                         // trouble: the read meets, retries and names those).
-                        Err(e @ object_store::Error::NotFound { .. })
-                            if e.to_string().contains("<Code>NoSuchKey</Code>") =>
-                        {
-                            return Some(Err(normal));
-                        }
+                        Err(e) if is_missing_key(&e) => return Some(Err(normal)),
                         Err(_) => return None,
                     };
                     let version = version_of(&got.meta)?;

@@ -122,10 +122,15 @@ fn seen_depth(dataset: i64) -> Option<DepthSource> {
         .and_then(|seen| seen.get(&dataset).copied())
 }
 
+/// The job's dataset settings, read in place (the job keeps its copy).
+fn spec_of(job: &LeasedJob) -> Option<DatasetSpec> {
+    serde::Deserialize::deserialize(&job.dataset_spec).ok()
+}
+
 /// Whether the job's dataset reads an object store (its images, artifacts or scene cache in
 /// a bucket). Decodes the dataset's settings only: no models are loaded.
 pub fn reads_object_store(job: &LeasedJob) -> bool {
-    serde_json::from_value::<DatasetSpec>(job.dataset_spec.clone()).is_ok_and(|spec| {
+    spec_of(job).is_some_and(|spec| {
         [
             Some(&spec.images),
             spec.artifacts.as_ref(),
@@ -138,11 +143,11 @@ pub fn reads_object_store(job: &LeasedJob) -> bool {
 }
 
 /// The object-store files a job reads first (none for local files, a no-op, or a job whose
-/// payload does not decode: running it names what is wrong). A worker fetches them while
-/// the jobs ahead of this one run.
+/// payload does not decode: running it names what is wrong). A worker fetches them at
+/// once, before the job runs and while the jobs ahead of it run.
 pub fn inputs(job: &LeasedJob, catalogue: &ModelCatalogue) -> Vec<std::path::PathBuf> {
     let all = || -> Option<Vec<std::path::PathBuf>> {
-        let spec: DatasetSpec = serde_json::from_value(job.dataset_spec.clone()).ok()?;
+        let spec = spec_of(job)?;
         let sources = sources(job, &spec, catalogue).ok()?;
         Some(match job.kind {
             JobKind::Noop => Vec::new(),
@@ -225,13 +230,6 @@ pub fn execute(
             )?;
             let sources = sources(job, &spec, catalogue)?;
             stopped(job, stop)?;
-            // One round trip for the depth, the mesh and the matches, not one each.
-            la3d_pipeline::artifacts::prefetch(&object_inputs(
-                &sources,
-                &payload.image,
-                payload.annotation.id,
-                &scene_result.summary,
-            ));
             let scene = load_scene(&sources, &payload.image, &scene_result.summary)?;
             stopped(job, stop)?;
             let image = coco3d_image(payload.position, &payload.image, &scene.camera);

@@ -240,15 +240,22 @@ async fn hand_back<T>(
     work: &mut tokio::task::JoinHandle<T>,
 ) -> JobEnd {
     let end = stop_and_wait(stop, work, false, JobEnd::Released).await;
-    let body = FailBody {
-        token: token.to_string(),
-        error: ErrorDetail::transient(
-            "worker_shutdown",
-            "the worker shut down before the job started",
-        ),
-    };
-    let _ = client.fail(id, &body).await;
+    let _ = client
+        .fail(
+            id,
+            &shutdown(token, "the worker shut down before the job started"),
+        )
+        .await;
     end
+}
+
+/// A job's failure when the worker shuts down before it ends: transient, so it runs again
+/// at once elsewhere.
+fn shutdown(token: &str, message: &'static str) -> FailBody {
+    FailBody {
+        token: token.to_string(),
+        error: ErrorDetail::transient("worker_shutdown", message),
+    }
 }
 
 /// Runs one job beside its heartbeats and posts how it ended. A job claimed ahead waits
@@ -365,13 +372,7 @@ async fn run_job(
                 if !started {
                     return hand_back(&client, id, &token, &stop, &mut work).await;
                 }
-                let body = FailBody {
-                    token: token.clone(),
-                    error: ErrorDetail::transient(
-                        "worker_shutdown",
-                        "the worker shut down before the job finished",
-                    ),
-                };
+                let body = shutdown(&token, "the worker shut down before the job finished");
                 let _ = client.fail(id, &body).await;
                 stop.store(true, std::sync::atomic::Ordering::Relaxed);
                 return JobEnd::Released;
