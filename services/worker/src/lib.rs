@@ -170,8 +170,12 @@ impl Pace {
 
     /// Jobs to hold ahead of `slots` running ones, at most `cap`.
     fn ahead(&self, slots: usize, cap: usize) -> usize {
+        // `--prefetch-jobs 0`: none (and `clamp` below would panic on a bound of 0).
+        if cap == 0 {
+            return 0;
+        }
         let (Some(fetch), Some(run)) = (self.fetch_ms, self.run_ms) else {
-            return cap.min(1);
+            return 1;
         };
         let wanted = (fetch * slots as f64 / run.max(0.1)).ceil();
         (wanted.clamp(1.0, cap as f64)) as usize
@@ -523,6 +527,7 @@ mod tests {
         assert_eq!(bucket.ahead(1, 16), 8);
         assert_eq!(bucket.ahead(2, 16), 16);
         assert_eq!(bucket.ahead(2, 8), 8);
+        assert_eq!(bucket.ahead(1, 0), 0, "--prefetch-jobs 0 holds none ahead");
         let model = Pace {
             fetch_ms: Some(40.0),
             run_ms: Some(2000.0),
