@@ -33,10 +33,12 @@ def halfspaces(c):
     return np.array(rows)
 
 
-def iou3d(a, b):
+def overlap3d(a, b):
+    """Intersection volume and IoU of two boxes' corners: the Chebyshev centre by a linear
+    program, the intersection of the 12 half-spaces about it, its hull's volume."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if np.linalg.norm(a.mean(0) - b.mean(0)) > np.linalg.norm(a - a.mean(0), axis=1).max() + np.linalg.norm(b - b.mean(0), axis=1).max():
-        return 0.0
+        return 0.0, 0.0
     origin = a.mean(0)
     a, b = a - origin, b - origin
     hs = np.vstack([halfspaces(a), halfspaces(b)])
@@ -44,10 +46,14 @@ def iou3d(a, b):
     res = linprog(np.r_[0, 0, 0, -1], A_ub=np.c_[normals, np.linalg.norm(normals, axis=1)], b_ub=offsets,
                   bounds=[(None, None)] * 3 + [(0, None)])
     if res.status != 0 or res.x[3] < 1e-9:
-        return 0.0
+        return 0.0, 0.0
     inter = ConvexHull(HalfspaceIntersection(hs, res.x[:3]).intersections).volume
     va, vb = ConvexHull(a).volume, ConvexHull(b).volume
-    return inter / (va + vb - inter)
+    return inter, inter / (va + vb - inter)
+
+
+def iou3d(a, b):
+    return overlap3d(a, b)[1]
 
 
 def is_ignore(a, image_h):
@@ -100,10 +106,10 @@ class Omni3DStyleEval(COCOeval):
         return np.array([[iou3d(d["bbox3D"], g["bbox3D_cam"]) for g in gt] for d in dt])
 
 
-def main():
-    gt_path, pred_path, la3d_json, la3d_s = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
-    gt = json.load(open(gt_path))
-    preds = json.load(open(pred_path))
+def reference_eval(gt, preds):
+    """Runs the evaluation on parsed files (changed in place); its seconds (COCOeval's
+    evaluate and accumulate), the AP3D, and the seconds of those spent in the 3D IoU."""
+    Omni3DStyleEval.iou_seconds = 0.0
     heights = {i["id"]: i["height"] for i in gt["images"]}
     for a in gt["annotations"]:
         a["ignore"] = is_ignore(a, heights[a["image_id"]])
@@ -130,11 +136,18 @@ def main():
         ev.accumulate()
         py_s = time.perf_counter() - start
     p = ev.eval["precision"][:, :, :, 0, 2]
-    ap = 100 * p[p > -1].mean()
+    return py_s, 100 * p[p > -1].mean(), Omni3DStyleEval.iou_seconds
+
+
+def main():
+    gt_path, pred_path, la3d_json, la3d_s = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
+    gt = json.load(open(gt_path))
+    preds = json.load(open(pred_path))
+    py_s, ap, iou_s = reference_eval(gt, preds)
     la3d_ap = json.load(open(la3d_json))["summary"]["AP"]
     print(f"{len(gt['annotations'])} ground truth, {len(preds)} predictions")
     print(f"pycocotools COCOeval + 3D IoU: {py_s:8.2f} s   AP3D {ap:.4f}"
-          f"   (of which the scipy 3D IoU {Omni3DStyleEval.iou_seconds:.2f} s, matching and accumulation {py_s - Omni3DStyleEval.iou_seconds:.2f} s)")
+          f"   (of which the scipy 3D IoU {iou_s:.2f} s, matching and accumulation {py_s - iou_s:.2f} s)")
     print(f"la3d eval (whole command):     {la3d_s:8.2f} s   AP3D {la3d_ap:.4f}")
     print(f"ratio: la3d is {py_s / la3d_s:.0f}x faster")
 

@@ -3,11 +3,10 @@
 use std::io::Write;
 use std::path::PathBuf;
 
-use std::collections::{HashMap, HashSet};
-
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
+use la3d_eval::join::{disagreements, rejoin, unmatched, CategoryJoin, ImageJoin, Unmatched};
 use la3d_eval::omni3d::{evaluate_3d, format_table, CategorySet, Options};
-use la3d_formats::coco3d::{parse_coco3d, parse_predictions, read_box, Coco3dFile, Predictions};
+use la3d_formats::coco3d::{parse_coco3d, parse_predictions};
 
 #[derive(Clone, Copy, clap::ValueEnum)]
 enum Categories {
@@ -74,80 +73,6 @@ enum MatchCategories {
     Name,
 }
 
-/// Renumbers a COCO3D prediction file's image and category ids into the ground truth's,
-/// as `--match-images` and `--match-categories` ask.
-fn rejoin(gt: &Coco3dFile, pred: &mut Predictions, args: &Args) -> Result<()> {
-    if args.match_images == MatchImages::Id && args.match_categories == MatchCategories::Id {
-        return Ok(());
-    }
-    let Predictions::Coco3d(file) = pred else {
-        bail!(
-            "{}: --match-images coco-image-id and --match-categories name need a COCO3D \
-             prediction file (with its images and categories), not a prediction list",
-            args.pred.display()
-        );
-    };
-    if args.match_images == MatchImages::CocoImageId {
-        let by_coco: HashMap<u64, u64> = gt
-            .images
-            .iter()
-            .filter_map(|i| Some((i.coco_image_id?, i.id)))
-            .collect();
-        if by_coco.is_empty() {
-            bail!(
-                "{}: no image has `coco_image_id`, so --match-images coco-image-id cannot join",
-                args.gt.display()
-            );
-        }
-        let to_gt: HashMap<u64, u64> = file
-            .images
-            .iter()
-            .filter_map(|i| Some((i.id, *by_coco.get(&i.coco_image_id?)?)))
-            .collect();
-        for a in &mut file.annotations {
-            // Unjoinable images keep an id no ground-truth image has, and are counted.
-            a.image_id = to_gt.get(&a.image_id).copied().unwrap_or(u64::MAX);
-        }
-    }
-    if args.match_categories == MatchCategories::Name {
-        let by_name: HashMap<&str, u64> = gt
-            .categories
-            .iter()
-            .map(|c| (c.name.as_str(), c.id))
-            .collect();
-        let to_gt: HashMap<u64, u64> = file
-            .categories
-            .iter()
-            .filter_map(|c| Some((c.id, *by_name.get(c.name.as_str())?)))
-            .collect();
-        for a in &mut file.annotations {
-            a.category_id = to_gt.get(&a.category_id).copied().unwrap_or(u64::MAX);
-        }
-    }
-    Ok(())
-}
-
-/// Predictions whose image or category the ground truth does not have: scored as misses
-/// by the protocol, so they are counted aloud.
-fn unmatched(gt: &Coco3dFile, pred: &Predictions) -> (usize, usize, usize) {
-    let images: HashSet<u64> = gt.images.iter().map(|i| i.id).collect();
-    let categories: HashSet<u64> = gt.categories.iter().map(|c| c.id).collect();
-    let pairs: Vec<(u64, u64)> = match pred {
-        Predictions::List(list) => list.iter().map(|p| (p.image_id, p.category_id)).collect(),
-        Predictions::Coco3d(file) => file
-            .annotations
-            .iter()
-            .map(|a| (a.image_id, a.category_id))
-            .collect(),
-    };
-    let no_image = pairs.iter().filter(|(i, _)| !images.contains(i)).count();
-    let no_category = pairs
-        .iter()
-        .filter(|(_, c)| !categories.contains(c))
-        .count();
-    (pairs.len(), no_image, no_category)
-}
-
 fn scale_step(text: &str) -> Result<f64, String> {
     match text.parse::<f64>() {
         Ok(step) if (0.001..=1.0).contains(&step) => Ok(step),
@@ -164,8 +89,26 @@ pub fn run(args: &Args) -> Result<()> {
     let gt_name = args.gt.display().to_string();
     let gt = parse_coco3d(&gt_name, &read(&args.gt)?)?;
     let mut pred = parse_predictions(&args.pred.display().to_string(), &read(&args.pred)?)?;
-    rejoin(&gt, &mut pred, args)?;
-    let (total, no_image, no_category) = unmatched(&gt, &pred);
+    let images = match args.match_images {
+        MatchImages::Id => ImageJoin::Id,
+        MatchImages::CocoImageId => ImageJoin::CocoImageId,
+    };
+    let categories = match args.match_categories {
+        MatchCategories::Id => CategoryJoin::Id,
+        MatchCategories::Name => CategoryJoin::Name,
+    };
+    rejoin(&gt, &mut pred, images, categories).with_context(|| {
+        format!(
+            "{} against {gt_name} (--match-images, --match-categories)",
+            args.pred.display()
+        )
+    })?;
+    let Unmatched {
+        predictions: total,
+        no_image,
+        no_category,
+        ..
+    } = unmatched(&gt, &pred);
     if no_image > 0 || no_category > 0 {
         eprintln!(
             "warning: {}: of {total} predictions, {no_image} name an image and {no_category} a \
@@ -176,17 +119,7 @@ pub fn run(args: &Args) -> Result<()> {
         );
     }
 
-    let mut disagreements = Vec::new();
-    for a in &gt.annotations {
-        read_box(
-            a.id,
-            &a.bbox3D_cam,
-            a.center_cam,
-            a.dimensions,
-            a.R_cam,
-            &mut disagreements,
-        );
-    }
+    let disagreements = disagreements(&gt);
     if !disagreements.is_empty() {
         eprintln!(
             "warning: {gt_name}: {} fields of {} annotations disagree with their corners (first: annotation {} {} off by {:.4}); the corners are used",

@@ -9,5 +9,6 @@
 )]
 
 pub mod engine;
+pub mod join;
 pub mod omni3d;
 pub mod scenarios;
