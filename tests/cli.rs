@@ -1,4 +1,5 @@
 //! End-to-end tests of the `la3d` binary.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::process::Command;
 

@@ -25,6 +25,7 @@
 //! It needs root (namespaces, links, a PostgreSQL server started as `postgres`), so it is
 //! `#[ignore]`d in the workspace run and run on its own by `scripts/test`, which prints its
 //! output: `SKIPPED: ...` with the reason when the machine does not allow it.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader, Read};

@@ -3,6 +3,7 @@
 //! `fuzz/corpus/`, out of git, where there is one) run through the same
 //! parsers on the stable toolchain, so that a fixed crash stays fixed in CI
 //! (`scripts/fuzz` runs the targets themselves, on nightly).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 

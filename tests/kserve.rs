@@ -7,6 +7,7 @@
 //! The server needs a Python with `kserve`: `LA3D_KSERVE_PYTHON`, else the venv
 //! `scripts/test` makes at `.cache/venv-kserve`. Without one the test fails saying so,
 //! unless `LA3D_SKIP_KSERVE=1`.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};

@@ -9,6 +9,7 @@
 //!
 //! The model servers' wrong answers have their own cases in `crates/models/tests/remote.rs`
 //! (`wrong_answers_are_named_by_output_and_field`, the segmentation and binary cases).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -12,6 +12,7 @@
 //! The servers need the Python of `scripts/setup-models` (`LA3D_MODELS_PYTHON`, else
 //! `.cache/venv-models`); without it the test fails saying so, unless
 //! `LA3D_SKIP_MODEL_SERVERS=1`.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};

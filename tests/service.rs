@@ -7,6 +7,7 @@
 //! The worker killed while it holds a lease holds one for certain: it alone takes the
 //! `noop` kind, and is killed while the store shows its job that sleeps running. Every
 //! process a test starts is a `Proc`, killed when the test ends, passing or failing.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};

@@ -5,11 +5,6 @@
 //!
 //! The coordinator generates its OpenAPI document from these types; the worker depends on
 //! this crate and the pipeline, never on the coordinator or the store.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 #[cfg(feature = "client")]
 pub mod client;

@@ -1,6 +1,7 @@
 //! The data plane against a real S3 server (moto): objects another client put are read
 //! back exactly, a missing key and a missing bucket are told apart, writes round-trip,
 //! and the local cache serves repeated reads and stays within its bound.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::sync::atomic::Ordering;
 

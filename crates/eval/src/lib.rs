@@ -2,11 +2,6 @@
 //! relative-layout variant of LabelAny3D, per-category tables and per-object rows.
 //!
 //! Pure computation: inputs are parsed files, outputs are values.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod engine;
 pub mod join;

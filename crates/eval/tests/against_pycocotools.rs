@@ -1,5 +1,6 @@
 //! The matching and accumulation engine against pycocotools' COCOeval on 2D boxes
 //! (fixture: scripts/fixtures/cocoeval_2d.py). The arrays must be identical.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use la3d_eval::engine::{evaluate, Dt, Gt, Params};
 use serde_json::Value;

@@ -2,6 +2,7 @@
 //! `cargo bench -p la3d-formats`. `runs` is what a submission does (measures on the run
 //! lengths, a bitmap of the object's window only); `bitmap` decodes the whole image's mask
 //! per object first, as submissions did before, for comparison.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::hint::black_box;
 

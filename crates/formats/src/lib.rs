@@ -3,11 +3,6 @@
 //!
 //! Everything here works on bytes and values; reading files is the caller's job, so that
 //! errors name the file the caller read and nothing here touches the disk.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod annotator;
 pub mod boxes;

@@ -1,4 +1,5 @@
 //! COCO3D writing and reading: field consistency, the category table, and real files.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use la3d_formats::categories::{self, CATEGORIES};
 use la3d_formats::coco3d::{

@@ -1,4 +1,5 @@
 //! Mask decoding against pycocotools, bit for bit (fixture: scripts/fixtures/coco_masks.py).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use la3d_formats::mask::{decode_segmentation, Segmentation};
 use serde_json::Value;

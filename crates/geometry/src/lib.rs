@@ -11,11 +11,6 @@
 //!   frame.
 //! - Angles are radians unless a name says `_deg`.
 //! - Image-shaped data (depth maps, masks) is row-major, `index = row * width + col`.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod affine_points;
 pub mod box3d;

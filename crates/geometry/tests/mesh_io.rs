@@ -1,4 +1,5 @@
 //! GLB / glTF and OBJ decoding on files the tests build themselves.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use base64::Engine;
 use la3d_geometry::frames::similarity;

@@ -1,4 +1,5 @@
 //! The rasteriser against analytic cases.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use la3d_geometry::frames::{rigid, similarity};
 use la3d_geometry::iou::box_overlap;

@@ -1,4 +1,5 @@
 //! The geometry core against the outside references in `testdata/`.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod common;
 

@@ -1,4 +1,5 @@
 //! Robust scale fit, depth-ratio scale and box fit on seeded synthetic data with known answers.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use la3d_geometry::boxfit::{fit_upright_box, BoxFitOptions, YawRule};
 use la3d_geometry::iou::box_overlap;

@@ -15,11 +15,6 @@
 //! Images are 8-bit sRGB (`image::RgbImage`, `image::RgbaImage` with the mask as alpha);
 //! depth is z in metres (or unitless for relative geometry) at the input image's
 //! resolution; pixels have their centres at integer coordinates.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod builtin;
 pub mod config;

@@ -13,6 +13,7 @@
 //! 1e-4), its focal length to 6.5e-8 (held to 1e-5). SAM's box
 //! masks differ from `SamPredictor`'s in at most 0.09 % of the pixels (held to 0.2 %), its
 //! scores by 1.5e-5 (held to 1e-4).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 

@@ -1,6 +1,7 @@
 //! The remote backend against a small server of the Open Inference Protocol (KServe v2
 //! REST) started inside the test: every capability, retries, timeouts, and servers that
 //! answer wrongly.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};

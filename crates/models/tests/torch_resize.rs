@@ -2,6 +2,7 @@
 //! network's output with `torch.nn.functional.interpolate(mode="bilinear")`) against
 //! PyTorch itself, on seeded maps with steep edges next to tiny values, where float32
 //! arithmetic in another order shows: far depth is 1 / a tiny inverse depth.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::process::Command;
 

@@ -3,6 +3,7 @@
 //! kit's cuboid at 12 poses. Prints a table:
 //!
 //!     cargo bench -p la3d-pipeline --bench matcher_path
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::sync::Arc;
 

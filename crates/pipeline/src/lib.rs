@@ -5,11 +5,6 @@
 //! Model outputs come from precomputed artifacts (the layout `la3d synth` writes and the
 //! README documents) or from model backends (`la3d-models`: ONNX, remote, built in), per
 //! capability, as the run's models file says.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod artifacts;
 pub mod baseline;

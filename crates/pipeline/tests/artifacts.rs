@@ -1,5 +1,6 @@
 //! The artifacts backend reads only what lies under its folders: files a mesh or a COCO
 //! record names resolve under their own folder, and only regular files are opened.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::Path;
 

@@ -5,6 +5,7 @@
 //! The models are test doubles of the capability traits: the image-to-3D model hands back
 //! the cuboid in its own frame at another scale; the matcher pairs pixels of equal colour
 //! (`la3d_testkit::cuboid`).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};

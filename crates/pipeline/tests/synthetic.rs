@@ -1,4 +1,5 @@
 //! The pipeline on the synthetic world, whose truth it never sees.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::collections::HashMap;
 use std::path::Path;

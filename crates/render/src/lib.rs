@@ -1,11 +1,6 @@
 //! Pictures people can check: 3D boxes over the photo, a top-down view in metres, and the
 //! scene's point map with the boxes as a PLY file. Pure: canvases and bytes in, canvases and
 //! bytes out; the CLI and the coordinator read the images and write or serve the PNGs.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod canvas;
 pub mod overlay;

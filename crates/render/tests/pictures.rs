@@ -1,5 +1,6 @@
 //! Pixel checks on boxes of known pose, a PLY read back by a real parser (ply-rs), and
 //! golden images (regenerate with LA3D_UPDATE_GOLDEN=1).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use la3d_geometry::{Box3D, PinholeCamera, Point3, Rotation3, Vector3};
 use la3d_render::canvas::{category_color, Canvas};

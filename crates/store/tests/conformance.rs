@@ -1,5 +1,6 @@
 //! One conformance suite, run against every backend: each case is an async fn taking a
 //! fresh store, instantiated once per backend by the macro at the bottom.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::collections::BTreeSet;
 use std::sync::Arc;

@@ -3,6 +3,7 @@
 //! are the same, once each dialect's spelling of the same thing is normalised (an
 //! auto-incrementing id, SQLite's integer affinity). Both refuse a job kind or state that
 //! is not the contract's, and an old SQLite store migrates with its rows and keys intact.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::collections::{BTreeMap, BTreeSet};
 

@@ -3,11 +3,6 @@
 //!
 //! Generation is pure and seeded: every file is handed to a sink as bytes, so the same
 //! seed gives byte-identical output and the caller decides where files go.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod catalogue;
 pub mod models;

@@ -1,4 +1,5 @@
 //! The clean synthetic world against its own truth, through la3d's readers.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod common;
 

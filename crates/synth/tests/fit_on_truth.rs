@@ -8,6 +8,7 @@
 //! rotation, so from a box turned off the truth moving a face can cost IoU: on the turned
 //! set 17 of 510 fits lose, by at most 0.07. From boxes with the true rotation 2 of 549
 //! lose (a horse and a boat, by at most 0.074).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use la3d_geometry::box_edit::{fit_to_points, EditError, FitContext};
 use la3d_geometry::camera::point_map_from_depth;

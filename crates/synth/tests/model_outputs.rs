@@ -1,4 +1,5 @@
 //! The simulated model outputs have the errors their profile promises, and no others.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 mod common;
 

@@ -2,11 +2,6 @@
 //! database, so several can run behind a load balancer: submission, progress, failures,
 //! retry and cancel, the streamed COCO3D export, the workers' claim / heartbeat / complete /
 //! fail, Prometheus metrics, health, and a reaper that returns expired leases to the queue.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod api;
 pub mod batch;

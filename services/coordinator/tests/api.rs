@@ -1,5 +1,6 @@
 //! The coordinator's HTTP API against a real server on a random port with a fresh
 //! database (SQLite here; the service tests in the worker crate run both backends).
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::Path;
 

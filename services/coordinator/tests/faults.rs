@@ -2,6 +2,7 @@
 //! (SQLite's files made immutable; PostgreSQL sessions opened read-only) is not ready and
 //! recovers by itself once it takes writes again; with PostgreSQL away, readiness answers
 //! within a second and requests fail fast as transient, and come back with the server.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};

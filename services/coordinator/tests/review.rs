@@ -2,6 +2,7 @@
 //! two annotators who never hold one image, an edit made with the geometry's own edit and
 //! stored exactly, a stale page refused with 409, reject, discard, undo and redo, submit,
 //! and the annotator role kept to reading and reviewing.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::time::Duration;
 

@@ -3,11 +3,6 @@
 //! its lease token. It never touches the database. When the coordinator is away it
 //! reconnects with capped exponential backoff; on shutdown it stops claiming, lets running
 //! jobs finish within a grace period, and hands back the rest so they run again at once.
-// No unwrap, expect or panic on a path input can reach, held by the compiler (tests may).
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
 
 pub mod execute;
 

@@ -1,6 +1,7 @@
 //! Coordinator and real workers over HTTP, on SQLite and on PostgreSQL: a synthetic
 //! dataset labelled end to end, and the lease rules with jobs longer than their lease,
 //! workers cut off, cancelled datasets, drains and a coordinator that goes away.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::collections::BTreeMap;
 use std::path::Path;
