@@ -331,7 +331,6 @@ pub fn run(args: &Args) -> Result<()> {
     // Every model is loaded and checked before the first job, not found wrong by each.
     if let Some(file) = &args.models {
         la3d_worker::execute::preload(&catalogue)
-            .map_err(anyhow::Error::msg)
             .with_context(|| format!("models file {}", file.display()))?;
     }
     let derived = PathBuf::from(format!("{}.coco.json", args.out.display()));
@@ -367,7 +366,7 @@ pub fn run(args: &Args) -> Result<()> {
     } else {
         json!({})
     };
-    let coco_bytes = la3d_pipeline::artifacts::read(&coco).map_err(anyhow::Error::msg)?;
+    let coco_bytes = la3d_pipeline::artifacts::read_file(&coco)?;
     let record = json!({
         "coco": coco.display().to_string(),
         "coco_content": format!("{:016x}", stable_hash_bytes(&coco_bytes)),
@@ -627,7 +626,7 @@ fn masks_from_boxes(
 ) -> Result<()> {
     let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
     // The list form names no files: `<image_id>.jpg` (or .jpeg, .png) in the images folder.
-    let file_of = |id: u64| -> Result<String, String> {
+    let file_of = |id: u64| -> Result<String, la3d_formats::boxes::NoImageFile> {
         ["jpg", "jpeg", "png"]
             .iter()
             .map(|ext| format!("{id}.{ext}"))
@@ -637,6 +636,7 @@ fn masks_from_boxes(
                     "the record names no file, and no {id}.jpg, {id}.jpeg or {id}.png is in {}",
                     images.display()
                 )
+                .into()
             })
     };
     let dataset =

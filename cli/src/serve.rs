@@ -156,9 +156,7 @@ pub fn config_from(args: &Args) -> Result<Config> {
         tls: tls_from(args)?,
         ..Config::default()
     };
-    config
-        .check_exposure(&args.listen)
-        .map_err(anyhow::Error::msg)?;
+    config.check_exposure(&args.listen)?;
     // What each group of routes takes, exactly; routes no token opens are said loudly.
     use la3d_coordinator::{Access, Needs};
     let note = config.access_note();

@@ -32,13 +32,17 @@ pub struct Args {
 }
 
 /// A sink for generated files that writes them under `dir`, creating folders.
-pub fn write_into(dir: &std::path::Path) -> impl FnMut(&str, Vec<u8>) -> Result<(), String> + '_ {
+pub fn write_into(dir: &std::path::Path) -> impl FnMut(&str, Vec<u8>) -> std::io::Result<()> + '_ {
+    // The error names the folder it was writing in (the sink's caller names the file).
+    let placed = |at: &std::path::Path, e: std::io::Error| {
+        std::io::Error::new(e.kind(), format!("{}: {e}", at.display()))
+    };
     move |file: &str, bytes: Vec<u8>| {
         let path = dir.join(file);
         if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent).map_err(|e| format!("{}: {e}", parent.display()))?;
+            std::fs::create_dir_all(parent).map_err(|e| placed(parent, e))?;
         }
-        std::fs::write(&path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+        std::fs::write(&path, bytes).map_err(|e| placed(&path, e))
     }
 }
 

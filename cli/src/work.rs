@@ -90,9 +90,7 @@ pub fn run(args: &Args) -> Result<()> {
         ..WorkerConfig::new(&args.coordinator)
     };
     install_data_plane(args.object_cache_dir.as_deref(), args.object_cache_mib)?;
-    la3d_worker::execute::preload(&config.models)
-        .map_err(anyhow::Error::msg)
-        .context("loading this worker's --models")?;
+    la3d_worker::execute::preload(&config.models).context("loading this worker's --models")?;
     let id = config.id.clone();
     // Tests read this line to know the worker's identity.
     println!("worker {id}");

@@ -70,7 +70,7 @@ pub fn gltf(data: &[u8]) {
 
 /// OBJ meshes, with an MTL that is the input again.
 pub fn obj(data: &[u8]) {
-    let mtl = |_: &str| -> Result<Vec<u8>, String> { Ok(data.to_vec()) };
+    let mtl = |_: &str| -> Result<Vec<u8>, la3d_geometry::mesh::ResolveError> { Ok(data.to_vec()) };
     let _ = la3d_geometry::mesh::mesh_from_obj(data, &mtl);
 }
 
@@ -238,7 +238,7 @@ pub fn object_url(data: &[u8]) {
 pub fn models_config(data: &[u8]) {
     let text = String::from_utf8_lossy(data);
     if let Err(e) = la3d_models::ModelsConfig::parse(&text) {
-        assert!(!e.is_empty());
+        assert!(!e.to_string().is_empty());
     }
 }
 

@@ -184,22 +184,32 @@ pub struct DataPlane {
 fn roots_from_env(variable: &str) -> Result<Vec<object_store::Certificate>, DataError> {
     match std::env::var_os(variable) {
         Some(path) if !path.is_empty() => {
-            read_roots(std::path::Path::new(&path)).map_err(|message| DataError::Refused {
+            read_roots(std::path::Path::new(&path)).map_err(|e| DataError::Refused {
                 url: std::path::Path::new(&path).display().to_string(),
-                message: format!("{variable}: {message}"),
+                message: format!("{variable}: {e}"),
             })
         }
         _ => Ok(Vec::new()),
     }
 }
 
+/// Why a bundle of certificate authorities could not be read.
+#[derive(Debug, thiserror::Error)]
+enum RootsError {
+    #[error("reading the certificates: {0}")]
+    Read(#[source] std::io::Error),
+    #[error("not a PEM bundle of certificates: {0}")]
+    NotPem(#[source] object_store::Error),
+    #[error("holds no PEM certificate")]
+    Empty,
+}
+
 /// The certificates of a PEM bundle (one or more `CERTIFICATE` blocks).
-fn read_roots(path: &std::path::Path) -> Result<Vec<object_store::Certificate>, String> {
-    let pem = std::fs::read(path).map_err(|e| format!("reading the certificates: {e}"))?;
-    let roots = object_store::Certificate::from_pem_bundle(&pem)
-        .map_err(|e| format!("not a PEM bundle of certificates: {e}"))?;
+fn read_roots(path: &std::path::Path) -> Result<Vec<object_store::Certificate>, RootsError> {
+    let pem = std::fs::read(path).map_err(RootsError::Read)?;
+    let roots = object_store::Certificate::from_pem_bundle(&pem).map_err(RootsError::NotPem)?;
     if roots.is_empty() {
-        return Err("holds no PEM certificate".into());
+        return Err(RootsError::Empty);
     }
     Ok(roots)
 }
@@ -352,9 +362,9 @@ impl DataPlane {
     /// Trusts the certificate authorities of a PEM bundle for every store, beside the
     /// system's and `LA3D_OBJECT_STORE_CA`'s (an S3 endpoint with a company CA).
     pub fn with_root_certificates(mut self, pem_file: &std::path::Path) -> Result<Self, DataError> {
-        let roots = read_roots(pem_file).map_err(|message| DataError::Refused {
+        let roots = read_roots(pem_file).map_err(|e| DataError::Refused {
             url: pem_file.display().to_string(),
-            message,
+            message: e.to_string(),
         })?;
         self.roots.extend(roots);
         Ok(self)

@@ -102,12 +102,15 @@ struct ListInstance {
     bbox: [f64; 4],
 }
 
+/// Why the caller found no file for an image (its own error, whatever its type).
+pub type NoImageFile = Box<dyn std::error::Error + Send + Sync>;
+
 /// Reads either form: the Omni3D-style object, or the list form with `file_of` naming an
 /// image's file where its record does not (an error message when it cannot).
 pub fn parse_box_file(
     file: &str,
     bytes: &[u8],
-    file_of: &dyn Fn(u64) -> Result<String, String>,
+    file_of: &dyn Fn(u64) -> Result<String, NoImageFile>,
 ) -> Result<BoxDataset, FileError> {
     let first = bytes.iter().find(|b| !b.is_ascii_whitespace());
     if first != Some(&b'[') {
@@ -124,12 +127,12 @@ pub fn parse_box_file(
     for (i, entry) in list.into_iter().enumerate() {
         let file_path = match entry.file_path {
             Some(f) => f,
-            None => file_of(entry.image_id).map_err(|message| {
+            None => file_of(entry.image_id).map_err(|e| {
                 FileError::Record(RecordError {
                     file: file.to_string(),
                     record: format!("[{i}] (image {})", entry.image_id),
                     field: "file_path".into(),
-                    message,
+                    message: e.to_string(),
                 })
             })?,
         };
@@ -432,7 +435,7 @@ mod tests {
         );
         // The object form still goes through the same entry point.
         assert_eq!(
-            parse_box_file("boxes.json", FILE.as_bytes(), &|_| Err(String::new())).unwrap(),
+            parse_box_file("boxes.json", FILE.as_bytes(), &|_| Err("".into())).unwrap(),
             parse_box_dataset("boxes.json", FILE.as_bytes()).unwrap()
         );
     }

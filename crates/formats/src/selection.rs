@@ -49,26 +49,39 @@ impl Default for SelectionRules {
 pub const MAX_UPSCALE: u32 = 16;
 pub const MAX_OPENING_PX: u32 = 255;
 
+/// A selection setting out of its range, named by its field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("`{field}` is {value}; it must be {range}")]
+pub struct RuleError {
+    pub field: &'static str,
+    pub value: String,
+    pub range: String,
+}
+
 impl SelectionRules {
     /// A setting no object could be selected under, or one whose opening would run
     /// without end, named by its field.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), RuleError> {
+        let out = |field, value: &dyn std::fmt::Display, range: String| RuleError {
+            field,
+            value: value.to_string(),
+            range,
+        };
         if !(1..=MAX_UPSCALE).contains(&self.upscale) {
-            return Err(format!(
-                "`upscale` is {}; it must be 1 to {MAX_UPSCALE}",
-                self.upscale
-            ));
+            return Err(out("upscale", &self.upscale, format!("1 to {MAX_UPSCALE}")));
         }
         if !(1..=MAX_OPENING_PX).contains(&self.opening_px) {
-            return Err(format!(
-                "`opening_px` is {}; it must be 1 to {MAX_OPENING_PX}",
-                self.opening_px
+            return Err(out(
+                "opening_px",
+                &self.opening_px,
+                format!("1 to {MAX_OPENING_PX}"),
             ));
         }
         if !(0.0..=1.0).contains(&self.min_vertical_fraction) {
-            return Err(format!(
-                "`min_vertical_fraction` is {}; it must be 0 to 1",
-                self.min_vertical_fraction
+            return Err(out(
+                "min_vertical_fraction",
+                &self.min_vertical_fraction,
+                "0 to 1".into(),
             ));
         }
         Ok(())

@@ -200,12 +200,16 @@ fn merge_attribute<T: Copy>(
     }
 }
 
+/// Why a resolver could not give a file: the caller's own error (a file outside the mesh's
+/// folder, a read that failed), whatever its type.
+pub type ResolveError = Box<dyn std::error::Error + Send + Sync>;
+
 /// Fetches a file a glTF / OBJ refers to, by its URI or relative path.
-pub type Resolver<'a> = &'a dyn Fn(&str) -> Result<Vec<u8>, String>;
+pub type Resolver<'a> = &'a dyn Fn(&str) -> Result<Vec<u8>, ResolveError>;
 
 /// A resolver for self-contained files: every external reference is an error.
-pub fn no_external_resources(uri: &str) -> Result<Vec<u8>, String> {
-    Err(format!("'{uri}' is external and no resolver was given"))
+pub fn no_external_resources(uri: &str) -> Result<Vec<u8>, ResolveError> {
+    Err(format!("'{uri}' is external and no resolver was given").into())
 }
 
 fn resolve_uri(uri: &str, resolver: Resolver) -> Result<Vec<u8>, MeshError> {
@@ -223,9 +227,9 @@ fn resolve_uri(uri: &str, resolver: Resolver) -> Result<Vec<u8>, MeshError> {
                 message: e.to_string(),
             });
     }
-    resolver(uri).map_err(|message| MeshError::Resource {
+    resolver(uri).map_err(|e| MeshError::Resource {
         uri: uri.to_string(),
-        message,
+        message: e.to_string(),
     })
 }
 

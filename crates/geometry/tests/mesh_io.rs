@@ -142,11 +142,11 @@ fn gltf_json_with_data_uri_and_with_external_buffer() {
 
     doc["buffers"][0]["uri"] = json!("quad.bin");
     let text = serde_json::to_vec(&doc).unwrap();
-    let resolver = |uri: &str| -> Result<Vec<u8>, String> {
+    let resolver = |uri: &str| -> Result<Vec<u8>, la3d_geometry::mesh::ResolveError> {
         if uri == "quad.bin" {
             Ok(bin.clone())
         } else {
-            Err(format!("no such file {uri}"))
+            Err(format!("no such file {uri}").into())
         }
     };
     check_quad(&mesh_from_gltf(&text, &resolver).unwrap());
@@ -202,11 +202,11 @@ Kd 0.1 0.7 0.2
 
 #[test]
 fn obj_with_mtl_colours_and_vertex_colours() {
-    let resolver = |name: &str| -> Result<Vec<u8>, String> {
+    let resolver = |name: &str| -> Result<Vec<u8>, la3d_geometry::mesh::ResolveError> {
         if name.ends_with("parts.mtl") {
             Ok(MTL.as_bytes().to_vec())
         } else {
-            Err(format!("no such file {name}"))
+            Err(format!("no such file {name}").into())
         }
     };
     let mesh = mesh_from_obj(OBJ.as_bytes(), &resolver).unwrap();
@@ -260,7 +260,9 @@ fn a_primitive_naming_a_missing_accessor_is_an_error() {
 #[test]
 fn an_mtl_colour_line_of_two_numbers_is_not_a_panic() {
     let obj = b"mtllib a.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl m\nf 1 2 3\n";
-    let mtl = |_: &str| -> Result<Vec<u8>, String> { Ok(b"newmtl m\nKe 1 2\n".to_vec()) };
+    let mtl = |_: &str| -> Result<Vec<u8>, la3d_geometry::mesh::ResolveError> {
+        Ok(b"newmtl m\nKe 1 2\n".to_vec())
+    };
     let mesh = la3d_geometry::mesh::mesh_from_obj(obj, &mtl).unwrap();
     assert_eq!(mesh.triangles.len(), 1);
 }

@@ -125,8 +125,12 @@ pub struct ModelsConfig {
 pub enum ConfigError {
     #[error("{path}: {message}")]
     Read { path: String, message: String },
-    #[error("{path}: {message}")]
-    Parse { path: String, message: String },
+    #[error("{path}: {source}")]
+    Parse {
+        path: String,
+        #[source]
+        source: ParseError,
+    },
     #[error("models entry {entry:?}: {message}")]
     Entry { entry: String, message: String },
     #[error("no models configuration named {name:?} ({known})")]
@@ -141,17 +145,17 @@ impl ModelsConfig {
             path: shown.clone(),
             message: e.to_string(),
         })?;
-        let mut config = Self::parse(&text).map_err(|message| ConfigError::Parse {
+        let mut config = Self::parse(&text).map_err(|source| ConfigError::Parse {
             path: shown,
-            message,
+            source,
         })?;
         config.resolve_paths(path.parent().unwrap_or(Path::new(".")));
         Ok(config)
     }
 
     /// Parses TOML text; errors give the line and the key.
-    pub fn parse(text: &str) -> Result<Self, String> {
-        toml::from_str(text).map_err(|e| placed(text, &e))
+    pub fn parse(text: &str) -> Result<Self, ParseError> {
+        toml::from_str(text).map_err(|e| placed(text, e))
     }
 
     fn resolve_paths(&mut self, base: &Path) {
@@ -486,27 +490,48 @@ impl MetricDepthModel for OnnxOrRemote {
 /// buffered before it is read, and serde then reports its unknown names at the section's
 /// header (or at line 1, column 1); such an error is placed again at the key or value it
 /// names.
-fn placed(text: &str, e: &toml::de::Error) -> String {
+fn placed(text: &str, e: toml::de::Error) -> ParseError {
     let message = e.message();
     let token = ["unknown variant `", "unknown field `"]
         .iter()
         .find_map(|lead| message.split_once(lead)?.1.split_once('`').map(|(t, _)| t));
     let Some(token) = token else {
-        return e.to_string();
+        return ParseError::Toml(e);
     };
     let Ok(doc) = toml::de::DeTable::parse(text) else {
-        return e.to_string();
+        return ParseError::Toml(e);
     };
     let Some((key, offset)) = find_token(doc.get_ref(), token, "") else {
-        return e.to_string();
+        return ParseError::Toml(e);
     };
     if e.span().is_some_and(|s| s.contains(&offset)) {
-        return e.to_string();
+        return ParseError::Toml(e);
     }
     let before = &text[..offset.min(text.len())];
     let line = before.matches('\n').count() + 1;
     let column = before.rsplit('\n').next().map_or(0, |l| l.chars().count()) + 1;
-    format!("TOML parse error at line {line}, column {column}, key `{key}`: {message}")
+    ParseError::Placed {
+        line,
+        column,
+        key,
+        message: message.to_string(),
+    }
+}
+
+/// A models file that is not TOML or not a models configuration, with its place.
+#[derive(Debug, thiserror::Error)]
+pub enum ParseError {
+    /// toml's own error, which names its place.
+    #[error(transparent)]
+    Toml(#[from] toml::de::Error),
+    /// An unknown name that toml placed at its section's header, placed again at its key.
+    #[error("TOML parse error at line {line}, column {column}, key `{key}`: {message}")]
+    Placed {
+        line: usize,
+        column: usize,
+        key: String,
+        message: String,
+    },
 }
 
 /// Where `token` is a key or a string value in `table`: its dotted key and byte offset.
@@ -641,29 +666,33 @@ mod tests {
 
     #[test]
     fn mistakes_are_named_with_their_key() {
-        let unknown = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\nmodel = \"a.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"depth\"\nmeen = [0, 0, 0]\n").unwrap_err();
+        let unknown = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\nmodel = \"a.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"depth\"\nmeen = [0, 0, 0]\n").unwrap_err().to_string();
         assert!(unknown.contains("meen"), "{unknown}");
-        let kind = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\nmodel = \"a.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"disparity\"\n").unwrap_err();
+        let kind = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\nmodel = \"a.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"disparity\"\n").unwrap_err().to_string();
         assert!(kind.contains("disparity"), "{kind}");
-        let backend = ModelsConfig::parse("[image_to_3d]\nbackend = \"onnx\"\n").unwrap_err();
+        let backend = ModelsConfig::parse("[image_to_3d]\nbackend = \"onnx\"\n")
+            .unwrap_err()
+            .to_string();
         assert!(
             backend.contains("onnx") && backend.contains("line 2"),
             "{backend}"
         );
-        let section = ModelsConfig::parse("[depth]\nbackend = \"remote\"\n").unwrap_err();
+        let section = ModelsConfig::parse("[depth]\nbackend = \"remote\"\n")
+            .unwrap_err()
+            .to_string();
         assert!(section.contains("depth"), "{section}");
         // Inside a section read by its `backend` tag, serde alone says line 1, column 1.
         let preset = ModelsConfig::parse(
             "onnxruntime = \"x.so\"\n\n[metric_depth]\nbackend = \"onnx\"\npreset = \"moge-3\"\nmodel = \"a.onnx\"\n",
         )
-        .unwrap_err();
+        .unwrap_err().to_string();
         assert!(
             preset.contains("line 5, column 10")
                 && preset.contains("metric_depth.preset")
                 && preset.contains("moge-3"),
             "{preset}"
         );
-        let field = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"a.onnx\"\nmeen = [0, 0, 0]\n").unwrap_err();
+        let field = ModelsConfig::parse("[metric_depth]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmodel = \"a.onnx\"\nmeen = [0, 0, 0]\n").unwrap_err().to_string();
         assert!(
             field.contains("line 5, column 1") && field.contains("meen"),
             "{field}"

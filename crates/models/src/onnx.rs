@@ -21,12 +21,27 @@ use crate::resample::{
     keep_aspect_nearest, nchw_to_image, resample_map, resample_map_bicubic, resize_torch_u8,
     Normalisation, PilFilter,
 };
+use thiserror::Error;
+
 use crate::{
     DepthMap, MetricDepth, MetricDepthModel, ModelError, RelativeGeometry, RelativeGeometryModel,
     RelativeKind, RgbImage, SuperResolutionModel,
 };
 
-static ENVIRONMENT: OnceLock<Result<Environment, String>> = OnceLock::new();
+static ENVIRONMENT: OnceLock<Result<Environment, RuntimeLoadError>> = OnceLock::new();
+
+/// Why the process has no ONNX Runtime (kept for the process: one library per process).
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum RuntimeLoadError {
+    #[error(
+        "no ONNX Runtime library: set `onnxruntime` in the models file or ORT_DYLIB_PATH \
+         (scripts/setup-onnx installs one)"
+    )]
+    NoLibrary,
+    /// ort's error, as text: the environment outlives it and ort's error is not `Clone`.
+    #[error("{path}: {message}")]
+    Load { path: String, message: String },
+}
 
 /// The process's ONNX Runtime, loaded on first use from `library` (else `ORT_DYLIB_PATH`).
 /// One library per process: a later call with another path gets the first one.
@@ -36,20 +51,20 @@ pub fn environment(library: Option<&Path>) -> Result<&'static Environment, Model
             Some(p) => p.to_path_buf(),
             None => std::env::var_os("ORT_DYLIB_PATH")
                 .map(PathBuf::from)
-                .ok_or_else(|| {
-                    "no ONNX Runtime library: set `onnxruntime` in the models file or \
-                     ORT_DYLIB_PATH (scripts/setup-onnx installs one)"
-                        .to_string()
-                })?,
+                .ok_or(RuntimeLoadError::NoLibrary)?,
         };
-        let builder = ort::init_from(&path).map_err(|e| format!("{}: {e}", path.display()))?;
-        builder
+        let load = |e: &dyn std::fmt::Display| RuntimeLoadError::Load {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        };
+        ort::init_from(&path)
+            .map_err(|e| load(&e))?
             .with_name("la3d")
             .build()
-            .map_err(|e| format!("{}: {e}", path.display()))
+            .map_err(|e| load(&e))
     });
     env.as_ref()
-        .map_err(|message| ModelError::config("onnxruntime", message))
+        .map_err(|e| ModelError::config("onnxruntime", e.to_string()))
 }
 
 /// What a dense output holds.
@@ -341,10 +356,29 @@ pub struct DenseSpec {
     execution_providers: Option<Vec<Provider>>,
 }
 
-impl TryFrom<DenseSpec> for DenseConfig {
-    type Error = String;
+/// A dense model's section that names too little, or settings that contradict each other.
+#[derive(Debug, Clone, PartialEq, Eq, Error)]
+pub enum DenseConfigError {
+    #[error("missing field `{field}`{hint}")]
+    Missing {
+        field: &'static str,
+        hint: &'static str,
+    },
+    #[error(
+        "`fov_output` with `{kind}`: a field of view makes only `canonical_inverse_depth` metric"
+    )]
+    FovNeedsCanonical { kind: String },
+    #[error(
+        "`intrinsics_output` with `affine_point_map`: the intrinsics are recovered from the \
+         point map"
+    )]
+    IntrinsicsOfAffinePoints,
+}
 
-    fn try_from(given: DenseSpec) -> Result<Self, String> {
+impl TryFrom<DenseSpec> for DenseConfig {
+    type Error = DenseConfigError;
+
+    fn try_from(given: DenseSpec) -> Result<Self, DenseConfigError> {
         let base = given.preset.map(Preset::spec).unwrap_or_default();
         let hint = if given.preset.is_some() {
             ""
@@ -352,17 +386,22 @@ impl TryFrom<DenseSpec> for DenseConfig {
             " (or name a `preset`: moge-1, moge-2, depth-anything-v2, \
              depth-anything-v2-transformers, depth-pro)"
         };
-        let required = |field: &str, v: Option<String>| {
-            v.ok_or_else(|| format!("missing field `{field}`{hint}"))
+        let required = |field: &'static str, v: Option<String>| {
+            v.ok_or(DenseConfigError::Missing { field, hint })
         };
         let config = DenseConfig {
-            model: given.model.ok_or("missing field `model`")?,
+            model: given.model.ok_or(DenseConfigError::Missing {
+                field: "model",
+                hint: "",
+            })?,
             input: required("input", given.input.or(base.input))?,
             output: required("output", given.output.or(base.output))?,
-            output_kind: given
-                .output_kind
-                .or(base.output_kind)
-                .ok_or_else(|| format!("missing field `output_kind`{hint}"))?,
+            output_kind: given.output_kind.or(base.output_kind).ok_or(
+                DenseConfigError::Missing {
+                    field: "output_kind",
+                    hint,
+                },
+            )?,
             intrinsics_output: given.intrinsics_output.or(base.intrinsics_output),
             focal_input: given.focal_input.or(base.focal_input),
             mask_output: given.mask_output.or(base.mask_output),
@@ -390,21 +429,15 @@ impl TryFrom<DenseSpec> for DenseConfig {
             preset: given.preset,
         };
         if config.fov_output.is_some() && config.output_kind != DenseOutput::CanonicalInverseDepth {
-            return Err(format!(
-                "`fov_output` with `{}`: a field of view makes only `canonical_inverse_depth` \
-                 metric",
-                serde_json::to_value(config.output_kind)
+            return Err(DenseConfigError::FovNeedsCanonical {
+                kind: serde_json::to_value(config.output_kind)
                     .ok()
                     .and_then(|v| v.as_str().map(String::from))
-                    .unwrap_or_default()
-            ));
+                    .unwrap_or_default(),
+            });
         }
         if config.output_kind == DenseOutput::AffinePointMap && config.intrinsics_output.is_some() {
-            return Err(
-                "`intrinsics_output` with `affine_point_map`: the intrinsics are recovered from \
-                 the point map"
-                    .into(),
-            );
+            return Err(DenseConfigError::IntrinsicsOfAffinePoints);
         }
         Ok(config)
     }
@@ -851,7 +884,7 @@ impl OnnxDense {
         };
         let bad = |field: &str, m: String| ModelError::bad(name, format!("output `{field}`: {m}"));
         let mut map = dense_map(&outputs[0].dims, &outputs[0].values, c.output_kind)
-            .map_err(|m| bad(&c.output, m))?;
+            .map_err(|e| bad(&c.output, e.to_string()))?;
         let (mw, mh) = (map.width, map.height);
         let count = mw as usize * mh as usize;
         let mask = match (&c.mask_output, output(&c.mask_output)) {
@@ -921,7 +954,7 @@ impl OnnxDense {
                 _ => None,
             };
             return canonical_to_depth(&map, image, focal_px, fov_deg, mask.as_deref())
-                .map_err(|m| bad(c.fov_output.as_deref().unwrap_or(&c.output), m));
+                .map_err(|e| bad(c.fov_output.as_deref().unwrap_or(&c.output), e.to_string()));
         }
         let affine = matches!(
             c.output_kind,
@@ -983,19 +1016,15 @@ fn canonical_to_depth(
     focal_px: Option<f64>,
     fov_deg: Option<f64>,
     mask: Option<&[bool]>,
-) -> Result<RelativeGeometry, String> {
+) -> Result<RelativeGeometry, OutputError> {
     let (w, h) = (f64::from(image.width()), f64::from(image.height()));
     let focal = match (focal_px, fov_deg) {
         (Some(f), _) => f,
         (None, Some(fov)) => 0.5 * w / (0.5 * fov.to_radians()).tan(),
-        (None, None) => {
-            return Err("no focal length given and no `fov_output` to estimate one".into())
-        }
+        (None, None) => return Err(OutputError::NoFocal),
     };
     if !(focal.is_finite() && focal > 0.0) {
-        return Err(format!(
-            "the focal length {focal} px (field of view {fov_deg:?} degrees) is not positive"
-        ));
+        return Err(OutputError::BadFocal { focal, fov_deg });
     }
     let ratio = w / focal;
     let inverse: Vec<f32> = map
@@ -1035,6 +1064,24 @@ fn canonical_to_depth(
     })
 }
 
+/// What is wrong with a model's output (or the focal length it needs), before the model's
+/// name is put on it (`ModelError`).
+#[derive(Debug, Clone, PartialEq, Error)]
+enum OutputError {
+    #[error("shape {dims:?}: expected [.., H, W]")]
+    NotAPlane { dims: Vec<i64> },
+    #[error("shape {dims:?}: a point map is [.., H, W, 3] or [.., 3, H, W]")]
+    NotPoints { dims: Vec<i64> },
+    #[error("shape {dims:?} does not hold {values} values")]
+    Size { dims: Vec<i64>, values: usize },
+    #[error("shape {dims:?}")]
+    Side { dims: Vec<i64> },
+    #[error("no focal length given and no `fov_output` to estimate one")]
+    NoFocal,
+    #[error("the focal length {focal} px (field of view {fov_deg:?} degrees) is not positive")]
+    BadFocal { focal: f64, fov_deg: Option<f64> },
+}
+
 /// A dense output read: per pixel its value (depth, inverse depth turned into depth, or
 /// the raw affine value), and for an affine point map the points themselves.
 struct DenseMap {
@@ -1045,7 +1092,7 @@ struct DenseMap {
 }
 
 /// Reads a dense output of `kind` with leading axes of length 1 (batch, channel).
-fn dense_map(dims: &[i64], values: &[f32], kind: DenseOutput) -> Result<DenseMap, String> {
+fn dense_map(dims: &[i64], values: &[f32], kind: DenseOutput) -> Result<DenseMap, OutputError> {
     let plain = |(values, width, height): (Vec<f32>, u32, u32)| DenseMap {
         values,
         points: None,
@@ -1073,21 +1120,25 @@ fn dense_map(dims: &[i64], values: &[f32], kind: DenseOutput) -> Result<DenseMap
 }
 
 /// `(W, H)` of a `[.., H, W]` output whose leading axes are 1, checked against its values.
-fn plane_size(dims: &[i64]) -> Result<(u32, u32), String> {
+fn plane_size(dims: &[i64]) -> Result<(u32, u32), OutputError> {
     let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
+    let side = |v: i64| {
+        u32::try_from(v).map_err(|_| OutputError::Side {
+            dims: dims.to_vec(),
+        })
+    };
     match dims[first..] {
-        [h, w] => Ok((
-            u32::try_from(w).map_err(|_| format!("shape {dims:?}"))?,
-            u32::try_from(h).map_err(|_| format!("shape {dims:?}"))?,
-        )),
-        _ => Err(format!("shape {dims:?}: expected [.., H, W]")),
+        [h, w] => Ok((side(w)?, side(h)?)),
+        _ => Err(OutputError::NotAPlane {
+            dims: dims.to_vec(),
+        }),
     }
 }
 
 /// The points of a `[.., H, W, 3]` (MoGe's layout) or `[.., 3, H, W]` output.
-fn point_triples(dims: &[i64], values: &[f32]) -> Result<(Vec<[f32; 3]>, u32, u32), String> {
+fn point_triples(dims: &[i64], values: &[f32]) -> Result<(Vec<[f32; 3]>, u32, u32), OutputError> {
     let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
-    let size = |h: i64, w: i64| -> Result<(usize, usize), String> {
+    let size = |h: i64, w: i64| -> Result<(usize, usize), OutputError> {
         let (h, w) = (usize::try_from(h), usize::try_from(w));
         match (h, w) {
             (Ok(h), Ok(w))
@@ -1095,10 +1146,10 @@ fn point_triples(dims: &[i64], values: &[f32]) -> Result<(Vec<[f32; 3]>, u32, u3
             {
                 Ok((h, w))
             }
-            _ => Err(format!(
-                "shape {dims:?} does not hold {} values",
-                values.len()
-            )),
+            _ => Err(OutputError::Size {
+                dims: dims.to_vec(),
+                values: values.len(),
+            }),
         }
     };
     match dims[first..] {
@@ -1115,9 +1166,9 @@ fn point_triples(dims: &[i64], values: &[f32]) -> Result<(Vec<[f32; 3]>, u32, u3
                 .collect();
             Ok((points, w as u32, h as u32))
         }
-        _ => Err(format!(
-            "shape {dims:?}: a point map is [.., H, W, 3] or [.., 3, H, W]"
-        )),
+        _ => Err(OutputError::NotPoints {
+            dims: dims.to_vec(),
+        }),
     }
 }
 
@@ -1126,7 +1177,7 @@ fn dense_plane(
     dims: &[i64],
     values: &[f32],
     kind: DenseOutput,
-) -> Result<(Vec<f32>, u32, u32), String> {
+) -> Result<(Vec<f32>, u32, u32), OutputError> {
     // Leading axes of length 1 (batch, channel) carry nothing.
     let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
     let core: Vec<usize> = dims[first..].iter().map(|d| *d as usize).collect();
@@ -1154,15 +1205,17 @@ fn dense_plane(
             *w as u32,
             *h as u32,
         )),
-        (DenseOutput::PointMap, _) => Err(format!(
-            "shape {dims:?}: a point map is [.., H, W, 3] or [.., 3, H, W]"
-        )),
+        (DenseOutput::PointMap, _) => Err(OutputError::NotPoints {
+            dims: dims.to_vec(),
+        }),
         (_, [h, w]) => Ok((
             values.iter().map(|v| to_depth(*v)).collect(),
             *w as u32,
             *h as u32,
         )),
-        _ => Err(format!("shape {dims:?}: expected [.., H, W]")),
+        _ => Err(OutputError::NotAPlane {
+            dims: dims.to_vec(),
+        }),
     }
 }
 
@@ -1473,16 +1526,20 @@ mod tests {
         };
         let g = canonical_to_depth(&zeros, &image, Some(100.0), None, Some(&[true; 4])).unwrap();
         assert!(g.depth.values_m.iter().all(|d| *d == 1e4));
-        assert!(canonical_to_depth(&zeros, &image, None, None, None)
-            .unwrap_err()
-            .contains("no focal length"));
+        assert_eq!(
+            canonical_to_depth(&zeros, &image, None, None, None).unwrap_err(),
+            OutputError::NoFocal
+        );
         assert!(canonical_to_depth(&zeros, &image, None, Some(0.0), None).is_err());
         let spec: DenseSpec = toml::from_str(
             "model = \"m.onnx\"\ninput = \"i\"\noutput = \"o\"\noutput_kind = \"depth\"\nfov_output = \"fov\"\n",
         )
         .unwrap();
         let err = DenseConfig::try_from(spec).unwrap_err();
-        assert!(err.contains("`fov_output` with `depth`"), "{err}");
+        assert!(
+            err.to_string().contains("`fov_output` with `depth`"),
+            "{err}"
+        );
     }
 
     #[test]
@@ -1509,7 +1566,7 @@ mod tests {
         let (d3, w3, h3) = dense_plane(&[1, 3, 2, 4], &chw, DenseOutput::PointMap).unwrap();
         assert_eq!((d3, w3, h3), (z8, 4, 2));
         let bad = dense_plane(&[1, 2, 3, 4], &[0.0; 24], DenseOutput::PointMap).unwrap_err();
-        assert!(bad.contains("[1, 2, 3, 4]"), "{bad}");
+        assert!(bad.to_string().contains("[1, 2, 3, 4]"), "{bad}");
         let neg = dense_plane(&[2, 1], &[-1.0, 0.0], DenseOutput::Depth)
             .unwrap()
             .0;

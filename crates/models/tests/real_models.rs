@@ -256,7 +256,9 @@ fn a_wrong_models_file_for_a_real_export_is_named_at_load() {
             onnx.library.display(),
             model.display()
         );
-        ModelsConfig::parse(&text).and_then(|c| Models::load(&c).map_err(|e| e.to_string()))
+        ModelsConfig::parse(&text)
+            .map_err(|e| e.to_string())
+            .and_then(|c| Models::load(&c).map_err(|e| e.to_string()))
     };
     let Err(err) = load("[relative_geometry]\nbackend = \"onnx\"\npreset = \"moge-2\"\nmetric_scale_output = \"scale\"") else {
         panic!("a missing output was accepted");

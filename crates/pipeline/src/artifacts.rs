@@ -30,12 +30,6 @@ pub enum ArtifactError {
     Io(String),
 }
 
-/// Reads a regular file whole. Anything else (a FIFO, a device, a folder) is refused
-/// before it is opened: opening a FIFO blocks until a writer comes, which is never.
-pub fn read(path: &Path) -> Result<Vec<u8>, String> {
-    read_file(path).map_err(|e| e.to_string())
-}
-
 /// The object-store URL a path holds (`s3://...`: datasets in a bucket), if it is one.
 pub fn object_url(path: &Path) -> Option<&str> {
     path.to_str().filter(|p| la3d_data::is_url(p))
@@ -105,7 +99,10 @@ pub fn write(path: &Path, bytes: Vec<u8>) -> Result<(), ArtifactError> {
         .map_err(|e| ArtifactError::Io(format!("{}: {e}", path.display())))
 }
 
-/// [`read`], telling a missing file and one that cannot be read from a wrong one.
+/// Reads a regular file whole (or an object-store URL's object), telling a missing file and
+/// one that cannot be read now from a wrong one. Anything but a regular file (a FIFO, a
+/// device, a folder) is refused before it is opened: opening a FIFO blocks until a writer
+/// comes, which is never.
 pub fn read_file(path: &Path) -> Result<Vec<u8>, ArtifactError> {
     if let Some(url) = object_url(path) {
         return la3d_data::global()
@@ -130,10 +127,29 @@ pub fn read_file(path: &Path) -> Result<Vec<u8>, ArtifactError> {
     std::fs::read(path).map_err(io)
 }
 
+/// A file name from input that does not name a file under its folder.
+#[derive(Debug, thiserror::Error)]
+pub enum PathError {
+    #[error("{given:?}: only a file name under {folder} is allowed")]
+    NotUnder { given: String, folder: String },
+    #[error("{path}: {source}")]
+    Unresolved {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: resolves to {real}, outside {root}")]
+    Outside {
+        path: String,
+        real: String,
+        root: String,
+    },
+}
+
 /// `relative` (a file name from input: a COCO `file_name`, a glTF buffer or image `uri`,
 /// an OBJ's `mtllib`) resolved under `folder`, refusing anything that would leave it:
 /// absolute paths, `..`, URI schemes, and symbolic links pointing outside.
-pub fn file_under(folder: &Path, relative: &str) -> Result<PathBuf, String> {
+pub fn file_under(folder: &Path, relative: &str) -> Result<PathBuf, PathError> {
     use std::path::Component;
     let given = Path::new(relative);
     let inside = !relative.is_empty()
@@ -142,10 +158,10 @@ pub fn file_under(folder: &Path, relative: &str) -> Result<PathBuf, String> {
             .components()
             .all(|c| matches!(c, Component::Normal(_) | Component::CurDir));
     if !inside {
-        return Err(format!(
-            "{relative:?}: only a file name under {} is allowed",
-            folder.display()
-        ));
+        return Err(PathError::NotUnder {
+            given: relative.to_string(),
+            folder: folder.display().to_string(),
+        });
     }
     if object_url(folder).is_some() {
         // A bucket has no links to follow: the checked components are the whole story.
@@ -159,19 +175,18 @@ pub fn file_under(folder: &Path, relative: &str) -> Result<PathBuf, String> {
         return Ok(PathBuf::from(joined));
     }
     let joined = folder.join(given);
-    let real = joined
-        .canonicalize()
-        .map_err(|e| format!("{}: {e}", joined.display()))?;
-    let root = folder
-        .canonicalize()
-        .map_err(|e| format!("{}: {e}", folder.display()))?;
+    let unresolved = |path: &Path| {
+        let path = path.display().to_string();
+        move |source| PathError::Unresolved { path, source }
+    };
+    let real = joined.canonicalize().map_err(unresolved(&joined))?;
+    let root = folder.canonicalize().map_err(unresolved(folder))?;
     if !real.starts_with(&root) {
-        return Err(format!(
-            "{}: resolves to {}, outside {}",
-            joined.display(),
-            real.display(),
-            root.display()
-        ));
+        return Err(PathError::Outside {
+            path: joined.display().to_string(),
+            real: real.display().to_string(),
+            root: root.display().to_string(),
+        });
     }
     Ok(real)
 }
@@ -184,22 +199,25 @@ pub fn image_dir(root: &Path, stem: &str) -> PathBuf {
 /// or wrong.
 pub fn read_camera(dir: &Path) -> Result<PinholeCamera, ArtifactError> {
     let path = dir.join("cam_params.json");
-    parse_camera(&path.display().to_string(), &read_file(&path)?).map_err(ArtifactError::Corrupt)
+    parse_camera(&path.display().to_string(), &read_file(&path)?)
 }
 
 /// `cam_params.json`'s text: `{"K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "W": w, "H": h}`;
 /// errors start with `file`.
-pub fn parse_camera(file: &str, bytes: &[u8]) -> Result<PinholeCamera, String> {
-    let v: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| format!("{file}: {e}"))?;
-    let k: [[f64; 3]; 3] =
-        serde_json::from_value(v["K"].clone()).map_err(|e| format!("{file}: field `K`: {e}"))?;
+pub fn parse_camera(file: &str, bytes: &[u8]) -> Result<PinholeCamera, ArtifactError> {
+    let corrupt = ArtifactError::Corrupt;
+    let v: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| corrupt(format!("{file}: {e}")))?;
+    let k: [[f64; 3]; 3] = serde_json::from_value(v["K"].clone())
+        .map_err(|e| corrupt(format!("{file}: field `K`: {e}")))?;
     let side = |field: &str| {
         let value = v[field]
             .as_u64()
-            .ok_or_else(|| format!("{file}: field `{field}` missing or not a size"))?;
-        u32::try_from(value).map_err(|_| format!("{file}: field `{field}`: {value} is too large"))
+            .ok_or_else(|| corrupt(format!("{file}: field `{field}` missing or not a size")))?;
+        u32::try_from(value)
+            .map_err(|_| corrupt(format!("{file}: field `{field}`: {value} is too large")))
     };
-    PinholeCamera::from_k(k, side("W")?, side("H")?).map_err(|e| format!("{file}: {e}"))
+    PinholeCamera::from_k(k, side("W")?, side("H")?).map_err(|e| corrupt(format!("{file}: {e}")))
 }
 
 /// A depth map file, or `None` when it does not exist.
@@ -231,7 +249,9 @@ pub fn read_mesh(dir: &Path, annotation_id: u64) -> Result<TriangleMesh, Artifac
             continue;
         };
         // A mesh's external files live beside it; nothing it names is read from elsewhere.
-        let resolver = |uri: &str| read(&file_under(&objects, uri)?);
+        let resolver = |uri: &str| -> Result<Vec<u8>, la3d_geometry::mesh::ResolveError> {
+            Ok(read_file(&file_under(&objects, uri)?)?)
+        };
         let mesh = if ext == "obj" {
             mesh_from_obj(&bytes, &resolver)
         } else {
@@ -285,22 +305,26 @@ pub fn read_elevation(dir: &Path, annotation_id: u64) -> Result<Option<f64>, Art
     let Some(bytes) = read_optional(&path)? else {
         return Ok(None);
     };
-    parse_elevation(&path.display().to_string(), &bytes)
-        .map(Some)
-        .map_err(ArtifactError::Corrupt)
+    parse_elevation(&path.display().to_string(), &bytes).map(Some)
 }
 
 /// An elevation file's text: `{"elevation_deg": x}`, x finite and within [-90, 90] degrees.
-pub fn parse_elevation(file: &str, bytes: &[u8]) -> Result<f64, String> {
-    let v: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| format!("{file}: {e}"))?;
+pub fn parse_elevation(file: &str, bytes: &[u8]) -> Result<f64, ArtifactError> {
+    let corrupt = ArtifactError::Corrupt;
+    let v: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| corrupt(format!("{file}: {e}")))?;
     let e = v["elevation_deg"]
         .as_f64()
         .filter(|e| e.is_finite())
-        .ok_or_else(|| format!("{file}: field `elevation_deg` missing or not a number"))?;
+        .ok_or_else(|| {
+            corrupt(format!(
+                "{file}: field `elevation_deg` missing or not a number"
+            ))
+        })?;
     if !(-90.0..=90.0).contains(&e) {
-        return Err(format!(
+        return Err(corrupt(format!(
             "{file}: field `elevation_deg`: {e} is not an elevation (degrees in [-90, 90])"
-        ));
+        )));
     }
     Ok(e)
 }

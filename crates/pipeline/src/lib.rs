@@ -168,6 +168,17 @@ pub struct SceneGeometry {
     pub ground: Option<la3d_geometry::plane::Plane>,
 }
 
+/// Why a scene has no metric depth.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SceneError {
+    #[error("neither an aligned depth map nor relative and metric depth")]
+    NoDepth,
+    #[error("depth alignment: {0}")]
+    Scale(#[source] la3d_geometry::ransac::ScaleFitError),
+    #[error("depth alignment (scale and shift): {0}")]
+    ScaleAndShift(#[source] la3d_geometry::ransac::ScaleFitError),
+}
+
 /// Scene stage: an aligned depth map as given, or the relative map aligned to metric depth
 /// by a robust fit: scale only for relative depth (the method's), scale and shift for maps
 /// right up to both (`kind`: affine depth, or affine disparity fitted against 1 / metric).
@@ -178,7 +189,7 @@ pub fn scene_stage(
     metric: Option<&DepthMap>,
     kind: la3d_models::RelativeKind,
     config: &PipelineConfig,
-) -> Result<SceneGeometry, String> {
+) -> Result<SceneGeometry, SceneError> {
     if let Some(depth) = aligned {
         return Ok(SceneGeometry {
             ground: baseline::ground_plane(&depth, &camera, config.seed),
@@ -189,7 +200,7 @@ pub fn scene_stage(
         });
     }
     let (Some(rel), Some(met)) = (relative, metric) else {
-        return Err("neither an aligned depth map nor relative and metric depth".into());
+        return Err(SceneError::NoDepth);
     };
     if kind != la3d_models::RelativeKind::Depth {
         return affine_scene(camera, rel, met, kind, config);
@@ -210,7 +221,7 @@ pub fn scene_stage(
             ..Default::default()
         },
     )
-    .map_err(|e| format!("depth alignment: {e}"))?;
+    .map_err(SceneError::Scale)?;
     let depth = scaled_depth(rel, fit.scale);
     Ok(SceneGeometry {
         ground: baseline::ground_plane(&depth, &camera, config.seed),
@@ -258,12 +269,12 @@ fn affine_scene(
     met: &DepthMap,
     kind: la3d_models::RelativeKind,
     config: &PipelineConfig,
-) -> Result<SceneGeometry, String> {
+) -> Result<SceneGeometry, SceneError> {
     let disparity = kind == la3d_models::RelativeKind::AffineDisparity;
     let target = |m: f64| if disparity { 1.0 / m } else { m };
     let (x, y) = alignment_pairs(rel, met, config, f32::is_finite, target);
     let fit = la3d_geometry::ransac::fit_affine_ransac(&x, &y, 200, 0.1, config.seed)
-        .map_err(|e| format!("depth alignment (scale and shift): {e}"))?;
+        .map_err(SceneError::ScaleAndShift)?;
     let values_m = rel
         .values_m
         .iter()

@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use la3d_geometry::mesh::mesh_to_glb;
-use la3d_pipeline::artifacts::{file_under, read, read_mesh};
+use la3d_pipeline::artifacts::{file_under, read_file, read_mesh};
 use la3d_testkit::cuboid::coloured_cuboid;
 use la3d_testkit::temp_dir;
 
@@ -87,9 +87,9 @@ fn names_from_input_stay_under_their_folder_and_only_regular_files_are_read() {
         .status()
         .unwrap();
     assert!(made.success());
-    let err = read(&fifo).unwrap_err();
+    let err = read_file(&fifo).unwrap_err().to_string();
     assert!(err.contains("not a regular file"), "{err}");
-    let err = read(&dir).unwrap_err();
+    let err = read_file(&dir).unwrap_err().to_string();
     assert!(err.contains("not a regular file"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -116,7 +116,9 @@ fn side_files_with_impossible_values_are_named() {
             "`K`",
         ),
     ] {
-        let e = parse_camera("cam_params.json", text.as_bytes()).unwrap_err();
+        let e = parse_camera("cam_params.json", text.as_bytes())
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("cam_params.json") && e.contains(field),
             "{text}: {e}"
@@ -133,7 +135,9 @@ fn side_files_with_impossible_values_are_named() {
         "[12]",
         "{\"elevation_deg\": -91}",
     ] {
-        let e = parse_elevation("1.elevation.json", text.as_bytes()).unwrap_err();
+        let e = parse_elevation("1.elevation.json", text.as_bytes())
+            .unwrap_err()
+            .to_string();
         assert!(
             e.contains("1.elevation.json")
                 && (e.contains("elevation_deg") || e.contains("expected")),

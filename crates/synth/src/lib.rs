@@ -25,8 +25,12 @@ pub enum SynthError {
     NoCameras,
     #[error("encoding {file}: {message}")]
     Encode { file: String, message: String },
-    #[error("writing {file}: {message}")]
-    Sink { file: String, message: String },
+    #[error("writing {file}: {source}")]
+    Sink {
+        file: String,
+        #[source]
+        source: std::io::Error,
+    },
 }
 
 /// How wrong the simulated model outputs are.
@@ -107,7 +111,7 @@ fn parse_camera_table(text: &str) -> Vec<CameraModel> {
 }
 
 /// Receives each generated file: its path relative to the output folder, and its bytes.
-pub type FileSink<'a> = dyn FnMut(&str, Vec<u8>) -> Result<(), String> + 'a;
+pub type FileSink<'a> = dyn FnMut(&str, Vec<u8>) -> std::io::Result<()> + 'a;
 
 /// A seed for image `index` that does not depend on how many images are generated.
 fn image_seed(seed: u64, index: usize) -> u64 {
@@ -145,9 +149,9 @@ pub fn generate(
         return Err(SynthError::NoCameras);
     }
     let mut emit = |file: &str, bytes: Vec<u8>| {
-        sink(file, bytes).map_err(|message| SynthError::Sink {
+        sink(file, bytes).map_err(|source| SynthError::Sink {
             file: file.to_string(),
-            message,
+            source,
         })
     };
     let mut coco_images = Vec::new();

@@ -116,9 +116,9 @@ pub fn synth_with_errors(
     generate(&options, &mut |name: &str, bytes: Vec<u8>| {
         let p = dir.join(name);
         if let Some(parent) = p.parent() {
-            std::fs::create_dir_all(parent).map_err(|e| e.to_string())?;
+            std::fs::create_dir_all(parent)?;
         }
-        std::fs::write(p, bytes).map_err(|e| e.to_string())
+        std::fs::write(p, bytes)
     })
     .unwrap_or_else(|e| panic!("synthetic dataset into {}: {e}", dir.display()));
 }

@@ -134,15 +134,20 @@ impl Config {
     }
 
     /// Authentication is required whenever the coordinator listens beyond loopback.
-    pub fn check_exposure(&self, listen: &SocketAddr) -> Result<(), String> {
+    pub fn check_exposure(&self, listen: &SocketAddr) -> Result<(), ExposureError> {
         if !listen.ip().is_loopback() && (self.admin_token.is_none() || self.worker_token.is_none())
         {
-            return Err(format!(
-                "listening on {listen} (beyond loopback) needs both an admin and a worker token"
-            ));
+            return Err(ExposureError { listen: *listen });
         }
         Ok(())
     }
+}
+
+/// A coordinator beyond loopback without both tokens.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("listening on {listen} (beyond loopback) needs both an admin and a worker token")]
+pub struct ExposureError {
+    pub listen: SocketAddr,
 }
 
 pub struct AppState {

@@ -172,10 +172,13 @@ async fn png_of(
         if la3d_pipeline::artifacts::object_url(&images).is_some() {
             // In a bucket: the name's components are checked, then the object read.
             let bytes = la3d_pipeline::artifacts::file_under(&images, &file_path)
-                .map_err(|e| ApiError::new(StatusCode::FORBIDDEN, "path_outside_roots", e))
+                .map_err(|e| {
+                    ApiError::new(StatusCode::FORBIDDEN, "path_outside_roots", e.to_string())
+                })
                 .and_then(|url| {
-                    la3d_pipeline::artifacts::read(&url)
-                        .map_err(|e| ApiError::new(StatusCode::NOT_FOUND, "not_found", e))
+                    la3d_pipeline::artifacts::read_file(&url).map_err(|e| {
+                        ApiError::new(StatusCode::NOT_FOUND, "not_found", e.to_string())
+                    })
                 })?;
             return la3d_render::overlay::overlay_png(&bytes, k, &annotations).map_err(|e| {
                 ApiError::new(

@@ -96,8 +96,13 @@ pub fn read_under_roots(
     roots: &[PathBuf],
 ) -> Result<Vec<u8>, ApiError> {
     let resolved = resolve_under_roots(field, location, roots)?;
-    la3d_pipeline::artifacts::read(&resolved)
-        .map_err(|e| ApiError::new(axum::http::StatusCode::CONFLICT, "bad_dataset", e))
+    la3d_pipeline::artifacts::read_file(&resolved).map_err(|e| {
+        ApiError::new(
+            axum::http::StatusCode::CONFLICT,
+            "bad_dataset",
+            e.to_string(),
+        )
+    })
 }
 
 /// An object-store URL under one of the roots that are URLs (a prefix on a `/` boundary),
@@ -179,8 +184,13 @@ pub fn build_dataset(body: &SubmitDataset, config: &Config) -> Result<NewDataset
         .check()
         .map_err(|e| ApiError::bad_request(format!("field `selection`: {e}")))?;
     // Only a regular file: reading a FIFO would hang the request until a writer came.
-    let bytes = la3d_pipeline::artifacts::read(&coco_path)
-        .map_err(|e| ApiError::new(axum::http::StatusCode::BAD_REQUEST, "bad_dataset", e))?;
+    let bytes = la3d_pipeline::artifacts::read_file(&coco_path).map_err(|e| {
+        ApiError::new(
+            axum::http::StatusCode::BAD_REQUEST,
+            "bad_dataset",
+            e.to_string(),
+        )
+    })?;
     let name = coco_path.display().to_string();
     let coco = parse_instances(&name, &bytes).map_err(|e| {
         ApiError::new(

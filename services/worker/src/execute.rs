@@ -58,12 +58,28 @@ pub fn models_for(config: &ModelsConfig) -> Result<Models, la3d_models::ModelErr
 /// outputs and servers' addresses) before any job runs, so that a wrong models file stops
 /// a worker at start, naming the configuration, the section and the model, instead of
 /// failing every job.
-pub fn preload(catalogue: &ModelCatalogue) -> Result<(), String> {
+pub fn preload(catalogue: &ModelCatalogue) -> Result<(), PreloadError> {
     for name in catalogue.names() {
-        let config = catalogue.resolve(Some(name)).map_err(|e| e.to_string())?;
-        loaded(&config).map_err(|e| format!("models configuration {name:?}: {e}"))?;
+        let config = catalogue.resolve(Some(name))?;
+        loaded(&config).map_err(|source| PreloadError::Load {
+            name: name.to_string(),
+            source,
+        })?;
     }
     Ok(())
+}
+
+/// A models configuration of the worker's catalogue that does not load.
+#[derive(Debug, thiserror::Error)]
+pub enum PreloadError {
+    #[error(transparent)]
+    Config(#[from] la3d_models::config::ConfigError),
+    #[error("models configuration {name:?}: {source}")]
+    Load {
+        name: String,
+        #[source]
+        source: la3d_models::ModelError,
+    },
 }
 
 /// Where the dataset's inputs are and what serves its models: the configuration the
