@@ -26,6 +26,7 @@
 //! `#[ignore]`d in the workspace run and run on its own by `scripts/test`, which prints its
 //! output: `SKIPPED: ...` with the reason when the machine does not allow it.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+use la3d_testkit::{wait_for, without_timings};
 
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader, Read};
@@ -533,18 +534,6 @@ impl Api {
     }
 }
 
-async fn wait_for<F, Fut>(what: &str, timeout: Duration, mut ready: F)
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = bool>,
-{
-    let started = Instant::now();
-    while !ready().await {
-        assert!(started.elapsed() < timeout, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(25)).await;
-    }
-}
-
 /// How the second worker's link is made worse: `tc netem` where the kernel has it, else
 /// the shaping and loss this kernel does have.
 enum Impairment {
@@ -650,15 +639,6 @@ fn fetch_seconds(ns: &str, url: &str, ca: &TestCa, n: usize) -> f64 {
         .collect();
     times.sort_by(f64::total_cmp);
     times[n / 2]
-}
-
-fn without_timings(mut labels: Value) -> Value {
-    for a in labels["annotations"].as_array_mut().into_iter().flatten() {
-        if let Some(d) = a["diagnostics"].as_object_mut() {
-            d.remove("stage_ms");
-        }
-    }
-    labels
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

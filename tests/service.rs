@@ -8,6 +8,7 @@
 //! `noop` kind, and is killed while the store shows its job that sleeps running. Every
 //! process a test starts is a `Proc`, killed when the test ends, passing or failing.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+use la3d_testkit::{wait_for, without_timings};
 
 use std::collections::BTreeSet;
 use std::io::{BufRead, BufReader};
@@ -85,27 +86,6 @@ fn worker(base: &str, kinds: &str) -> (Proc, String) {
 /// Noop jobs in `state`, over every dataset, as the store has them now.
 async fn noops(store: &SqlStore, state: la3d_store::JobState) -> i64 {
     la3d_testkit::process::jobs_in(store, JobKind::Noop, state).await
-}
-
-async fn wait_for<F, Fut>(what: &str, timeout: Duration, mut ready: F)
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = bool>,
-{
-    let started = Instant::now();
-    while !ready().await {
-        assert!(started.elapsed() < timeout, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(25)).await;
-    }
-}
-
-fn without_timings(mut labels: Value) -> Value {
-    for a in labels["annotations"].as_array_mut().into_iter().flatten() {
-        if let Some(d) = a["diagnostics"].as_object_mut() {
-            d.remove("stage_ms");
-        }
-    }
-    labels
 }
 
 /// Submits the dataset `la3d synth` wrote into `data`, with its artifacts; its id.

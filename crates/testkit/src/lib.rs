@@ -226,3 +226,28 @@ pub fn png_dataset(dir: &Path, images: usize, seed: u64) {
     let text = serde_json::to_vec(&coco).unwrap_or_default();
     std::fs::write(&path, text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
 }
+
+/// Polls `ready` every 20 ms until it holds; fails the test naming `what` after `timeout`
+/// (a hang detector: tests wait on the event itself, never for a fixed time).
+pub async fn wait_for<F, Fut>(what: &str, timeout: std::time::Duration, mut ready: F)
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = bool>,
+{
+    let started = std::time::Instant::now();
+    while !ready().await {
+        assert!(started.elapsed() < timeout, "timed out waiting for {what}");
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+}
+
+/// An export without its boxes' stage times, which differ run to run: two runs' exports
+/// compare equal when their boxes are.
+pub fn without_timings(mut labels: serde_json::Value) -> serde_json::Value {
+    for a in labels["annotations"].as_array_mut().into_iter().flatten() {
+        if let Some(d) = a["diagnostics"].as_object_mut() {
+            d.remove("stage_ms");
+        }
+    }
+    labels
+}

@@ -1,6 +1,7 @@
 //! The coordinator's HTTP API against a real server on a random port with a fresh
 //! database (SQLite here; the service tests in the worker crate run both backends).
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+use la3d_testkit::wait_for;
 
 use std::path::Path;
 
@@ -1054,22 +1055,42 @@ async fn slow_and_idle_clients_are_cut_off_and_connections_are_limited() {
     for _ in 0..8 {
         held.push(tokio::net::TcpStream::connect(&addr).await.unwrap());
     }
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    let (status, took) = raw_exchange(
-        &app,
-        b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n",
-        Duration::from_millis(400),
+    // Once the server has taken all eight (it accepts them as it gets to them), a ninth
+    // is closed at once, unanswered.
+    let ninth = || async {
+        raw_exchange(
+            &app,
+            b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n",
+            Duration::from_millis(400),
+        )
+        .await
+    };
+    wait_for(
+        "a connection beyond the limit refused",
+        Duration::from_secs(10),
+        || async { ninth().await.0.is_none() },
     )
     .await;
+    let (status, took) = ninth().await;
     assert_eq!(status, None, "answered beyond the limit");
     assert!(
         took < Duration::from_millis(400),
         "not closed at once: {took:?}"
     );
-    // Once the idle ones time out, the server answers again.
-    tokio::time::sleep(Duration::from_millis(1200)).await;
-    let (status, _) = get(&app, "/healthz", None).await;
-    assert_eq!(status, 200);
+    // Once the idle ones time out (1 s), the server answers again.
+    let client = reqwest::Client::new();
+    wait_for(
+        "an answer after the idle connections timed out",
+        Duration::from_secs(10),
+        || async {
+            client
+                .get(app.url("/healthz"))
+                .send()
+                .await
+                .is_ok_and(|r| r.status() == 200)
+        },
+    )
+    .await;
     let (_, metrics) = get(&app, "/metrics", None).await;
     assert!(
         metrics
@@ -1340,8 +1361,18 @@ async fn https_serves_clients_that_trust_its_ca_and_refuses_the_rest() {
         .iter()
         .map(|_| std::net::TcpStream::connect(&addr).unwrap())
         .collect();
-    tokio::time::sleep(Duration::from_millis(1_500)).await;
-    assert_eq!(trusted.datasets().await.unwrap().datasets.len(), 0);
+    // Answered again once the header timeout closes them.
+    wait_for(
+        "an answer after the silent connections timed out",
+        Duration::from_secs(15),
+        || async {
+            trusted
+                .datasets()
+                .await
+                .is_ok_and(|d| d.datasets.is_empty())
+        },
+    )
+    .await;
     drop(silent);
 
     let metrics = reqwest::Client::builder()
@@ -1412,19 +1443,19 @@ async fn probes_are_answered_on_their_own_listener_when_clients_hold_every_slot(
     let held: Vec<_> = (0..3)
         .map(|_| std::net::TcpStream::connect(api).unwrap())
         .collect();
-    tokio::time::sleep(Duration::from_millis(200)).await;
     let client = reqwest::Client::builder()
         .timeout(Duration::from_secs(5))
         .build()
         .unwrap();
-    assert!(
+    // Once the API has taken the three, it answers no other (the probes are tried then).
+    wait_for("the API at its limit", Duration::from_secs(10), || async {
         client
             .get(format!("http://{api}/healthz"))
             .send()
             .await
-            .is_err(),
-        "the API answered beyond its limit"
-    );
+            .is_err()
+    })
+    .await;
     for path in ["/healthz", "/readyz", "/metrics"] {
         let answer = client
             .get(format!("http://{probe}{path}"))

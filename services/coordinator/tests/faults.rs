@@ -3,6 +3,7 @@
 //! recovers by itself once it takes writes again; with PostgreSQL away, readiness answers
 //! within a second and requests fail fast as transient, and come back with the server.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+use la3d_testkit::wait_for;
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -276,7 +277,12 @@ async fn with_postgres_away_readiness_answers_in_a_second_and_requests_fail_fast
     let app = spawn_app_on(&through, Config::default(), listener).await;
     assert_eq!(readyz(&app).await.0, 200);
     forwarder.down();
-    tokio::time::sleep(Duration::from_millis(200)).await;
+    wait_for(
+        "readiness to see the database gone",
+        Duration::from_secs(10),
+        || async { readyz(&app).await.0 == 503 },
+    )
+    .await;
     let (status, body, took) = readyz(&app).await;
     assert_eq!(status, 503, "{body}");
     assert!(

@@ -2,6 +2,7 @@
 //! dataset labelled end to end, and the lease rules with jobs longer than their lease,
 //! workers cut off, cancelled datasets, drains and a coordinator that goes away.
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+use la3d_testkit::{wait_for, without_timings};
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -74,32 +75,11 @@ async fn progress(app: &TestApp, id: i64) -> Value {
 
 /// Waits until dataset `id` is done; its progress then.
 async fn wait_done(app: &TestApp, id: i64, what: &str, timeout: Duration) -> Value {
-    wait_until(what, timeout, || async {
+    wait_for(what, timeout, || async {
         progress(app, id).await["state"] == "done"
     })
     .await;
     progress(app, id).await
-}
-
-async fn wait_until<F, Fut>(what: &str, timeout: Duration, mut ready: F)
-where
-    F: FnMut() -> Fut,
-    Fut: std::future::Future<Output = bool>,
-{
-    let started = std::time::Instant::now();
-    while !ready().await {
-        assert!(started.elapsed() < timeout, "timed out waiting for {what}");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
-fn without_timings(mut labels: Value) -> Value {
-    for a in labels["annotations"].as_array_mut().into_iter().flatten() {
-        if let Some(d) = a["diagnostics"].as_object_mut() {
-            d.remove("stage_ms");
-        }
-    }
-    labels
 }
 
 async fn noop_dataset(app: &TestApp, jobs: &[Value]) -> i64 {
@@ -411,7 +391,7 @@ async fn a_worker_cut_off_past_its_lease_gets_409_and_the_result_is_the_other_wo
         .unwrap();
     let job = &claimed.jobs[0];
     // No heartbeats: the lease lapses, the reaper requeues the job, a real worker runs it.
-    wait_until(
+    wait_for(
         "the lease to be reaped",
         Duration::from_secs(10),
         || async { counters(&app).await["lease_expiries"] == 1 },
@@ -455,7 +435,7 @@ async fn a_cancel_reaches_a_running_worker_through_its_heartbeat(backend: Backen
     };
     let id = noop_dataset(&app, &[json!({"sleep_ms": 4000}), json!({})]).await;
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
-    wait_until("the job to run", Duration::from_secs(10), || async {
+    wait_for("the job to run", Duration::from_secs(10), || async {
         !app.store.running_by_worker().await.unwrap().is_empty()
     })
     .await;
@@ -469,11 +449,20 @@ async fn a_cancel_reaches_a_running_worker_through_its_heartbeat(backend: Backen
         .await
         .unwrap();
     assert_eq!(cancelled["jobs"], 2);
-    // The next heartbeat (every 500 ms) brings the news.
-    tokio::time::sleep(Duration::from_millis(1200)).await;
+    // The next heartbeat (every 500 ms) brings the news, which frees the worker's one slot:
+    // a job submitted now runs only once the worker knows (or, were the news lost, after
+    // the cancelled job's 4 s, which then counts as completed).
+    let after = noop_dataset_named(&app, "after-the-cancel", &[json!({})], 5).await;
+    wait_done(
+        &app,
+        after,
+        "the job after the cancel",
+        Duration::from_secs(20),
+    )
+    .await;
     let _ = stop.send(());
     let tally = handle.await.unwrap().unwrap();
-    assert_eq!((tally.cancelled, tally.completed), (1, 0), "{tally:?}");
+    assert_eq!((tally.cancelled, tally.completed), (1, 1), "{tally:?}");
     assert_eq!(progress(&app, id).await["state"], "cancelled");
 }
 
@@ -496,7 +485,7 @@ async fn a_stopped_job_holds_its_slot_until_its_work_ends(backend: Backend) {
     };
     let busy = noop_dataset_named(&app, "busy", &[json!({"busy_ms": 3000})], 5).await;
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
-    wait_until("the busy job to run", Duration::from_secs(10), || async {
+    wait_for("the busy job to run", Duration::from_secs(10), || async {
         !app.store.running_by_worker().await.unwrap().is_empty()
     })
     .await;
@@ -522,7 +511,7 @@ async fn a_cancel_stops_the_work_itself(backend: Backend) {
     };
     let long = noop_dataset_named(&app, "long", &[json!({"sleep_ms": 20_000})], 5).await;
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_secs(5));
-    wait_until("the long job to run", Duration::from_secs(10), || async {
+    wait_for("the long job to run", Duration::from_secs(10), || async {
         !app.store.running_by_worker().await.unwrap().is_empty()
     })
     .await;
@@ -558,7 +547,7 @@ async fn a_job_past_its_time_limit_fails_with_the_reason(backend: Backend) {
     let handle = tokio::spawn(la3d_worker::run(config, async {
         let _ = rx.await;
     }));
-    wait_until("the job to die", Duration::from_secs(30), || async {
+    wait_for("the job to die", Duration::from_secs(30), || async {
         progress(&app, id).await["failed"]
             .as_object()
             .is_some_and(|d| d.contains_key("timed_out"))
@@ -581,7 +570,7 @@ async fn a_drained_worker_hands_back_what_it_could_not_finish(backend: Backend) 
     };
     let id = noop_dataset(&app, &[json!({"sleep_ms": 1500})]).await;
     let (stop, handle) = start_worker(&app.base, 1, &["noop"], Duration::from_millis(100));
-    wait_until("the job to run", Duration::from_secs(10), || async {
+    wait_for("the job to run", Duration::from_secs(10), || async {
         !app.store.running_by_worker().await.unwrap().is_empty()
     })
     .await;
@@ -635,7 +624,7 @@ async fn a_worker_holds_jobs_ahead_only_for_a_bucket(backend: Backend) {
     let limit = Duration::from_millis(600);
     let bucket = bucket_noop_dataset(&app, "bucket", &jobs).await;
     let (stop, handle) = run(limit);
-    wait_until("a job held ahead", Duration::from_secs(10), || async {
+    wait_for("a job held ahead", Duration::from_secs(10), || async {
         leases_of(&app).await == 2
     })
     .await;
@@ -660,13 +649,13 @@ async fn a_worker_holds_jobs_ahead_only_for_a_bucket(backend: Backend) {
 
     let drained = bucket_noop_dataset(&app, "drained", &vec![json!({"sleep_ms": 1500}); 2]).await;
     let (stop, handle) = run(Duration::from_secs(60));
-    wait_until("a job held ahead", Duration::from_secs(10), || async {
+    wait_for("a job held ahead", Duration::from_secs(10), || async {
         leases_of(&app).await == 2
     })
     .await;
     let _ = stop.send(());
     // The job held ahead is back in the queue while the running one is still running.
-    wait_until(
+    wait_for(
         "the job ahead handed back",
         Duration::from_secs(10),
         || async {
@@ -759,7 +748,7 @@ async fn two_coordinators_on_one_database_share_the_work(backend: Backend) {
             let _ = rx.await;
         }));
         workers.push((tx, handle));
-        wait_until(
+        wait_for(
             "the worker to hold a job",
             Duration::from_secs(30),
             || async {
