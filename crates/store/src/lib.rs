@@ -22,7 +22,9 @@ use thiserror::Error;
 
 // The job enums and the success and error records are the API's: one definition from the
 // store's rows to the wire.
-pub use la3d_api::{ErrorDetail, JobKind, JobState, JobSuccess, SkippedObject};
+pub use la3d_api::{
+    AttemptView as Attempt, ErrorDetail, JobKind, JobState, JobSuccess, SkippedObject,
+};
 pub use sql::{Backend, SqlStore, POSTGRES_ACQUIRE_TIMEOUT};
 
 /// An object job's failure code when its scene's output has gone missing (the pipeline's
@@ -228,17 +230,6 @@ pub enum FailOutcome {
     Retrying { run_at_ms: i64 },
     /// Dead: attempts used up or the error was permanent.
     Dead,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Attempt {
-    pub attempt: i64,
-    pub worker: String,
-    pub started_ms: i64,
-    pub finished_ms: Option<i64>,
-    pub outcome: Option<String>,
-    pub error_code: Option<String>,
-    pub error_message: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

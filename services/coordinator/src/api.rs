@@ -430,19 +430,7 @@ pub async fn failures(
                     image_id: j.image_id,
                     annotation_id: j.annotation_id,
                     message: j.message,
-                    attempts: j
-                        .attempts
-                        .into_iter()
-                        .map(|a| AttemptView {
-                            attempt: a.attempt,
-                            worker: a.worker,
-                            started_ms: a.started_ms,
-                            finished_ms: a.finished_ms,
-                            outcome: a.outcome,
-                            error_code: a.error_code,
-                            error_message: a.error_message,
-                        })
-                        .collect(),
+                    attempts: j.attempts,
                 });
             }
         }
