@@ -17,7 +17,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use la3d_api::{Client, DatasetState, SubmitDataset};
-use la3d_store::{Backend, JobKind, Reports, SqlStore};
+use la3d_store::{Backend, JobKind, JobState, Reports, SqlStore};
 use serde_json::Value;
 
 fn la3d() -> Command {
@@ -219,8 +219,10 @@ async fn a_cluster_survives_a_killed_and_a_restarted_worker(backend: Backend) {
         expiries >= 1,
         "the killed worker's leases were reaped:\n{metrics}"
     );
-    let objects = &p.jobs["object"];
-    assert!(!objects.contains_key("blocked") && !objects.contains_key("available"));
+    let objects = &p.jobs[&JobKind::Object];
+    assert!(
+        !objects.contains_key(&JobState::Blocked) && !objects.contains_key(&JobState::Available)
+    );
     assert!(p.failed.is_empty(), "{p:?}");
 
     // Every object: exactly one box or one recorded reason.

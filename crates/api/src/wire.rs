@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::{ErrorDetail, JobKind, JobSuccess};
+use crate::{ErrorDetail, JobKind, JobState, JobSuccess};
 
 /// `POST /v1/datasets`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
@@ -111,7 +111,7 @@ pub struct Progress {
     /// Skipped by the selection rules, by reason.
     pub skipped: BTreeMap<String, i64>,
     /// Jobs by kind, then state.
-    pub jobs: BTreeMap<String, BTreeMap<String, i64>>,
+    pub jobs: BTreeMap<JobKind, BTreeMap<JobState, i64>>,
     /// Dead jobs by error code.
     pub failed: BTreeMap<String, i64>,
     pub boxes: i64,

@@ -45,14 +45,10 @@ pub async fn progress(store: &dyn Store, id: i64, now_ms: i64) -> Result<Progres
     let counts = store
         .dataset_counts(id, now_ms - WINDOW_MS, STAGE_SAMPLES)
         .await?;
-    let mut jobs: BTreeMap<String, BTreeMap<String, i64>> = BTreeMap::new();
+    let mut jobs: BTreeMap<JobKind, BTreeMap<JobState, i64>> = BTreeMap::new();
     let (mut unfinished, mut started, mut selected, mut objects_failed) = (0, 0, 0, 0);
     for (kind, state, n) in &counts.jobs {
-        *jobs
-            .entry(kind.as_str().to_string())
-            .or_default()
-            .entry(state.as_str().to_string())
-            .or_default() += n;
+        *jobs.entry(*kind).or_default().entry(*state).or_default() += n;
         match state {
             JobState::Blocked | JobState::Available => unfinished += n,
             JobState::Running => {
